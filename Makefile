@@ -1,0 +1,129 @@
+# scoopnet: the two commands are `make run` and `make test`. Both install what they need
+# (rustup target, wasm-bindgen CLI, binaryen's wasm-opt from npm, Debian's Chromium, the
+# end2end npm packages) and are safe to repeat.
+#
+# Build pipeline (no cargo-leptos, see ARCHITECTURE.md):
+#   cargo build -p frontend --target wasm32-unknown-unknown --profile wasm-release
+#   -> wasm-bindgen --target web -> wasm-opt -Oz -> $(SITE)/pkg/scoopnet{.js,_bg.wasm,.css}
+#   cargo build -p scoopnet (the server, which serves $(SITE)).
+
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+.DEFAULT_GOAL := help
+
+CARGO_TARGET_DIR ?= $(CURDIR)/target
+export CARGO_TARGET_DIR
+TARGET := $(CARGO_TARGET_DIR)
+
+RUST_TOOLCHAIN := 1.95.0
+WASM_BINDGEN_VERSION := 0.2.130
+BINARYEN_VERSION := 132.0.0
+TOOLS_DIR ?= $(HOME)/.cache/scoopnet-tools
+WASM_OPT := $(TOOLS_DIR)/binaryen-$(BINARYEN_VERSION)/node_modules/.bin/wasm-opt
+# Rust 1.95 emits these wasm features by default; wasm-opt must keep them.
+WASM_OPT_FLAGS := -Oz --enable-bulk-memory --enable-mutable-globals --enable-nontrapping-float-to-int \
+	--enable-sign-ext --enable-reference-types --enable-multivalue
+
+SITE := $(TARGET)/site
+WASM_RAW := $(TARGET)/wasm32-unknown-unknown/wasm-release/frontend.wasm
+ADDR ?= 127.0.0.1:3000
+
+export PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD := 1
+
+.PHONY: help run test setup toolchain wasm-bindgen wasm-opt chromium e2e-deps site server \
+	server-debug fmt-check clippy clippy-wasm cargo-test e2e dev wasm-size clean
+
+help: ## list the targets
+	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | column -t -s $$'\t'
+
+# ---------------------------------------------------------------------------------------------
+# The two commands
+
+run: toolchain wasm-bindgen wasm-opt server site ## build in release mode and serve http://$(ADDR)
+	exec $(TARGET)/release/scoopnet serve --addr $(ADDR) --site-root $(SITE)
+
+test: toolchain wasm-bindgen wasm-opt chromium e2e-deps ## every check: fmt, clippy (host + wasm), cargo tests, browser tests
+	$(MAKE) --no-print-directory fmt-check clippy clippy-wasm cargo-test server-debug site e2e
+
+# ---------------------------------------------------------------------------------------------
+# Installs (each is a no-op when the tool is already there)
+
+toolchain: ## the pinned Rust toolchain and the wasm32 target
+	@rustup toolchain list | grep -q '^$(RUST_TOOLCHAIN)' || \
+		rustup toolchain install $(RUST_TOOLCHAIN) --profile minimal -c rustfmt -c clippy
+	@rustup target list --installed --toolchain $(RUST_TOOLCHAIN) | grep -q wasm32-unknown-unknown || \
+		rustup target add wasm32-unknown-unknown --toolchain $(RUST_TOOLCHAIN)
+
+wasm-bindgen: ## the wasm-bindgen CLI, same version as the crate
+	@[ "$$(wasm-bindgen --version 2>/dev/null)" = "wasm-bindgen $(WASM_BINDGEN_VERSION)" ] || \
+		cargo install wasm-bindgen-cli --version $(WASM_BINDGEN_VERSION)
+
+wasm-opt: ## binaryen's wasm-opt from npm (Debian's v108 breaks the bundle)
+	@[ -x $(WASM_OPT) ] || npm install --prefix $(TOOLS_DIR)/binaryen-$(BINARYEN_VERSION) \
+		--no-audit --no-fund --loglevel=error binaryen@$(BINARYEN_VERSION)
+
+chromium: ## Debian's Chromium for the browser tests
+	@[ -x /usr/bin/chromium ] || { apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; }
+
+e2e-deps: ## the end2end npm packages (Playwright without its browser download)
+	@[ end2end/node_modules/.package-lock.json -nt end2end/package-lock.json ] || \
+		(cd end2end && npm ci --no-audit --no-fund --loglevel=error)
+
+# ---------------------------------------------------------------------------------------------
+# Builds
+
+site: ## the browser bundle in $(SITE)/pkg (release wasm, wasm-opt'ed)
+	cargo build -p frontend --target wasm32-unknown-unknown --profile wasm-release
+	@mkdir -p $(SITE)/pkg
+	@if [ ! $(SITE)/pkg/scoopnet_bg.wasm -nt $(WASM_RAW) ]; then \
+		echo "wasm-bindgen + wasm-opt -> $(SITE)/pkg"; \
+		rm -rf $(SITE)/pkg.tmp; \
+		wasm-bindgen --target web --no-typescript --out-dir $(SITE)/pkg.tmp --out-name scoopnet $(WASM_RAW); \
+		$(WASM_OPT) $(WASM_OPT_FLAGS) -o $(SITE)/pkg.tmp/scoopnet_bg.wasm $(SITE)/pkg.tmp/scoopnet_bg.wasm; \
+		mv -f $(SITE)/pkg.tmp/* $(SITE)/pkg/ && rmdir $(SITE)/pkg.tmp; \
+	fi
+	@cp style/main.css $(SITE)/pkg/scoopnet.css
+
+server: ## the server binary, release
+	cargo build --release -p scoopnet
+
+server-debug:
+	cargo build -p scoopnet --bin scoopnet
+
+wasm-size: site ## print the bundle's size, raw and gzipped
+	@printf 'wasm raw %s bytes, gzip %s bytes\n' "$$(stat -c %s $(SITE)/pkg/scoopnet_bg.wasm)" \
+		"$$(gzip -9 -c $(SITE)/pkg/scoopnet_bg.wasm | wc -c)"
+
+# ---------------------------------------------------------------------------------------------
+# Checks
+
+fmt-check:
+	cargo fmt --all -- --check
+
+clippy:
+	cargo clippy --workspace --all-targets -- -D warnings
+
+clippy-wasm:
+	cargo clippy -p app -p frontend --target wasm32-unknown-unknown -- -D warnings
+
+cargo-test:
+	cargo test --workspace
+
+e2e: ## browser tests against the built server and bundle
+	cd end2end && SCOOPNET_BIN=$(TARGET)/debug/scoopnet SCOOPNET_SITE_ROOT=$(SITE) npx playwright test
+
+# ---------------------------------------------------------------------------------------------
+# Development
+
+dev: toolchain wasm-bindgen wasm-opt ## rebuild and restart the server whenever a source file changes
+	@while true; do \
+		$(MAKE) --no-print-directory server-debug site || { sleep 2; continue; }; \
+		$(TARGET)/debug/scoopnet serve --addr $(ADDR) --site-root $(SITE) & pid=$$!; \
+		stamp=$$(mktemp); \
+		until [ -n "$$(find app frontend server style -newer $$stamp -type f -print -quit)" ]; do sleep 1; done; \
+		rm -f $$stamp; kill $$pid; wait $$pid || true; \
+	done
+
+clean:
+	cargo clean

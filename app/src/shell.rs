@@ -1,0 +1,99 @@
+//! The HTML document, the app shell (header, navigation, connection indicator) and the routes.
+
+use leptos::prelude::*;
+use leptos_meta::{MetaTags, Stylesheet, Title, provide_meta_context};
+use leptos_router::{
+    StaticSegment,
+    components::{A, Route, Router, Routes},
+};
+
+use crate::live::{self, LiveLink};
+use crate::pages::{CellsPage, GoalsPage, NotFound, RecordingsPage, RunsPage};
+
+/// The whole HTML document the server streams for a page request.
+pub fn shell(options: LeptosOptions) -> impl IntoView {
+    view! {
+        <!DOCTYPE html>
+        <html lang="en">
+            <head>
+                <meta charset="utf-8" />
+                <meta name="viewport" content="width=device-width, initial-scale=1" />
+                <HydrationScripts options />
+                <MetaTags />
+            </head>
+            <body>
+                <App />
+            </body>
+        </html>
+    }
+}
+
+/// The application: shell plus the routed page.
+#[component]
+pub fn App() -> impl IntoView {
+    provide_meta_context();
+    let link = LiveLink::new();
+    provide_context(link);
+    live::start(link);
+
+    let (dark, set_dark) = signal(false);
+
+    view! {
+        <Stylesheet id="scoopnet" href="/pkg/scoopnet.css" />
+        <Title text="scoopnet" />
+        <Router>
+            <div class="shell" data-theme=move || if dark.get() { "dark" } else { "light" }>
+                <header class="app-header">
+                    <a class="brand" href="/">
+                        "scoopnet"
+                    </a>
+                    <nav aria-label="Main">
+                        <A href="/cells">"Cells"</A>
+                        <A href="/goals">"Goals"</A>
+                        <A href="/runs">"Runs"</A>
+                        <A href="/recordings">"Recordings"</A>
+                    </nav>
+                    <div class="header-tools">
+                        <ConnectionIndicator link />
+                        <button
+                            id="theme-toggle"
+                            type="button"
+                            aria-pressed=move || dark.get().to_string()
+                            on:click=move |_| set_dark.update(|d| *d = !*d)
+                        >
+                            {move || if dark.get() { "Light theme" } else { "Dark theme" }}
+                        </button>
+                    </div>
+                </header>
+                <main>
+                    <Routes fallback=NotFound>
+                        <Route path=StaticSegment("") view=CellsPage />
+                        <Route path=StaticSegment("cells") view=CellsPage />
+                        <Route path=StaticSegment("goals") view=GoalsPage />
+                        <Route path=StaticSegment("runs") view=RunsPage />
+                        <Route path=StaticSegment("recordings") view=RecordingsPage />
+                    </Routes>
+                </main>
+            </div>
+        </Router>
+    }
+}
+
+/// "connected / reconnecting" badge, plus the server's uptime from the last heartbeat.
+#[component]
+fn ConnectionIndicator(link: LiveLink) -> impl IntoView {
+    let state = move || link.state.get().label();
+    let uptime = move || {
+        link.heartbeat
+            .get()
+            .map(|beat| format!("up {:.0} s", beat.uptime_s))
+            .unwrap_or_default()
+    };
+    view! {
+        <span class="conn" role="status" aria-live="polite" data-state=state>
+            <span class="conn-dot" aria-hidden="true"></span>
+            <span class="conn-label">{state}</span>
+            <span class="conn-uptime">{uptime}</span>
+        </span>
+    }
+}

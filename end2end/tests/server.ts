@@ -1,0 +1,91 @@
+// Starts and stops a real `scoopnet serve` process on a free loopback port.
+//
+// The Makefile passes the binary and the built site in SCOOPNET_BIN and SCOOPNET_SITE_ROOT.
+import { ChildProcess, spawn } from 'node:child_process';
+import net from 'node:net';
+
+export async function freePort(): Promise<number> {
+  return new Promise((resolve, reject) => {
+    const probe = net.createServer();
+    probe.once('error', reject);
+    probe.listen(0, '127.0.0.1', () => {
+      const address = probe.address();
+      if (address === null || typeof address === 'string') {
+        reject(new Error('no port'));
+        return;
+      }
+      probe.close(() => resolve(address.port));
+    });
+  });
+}
+
+export class ScoopnetServer {
+  private child: ChildProcess | null = null;
+  private log = '';
+
+  constructor(readonly port: number) {}
+
+  get url(): string {
+    return `http://127.0.0.1:${this.port}`;
+  }
+
+  static async start(): Promise<ScoopnetServer> {
+    const server = new ScoopnetServer(await freePort());
+    await server.spawn();
+    return server;
+  }
+
+  async spawn(): Promise<void> {
+    const bin = process.env.SCOOPNET_BIN;
+    const siteRoot = process.env.SCOOPNET_SITE_ROOT;
+    if (!bin || !siteRoot) {
+      throw new Error('SCOOPNET_BIN and SCOOPNET_SITE_ROOT must be set (run the tests with `make test`)');
+    }
+    const child = spawn(bin, ['serve', '--addr', `127.0.0.1:${this.port}`, '--site-root', siteRoot], {
+      stdio: ['ignore', 'pipe', 'pipe'],
+      env: { ...process.env, RUST_LOG: 'info' },
+    });
+    child.stdout?.on('data', (chunk) => (this.log += chunk));
+    child.stderr?.on('data', (chunk) => (this.log += chunk));
+    this.child = child;
+    await this.waitUntilHealthy();
+  }
+
+  private async waitUntilHealthy(): Promise<void> {
+    const deadline = Date.now() + 20_000;
+    while (Date.now() < deadline) {
+      if (this.child?.exitCode !== null) {
+        throw new Error(`scoopnet exited early:\n${this.log}`);
+      }
+      try {
+        const response = await fetch(`${this.url}/healthz`);
+        if (response.ok) return;
+      } catch {
+        // not listening yet
+      }
+      await new Promise((resolve) => setTimeout(resolve, 100));
+    }
+    throw new Error(`scoopnet did not become healthy in 20 s:\n${this.log}`);
+  }
+
+  /** Sends SIGTERM and waits for a clean exit (SIGKILL after 10 s). */
+  async stop(): Promise<void> {
+    const child = this.child;
+    this.child = null;
+    if (!child || child.exitCode !== null) return;
+    const exited = new Promise<void>((resolve) => child.once('exit', () => resolve()));
+    child.kill('SIGTERM');
+    const timer = setTimeout(() => child.kill('SIGKILL'), 10_000);
+    await exited;
+    clearTimeout(timer);
+  }
+
+  async restart(): Promise<void> {
+    await this.stop();
+    await this.spawn();
+  }
+
+  output(): string {
+    return this.log;
+  }
+}

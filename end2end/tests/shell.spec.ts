@@ -1,0 +1,81 @@
+// The app shell: server-side rendering, hydration, the heartbeat and reconnection.
+import { expect, test } from '@playwright/test';
+import { ScoopnetServer } from './server';
+
+let server: ScoopnetServer;
+
+test.beforeAll(async () => {
+  server = await ScoopnetServer.start();
+});
+
+test.afterAll(async () => {
+  await server?.stop();
+});
+
+test('the shell is rendered on the server, before any script runs', async ({ browser }) => {
+  // With JavaScript off, only server-rendered HTML can show up.
+  const context = await browser.newContext({ javaScriptEnabled: false });
+  const page = await context.newPage();
+  await page.goto(`${server.url}/goals`);
+  await expect(page.locator('header .brand')).toHaveText('scoopnet');
+  for (const name of ['Cells', 'Goals', 'Runs', 'Recordings']) {
+    await expect(page.getByRole('navigation').getByRole('link', { name })).toBeVisible();
+  }
+  await expect(page.getByRole('heading', { level: 1 })).toHaveText('Goals');
+  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connecting');
+  await page.screenshot({ path: test.info().outputPath('ssr-no-js.png') });
+  await context.close();
+});
+
+test('the page hydrates: client-side interactions work', async ({ page }) => {
+  const errors: string[] = [];
+  page.on('pageerror', (error) => errors.push(String(error)));
+  await page.goto(`${server.url}/`);
+  const shell = page.locator('.shell');
+  await expect(shell).toHaveAttribute('data-theme', 'light');
+  // Hydration is done once the websocket effect has run and connected.
+  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
+  const toggle = page.locator('#theme-toggle');
+  await toggle.click();
+  await expect(shell).toHaveAttribute('data-theme', 'dark');
+  await expect(toggle).toHaveAttribute('aria-pressed', 'true');
+  // Client-side navigation: the router swaps the page without a reload.
+  await page.evaluate(() => ((window as unknown as { marker: number }).marker = 42));
+  await page.getByRole('link', { name: 'Runs' }).click();
+  await expect(page.getByRole('heading', { level: 1 })).toHaveText('Runs');
+  await expect(page).toHaveURL(/\/runs$/);
+  expect(await page.evaluate(() => (window as unknown as { marker?: number }).marker)).toBe(42);
+  await page.screenshot({ path: test.info().outputPath('hydrated-dark.png') });
+  expect(errors).toEqual([]);
+});
+
+test('heartbeats arrive over the websocket', async ({ page }) => {
+  await page.goto(`${server.url}/cells`);
+  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
+  const beat = page.locator('#last-heartbeat');
+  await expect(beat).toContainText('heartbeat #');
+  const first = await beat.textContent();
+  // A second beat with a higher sequence number arrives about a second later.
+  await expect(beat).not.toHaveText(first ?? '', { timeout: 5_000 });
+  await expect(page.locator('.conn-uptime')).toContainText(/up \d+ s/);
+});
+
+test('the client reconnects by itself after the server restarts', async ({ page }) => {
+  await page.goto(`${server.url}/cells`);
+  const indicator = page.locator('.conn');
+  await expect(indicator).toHaveAttribute('data-state', 'connected');
+  const before = await page.locator('#last-heartbeat').textContent();
+  const bootBefore = before?.match(/server ([0-9a-f]{16})/)?.[1];
+  expect(bootBefore).toBeTruthy();
+
+  await server.stop();
+  await expect(indicator).toHaveAttribute('data-state', 'reconnecting');
+  await expect(indicator).toContainText('reconnecting');
+  await page.screenshot({ path: test.info().outputPath('reconnecting.png') });
+
+  await server.spawn();
+  await expect(indicator).toHaveAttribute('data-state', 'connected', { timeout: 15_000 });
+  // The heartbeats now come from the new server process.
+  await expect(page.locator('#last-heartbeat')).not.toContainText(bootBefore!, { timeout: 5_000 });
+  await expect(page.locator('#last-heartbeat')).toContainText(/server [0-9a-f]{16}/);
+});

@@ -1,0 +1,4 @@
+//! Headless tests of the whole server: one binary, one module per area.
+
+mod shell;
+mod websocket;
