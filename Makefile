@@ -56,7 +56,7 @@ toolchain: ## the pinned Rust toolchain and the wasm32 target
 
 wasm-bindgen: ## the wasm-bindgen CLI, same version as the crate
 	@[ "$$(wasm-bindgen --version 2>/dev/null)" = "wasm-bindgen $(WASM_BINDGEN_VERSION)" ] || \
-		cargo install wasm-bindgen-cli --version $(WASM_BINDGEN_VERSION)
+		cargo install --force wasm-bindgen-cli --version $(WASM_BINDGEN_VERSION)
 
 wasm-opt: ## binaryen's wasm-opt from npm (Debian's v108 breaks the bundle)
 	@[ -x $(WASM_OPT) ] || npm install --prefix $(TOOLS_DIR)/binaryen-$(BINARYEN_VERSION) \
