@@ -13,4 +13,6 @@
 //! ```
 
 pub mod config;
+pub mod images;
+pub mod sim_report;
 pub mod web;

@@ -10,6 +10,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use scoopnet::config::ConfigFile;
 use scoopnet::web::{self, WebState};
+use scoopnet::{images, sim_report};
+use scoopnet_world::{ActionBounds, Cell, SimConfig, SimRng, Simulator};
 use tracing_subscriber::EnvFilter;
 
 /// scoopnet: teach robots to shape granular media with a spoon.
@@ -27,6 +29,58 @@ struct Cli {
 enum Command {
     /// Serve the web app and its websocket API.
     Serve(ServeArgs),
+    /// The simulated cell: print its configuration, measure it, render it.
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Print the default simulator configuration as TOML (a starting point for --config).
+    Config,
+    /// Measure the simulator (conservation, angle of repose, scoop volumes, divider leak,
+    /// perception error, noise floor, timings) from fresh seeded runs.
+    Report {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write PNGs of the height-map (colour map, legend in mm) and the depth image after a few
+    /// seeded random actions.
+    Render {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// Output folder (created if missing).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Random actions to run; one set of images is written before and after each.
+        #[arg(long, default_value_t = 3)]
+        actions: usize,
+    },
+}
+
+#[derive(Debug, clap::Args)]
+struct SimArgs {
+    /// Simulator TOML overriding the defaults (see `scoopnet sim config`).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Seed for everything random.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+impl SimArgs {
+    fn load(&self) -> anyhow::Result<SimConfig> {
+        match &self.config {
+            Some(path) => SimConfig::from_toml_file(path)
+                .with_context(|| format!("loading simulator config {}", path.display())),
+            None => Ok(SimConfig::default()),
+        }
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -51,6 +105,7 @@ fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(args) => serve(args),
+        Command::Sim { command } => sim(command),
     }
 }
 
@@ -119,5 +174,63 @@ async fn shutdown_signal() {
     tokio::select! {
         _ = ctrl_c => {}
         _ = terminate => {}
+    }
+}
+
+fn sim(command: SimCommand) -> anyhow::Result<()> {
+    match command {
+        SimCommand::Config => {
+            print!("{}", SimConfig::default().to_toml());
+            Ok(())
+        }
+        SimCommand::Report { sim, json } => {
+            let config = sim.load()?;
+            let spinner = indicatif::ProgressBar::new_spinner();
+            spinner.enable_steady_tick(std::time::Duration::from_millis(120));
+            let report = sim_report::run(&config, sim.seed, |step| {
+                spinner.set_message(step.to_owned())
+            });
+            spinner.finish_and_clear();
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                let value = serde_json::to_value(&report)?;
+                for (key, value) in value.as_object().expect("report is an object") {
+                    println!("{key:>24}  {value}");
+                }
+            }
+            Ok(())
+        }
+        SimCommand::Render { sim, out, actions } => {
+            let config = sim.load()?;
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let mut simulator = Simulator::new(config.clone(), sim.seed);
+            let bounds = ActionBounds::for_tray(&config.tray);
+            let mut rng = SimRng::seed_from_u64(sim.seed ^ 0x5eed);
+            let max_mm = (config.tray.divider_height_cm * 10.0) as f32;
+            for step in 0..=actions {
+                if step > 0 {
+                    let action = bounds.sample(&mut rng);
+                    let outcome = simulator.step(&action)?;
+                    images::save_height_map(
+                        &outcome.after_scoop,
+                        max_mm,
+                        8,
+                        &out.join(format!("heightmap-{step:02}-scoop.png")),
+                    )?;
+                }
+                images::save_height_map(
+                    &simulator.height_map(),
+                    max_mm,
+                    8,
+                    &out.join(format!("heightmap-{step:02}.png")),
+                )?;
+                let frame = simulator.depth_frame()?;
+                images::save_depth_preview(&frame, &out.join(format!("depth-{step:02}.png")))?;
+                images::save_depth_mm(&frame, &out.join(format!("depth-{step:02}-mm.png")))?;
+            }
+            println!("wrote {} actions' images to {}", actions, out.display());
+            Ok(())
+        }
     }
 }

@@ -1,0 +1,208 @@
+//! PNG renderings for people: height-maps in a perceptually uniform colour map with a legend
+//! in mm, and depth images.
+
+use std::path::Path;
+
+use anyhow::Context;
+use scoopnet_world::{DepthFrame, HeightMap};
+
+/// Samples of the viridis colour map (perceptually uniform), interpolated linearly.
+const VIRIDIS: [[f32; 3]; 9] = [
+    [68.0, 1.0, 84.0],
+    [71.0, 44.0, 122.0],
+    [59.0, 81.0, 139.0],
+    [44.0, 113.0, 142.0],
+    [33.0, 144.0, 141.0],
+    [39.0, 173.0, 129.0],
+    [92.0, 200.0, 99.0],
+    [170.0, 220.0, 50.0],
+    [253.0, 231.0, 37.0],
+];
+
+/// The colour of `t` ∈ [0, 1].
+pub fn viridis(t: f32) -> [u8; 3] {
+    let t = t.clamp(0.0, 1.0) * (VIRIDIS.len() - 1) as f32;
+    let k = (t.floor() as usize).min(VIRIDIS.len() - 2);
+    let f = t - k as f32;
+    std::array::from_fn(|c| (VIRIDIS[k][c] * (1.0 - f) + VIRIDIS[k + 1][c] * f).round() as u8)
+}
+
+/// 3 × 5 pixel glyphs for the legend's labels.
+fn glyph(ch: char) -> [u8; 5] {
+    match ch {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        'm' => [0, 0, 7, 7, 5],
+        '.' => [0, 0, 0, 0, 2],
+        _ => [0; 5],
+    }
+}
+
+struct Canvas {
+    width: usize,
+    height: usize,
+    rgb: Vec<u8>,
+}
+
+impl Canvas {
+    fn new(width: usize, height: usize) -> Self {
+        Self {
+            width,
+            height,
+            rgb: vec![255; width * height * 3],
+        }
+    }
+
+    fn fill(&mut self, x: usize, y: usize, w: usize, h: usize, colour: [u8; 3]) {
+        for yy in y..(y + h).min(self.height) {
+            for xx in x..(x + w).min(self.width) {
+                let p = (yy * self.width + xx) * 3;
+                self.rgb[p..p + 3].copy_from_slice(&colour);
+            }
+        }
+    }
+
+    fn text(&mut self, x: usize, y: usize, scale: usize, text: &str) {
+        for (n, ch) in text.chars().enumerate() {
+            for (row, bits) in glyph(ch).iter().enumerate() {
+                for col in 0..3 {
+                    if bits & (4 >> col) != 0 {
+                        self.fill(
+                            x + (n * 4 + col) * scale,
+                            y + row * scale,
+                            scale,
+                            scale,
+                            [20, 20, 20],
+                        );
+                    }
+                }
+            }
+        }
+    }
+
+    fn save(&self, path: &Path) -> anyhow::Result<()> {
+        write_png(
+            path,
+            self.width as u32,
+            self.height as u32,
+            png::ColorType::Rgb,
+            png::BitDepth::Eight,
+            &self.rgb,
+        )
+    }
+}
+
+fn write_png(
+    path: &Path,
+    width: u32,
+    height: u32,
+    colour: png::ColorType,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> anyhow::Result<()> {
+    let file =
+        std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    encoder.set_color(colour);
+    encoder.set_depth(depth);
+    let mut writer = encoder
+        .write_header()
+        .with_context(|| format!("writing {}", path.display()))?;
+    writer
+        .write_image_data(data)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// A height-map, `scale` pixels per cell, y up (as seen from above), with a colour bar and
+/// labels in mm on the right.
+pub fn save_height_map(
+    map: &HeightMap,
+    max_mm: f32,
+    scale: usize,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let (w, h) = (map.width() * scale, map.height() * scale);
+    let legend_w = 90;
+    let mut canvas = Canvas::new(w + legend_w, h.max(120));
+    for j in 0..map.height() {
+        for i in 0..map.width() {
+            let colour = viridis(map.get(i, j) / max_mm);
+            canvas.fill(
+                i * scale,
+                (map.height() - 1 - j) * scale,
+                scale,
+                scale,
+                colour,
+            );
+        }
+    }
+    let (bar_x, bar_w, bar_top, bar_h) = (w + 12, 18, 10, h.saturating_sub(20).max(100));
+    for y in 0..bar_h {
+        let t = 1.0 - y as f32 / (bar_h - 1) as f32;
+        canvas.fill(bar_x, bar_top + y, bar_w, 1, viridis(t));
+    }
+    for tick in 0..=4 {
+        let value = max_mm * tick as f32 / 4.0;
+        let y = bar_top + ((1.0 - tick as f32 / 4.0) * (bar_h - 1) as f32) as usize;
+        canvas.fill(bar_x + bar_w, y, 4, 1, [20, 20, 20]);
+        canvas.text(
+            bar_x + bar_w + 6,
+            y.saturating_sub(5),
+            2,
+            &format!("{value:.0}mm"),
+        );
+    }
+    canvas.save(path)
+}
+
+/// A depth image as 8-bit grey (near bright, far dark, no return black).
+pub fn save_depth_preview(frame: &DepthFrame, path: &Path) -> anyhow::Result<()> {
+    let valid = frame.depth_mm.iter().copied().filter(|&d| d > 0);
+    let (lo, hi) = valid.fold((u16::MAX, 0), |(lo, hi), d| (lo.min(d), hi.max(d)));
+    let span = f32::from(hi.saturating_sub(lo).max(1));
+    let grey: Vec<u8> = frame
+        .depth_mm
+        .iter()
+        .map(|&d| {
+            if d == 0 {
+                0
+            } else {
+                (255.0 - 215.0 * f32::from(d - lo) / span) as u8
+            }
+        })
+        .collect();
+    write_png(
+        path,
+        frame.width_px,
+        frame.height_px,
+        png::ColorType::Grayscale,
+        png::BitDepth::Eight,
+        &grey,
+    )
+}
+
+/// A depth image as 16-bit grey PNG, values in mm (what depth tools expect).
+pub fn save_depth_mm(frame: &DepthFrame, path: &Path) -> anyhow::Result<()> {
+    let bytes: Vec<u8> = frame
+        .depth_mm
+        .iter()
+        .flat_map(|d| d.to_be_bytes())
+        .collect();
+    write_png(
+        path,
+        frame.width_px,
+        frame.height_px,
+        png::ColorType::Grayscale,
+        png::BitDepth::Sixteen,
+        &bytes,
+    )
+}

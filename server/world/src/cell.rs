@@ -1,0 +1,45 @@
+//! The interface a cell implements: the simulator now, a real arm-and-camera driver later.
+
+use crate::action::{ActionError, ScoopDump};
+use crate::camera::{CameraCalibration, DepthFrame};
+use crate::config::TrayConfig;
+use crate::scoop::ActionOutcome;
+
+/// Why a cell could not do what it was asked.
+#[derive(Debug, thiserror::Error)]
+pub enum CellError {
+    #[error(transparent)]
+    InvalidAction(#[from] ActionError),
+    #[error("the arm failed: {0}")]
+    Arm(String),
+    #[error("the camera failed: {0}")]
+    Camera(String),
+    #[error("the cell's source has no more data")]
+    Exhausted,
+}
+
+/// An executed action, and (from a simulator only) what really happened.
+#[derive(Debug, Clone)]
+pub struct Executed {
+    pub action: ScoopDump,
+    /// Ground truth; `None` on real hardware.
+    pub truth: Option<ActionOutcome>,
+}
+
+/// A robot cell: an arm with a spoon over a tray, and a depth camera looking at it.
+pub trait Cell: Send {
+    /// The depth camera's intrinsics and its pose in the tray frame.
+    fn calibration(&self) -> CameraCalibration;
+
+    /// The tray's geometry, for perception.
+    fn tray_config(&self) -> TrayConfig;
+
+    /// Performs one scoop & dump and returns when the arm is out of the camera's view again.
+    fn execute(&mut self, action: &ScoopDump) -> Result<Executed, CellError>;
+
+    /// The next depth frame (the camera runs at its frame rate).
+    fn depth_frame(&mut self) -> Result<DepthFrame, CellError>;
+
+    /// Puts the tray back to the start of an episode (a person does it on a real cell).
+    fn reset_episode(&mut self) -> Result<(), CellError>;
+}
