@@ -128,6 +128,34 @@ impl Face {
     }
 }
 
+/// 4096 standard normal draws, standardised: per-pixel noise picks one with 12
+/// random bits, four pixels per random draw.
+static NORMAL_TABLE: NormalTable = NormalTable(std::sync::OnceLock::new());
+
+struct NormalTable(std::sync::OnceLock<Vec<f32>>);
+
+impl NormalTable {
+    fn get(&self) -> &[f32] {
+        self.0.get_or_init(|| {
+            let mut rng = SimRng::seed_from_u64(0x6e6f_726d);
+            let mut values: Vec<f32> = (0..4096).map(|_| rng.normal() as f32).collect();
+            // Standardise exactly, so the table's mean is 0 and its variance 1.
+            let n = values.len() as f32;
+            let mean = values.iter().sum::<f32>() / n;
+            let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n).sqrt();
+            values.iter_mut().for_each(|v| *v = (*v - mean) / std);
+            values
+        })
+    }
+}
+
+/// Rounds a non-negative number below 2³¹ to the nearest integer with a truncating cast,
+/// which (unlike `f32::round` on baseline x86-64) compiles to one instruction.
+#[inline]
+fn round_positive(x: f32) -> f32 {
+    (x + 0.5) as i32 as f32
+}
+
 impl DepthRenderer {
     pub fn new(camera: &CameraConfig, tray: &TrayConfig) -> Self {
         let calibration = CameraCalibration::from_config(camera);
@@ -169,7 +197,7 @@ impl DepthRenderer {
             None => {
                 for (out, &z) in depth_mm.iter_mut().zip(&self.depth_cm) {
                     if z.is_finite() {
-                        *out = (z * 10.0).round().clamp(0.0, 65_535.0) as u16;
+                        *out = ((z * 10.0).clamp(0.0, 65_535.0) + 0.5) as u16;
                     }
                 }
             }
@@ -183,24 +211,20 @@ impl DepthRenderer {
         }
     }
 
+    /// The sensor noise model: depth-dependent Gaussian noise, quantisation, grazing-angle
+    /// and random dropouts, all drawn from `rng`.
     fn apply_noise(&self, depth_mm: &mut [u16], rng: &mut SimRng) {
         let noise = &self.noise;
         let cos_start = noise.grazing_dropout_deg.to_radians().cos() as f32;
         let cos_end = 85f64.to_radians().cos() as f32;
         let cos_start_sq = cos_start * cos_start;
         let sigma = noise.sigma_mm_at_1m as f32;
-        let quant = noise.quantisation_mm_at_1m as f32;
-        // Random dropouts: jump straight to the next dropped pixel (geometric gaps) instead of
-        // drawing a number per pixel.
-        let log_keep = (1.0 - noise.random_dropout).ln();
-        let next_gap = |rng: &mut SimRng| -> usize {
-            if log_keep >= 0.0 {
-                usize::MAX
-            } else {
-                ((1.0 - rng.uniform()).ln() / log_keep) as usize
-            }
+        let inv_quant = if noise.quantisation_mm_at_1m > 0.0 {
+            1.0 / noise.quantisation_mm_at_1m as f32
+        } else {
+            0.0
         };
-        let mut next_drop = next_gap(rng);
+        let quant = noise.quantisation_mm_at_1m as f32;
         let w = self.calibration.width_px as usize;
         let rx_sq: Vec<f32> = self.ray_x.iter().map(|rx| rx * rx).collect();
         for (v, (row_out, row_z)) in depth_mm
@@ -211,34 +235,49 @@ impl DepthRenderer {
             let ry_sq_1 = self.ray_y[v] * self.ray_y[v] + 1.0;
             let row_start = v * w;
             let row_incidence = &self.incidence[row_start..row_start + w];
+            let mut bits = 0u64;
             for u in 0..w {
                 let z_cm = row_z[u];
-                if row_start + u == next_drop {
-                    next_drop = (row_start + u)
-                        .saturating_add(1)
-                        .saturating_add(next_gap(rng));
-                    continue;
-                }
                 if !z_cm.is_finite() {
                     continue;
                 }
+                // One 64-bit draw (with a sentinel top bit) gives four 16-bit indices into the
+                // table of normal values.
+                if bits == 0 {
+                    bits = rng.next_u64() | 1 << 63;
+                }
+                let normal = NORMAL_TABLE.get()[(bits & 0xFFF) as usize];
+                bits >>= 16;
+                let z_m = z_cm * 0.01;
+                let z_m_sq = z_m * z_m;
+                let mut z_mm = z_cm * 10.0 + sigma * z_m_sq * normal;
+                if quant > 0.0 {
+                    z_mm = round_positive(z_mm * inv_quant / z_m_sq) * (quant * z_m_sq);
+                }
+                // Returns fade out between the grazing angle and 85° (rare: steps and walls).
                 let ray_sq = rx_sq[u] + ry_sq_1;
                 let incidence = row_incidence[u];
                 if incidence * incidence < cos_start_sq * ray_sq {
                     let cos = incidence / ray_sq.sqrt();
-                    let lost = ((cos_start - cos) / (cos_start - cos_end)).min(1.0);
+                    let lost = ((cos_start - cos) / (cos_start - cos_end)).clamp(0.0, 1.0);
                     if (rng.uniform() as f32) < lost {
                         continue;
                     }
                 }
-                let z_m = z_cm * 0.01;
-                let z_m_sq = z_m * z_m;
-                let mut z_mm = z_cm * 10.0 + sigma * z_m_sq * rng.fast_normal_f32();
-                let step = quant * z_m_sq;
-                if step > 0.0 {
-                    z_mm = (z_mm / step).round() * step;
+                row_out[u] = (z_mm.clamp(1.0, 65_535.0) + 0.5) as u16;
+            }
+        }
+        // Random dropouts: jump straight to each dropped pixel (geometric gaps).
+        let log_keep = (1.0 - noise.random_dropout).ln();
+        if log_keep < 0.0 {
+            let mut p = 0usize;
+            loop {
+                p = p.saturating_add(((1.0 - rng.uniform()).ln() / log_keep) as usize);
+                if p >= depth_mm.len() {
+                    break;
                 }
-                row_out[u] = z_mm.round().clamp(1.0, 65_535.0) as u16;
+                depth_mm[p] = 0;
+                p += 1;
             }
         }
     }

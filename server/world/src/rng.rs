@@ -60,17 +60,6 @@ impl SimRng {
         let u2 = self.uniform();
         (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
     }
-
-    /// A cheap approximately standard normal value (Irwin–Hall sum of four uniforms), for
-    /// per-pixel sensor noise where Box–Muller would dominate the frame time.
-    #[inline]
-    pub fn fast_normal_f32(&mut self) -> f32 {
-        let bits = self.next_u64();
-        let sum =
-            (bits & 0xFFFF) + ((bits >> 16) & 0xFFFF) + ((bits >> 32) & 0xFFFF) + (bits >> 48);
-        // Sum of 4 U(0, 65535): mean 131070, variance 4 * 65536^2 / 12.
-        (sum as f32 - 131_070.0) * (1.0 / 37_837.2)
-    }
 }
 
 #[cfg(test)]
@@ -100,17 +89,13 @@ mod tests {
     fn normals_have_unit_variance() {
         let mut rng = SimRng::seed_from_u64(1);
         let n = 200_000;
-        let (mut s, mut s2, mut f, mut f2) = (0.0, 0.0, 0.0, 0.0);
+        let (mut s, mut s2) = (0.0, 0.0);
         for _ in 0..n {
             let x = rng.normal();
-            let y = f64::from(rng.fast_normal_f32());
             s += x;
             s2 += x * x;
-            f += y;
-            f2 += y * y;
         }
         let n = f64::from(n);
         assert!((s / n).abs() < 0.01 && (s2 / n - 1.0).abs() < 0.02);
-        assert!((f / n).abs() < 0.01 && (f2 / n - 1.0).abs() < 0.02);
     }
 }
