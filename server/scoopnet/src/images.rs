@@ -4,6 +4,7 @@
 use std::path::Path;
 
 use anyhow::Context;
+use scoopnet_models::ActionMap;
 use scoopnet_world::{DepthFrame, HeightMap};
 
 /// Samples of the viridis colour map (perceptually uniform), interpolated linearly.
@@ -205,4 +206,34 @@ pub fn save_depth_mm(frame: &DepthFrame, path: &Path) -> anyhow::Result<()> {
         png::BitDepth::Sixteen,
         &bytes,
     )
+}
+
+/// An action map's line and dump dot as RGB (channels 0–2), `scale` pixels per cell, y up,
+/// with the three tiled angle channels as grey bars underneath.
+pub fn save_action_map(map: &ActionMap, scale: usize, path: &Path) -> anyhow::Result<()> {
+    let (w, h) = (map.width * scale, map.height * scale);
+    let bar_h = 3 * scale;
+    let mut canvas = Canvas::new(w, h + 3 * (bar_h + scale));
+    canvas.fill(0, 0, w, h, [0, 0, 0]);
+    for j in 0..map.height {
+        for i in 0..map.width {
+            let colour =
+                [0, 1, 2].map(|c| (map.get(c, i, j).clamp(0.0, 1.0) * 255.0).round() as u8);
+            if colour != [0, 0, 0] {
+                canvas.fill(
+                    i * scale,
+                    (map.height - 1 - j) * scale,
+                    scale,
+                    scale,
+                    colour,
+                );
+            }
+        }
+    }
+    for (n, c) in (3..6).enumerate() {
+        // Angles are in [-1, 1] (roll in [0, 1]): mid-grey is 0.
+        let grey = ((map.get(c, 0, 0) * 0.5 + 0.5).clamp(0.0, 1.0) * 255.0).round() as u8;
+        canvas.fill(0, h + scale + n * (bar_h + scale), w, bar_h, [grey; 3]);
+    }
+    canvas.save(path)
 }

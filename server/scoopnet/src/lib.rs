@@ -12,7 +12,9 @@
 //! # Ok(()) }
 //! ```
 
+pub mod bench;
 pub mod config;
 pub mod images;
+pub mod plan;
 pub mod sim_report;
 pub mod web;

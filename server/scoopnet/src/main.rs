@@ -10,7 +10,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use scoopnet::config::ConfigFile;
 use scoopnet::web::{self, WebState};
-use scoopnet::{images, sim_report};
+use scoopnet::{images, plan, sim_report};
+use scoopnet_planner::CemConfig;
 use scoopnet_world::{ActionBounds, Cell, SimConfig, SimRng, Simulator};
 use tracing_subscriber::EnvFilter;
 
@@ -29,6 +30,17 @@ struct Cli {
 enum Command {
     /// Serve the web app and its websocket API.
     Serve(ServeArgs),
+    /// Run a fresh simulated cell toward a goal with the CEM policy and report the error
+    /// after each action.
+    Plan(PlanArgs),
+    /// Measure model and planner throughput on this machine (and the heuristic's error).
+    Bench {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
     /// The simulated cell: print its configuration, measure it, render it.
     Sim {
         #[command(subcommand)]
@@ -49,8 +61,9 @@ enum SimCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Write PNGs of the height-map (colour map, legend in mm) and the depth image after a few
-    /// seeded random actions.
+    /// Write PNGs of the height-map (colour map, legend in mm), the depth image and each
+    /// action's action map (line red to green, blue dump dot, angle bars) for a few seeded
+    /// random actions.
     Render {
         #[command(flatten)]
         sim: SimArgs,
@@ -61,6 +74,33 @@ enum SimCommand {
         #[arg(long, default_value_t = 3)]
         actions: usize,
     },
+}
+
+#[derive(Debug, clap::Args)]
+struct PlanArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// The model that scores CEM's candidates. (The ConvNet models come with their weights.)
+    #[arg(long, value_enum, default_value = "heuristic")]
+    model: plan::ModelChoice,
+    /// The goal shape: `pile`, the paper's Gaussian pile on the empty half.
+    #[arg(long, default_value = "pile")]
+    goal: String,
+    /// Scoop & dump actions to run.
+    #[arg(long, default_value_t = 20)]
+    actions: usize,
+    /// CEM: candidates per iteration (N).
+    #[arg(long, default_value_t = CemConfig::default().candidates)]
+    candidates: usize,
+    /// CEM: elites the Gaussian is fitted to (K).
+    #[arg(long, default_value_t = CemConfig::default().elites)]
+    elites: usize,
+    /// CEM: iterations (I).
+    #[arg(long, default_value_t = CemConfig::default().iterations)]
+    iterations: usize,
+    /// Print one JSON object (errors_mm, planning times) instead of a table.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -106,6 +146,16 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => serve(args),
         Command::Sim { command } => sim(command),
+        Command::Plan(args) => plan_command(args),
+        Command::Bench { sim, json } => {
+            let config = sim.load()?;
+            let spinner = indicatif::ProgressBar::new_spinner();
+            spinner.set_message("benchmarking models and CEM");
+            spinner.enable_steady_tick(std::time::Duration::from_millis(120));
+            let report = scoopnet::bench::run(&config, sim.seed);
+            spinner.finish_and_clear();
+            print_report(&report, json)
+        }
     }
 }
 
@@ -191,15 +241,7 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
                 spinner.set_message(step.to_owned())
             });
             spinner.finish_and_clear();
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                let value = serde_json::to_value(&report)?;
-                for (key, value) in value.as_object().expect("report is an object") {
-                    println!("{key:>24}  {value}");
-                }
-            }
-            Ok(())
+            print_report(&report, json)
         }
         SimCommand::Render { sim, out, actions } => {
             let config = sim.load()?;
@@ -212,6 +254,17 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
                 if step > 0 {
                     let action = bounds.sample(&mut rng);
                     let outcome = simulator.step(&action)?;
+                    let action_map = scoopnet_models::ActionMap::render(
+                        &action,
+                        simulator.tray().grid.nx,
+                        simulator.tray().grid.ny,
+                        simulator.tray().grid.cell_cm,
+                    );
+                    images::save_action_map(
+                        &action_map,
+                        8,
+                        &out.join(format!("action-{step:02}.png")),
+                    )?;
                     images::save_height_map(
                         &outcome.after_scoop,
                         max_mm,
@@ -233,4 +286,61 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// Prints a report as pretty JSON, or as an aligned key/value table.
+fn print_report(report: &impl serde::Serialize, json: bool) -> anyhow::Result<()> {
+    let value = serde_json::to_value(report)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&value)?);
+    } else {
+        for (key, value) in value.as_object().expect("reports are objects") {
+            println!("{key:>28}  {value}");
+        }
+    }
+    Ok(())
+}
+
+fn plan_command(args: PlanArgs) -> anyhow::Result<()> {
+    let config = args.sim.load()?;
+    let goal = match args.goal.as_str() {
+        "pile" => plan::default_pile(&config),
+        other => anyhow::bail!("--goal {other:?}: unknown goal (known: pile)"),
+    };
+    let cem = CemConfig {
+        candidates: args.candidates,
+        elites: args.elites,
+        iterations: args.iterations,
+        ..CemConfig::default()
+    };
+    let bar = indicatif::ProgressBar::new(args.actions as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} actions  {msg}  eta {eta}")
+            .expect("valid template"),
+    );
+    let request = plan::PlanRequest {
+        model: args.model,
+        goal_name: args.goal.clone(),
+        goal,
+        cem,
+        actions: args.actions,
+        seed: args.sim.seed,
+    };
+    let report = plan::run(&config, &request, |_, error| {
+        bar.set_message(format!("error {error:.2} mm"));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for (step, error) in report.errors_mm.iter().enumerate() {
+            println!("after {step:>3} actions: {error:7.3} mm");
+        }
+        println!(
+            "planning: {:.3} s per action",
+            report.mean_planning_s_per_action
+        );
+    }
+    Ok(())
 }

@@ -234,9 +234,9 @@ impl Tray {
         if map.width() != state.grid.nx || map.height() != state.grid.ny {
             return None;
         }
-        for (k, &h) in map.heights_mm().iter().enumerate() {
-            let surface = f64::from(h.max(0.0));
-            state.media_mm[k] = (surface - state.base_mm[k]).max(0.0);
+        // Height-maps hold media thickness everywhere (on the divider: above its top).
+        for (media, &h) in state.media_mm.iter_mut().zip(map.heights_mm()) {
+            *media = f64::from(h.max(0.0));
         }
         state.initial_cm3 = state.tray_volume_cm3();
         Some(state)

@@ -1,0 +1,36 @@
+//! Model benchmarks: `cargo bench -p scoopnet-models`. Target: the heuristic makes ≥ 20,000
+//! predictions per second.
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use scoopnet_models::{ActionMap, Dynamics, Heuristic, Oracle};
+use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
+
+fn models(c: &mut Criterion) {
+    let config = SimConfig::default();
+    let bounds = ActionBounds::for_tray(&config.tray);
+    let state = Simulator::new(config.clone(), 1).height_map();
+    let mut rng = SimRng::seed_from_u64(2);
+    let actions: Vec<_> = (0..256).map(|_| bounds.sample(&mut rng)).collect();
+    let heuristic = Heuristic::new(&config);
+    let oracle = Oracle::new(config, 3);
+    let mut group = c.benchmark_group("models");
+    group.throughput(Throughput::Elements(actions.len() as u64));
+    group.bench_function("heuristic_b256", |b| {
+        b.iter(|| heuristic.predict(&state, &actions))
+    });
+    group.bench_function("oracle_b256", |b| {
+        b.iter(|| oracle.predict(&state, &actions))
+    });
+    group.bench_function("action_map_b256", |b| {
+        b.iter(|| {
+            actions
+                .iter()
+                .map(|a| ActionMap::render(a, 64, 48, 1.0))
+                .collect::<Vec<_>>()
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, models);
+criterion_main!(benches);

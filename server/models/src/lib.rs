@@ -1,0 +1,59 @@
+//! `scoopnet-models`: what predicts the outcome of a scoop & dump.
+//!
+//! Every model sits behind [`Dynamics`] (predict the next height-maps for a batch of candidate
+//! actions from one state) or [`Value`] (score candidates against a goal directly), so the
+//! planner never sees how a model works. Here: the paper's hand-coded [`Heuristic`] (§4.3)
+//! and the simulator itself as a perfect-model [`Oracle`], plus the [`ActionMap`] encoding
+//! (§3.1) that the ConvNets read.
+//!
+//! ```
+//! use scoopnet_models::{Dynamics, Heuristic};
+//! use scoopnet_world::{ScoopDump, SimConfig, Simulator};
+//!
+//! let sim = Simulator::new(SimConfig::default(), 1);
+//! let heuristic = Heuristic::new(&SimConfig::default());
+//! let action = ScoopDump {
+//!     start_x_cm: 5.0, start_y_cm: 24.0, start_angle_deg: 30.0,
+//!     end_x_cm: 25.0, end_y_cm: 24.0, end_angle_deg: 30.0,
+//!     roll_deg: 0.0, dump_x_cm: 48.0, dump_y_cm: 24.0,
+//! };
+//! let predicted = heuristic.predict(&sim.height_map(), &[action]);
+//! assert!(predicted[0].next.get(48, 24) > 0.0);
+//! ```
+
+mod action_map;
+mod heuristic;
+mod oracle;
+
+pub use action_map::{ACTION_CHANNELS, ActionMap};
+pub use heuristic::{Heuristic, HeuristicParams};
+pub use oracle::Oracle;
+
+use scoopnet_world::{HeightMap, ScoopDump};
+
+/// One model's prediction for one candidate action.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Prediction {
+    /// The predicted state after the whole scoop & dump.
+    pub next: HeightMap,
+    /// The predicted state after the scoop, before the dump, where the model has one.
+    pub after_scoop: Option<HeightMap>,
+}
+
+/// A model of the dynamics: from one state, the next state for each candidate action.
+pub trait Dynamics: Send + Sync {
+    /// Short name used on the command line and in logs (`heuristic`, `oracle`, ...).
+    fn name(&self) -> &str;
+
+    /// Predicts the outcome of each action from `state`. All candidates go through the model
+    /// as one batch; the result has one entry per action, in order.
+    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction>;
+}
+
+/// A model that scores actions against a goal directly (the paper's value-net): the predicted
+/// change in mean absolute error to the goal, negative when the action helps.
+pub trait Value: Send + Sync {
+    fn name(&self) -> &str;
+
+    fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f32>;
+}

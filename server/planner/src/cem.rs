@@ -1,0 +1,304 @@
+//! Greedy CEM: sample N actions uniformly within bounds, score them, keep the best K, fit a
+//! diagonal Gaussian, resample N (clamped to bounds), for I iterations; return the best seen.
+
+use scoopnet_models::{Dynamics, Value};
+use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
+use serde::{Deserialize, Serialize};
+
+/// CEM settings. The defaults are what `scoopnet plan` uses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CemConfig {
+    /// N: candidates per iteration. Default 128.
+    pub candidates: usize,
+    /// K: the best candidates the Gaussian is fitted to. Default 16.
+    pub elites: usize,
+    /// I: iterations. Default 3.
+    pub iterations: usize,
+    /// The Gaussian's σ never drops below this fraction of a parameter's range. Default 0.02.
+    pub min_std_fraction: f64,
+}
+
+impl Default for CemConfig {
+    fn default() -> Self {
+        Self {
+            candidates: 128,
+            elites: 16,
+            iterations: 3,
+            min_std_fraction: 0.02,
+        }
+    }
+}
+
+/// Bad CEM settings, naming the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("cem.{field}: {reason}")]
+pub struct CemError {
+    pub field: &'static str,
+    pub reason: String,
+}
+
+impl CemConfig {
+    pub fn validate(&self) -> Result<(), CemError> {
+        let fail = |field, reason: String| Err(CemError { field, reason });
+        if !(1..=65_536).contains(&self.candidates) {
+            return fail(
+                "candidates",
+                format!("must be in [1, 65536], got {}", self.candidates),
+            );
+        }
+        if self.elites == 0 || self.elites > self.candidates {
+            return fail(
+                "elites",
+                format!(
+                    "must be in [1, candidates = {}], got {}",
+                    self.candidates, self.elites
+                ),
+            );
+        }
+        if !(1..=100).contains(&self.iterations) {
+            return fail(
+                "iterations",
+                format!("must be in [1, 100], got {}", self.iterations),
+            );
+        }
+        if !(self.min_std_fraction.is_finite() && (0.0..=1.0).contains(&self.min_std_fraction)) {
+            return fail(
+                "min_std_fraction",
+                format!("must be in [0, 1], got {}", self.min_std_fraction),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// What scores a candidate: lower is better.
+#[derive(Clone, Copy)]
+pub enum Scorer<'a> {
+    /// Mean |predicted next state − goal|, mm.
+    Dynamics(&'a dyn Dynamics),
+    /// The value model's output (predicted change in error to the goal).
+    Value(&'a dyn Value),
+}
+
+impl Scorer<'_> {
+    fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f64> {
+        match self {
+            Scorer::Dynamics(model) => model
+                .predict(state, actions)
+                .iter()
+                .map(|p| p.next.mean_abs_diff_mm(goal))
+                .collect(),
+            Scorer::Value(model) => model
+                .score(state, goal, actions)
+                .into_iter()
+                .map(f64::from)
+                .collect(),
+        }
+    }
+}
+
+/// The chosen action and how the search went.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Plan {
+    pub action: ScoopDump,
+    /// Its score: predicted L1 to the goal in mm for dynamics models, the value for value models.
+    pub score_mm: f64,
+    /// Best score after each iteration (non-increasing).
+    pub iteration_best: Vec<f64>,
+    /// Candidates scored in all.
+    pub evaluated: usize,
+}
+
+/// Plans one action from `state` towards `goal`.
+pub fn plan(
+    state: &HeightMap,
+    goal: &HeightMap,
+    scorer: Scorer<'_>,
+    bounds: &ActionBounds,
+    config: &CemConfig,
+    rng: &mut SimRng,
+) -> Result<Plan, CemError> {
+    config.validate()?;
+    let mut candidates: Vec<ScoopDump> =
+        (0..config.candidates).map(|_| bounds.sample(rng)).collect();
+    let mut best: Option<(f64, ScoopDump)> = None;
+    let mut iteration_best = Vec::with_capacity(config.iterations);
+    for iteration in 0..config.iterations {
+        let scores = scorer.score(state, goal, &candidates);
+        let mut order: Vec<usize> = (0..candidates.len()).collect();
+        order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
+        let top = order[0];
+        if best.as_ref().is_none_or(|(score, _)| scores[top] < *score) {
+            best = Some((scores[top], candidates[top]));
+        }
+        iteration_best.push(best.as_ref().map(|(s, _)| *s).unwrap_or(f64::INFINITY));
+        if iteration + 1 == config.iterations {
+            break;
+        }
+        // Fit a diagonal Gaussian to the elites and resample within bounds.
+        let elites: Vec<[f64; 9]> = order[..config.elites]
+            .iter()
+            .map(|&k| candidates[k].to_array())
+            .collect();
+        let mut mean = [0.0; 9];
+        let mut std = [0.0; 9];
+        for p in 0..9 {
+            mean[p] = elites.iter().map(|e| e[p]).sum::<f64>() / elites.len() as f64;
+            let var =
+                elites.iter().map(|e| (e[p] - mean[p]).powi(2)).sum::<f64>() / elites.len() as f64;
+            std[p] = var
+                .sqrt()
+                .max(config.min_std_fraction * (bounds.hi[p] - bounds.lo[p]));
+        }
+        candidates = (0..config.candidates)
+            .map(|_| {
+                let mut values = [0.0; 9];
+                for p in 0..9 {
+                    values[p] = (mean[p] + std[p] * rng.normal()).clamp(bounds.lo[p], bounds.hi[p]);
+                }
+                ScoopDump::from_array(values)
+            })
+            .collect();
+    }
+    let (score_mm, action) = best.expect("at least one iteration ran");
+    Ok(Plan {
+        action,
+        score_mm,
+        iteration_best,
+        evaluated: config.candidates * config.iterations,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use scoopnet_models::{Heuristic, Oracle, Prediction};
+    use scoopnet_world::{SimConfig, Simulator};
+    use std::sync::Mutex;
+
+    /// Records every action it is asked about.
+    struct Spy {
+        inner: Heuristic,
+        seen: Mutex<Vec<ScoopDump>>,
+        batches: Mutex<Vec<usize>>,
+    }
+
+    impl Dynamics for Spy {
+        fn name(&self) -> &str {
+            "spy"
+        }
+        fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
+            self.seen.lock().unwrap().extend_from_slice(actions);
+            self.batches.lock().unwrap().push(actions.len());
+            self.inner.predict(state, actions)
+        }
+    }
+
+    #[test]
+    fn cem_never_proposes_out_of_bounds_actions_and_batches_each_iteration() {
+        let config = SimConfig::default();
+        let bounds = ActionBounds::for_tray(&config.tray);
+        let state = Simulator::new(config.clone(), 1).height_map();
+        let goal = crate::pile_goal(&config, &crate::PileSpec::paper_default(&config));
+        let spy = Spy {
+            inner: Heuristic::new(&config),
+            seen: Mutex::new(Vec::new()),
+            batches: Mutex::new(Vec::new()),
+        };
+        let cem = CemConfig {
+            candidates: 64,
+            elites: 8,
+            iterations: 5,
+            min_std_fraction: 0.0,
+        };
+        for seed in 0..5 {
+            let plan = plan(
+                &state,
+                &goal,
+                Scorer::Dynamics(&spy),
+                &bounds,
+                &cem,
+                &mut SimRng::seed_from_u64(seed),
+            )
+            .unwrap();
+            plan.action.validate(&bounds).unwrap();
+            assert!(plan.iteration_best.windows(2).all(|w| w[1] <= w[0]));
+        }
+        for action in spy.seen.lock().unwrap().iter() {
+            action.validate(&bounds).unwrap();
+        }
+        assert!(spy.batches.lock().unwrap().iter().all(|&n| n == 64));
+    }
+
+    #[test]
+    fn same_seed_same_plan() {
+        let config = SimConfig::default();
+        let bounds = ActionBounds::for_tray(&config.tray);
+        let state = Simulator::new(config.clone(), 1).height_map();
+        let goal = crate::pile_goal(&config, &crate::PileSpec::paper_default(&config));
+        let model = Heuristic::new(&config);
+        let cem = CemConfig::default();
+        let a = plan(
+            &state,
+            &goal,
+            Scorer::Dynamics(&model),
+            &bounds,
+            &cem,
+            &mut SimRng::seed_from_u64(9),
+        )
+        .unwrap();
+        let b = plan(
+            &state,
+            &goal,
+            Scorer::Dynamics(&model),
+            &bounds,
+            &cem,
+            &mut SimRng::seed_from_u64(9),
+        )
+        .unwrap();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn on_the_oracle_cem_reduces_the_error_within_a_few_actions() {
+        let config = SimConfig::default();
+        let bounds = ActionBounds::for_tray(&config.tray);
+        let goal = crate::pile_goal(&config, &crate::PileSpec::paper_default(&config));
+        let mut sim = Simulator::new(config.clone(), 2);
+        let oracle = Oracle::new(config.clone(), 3);
+        let cem = CemConfig {
+            candidates: 64,
+            elites: 8,
+            iterations: 3,
+            ..CemConfig::default()
+        };
+        let mut rng = SimRng::seed_from_u64(4);
+        let start = sim.height_map().mean_abs_diff_mm(&goal);
+        for _ in 0..4 {
+            let plan = plan(
+                &sim.height_map(),
+                &goal,
+                Scorer::Dynamics(&oracle),
+                &bounds,
+                &cem,
+                &mut rng,
+            )
+            .unwrap();
+            sim.step(&plan.action).unwrap();
+        }
+        let end = sim.height_map().mean_abs_diff_mm(&goal);
+        assert!(end < start - 0.25, "error {start} -> {end} mm");
+    }
+
+    #[test]
+    fn bad_settings_name_the_field() {
+        let cem = CemConfig {
+            elites: 300,
+            ..CemConfig::default()
+        };
+        let error = cem.validate().unwrap_err();
+        assert_eq!(error.field, "elites");
+        assert!(error.to_string().starts_with("cem.elites"), "{error}");
+    }
+}

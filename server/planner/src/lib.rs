@@ -1,0 +1,25 @@
+//! `scoopnet-planner`: the greedy cross-entropy-method policy of the paper (§5.1), and goals.
+//!
+//! The planner sees models only through [`scoopnet_models::Dynamics`] and
+//! [`scoopnet_models::Value`]; all candidates of an iteration go to the model as one batch.
+//!
+//! ```
+//! use scoopnet_models::Oracle;
+//! use scoopnet_planner::{CemConfig, Scorer, pile_goal, plan, PileSpec};
+//! use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
+//!
+//! let config = SimConfig::default();
+//! let sim = Simulator::new(config.clone(), 1);
+//! let goal = pile_goal(&config, &PileSpec::paper_default(&config));
+//! let oracle = Oracle::new(config.clone(), 2);
+//! let cem = CemConfig { candidates: 32, elites: 4, iterations: 2, ..CemConfig::default() };
+//! let bounds = ActionBounds::for_tray(&config.tray);
+//! let best = plan(&sim.height_map(), &goal, Scorer::Dynamics(&oracle), &bounds, &cem, &mut SimRng::seed_from_u64(3)).unwrap();
+//! assert!(best.score_mm < sim.height_map().mean_abs_diff_mm(&goal));
+//! ```
+
+mod cem;
+mod goal;
+
+pub use cem::{CemConfig, CemError, Plan, Scorer, plan};
+pub use goal::{PileSpec, pile_goal};

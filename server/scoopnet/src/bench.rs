@@ -1,0 +1,97 @@
+//! `scoopnet bench --json`: model and planner throughput on this machine, and how far the
+//! heuristic is from the simulator.
+
+use std::time::Instant;
+
+use scoopnet_models::{Dynamics, Heuristic, Oracle};
+use scoopnet_planner::{CemConfig, Scorer, plan};
+use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
+use serde::Serialize;
+
+use crate::plan::default_pile;
+use crate::sim_report::noise_floor;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub heuristic_predictions_per_s: f64,
+    pub oracle_predictions_per_s: f64,
+    /// CEM seconds per action with the default settings, per model.
+    pub cem_s_per_action: CemTimes,
+    pub cem: CemConfig,
+    /// Mean per-cell |heuristic prediction − simulator outcome| over 200 random actions.
+    pub heuristic_l1_mm: f64,
+    /// Mean per-cell difference between two simulator runs of the same action.
+    pub noise_floor_l1_mm: f64,
+    pub heuristic_over_noise_floor: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct CemTimes {
+    pub heuristic: f64,
+    pub oracle: f64,
+}
+
+fn predictions_per_s(
+    model: &dyn Dynamics,
+    state: &scoopnet_world::HeightMap,
+    actions: &[scoopnet_world::ScoopDump],
+    rounds: usize,
+) -> f64 {
+    let started = Instant::now();
+    for _ in 0..rounds {
+        std::hint::black_box(model.predict(state, actions));
+    }
+    (actions.len() * rounds) as f64 / started.elapsed().as_secs_f64()
+}
+
+pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
+    let mut rng = SimRng::seed_from_u64(seed);
+    let bounds = ActionBounds::for_tray(&config.tray);
+    let state = Simulator::new(config.clone(), rng.next_u64()).height_map();
+    let actions: Vec<_> = (0..256).map(|_| bounds.sample(&mut rng)).collect();
+    let heuristic = Heuristic::new(config);
+    let oracle = Oracle::new(config.clone(), rng.next_u64());
+    let heuristic_predictions_per_s = predictions_per_s(&heuristic, &state, &actions, 40);
+    let oracle_predictions_per_s = predictions_per_s(&oracle, &state, &actions, 4);
+
+    let cem = CemConfig::default();
+    let goal = default_pile(config);
+    let time_cem = |model: &dyn Dynamics, rng: &mut SimRng| {
+        let started = Instant::now();
+        let rounds = 3;
+        for _ in 0..rounds {
+            plan(&state, &goal, Scorer::Dynamics(model), &bounds, &cem, rng)
+                .expect("default CEM settings are valid");
+        }
+        started.elapsed().as_secs_f64() / f64::from(rounds)
+    };
+    let cem_s_per_action = CemTimes {
+        heuristic: time_cem(&heuristic, &mut rng),
+        oracle: time_cem(&oracle, &mut rng),
+    };
+
+    // The heuristic against the simulator, from states along a random run.
+    let mut sim = Simulator::new(config.clone(), rng.next_u64());
+    let mut total = 0.0;
+    let samples = 200;
+    for _ in 0..samples {
+        let action = bounds.sample(&mut rng);
+        let predicted = heuristic
+            .predict(&sim.height_map(), &[action])
+            .remove(0)
+            .next;
+        let actual = sim.step(&action).expect("sampled in bounds").after;
+        total += predicted.mean_abs_diff_mm(&actual);
+    }
+    let heuristic_l1_mm = total / f64::from(samples);
+    let noise_floor_l1_mm = noise_floor(config, &mut rng, 100);
+    BenchReport {
+        heuristic_predictions_per_s,
+        oracle_predictions_per_s,
+        cem_s_per_action,
+        cem,
+        heuristic_l1_mm,
+        noise_floor_l1_mm,
+        heuristic_over_noise_floor: heuristic_l1_mm / noise_floor_l1_mm,
+    }
+}
