@@ -23,6 +23,7 @@
 
 mod action_map;
 mod heuristic;
+pub mod nets;
 mod oracle;
 
 pub use action_map::{ACTION_CHANNELS, ActionMap};

@@ -3,6 +3,8 @@
 
 use std::time::Instant;
 
+use scoopnet_models::nets::bench::NetThroughput;
+use scoopnet_models::nets::{NetConfig, NetDynamics, ScoopDumpNet, cpu_device};
 use scoopnet_models::{Dynamics, Heuristic, Oracle};
 use scoopnet_planner::{CemConfig, Scorer, plan};
 use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
@@ -23,12 +25,18 @@ pub struct BenchReport {
     /// Mean per-cell difference between two simulator runs of the same action.
     pub noise_floor_l1_mm: f64,
     pub heuristic_over_noise_floor: f64,
+    /// The nets on the flex CPU backend, both presets.
+    pub nets_cpu_preset: NetThroughput,
+    pub nets_paper_preset: NetThroughput,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct CemTimes {
     pub heuristic: f64,
     pub oracle: f64,
+    /// The scoop & dump-net at the CPU preset (untrained weights: the time does not depend on
+    /// them).
+    pub scoop_dump_cpu: f64,
 }
 
 fn predictions_per_s(
@@ -58,17 +66,27 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
     let goal = default_pile(config);
     let time_cem = |model: &dyn Dynamics, rng: &mut SimRng| {
         let started = Instant::now();
-        let rounds = 3;
+        let rounds = 2;
         for _ in 0..rounds {
             plan(&state, &goal, Scorer::Dynamics(model), &bounds, &cem, rng)
                 .expect("default CEM settings are valid");
         }
         started.elapsed().as_secs_f64() / f64::from(rounds)
     };
+    let device = cpu_device();
+    let sd_cpu = NetDynamics::scoop_dump(
+        ScoopDumpNet::new(&NetConfig::cpu(), &device),
+        device.clone(),
+    );
     let cem_s_per_action = CemTimes {
         heuristic: time_cem(&heuristic, &mut rng),
         oracle: time_cem(&oracle, &mut rng),
+        scoop_dump_cpu: time_cem(&sd_cpu, &mut rng),
     };
+    let nets_cpu_preset =
+        scoopnet_models::nets::bench::measure(&NetConfig::cpu(), &device, &state, &actions, seed);
+    let nets_paper_preset =
+        scoopnet_models::nets::bench::measure(&NetConfig::paper(), &device, &state, &actions, seed);
 
     // The heuristic against the simulator, from states along a random run.
     let mut sim = Simulator::new(config.clone(), rng.next_u64());
@@ -93,5 +111,7 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
         heuristic_l1_mm,
         noise_floor_l1_mm,
         heuristic_over_noise_floor: heuristic_l1_mm / noise_floor_l1_mm,
+        nets_cpu_preset,
+        nets_paper_preset,
     }
 }

@@ -80,9 +80,12 @@ enum SimCommand {
 struct PlanArgs {
     #[command(flatten)]
     sim: SimArgs,
-    /// The model that scores CEM's candidates. (The ConvNet models come with their weights.)
+    /// The model that scores CEM's candidates.
     #[arg(long, value_enum, default_value = "heuristic")]
     model: plan::ModelChoice,
+    /// Checkpoint folder (config.json + weights.bpk) for the single, scoop-dump and value nets.
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
     /// The goal shape: `pile`, the paper's Gaussian pile on the empty half.
     #[arg(long, default_value = "pile")]
     goal: String,
@@ -320,6 +323,7 @@ fn plan_command(args: PlanArgs) -> anyhow::Result<()> {
     );
     let request = plan::PlanRequest {
         model: args.model,
+        weights: args.weights.clone(),
         goal_name: args.goal.clone(),
         goal,
         cem,

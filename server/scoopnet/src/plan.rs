@@ -2,7 +2,11 @@
 
 use std::time::Instant;
 
-use scoopnet_models::{Dynamics, Heuristic, Oracle};
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use scoopnet_models::nets::{Checkpoint, NetDynamics, NetKind, NetValue};
+use scoopnet_models::{Dynamics, Heuristic, Oracle, Value};
 use scoopnet_planner::{CemConfig, PileSpec, Scorer, pile_goal, plan};
 use scoopnet_world::{ActionBounds, HeightMap, SimConfig, SimRng, Simulator};
 use serde::Serialize;
@@ -15,14 +19,67 @@ pub enum ModelChoice {
     Heuristic,
     /// The simulator itself: the upper bound.
     Oracle,
+    /// The single-net (needs `--weights`).
+    Single,
+    /// The scoop & dump-net (needs `--weights`).
+    ScoopDump,
+    /// The value-net (needs `--weights`).
+    Value,
+}
+
+/// A model ready to score candidates.
+pub enum LoadedModel {
+    Dynamics(Box<dyn Dynamics>),
+    Value(Box<dyn Value>),
+}
+
+impl LoadedModel {
+    pub fn scorer(&self) -> Scorer<'_> {
+        match self {
+            LoadedModel::Dynamics(model) => Scorer::Dynamics(model.as_ref()),
+            LoadedModel::Value(model) => Scorer::Value(model.as_ref()),
+        }
+    }
 }
 
 impl ModelChoice {
-    pub fn build(self, config: &SimConfig, seed: u64) -> Box<dyn Dynamics> {
-        match self {
-            ModelChoice::Heuristic => Box::new(Heuristic::new(config)),
-            ModelChoice::Oracle => Box::new(Oracle::new(config.clone(), seed ^ 0x0AC1E)),
-        }
+    /// Builds the model; the nets load their checkpoint from `weights` onto the flex CPU
+    /// backend.
+    pub fn load(
+        self,
+        config: &SimConfig,
+        seed: u64,
+        weights: Option<&Path>,
+    ) -> anyhow::Result<LoadedModel> {
+        let net_kind = match self {
+            ModelChoice::Heuristic => {
+                return Ok(LoadedModel::Dynamics(Box::new(Heuristic::new(config))));
+            }
+            ModelChoice::Oracle => {
+                return Ok(LoadedModel::Dynamics(Box::new(Oracle::new(
+                    config.clone(),
+                    seed ^ 0x0AC1E,
+                ))));
+            }
+            ModelChoice::Single => NetKind::Single,
+            ModelChoice::ScoopDump => NetKind::ScoopDump,
+            ModelChoice::Value => NetKind::Value,
+        };
+        let weights = weights.with_context(|| {
+            format!("--model {self:?} needs --weights DIR (a checkpoint folder with config.json and weights.bpk)")
+        })?;
+        let device = scoopnet_models::nets::cpu_device();
+        Ok(match Checkpoint::load(weights, &device, Some(net_kind))? {
+            Checkpoint::Single { net, .. } => {
+                LoadedModel::Dynamics(Box::new(NetDynamics::single(net, device)))
+            }
+            Checkpoint::ScoopDump { net, .. } => {
+                LoadedModel::Dynamics(Box::new(NetDynamics::scoop_dump(net, device)))
+            }
+            Checkpoint::Value { net, .. } => {
+                LoadedModel::Value(Box::new(NetValue::new(net, device)))
+            }
+        })
     }
 }
 
@@ -44,6 +101,8 @@ pub struct PlanReport {
 #[derive(Debug, Clone)]
 pub struct PlanRequest {
     pub model: ModelChoice,
+    /// Checkpoint folder for the nets.
+    pub weights: Option<PathBuf>,
     pub goal_name: String,
     pub goal: HeightMap,
     pub cem: CemConfig,
@@ -60,6 +119,7 @@ pub fn run(
 ) -> anyhow::Result<PlanReport> {
     let PlanRequest {
         model,
+        weights,
         goal_name,
         goal,
         cem,
@@ -70,7 +130,7 @@ pub fn run(
     cem.validate()?;
     let mut rng = SimRng::seed_from_u64(seed);
     let mut sim = Simulator::new(config.clone(), rng.next_u64());
-    let dynamics = model.build(config, rng.next_u64());
+    let scorer_model = model.load(config, rng.next_u64(), weights.as_deref())?;
     let bounds = ActionBounds::for_tray(&config.tray);
     let mut errors_mm = vec![sim.height_map().mean_abs_diff_mm(goal)];
     let mut planning_s = Vec::with_capacity(actions);
@@ -79,7 +139,7 @@ pub fn run(
         let chosen = plan(
             &sim.height_map(),
             goal,
-            Scorer::Dynamics(dynamics.as_ref()),
+            scorer_model.scorer(),
             &bounds,
             cem,
             &mut rng,
@@ -124,6 +184,7 @@ mod tests {
         };
         let run_model = |model| {
             let request = PlanRequest {
+                weights: None,
                 model,
                 goal_name: "pile".into(),
                 goal: goal.clone(),

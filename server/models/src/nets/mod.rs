@@ -1,0 +1,36 @@
+//! The paper's ConvNets (§4.1, §4.2) in burn: the single-net, the scoop & dump-net and the
+//! value-net, their losses (§5.2) and checkpoints.
+//!
+//! Config → `init(&device)` → Module. Tensors carry their backend in their `Device` (burn
+//! 0.22 dispatches at run time), so this code has no backend type parameter: binaries pick
+//! `Device::flex()` (the default CPU backend here) and tests `Device::ndarray()`.
+//!
+//! Heights enter the nets divided by [`HEIGHT_SCALE_MM`] and changes leave multiplied by it, so
+//! activations stay near unit scale.
+
+pub mod bench;
+mod checkpoint;
+mod dynamics;
+mod layers;
+mod value;
+
+pub use checkpoint::{Checkpoint, CheckpointError, NetKind};
+pub use dynamics::{
+    NetDynamics, ScoopDumpNet, ScoopDumpOutput, SingleNet, scoop_dump_loss, single_loss,
+};
+pub use layers::{DynamicsHalf, NetConfig};
+pub use value::{NetValue, ValueNet, ValueNetConfig, value_loss};
+
+pub use burn::tensor::Device;
+
+/// The CPU backend binaries use: burn's pure-Rust `flex` (SIMD + rayon), chosen by measurement
+/// (see the crate README).
+pub fn cpu_device() -> Device {
+    Device::flex()
+}
+
+/// Heights are divided by this before entering a net (mm).
+pub const HEIGHT_SCALE_MM: f32 = 50.0;
+
+#[cfg(test)]
+mod tests;

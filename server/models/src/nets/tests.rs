@@ -1,0 +1,222 @@
+//! Tests of the nets on the ndarray test backend: shapes, the stop-gradient, checkpoints,
+//! and a short overfit.
+
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use scoopnet_world::{ActionBounds, ScoopDump, SimConfig, SimRng, Simulator};
+
+use super::*;
+use crate::Dynamics;
+
+fn tiny() -> NetConfig {
+    NetConfig {
+        channels: 4,
+        branch_depth: 1,
+        trunk_depth: 1,
+    }
+}
+
+/// The test backend: burn-ndarray, as the design asks (deprecated in burn 0.22, still the
+/// simplest reference CPU backend; the binaries use flex).
+#[allow(deprecated)]
+fn device() -> Device {
+    Device::ndarray()
+}
+
+fn random(shape: [usize; 4], seed: u64, scale: f32, device: &Device) -> Tensor<4> {
+    let mut rng = SimRng::seed_from_u64(seed);
+    let n = shape.iter().product();
+    let values: Vec<f32> = (0..n).map(|_| rng.uniform() as f32 * scale).collect();
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.into_data().try_to_vec::<f32>().unwrap()[0]
+}
+
+#[test]
+fn every_net_has_the_documented_shapes() {
+    let d = device();
+    for config in [tiny(), NetConfig::cpu()] {
+        let state = random([1, 1, 48, 64], 1, 30.0, &d);
+        let actions = random([3, 6, 48, 64], 2, 1.0, &d);
+        let single = SingleNet::new(&config, &d);
+        assert_eq!(
+            single.forward(state.clone(), actions.clone()).dims(),
+            [3, 1, 48, 64]
+        );
+        let sd = ScoopDumpNet::new(&config, &d).forward(state.clone(), actions.clone());
+        assert_eq!(sd.after_scoop.dims(), [3, 1, 48, 64]);
+        assert_eq!(sd.next.dims(), [3, 1, 48, 64]);
+        let value = ValueNetConfig::new(config.clone()).init(&d);
+        assert_eq!(
+            value
+                .forward(state.clone(), state.clone(), actions.clone())
+                .dims(),
+            [3, 1]
+        );
+    }
+    // Per-sample states work as well as one shared state.
+    let config = tiny();
+    let single = SingleNet::new(&config, &d);
+    let states = random([2, 1, 16, 16], 3, 30.0, &d);
+    assert_eq!(
+        single
+            .forward(states, random([2, 6, 16, 16], 4, 1.0, &d))
+            .dims(),
+        [2, 1, 16, 16]
+    );
+}
+
+#[test]
+fn the_scoop_half_learns_only_from_the_scoop_loss() {
+    let d = device().autodiff();
+    let net = ScoopDumpNet::new(&tiny(), &d);
+    let state = random([2, 1, 8, 8], 1, 30.0, &d);
+    let actions = random([2, 6, 8, 8], 2, 1.0, &d);
+    let target = random([2, 1, 8, 8], 3, 30.0, &d);
+
+    let out = net.forward(state.clone(), actions.clone());
+    let next_loss = ((out.next - target.clone()) / HEIGHT_SCALE_MM)
+        .powi_scalar(2)
+        .mean();
+    let mut grads = next_loss.backward();
+    let scoop_grads = GradientsParams::from_module(&mut grads, &net.scoop);
+    let dump_grads = GradientsParams::from_module(&mut grads, &net.dump);
+    assert_eq!(
+        scoop_grads.len(),
+        0,
+        "the next-state loss reached the scoop half"
+    );
+    assert!(!dump_grads.is_empty());
+
+    let out = net.forward(state, actions);
+    let scoop_loss = ((out.after_scoop - target) / HEIGHT_SCALE_MM)
+        .powi_scalar(2)
+        .mean();
+    let mut grads = scoop_loss.backward();
+    let scoop_grads = GradientsParams::from_module(&mut grads, &net.scoop);
+    let dump_grads = GradientsParams::from_module(&mut grads, &net.dump);
+    assert!(!scoop_grads.is_empty());
+    assert_eq!(dump_grads.len(), 0, "the scoop loss reached the dump half");
+}
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("scoopnet-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn a_saved_checkpoint_loads_and_predicts_identically() {
+    let d = device();
+    let config = SimConfig::default();
+    let state = Simulator::new(config.clone(), 1).height_map();
+    let bounds = ActionBounds::for_tray(&config.tray);
+    let mut rng = SimRng::seed_from_u64(5);
+    let actions: Vec<ScoopDump> = (0..5).map(|_| bounds.sample(&mut rng)).collect();
+
+    let net = ScoopDumpNet::new(&tiny(), &d);
+    let dir = temp_dir("sd");
+    Checkpoint::ScoopDump {
+        config: tiny(),
+        net: net.clone(),
+    }
+    .save(&dir)
+    .unwrap();
+    let Checkpoint::ScoopDump {
+        net: loaded,
+        config: loaded_config,
+    } = Checkpoint::load(&dir, &d, Some(NetKind::ScoopDump)).unwrap()
+    else {
+        panic!("wrong kind")
+    };
+    assert_eq!(loaded_config, tiny());
+    let before = NetDynamics::scoop_dump(net, d.clone()).predict(&state, &actions);
+    let after = NetDynamics::scoop_dump(loaded, d.clone()).predict(&state, &actions);
+    assert_eq!(before, after);
+
+    let value_dir = temp_dir("value");
+    let value_config = ValueNetConfig::new(tiny());
+    Checkpoint::Value {
+        net: value_config.init(&d),
+        config: value_config,
+    }
+    .save(&value_dir)
+    .unwrap();
+    assert_eq!(
+        Checkpoint::load(&value_dir, &d, None).unwrap().kind(),
+        NetKind::Value
+    );
+    let _ = std::fs::remove_dir_all(&value_dir);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_mismatched_checkpoint_fails_with_a_clear_error() {
+    let d = device();
+    let dir = temp_dir("mismatch");
+    Checkpoint::Single {
+        config: tiny(),
+        net: SingleNet::new(&tiny(), &d),
+    }
+    .save(&dir)
+    .unwrap();
+
+    let error = Checkpoint::load(&dir, &d, Some(NetKind::ScoopDump)).unwrap_err();
+    assert!(
+        matches!(error, CheckpointError::WrongKind { .. }),
+        "{error}"
+    );
+
+    // Claim a wider net than the weights hold.
+    let config_path = dir.join("config.json");
+    let text = std::fs::read_to_string(&config_path)
+        .unwrap()
+        .replace("\"channels\": 4", "\"channels\": 8");
+    std::fs::write(&config_path, text).unwrap();
+    let error = Checkpoint::load(&dir, &d, None).unwrap_err();
+    assert!(matches!(error, CheckpointError::Weights { .. }), "{error}");
+    assert!(error.to_string().contains("weights.bpk"), "{error}");
+
+    std::fs::write(&config_path, "{\"kind\": \"single\"}").unwrap();
+    let error = Checkpoint::load(&dir, &d, None).unwrap_err();
+    assert!(
+        matches!(error, CheckpointError::BadConfig { .. }),
+        "{error}"
+    );
+    assert!(
+        Checkpoint::load(&dir.join("missing"), &d, None)
+            .unwrap_err()
+            .to_string()
+            .contains("missing")
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_net_overfits_a_tiny_fixed_dataset() {
+    let d = Device::flex().autodiff();
+    let mut net = SingleNet::new(&tiny(), &d);
+    let state = random([4, 1, 8, 8], 1, 40.0, &d);
+    let actions = random([4, 6, 8, 8], 2, 1.0, &d);
+    // A target the net can represent: the state raised along the drawn line, lowered at the dump.
+    let line = actions.clone().slice(s![.., 0..2, .., ..]).sum_dim(1);
+    let dump = actions.clone().slice(s![.., 2..3, .., ..]);
+    let target = state.clone() + line * 8.0 - dump * 5.0;
+    let mut optim = AdamConfig::new().init();
+    let first = scalar(single_loss(
+        &net,
+        state.clone(),
+        actions.clone(),
+        target.clone(),
+    ));
+    let mut last = first;
+    for _ in 0..600 {
+        let loss = single_loss(&net, state.clone(), actions.clone(), target.clone());
+        last = scalar(loss.clone());
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = optim.step(1e-2, net, grads);
+    }
+    assert!(last < 0.01 * first, "loss {first} -> {last}");
+}

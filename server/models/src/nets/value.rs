@@ -1,0 +1,148 @@
+//! The value-net (paper §4.2): predicts the change in mean absolute error to the goal.
+
+use std::sync::Mutex;
+
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::pool::{AvgPool2d, AvgPool2dConfig};
+use burn::nn::{Linear, LinearConfig, PaddingConfig2d};
+use burn::prelude::*;
+use burn::tensor::activation::relu;
+use scoopnet_world::{HeightMap, ScoopDump};
+
+use super::HEIGHT_SCALE_MM;
+use super::dynamics::{action_tensor, height_map_tensor};
+use super::layers::{ConvStack, NetConfig};
+use crate::Value;
+
+/// The value-net's size; the fully connected layer depends on the map size.
+#[derive(Config, Debug, PartialEq)]
+pub struct ValueNetConfig {
+    pub net: NetConfig,
+    /// Height-map rows (y). Default 48.
+    #[config(default = 48)]
+    pub height: usize,
+    /// Height-map columns (x). Default 64.
+    #[config(default = 64)]
+    pub width: usize,
+}
+
+/// Three branches (state, goal, action map), a trunk, then conv 16 3×3, avgpool 4×4,
+/// conv 16 3×3, avgpool 4×4, and a fully connected layer to one scalar.
+#[derive(Module, Debug)]
+pub struct ValueNet {
+    state_branch: ConvStack,
+    goal_branch: ConvStack,
+    action_branch: ConvStack,
+    trunk: ConvStack,
+    conv_a: Conv2d,
+    pool_a: AvgPool2d,
+    conv_b: Conv2d,
+    pool_b: AvgPool2d,
+    fc: Linear,
+}
+
+impl ValueNetConfig {
+    pub fn init(&self, device: &Device) -> ValueNet {
+        let c = self.net.channels;
+        let depth = self.net.branch_depth;
+        let conv16 = |input| {
+            Conv2dConfig::new([input, 16], [3, 3])
+                .with_padding(PaddingConfig2d::Same)
+                .init(device)
+        };
+        let pooled = (self.height / 16) * (self.width / 16);
+        ValueNet {
+            state_branch: ConvStack::new(1, c, depth, device),
+            goal_branch: ConvStack::new(1, c, depth, device),
+            action_branch: ConvStack::new(crate::ACTION_CHANNELS, c, depth, device),
+            trunk: ConvStack::new(3 * c, c, self.net.trunk_depth, device),
+            conv_a: conv16(c),
+            pool_a: AvgPool2dConfig::new([4, 4]).init(),
+            conv_b: conv16(16),
+            pool_b: AvgPool2dConfig::new([4, 4]).init(),
+            fc: LinearConfig::new(16 * pooled, 1).init(device),
+        }
+    }
+}
+
+impl ValueNet {
+    /// # Shapes
+    /// state and goal `[batch or 1, 1, H, W]` mm (a batch of 1 is shared), actions
+    /// `[batch, 6, H, W]` → `[batch, 1]`, the predicted change in L1 error (mm).
+    pub fn forward(
+        &self,
+        state_mm: Tensor<4>,
+        goal_mm: Tensor<4>,
+        actions: Tensor<4>,
+    ) -> Tensor<2> {
+        let [batch, _, h, w] = actions.dims();
+        let expand = |t: Tensor<4>| {
+            let [b, c, _, _] = t.dims();
+            if b == batch {
+                t
+            } else {
+                t.expand([batch, c, h, w])
+            }
+        };
+        let s = expand(self.state_branch.forward(state_mm / HEIGHT_SCALE_MM)); // [batch, c, H, W]
+        let g = expand(self.goal_branch.forward(goal_mm / HEIGHT_SCALE_MM)); // [batch, c, H, W]
+        let a = self.action_branch.forward(actions); // [batch, c, H, W]
+        let x = self.trunk.forward(Tensor::cat(vec![s, g, a], 1)); // [batch, c, H, W]
+        let x = self.pool_a.forward(relu(self.conv_a.forward(x))); // [batch, 16, H/4, W/4]
+        let x = self.pool_b.forward(relu(self.conv_b.forward(x))); // [batch, 16, H/16, W/16]
+        self.fc.forward(x.flatten::<2>(1, 3)) // [batch, 1]
+    }
+}
+
+/// L2 on the change in mean absolute error to the goal (mm).
+pub fn value_loss(
+    net: &ValueNet,
+    state_mm: Tensor<4>,
+    goal_mm: Tensor<4>,
+    actions: Tensor<4>,
+    change_mm: Tensor<2>,
+) -> Tensor<1> {
+    (net.forward(state_mm, goal_mm, actions) - change_mm)
+        .powi_scalar(2)
+        .mean()
+}
+
+/// A trained value-net behind [`Value`].
+pub struct NetValue {
+    net: Mutex<ValueNet>,
+    device: Device,
+    pub chunk: usize,
+}
+
+impl NetValue {
+    pub fn new(net: ValueNet, device: Device) -> Self {
+        Self {
+            net: Mutex::new(net.valid()),
+            device,
+            chunk: 64,
+        }
+    }
+}
+
+impl Value for NetValue {
+    fn name(&self) -> &str {
+        "value"
+    }
+
+    fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f32> {
+        let net = self.net.lock().expect("net lock");
+        let (w, h, c) = (state.width(), state.height(), f64::from(state.cell_cm()));
+        let s = height_map_tensor(state, &self.device);
+        let g = height_map_tensor(goal, &self.device);
+        let mut out = Vec::with_capacity(actions.len());
+        for chunk in actions.chunks(self.chunk.max(1)) {
+            let scores = net.forward(
+                s.clone(),
+                g.clone(),
+                action_tensor(chunk, w, h, c, &self.device),
+            );
+            out.extend(scores.into_data().try_to_vec::<f32>().expect("f32 tensor"));
+        }
+        out
+    }
+}
