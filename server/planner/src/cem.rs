@@ -239,24 +239,19 @@ mod tests {
         let goal = crate::pile_goal(&config, &crate::PileSpec::paper_default(&config));
         let model = Heuristic::new(&config);
         let cem = CemConfig::default();
-        let a = plan(
-            &state,
-            &goal,
-            Scorer::Dynamics(&model),
-            &bounds,
-            &cem,
-            &mut SimRng::seed_from_u64(9),
-        )
-        .unwrap();
-        let b = plan(
-            &state,
-            &goal,
-            Scorer::Dynamics(&model),
-            &bounds,
-            &cem,
-            &mut SimRng::seed_from_u64(9),
-        )
-        .unwrap();
+        let run = |seed| {
+            let mut rng = SimRng::seed_from_u64(seed);
+            plan(
+                &state,
+                &goal,
+                Scorer::Dynamics(&model),
+                &bounds,
+                &cem,
+                &mut rng,
+            )
+            .unwrap()
+        };
+        let (a, b) = (run(9), run(9));
         assert_eq!(a, b);
     }
 

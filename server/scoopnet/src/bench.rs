@@ -17,8 +17,10 @@ use crate::sim_report::noise_floor;
 pub struct BenchReport {
     pub heuristic_predictions_per_s: f64,
     pub oracle_predictions_per_s: f64,
-    /// CEM seconds per action with the default settings, per model.
-    pub cem_s_per_action: CemTimes,
+    /// CEM seconds per action with the default settings and the CPU-default scoop & dump-net.
+    pub cem_s_per_action: f64,
+    /// The same for each model.
+    pub cem_s_per_action_by_model: CemTimes,
     pub cem: CemConfig,
     /// Mean per-cell |heuristic prediction − simulator outcome| over 200 random actions.
     pub heuristic_l1_mm: f64,
@@ -28,6 +30,9 @@ pub struct BenchReport {
     /// The nets on the flex CPU backend, both presets.
     pub nets_cpu_preset: NetThroughput,
     pub nets_paper_preset: NetThroughput,
+    /// The same CPU-preset scoop & dump-net forward pass on burn-ndarray (flex's figure is in
+    /// `nets_cpu_preset`).
+    pub ndarray_scoop_dump_cpu_forward_samples_per_s: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -78,13 +83,19 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
         ScoopDumpNet::new(&NetConfig::cpu(), &device),
         device.clone(),
     );
-    let cem_s_per_action = CemTimes {
+    let cem_s_per_action_by_model = CemTimes {
         heuristic: time_cem(&heuristic, &mut rng),
         oracle: time_cem(&oracle, &mut rng),
         scoop_dump_cpu: time_cem(&sd_cpu, &mut rng),
     };
     let nets_cpu_preset =
         scoopnet_models::nets::bench::measure(&NetConfig::cpu(), &device, &state, &actions, seed);
+    let ndarray_scoop_dump_cpu_forward_samples_per_s =
+        scoopnet_models::nets::bench::ndarray_scoop_dump_forward_samples_per_s(
+            &NetConfig::cpu(),
+            &state,
+            &actions,
+        );
     let nets_paper_preset =
         scoopnet_models::nets::bench::measure(&NetConfig::paper(), &device, &state, &actions, seed);
 
@@ -106,12 +117,14 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
     BenchReport {
         heuristic_predictions_per_s,
         oracle_predictions_per_s,
-        cem_s_per_action,
+        cem_s_per_action: cem_s_per_action_by_model.scoop_dump_cpu,
+        cem_s_per_action_by_model,
         cem,
         heuristic_l1_mm,
         noise_floor_l1_mm,
         heuristic_over_noise_floor: heuristic_l1_mm / noise_floor_l1_mm,
         nets_cpu_preset,
         nets_paper_preset,
+        ndarray_scoop_dump_cpu_forward_samples_per_s,
     }
 }

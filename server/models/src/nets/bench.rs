@@ -106,3 +106,16 @@ pub fn measure(
         value_train_step_s,
     }
 }
+
+/// Scoop & dump-net forward throughput on burn-ndarray, for the backend comparison
+/// (ndarray is deprecated in burn 0.22 and kept only as the test and reference backend).
+#[allow(deprecated)]
+pub fn ndarray_scoop_dump_forward_samples_per_s(
+    config: &NetConfig,
+    state: &HeightMap,
+    actions: &[ScoopDump],
+) -> f64 {
+    let device = Device::ndarray();
+    let sd = NetDynamics::scoop_dump(ScoopDumpNet::new(config, &device), device);
+    actions.len() as f64 / time_per_call(1, || drop(sd.predict(state, actions)))
+}
