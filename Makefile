@@ -43,7 +43,7 @@ run: toolchain wasm-bindgen wasm-opt server site ## build in release mode and se
 	exec $(TARGET)/release/scoopnet serve --addr $(ADDR) --site-root $(SITE)
 
 test: toolchain wasm-bindgen wasm-opt chromium e2e-deps ## every check: fmt, clippy (host + wasm), cargo tests, browser tests
-	$(MAKE) --no-print-directory fmt-check clippy clippy-wasm cargo-test server-debug site e2e
+	$(MAKE) --no-print-directory fmt-check clippy clippy-wasm cargo-test site e2e
 
 # ---------------------------------------------------------------------------------------------
 # Installs (each is a no-op when the tool is already there)
@@ -107,7 +107,10 @@ clippy:
 clippy-wasm:
 	cargo clippy -p app -p frontend --target wasm32-unknown-unknown -- -D warnings
 
+# One build of every target (the server binary included, with the same feature set the tests
+# resolve), then the tests reuse it: no dependency is compiled twice.
 cargo-test:
+	cargo build --workspace --all-targets
 	cargo test --workspace
 
 e2e: ## browser tests against the built server and bundle

@@ -108,11 +108,11 @@ fn add_gaussian(map: &mut HeightMap, x_cm: f64, y_cm: f64, sigma_cm: f64, volume
     let j0 = ((y_cm - radius) / c).floor().max(0.0) as usize;
     let j1 = (((y_cm + radius) / c).ceil().max(0.0) as usize).min(h);
     let inv_two_sigma_sq = 1.0 / (2.0 * sigma_cm * sigma_cm);
-    let mut weights = [0.0f64; 256];
     let (cols, rows) = (i1.saturating_sub(i0), j1.saturating_sub(j0));
-    if cols == 0 || rows == 0 || cols * rows > weights.len() {
+    if cols == 0 || rows == 0 {
         return;
     }
+    let mut weights = vec![0.0f64; cols * rows];
     let mut total = 0.0;
     for j in j0..j1 {
         for i in i0..i1 {
@@ -199,5 +199,17 @@ mod tests {
         let p = Heuristic::new(&SimConfig::default()).predict_one(&state, &straight(-30.0));
         assert!(p.next.get(25, 24) > state.get(25, 24) + 50.0);
         assert_eq!(p.next.get(48, 24), 0.0);
+    }
+
+    #[test]
+    fn a_wide_gaussian_still_deposits_all_its_volume() {
+        let sim = Simulator::new(SimConfig::default(), 1);
+        let state = sim.height_map();
+        let wide = Heuristic::with_params(HeuristicParams {
+            scoop_width_cm: 6.0,
+            gaussian_sigma_cm: 5.0,
+        });
+        let p = wide.predict_one(&state, &straight(30.0));
+        assert!((p.next.volume_cm3() - state.volume_cm3()).abs() < 0.5);
     }
 }
