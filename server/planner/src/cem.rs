@@ -195,12 +195,18 @@ mod tests {
         }
     }
 
-    #[test]
-    fn cem_never_proposes_out_of_bounds_actions_and_batches_each_iteration() {
+    /// A fresh levelled tray, its action bounds and the pile goal.
+    fn levelled_tray_and_pile_goal() -> (SimConfig, ActionBounds, HeightMap, HeightMap) {
         let config = SimConfig::default();
         let bounds = ActionBounds::for_tray(&config.tray);
         let state = Simulator::new(config.clone(), 1).height_map();
         let goal = crate::pile_goal(&config, &crate::PileSpec::paper_default(&config));
+        (config, bounds, state, goal)
+    }
+
+    #[test]
+    fn cem_never_proposes_out_of_bounds_actions_and_batches_each_iteration() {
+        let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
         let spy = Spy {
             inner: Heuristic::new(&config),
             seen: Mutex::new(Vec::new()),
@@ -233,10 +239,7 @@ mod tests {
 
     #[test]
     fn same_seed_same_plan() {
-        let config = SimConfig::default();
-        let bounds = ActionBounds::for_tray(&config.tray);
-        let state = Simulator::new(config.clone(), 1).height_map();
-        let goal = crate::pile_goal(&config, &crate::PileSpec::paper_default(&config));
+        let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
         let model = Heuristic::new(&config);
         let cem = CemConfig::default();
         let run = |seed| {

@@ -123,6 +123,23 @@ fn write_png(
     Ok(())
 }
 
+/// A depth-frame-sized greyscale image.
+fn write_grey(
+    path: &Path,
+    frame: &DepthFrame,
+    depth: png::BitDepth,
+    data: &[u8],
+) -> anyhow::Result<()> {
+    write_png(
+        path,
+        frame.width_px,
+        frame.height_px,
+        png::ColorType::Grayscale,
+        depth,
+        data,
+    )
+}
+
 /// A height-map, `scale` pixels per cell, y up (as seen from above), with a colour bar and
 /// labels in mm on the right.
 pub fn save_height_map(
@@ -181,14 +198,7 @@ pub fn save_depth_preview(frame: &DepthFrame, path: &Path) -> anyhow::Result<()>
             }
         })
         .collect();
-    write_png(
-        path,
-        frame.width_px,
-        frame.height_px,
-        png::ColorType::Grayscale,
-        png::BitDepth::Eight,
-        &grey,
-    )
+    write_grey(path, frame, png::BitDepth::Eight, &grey)
 }
 
 /// A depth image as 16-bit grey PNG, values in mm (what depth tools expect).
@@ -198,14 +208,7 @@ pub fn save_depth_mm(frame: &DepthFrame, path: &Path) -> anyhow::Result<()> {
         .iter()
         .flat_map(|d| d.to_be_bytes())
         .collect();
-    write_png(
-        path,
-        frame.width_px,
-        frame.height_px,
-        png::ColorType::Grayscale,
-        png::BitDepth::Sixteen,
-        &bytes,
-    )
+    write_grey(path, frame, png::BitDepth::Sixteen, &bytes)
 }
 
 /// An action map's line and dump dot as RGB (channels 0–2), `scale` pixels per cell, y up,

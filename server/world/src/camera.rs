@@ -485,30 +485,20 @@ impl DepthRenderer {
             self.calibration.width_px as i64,
             self.calibration.height_px as i64,
         );
-        let u_min = projected
-            .iter()
-            .map(|p| p.0)
-            .fold(f64::INFINITY, f64::min)
-            .ceil()
-            .max(0.0) as i64;
-        let u_max = projected
-            .iter()
-            .map(|p| p.0)
-            .fold(f64::NEG_INFINITY, f64::max)
-            .floor()
-            .min((w - 1) as f64) as i64;
-        let v_min = projected
-            .iter()
-            .map(|p| p.1)
-            .fold(f64::INFINITY, f64::min)
-            .ceil()
-            .max(0.0) as i64;
-        let v_max = projected
-            .iter()
-            .map(|p| p.1)
-            .fold(f64::NEG_INFINITY, f64::max)
-            .floor()
-            .min((h - 1) as f64) as i64;
+        // The pixel centres inside the projected corners' bounding box, clipped to the image.
+        let span = |coord: fn(&(f64, f64)) -> f64, size: i64| {
+            let lo = projected.iter().map(coord).fold(f64::INFINITY, f64::min);
+            let hi = projected
+                .iter()
+                .map(coord)
+                .fold(f64::NEG_INFINITY, f64::max);
+            (
+                lo.ceil().max(0.0) as i64,
+                hi.floor().min((size - 1) as f64) as i64,
+            )
+        };
+        let (u_min, u_max) = span(|p| p.0, w);
+        let (v_min, v_max) = span(|p| p.1, h);
         if u_min > u_max || v_min > v_max {
             return;
         }

@@ -197,6 +197,8 @@ fn a_mismatched_checkpoint_fails_with_a_clear_error() {
 #[test]
 fn a_net_overfits_a_tiny_fixed_dataset() {
     let d = Device::flex().autodiff();
+    // Regression: unseeded initialisation made this test flaky (once 1.1 % of the initial loss).
+    d.seed(7);
     let mut net = SingleNet::new(&tiny(), &d);
     let state = random([4, 1, 8, 8], 1, 40.0, &d);
     let actions = random([4, 6, 8, 8], 2, 1.0, &d);
@@ -212,7 +214,7 @@ fn a_net_overfits_a_tiny_fixed_dataset() {
         target.clone(),
     ));
     let mut last = first;
-    for _ in 0..600 {
+    for _ in 0..800 {
         let loss = single_loss(&net, state.clone(), actions.clone(), target.clone());
         last = scalar(loss.clone());
         let grads = GradientsParams::from_grads(loss.backward(), &net);
