@@ -31,7 +31,7 @@ ADDR ?= 127.0.0.1:3000
 export PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD := 1
 
 .PHONY: help run test setup toolchain wasm-bindgen wasm-opt chromium e2e-deps site server \
-	server-debug fmt-check clippy clippy-wasm cargo-test e2e dev wasm-size clean
+	server-debug fmt-check clippy clippy-wasm cargo-test e2e dev wasm-size clean mcap-venv mcap-python
 
 help: ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | column -t -s $$'\t'
@@ -42,8 +42,8 @@ help: ## list the targets
 run: toolchain wasm-bindgen wasm-opt server site ## build in release mode and serve http://$(ADDR)
 	exec $(TARGET)/release/scoopnet serve --addr $(ADDR) --site-root $(SITE)
 
-test: toolchain wasm-bindgen wasm-opt chromium e2e-deps ## every check: fmt, clippy (host + wasm), cargo tests, browser tests
-	$(MAKE) --no-print-directory fmt-check clippy clippy-wasm cargo-test site e2e
+test: toolchain wasm-bindgen wasm-opt chromium e2e-deps mcap-venv ## every check: fmt, clippy (host + wasm), cargo tests, MCAP files through Python's reader, browser tests
+	$(MAKE) --no-print-directory fmt-check clippy clippy-wasm cargo-test mcap-python site e2e
 
 # ---------------------------------------------------------------------------------------------
 # Installs (each is a no-op when the tool is already there)
@@ -65,6 +65,12 @@ wasm-opt: ## binaryen's wasm-opt from npm (Debian's v108 breaks the bundle)
 chromium: ## Debian's Chromium for the browser tests
 	@[ -x /usr/bin/chromium ] || { apt-get update -qq && \
 		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; }
+
+MCAP_VENV := $(TOOLS_DIR)/mcap-venv
+mcap-venv: ## the official Python mcap reader (PyPI), an independent check of our recordings
+	@[ -x $(MCAP_VENV)/bin/python ] && $(MCAP_VENV)/bin/python -c 'import mcap, mcap_protobuf' 2>/dev/null || { \
+		python3 -m venv $(MCAP_VENV) && \
+		$(MCAP_VENV)/bin/pip install -q --disable-pip-version-check mcap==1.3.0 mcap-protobuf-support==0.5.3; }
 
 e2e-deps: ## the end2end npm packages (Playwright without its browser download)
 	@[ end2end/node_modules/.package-lock.json -nt end2end/package-lock.json ] || \
@@ -112,6 +118,18 @@ clippy-wasm:
 cargo-test:
 	cargo build --workspace --all-targets
 	cargo test --workspace
+
+# Our recordings through the official Python reader: the fixture, a fresh recording, and one
+# whose recorder was killed with SIGKILL (which must read to the same message count as ours).
+MCAP_TMP := $(TARGET)/mcap-check
+mcap-python: ## recordings checked by Python's mcap reader (schemas, encodings, decoding)
+	@rm -rf $(MCAP_TMP) && mkdir -p $(MCAP_TMP)
+	$(TARGET)/debug/scoopnet record sim --actions 3 --seed 5 --out $(MCAP_TMP)/fresh.mcap > /dev/null
+	$(MCAP_VENV)/bin/python tests/python/check_mcap.py tests/fixtures/cell1-sim-seed7.mcap $(MCAP_TMP)/fresh.mcap
+	@$(TARGET)/debug/scoopnet record sim --realtime --actions 10000 --out $(MCAP_TMP)/killed.mcap > /dev/null 2>&1 & \
+		pid=$$!; sleep 3; kill -9 $$pid; wait $$pid 2> /dev/null || true
+	$(MCAP_VENV)/bin/python tests/python/check_mcap.py --unfinished $(MCAP_TMP)/killed.mcap \
+		"$$($(TARGET)/debug/scoopnet record inspect --json $(MCAP_TMP)/killed.mcap | python3 -c 'import json,sys; print(json.load(sys.stdin)["messages"])')"
 
 e2e: ## browser tests against the built server and bundle
 	cd end2end && SCOOPNET_BIN=$(TARGET)/debug/scoopnet SCOOPNET_SITE_ROOT=$(SITE) npx playwright test

@@ -1,4 +1,5 @@
 //! Headless tests of the whole server: one binary, one module per area.
 
+mod replay;
 mod shell;
 mod websocket;

@@ -22,6 +22,7 @@
 //! ```
 
 mod action_map;
+pub mod grid;
 mod heuristic;
 pub mod nets;
 mod oracle;

@@ -81,6 +81,7 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
     let device = cpu_device();
     let sd_cpu = NetDynamics::scoop_dump(
         ScoopDumpNet::new(&NetConfig::cpu(), &device),
+        &NetConfig::cpu(),
         device.clone(),
     );
     let cem_s_per_action_by_model = CemTimes {

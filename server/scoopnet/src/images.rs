@@ -240,3 +240,21 @@ pub fn save_action_map(map: &ActionMap, scale: usize, path: &Path) -> anyhow::Re
     }
     canvas.save(path)
 }
+
+/// A height-map as a 16-bit grey PNG, one pixel per cell, values in whole mm, row 0 at y = 0
+/// (the grid's own order, so the file is data rather than a picture).
+pub fn save_height_map_mm(map: &scoopnet_world::HeightMap, path: &Path) -> anyhow::Result<()> {
+    let bytes: Vec<u8> = map
+        .heights_mm()
+        .iter()
+        .flat_map(|h| (h.round().clamp(0.0, 65535.0) as u16).to_be_bytes())
+        .collect();
+    write_png(
+        path,
+        map.width() as u32,
+        map.height() as u32,
+        png::ColorType::Grayscale,
+        png::BitDepth::Sixteen,
+        &bytes,
+    )
+}

@@ -16,5 +16,7 @@ pub mod bench;
 pub mod config;
 pub mod images;
 pub mod plan;
+pub mod record;
 pub mod sim_report;
+pub mod tradeoff;
 pub mod web;

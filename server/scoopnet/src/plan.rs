@@ -70,14 +70,14 @@ impl ModelChoice {
         })?;
         let device = scoopnet_models::nets::cpu_device();
         Ok(match Checkpoint::load(weights, &device, Some(net_kind))? {
-            Checkpoint::Single { net, .. } => {
-                LoadedModel::Dynamics(Box::new(NetDynamics::single(net, device)))
+            Checkpoint::Single { net, config } => {
+                LoadedModel::Dynamics(Box::new(NetDynamics::single(net, &config, device)))
             }
-            Checkpoint::ScoopDump { net, .. } => {
-                LoadedModel::Dynamics(Box::new(NetDynamics::scoop_dump(net, device)))
+            Checkpoint::ScoopDump { net, config } => {
+                LoadedModel::Dynamics(Box::new(NetDynamics::scoop_dump(net, &config, device)))
             }
-            Checkpoint::Value { net, .. } => {
-                LoadedModel::Value(Box::new(NetValue::new(net, device)))
+            Checkpoint::Value { net, config } => {
+                LoadedModel::Value(Box::new(NetValue::new(net, &config, device)))
             }
         })
     }

@@ -24,6 +24,9 @@ pub struct Executed {
     pub action: ScoopDump,
     /// Ground truth; `None` on real hardware.
     pub truth: Option<ActionOutcome>,
+    /// A depth frame taken between the scoop and the dump, the spoon lifted out of view (the
+    /// scoop & dump-net's intermediate state); `None` where the cell cannot take one.
+    pub after_scoop_frame: Option<DepthFrame>,
 }
 
 /// A robot cell: an arm with a spoon over a tray, and a depth camera looking at it.

@@ -54,6 +54,12 @@ impl SimRng {
         lo + (hi - lo) * self.uniform()
     }
 
+    /// Uniform integer in `0..n` (`n > 0`; Lemire's multiply-shift, bias below 2⁻³²).
+    #[inline]
+    pub fn below(&mut self, n: usize) -> usize {
+        ((u128::from(self.next_u64()) * n as u128) >> 64) as usize
+    }
+
     /// Standard normal (Box–Muller; one value per call).
     pub fn normal(&mut self) -> f64 {
         let u1 = 1.0 - self.uniform(); // (0, 1]

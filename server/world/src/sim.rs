@@ -117,9 +117,18 @@ impl Cell for Simulator {
 
     fn execute(&mut self, action: &ScoopDump) -> Result<Executed, CellError> {
         let outcome = self.step(action)?;
+        let after_scoop_frame =
+            Tray::from_height_map(&self.config.tray, &outcome.after_scoop).map(|tray| {
+                let period_ns = (1.0e9 / self.config.camera.fps) as u64;
+                let timestamp_ns = self.frames * period_ns;
+                self.frames += 1;
+                self.renderer
+                    .render(&tray, timestamp_ns, Some(&mut self.camera_rng))
+            });
         Ok(Executed {
             action: *action,
             truth: Some(outcome),
+            after_scoop_frame,
         })
     }
 

@@ -51,12 +51,11 @@ pub fn measure(
     seed: u64,
 ) -> NetThroughput {
     let n = actions.len() as f64;
-    let single = NetDynamics::single(SingleNet::new(config, device), device.clone());
-    let sd = NetDynamics::scoop_dump(ScoopDumpNet::new(config, device), device.clone());
-    let value = NetValue::new(
-        ValueNetConfig::new(config.clone()).init(device),
-        device.clone(),
-    );
+    let single = NetDynamics::single(SingleNet::new(config, device), config, device.clone());
+    let sd = NetDynamics::scoop_dump(ScoopDumpNet::new(config, device), config, device.clone());
+    let value_config =
+        ValueNetConfig::for_state_grid(config.clone(), state.width(), state.height());
+    let value = NetValue::new(value_config.init(device), &value_config, device.clone());
     let forward =
         |model: &dyn Dynamics| n / time_per_call(1, || drop(model.predict(state, actions)));
     let single_forward_samples_per_s = forward(&single);
@@ -66,11 +65,14 @@ pub fn measure(
 
     let train = device.clone().autodiff();
     let mut rng = SimRng::seed_from_u64(seed);
-    let (h, w) = (state.height(), state.width());
+    // Training runs on the net's planning grid.
+    let pool = config.pool.max(1);
+    let (h, w) = (state.height().div_ceil(pool), state.width().div_ceil(pool));
+    let cell_cm = f64::from(state.cell_cm()) * pool as f64;
     let batch = 16;
     let s = random([batch, 1, h, w], &mut rng, 40.0, &train);
     let t = random([batch, 1, h, w], &mut rng, 40.0, &train);
-    let a = action_tensor(&actions[..batch], w, h, f64::from(state.cell_cm()), &train);
+    let a = action_tensor(&actions[..batch], w, h, cell_cm, &train);
     let mut optim = AdamConfig::new().init();
     let mut net = SingleNet::new(config, &train);
     let single_train_step_s = time_per_call(2, || {
@@ -86,10 +88,7 @@ pub fn measure(
         net = optim.step(5e-4, net.clone(), grads);
     });
     let mut optim = AdamConfig::new().init();
-    let mut net = ValueNetConfig::new(config.clone())
-        .with_height(h)
-        .with_width(w)
-        .init(&train);
+    let mut net = value_config.init(&train);
     let change: Tensor<2> = Tensor::zeros([batch, 1], &train);
     let value_train_step_s = time_per_call(2, || {
         let loss = value_loss(&net, s.clone(), t.clone(), a.clone(), change.clone());
@@ -116,6 +115,6 @@ pub fn ndarray_scoop_dump_forward_samples_per_s(
     actions: &[ScoopDump],
 ) -> f64 {
     let device = Device::ndarray();
-    let sd = NetDynamics::scoop_dump(ScoopDumpNet::new(config, &device), device);
+    let sd = NetDynamics::scoop_dump(ScoopDumpNet::new(config, &device), config, device);
     actions.len() as f64 / time_per_call(1, || drop(sd.predict(state, actions)))
 }

@@ -8,7 +8,7 @@ use scoopnet_world::{HeightMap, ScoopDump};
 
 use super::HEIGHT_SCALE_MM;
 use super::layers::{DynamicsHalf, NetConfig};
-use crate::{ACTION_CHANNELS, ActionMap, Dynamics, Prediction};
+use crate::{ACTION_CHANNELS, ActionMap, Dynamics, Prediction, grid};
 
 fn mse(prediction: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
     ((prediction - target) / HEIGHT_SCALE_MM)
@@ -117,6 +117,8 @@ pub struct NetDynamics {
     net: Mutex<DynamicsNet>,
     device: Device,
     name: &'static str,
+    /// The net's planning grid ([`NetConfig::pool`]).
+    pool: usize,
     /// Candidates per forward pass.
     pub chunk: usize,
 }
@@ -130,20 +132,24 @@ pub(crate) enum DynamicsNet {
 }
 
 impl NetDynamics {
-    pub fn single(net: SingleNet, device: Device) -> Self {
+    /// `config` is the one `net` was built with (its planning grid matters here).
+    pub fn single(net: SingleNet, config: &NetConfig, device: Device) -> Self {
         Self {
             net: Mutex::new(DynamicsNet::Single(net.valid())),
             device,
             name: "single",
+            pool: config.pool.max(1),
             chunk: 64,
         }
     }
 
-    pub fn scoop_dump(net: ScoopDumpNet, device: Device) -> Self {
+    /// `config` is the one `net` was built with (its planning grid matters here).
+    pub fn scoop_dump(net: ScoopDumpNet, config: &NetConfig, device: Device) -> Self {
         Self {
             net: Mutex::new(DynamicsNet::ScoopDump(net.valid())),
             device,
             name: "scoop-dump",
+            pool: config.pool.max(1),
             chunk: 64,
         }
     }
@@ -193,25 +199,38 @@ impl Dynamics for NetDynamics {
         self.name
     }
 
+    /// Runs the net on the planning grid; predictions come back at `state`'s resolution (the
+    /// coarse change added to the fine state, see [`crate::grid`]).
     fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
         let net = self.net.lock().expect("net lock");
-        let (w, h, c) = (state.width(), state.height(), state.cell_cm());
-        let state_tensor = height_map_tensor(state, &self.device);
+        let coarse = grid::pool_mean(state, self.pool);
+        let (w, h, c) = (coarse.width(), coarse.height(), coarse.cell_cm());
+        let state_tensor = height_map_tensor(&coarse, &self.device);
+        let refine = |maps: Vec<HeightMap>| -> Vec<HeightMap> {
+            if self.pool == 1 {
+                return maps;
+            }
+            maps.iter()
+                .map(|m| grid::apply_coarse_change(state, &coarse, m, self.pool))
+                .collect()
+        };
         let mut out = Vec::with_capacity(actions.len());
         for chunk in actions.chunks(self.chunk.max(1)) {
             let action_maps = action_tensor(chunk, w, h, f64::from(c), &self.device);
             match &*net {
                 DynamicsNet::Single(net) => {
-                    let next = height_maps_from(net.forward(state_tensor.clone(), action_maps), c);
-                    out.extend(next.into_iter().map(|next| Prediction {
-                        next,
-                        after_scoop: None,
+                    let next = net.forward(state_tensor.clone(), action_maps);
+                    out.extend(refine(height_maps_from(next, c)).into_iter().map(|next| {
+                        Prediction {
+                            next,
+                            after_scoop: None,
+                        }
                     }));
                 }
                 DynamicsNet::ScoopDump(net) => {
                     let o = net.forward(state_tensor.clone(), action_maps);
-                    let scoops = height_maps_from(o.after_scoop, c);
-                    let nexts = height_maps_from(o.next, c);
+                    let scoops = refine(height_maps_from(o.after_scoop, c));
+                    let nexts = refine(height_maps_from(o.next, c));
                     out.extend(nexts.into_iter().zip(scoops).map(|(next, s)| Prediction {
                         next,
                         after_scoop: Some(s),

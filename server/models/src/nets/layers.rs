@@ -18,6 +18,10 @@ pub struct NetConfig {
     /// 3×3 convs in the trunk after the branches are concatenated. Paper: 10.
     #[config(default = 6)]
     pub trunk_depth: usize,
+    /// The planning grid: state cells pooled per side into one net cell (1 = the 1 cm state
+    /// grid, 2 = a 2 cm grid with a quarter of the convolution work). Paper: 1.
+    #[config(default = 1)]
+    pub pool: usize,
 }
 
 impl NetConfig {
@@ -27,6 +31,7 @@ impl NetConfig {
             channels: 32,
             branch_depth: 3,
             trunk_depth: 10,
+            pool: 1,
         }
     }
 
@@ -36,6 +41,7 @@ impl NetConfig {
             channels: 16,
             branch_depth: 3,
             trunk_depth: 6,
+            pool: 2,
         }
     }
 }

@@ -12,6 +12,7 @@ pub mod bench;
 mod checkpoint;
 mod dynamics;
 mod layers;
+mod train;
 mod value;
 
 pub use checkpoint::{Checkpoint, CheckpointError, NetKind};
@@ -19,6 +20,7 @@ pub use dynamics::{
     NetDynamics, ScoopDumpNet, ScoopDumpOutput, SingleNet, scoop_dump_loss, single_loss,
 };
 pub use layers::{DynamicsHalf, NetConfig};
+pub use train::{DynamicsTrainer, Transition};
 pub use value::{NetValue, ValueNet, ValueNetConfig, value_loss};
 
 pub use burn::tensor::Device;

@@ -13,6 +13,7 @@ fn tiny() -> NetConfig {
         channels: 4,
         branch_depth: 1,
         trunk_depth: 1,
+        pool: 1,
     }
 }
 
@@ -132,8 +133,8 @@ fn a_saved_checkpoint_loads_and_predicts_identically() {
         panic!("wrong kind")
     };
     assert_eq!(loaded_config, tiny());
-    let before = NetDynamics::scoop_dump(net, d.clone()).predict(&state, &actions);
-    let after = NetDynamics::scoop_dump(loaded, d.clone()).predict(&state, &actions);
+    let before = NetDynamics::scoop_dump(net, &tiny(), d.clone()).predict(&state, &actions);
+    let after = NetDynamics::scoop_dump(loaded, &tiny(), d.clone()).predict(&state, &actions);
     assert_eq!(before, after);
 
     let value_dir = temp_dir("value");
@@ -221,4 +222,41 @@ fn a_net_overfits_a_tiny_fixed_dataset() {
         net = optim.step(1e-2, net, grads);
     }
     assert!(last < 0.01 * first, "loss {first} -> {last}");
+}
+
+#[test]
+fn a_pooled_net_predicts_at_the_state_resolution_in_blocks() {
+    let d = device();
+    d.seed(3);
+    let config = NetConfig { pool: 2, ..tiny() };
+    let sim = Simulator::new(SimConfig::default(), 5);
+    let state = sim.height_map();
+    let bounds = ActionBounds::for_tray(&SimConfig::default().tray);
+    let mut rng = SimRng::seed_from_u64(9);
+    let actions: Vec<ScoopDump> = (0..3).map(|_| bounds.sample(&mut rng)).collect();
+    let model = NetDynamics::scoop_dump(ScoopDumpNet::new(&config, &d), &config, d.clone());
+    for p in model.predict(&state, &actions) {
+        let next = p.next;
+        assert_eq!(
+            (next.width(), next.height()),
+            (state.width(), state.height())
+        );
+        assert_eq!(next.cell_cm(), state.cell_cm());
+        // One coarse change per 2 × 2 block, wherever it did not clamp at zero.
+        for j in (0..state.height()).step_by(2) {
+            for i in (0..state.width()).step_by(2) {
+                let changes: Vec<f32> = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                    .iter()
+                    .filter(|&&(di, dj)| next.get(i + di, j + dj) > 0.0)
+                    .map(|&(di, dj)| next.get(i + di, j + dj) - state.get(i + di, j + dj))
+                    .collect();
+                for c in &changes {
+                    assert!(
+                        (c - changes[0]).abs() < 1e-3,
+                        "block ({i}, {j}): {changes:?}"
+                    );
+                }
+            }
+        }
+    }
 }

@@ -12,16 +12,16 @@ use scoopnet_world::{HeightMap, ScoopDump};
 use super::HEIGHT_SCALE_MM;
 use super::dynamics::{action_tensor, height_map_tensor};
 use super::layers::{ConvStack, NetConfig};
-use crate::Value;
+use crate::{Value, grid};
 
 /// The value-net's size; the fully connected layer depends on the map size.
 #[derive(Config, Debug, PartialEq)]
 pub struct ValueNetConfig {
     pub net: NetConfig,
-    /// Height-map rows (y). Default 48.
+    /// Rows (y) of the net's grid: the state's rows pooled by `net.pool`. Default 48.
     #[config(default = 48)]
     pub height: usize,
-    /// Height-map columns (x). Default 64.
+    /// Columns (x) of the net's grid. Default 64.
     #[config(default = 64)]
     pub width: usize,
 }
@@ -42,6 +42,14 @@ pub struct ValueNet {
 }
 
 impl ValueNetConfig {
+    /// The value-net for `net` on a state grid of `width × height` cells (pooled here).
+    pub fn for_state_grid(net: NetConfig, width: usize, height: usize) -> Self {
+        let pool = net.pool.max(1);
+        Self::new(net)
+            .with_height(height.div_ceil(pool))
+            .with_width(width.div_ceil(pool))
+    }
+
     pub fn init(&self, device: &Device) -> ValueNet {
         let c = self.net.channels;
         let depth = self.net.branch_depth;
@@ -111,14 +119,17 @@ pub fn value_loss(
 pub struct NetValue {
     net: Mutex<ValueNet>,
     device: Device,
+    pool: usize,
     pub chunk: usize,
 }
 
 impl NetValue {
-    pub fn new(net: ValueNet, device: Device) -> Self {
+    /// `config` is the one `net` was built with: its map size is that of the planning grid.
+    pub fn new(net: ValueNet, config: &ValueNetConfig, device: Device) -> Self {
         Self {
             net: Mutex::new(net.valid()),
             device,
+            pool: config.net.pool.max(1),
             chunk: 64,
         }
     }
@@ -131,9 +142,11 @@ impl Value for NetValue {
 
     fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f32> {
         let net = self.net.lock().expect("net lock");
+        let state = grid::pool_mean(state, self.pool);
+        let goal = grid::pool_mean(goal, self.pool);
         let (w, h, c) = (state.width(), state.height(), f64::from(state.cell_cm()));
-        let s = height_map_tensor(state, &self.device);
-        let g = height_map_tensor(goal, &self.device);
+        let s = height_map_tensor(&state, &self.device);
+        let g = height_map_tensor(&goal, &self.device);
         let mut out = Vec::with_capacity(actions.len());
         for chunk in actions.chunks(self.chunk.max(1)) {
             let scores = net.forward(

@@ -1,0 +1,235 @@
+//! One cell, observed and recorded: the loop a data-collection run or the server drives.
+
+use std::time::{Duration, Instant};
+
+use scoopnet_perception::{Perceiver, PerceptionError};
+use scoopnet_recording::{ActionRecord, CellEvent, EventKind, Recorder, RecordingError};
+use scoopnet_world::{Cell, CellError, DepthFrame, Executed, HeightMap, ScoopDump};
+
+/// Why a step of a recorded cell failed. The recording keeps everything written before it.
+#[derive(Debug, thiserror::Error)]
+pub enum CellSessionError {
+    #[error(transparent)]
+    Cell(#[from] CellError),
+    #[error(transparent)]
+    Perception(#[from] PerceptionError),
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+}
+
+/// How a recorded cell observes.
+#[derive(Debug, Clone)]
+pub struct SessionOptions {
+    /// Depth frames fused into one state estimate (all are recorded). Default 3.
+    pub frames_per_estimate: usize,
+    /// Live frames streamed between actions (recorded at the recorder's live rate). Default
+    /// 30, one second of a 30 Hz camera.
+    pub live_frames_per_action: usize,
+    /// Added to the cell's frame clock to give log times (ns since the Unix epoch).
+    pub epoch_ns: u64,
+    /// Pace frames at the camera's rate in wall-clock time (a simulator otherwise runs as fast
+    /// as it can).
+    pub realtime_fps: Option<f64>,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self {
+            frames_per_estimate: 3,
+            live_frames_per_action: 30,
+            epoch_ns: 0,
+            realtime_fps: None,
+        }
+    }
+}
+
+/// A cell with perception and a recorder.
+pub struct RecordedCell<C: Cell> {
+    cell: C,
+    perceiver: Perceiver,
+    recorder: Recorder,
+    options: SessionOptions,
+    episode: u32,
+    index: u32,
+    last_time_ns: u64,
+    started: Instant,
+    frames: u64,
+}
+
+impl<C: Cell> RecordedCell<C> {
+    /// Starts recording `cell`: its calibration goes out first.
+    pub fn new(
+        cell: C,
+        mut recorder: Recorder,
+        options: SessionOptions,
+    ) -> Result<Self, CellSessionError> {
+        let calibration = cell.calibration();
+        let perceiver = Perceiver::new(&calibration, &cell.tray_config());
+        recorder.calibration(&calibration, options.epoch_ns)?;
+        Ok(Self {
+            cell,
+            perceiver,
+            recorder,
+            last_time_ns: options.epoch_ns,
+            options,
+            episode: 0,
+            index: 0,
+            started: Instant::now(),
+            frames: 0,
+        })
+    }
+
+    pub fn cell(&self) -> &C {
+        &self.cell
+    }
+
+    pub fn cell_mut(&mut self) -> &mut C {
+        &mut self.cell
+    }
+
+    pub fn episode(&self) -> u32 {
+        self.episode
+    }
+
+    /// Log time of the latest frame, ns.
+    pub fn now_ns(&self) -> u64 {
+        self.last_time_ns
+    }
+
+    fn frame(&mut self) -> Result<(DepthFrame, u64), CellSessionError> {
+        let frame = self.cell.depth_frame()?;
+        self.frames += 1;
+        if let Some(fps) = self.options.realtime_fps {
+            let due = self.started + Duration::from_secs_f64(self.frames as f64 / fps);
+            let now = Instant::now();
+            if due > now {
+                std::thread::sleep(due - now);
+            }
+        }
+        let t = self.options.epoch_ns + frame.timestamp_ns;
+        self.last_time_ns = self.last_time_ns.max(t);
+        self.recorder.tick()?;
+        Ok((frame, self.last_time_ns))
+    }
+
+    /// Fuses a few frames into a state estimate, recording the frames and the estimate.
+    pub fn observe(&mut self) -> Result<HeightMap, CellSessionError> {
+        let mut frames = Vec::with_capacity(self.options.frames_per_estimate);
+        for _ in 0..self.options.frames_per_estimate.max(1) {
+            let (frame, t) = self.frame()?;
+            self.recorder.depth(&frame, t)?;
+            frames.push(frame);
+        }
+        let map = self.perceiver.perceive(&frames)?.height_map;
+        self.recorder.height_map(&map, self.last_time_ns)?;
+        Ok(map)
+    }
+
+    /// Streams the live camera for a while (recorded at the live rate).
+    pub fn stream(&mut self, frames: usize) -> Result<(), CellSessionError> {
+        for _ in 0..frames {
+            let (frame, t) = self.frame()?;
+            self.recorder.live_depth(&frame, t)?;
+        }
+        Ok(())
+    }
+
+    /// Resets the tray (on a simulator) and starts episode `episode` towards `goal`; returns
+    /// the first state estimate.
+    pub fn start_episode(
+        &mut self,
+        episode: u32,
+        goal: &HeightMap,
+        reset: bool,
+    ) -> Result<HeightMap, CellSessionError> {
+        if reset {
+            self.cell.reset_episode()?;
+        }
+        self.episode = episode;
+        self.index = 0;
+        let t = self.last_time_ns;
+        self.event(EventKind::EpisodeStart, None, format!("episode {episode}"))?;
+        self.recorder.goal(goal, t)?;
+        self.event(EventKind::GoalSet, None, "goal set".to_owned())?;
+        self.observe()
+    }
+
+    /// Records an event in the cell's recording (made durable at once).
+    pub fn event(
+        &mut self,
+        kind: EventKind,
+        by: Option<String>,
+        message: String,
+    ) -> Result<(), CellSessionError> {
+        let event = CellEvent {
+            kind,
+            episode: self.episode,
+            by,
+            message,
+        };
+        self.recorder.event(&event, self.last_time_ns)?;
+        Ok(())
+    }
+
+    /// Records the chosen action and the models' predictions for it, executes it, observes the
+    /// state after the scoop (where the cell can) and after the whole action, and closes the
+    /// chunk. Returns what the cell reported and the new state estimate.
+    pub fn act(
+        &mut self,
+        action: &ScoopDump,
+        model: &str,
+        error_before_mm: Option<f64>,
+        predicted_error_mm: Option<f64>,
+        predictions: &[(&str, &HeightMap)],
+    ) -> Result<(Executed, HeightMap), CellSessionError> {
+        let t = self.last_time_ns;
+        for (name, map) in predictions {
+            self.recorder.prediction(name, map, t)?;
+        }
+        let record = ActionRecord {
+            episode: self.episode,
+            index: self.index,
+            action: *action,
+            model: model.to_owned(),
+            error_before_mm,
+            predicted_error_mm,
+        };
+        self.recorder.action(&record, t)?;
+        let executed = match self.cell.execute(action) {
+            Ok(e) => e,
+            Err(e) => {
+                self.event(
+                    EventKind::Error,
+                    None,
+                    format!("action {}: {e}", self.index),
+                )?;
+                return Err(e.into());
+            }
+        };
+        if let Some(frame) = &executed.after_scoop_frame {
+            let t = (self.options.epoch_ns + frame.timestamp_ns).max(self.last_time_ns);
+            self.last_time_ns = t;
+            self.recorder.depth(frame, t)?;
+            let map = self
+                .perceiver
+                .perceive(std::slice::from_ref(frame))?
+                .height_map;
+            self.recorder.after_scoop(&map, t)?;
+        }
+        self.stream(self.options.live_frames_per_action)?;
+        let state = self.observe()?;
+        self.recorder.close_chunk()?;
+        self.index += 1;
+        Ok((executed, state))
+    }
+
+    pub fn end_episode(&mut self, message: String) -> Result<(), CellSessionError> {
+        self.event(EventKind::EpisodeEnd, None, message)
+    }
+
+    /// Finishes the recording (summary and indexes) and hands back the cell.
+    pub fn finish(self) -> Result<(C, std::path::PathBuf), CellSessionError> {
+        let path = self.recorder.finish()?;
+        Ok((self.cell, path))
+    }
+}

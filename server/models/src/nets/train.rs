@@ -1,0 +1,201 @@
+//! Training the dynamics nets: batches of recorded or simulated transitions, Adam and the
+//! paper's losses (§5.2). The experiment runner (`scoopnet train`) and the planning trade-off
+//! bench both train through [`DynamicsTrainer`].
+
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::prelude::*;
+use scoopnet_world::{HeightMap, ScoopDump};
+
+use super::dynamics::{DynamicsNet, action_tensor, scoop_dump_loss, single_loss};
+use super::{Checkpoint, NetConfig, NetDynamics, NetKind, ScoopDumpNet, SingleNet};
+use crate::grid;
+
+/// One scoop & dump as the nets learn it: the state before, the action, the state after the
+/// scoop (before the dump) and the state after the whole action, all on the 1 cm state grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Transition {
+    pub before: HeightMap,
+    pub action: ScoopDump,
+    pub after_scoop: HeightMap,
+    pub after: HeightMap,
+}
+
+/// A batch of transitions as tensors on the net's planning grid.
+struct Batch {
+    before: Tensor<4>,
+    actions: Tensor<4>,
+    after_scoop: Tensor<4>,
+    after: Tensor<4>,
+}
+
+fn stack(maps: Vec<HeightMap>, device: &Device) -> Tensor<4> {
+    let (w, h) = (maps[0].width(), maps[0].height());
+    let n = maps.len();
+    let data: Vec<f32> = maps.into_iter().flat_map(HeightMap::into_vec).collect();
+    Tensor::from_data(TensorData::new(data, [n, 1, h, w]), device)
+}
+
+impl Batch {
+    fn new(transitions: &[&Transition], pool: usize, device: &Device) -> Self {
+        let pooled = |f: fn(&Transition) -> &HeightMap| {
+            let maps = transitions
+                .iter()
+                .map(|t| grid::pool_mean(f(t), pool))
+                .collect::<Vec<_>>();
+            stack(maps, device)
+        };
+        let before = pooled(|t| &t.before);
+        let [_, _, h, w] = before.dims();
+        let cell_cm = f64::from(transitions[0].before.cell_cm()) * pool as f64;
+        let actions: Vec<ScoopDump> = transitions.iter().map(|t| t.action).collect();
+        Self {
+            actions: action_tensor(&actions, w, h, cell_cm, device),
+            after_scoop: pooled(|t| &t.after_scoop),
+            after: pooled(|t| &t.after),
+            before,
+        }
+    }
+}
+
+/// A single-net or scoop & dump-net being trained with Adam.
+pub struct DynamicsTrainer {
+    config: NetConfig,
+    net: DynamicsNet,
+    optim: ModuleOptimizer,
+    device: Device,
+    /// Adam's learning rate (paper: 5e-4).
+    pub learning_rate: f64,
+    steps: usize,
+}
+
+impl DynamicsTrainer {
+    /// A freshly initialised net of `kind` (single or scoop & dump), its parameters drawn
+    /// from `seed`. `device` is the inference device; training runs on its autodiff twin.
+    pub fn new(kind: NetKind, config: &NetConfig, device: &Device, seed: u64) -> Self {
+        let device = device.clone().autodiff();
+        device.seed(seed);
+        let net = match kind {
+            NetKind::Single => DynamicsNet::Single(SingleNet::new(config, &device)),
+            NetKind::ScoopDump => DynamicsNet::ScoopDump(ScoopDumpNet::new(config, &device)),
+            NetKind::Value => panic!("DynamicsTrainer trains dynamics nets, not the value-net"),
+        };
+        Self {
+            config: config.clone(),
+            net,
+            optim: AdamConfig::new().init(),
+            device,
+            learning_rate: 5e-4,
+            steps: 0,
+        }
+    }
+
+    /// Continues from a saved dynamics checkpoint (fresh Adam moments).
+    pub fn from_checkpoint(checkpoint: Checkpoint, device: &Device) -> Option<Self> {
+        let device = device.clone().autodiff();
+        let (config, net) = match checkpoint {
+            Checkpoint::Single { config, net } => {
+                (config, DynamicsNet::Single(net.to_device(&device)))
+            }
+            Checkpoint::ScoopDump { config, net } => {
+                (config, DynamicsNet::ScoopDump(net.to_device(&device)))
+            }
+            Checkpoint::Value { .. } => return None,
+        };
+        Some(Self {
+            config,
+            net,
+            optim: AdamConfig::new().init(),
+            device,
+            learning_rate: 5e-4,
+            steps: 0,
+        })
+    }
+
+    pub fn config(&self) -> &NetConfig {
+        &self.config
+    }
+
+    /// Adam steps taken so far.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    fn loss(&self, batch: Batch) -> Tensor<1> {
+        match &self.net {
+            DynamicsNet::Single(net) => single_loss(net, batch.before, batch.actions, batch.after),
+            DynamicsNet::ScoopDump(net) => scoop_dump_loss(
+                net,
+                batch.before,
+                batch.actions,
+                batch.after,
+                batch.after_scoop,
+            ),
+        }
+    }
+
+    /// One Adam step on `transitions`; returns the loss before the step.
+    pub fn step(&mut self, transitions: &[&Transition]) -> f32 {
+        let batch = Batch::new(transitions, self.config.pool.max(1), &self.device);
+        let loss = self.loss(batch);
+        let value = loss.clone().into_scalar::<f32>();
+        let grads = loss.backward();
+        let lr = self.learning_rate;
+        // Modules are cheap to clone (their tensors are shared until the step replaces them).
+        self.net = match &self.net {
+            DynamicsNet::Single(net) => {
+                let grads = GradientsParams::from_grads(grads, net);
+                DynamicsNet::Single(self.optim.step(lr, net.clone(), grads))
+            }
+            DynamicsNet::ScoopDump(net) => {
+                let grads = GradientsParams::from_grads(grads, net);
+                DynamicsNet::ScoopDump(self.optim.step(lr, net.clone(), grads))
+            }
+        };
+        self.steps += 1;
+        value
+    }
+
+    /// The loss on `transitions` without a step (no gradients kept).
+    pub fn eval_loss(&self, transitions: &[&Transition]) -> f32 {
+        let inner = self.device.clone().inner();
+        let batch = Batch::new(transitions, self.config.pool.max(1), &inner);
+        let value = match &self.net {
+            DynamicsNet::Single(net) => {
+                single_loss(&net.valid(), batch.before, batch.actions, batch.after)
+            }
+            DynamicsNet::ScoopDump(net) => scoop_dump_loss(
+                &net.valid(),
+                batch.before,
+                batch.actions,
+                batch.after,
+                batch.after_scoop,
+            ),
+        };
+        value.into_scalar::<f32>()
+    }
+
+    /// The net as it stands, behind [`Dynamics`](crate::Dynamics), for evaluation or planning.
+    pub fn dynamics(&self) -> NetDynamics {
+        let device = self.device.clone().inner();
+        match &self.net {
+            DynamicsNet::Single(net) => NetDynamics::single(net.valid(), &self.config, device),
+            DynamicsNet::ScoopDump(net) => {
+                NetDynamics::scoop_dump(net.valid(), &self.config, device)
+            }
+        }
+    }
+
+    /// The net as a checkpoint, for [`Checkpoint::save`].
+    pub fn checkpoint(&self) -> Checkpoint {
+        match &self.net {
+            DynamicsNet::Single(net) => Checkpoint::Single {
+                config: self.config.clone(),
+                net: net.valid(),
+            },
+            DynamicsNet::ScoopDump(net) => Checkpoint::ScoopDump {
+                config: self.config.clone(),
+                net: net.valid(),
+            },
+        }
+    }
+}
