@@ -127,7 +127,9 @@ mcap-python: ## recordings checked by Python's mcap reader (schemas, encodings, 
 	$(TARGET)/debug/scoopnet record sim --actions 3 --seed 5 --out $(MCAP_TMP)/fresh.mcap > /dev/null
 	$(MCAP_VENV)/bin/python tests/python/check_mcap.py tests/fixtures/cell1-sim-seed7.mcap $(MCAP_TMP)/fresh.mcap
 	@$(TARGET)/debug/scoopnet record sim --realtime --actions 10000 --out $(MCAP_TMP)/killed.mcap > /dev/null 2>&1 & \
-		pid=$$!; sleep 3; kill -9 $$pid; wait $$pid 2> /dev/null || true
+		pid=$$!; for i in $$(seq 120); do \
+			[ "$$(stat -c %s $(MCAP_TMP)/killed.mcap 2> /dev/null || echo 0)" -gt 1500000 ] && break; sleep 0.5; \
+		done; kill -9 $$pid; wait $$pid 2> /dev/null || true
 	$(MCAP_VENV)/bin/python tests/python/check_mcap.py --unfinished $(MCAP_TMP)/killed.mcap \
 		"$$($(TARGET)/debug/scoopnet record inspect --json $(MCAP_TMP)/killed.mcap | python3 -c 'import json,sys; print(json.load(sys.stdin)["messages"])')"
 
