@@ -54,11 +54,47 @@ enum Command {
         #[command(subcommand)]
         command: SimCommand,
     },
+    /// Collect training data as in the paper (§6.3): simulated cells in parallel, each running
+    /// CEM over a model toward random goal piles, one MCAP file per cell per episode.
+    /// Resumable: rerun the same command after an interruption.
+    Collect(CollectArgs),
     /// MCAP recordings of cells (Foxglove schemas): record, inspect, export, recover.
     Record {
         #[command(subcommand)]
         command: RecordCommand,
     },
+}
+
+#[derive(Debug, clap::Args)]
+struct CollectArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// Output folder: cellN/episode-NNNN.mcap.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Cells in parallel.
+    #[arg(long, default_value_t = 7)]
+    cells: u32,
+    /// Groups of two episodes per cell (a goal on each half, then the tray is reset).
+    #[arg(long, default_value_t = 5)]
+    groups: u32,
+    /// Scoop & dumps per episode.
+    #[arg(long, default_value_t = 75)]
+    actions_per_episode: u32,
+    /// The policy's model: phase 1 uses the heuristic, phase 2 a trained scoop & dump-net.
+    #[arg(long, value_enum, default_value = "heuristic")]
+    model: plan::ModelChoice,
+    /// Checkpoint folder for a net model.
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
+    /// CEM candidates per iteration.
+    #[arg(long, default_value_t = 128)]
+    candidates: usize,
+    /// Live depth frames streamed per action (recorded at 2 Hz).
+    #[arg(long, default_value_t = 30)]
+    live_frames: usize,
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -216,6 +252,7 @@ fn main() -> anyhow::Result<()> {
         Command::Serve(args) => serve(args),
         Command::Sim { command } => sim(command),
         Command::Record { command } => record(command),
+        Command::Collect(args) => collect(args),
         Command::Plan(args) => plan_command(args),
         Command::Bench {
             sim,
@@ -373,6 +410,48 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
 }
 
 /// Prints a report as pretty JSON, or as an aligned key/value table.
+fn collect(args: CollectArgs) -> anyhow::Result<()> {
+    let config = args.sim.load()?;
+    let plan::LoadedModel::Dynamics(model) =
+        args.model
+            .load(&config, args.sim.seed, args.weights.as_deref())?
+    else {
+        anyhow::bail!("collect needs a dynamics model (heuristic, oracle, single or scoop-dump)");
+    };
+    let cem = scoopnet_planner::CemConfig {
+        candidates: args.candidates,
+        elites: (args.candidates / 8).max(2),
+        ..Default::default()
+    };
+    cem.validate()?;
+    let spec = scoopnet_cells::CollectSpec {
+        cells: args.cells,
+        groups_per_cell: args.groups,
+        actions_per_episode: args.actions_per_episode,
+        seed: args.sim.seed,
+        out_dir: args.out,
+        cem,
+        session: scoopnet_cells::SessionOptions {
+            live_frames_per_action: args.live_frames,
+            epoch_ns: 1_765_584_000_000_000_000,
+            ..Default::default()
+        },
+        recorder: Default::default(),
+    };
+    let bar = progress_bar(spec.total_actions(), "collecting");
+    let started = std::time::Instant::now();
+    let report = scoopnet_cells::collect(&config, &spec, model.as_ref(), &|n| bar.set_position(n))?;
+    bar.finish_and_clear();
+    tracing::info!(
+        recorded = report.episodes_recorded,
+        kept = report.episodes_kept,
+        actions = report.actions,
+        seconds = started.elapsed().as_secs_f64(),
+        "collection done"
+    );
+    print_report(&report, args.json)
+}
+
 fn record(command: RecordCommand) -> anyhow::Result<()> {
     use scoopnet::record;
     match command {

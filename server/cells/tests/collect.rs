@@ -1,0 +1,78 @@
+//! Collection on parallel simulated cells: the files it writes, and resuming after an
+//! interruption without duplicating or losing episodes.
+
+use std::path::PathBuf;
+
+use scoopnet_cells::collect::episode_path;
+use scoopnet_cells::{CollectSpec, SessionOptions, collect};
+use scoopnet_models::Heuristic;
+use scoopnet_planner::CemConfig;
+use scoopnet_recording::{Dataset, inspect};
+use scoopnet_world::SimConfig;
+
+fn spec(out: PathBuf) -> CollectSpec {
+    CollectSpec {
+        cells: 2,
+        groups_per_cell: 1,
+        actions_per_episode: 2,
+        seed: 11,
+        out_dir: out,
+        cem: CemConfig {
+            candidates: 16,
+            elites: 4,
+            iterations: 1,
+            ..CemConfig::default()
+        },
+        session: SessionOptions {
+            live_frames_per_action: 0,
+            ..SessionOptions::default()
+        },
+        recorder: Default::default(),
+    }
+}
+
+#[test]
+fn collection_writes_one_file_per_episode_and_resumes_exactly() {
+    let out = std::env::temp_dir().join(format!("scoopnet-collect-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let config = SimConfig::default();
+    let heuristic = Heuristic::new(&config);
+    let spec = spec(out.clone());
+
+    let first = collect(&config, &spec, &heuristic, &|_| {}).unwrap();
+    assert_eq!((first.episodes_recorded, first.episodes_kept), (4, 0));
+    assert_eq!(first.actions, 8);
+    for cell in 1..=2 {
+        for episode in 0..2 {
+            let path = episode_path(&out, cell, episode);
+            let summary = inspect(&path).unwrap();
+            assert!(summary.complete, "{}", path.display());
+            assert_eq!(summary.episodes.len(), 1);
+            assert_eq!(summary.episodes[0].actions, 2);
+        }
+    }
+    let dataset = Dataset::load(&first.files).unwrap();
+    assert_eq!((dataset.episodes.len(), dataset.len()), (4, 8));
+    // The two episodes of a group have their goals on opposite halves.
+    let goals: Vec<_> = dataset.episodes[..2]
+        .iter()
+        .map(|e| e.transitions[0].goal.clone().unwrap())
+        .collect();
+    let left = |g: &scoopnet_world::HeightMap| (0..32).map(|i| g.get(i, 24)).sum::<f32>();
+    assert!((left(&goals[0]) > 0.0) != (left(&goals[1]) > 0.0));
+
+    // An interruption: cell 2's second episode never finished, and a partial file is left.
+    let lost = episode_path(&out, 2, 1);
+    let before = std::fs::read(&lost).unwrap();
+    std::fs::remove_file(&lost).unwrap();
+    let mut partial = lost.as_os_str().to_owned();
+    partial.push(".partial");
+    std::fs::write(&partial, b"half a recording").unwrap();
+
+    let second = collect(&config, &spec, &heuristic, &|_| {}).unwrap();
+    assert_eq!((second.episodes_recorded, second.episodes_kept), (2, 2));
+    assert_eq!(second.files, first.files);
+    assert!(!PathBuf::from(&partial).exists());
+    // The group was redone from its seed: the same bytes as the first time.
+    assert_eq!(std::fs::read(&lost).unwrap(), before);
+}
