@@ -19,4 +19,5 @@ pub mod plan;
 pub mod record;
 pub mod sim_report;
 pub mod tradeoff;
+pub mod train;
 pub mod web;

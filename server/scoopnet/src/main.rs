@@ -58,6 +58,10 @@ enum Command {
     /// CEM over a model toward random goal piles, one MCAP file per cell per episode.
     /// Resumable: rerun the same command after an interruption.
     Collect(CollectArgs),
+    /// Train a dynamics net from recordings: pre-training on the heuristic's predictions from
+    /// recorded states, then the recorded transitions (Adam, the paper's losses). Writes
+    /// losses.csv, checkpoint/ (resumable: rerun the same command) and final/.
+    Train(TrainArgs),
     /// MCAP recordings of cells (Foxglove schemas): record, inspect, export, recover.
     Record {
         #[command(subcommand)]
@@ -95,6 +99,54 @@ struct CollectArgs {
     live_frames: usize,
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct TrainArgs {
+    /// Which net.
+    #[arg(long, value_enum)]
+    model: TrainModel,
+    /// Output folder.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Training settings (TOML; see `scoopnet train --print-config`).
+    #[arg(long = "train-config", value_name = "FILE")]
+    train_config: Option<PathBuf>,
+    /// Simulator TOML (the heuristic used for pre-training reads its geometry).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Print the default training settings as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Recordings: MCAP files, or folders searched for them.
+    recordings: Vec<PathBuf>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum TrainModel {
+    Single,
+    ScoopDump,
+}
+
+/// MCAP files under each path (a file is taken as it is), sorted.
+fn mcap_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    let mut stack: Vec<PathBuf> = paths.to_vec();
+    while let Some(p) = stack.pop() {
+        if p.is_dir() {
+            for entry in
+                std::fs::read_dir(&p).with_context(|| format!("reading {}", p.display()))?
+            {
+                stack.push(entry?.path());
+            }
+        } else if p.extension().is_some_and(|e| e == "mcap") || paths.contains(&p) {
+            out.push(p);
+        }
+    }
+    out.sort();
+    Ok(out)
 }
 
 #[derive(Debug, Subcommand)]
@@ -253,6 +305,7 @@ fn main() -> anyhow::Result<()> {
         Command::Sim { command } => sim(command),
         Command::Record { command } => record(command),
         Command::Collect(args) => collect(args),
+        Command::Train(args) => train(args),
         Command::Plan(args) => plan_command(args),
         Command::Bench {
             sim,
@@ -452,6 +505,54 @@ fn collect(args: CollectArgs) -> anyhow::Result<()> {
     print_report(&report, args.json)
 }
 
+fn train(args: TrainArgs) -> anyhow::Result<()> {
+    use scoopnet::train::TrainConfig;
+    if args.print_config {
+        print!("{}", toml::to_string(&TrainConfig::default())?);
+        return Ok(());
+    }
+    let config = match &args.train_config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
+        }
+        None => TrainConfig::default(),
+    };
+    let sim = SimArgs {
+        config: args.config.clone(),
+        seed: config.seed,
+    }
+    .load()?;
+    let recordings = mcap_files(&args.recordings)?;
+    anyhow::ensure!(
+        !recordings.is_empty(),
+        "no .mcap recordings in {:?}",
+        args.recordings
+    );
+    let kind = match args.model {
+        TrainModel::Single => scoopnet_models::nets::NetKind::Single,
+        TrainModel::ScoopDump => scoopnet_models::nets::NetKind::ScoopDump,
+    };
+    let bar = progress_bar(
+        (config.pretrain_steps + config.train_steps) as u64,
+        "training",
+    );
+    let report = scoopnet::train::train(
+        &sim,
+        kind,
+        &config,
+        &recordings,
+        &args.out,
+        |step, _, loss| {
+            bar.set_position(step as u64);
+            bar.set_message(format!("training, loss {loss:.5}"));
+        },
+    )?;
+    bar.finish_and_clear();
+    print_report(&report, args.json)
+}
+
 fn record(command: RecordCommand) -> anyhow::Result<()> {
     use scoopnet::record;
     match command {
@@ -546,6 +647,7 @@ fn record(command: RecordCommand) -> anyhow::Result<()> {
 }
 
 fn progress_bar(len: u64, message: &'static str) -> indicatif::ProgressBar {
+    // `{msg}` may be replaced as the work goes (e.g. with the current loss).
     let bar = indicatif::ProgressBar::new(len).with_style(
         indicatif::ProgressStyle::with_template(
             "{msg} [{bar:30}] {pos}/{len} ({per_sec}, ETA {eta})",

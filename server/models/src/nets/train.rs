@@ -89,16 +89,13 @@ impl DynamicsTrainer {
         }
     }
 
-    /// Continues from a saved dynamics checkpoint (fresh Adam moments).
+    /// Continues from a saved dynamics checkpoint (fresh Adam moments). The checkpoint must
+    /// have been loaded onto `device.autodiff()`, so that its parameters are tracked.
     pub fn from_checkpoint(checkpoint: Checkpoint, device: &Device) -> Option<Self> {
         let device = device.clone().autodiff();
         let (config, net) = match checkpoint {
-            Checkpoint::Single { config, net } => {
-                (config, DynamicsNet::Single(net.to_device(&device)))
-            }
-            Checkpoint::ScoopDump { config, net } => {
-                (config, DynamicsNet::ScoopDump(net.to_device(&device)))
-            }
+            Checkpoint::Single { config, net } => (config, DynamicsNet::Single(net)),
+            Checkpoint::ScoopDump { config, net } => (config, DynamicsNet::ScoopDump(net)),
             Checkpoint::Value { .. } => return None,
         };
         Some(Self {
