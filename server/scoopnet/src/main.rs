@@ -128,6 +128,7 @@ struct TrainArgs {
 enum TrainModel {
     Single,
     ScoopDump,
+    Value,
 }
 
 /// MCAP files under each path (a file is taken as it is), sorted.
@@ -533,6 +534,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
     let kind = match args.model {
         TrainModel::Single => scoopnet_models::nets::NetKind::Single,
         TrainModel::ScoopDump => scoopnet_models::nets::NetKind::ScoopDump,
+        TrainModel::Value => scoopnet_models::nets::NetKind::Value,
     };
     let bar = progress_bar(
         (config.pretrain_steps + config.train_steps) as u64,

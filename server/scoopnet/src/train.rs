@@ -12,7 +12,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
 use scoopnet_models::nets::{
-    Checkpoint, DynamicsTrainer, NetConfig, NetKind, Transition, cpu_device,
+    Checkpoint, DynamicsTrainer, NetConfig, NetKind, Transition, ValueSample, ValueTrainer,
+    cpu_device,
 };
 use scoopnet_models::{Dynamics, Heuristic};
 use scoopnet_recording::Dataset;
@@ -107,19 +108,49 @@ fn heuristic_transitions(
     out
 }
 
-/// Trains `kind` (single or scoop-dump) on `recordings`, writing into `out`.
+/// What the step loop needs of a trainer.
+trait Learner {
+    type Sample;
+    fn step(&mut self, batch: &[&Self::Sample]) -> f32;
+    fn eval(&self, batch: &[&Self::Sample]) -> f32;
+    fn checkpoint(&self) -> Checkpoint;
+}
+
+impl Learner for DynamicsTrainer {
+    type Sample = Transition;
+    fn step(&mut self, batch: &[&Transition]) -> f32 {
+        DynamicsTrainer::step(self, batch)
+    }
+    fn eval(&self, batch: &[&Transition]) -> f32 {
+        self.eval_loss(batch)
+    }
+    fn checkpoint(&self) -> Checkpoint {
+        DynamicsTrainer::checkpoint(self)
+    }
+}
+
+impl Learner for ValueTrainer {
+    type Sample = ValueSample;
+    fn step(&mut self, batch: &[&ValueSample]) -> f32 {
+        ValueTrainer::step(self, batch)
+    }
+    fn eval(&self, batch: &[&ValueSample]) -> f32 {
+        self.eval_loss(batch)
+    }
+    fn checkpoint(&self) -> Checkpoint {
+        ValueTrainer::checkpoint(self)
+    }
+}
+
+/// Trains `kind` on `recordings`, writing into `out`.
 pub fn train(
     sim: &SimConfig,
     kind: NetKind,
     config: &TrainConfig,
     recordings: &[PathBuf],
     out: &Path,
-    mut progress: impl FnMut(usize, usize, f32),
+    progress: impl FnMut(usize, usize, f32),
 ) -> anyhow::Result<TrainReport> {
-    anyhow::ensure!(
-        kind != NetKind::Value,
-        "training the value-net is not implemented yet (single and scoop-dump are)"
-    );
     let started = std::time::Instant::now();
     let dataset = Dataset::load(recordings)?;
     let split = dataset.split(
@@ -127,44 +158,138 @@ pub fn train(
         config.test_fraction,
         config.seed,
     );
-    let pick = |set: &[usize]| -> Vec<Transition> {
+    let transitions = |set: &[usize]| -> Vec<&scoopnet_recording::DatasetTransition> {
         set.iter()
-            .flat_map(|&e| dataset.episodes[e].transitions.iter().filter_map(owned))
+            .flat_map(|&e| dataset.episodes[e].transitions.iter())
             .collect()
     };
-    let (train_set, validation) = (pick(&split.train), pick(&split.validation));
+    let (train_set, validation) = (transitions(&split.train), transitions(&split.validation));
     anyhow::ensure!(
         !train_set.is_empty(),
-        "no complete transitions in the training episodes of {} recordings",
+        "no transitions in the training episodes of {} recordings",
         recordings.len()
     );
     let mut rng = SimRng::seed_from_u64(config.seed ^ 0x7EA1);
-    let states: Vec<_> = split
-        .train
-        .iter()
-        .flat_map(|&e| dataset.episodes[e].transitions.iter().map(|t| &t.before))
-        .collect();
+    let states: Vec<_> = train_set.iter().map(|t| &t.before).collect();
     let pretrain = heuristic_transitions(sim, &states, config.pretrain_actions_per_state, &mut rng);
-
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let device = cpu_device();
     let latest = out.join("checkpoint");
-    let progress_path = latest.join("progress.json");
-    let (mut trainer, resumed_from) = match std::fs::read_to_string(&progress_path) {
-        Ok(text) => {
-            let done: Progress = serde_json::from_str(&text)
-                .with_context(|| format!("reading {}", progress_path.display()))?;
-            let checkpoint = Checkpoint::load(&latest, &device.clone().autodiff(), Some(kind))?;
-            let trainer = DynamicsTrainer::from_checkpoint(checkpoint, &device)
-                .expect("a dynamics checkpoint");
-            (trainer, done.step)
-        }
-        Err(_) => (
-            DynamicsTrainer::new(kind, &config.net, &device, config.seed),
-            0,
-        ),
+    let done: Option<Progress> = std::fs::read_to_string(latest.join("progress.json"))
+        .ok()
+        .map(|text| serde_json::from_str(&text))
+        .transpose()
+        .with_context(|| format!("reading {}", latest.join("progress.json").display()))?;
+    let resume = |expected| -> anyhow::Result<Checkpoint> {
+        Ok(Checkpoint::load(
+            &latest,
+            &device.clone().autodiff(),
+            Some(expected),
+        )?)
     };
-    trainer.learning_rate = config.learning_rate;
+    let resumed_from = done.as_ref().map_or(0, |p| p.step);
+    let (n_train, validation_loss) = match kind {
+        NetKind::Single | NetKind::ScoopDump => {
+            let owned_set = |set: &[&scoopnet_recording::DatasetTransition]| -> Vec<Transition> {
+                set.iter().filter_map(|t| owned(t)).collect()
+            };
+            let (train_set, validation) = (owned_set(&train_set), owned_set(&validation));
+            anyhow::ensure!(
+                !train_set.is_empty(),
+                "the recordings have no after-scoop states"
+            );
+            let mut trainer = match done {
+                Some(_) => DynamicsTrainer::from_checkpoint(resume(kind)?, &device)
+                    .expect("a dynamics checkpoint"),
+                None => DynamicsTrainer::new(kind, &config.net, &device, config.seed),
+            };
+            trainer.learning_rate = config.learning_rate;
+            let v = run(
+                &mut trainer,
+                &pretrain,
+                &train_set,
+                &validation,
+                config,
+                resumed_from,
+                out,
+                progress,
+            )?;
+            (train_set.len(), v)
+        }
+        NetKind::Value => {
+            // The value-net learns toward each transition's own goal.
+            let samples = |set: &[&scoopnet_recording::DatasetTransition]| -> Vec<ValueSample> {
+                set.iter()
+                    .filter_map(|t| {
+                        let goal = t.goal.as_ref()?;
+                        Some(ValueSample::new(&t.before, t.action, &t.after, goal))
+                    })
+                    .collect()
+            };
+            let (train_samples, validation) = (samples(&train_set), samples(&validation));
+            anyhow::ensure!(
+                !train_samples.is_empty(),
+                "the recordings have no goals to score against"
+            );
+            let goals: Vec<_> = train_set.iter().filter_map(|t| t.goal.as_ref()).collect();
+            let pre: Vec<ValueSample> = pretrain
+                .iter()
+                .enumerate()
+                .map(|(k, t)| {
+                    ValueSample::new(&t.before, t.action, &t.after, goals[k % goals.len()])
+                })
+                .collect();
+            let first = &train_samples[0].before;
+            let mut trainer = match done {
+                Some(_) => ValueTrainer::from_checkpoint(resume(kind)?, &device)
+                    .expect("a value checkpoint"),
+                None => ValueTrainer::new(
+                    &config.net,
+                    first.width(),
+                    first.height(),
+                    &device,
+                    config.seed,
+                ),
+            };
+            trainer.learning_rate = config.learning_rate;
+            let v = run(
+                &mut trainer,
+                &pre,
+                &train_samples,
+                &validation,
+                config,
+                resumed_from,
+                out,
+                progress,
+            )?;
+            (train_samples.len(), v)
+        }
+    };
+    Ok(TrainReport {
+        out: out.to_owned(),
+        kind,
+        transitions: n_train,
+        episodes: (split.train.len(), split.validation.len(), split.test.len()),
+        steps: config.pretrain_steps + config.train_steps,
+        resumed_from,
+        final_validation_loss: validation_loss,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// The step loop: pre-training, then training, checkpointing and validating as it goes.
+#[allow(clippy::too_many_arguments)]
+fn run<L: Learner>(
+    learner: &mut L,
+    pretrain: &[L::Sample],
+    train: &[L::Sample],
+    validation: &[L::Sample],
+    config: &TrainConfig,
+    resumed_from: usize,
+    out: &Path,
+    mut progress: impl FnMut(usize, usize, f32),
+) -> anyhow::Result<Option<f32>> {
+    let latest = out.join("checkpoint");
     let csv_path = out.join("losses.csv");
     let fresh = resumed_from == 0 || !csv_path.exists();
     let mut csv = std::fs::OpenOptions::new()
@@ -178,33 +303,32 @@ pub fn train(
         writeln!(csv, "phase,step,train_loss,validation_loss")?;
     }
     let total = config.pretrain_steps + config.train_steps;
-    // Each step's batch comes from its own seed, so a resumed run draws what it would have.
     let mut validation_loss = None;
     for step in resumed_from..total {
-        let (phase, pool) = if step < config.pretrain_steps {
-            ("pretrain", &pretrain)
+        let (phase, pool) = if step < config.pretrain_steps && !pretrain.is_empty() {
+            ("pretrain", pretrain)
         } else {
-            ("train", &train_set)
+            ("train", train)
         };
+        // Each step's batch comes from its own seed, so a resumed run draws what it would have.
         let mut batch_rng =
             SimRng::seed_from_u64(config.seed ^ (step as u64).wrapping_mul(0x9E37_79B9));
-        let batch: Vec<&Transition> = (0..config.batch)
+        let batch: Vec<&L::Sample> = (0..config.batch)
             .map(|_| &pool[batch_rng.below(pool.len())])
             .collect();
-        let loss = trainer.step(&batch);
+        let loss = learner.step(&batch);
         let last = step + 1 == total;
-        let checkpoint_now = (step + 1) % config.checkpoint_every.max(1) == 0 || last;
         let mut val = String::new();
-        if checkpoint_now {
+        if (step + 1) % config.checkpoint_every.max(1) == 0 || last {
             if !validation.is_empty() {
-                let v: Vec<&Transition> = validation.iter().take(64).collect();
-                let l = trainer.eval_loss(&v);
+                let v: Vec<&L::Sample> = validation.iter().take(64).collect();
+                let l = learner.eval(&v);
                 validation_loss = Some(l);
                 val = format!("{l}");
             }
-            trainer.checkpoint().save(&latest)?;
+            learner.checkpoint().save(&latest)?;
             std::fs::write(
-                &progress_path,
+                latest.join("progress.json"),
                 serde_json::to_string(&Progress { step: step + 1 })?,
             )?;
         }
@@ -212,15 +336,6 @@ pub fn train(
         progress(step + 1, total, loss);
     }
     csv.flush()?;
-    trainer.checkpoint().save(&out.join("final"))?;
-    Ok(TrainReport {
-        out: out.to_owned(),
-        kind,
-        transitions: train_set.len(),
-        episodes: (split.train.len(), split.validation.len(), split.test.len()),
-        steps: total,
-        resumed_from,
-        final_validation_loss: validation_loss,
-        seconds: started.elapsed().as_secs_f64(),
-    })
+    learner.checkpoint().save(&out.join("final"))?;
+    Ok(validation_loss)
 }

@@ -20,7 +20,7 @@ pub use dynamics::{
     NetDynamics, ScoopDumpNet, ScoopDumpOutput, SingleNet, scoop_dump_loss, single_loss,
 };
 pub use layers::{DynamicsHalf, NetConfig};
-pub use train::{DynamicsTrainer, Transition};
+pub use train::{DynamicsTrainer, Transition, ValueSample, ValueTrainer};
 pub use value::{NetValue, ValueNet, ValueNetConfig, value_loss};
 
 pub use burn::tensor::Device;

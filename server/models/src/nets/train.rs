@@ -7,7 +7,10 @@ use burn::prelude::*;
 use scoopnet_world::{HeightMap, ScoopDump};
 
 use super::dynamics::{DynamicsNet, action_tensor, scoop_dump_loss, single_loss};
-use super::{Checkpoint, NetConfig, NetDynamics, NetKind, ScoopDumpNet, SingleNet};
+use super::{
+    Checkpoint, NetConfig, NetDynamics, NetKind, ScoopDumpNet, SingleNet, ValueNet, ValueNetConfig,
+    value_loss,
+};
 use crate::grid;
 
 /// One scoop & dump as the nets learn it: the state before, the action, the state after the
@@ -193,6 +196,132 @@ impl DynamicsTrainer {
                 config: self.config.clone(),
                 net: net.valid(),
             },
+        }
+    }
+}
+
+/// One value-net example: from `before`, `action` changed the mean absolute error to `goal`
+/// by `change_mm` (negative when it helped).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ValueSample {
+    pub before: HeightMap,
+    pub goal: HeightMap,
+    pub action: ScoopDump,
+    pub change_mm: f32,
+}
+
+impl ValueSample {
+    /// The example a transition toward `goal` makes.
+    pub fn new(before: &HeightMap, action: ScoopDump, after: &HeightMap, goal: &HeightMap) -> Self {
+        let change = after.mean_abs_diff_mm(goal) - before.mean_abs_diff_mm(goal);
+        Self {
+            before: before.clone(),
+            goal: goal.clone(),
+            action,
+            change_mm: change as f32,
+        }
+    }
+}
+
+/// The value-net being trained with Adam on L2 of the change in error (paper §5.2).
+pub struct ValueTrainer {
+    config: ValueNetConfig,
+    net: ValueNet,
+    optim: ModuleOptimizer,
+    device: Device,
+    pub learning_rate: f64,
+}
+
+impl ValueTrainer {
+    /// A fresh value-net for a `width × height` state grid (pooled by `net.pool`).
+    pub fn new(net: &NetConfig, width: usize, height: usize, device: &Device, seed: u64) -> Self {
+        let device = device.clone().autodiff();
+        device.seed(seed);
+        let config = ValueNetConfig::for_state_grid(net.clone(), width, height);
+        Self {
+            net: config.init(&device),
+            config,
+            optim: AdamConfig::new().init(),
+            device,
+            learning_rate: 5e-4,
+        }
+    }
+
+    /// Continues from a value checkpoint loaded onto `device.autodiff()`.
+    pub fn from_checkpoint(checkpoint: Checkpoint, device: &Device) -> Option<Self> {
+        let Checkpoint::Value { config, net } = checkpoint else {
+            return None;
+        };
+        Some(Self {
+            config,
+            net,
+            optim: AdamConfig::new().init(),
+            device: device.clone().autodiff(),
+            learning_rate: 5e-4,
+        })
+    }
+
+    fn tensors(&self, samples: &[&ValueSample], device: &Device) -> [Tensor<4>; 3] {
+        let pool = self.config.net.pool.max(1);
+        let before = stack(
+            samples
+                .iter()
+                .map(|s| grid::pool_mean(&s.before, pool))
+                .collect(),
+            device,
+        );
+        let goal = stack(
+            samples
+                .iter()
+                .map(|s| grid::pool_mean(&s.goal, pool))
+                .collect(),
+            device,
+        );
+        let [_, _, h, w] = before.dims();
+        let cell_cm = f64::from(samples[0].before.cell_cm()) * pool as f64;
+        let actions: Vec<ScoopDump> = samples.iter().map(|s| s.action).collect();
+        [before, goal, action_tensor(&actions, w, h, cell_cm, device)]
+    }
+
+    fn change(samples: &[&ValueSample], device: &Device) -> Tensor<2> {
+        let values: Vec<f32> = samples.iter().map(|s| s.change_mm).collect();
+        Tensor::from_data(TensorData::new(values, [samples.len(), 1]), device)
+    }
+
+    /// One Adam step; returns the loss before it.
+    pub fn step(&mut self, samples: &[&ValueSample]) -> f32 {
+        let [before, goal, actions] = self.tensors(samples, &self.device);
+        let loss = value_loss(
+            &self.net,
+            before,
+            goal,
+            actions,
+            Self::change(samples, &self.device),
+        );
+        let value = loss.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(loss.backward(), &self.net);
+        self.net = self.optim.step(self.learning_rate, self.net.clone(), grads);
+        value
+    }
+
+    /// The loss on `samples` without a step.
+    pub fn eval_loss(&self, samples: &[&ValueSample]) -> f32 {
+        let inner = self.device.clone().inner();
+        let [before, goal, actions] = self.tensors(samples, &inner);
+        value_loss(
+            &self.net.valid(),
+            before,
+            goal,
+            actions,
+            Self::change(samples, &inner),
+        )
+        .into_scalar::<f32>()
+    }
+
+    pub fn checkpoint(&self) -> Checkpoint {
+        Checkpoint::Value {
+            config: self.config.clone(),
+            net: self.net.valid(),
         }
     }
 }
