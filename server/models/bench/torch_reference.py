@@ -34,6 +34,10 @@ How to run
     python server/models/bench/torch_reference.py --channels 16 --trunk-depth 6   # CPU preset
     python server/models/bench/torch_reference.py --height 24 --width 32 --channels-last
     Needs a CPU PyTorch 2.x (any wheel works; CUDA is not used). Prints one JSON object.
+    Setup used for the README's figures (PyPI only has the CUDA build for Linux; its import
+    needs the CUDA libraries even on CPU, so `--no-deps` does not work; about 5.4 GB):
+        python3 -m venv ~/.cache/scoopnet-tools/torch-venv
+        ~/.cache/scoopnet-tools/torch-venv/bin/pip install torch==2.15.0
     Flags: --channels (32) --branch-depth (3) --trunk-depth (10) --height (48) --width (64)
     --batch-infer (64) --batch-train (16) --threads (2) --channels-last --rounds (20, timed
     inference passes) --train-rounds (5, timed Adam steps) --warmup (2) --seed (0).
