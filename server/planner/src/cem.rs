@@ -39,6 +39,16 @@ pub struct CemError {
 }
 
 impl CemConfig {
+    /// The defaults with `candidates` per iteration and the elites scaled to match (N / 8,
+    /// at least 2, as 16 of 128 by default).
+    pub fn with_candidates(candidates: usize) -> Self {
+        Self {
+            candidates,
+            elites: (candidates / 8).max(2),
+            ..Self::default()
+        }
+    }
+
     pub fn validate(&self) -> Result<(), CemError> {
         let fail = |field, reason: String| Err(CemError { field, reason });
         if !(1..=65_536).contains(&self.candidates) {

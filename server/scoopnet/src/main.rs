@@ -472,11 +472,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<()> {
     else {
         anyhow::bail!("collect needs a dynamics model (heuristic, oracle, single or scoop-dump)");
     };
-    let cem = scoopnet_planner::CemConfig {
-        candidates: args.candidates,
-        elites: (args.candidates / 8).max(2),
-        ..Default::default()
-    };
+    let cem = scoopnet_planner::CemConfig::with_candidates(args.candidates);
     cem.validate()?;
     let spec = scoopnet_cells::CollectSpec {
         cells: args.cells,
@@ -589,11 +585,7 @@ fn record(command: RecordCommand) -> anyhow::Result<()> {
                     live_depth_hz: live_hz,
                     ..Default::default()
                 },
-                cem: scoopnet_planner::CemConfig {
-                    candidates,
-                    elites: (candidates / 8).max(2),
-                    ..Default::default()
-                },
+                cem: scoopnet_planner::CemConfig::with_candidates(candidates),
             };
             let bar = progress_bar(actions as u64, "recording");
             let report = record::record_sim(&config, &spec, |k| bar.set_position(k as u64))?;

@@ -175,11 +175,7 @@ pub fn run(config: &SimConfig, spec: &TradeoffSpec, seed: u64) -> TradeoffReport
             .candidates
             .iter()
             .map(|&n| {
-                let cem = CemConfig {
-                    candidates: n,
-                    elites: (n / 8).max(2),
-                    ..cem_defaults.clone()
-                };
+                let cem = CemConfig::with_candidates(n);
                 let started = Instant::now();
                 plan(
                     &state,
