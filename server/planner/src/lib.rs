@@ -22,4 +22,7 @@ mod cem;
 mod goal;
 
 pub use cem::{CemConfig, CemError, Plan, Scorer, plan};
-pub use goal::{PileSpec, pile_goal};
+pub use goal::{
+    GlyphSpec, GoalError, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal,
+    validate_goal,
+};
