@@ -20,6 +20,7 @@
 
 mod cem;
 mod goal;
+pub mod metrics;
 
 pub use cem::{CemConfig, CemError, Plan, Scorer, plan};
 pub use goal::{
