@@ -258,3 +258,53 @@ pub fn save_height_map_mm(map: &scoopnet_world::HeightMap, path: &Path) -> anyho
         &bytes,
     )
 }
+
+/// Reads a grey PNG (16- or 8-bit, one pixel per cell, values in mm, row 0 at y = 0) as a
+/// height-map with `cell_cm` cells: the format [`save_height_map_mm`] writes.
+pub fn load_height_map_mm(path: &Path, cell_cm: f32) -> anyhow::Result<scoopnet_world::HeightMap> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut decoder = png::Decoder::new(std::io::BufReader::new(file));
+    decoder.set_transformations(png::Transformations::IDENTITY);
+    let mut reader = decoder
+        .read_info()
+        .with_context(|| format!("{}: not a PNG", path.display()))?;
+    let info = reader.info();
+    let (width, height, colour, depth) = (
+        info.width as usize,
+        info.height as usize,
+        info.color_type,
+        info.bit_depth,
+    );
+    anyhow::ensure!(
+        colour == png::ColorType::Grayscale,
+        "{}: expected a greyscale PNG (heights in mm), got {colour:?}",
+        path.display()
+    );
+    anyhow::ensure!(
+        width * height <= 1 << 20,
+        "{}: {width} x {height} is far larger than any tray grid",
+        path.display()
+    );
+    let mut buffer = vec![0u8; reader.output_buffer_size().context("PNG too large")?];
+    let frame = reader
+        .next_frame(&mut buffer)
+        .with_context(|| format!("{}: truncated or corrupt PNG", path.display()))?;
+    let bytes = &buffer[..frame.buffer_size()];
+    let heights: Vec<f32> = match depth {
+        png::BitDepth::Sixteen => bytes
+            .chunks_exact(2)
+            .map(|b| f32::from(u16::from_be_bytes([b[0], b[1]])))
+            .collect(),
+        png::BitDepth::Eight => bytes.iter().map(|&b| f32::from(b)).collect(),
+        other => anyhow::bail!(
+            "{}: expected 8- or 16-bit grey, got {other:?}",
+            path.display()
+        ),
+    };
+    scoopnet_world::HeightMap::from_vec(width, height, cell_cm, heights).with_context(|| {
+        format!(
+            "{}: pixel count does not match {width} x {height}",
+            path.display()
+        )
+    })
+}

@@ -14,6 +14,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod goals;
 pub mod images;
 pub mod plan;
 pub mod record;

@@ -236,12 +236,13 @@ struct PlanArgs {
     /// The model that scores CEM's candidates.
     #[arg(long, value_enum, default_value = "heuristic")]
     model: plan::ModelChoice,
-    /// Checkpoint folder (config.json + weights.bpk) for the single, scoop-dump and value nets.
+    /// Checkpoint folder (config.json + weights.bpk) for the single, scoop-dump and value nets
+    /// (default: the shipped weights, assets/models/<model>).
     #[arg(long, value_name = "DIR")]
     weights: Option<PathBuf>,
-    /// The goal shape: `pile`, the paper's Gaussian pile on the empty half.
-    #[arg(long, default_value = "pile")]
-    goal: String,
+    /// The goal (default: the pile task's Gaussian pile on the empty half).
+    #[command(flatten)]
+    goal: scoopnet::goals::GoalArgs,
     /// Scoop & dump actions to run.
     #[arg(long, default_value_t = 20)]
     actions: usize,
@@ -666,10 +667,7 @@ fn print_report(report: &impl serde::Serialize, json: bool) -> anyhow::Result<()
 
 fn plan_command(args: PlanArgs) -> anyhow::Result<()> {
     let config = args.sim.load()?;
-    let goal = match args.goal.as_str() {
-        "pile" => plan::default_pile(&config),
-        other => anyhow::bail!("--goal {other:?}: unknown goal (known: pile)"),
-    };
+    let (goal_name, goal) = args.goal.resolve(&config)?;
     let cem = CemConfig {
         candidates: args.candidates,
         elites: args.elites,
@@ -684,13 +682,13 @@ fn plan_command(args: PlanArgs) -> anyhow::Result<()> {
     let request = plan::PlanRequest {
         model: args.model,
         weights: args.weights.clone(),
-        goal_name: args.goal.clone(),
+        goal_name,
         goal,
         cem,
         actions: args.actions,
         seed: args.sim.seed,
     };
-    let report = plan::run(&config, &request, |_, error| {
+    let report = plan::run(&config, &request, |_, _, error| {
         bar.set_message(format!("error {error:.2} mm"));
         bar.inc(1);
     })?;

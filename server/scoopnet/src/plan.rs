@@ -8,7 +8,7 @@ use anyhow::Context;
 use scoopnet_models::nets::{Checkpoint, NetDynamics, NetKind, NetValue};
 use scoopnet_models::{Dynamics, Heuristic, Oracle, Value};
 use scoopnet_planner::{CemConfig, PileSpec, Scorer, pile_goal, plan};
-use scoopnet_world::{ActionBounds, HeightMap, SimConfig, SimRng, Simulator};
+use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
 /// Which model scores the candidates.
@@ -25,26 +25,97 @@ pub enum ModelChoice {
     ScoopDump,
     /// The value-net (needs `--weights`).
     Value,
+    /// No model: uniformly random actions (the floor in the paper's comparisons).
+    Random,
 }
 
-/// A model ready to score candidates.
+/// A model ready to score candidates (or none, for random actions).
 pub enum LoadedModel {
     Dynamics(Box<dyn Dynamics>),
     Value(Box<dyn Value>),
+    Random,
 }
 
 impl LoadedModel {
-    pub fn scorer(&self) -> Scorer<'_> {
+    /// What CEM scores with; `None` for the random policy.
+    pub fn scorer(&self) -> Option<Scorer<'_>> {
         match self {
-            LoadedModel::Dynamics(model) => Scorer::Dynamics(model.as_ref()),
-            LoadedModel::Value(model) => Scorer::Value(model.as_ref()),
+            LoadedModel::Dynamics(model) => Some(Scorer::Dynamics(model.as_ref())),
+            LoadedModel::Value(model) => Some(Scorer::Value(model.as_ref())),
+            LoadedModel::Random => None,
         }
+    }
+
+    /// The policy's next action: CEM over the model, or a uniformly random one.
+    pub fn next_action(
+        &self,
+        state: &HeightMap,
+        goal: &HeightMap,
+        bounds: &ActionBounds,
+        cem: &CemConfig,
+        rng: &mut SimRng,
+    ) -> anyhow::Result<ScoopDump> {
+        Ok(match self.scorer() {
+            Some(scorer) => plan(state, goal, scorer, bounds, cem, rng)?.action,
+            None => bounds.sample(rng),
+        })
+    }
+}
+
+/// Where the shipped weights live: `$SCOOPNET_MODELS`, else `assets/models` in the working
+/// directory, else the source tree's `assets/models`.
+pub fn shipped_models_dir() -> PathBuf {
+    if let Some(dir) = std::env::var_os("SCOOPNET_MODELS") {
+        return PathBuf::from(dir);
+    }
+    let local = PathBuf::from("assets/models");
+    if local.is_dir() {
+        return local;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/models")
+}
+
+impl ModelChoice {
+    /// Every model, in the order reports list them.
+    pub const ALL: [ModelChoice; 6] = [
+        ModelChoice::Heuristic,
+        ModelChoice::Single,
+        ModelChoice::ScoopDump,
+        ModelChoice::Value,
+        ModelChoice::Oracle,
+        ModelChoice::Random,
+    ];
+
+    /// The name used on the command line, in files and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelChoice::Heuristic => "heuristic",
+            ModelChoice::Oracle => "oracle",
+            ModelChoice::Single => "single",
+            ModelChoice::ScoopDump => "scoop-dump",
+            ModelChoice::Value => "value",
+            ModelChoice::Random => "random",
+        }
+    }
+
+    /// Whether this is a trained net (and needs weights).
+    pub fn is_net(self) -> bool {
+        matches!(
+            self,
+            ModelChoice::Single | ModelChoice::ScoopDump | ModelChoice::Value
+        )
+    }
+
+    /// The weights a net loads when none are given: `shipped_models_dir()/<name>`.
+    pub fn shipped_weights(self) -> Option<PathBuf> {
+        self.is_net()
+            .then(|| shipped_models_dir().join(self.name()))
     }
 }
 
 impl ModelChoice {
-    /// Builds the model; the nets load their checkpoint from `weights` onto the flex CPU
-    /// backend.
+    /// Builds the model; the nets load their checkpoint from `weights` (default: the
+    /// shipped weights) onto the flex CPU backend.
     pub fn load(
         self,
         config: &SimConfig,
@@ -61,15 +132,22 @@ impl ModelChoice {
                     seed ^ 0x0AC1E,
                 ))));
             }
+            ModelChoice::Random => return Ok(LoadedModel::Random),
             ModelChoice::Single => NetKind::Single,
             ModelChoice::ScoopDump => NetKind::ScoopDump,
             ModelChoice::Value => NetKind::Value,
         };
-        let weights = weights.with_context(|| {
-            format!("--model {self:?} needs --weights DIR (a checkpoint folder with config.json and weights.bpk)")
-        })?;
+        let shipped = self.shipped_weights().expect("a net");
+        let weights = weights.unwrap_or(&shipped);
         let device = scoopnet_models::nets::cpu_device();
-        Ok(match Checkpoint::load(weights, &device, Some(net_kind))? {
+        let checkpoint = Checkpoint::load(weights, &device, Some(net_kind)).with_context(|| {
+            format!(
+                "--model {}: loading weights from {} (pass --weights DIR, a checkpoint folder with config.json and weights.bpk)",
+                self.name(),
+                weights.display()
+            )
+        })?;
+        Ok(match checkpoint {
             Checkpoint::Single { net, config } => {
                 LoadedModel::Dynamics(Box::new(NetDynamics::single(net, &config, device)))
             }
@@ -110,16 +188,30 @@ pub struct PlanRequest {
     pub seed: u64,
 }
 
-/// Runs the planned actions on a fresh simulated cell. `on_action(step, error_mm)` is called
-/// after each.
+/// Runs the planned actions on a fresh simulated cell. `on_action(step, state, error_mm)` is
+/// called after each with the state it left.
 pub fn run(
     config: &SimConfig,
     request: &PlanRequest,
-    mut on_action: impl FnMut(usize, f64),
+    on_action: impl FnMut(usize, &HeightMap, f64),
+) -> anyhow::Result<PlanReport> {
+    let model = request
+        .model
+        .load(config, request.seed, request.weights.as_deref())?;
+    run_with(config, request, &model, on_action)
+}
+
+/// [`run`] with a model already loaded (it must be `request.model`). The simulator and the
+/// planner draw from `request.seed` alone, so every model starts from the same tray.
+pub fn run_with(
+    config: &SimConfig,
+    request: &PlanRequest,
+    scorer_model: &LoadedModel,
+    mut on_action: impl FnMut(usize, &HeightMap, f64),
 ) -> anyhow::Result<PlanReport> {
     let PlanRequest {
         model,
-        weights,
+        weights: _,
         goal_name,
         goal,
         cem,
@@ -130,25 +222,18 @@ pub fn run(
     cem.validate()?;
     let mut rng = SimRng::seed_from_u64(seed);
     let mut sim = Simulator::new(config.clone(), rng.next_u64());
-    let scorer_model = model.load(config, rng.next_u64(), weights.as_deref())?;
     let bounds = ActionBounds::for_tray(&config.tray);
     let mut errors_mm = vec![sim.height_map().mean_abs_diff_mm(goal)];
     let mut planning_s = Vec::with_capacity(actions);
     for step in 0..actions {
         let started = Instant::now();
-        let chosen = plan(
-            &sim.height_map(),
-            goal,
-            scorer_model.scorer(),
-            &bounds,
-            cem,
-            &mut rng,
-        )?;
+        let action = scorer_model.next_action(&sim.height_map(), goal, &bounds, cem, &mut rng)?;
         planning_s.push(started.elapsed().as_secs_f64());
-        sim.step(&chosen.action)?;
-        let error = sim.height_map().mean_abs_diff_mm(goal);
+        sim.step(&action)?;
+        let state = sim.height_map();
+        let error = state.mean_abs_diff_mm(goal);
         errors_mm.push(error);
-        on_action(step, error);
+        on_action(step, &state, error);
     }
     let mean_planning_s_per_action =
         planning_s.iter().sum::<f64>() / planning_s.len().max(1) as f64;
@@ -192,7 +277,7 @@ mod tests {
                 actions: 6,
                 seed: 11,
             };
-            run(&config, &request, |_, _| {}).unwrap()
+            run(&config, &request, |_, _, _| {}).unwrap()
         };
         let oracle = run_model(ModelChoice::Oracle);
         let heuristic = run_model(ModelChoice::Heuristic);
