@@ -21,7 +21,7 @@ mod writer;
 
 use std::path::{Path, PathBuf};
 
-pub use dataset::{Dataset, DatasetTransition, Split};
+pub use dataset::{Dataset, DatasetTransition, Episode, Split};
 pub use messages::{ActionRecord, CellEvent, CellMessage, EventKind, Topic};
 pub use reader::{ChannelInfo, Ending, RawMessage, RecordingMetadata, RecordingReader};
 pub use recover::{RecoveryReport, recover};

@@ -14,6 +14,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod experiment;
 pub mod goals;
 pub mod images;
 pub mod plan;

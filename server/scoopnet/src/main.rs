@@ -62,6 +62,14 @@ enum Command {
     /// recorded states, then the recorded transitions (Adam, the paper's losses). Writes
     /// losses.csv, checkpoint/ (resumable: rerun the same command) and final/.
     Train(TrainArgs),
+    /// The paper's experiments end to end: collect phase 1 (heuristic), train a scoop &
+    /// dump-net, collect phase 2 with it, train the single-, scoop & dump- and value-nets on
+    /// both, then evaluate them (as `scoopnet eval`). Resumable: rerun the same command.
+    Experiment(ExperimentArgs),
+    /// Evaluate the models: (a) multi-step prediction error on recorded test episodes, then
+    /// the pile and letter-G tasks (or the goal given) on fresh simulated trays. Writes CSV,
+    /// JSON, SVG plots like the paper's Figure 5 and report.md.
+    Eval(EvalArgs),
     /// MCAP recordings of cells (Foxglove schemas): record, inspect, export, recover.
     Record {
         #[command(subcommand)]
@@ -99,6 +107,57 @@ struct CollectArgs {
     live_frames: usize,
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct ExperimentArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// How much data, training and evaluation: quick (minutes), default (the shipped CPU
+    /// weights, under 3 h on 2 cores), paper (the paper's sizes, for a GPU).
+    #[arg(long, value_enum, default_value = "default")]
+    profile: scoopnet::experiment::ProfileName,
+    /// Output folder: data/, nets/, eval/, profile.toml, experiment.json.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Also copy the final weights, with provenance.json, here (e.g. assets/models).
+    #[arg(long, value_name = "DIR")]
+    ship: Option<PathBuf>,
+    /// Print the profile as TOML and exit.
+    #[arg(long)]
+    print_profile: bool,
+}
+
+#[derive(Debug, clap::Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// Runs, actions and CEM settings of this profile's evaluation.
+    #[arg(long, value_enum, default_value = "default")]
+    profile: scoopnet::experiment::ProfileName,
+    /// A folder with single/, scoop-dump/ and value/ checkpoints (default: the shipped
+    /// weights in assets/models).
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
+    /// Recordings whose test episodes feed the multi-step test (split by episode as
+    /// `scoopnet train` splits them, with its default seed and fractions). None: skip it.
+    #[arg(long, value_name = "DIR")]
+    data: Vec<PathBuf>,
+    /// Runs per model (overrides the profile).
+    #[arg(long)]
+    runs: Option<usize>,
+    /// Actions per run (overrides the profile).
+    #[arg(long)]
+    actions: Option<usize>,
+    /// Only these models (default: all of each task's).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    models: Vec<plan::ModelChoice>,
+    /// Instead of the pile and G tasks, one task with this goal.
+    #[command(flatten)]
+    goal: scoopnet::goals::GoalArgs,
+    /// Output folder.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
 }
 
 #[derive(Debug, clap::Args)]
@@ -308,6 +367,8 @@ fn main() -> anyhow::Result<()> {
         Command::Record { command } => record(command),
         Command::Collect(args) => collect(args),
         Command::Train(args) => train(args),
+        Command::Experiment(args) => experiment(args),
+        Command::Eval(args) => eval(args),
         Command::Plan(args) => plan_command(args),
         Command::Bench {
             sim,
@@ -503,6 +564,105 @@ fn collect(args: CollectArgs) -> anyhow::Result<()> {
     print_report(&report, args.json)
 }
 
+/// One progress bar per stage, in a shared MultiProgress.
+fn stage_bars() -> impl Fn(&str, u64, u64) + Sync {
+    let multi = indicatif::MultiProgress::new();
+    let bars: std::sync::Mutex<Vec<(String, indicatif::ProgressBar)>> = Default::default();
+    move |stage: &str, done: u64, total: u64| {
+        let mut bars = bars.lock().expect("progress lock");
+        let bar = match bars.iter().find(|(s, _)| s == stage) {
+            Some((_, bar)) => bar.clone(),
+            None => {
+                let bar = multi.add(progress_bar(total, stage.to_string()));
+                bars.push((stage.to_string(), bar.clone()));
+                bar
+            }
+        };
+        bar.set_length(total);
+        bar.set_position(done);
+        if done >= total {
+            bar.finish();
+        }
+    }
+}
+
+fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
+    use scoopnet::experiment::{self, Profile};
+    let profile = Profile::get(args.profile);
+    if args.print_profile {
+        print!("{}", toml::to_string(&profile)?);
+        return Ok(());
+    }
+    let config = args.sim.load()?;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let progress = stage_bars();
+    let (results, log) = experiment::run(&config, &profile, args.sim.seed, &args.out, &progress)?;
+    if let Some(ship) = &args.ship {
+        experiment::ship(&args.out, ship, &command, &log, &results)?;
+        tracing::info!(to = %ship.display(), "weights shipped with provenance.json");
+    }
+    println!(
+        "{}",
+        std::fs::read_to_string(args.out.join("eval/report.md"))?
+    );
+    Ok(())
+}
+
+fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    use scoopnet::experiment::{self, Profile, Task, Weights};
+    let config = args.sim.load()?;
+    let mut spec = Profile::get(args.profile).eval;
+    spec.seed = args.sim.seed;
+    spec.runs = args.runs.unwrap_or(spec.runs);
+    spec.actions = args.actions.unwrap_or(spec.actions);
+    let mut tasks = if args.goal.is_set() {
+        let (name, goal) = args.goal.resolve(&config)?;
+        vec![Task {
+            name,
+            goal,
+            models: experiment::pile_models(),
+        }]
+    } else {
+        experiment::paper_tasks(&config)?
+    };
+    if !args.models.is_empty() {
+        for task in &mut tasks {
+            task.models.retain(|m| args.models.contains(m));
+        }
+    }
+    let weights = args
+        .weights
+        .as_deref()
+        .map(Weights::in_dir)
+        .unwrap_or_default();
+    let files = mcap_files(&args.data)?;
+    let dataset = if files.is_empty() {
+        None
+    } else {
+        Some(scoopnet_recording::Dataset::load(&files)?)
+    };
+    let defaults = scoopnet::train::TrainConfig::default();
+    let test: Vec<&scoopnet_recording::Episode> = match &dataset {
+        Some(d) => d
+            .split(
+                defaults.validation_fraction,
+                defaults.test_fraction,
+                defaults.seed,
+            )
+            .test
+            .iter()
+            .map(|&e| &d.episodes[e])
+            .collect(),
+        None => Vec::new(),
+    };
+    let progress = stage_bars();
+    experiment::evaluate(
+        &config, &tasks, &test, &weights, &spec, &args.out, &progress,
+    )?;
+    println!("{}", std::fs::read_to_string(args.out.join("report.md"))?);
+    Ok(())
+}
+
 fn train(args: TrainArgs) -> anyhow::Result<()> {
     use scoopnet::train::TrainConfig;
     if args.print_config {
@@ -641,7 +801,10 @@ fn record(command: RecordCommand) -> anyhow::Result<()> {
     }
 }
 
-fn progress_bar(len: u64, message: &'static str) -> indicatif::ProgressBar {
+fn progress_bar(
+    len: u64,
+    message: impl Into<std::borrow::Cow<'static, str>>,
+) -> indicatif::ProgressBar {
     // `{msg}` may be replaced as the work goes (e.g. with the current loss).
     let bar = indicatif::ProgressBar::new(len).with_style(
         indicatif::ProgressStyle::with_template(

@@ -38,6 +38,10 @@ pub struct TrainConfig {
     /// Steps between checkpoints and validation losses.
     pub checkpoint_every: usize,
     pub seed: u64,
+    /// Start from this checkpoint folder instead of freshly initialised weights (set
+    /// `pretrain_steps = 0` to skip pre-training too).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -53,6 +57,7 @@ impl Default for TrainConfig {
             pretrain_actions_per_state: 8,
             checkpoint_every: 250,
             seed: 1,
+            init_from: None,
         }
     }
 }
@@ -198,8 +203,16 @@ pub fn train(
                 !train_set.is_empty(),
                 "the recordings have no after-scoop states"
             );
-            let mut trainer = match done {
-                Some(_) => DynamicsTrainer::from_checkpoint(resume(kind)?, &device)
+            let start_from = match (&done, &config.init_from) {
+                (Some(_), _) => Some(resume(kind)?),
+                (None, Some(dir)) => Some(
+                    Checkpoint::load(dir, &device.clone().autodiff(), Some(kind))
+                        .with_context(|| format!("init_from {}", dir.display()))?,
+                ),
+                (None, None) => None,
+            };
+            let mut trainer = match start_from {
+                Some(checkpoint) => DynamicsTrainer::from_checkpoint(checkpoint, &device)
                     .expect("a dynamics checkpoint"),
                 None => DynamicsTrainer::new(kind, &config.net, &device, config.seed),
             };

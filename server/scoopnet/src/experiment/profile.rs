@@ -1,0 +1,181 @@
+//! Experiment profiles: how much data, training and evaluation one `scoopnet experiment`
+//! does. `quick` proves the loop end to end in minutes (the tests run it), `default` is the
+//! CPU run whose weights ship in `assets/models/`, `paper` is the paper's sizes for a GPU.
+
+use scoopnet_models::nets::NetConfig;
+use scoopnet_planner::CemConfig;
+use serde::{Deserialize, Serialize};
+
+use super::eval::EvalSpec;
+use crate::train::TrainConfig;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ProfileName {
+    /// The whole loop in a few minutes (tiny data, short training): proves the plumbing.
+    Quick,
+    /// The CPU run whose weights ship: about 6,300 actions, under 3 hours on 2 cores.
+    Default,
+    /// The paper's sizes: 10,000 + 5,000 actions, 30k + 100k iterations, full-size nets.
+    Paper,
+}
+
+/// Everything an experiment does, by stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Profile {
+    pub name: ProfileName,
+    /// Simulated cells collecting in parallel (paper: 7).
+    pub cells: u32,
+    /// Phase 1 (CEM over the heuristic): groups of two episodes per cell.
+    pub phase1_groups: u32,
+    /// Phase 2 (CEM over the phase-1 scoop & dump-net): groups per cell.
+    pub phase2_groups: u32,
+    /// Scoop & dumps per episode (paper: 75).
+    pub actions_per_episode: u32,
+    /// CEM during collection.
+    pub collect_cem: CemConfig,
+    /// Live depth frames recorded per action during collection (0 keeps only the frames of
+    /// each state estimate, which is all training needs).
+    pub live_frames: usize,
+    /// The phase-1 scoop & dump-net (it drives phase 2).
+    pub phase1_train: TrainConfig,
+    /// The final nets, trained on both phases. The scoop & dump-net continues from its
+    /// phase-1 weights (no second pre-training).
+    pub final_scoop_dump_steps: usize,
+    pub final_train: TrainConfig,
+    pub eval: EvalSpec,
+}
+
+impl Profile {
+    pub fn get(name: ProfileName) -> Self {
+        match name {
+            ProfileName::Quick => Self::quick(),
+            ProfileName::Default => Self::default_cpu(),
+            ProfileName::Paper => Self::paper(),
+        }
+    }
+
+    fn quick() -> Self {
+        let train = TrainConfig {
+            pretrain_steps: 30,
+            train_steps: 60,
+            checkpoint_every: 30,
+            ..TrainConfig::default()
+        };
+        Self {
+            name: ProfileName::Quick,
+            cells: 7,
+            phase1_groups: 1,
+            phase2_groups: 1,
+            actions_per_episode: 8,
+            collect_cem: CemConfig {
+                iterations: 2,
+                ..CemConfig::with_candidates(24)
+            },
+            live_frames: 0,
+            phase1_train: train.clone(),
+            final_scoop_dump_steps: 30,
+            final_train: train,
+            eval: EvalSpec {
+                runs: 1,
+                actions: 5,
+                cem: CemConfig {
+                    iterations: 2,
+                    ..CemConfig::with_candidates(24)
+                },
+                multistep_steps: 10,
+                multistep_starts: 12,
+                emd_every: 5,
+                ..EvalSpec::default()
+            },
+        }
+    }
+
+    fn default_cpu() -> Self {
+        Self {
+            name: ProfileName::Default,
+            cells: 7,
+            phase1_groups: 5,
+            phase2_groups: 1,
+            actions_per_episode: 75,
+            collect_cem: CemConfig::default(),
+            live_frames: 0,
+            phase1_train: TrainConfig {
+                pretrain_steps: 1_000,
+                train_steps: 6_000,
+                checkpoint_every: 500,
+                ..TrainConfig::default()
+            },
+            final_scoop_dump_steps: 3_000,
+            final_train: TrainConfig {
+                pretrain_steps: 1_000,
+                train_steps: 6_000,
+                checkpoint_every: 500,
+                ..TrainConfig::default()
+            },
+            eval: EvalSpec::default(),
+        }
+    }
+
+    fn paper() -> Self {
+        let train = TrainConfig {
+            net: NetConfig::paper(),
+            pretrain_steps: 30_000,
+            train_steps: 100_000,
+            checkpoint_every: 2_000,
+            ..TrainConfig::default()
+        };
+        Self {
+            name: ProfileName::Paper,
+            cells: 7,
+            // 7 cells × 10 groups × 2 × 75 = 10,500 and 7 × 5 × 2 × 75 = 5,250 actions.
+            phase1_groups: 10,
+            phase2_groups: 5,
+            actions_per_episode: 75,
+            collect_cem: CemConfig::default(),
+            live_frames: 30,
+            phase1_train: train.clone(),
+            final_scoop_dump_steps: 100_000,
+            final_train: train,
+            eval: EvalSpec {
+                multistep_starts: 1_000,
+                ..EvalSpec::default()
+            },
+        }
+    }
+
+    /// Actions collected in phase 1 and phase 2.
+    pub fn actions(&self) -> (u64, u64) {
+        let per_group = 2 * u64::from(self.cells) * u64::from(self.actions_per_episode);
+        (
+            per_group * u64::from(self.phase1_groups),
+            per_group * u64::from(self.phase2_groups),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn profiles_grow_from_quick_to_paper_and_the_paper_matches_its_sizes() {
+        let [q, d, p] =
+            [ProfileName::Quick, ProfileName::Default, ProfileName::Paper].map(Profile::get);
+        assert!(q.actions().0 < d.actions().0 && d.actions().0 < p.actions().0);
+        assert_eq!(p.actions(), (10_500, 5_250));
+        assert_eq!(p.phase1_train.pretrain_steps, 30_000);
+        assert_eq!(p.phase1_train.train_steps, 100_000);
+        assert_eq!(p.phase1_train.net, NetConfig::paper());
+        assert_eq!(
+            (d.eval.runs, d.eval.actions),
+            (3, 100),
+            "the paper's task protocol"
+        );
+        for profile in [q, d, p] {
+            profile.collect_cem.validate().unwrap();
+            profile.eval.cem.validate().unwrap();
+        }
+    }
+}
