@@ -29,6 +29,10 @@ pub struct CollectSpec {
     pub seed: u64,
     pub out_dir: PathBuf,
     pub cem: CemConfig,
+    /// The share of actions drawn uniformly at random instead of planned (0 = the paper's
+    /// pure policy). Random actions show the models what the policy never tries, such as a
+    /// scoop through an empty region.
+    pub explore: f64,
     pub session: SessionOptions,
     pub recorder: RecorderOptions,
 }
@@ -92,19 +96,23 @@ fn seed_for(seed: u64, cell: u32, group: u32) -> u64 {
     rng.next_u64()
 }
 
-/// Runs every cell's groups in parallel threads, planning with CEM over `model`. `progress`
-/// gets the number of actions done so far (kept episodes count at once).
+/// Runs every cell's groups in parallel threads, planning with CEM over a model: cell `n`
+/// uses `models[(n - 1) % models.len()]`, so one copy of a net per core keeps the cores busy
+/// (a net serves one batch at a time). `progress` gets the number of actions done so far
+/// (kept episodes count at once).
 pub fn collect(
     config: &SimConfig,
     spec: &CollectSpec,
-    model: &dyn Dynamics,
+    models: &[&dyn Dynamics],
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<CollectReport, CellSessionError> {
+    assert!(!models.is_empty(), "collect needs at least one model");
     let done = AtomicU64::new(0);
     let results: Vec<Result<CellResult, CellSessionError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (1..=spec.cells)
             .map(|cell| {
                 let done = &done;
+                let model = models[(cell as usize - 1) % models.len()];
                 scope.spawn(move || {
                     collect_cell(config, spec, cell, model, &|n| {
                         progress(done.fetch_add(n, Ordering::Relaxed) + n)
@@ -207,21 +215,26 @@ fn collect_cell(
             let mut state = recorded.start_episode(episode, &goal, false)?;
             for _ in 0..spec.actions_per_episode {
                 let error_before = state.mean_abs_diff_mm(&goal);
-                let planned = plan(
-                    &state,
-                    &goal,
-                    Scorer::Dynamics(model),
-                    &bounds,
-                    &spec.cem,
-                    &mut rng,
-                )
-                .expect("collection CEM settings are validated up front");
-                let predicted = model.predict(&state, &[planned.action]).remove(0).next;
+                let (action, policy, score) = if rng.uniform() < spec.explore {
+                    (bounds.sample(&mut rng), "random", None)
+                } else {
+                    let planned = plan(
+                        &state,
+                        &goal,
+                        Scorer::Dynamics(model),
+                        &bounds,
+                        &spec.cem,
+                        &mut rng,
+                    )
+                    .expect("collection CEM settings are validated up front");
+                    (planned.action, model.name(), Some(planned.score_mm))
+                };
+                let predicted = model.predict(&state, &[action]).remove(0).next;
                 let (_, next) = recorded.act(
-                    &planned.action,
-                    model.name(),
+                    &action,
+                    policy,
                     Some(error_before),
-                    Some(planned.score_mm),
+                    score,
                     &[(model.name(), &predicted)],
                 )?;
                 state = next;

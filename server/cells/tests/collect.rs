@@ -23,6 +23,7 @@ fn spec(out: PathBuf) -> CollectSpec {
             iterations: 1,
             ..CemConfig::default()
         },
+        explore: 0.5,
         session: SessionOptions {
             live_frames_per_action: 0,
             ..SessionOptions::default()
@@ -39,7 +40,7 @@ fn collection_writes_one_file_per_episode_and_resumes_exactly() {
     let heuristic = Heuristic::new(&config);
     let spec = spec(out.clone());
 
-    let first = collect(&config, &spec, &heuristic, &|_| {}).unwrap();
+    let first = collect(&config, &spec, &[&heuristic], &|_| {}).unwrap();
     assert_eq!((first.episodes_recorded, first.episodes_kept), (4, 0));
     assert_eq!(first.actions, 8);
     for cell in 1..=2 {
@@ -69,7 +70,7 @@ fn collection_writes_one_file_per_episode_and_resumes_exactly() {
     partial.push(".partial");
     std::fs::write(&partial, b"half a recording").unwrap();
 
-    let second = collect(&config, &spec, &heuristic, &|_| {}).unwrap();
+    let second = collect(&config, &spec, &[&heuristic], &|_| {}).unwrap();
     assert_eq!((second.episodes_recorded, second.episodes_kept), (2, 2));
     assert_eq!(second.files, first.files);
     assert!(!PathBuf::from(&partial).exists());

@@ -102,6 +102,9 @@ struct CollectArgs {
     /// CEM candidates per iteration.
     #[arg(long, default_value_t = 128)]
     candidates: usize,
+    /// Share of actions drawn uniformly at random instead of planned (0 to 1).
+    #[arg(long, default_value_t = 0.0)]
+    explore: f64,
     /// Live depth frames streamed per action (recorded at 2 Hz).
     #[arg(long, default_value_t = 30)]
     live_frames: usize,
@@ -126,6 +129,9 @@ struct ExperimentArgs {
     /// Print the profile as TOML and exit.
     #[arg(long)]
     print_profile: bool,
+    /// A profile as TOML (start from `--print-profile`) in place of --profile.
+    #[arg(long, value_name = "FILE")]
+    profile_file: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -528,12 +534,30 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
 /// Prints a report as pretty JSON, or as an aligned key/value table.
 fn collect(args: CollectArgs) -> anyhow::Result<()> {
     let config = args.sim.load()?;
-    let plan::LoadedModel::Dynamics(model) =
-        args.model
-            .load(&config, args.sim.seed, args.weights.as_deref())?
-    else {
-        anyhow::bail!("collect needs a dynamics model (heuristic, oracle, single or scoop-dump)");
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.explore),
+        "--explore must be in [0, 1], got {}",
+        args.explore
+    );
+    // A net serves one batch at a time: one copy per core keeps the cores busy.
+    let copies = if args.model.is_net() {
+        std::thread::available_parallelism().map_or(2, |n| n.get())
+    } else {
+        1
     };
+    let mut models = Vec::new();
+    for _ in 0..copies {
+        let plan::LoadedModel::Dynamics(model) =
+            args.model
+                .load(&config, args.sim.seed, args.weights.as_deref())?
+        else {
+            anyhow::bail!(
+                "collect needs a dynamics model (heuristic, oracle, single or scoop-dump)"
+            );
+        };
+        models.push(model);
+    }
+    let models: Vec<&dyn scoopnet_models::Dynamics> = models.iter().map(|m| m.as_ref()).collect();
     let cem = scoopnet_planner::CemConfig::with_candidates(args.candidates);
     cem.validate()?;
     let spec = scoopnet_cells::CollectSpec {
@@ -543,6 +567,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<()> {
         seed: args.sim.seed,
         out_dir: args.out,
         cem,
+        explore: args.explore,
         session: scoopnet_cells::SessionOptions {
             live_frames_per_action: args.live_frames,
             epoch_ns: 1_765_584_000_000_000_000,
@@ -552,7 +577,7 @@ fn collect(args: CollectArgs) -> anyhow::Result<()> {
     };
     let bar = progress_bar(spec.total_actions(), "collecting");
     let started = std::time::Instant::now();
-    let report = scoopnet_cells::collect(&config, &spec, model.as_ref(), &|n| bar.set_position(n))?;
+    let report = scoopnet_cells::collect(&config, &spec, &models, &|n| bar.set_position(n))?;
     bar.finish_and_clear();
     tracing::info!(
         recorded = report.episodes_recorded,
@@ -588,7 +613,14 @@ fn stage_bars() -> impl Fn(&str, u64, u64) + Sync {
 
 fn experiment(args: ExperimentArgs) -> anyhow::Result<()> {
     use scoopnet::experiment::{self, Profile};
-    let profile = Profile::get(args.profile);
+    let profile = match &args.profile_file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing profile {}", path.display()))?
+        }
+        None => Profile::get(args.profile),
+    };
     if args.print_profile {
         print!("{}", toml::to_string(&profile)?);
         return Ok(());

@@ -146,13 +146,15 @@ fn recordings(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
     Ok(out)
 }
 
+#[allow(clippy::too_many_arguments)]
 fn collect_phase(
     config: &SimConfig,
     profile: &Profile,
     groups: u32,
     seed: u64,
     out: &Path,
-    model: &dyn scoopnet_models::Dynamics,
+    models: &[&dyn scoopnet_models::Dynamics],
+    explore: f64,
     stage: &str,
     progress: Progress<'_>,
 ) -> anyhow::Result<u64> {
@@ -163,6 +165,7 @@ fn collect_phase(
         seed,
         out_dir: out.to_owned(),
         cem: profile.collect_cem.clone(),
+        explore,
         session: scoopnet_cells::SessionOptions {
             live_frames_per_action: profile.live_frames,
             epoch_ns: 1_765_584_000_000_000_000,
@@ -171,7 +174,7 @@ fn collect_phase(
         recorder: Default::default(),
     };
     let total = spec.total_actions();
-    let report = scoopnet_cells::collect(config, &spec, model, &|n| progress(stage, n, total))?;
+    let report = scoopnet_cells::collect(config, &spec, models, &|n| progress(stage, n, total))?;
     Ok(report.actions + u64::from(report.episodes_kept) * u64::from(profile.actions_per_episode))
 }
 
@@ -224,7 +227,8 @@ pub fn run(
         profile.phase1_groups,
         seed,
         &phase1_dir,
-        &heuristic,
+        &[&heuristic],
+        profile.phase1_explore,
         "collect phase 1",
         progress,
     )?;
@@ -251,22 +255,31 @@ pub fn run(
     timed("train phase-1 scoop & dump-net", t, &mut log);
 
     let t = Instant::now();
-    let crate::plan::LoadedModel::Dynamics(phase1_model) =
-        ModelChoice::ScoopDump.load(config, seed, Some(&phase1_net.join("final")))?
-    else {
-        unreachable!("a scoop & dump checkpoint loads as a dynamics model")
-    };
+    // One copy of the net per core: a net serves one batch at a time.
+    let mut phase1_models = Vec::new();
+    for _ in 0..std::thread::available_parallelism().map_or(2, |n| n.get()) {
+        let crate::plan::LoadedModel::Dynamics(model) =
+            ModelChoice::ScoopDump.load(config, seed, Some(&phase1_net.join("final")))?
+        else {
+            unreachable!("a scoop & dump checkpoint loads as a dynamics model")
+        };
+        phase1_models.push(model);
+    }
+    let models: Vec<&dyn scoopnet_models::Dynamics> =
+        phase1_models.iter().map(|m| m.as_ref()).collect();
     log.phase2_actions = collect_phase(
         config,
         profile,
         profile.phase2_groups,
         seed ^ 0x2222,
         &phase2_dir,
-        phase1_model.as_ref(),
+        &models,
+        profile.phase2_explore,
         "collect phase 2",
         progress,
     )?;
-    drop(phase1_model);
+    drop(models);
+    drop(phase1_models);
     timed("collect phase 2 (scoop & dump-net)", t, &mut log);
 
     // The final nets train on both phases at once, one thread each.

@@ -35,6 +35,9 @@ pub struct Profile {
     pub actions_per_episode: u32,
     /// CEM during collection.
     pub collect_cem: CemConfig,
+    /// Share of random actions in each phase (0 is the paper's pure policy).
+    pub phase1_explore: f64,
+    pub phase2_explore: f64,
     /// Live depth frames recorded per action during collection (0 keeps only the frames of
     /// each state estimate, which is all training needs).
     pub live_frames: usize,
@@ -73,6 +76,8 @@ impl Profile {
                 iterations: 2,
                 ..CemConfig::with_candidates(24)
             },
+            phase1_explore: 0.25,
+            phase2_explore: 0.1,
             live_frames: 0,
             phase1_train: train.clone(),
             final_scoop_dump_steps: 30,
@@ -100,6 +105,8 @@ impl Profile {
             phase2_groups: 1,
             actions_per_episode: 75,
             collect_cem: CemConfig::default(),
+            phase1_explore: 0.25,
+            phase2_explore: 0.1,
             live_frames: 0,
             phase1_train: TrainConfig {
                 pretrain_steps: 1_000,
@@ -134,6 +141,8 @@ impl Profile {
             phase2_groups: 5,
             actions_per_episode: 75,
             collect_cem: CemConfig::default(),
+            phase1_explore: 0.0,
+            phase2_explore: 0.0,
             live_frames: 30,
             phase1_train: train.clone(),
             final_scoop_dump_steps: 100_000,
