@@ -114,7 +114,7 @@ impl Profile {
                 checkpoint_every: 500,
                 ..TrainConfig::default()
             },
-            final_scoop_dump_steps: 3_000,
+            final_scoop_dump_steps: 5_000,
             final_train: TrainConfig {
                 pretrain_steps: 1_000,
                 train_steps: 6_000,

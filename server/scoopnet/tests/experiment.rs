@@ -1,0 +1,142 @@
+//! `scoopnet experiment --profile quick`: the whole loop through the binary, and the weights
+//! it ships loading back into `plan` and `eval`.
+
+use std::path::Path;
+use std::process::Command;
+
+fn scoopnet(args: &[&str]) -> std::process::Output {
+    let output = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
+        .args(args)
+        .output()
+        .expect("runs scoopnet");
+    assert!(
+        output.status.success(),
+        "scoopnet {args:?} failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    output
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
+    let dir = std::env::temp_dir().join(format!("scoopnet-experiment-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (out, ship) = (dir.join("run"), dir.join("ship"));
+    let output = scoopnet(&[
+        "experiment",
+        "--profile",
+        "quick",
+        "--out",
+        out.to_str().unwrap(),
+        "--ship",
+        ship.to_str().unwrap(),
+    ]);
+    let report = String::from_utf8(output.stdout).unwrap();
+    let eval = out.join("eval");
+
+    // Both phases recorded: 7 cells × 2 episodes each.
+    for phase in ["phase1", "phase2"] {
+        for cell in 1..=7 {
+            for episode in 0..2 {
+                let file = out.join(format!("data/{phase}/cell{cell}/episode-{episode:04}.mcap"));
+                assert!(file.exists(), "{}", file.display());
+            }
+        }
+    }
+    // The figures and tables of the paper's Figure 5.
+    for file in [
+        "fig5a-multistep.svg",
+        "fig5-pile.svg",
+        "fig5-g.svg",
+        "goal-pile.png",
+        "goal-g.png",
+        "multistep.csv",
+        "tasks.csv",
+    ] {
+        assert!(eval.join(file).exists(), "{file}");
+    }
+    let results = json(&eval.join("eval.json"));
+    let summaries = results["summaries"].as_array().unwrap();
+    let models = |task: &str| -> Vec<String> {
+        summaries
+            .iter()
+            .filter(|s| s["task"] == task)
+            .map(|s| s["model"].as_str().unwrap().to_string())
+            .collect()
+    };
+    assert_eq!(
+        models("pile"),
+        ["heuristic", "single", "scoop-dump", "value", "oracle", "random"]
+    );
+    assert_eq!(
+        models("G"),
+        ["heuristic", "single", "scoop-dump", "oracle", "random"],
+        "the G task leaves out the value-net, as the paper does"
+    );
+    for s in summaries {
+        let final_l1 = s["final_l1_mm"].as_f64().unwrap();
+        assert!(final_l1.is_finite() && final_l1 > 0.0, "{s}");
+        assert!(s["final_emd_cm"].as_f64().unwrap() > 0.0, "{s}");
+    }
+    // The oracle plans on the simulator itself: it must end below where every run started.
+    let oracle = summaries
+        .iter()
+        .find(|s| s["task"] == "pile" && s["model"] == "oracle")
+        .unwrap();
+    assert!(oracle["final_l1_mm"].as_f64() < oracle["start_l1_mm"].as_f64());
+    let multistep = results["multistep"].as_array().unwrap();
+    for model in ["no-change", "heuristic", "single", "scoop-dump", "oracle"] {
+        assert!(
+            multistep.iter().any(|r| r["model"] == model && r["steps"] == 1),
+            "{model} in the multi-step test"
+        );
+    }
+    assert!(report.contains("## (b) The pile task") && report.contains("## (c) The G task"));
+    assert!(report.contains("actions to heuristic's final"));
+
+    // Shipped: the three nets and their provenance.
+    let provenance = json(&ship.join("provenance.json"));
+    assert_eq!(provenance["profile"], "quick");
+    assert_eq!(provenance["data"]["phase1_actions"], 7 * 2 * 8);
+    assert!(provenance["total_seconds"].as_f64().unwrap() > 0.0);
+    assert!(provenance["command"].as_str().unwrap().contains("--profile quick"));
+    for net in ["single", "scoop-dump", "value"] {
+        assert!(ship.join(net).join("weights.bpk").exists(), "{net}");
+    }
+    // ...which plan loads (SCOOPNET_MODELS points the default at them) and eval takes.
+    let planned = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
+        .env("SCOOPNET_MODELS", &ship)
+        .args(["plan", "--model", "value", "--actions", "2", "--candidates", "16", "--json"])
+        .output()
+        .unwrap();
+    assert!(planned.status.success(), "{}", String::from_utf8_lossy(&planned.stderr));
+    let planned: serde_json::Value = serde_json::from_slice(&planned.stdout).unwrap();
+    assert_eq!(planned["errors_mm"].as_array().unwrap().len(), 3);
+    let custom = dir.join("custom");
+    scoopnet(&[
+        "eval",
+        "--profile",
+        "quick",
+        "--weights",
+        ship.to_str().unwrap(),
+        "--pile",
+        "48,24,4,600",
+        "--models",
+        "heuristic,scoop-dump",
+        "--out",
+        custom.to_str().unwrap(),
+    ]);
+    let custom = json(&custom.join("eval.json"));
+    let names: Vec<&str> = custom["summaries"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["task"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["pile", "pile"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
