@@ -22,12 +22,14 @@
 //! ```
 
 mod action_map;
+mod batch;
 pub mod grid;
 mod heuristic;
 pub mod nets;
 mod oracle;
 
 pub use action_map::{ACTION_CHANNELS, ActionMap};
+pub use batch::{BatchStats, BatchedDynamics};
 pub use heuristic::{Heuristic, HeuristicParams};
 pub use oracle::Oracle;
 
@@ -50,6 +52,15 @@ pub trait Dynamics: Send + Sync {
     /// Predicts the outcome of each action from `state`. All candidates go through the model
     /// as one batch; the result has one entry per action, in order.
     fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction>;
+
+    /// Several requests, each a state and its candidates, at once: one result list per
+    /// request. A net runs them through shared batches; the default just loops.
+    fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
+        requests
+            .iter()
+            .map(|(state, actions)| self.predict(state, actions))
+            .collect()
+    }
 }
 
 /// A model that scores actions against a goal directly (the paper's value-net): the predicted

@@ -129,3 +129,78 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
         ndarray_scoop_dump_cpu_forward_samples_per_s,
     }
 }
+
+/// `scoopnet bench --cells N`: N cells planning at once with one scoop & dump-net.
+#[derive(Debug, Clone, Serialize)]
+pub struct CellsBench {
+    pub cells: usize,
+    pub actions_per_cell: usize,
+    pub cem: CemConfig,
+    /// Planned actions per second over all cells: one net shared as it is (its calls take
+    /// turns), one copy per core (cells assigned round-robin), and one net behind
+    /// `BatchedDynamics` (concurrent requests merged into shared batches).
+    pub shared_actions_per_s: f64,
+    pub copy_per_core_actions_per_s: f64,
+    pub batched_actions_per_s: f64,
+    /// Requests merged per batch on average in the batched run.
+    pub batched_requests_per_batch: f64,
+    pub copies: usize,
+}
+
+/// Every cell plans `rounds` actions from its own tray, all cells at once, with the models
+/// given (cell k uses `models[k % len]`); planned actions per second.
+fn cells_throughput(
+    config: &SimConfig,
+    models: &[&dyn Dynamics],
+    cells: usize,
+    rounds: usize,
+    cem: &CemConfig,
+    seed: u64,
+) -> f64 {
+    let bounds = ActionBounds::for_tray(&config.tray);
+    let goal = default_pile(config);
+    let started = Instant::now();
+    std::thread::scope(|scope| {
+        for cell in 0..cells {
+            let (model, bounds, goal) = (models[cell % models.len()], &bounds, &goal);
+            scope.spawn(move || {
+                let state = Simulator::new(config.clone(), seed + cell as u64).height_map();
+                let mut rng = SimRng::seed_from_u64(seed ^ cell as u64);
+                for _ in 0..rounds {
+                    plan(&state, goal, Scorer::Dynamics(model), bounds, cem, &mut rng)
+                        .expect("default CEM settings are valid");
+                }
+            });
+        }
+    });
+    (cells * rounds) as f64 / started.elapsed().as_secs_f64()
+}
+
+pub fn cells(config: &SimConfig, seed: u64, cells: usize, rounds: usize) -> CellsBench {
+    let device = cpu_device();
+    let net = || {
+        let c = NetConfig::cpu();
+        device.seed(seed);
+        NetDynamics::scoop_dump(ScoopDumpNet::new(&c, &device), &c, device.clone())
+    };
+    let cem = CemConfig::default();
+    let shared = net();
+    let shared_actions_per_s = cells_throughput(config, &[&shared], cells, rounds, &cem, seed);
+    let copies = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let owned: Vec<NetDynamics> = (0..copies).map(|_| net()).collect();
+    let refs: Vec<&dyn Dynamics> = owned.iter().map(|m| m as &dyn Dynamics).collect();
+    let copy_per_core_actions_per_s = cells_throughput(config, &refs, cells, rounds, &cem, seed);
+    let batched = scoopnet_models::BatchedDynamics::new(net(), cells);
+    let batched_actions_per_s = cells_throughput(config, &[&batched], cells, rounds, &cem, seed);
+    let stats = batched.stats();
+    CellsBench {
+        cells,
+        actions_per_cell: rounds,
+        cem,
+        shared_actions_per_s,
+        copy_per_core_actions_per_s,
+        batched_actions_per_s,
+        batched_requests_per_batch: stats.requests as f64 / stats.batches.max(1) as f64,
+        copies,
+    }
+}

@@ -48,6 +48,10 @@ enum Command {
         /// Adam steps per net size in `--tradeoff`.
         #[arg(long, default_value_t = 600, requires = "tradeoff")]
         steps: usize,
+        /// Instead: this many cells planning at once with one scoop & dump-net, shared as
+        /// it is, one copy per core, and behind the cross-cell batcher.
+        #[arg(long, conflicts_with = "tradeoff")]
+        cells: Option<usize>,
     },
     /// The simulated cell: print its configuration, measure it, render it.
     Sim {
@@ -379,8 +383,20 @@ fn main() -> anyhow::Result<()> {
         Command::Bench {
             sim,
             json,
+            cells: Some(cells),
+            ..
+        } => {
+            let config = sim.load()?;
+            anyhow::ensure!((1..=64).contains(&cells), "--cells must be in [1, 64]");
+            let report = scoopnet::bench::cells(&config, sim.seed, cells, 3);
+            print_report(&report, json)
+        }
+        Command::Bench {
+            sim,
+            json,
             tradeoff: true,
             steps,
+            ..
         } => {
             let config = sim.load()?;
             let spec = scoopnet::tradeoff::TradeoffSpec {

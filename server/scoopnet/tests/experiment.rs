@@ -70,7 +70,14 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
     };
     assert_eq!(
         models("pile"),
-        ["heuristic", "single", "scoop-dump", "value", "oracle", "random"]
+        [
+            "heuristic",
+            "single",
+            "scoop-dump",
+            "value",
+            "oracle",
+            "random"
+        ]
     );
     assert_eq!(
         models("G"),
@@ -91,7 +98,9 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
     let multistep = results["multistep"].as_array().unwrap();
     for model in ["no-change", "heuristic", "single", "scoop-dump", "oracle"] {
         assert!(
-            multistep.iter().any(|r| r["model"] == model && r["steps"] == 1),
+            multistep
+                .iter()
+                .any(|r| r["model"] == model && r["steps"] == 1),
             "{model} in the multi-step test"
         );
     }
@@ -103,17 +112,35 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
     assert_eq!(provenance["profile"], "quick");
     assert_eq!(provenance["data"]["phase1_actions"], 7 * 2 * 8);
     assert!(provenance["total_seconds"].as_f64().unwrap() > 0.0);
-    assert!(provenance["command"].as_str().unwrap().contains("--profile quick"));
+    assert!(
+        provenance["command"]
+            .as_str()
+            .unwrap()
+            .contains("--profile quick")
+    );
     for net in ["single", "scoop-dump", "value"] {
         assert!(ship.join(net).join("weights.bpk").exists(), "{net}");
     }
     // ...which plan loads (SCOOPNET_MODELS points the default at them) and eval takes.
     let planned = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
         .env("SCOOPNET_MODELS", &ship)
-        .args(["plan", "--model", "value", "--actions", "2", "--candidates", "16", "--json"])
+        .args([
+            "plan",
+            "--model",
+            "value",
+            "--actions",
+            "2",
+            "--candidates",
+            "16",
+            "--json",
+        ])
         .output()
         .unwrap();
-    assert!(planned.status.success(), "{}", String::from_utf8_lossy(&planned.stderr));
+    assert!(
+        planned.status.success(),
+        "{}",
+        String::from_utf8_lossy(&planned.stderr)
+    );
     let planned: serde_json::Value = serde_json::from_slice(&planned.stdout).unwrap();
     assert_eq!(planned["errors_mm"].as_array().unwrap().len(), 3);
     let custom = dir.join("custom");

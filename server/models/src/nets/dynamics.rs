@@ -240,4 +240,72 @@ impl Dynamics for NetDynamics {
         }
         out
     }
+
+    /// Candidates of different states share batches: each sample carries its own state
+    /// (the state branch then runs per sample rather than once per state).
+    fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
+        if requests.len() == 1 {
+            return vec![self.predict(requests[0].0, requests[0].1)];
+        }
+        let net = self.net.lock().expect("net lock");
+        let coarse: Vec<HeightMap> = requests
+            .iter()
+            .map(|(state, _)| grid::pool_mean(state, self.pool))
+            .collect();
+        let Some(first) = coarse.first() else {
+            return Vec::new();
+        };
+        let (w, h, c) = (first.width(), first.height(), first.cell_cm());
+        // Every candidate, tagged with its request.
+        let samples: Vec<(usize, ScoopDump)> = requests
+            .iter()
+            .enumerate()
+            .flat_map(|(r, (_, actions))| actions.iter().map(move |a| (r, *a)))
+            .collect();
+        let refine = |r: usize, map: HeightMap| -> HeightMap {
+            if self.pool == 1 {
+                map
+            } else {
+                grid::apply_coarse_change(requests[r].0, &coarse[r], &map, self.pool)
+            }
+        };
+        let mut out: Vec<Vec<Prediction>> = requests
+            .iter()
+            .map(|(_, a)| Vec::with_capacity(a.len()))
+            .collect();
+        for chunk in samples.chunks(self.chunk.max(1)) {
+            let states: Vec<f32> = chunk
+                .iter()
+                .flat_map(|(r, _)| coarse[*r].heights_mm().iter().copied())
+                .collect();
+            let state_tensor = Tensor::from_data(
+                TensorData::new(states, [chunk.len(), 1, h, w]),
+                &self.device,
+            );
+            let actions: Vec<ScoopDump> = chunk.iter().map(|(_, a)| *a).collect();
+            let action_maps = action_tensor(&actions, w, h, f64::from(c), &self.device);
+            let (nexts, scoops) = match &*net {
+                DynamicsNet::Single(net) => (
+                    height_maps_from(net.forward(state_tensor, action_maps), c),
+                    None,
+                ),
+                DynamicsNet::ScoopDump(net) => {
+                    let o = net.forward(state_tensor, action_maps);
+                    (
+                        height_maps_from(o.next, c),
+                        Some(height_maps_from(o.after_scoop, c)),
+                    )
+                }
+            };
+            let mut scoops = scoops.map(Vec::into_iter);
+            for (&(r, _), next) in chunk.iter().zip(nexts) {
+                let after_scoop = scoops.as_mut().and_then(|s| s.next()).map(|s| refine(r, s));
+                out[r].push(Prediction {
+                    next: refine(r, next),
+                    after_scoop,
+                });
+            }
+        }
+        out
+    }
 }

@@ -260,3 +260,42 @@ fn a_pooled_net_predicts_at_the_state_resolution_in_blocks() {
         }
     }
 }
+
+#[test]
+fn requests_of_different_states_batched_together_match_one_at_a_time() {
+    let d = device();
+    d.seed(4);
+    let config = NetConfig { pool: 2, ..tiny() };
+    let bounds = ActionBounds::for_tray(&SimConfig::default().tray);
+    let mut rng = SimRng::seed_from_u64(10);
+    let states: Vec<_> = (0..3)
+        .map(|s| Simulator::new(SimConfig::default(), 20 + s).height_map())
+        .collect();
+    let actions: Vec<Vec<ScoopDump>> = [2, 5, 1]
+        .iter()
+        .map(|&n| (0..n).map(|_| bounds.sample(&mut rng)).collect())
+        .collect();
+    for model in [
+        NetDynamics::single(SingleNet::new(&config, &d), &config, d.clone()),
+        NetDynamics::scoop_dump(ScoopDumpNet::new(&config, &d), &config, d.clone()),
+    ] {
+        let mut model = model;
+        model.chunk = 3; // chunks that straddle requests
+        let requests: Vec<_> = states
+            .iter()
+            .zip(&actions)
+            .map(|(s, a)| (s, a.as_slice()))
+            .collect();
+        let batched = model.predict_many(&requests);
+        assert_eq!(batched.len(), 3);
+        for ((state, acts), got) in requests.iter().zip(&batched) {
+            let alone = model.predict(state, acts);
+            assert_eq!(got.len(), alone.len());
+            for (g, a) in got.iter().zip(&alone) {
+                let diff = g.next.mean_abs_diff_mm(&a.next);
+                assert!(diff < 1e-3, "{} differs by {diff} mm", model.name());
+                assert_eq!(g.after_scoop.is_some(), a.after_scoop.is_some());
+            }
+        }
+    }
+}
