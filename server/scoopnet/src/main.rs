@@ -360,6 +360,10 @@ struct ServeArgs {
     /// Folder with the built browser bundle (`pkg/scoopnet.js`, `pkg/scoopnet_bg.wasm`).
     #[arg(long, value_name = "DIR", env = "SCOOPNET_SITE_ROOT")]
     site_root: Option<PathBuf>,
+    /// Model weights: a folder with single/, scoop-dump/ and value/ checkpoints (default:
+    /// the shipped weights in assets/models).
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -442,6 +446,18 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         );
     }
 
+    let hosted = plan::HostedModels::load(&SimConfig::default(), args.weights.as_deref(), 1);
+    if hosted.missing.is_empty() {
+        tracing::info!(models = ?hosted.names(), "models loaded");
+    } else {
+        for (model, why) in &hosted.missing {
+            tracing::warn!(model = model.name(), "not loaded: {why}");
+        }
+        tracing::warn!(
+            models = ?hosted.names(),
+            "serving without the nets above: run `scoopnet experiment --ship assets/models` or pass --weights"
+        );
+    }
     let runtime = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(config.addr)

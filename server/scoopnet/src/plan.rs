@@ -161,6 +161,44 @@ impl ModelChoice {
     }
 }
 
+/// The models a server hosts: the heuristic and the oracle always, the nets when their
+/// weights load.
+pub struct HostedModels {
+    pub models: Vec<(ModelChoice, LoadedModel)>,
+    /// Nets whose weights did not load, and why.
+    pub missing: Vec<(ModelChoice, String)>,
+}
+
+impl HostedModels {
+    /// Loads every model; nets from `weights` (a folder with single/, scoop-dump/, value/),
+    /// by default the shipped weights.
+    pub fn load(config: &SimConfig, weights: Option<&Path>, seed: u64) -> Self {
+        let mut out = Self {
+            models: Vec::new(),
+            missing: Vec::new(),
+        };
+        for model in ModelChoice::ALL {
+            if model == ModelChoice::Random {
+                continue;
+            }
+            let dir = weights.map(|w| w.join(model.name()));
+            match model.load(config, seed, dir.as_deref()) {
+                Ok(loaded) => out.models.push((model, loaded)),
+                Err(e) => out.missing.push((model, format!("{e:#}"))),
+            }
+        }
+        out
+    }
+
+    pub fn get(&self, model: ModelChoice) -> Option<&LoadedModel> {
+        self.models.iter().find(|(m, _)| *m == model).map(|(_, l)| l)
+    }
+
+    pub fn names(&self) -> Vec<&'static str> {
+        self.models.iter().map(|(m, _)| m.name()).collect()
+    }
+}
+
 /// What `plan --json` prints.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanReport {
