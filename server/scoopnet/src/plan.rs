@@ -191,7 +191,10 @@ impl HostedModels {
     }
 
     pub fn get(&self, model: ModelChoice) -> Option<&LoadedModel> {
-        self.models.iter().find(|(m, _)| *m == model).map(|(_, l)| l)
+        self.models
+            .iter()
+            .find(|(m, _)| *m == model)
+            .map(|(_, l)| l)
     }
 
     pub fn names(&self) -> Vec<&'static str> {

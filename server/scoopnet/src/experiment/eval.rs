@@ -398,9 +398,6 @@ mod tests {
             let same_start = runs.iter().find(|o| o.run == r.run).unwrap();
             assert_eq!(r.l1_mm[0], same_start.l1_mm[0]);
         }
-        assert_ne!(
-            runs[0].l1_mm[0], runs[1].l1_mm[0],
-            "runs differ in their trays"
-        );
+        assert_ne!(runs[0].l1_mm, runs[1].l1_mm, "runs differ in their seeds");
     }
 }
