@@ -26,6 +26,7 @@ pub enum ConfigError {
 /// [server]
 /// addr = "127.0.0.1:3000"
 /// site_root = "target/site"
+/// users_file = "users.toml"
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -35,6 +36,8 @@ pub struct ServeConfig {
     /// Folder holding the built browser bundle: `pkg/scoopnet.js`, `pkg/scoopnet_bg.wasm`
     /// and `pkg/scoopnet.css` (written by `make site`).
     pub site_root: PathBuf,
+    /// Operator accounts (created with one random-password operator on a first start).
+    pub users_file: PathBuf,
 }
 
 impl Default for ServeConfig {
@@ -42,6 +45,7 @@ impl Default for ServeConfig {
         Self {
             addr: SocketAddr::from(([127, 0, 0, 1], 3000)),
             site_root: PathBuf::from("target/site"),
+            users_file: PathBuf::from("users.toml"),
         }
     }
 }

@@ -22,4 +22,5 @@ pub mod record;
 pub mod sim_report;
 pub mod tradeoff;
 pub mod train;
+pub mod users;
 pub mod web;

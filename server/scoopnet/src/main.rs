@@ -74,6 +74,14 @@ enum Command {
     /// the pile and letter-G tasks (or the goal given) on fresh simulated trays. Writes CSV,
     /// JSON, SVG plots like the paper's Figure 5 and report.md.
     Eval(EvalArgs),
+    /// Operator accounts in the users file (Argon2id hashes).
+    Users {
+        /// The users file (default: the server config's, users.toml).
+        #[arg(long, value_name = "FILE", default_value = "users.toml", global = true)]
+        file: PathBuf,
+        #[command(subcommand)]
+        command: UsersCommand,
+    },
     /// MCAP recordings of cells (Foxglove schemas): record, inspect, export, recover.
     Record {
         #[command(subcommand)]
@@ -271,6 +279,21 @@ enum RecordCommand {
 }
 
 #[derive(Debug, Subcommand)]
+enum UsersCommand {
+    /// Add an account; the password is read from the first line of stdin.
+    Add {
+        name: String,
+        #[arg(long, value_enum)]
+        role: scoopnet::users::Role,
+        /// Change an existing account's password and role.
+        #[arg(long)]
+        replace: bool,
+    },
+    /// List the accounts and their roles.
+    List,
+}
+
+#[derive(Debug, Subcommand)]
 enum SimCommand {
     /// Print the default simulator configuration as TOML (a starting point for --config).
     Config,
@@ -382,6 +405,7 @@ fn main() -> anyhow::Result<()> {
         Command::Collect(args) => collect(args),
         Command::Train(args) => train(args),
         Command::Experiment(args) => experiment(args),
+        Command::Users { file, command } => users(&file, command),
         Command::Eval(args) => eval(args),
         Command::Plan(args) => plan_command(args),
         Command::Bench {
@@ -446,6 +470,14 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         );
     }
 
+    let (users, first_password) = scoopnet::users::Users::ensure_initial(&config.users_file)?;
+    if let Some(password) = first_password {
+        tracing::warn!(
+            file = %config.users_file.display(),
+            "created account `operator` with password {password} (shown only now; change it with `scoopnet users add operator --role operator --replace`)"
+        );
+    }
+    tracing::info!(accounts = users.users.len(), "users loaded");
     let hosted = plan::HostedModels::load(&SimConfig::default(), args.weights.as_deref(), 1);
     if hosted.missing.is_empty() {
         tracing::info!(models = ?hosted.names(), "models loaded");
@@ -619,6 +651,35 @@ fn collect(args: CollectArgs) -> anyhow::Result<()> {
         "collection done"
     );
     print_report(&report, args.json)
+}
+
+fn users(file: &std::path::Path, command: UsersCommand) -> anyhow::Result<()> {
+    use scoopnet::users::Users;
+    match command {
+        UsersCommand::Add {
+            name,
+            role,
+            replace,
+        } => {
+            let mut line = String::new();
+            std::io::stdin()
+                .read_line(&mut line)
+                .context("reading the password from stdin")?;
+            let password = line.trim_end_matches(['\r', '\n']);
+            let mut users = Users::load(file)?.unwrap_or_default();
+            users.add(&name, role, password, replace)?;
+            users.save(file)?;
+            tracing::info!(user = name, ?role, file = %file.display(), "account saved");
+        }
+        UsersCommand::List => {
+            let users = Users::load(file)?
+                .with_context(|| format!("no users file at {}", file.display()))?;
+            for user in &users.users {
+                println!("{}\t{:?}", user.name, user.role);
+            }
+        }
+    }
+    Ok(())
 }
 
 /// One progress bar per stage, in a shared MultiProgress.
