@@ -386,12 +386,8 @@ pub fn ship(
             })?;
         }
     }
-    let git_revision = std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    // The revision this binary was built from (see build.rs).
+    let git_revision = env!("SCOOPNET_GIT_REVISION");
     let provenance = serde_json::json!({
         "command": command,
         "profile": log.profile,
