@@ -682,23 +682,34 @@ fn users(file: &std::path::Path, command: UsersCommand) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// One progress bar per stage, in a shared MultiProgress.
+/// One progress bar per stage, in a shared MultiProgress. Without a terminal (a run in the
+/// background) each stage logs its progress every 30 s instead.
 fn stage_bars() -> impl Fn(&str, u64, u64) + Sync {
+    use std::io::IsTerminal as _;
+    let terminal = std::io::stderr().is_terminal();
     let multi = indicatif::MultiProgress::new();
-    let bars: std::sync::Mutex<Vec<(String, indicatif::ProgressBar)>> = Default::default();
+    let bars: std::sync::Mutex<Vec<(String, indicatif::ProgressBar, std::time::Instant)>> =
+        Default::default();
     move |stage: &str, done: u64, total: u64| {
         let mut bars = bars.lock().expect("progress lock");
-        let bar = match bars.iter().find(|(s, _)| s == stage) {
-            Some((_, bar)) => bar.clone(),
+        let k = match bars.iter().position(|(s, _, _)| s == stage) {
+            Some(k) => k,
             None => {
                 let bar = multi.add(progress_bar(total, stage.to_string()));
-                bars.push((stage.to_string(), bar.clone()));
-                bar
+                bars.push((stage.to_string(), bar, std::time::Instant::now()));
+                bars.len() - 1
             }
         };
+        let (_, bar, logged) = &mut bars[k];
         bar.set_length(total);
         bar.set_position(done);
-        if done >= total {
+        let finished = done >= total;
+        if !terminal && (finished || logged.elapsed().as_secs() >= 30) {
+            *logged = std::time::Instant::now();
+            let eta = bar.eta().as_secs();
+            tracing::info!(stage, done, total, eta_s = eta, "progress");
+        }
+        if finished {
             bar.finish();
         }
     }
