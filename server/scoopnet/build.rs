@@ -7,7 +7,10 @@ fn main() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let git = root.join(".git");
     println!("cargo:rerun-if-changed={}", git.join("HEAD").display());
-    println!("cargo:rerun-if-changed={}", git.join("refs/heads").display());
+    println!(
+        "cargo:rerun-if-changed={}",
+        git.join("refs/heads").display()
+    );
     let revision = Command::new("git")
         .arg("-C")
         .arg(&root)
