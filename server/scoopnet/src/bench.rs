@@ -186,7 +186,7 @@ pub fn cells(config: &SimConfig, seed: u64, cells: usize, rounds: usize) -> Cell
     let cem = CemConfig::default();
     let shared = net();
     let shared_actions_per_s = cells_throughput(config, &[&shared], cells, rounds, &cem, seed);
-    let copies = std::thread::available_parallelism().map_or(2, |n| n.get());
+    let copies = crate::plan::cores();
     let owned: Vec<NetDynamics> = (0..copies).map(|_| net()).collect();
     let refs: Vec<&dyn Dynamics> = owned.iter().map(|m| m as &dyn Dynamics).collect();
     let copy_per_core_actions_per_s = cells_throughput(config, &refs, cells, rounds, &cem, seed);

@@ -208,25 +208,6 @@ enum TrainModel {
     Value,
 }
 
-/// MCAP files under each path (a file is taken as it is), sorted.
-fn mcap_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
-    let mut out = Vec::new();
-    let mut stack: Vec<PathBuf> = paths.to_vec();
-    while let Some(p) = stack.pop() {
-        if p.is_dir() {
-            for entry in
-                std::fs::read_dir(&p).with_context(|| format!("reading {}", p.display()))?
-            {
-                stack.push(entry?.path());
-            }
-        } else if p.extension().is_some_and(|e| e == "mcap") || paths.contains(&p) {
-            out.push(p);
-        }
-    }
-    out.sort();
-    Ok(out)
-}
-
 #[derive(Debug, Subcommand)]
 enum RecordCommand {
     /// Record one simulated cell running CEM over the heuristic toward the paper's pile goal:
@@ -605,22 +586,13 @@ fn collect(args: CollectArgs) -> anyhow::Result<()> {
     );
     // A net serves one batch at a time: one copy per core keeps the cores busy.
     let copies = if args.model.is_net() {
-        std::thread::available_parallelism().map_or(2, |n| n.get())
+        plan::cores()
     } else {
         1
     };
-    let mut models = Vec::new();
-    for _ in 0..copies {
-        let plan::LoadedModel::Dynamics(model) =
-            args.model
-                .load(&config, args.sim.seed, args.weights.as_deref())?
-        else {
-            anyhow::bail!(
-                "collect needs a dynamics model (heuristic, oracle, single or scoop-dump)"
-            );
-        };
-        models.push(model);
-    }
+    let models =
+        args.model
+            .load_dynamics_copies(&config, args.sim.seed, args.weights.as_deref(), copies)?;
     let models: Vec<&dyn scoopnet_models::Dynamics> = models.iter().map(|m| m.as_ref()).collect();
     let cem = scoopnet_planner::CemConfig::with_candidates(args.candidates);
     cem.validate()?;
@@ -771,7 +743,7 @@ fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .as_deref()
         .map(Weights::in_dir)
         .unwrap_or_default();
-    let files = mcap_files(&args.data)?;
+    let files = scoopnet::experiment::mcap_files(&args.data)?;
     let dataset = if files.is_empty() {
         None
     } else {
@@ -818,7 +790,7 @@ fn train(args: TrainArgs) -> anyhow::Result<()> {
         seed: config.seed,
     }
     .load()?;
-    let recordings = mcap_files(&args.recordings)?;
+    let recordings = scoopnet::experiment::mcap_files(&args.recordings)?;
     anyhow::ensure!(
         !recordings.is_empty(),
         "no .mcap recordings in {:?}",

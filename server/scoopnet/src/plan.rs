@@ -62,6 +62,11 @@ impl LoadedModel {
     }
 }
 
+/// CPU cores available to this process (2 when unknown).
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
+}
+
 /// Where the shipped weights live: `$SCOOPNET_MODELS`, else `assets/models` in the working
 /// directory, else the source tree's `assets/models`.
 pub fn shipped_models_dir() -> PathBuf {
@@ -104,6 +109,26 @@ impl ModelChoice {
             self,
             ModelChoice::Single | ModelChoice::ScoopDump | ModelChoice::Value
         )
+    }
+
+    /// `copies` independent copies of a dynamics model (a net serves one batch at a time, so
+    /// parallel cells want one per core).
+    pub fn load_dynamics_copies(
+        self,
+        config: &SimConfig,
+        seed: u64,
+        weights: Option<&Path>,
+        copies: usize,
+    ) -> anyhow::Result<Vec<Box<dyn Dynamics>>> {
+        (0..copies.max(1))
+            .map(|_| match self.load(config, seed, weights)? {
+                LoadedModel::Dynamics(model) => Ok(model),
+                _ => anyhow::bail!(
+                    "--model {}: a dynamics model is needed (heuristic, oracle, single or scoop-dump)",
+                    self.name()
+                ),
+            })
+            .collect()
     }
 
     /// The weights a net loads when none are given: `shipped_models_dir()/<name>`.

@@ -46,7 +46,7 @@ impl Default for EvalSpec {
             multistep_steps: 10,
             multistep_starts: 200,
             emd_every: 10,
-            workers: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            workers: crate::plan::cores(),
             seed: 1,
         }
     }
@@ -118,13 +118,6 @@ fn chains(episodes: &[&Episode], steps: usize, wanted: usize) -> Vec<(usize, usi
     (0..wanted).map(|k| all[k * all.len() / wanted]).collect()
 }
 
-fn mean_std(values: &[f64]) -> (f64, f64) {
-    let n = values.len().max(1) as f64;
-    let mean = values.iter().sum::<f64>() / n;
-    let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n;
-    (mean, var.sqrt())
-}
-
 /// (a) For each model, start from recorded states of the test episodes and predict 1..=K
 /// steps ahead (fewer near an episode's end: each row counts its chains) with the recorded actions, each step from the model's own last prediction;
 /// the error is the mean |prediction − recorded state| in mm. "no-change" (the state before
@@ -152,7 +145,10 @@ pub fn multistep(
                 }
             }
             for (k, e) in errors.iter().enumerate().filter(|(_, e)| !e.is_empty()) {
-                let (mean_mm, std_mm) = mean_std(e);
+                let (mean_mm, std_mm) = (
+                    super::report::mean(e.iter().copied()),
+                    super::report::std(e),
+                );
                 rows.push(MultiStepRow {
                     model: name.to_string(),
                     steps: k + 1,

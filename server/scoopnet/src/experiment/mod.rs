@@ -127,10 +127,10 @@ pub struct ExperimentLog {
     pub final_validation_loss: Vec<(String, Option<f32>)>,
 }
 
-/// The recordings under `dir`, sorted.
-fn recordings(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
+/// MCAP files under each path (a file is taken as it is), sorted.
+pub fn mcap_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
     let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
+    let mut stack: Vec<PathBuf> = paths.to_vec();
     while let Some(p) = stack.pop() {
         if p.is_dir() {
             for entry in
@@ -138,7 +138,7 @@ fn recordings(dir: &Path) -> anyhow::Result<Vec<PathBuf>> {
             {
                 stack.push(entry?.path());
             }
-        } else if p.extension().is_some_and(|e| e == "mcap") {
+        } else if p.extension().is_some_and(|e| e == "mcap") || paths.contains(&p) {
             out.push(p);
         }
     }
@@ -235,7 +235,7 @@ pub fn run(
     timed("collect phase 1 (heuristic)", t, &mut log);
 
     let t = Instant::now();
-    let phase1 = recordings(&phase1_dir)?;
+    let phase1 = mcap_files(std::slice::from_ref(&phase1_dir))?;
     let phase1_train = TrainConfig {
         seed,
         ..profile.phase1_train.clone()
@@ -256,15 +256,12 @@ pub fn run(
 
     let t = Instant::now();
     // One copy of the net per core: a net serves one batch at a time.
-    let mut phase1_models = Vec::new();
-    for _ in 0..std::thread::available_parallelism().map_or(2, |n| n.get()) {
-        let crate::plan::LoadedModel::Dynamics(model) =
-            ModelChoice::ScoopDump.load(config, seed, Some(&phase1_net.join("final")))?
-        else {
-            unreachable!("a scoop & dump checkpoint loads as a dynamics model")
-        };
-        phase1_models.push(model);
-    }
+    let phase1_models = ModelChoice::ScoopDump.load_dynamics_copies(
+        config,
+        seed,
+        Some(&phase1_net.join("final")),
+        crate::plan::cores(),
+    )?;
     let models: Vec<&dyn scoopnet_models::Dynamics> =
         phase1_models.iter().map(|m| m.as_ref()).collect();
     log.phase2_actions = collect_phase(
@@ -285,7 +282,7 @@ pub fn run(
     // The final nets train on both phases at once, one thread each.
     let t = Instant::now();
     let mut all = phase1.clone();
-    all.extend(recordings(&phase2_dir)?);
+    all.extend(mcap_files(std::slice::from_ref(&phase2_dir))?);
     let final_train = TrainConfig {
         seed,
         ..profile.final_train.clone()

@@ -33,12 +33,14 @@ pub struct TaskSummary {
     pub planning_s_per_action: f64,
 }
 
-fn mean(values: impl Iterator<Item = f64>) -> f64 {
+/// The mean (NaN when empty).
+pub(super) fn mean(values: impl Iterator<Item = f64>) -> f64 {
     let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
     if n == 0 { f64::NAN } else { sum / n as f64 }
 }
 
-fn std(values: &[f64]) -> f64 {
+/// The population standard deviation.
+pub(super) fn std(values: &[f64]) -> f64 {
     let m = mean(values.iter().copied());
     mean(values.iter().map(|v| (v - m).powi(2))).sqrt()
 }
