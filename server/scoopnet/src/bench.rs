@@ -180,8 +180,8 @@ pub fn cells(config: &SimConfig, seed: u64, cells: usize, rounds: usize) -> Cell
     let device = cpu_device();
     let net = || {
         let c = NetConfig::cpu();
-        device.seed(seed);
-        NetDynamics::scoop_dump(ScoopDumpNet::new(&c, &device), &c, device.clone())
+        let net = scoopnet_models::nets::seeded(&device, seed, || ScoopDumpNet::new(&c, &device));
+        NetDynamics::scoop_dump(net, &c, device.clone())
     };
     let cem = CemConfig::default();
     let shared = net();

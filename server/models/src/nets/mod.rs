@@ -31,6 +31,16 @@ pub fn cpu_device() -> Device {
     Device::flex()
 }
 
+/// Runs `init` right after seeding `device`, with no other seeded initialisation in
+/// between: the backend's generator is shared, so two trainers built at once on different
+/// threads would otherwise interleave their draws and lose their seeds' determinism.
+pub fn seeded<T>(device: &Device, seed: u64, init: impl FnOnce() -> T) -> T {
+    static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = INIT.lock().unwrap_or_else(|e| e.into_inner());
+    device.seed(seed);
+    init()
+}
+
 /// Heights are divided by this before entering a net (mm).
 pub const HEIGHT_SCALE_MM: f32 = 50.0;
 

@@ -76,12 +76,11 @@ impl DynamicsTrainer {
     /// from `seed`. `device` is the inference device; training runs on its autodiff twin.
     pub fn new(kind: NetKind, config: &NetConfig, device: &Device, seed: u64) -> Self {
         let device = device.clone().autodiff();
-        device.seed(seed);
-        let net = match kind {
+        let net = super::seeded(&device, seed, || match kind {
             NetKind::Single => DynamicsNet::Single(SingleNet::new(config, &device)),
             NetKind::ScoopDump => DynamicsNet::ScoopDump(ScoopDumpNet::new(config, &device)),
             NetKind::Value => panic!("DynamicsTrainer trains dynamics nets, not the value-net"),
-        };
+        });
         Self {
             config: config.clone(),
             net,
@@ -236,10 +235,9 @@ impl ValueTrainer {
     /// A fresh value-net for a `width × height` state grid (pooled by `net.pool`).
     pub fn new(net: &NetConfig, width: usize, height: usize, device: &Device, seed: u64) -> Self {
         let device = device.clone().autodiff();
-        device.seed(seed);
         let config = ValueNetConfig::for_state_grid(net.clone(), width, height);
         Self {
-            net: config.init(&device),
+            net: super::seeded(&device, seed, || config.init(&device)),
             config,
             optim: AdamConfig::new().init(),
             device,
