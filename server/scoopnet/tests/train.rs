@@ -26,6 +26,8 @@ fn training_writes_losses_and_checkpoints_and_resumes_where_it_stopped() {
         test_fraction: 0.0,
         pretrain_actions_per_state: 2,
         checkpoint_every: 10,
+        // A tiny net on 4 transitions: at the paper's 5e-4 twenty steps hardly move it.
+        learning_rate: 5e-3,
         ..TrainConfig::default()
     };
     let sim = SimConfig::default();
