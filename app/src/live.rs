@@ -97,6 +97,7 @@ mod browser {
             };
             match ServerMessage::from_json(&text) {
                 Ok(ServerMessage::Heartbeat(beat)) => link.heartbeat.set(Some(beat)),
+                Ok(_) => {}
                 Err(error) => leptos::logging::warn!("ignoring bad message from server: {error}"),
             }
         });

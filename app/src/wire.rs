@@ -8,7 +8,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Version of the websocket protocol. Bumped on any incompatible change to these types.
-pub const WIRE_VERSION: u16 = 1;
+pub const WIRE_VERSION: u16 = 2;
 
 /// The websocket endpoint's path on the server.
 pub const WS_PATH: &str = "/ws";
@@ -19,6 +19,369 @@ pub const WS_PATH: &str = "/ws";
 pub enum ServerMessage {
     /// Sent once per second on every socket, so the browser can tell that the link is alive.
     Heartbeat(Heartbeat),
+    /// Sent first on every socket: who is logged in and how many cells there are.
+    Hello(Hello),
+    /// A subscribed cell's state changed (status, goal, run progress, last action).
+    Cell(CellInfo),
+    /// A message from the browser was refused; the socket stays open.
+    Error { message: String },
+}
+
+/// The socket's greeting.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Hello {
+    pub user: String,
+    pub role: Role,
+    pub cells: Vec<u8>,
+}
+
+/// A message the browser sends over `/ws` (JSON text frames).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ClientMessage {
+    /// Replaces the subscription: height-maps and state of `cells`, depth previews of `depth`
+    /// (each must also be in `cells`). A new socket is subscribed to nothing.
+    Subscribe {
+        cells: Vec<u8>,
+        #[serde(default)]
+        depth: Vec<u8>,
+    },
+}
+
+impl ClientMessage {
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("ClientMessage serialises")
+    }
+
+    pub fn from_json(text: &str) -> Result<Self, serde_json::Error> {
+        serde_json::from_str(text)
+    }
+}
+
+/// What an account may do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Sees everything, changes nothing.
+    Viewer,
+    /// Also sets goals, previews, executes, proposes, approves, pauses and aborts.
+    Operator,
+}
+
+/// A cell's state machine, as the engine reports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "state", rename_all = "snake_case")]
+pub enum CellState {
+    Idle,
+    Previewing,
+    Executing,
+    Autonomous { done: u32, total: u32, paused: bool },
+    Collecting,
+    Error { message: String },
+}
+
+impl CellState {
+    pub fn label(&self) -> &'static str {
+        match self {
+            CellState::Idle => "idle",
+            CellState::Previewing => "previewing",
+            CellState::Executing => "executing",
+            CellState::Autonomous { paused: true, .. } => "paused",
+            CellState::Autonomous { .. } => "autonomous",
+            CellState::Collecting => "collecting",
+            CellState::Error { .. } => "error",
+        }
+    }
+}
+
+/// The 9 parameters of one scoop & dump (tray frame, cm and degrees).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Action {
+    pub start_x_cm: f64,
+    pub start_y_cm: f64,
+    pub start_angle_deg: f64,
+    pub end_x_cm: f64,
+    pub end_y_cm: f64,
+    pub end_angle_deg: f64,
+    pub roll_deg: f64,
+    pub dump_x_cm: f64,
+    pub dump_y_cm: f64,
+}
+
+/// One executed action and its errors to the goal.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionInfo {
+    pub index: u64,
+    pub action: Action,
+    pub model: String,
+    pub error_before_mm: Option<f64>,
+    pub error_after_mm: Option<f64>,
+    pub predicted_error_mm: Option<f64>,
+    pub by: Option<String>,
+}
+
+/// Everything about a cell except its grids.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CellInfo {
+    pub cell: u8,
+    /// `simulator (seed 3)` or `replay of FILE`.
+    pub source: String,
+    /// False for replays: they can be previewed, not acted on.
+    pub can_act: bool,
+    pub status: CellState,
+    /// Bumped on every new goal (its grid follows as a binary goal frame).
+    pub goal_seq: u64,
+    /// L1 of the live height-map to the goal, mm.
+    pub error_mm: Option<f64>,
+    pub actions: u64,
+    pub last_action: Option<ActionInfo>,
+    pub run: Option<RunInfo>,
+    /// The file being recorded now.
+    pub recording: Option<String>,
+    pub restarts: u32,
+}
+
+/// CEM settings (the planner's defaults when left out).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CemSettings {
+    pub candidates: usize,
+    pub elites: usize,
+    pub iterations: usize,
+    pub min_std_fraction: f64,
+}
+
+impl Default for CemSettings {
+    fn default() -> Self {
+        Self {
+            candidates: 128,
+            elites: 16,
+            iterations: 3,
+            min_std_fraction: 0.02,
+        }
+    }
+}
+
+/// Where a run is in its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunState {
+    /// Waiting for an operator's approval.
+    Proposed,
+    Running,
+    Paused,
+    Finished,
+    Aborted,
+    /// The cell failed during the run.
+    Failed,
+}
+
+impl RunState {
+    pub fn is_over(self) -> bool {
+        matches!(
+            self,
+            RunState::Finished | RunState::Aborted | RunState::Failed
+        )
+    }
+}
+
+/// An autonomous run: what was proposed, who approved it, and how it went.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    pub id: u64,
+    pub cell: u8,
+    pub model: String,
+    pub actions: u32,
+    pub cem: CemSettings,
+    pub seed: u64,
+    pub state: RunState,
+    pub proposed_by: String,
+    pub proposed_unix_ms: u64,
+    pub approved_by: Option<String>,
+    pub started_unix_ms: Option<u64>,
+    pub ended_unix_ms: Option<u64>,
+    pub done: u32,
+    /// L1 to the goal before the first action, mm.
+    pub start_error_mm: Option<f64>,
+    /// L1 to the goal after each action, mm.
+    pub errors_mm: Vec<f64>,
+    /// Why it stopped, for aborted and failed runs.
+    pub message: Option<String>,
+    pub final_metrics: Option<FinalMetrics>,
+}
+
+/// How a finished (or aborted) run left the tray.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FinalMetrics {
+    pub l1_mm: f64,
+    /// Mean height error where the goal has media, mm.
+    pub in_goal_mm: Option<f64>,
+    pub volume_moved_cm3: f64,
+}
+
+/// A grid in a JSON body: row-major, row 0 first.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Grid {
+    pub width: usize,
+    pub height: usize,
+    pub cell_cm: f32,
+    pub heights_mm: Vec<f32>,
+}
+
+/// A new goal for a cell: a grid, a Gaussian pile or a glyph (`"kind"` says which).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum GoalRequest {
+    Grid(Grid),
+    Pile(PileGoal),
+    Glyph(GlyphGoal),
+}
+
+/// A Gaussian pile of `volume_cm3` centred at (x, y), tray frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PileGoal {
+    pub x_cm: f64,
+    pub y_cm: f64,
+    pub sigma_cm: f64,
+    pub volume_cm3: f64,
+}
+
+/// Text in Libre Baskerville Bold, `size_cm` tall, centred at (x, y).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GlyphGoal {
+    pub text: String,
+    pub x_cm: f64,
+    pub y_cm: f64,
+    pub size_cm: f64,
+    pub volume_cm3: f64,
+}
+
+fn default_top() -> usize {
+    3
+}
+
+fn default_seed() -> u64 {
+    1
+}
+
+/// Plan for a cell's current state and goal without acting.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PreviewRequest {
+    pub model: String,
+    #[serde(default)]
+    pub cem: CemSettings,
+    /// Candidates to return, best first (1–16). Default 3.
+    #[serde(default = "default_top")]
+    pub top: usize,
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+}
+
+/// One model's view of a candidate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelPrediction {
+    pub model: String,
+    /// Predicted L1 to the goal, mm.
+    pub error_mm: f64,
+    pub grid: Grid,
+}
+
+/// A candidate action with every model's prediction side by side.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PreviewCandidate {
+    pub action: Action,
+    /// The planning model's score (predicted L1 for dynamics models, the value-net's value).
+    pub score: Option<f64>,
+    pub predictions: Vec<ModelPrediction>,
+    /// The value-net's score (predicted change in error; lower is better), when loaded.
+    pub value_score: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PreviewResponse {
+    pub cell: u8,
+    pub model: String,
+    pub elapsed_ms: f64,
+    /// L1 of the state planned from to the goal, mm.
+    pub error_mm: f64,
+    pub state: Grid,
+    pub goal: Grid,
+    pub candidates: Vec<PreviewCandidate>,
+    /// Models this server could not load (their predictions are absent).
+    pub missing_models: Vec<String>,
+}
+
+/// Execute one action on a cell.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExecuteRequest {
+    pub action: Action,
+}
+
+/// Propose an autonomous run; it starts when an operator approves it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunProposal {
+    pub cell: u8,
+    pub model: String,
+    pub actions: u32,
+    #[serde(default)]
+    pub cem: CemSettings,
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoginRequest {
+    pub username: String,
+    pub password: String,
+}
+
+/// The logged-in account.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Me {
+    pub user: String,
+    pub role: Role,
+}
+
+/// Every refused or failed request's body.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ApiError {
+    pub error: String,
+    /// The request field at fault (`goal.heights_mm`, `cem.candidates`, `origin`, ...).
+    pub field: Option<String>,
+}
+
+/// One MCAP file on the server.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingInfo {
+    pub name: String,
+    pub cell: Option<u8>,
+    pub bytes: u64,
+    pub modified_unix_ms: u64,
+    /// Still being written (download gives what is closed so far).
+    pub active: bool,
+}
+
+/// The models this server hosts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelsInfo {
+    /// Usable in previews and runs.
+    pub loaded: Vec<String>,
+    /// Nets whose weights did not load, with why.
+    pub missing: Vec<MissingModel>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MissingModel {
+    pub model: String,
+    pub reason: String,
 }
 
 /// The server's liveness report.
@@ -114,7 +477,7 @@ impl GridKind {
 }
 
 /// Length of a grid frame's header in bytes.
-pub const GRID_HEADER_BYTES: usize = 24;
+pub const GRID_HEADER_BYTES: usize = 32;
 
 /// The largest grid a frame may carry (a 640 × 480 depth image).
 pub const MAX_GRID_VALUES: usize = 640 * 480;
@@ -132,7 +495,8 @@ pub const MAX_GRID_VALUES: usize = 640 * 480;
 /// | 14 | u16 | height |
 /// | 16 | f32 | cell size, cm (pixel pitch for depth: 0) |
 /// | 20 | u32 | reserved, 0 |
-/// | 24 | f32 or u16 × width × height | the values |
+/// | 24 | u64 | capture time, µs since the Unix epoch (0 = not a capture) |
+/// | 32 | f32 or u16 × width × height | the values |
 #[derive(Debug, Clone, PartialEq)]
 pub struct GridFrame {
     pub kind: GridKind,
@@ -141,6 +505,8 @@ pub struct GridFrame {
     pub width: u16,
     pub height: u16,
     pub cell_cm: f32,
+    /// When the camera frame behind it was taken, µs since the Unix epoch.
+    pub captured_us: u64,
     pub values: GridValues,
 }
 
@@ -198,6 +564,7 @@ impl GridFrame {
         out.extend_from_slice(&self.height.to_le_bytes());
         out.extend_from_slice(&self.cell_cm.to_le_bytes());
         out.extend_from_slice(&0u32.to_le_bytes());
+        out.extend_from_slice(&self.captured_us.to_le_bytes());
         match &self.values {
             GridValues::F32(v) => v
                 .iter()
@@ -223,6 +590,7 @@ impl GridFrame {
         let seq = u64::from_le_bytes(bytes[4..12].try_into().expect("8 bytes"));
         let (width, height) = (u16_at(12), u16_at(14));
         let cell_cm = f32::from_le_bytes(bytes[16..20].try_into().expect("4 bytes"));
+        let captured_us = u64::from_le_bytes(bytes[24..32].try_into().expect("8 bytes"));
         let n = usize::from(width) * usize::from(height);
         if n > MAX_GRID_VALUES {
             return Err(FrameError::TooLarge(n));
@@ -254,6 +622,7 @@ impl GridFrame {
             width,
             height,
             cell_cm,
+            captured_us,
             values,
         })
     }
@@ -291,6 +660,7 @@ mod tests {
             width: 4,
             height: 2,
             cell_cm: 1.0,
+            captured_us: 1_765_584_000_123_456,
             values: GridValues::F32(vec![0.0, 1.5, 2.0, 3.25, 4.0, 5.0, 6.0, 7.0]),
         };
         let bytes = map.encode();

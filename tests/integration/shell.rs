@@ -1,21 +1,28 @@
 //! Server-side rendering of the app shell, through the real router.
 
-use axum::body::Body;
-use axum::http::{Request, StatusCode};
-use http_body_util::BodyExt;
-use scoopnet::config::ServeConfig;
-use scoopnet::web::{WebState, router};
-use tower::ServiceExt;
+use std::sync::OnceLock;
 
-async fn get(path: &str) -> (StatusCode, String) {
-    let app = router(WebState::new(&ServeConfig::default()));
-    let response = app
-        .oneshot(Request::get(path).body(Body::empty()).unwrap())
-        .await
-        .unwrap();
-    let status = response.status();
-    let body = response.into_body().collect().await.unwrap().to_bytes();
-    (status, String::from_utf8(body.to_vec()).unwrap())
+use scoopnet_tests::TestServer;
+
+/// Pages need no cells; one replaying server serves every page test of this module.
+async fn get(path: &str) -> (u16, String) {
+    static SERVER: OnceLock<std::net::SocketAddr> = OnceLock::new();
+    // Its own runtime on its own thread, so it outlives each test's runtime; the first
+    // caller starts it and the others wait.
+    let addr = *SERVER.get_or_init(|| {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let runtime = tokio::runtime::Runtime::new().unwrap();
+            runtime.block_on(async move {
+                let server = TestServer::replaying("shell", 1).await;
+                tx.send(server.addr).unwrap();
+                std::future::pending::<()>().await;
+            });
+        });
+        rx.recv().unwrap()
+    });
+    let response = scoopnet_tests::http(addr, "GET", path, &[], None).await;
+    (response.status, response.text())
 }
 
 #[tokio::test]
@@ -28,7 +35,7 @@ async fn every_page_renders_the_shell_and_its_heading_server_side() {
         ("/recordings", "Recordings"),
     ] {
         let (status, html) = get(path).await;
-        assert_eq!(status, StatusCode::OK, "{path}");
+        assert_eq!(status, 200, "{path}");
         assert!(
             html.contains("<header class=\"app-header\""),
             "{path}: no header in {html}"
@@ -54,13 +61,13 @@ async fn every_page_renders_the_shell_and_its_heading_server_side() {
 #[tokio::test]
 async fn unknown_path_is_a_404_page_inside_the_shell() {
     let (status, html) = get("/no-such-page").await;
-    assert_eq!(status, StatusCode::NOT_FOUND);
+    assert_eq!(status, 404);
     assert!(html.contains(">Not found</h1>"), "{html}");
 }
 
 #[tokio::test]
 async fn health_check_answers() {
     let (status, body) = get("/healthz").await;
-    assert_eq!(status, StatusCode::OK);
+    assert_eq!(status, 200);
     assert_eq!(body, "ok");
 }

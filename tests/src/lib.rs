@@ -1,43 +1,323 @@
-//! Helpers for scoopnet's headless cross-crate tests: start the real server on a free port.
+//! Helpers for scoopnet's headless cross-crate tests: start the real server on a free port
+//! (cells from replayed fixture recordings, or small simulated trays), log in, and talk to it
+//! over real TCP: a minimal HTTP/1.1 client and websocket connections with the session cookie.
 
 use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
 
 use scoopnet::config::ServeConfig;
+use scoopnet::users::{Role, Users};
 use scoopnet::web::{self, WebState};
+use scoopnet_cells::ModelSet;
+use scoopnet_models::{Heuristic, Oracle};
+use scoopnet_world::SimConfig;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
-/// A server running on `127.0.0.1:0` inside the test's runtime. Dropping it stops the server.
+/// The operator account every test server has.
+pub const OPERATOR: (&str, &str) = ("ada", "analytical engine");
+/// The viewer account every test server has.
+pub const VIEWER: (&str, &str) = ("vic", "only looking, thanks");
+
+/// The checked-in recording of one simulated cell (320 × 240 camera).
+pub fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/cell1-sim-seed7.mcap")
+}
+
+/// The fixture's simulator settings: a 320 × 240 camera, so simulated test cells are cheap.
+pub fn small_sim() -> SimConfig {
+    SimConfig::from_toml_file(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/half-res-camera.toml"),
+    )
+    .expect("fixture sim config")
+}
+
+/// A fresh, empty folder under the system temp dir.
+pub fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("scoopnet-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+/// A users file with [`OPERATOR`] and [`VIEWER`].
+pub fn write_users(path: &Path) {
+    let mut users = Users::default();
+    users
+        .add(OPERATOR.0, Role::Operator, OPERATOR.1, false)
+        .unwrap();
+    users.add(VIEWER.0, Role::Viewer, VIEWER.1, false).unwrap();
+    users.save(path).unwrap();
+}
+
+/// The heuristic and the oracle: the models a server has without weights.
+pub fn basic_models(sim: &SimConfig) -> ModelSet {
+    ModelSet {
+        dynamics: vec![
+            Arc::new(Heuristic::new(sim)),
+            Arc::new(Oracle::new(sim.clone(), 7)),
+        ],
+        value: None,
+    }
+}
+
+/// A server running on `127.0.0.1:0` inside the test's runtime. Dropping it stops serving
+/// (call [`TestServer::stop`] to also stop the cells and finish their recordings).
 pub struct TestServer {
     pub addr: SocketAddr,
     pub state: WebState,
+    pub dir: PathBuf,
     task: tokio::task::JoinHandle<()>,
 }
 
 impl TestServer {
-    /// Binds a free loopback port and serves the full router on it.
-    pub async fn start() -> Self {
-        let config = ServeConfig {
+    /// Cells replaying the fixture, `cells` of them.
+    pub async fn replaying(name: &str, cells: usize) -> Self {
+        Self::start(name, |config| config.replay = vec![fixture(); cells]).await
+    }
+
+    /// Small simulated cells (320 × 240 camera).
+    pub async fn simulated(name: &str, cells: u8) -> Self {
+        Self::start(name, |config| config.cells = cells).await
+    }
+
+    /// A server with its own data dir and users file; `adjust` changes the config first.
+    pub async fn start(name: &str, adjust: impl FnOnce(&mut ServeConfig)) -> Self {
+        let dir = temp_dir(name);
+        let users_file = dir.join("users.toml");
+        write_users(&users_file);
+        let mut config = ServeConfig {
             addr: SocketAddr::from(([127, 0, 0, 1], 0)),
+            users_file,
+            data_dir: dir.join("data"),
+            fps: 30.0,
             ..ServeConfig::default()
         };
+        adjust(&mut config);
+        let sim = small_sim();
+        let state = web::start(&config, sim.clone(), basic_models(&sim), Vec::new())
+            .expect("server starts");
         let listener = tokio::net::TcpListener::bind(config.addr)
             .await
             .expect("bind port 0");
         let addr = listener.local_addr().expect("local addr");
-        let state = WebState::new(&config);
-        let router = web::router(state.clone());
+        let serving = state.clone();
         let task = tokio::spawn(async move {
-            axum::serve(listener, router).await.expect("server runs");
+            web::serve(listener, serving, std::future::pending())
+                .await
+                .expect("server runs");
         });
-        Self { addr, state, task }
+        Self {
+            addr,
+            state,
+            dir,
+            task,
+        }
     }
 
     pub fn ws_url(&self) -> String {
         format!("ws://{}{}", self.addr, app::wire::WS_PATH)
+    }
+
+    pub fn origin(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Logs in and returns the session cookie (`name=value`).
+    pub async fn login(&self, (user, password): (&str, &str)) -> String {
+        let body = serde_json::json!({ "username": user, "password": password }).to_string();
+        let response = self.request("POST", "/api/login", None, Some(&body)).await;
+        assert_eq!(response.status, 200, "login as {user}: {}", response.text());
+        let cookie = response.header("set-cookie").expect("a session cookie");
+        cookie.split(';').next().unwrap().to_owned()
+    }
+
+    /// One HTTP request over a fresh connection, with this server's own Origin on requests
+    /// that carry a body.
+    pub async fn request(
+        &self,
+        method: &str,
+        path: &str,
+        cookie: Option<&str>,
+        body: Option<&str>,
+    ) -> HttpResponse {
+        let origin = self.origin();
+        let mut headers: Vec<(&str, &str)> = Vec::new();
+        if let Some(cookie) = cookie {
+            headers.push(("cookie", cookie));
+        }
+        if method != "GET" {
+            headers.push(("origin", &origin));
+        }
+        http(self.addr, method, path, &headers, body.map(str::as_bytes)).await
+    }
+
+    /// GET with a session.
+    pub async fn get(&self, path: &str, cookie: &str) -> HttpResponse {
+        self.request("GET", path, Some(cookie), None).await
+    }
+
+    /// POST (or PUT) JSON with a session.
+    pub async fn send(
+        &self,
+        method: &str,
+        path: &str,
+        cookie: &str,
+        body: &serde_json::Value,
+    ) -> HttpResponse {
+        self.request(method, path, Some(cookie), Some(&body.to_string()))
+            .await
+    }
+
+    /// Stops the cells (runs aborted, recordings finished) and the server.
+    pub async fn stop(self) {
+        self.state.begin_shutdown();
+        let fleet = self.state.fleet.clone();
+        tokio::task::spawn_blocking(move || fleet.shutdown())
+            .await
+            .unwrap();
+        self.task.abort();
     }
 }
 
 impl Drop for TestServer {
     fn drop(&mut self) {
         self.task.abort();
+    }
+}
+
+/// A complete HTTP response.
+#[derive(Debug)]
+pub struct HttpResponse {
+    pub status: u16,
+    pub headers: Vec<(String, String)>,
+    pub body: Vec<u8>,
+}
+
+impl HttpResponse {
+    pub fn header(&self, name: &str) -> Option<&str> {
+        self.headers
+            .iter()
+            .find(|(n, _)| n.eq_ignore_ascii_case(name))
+            .map(|(_, v)| v.as_str())
+    }
+
+    pub fn text(&self) -> String {
+        String::from_utf8_lossy(&self.body).into_owned()
+    }
+
+    pub fn json(&self) -> serde_json::Value {
+        serde_json::from_slice(&self.body)
+            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.text()))
+    }
+}
+
+/// A minimal HTTP/1.1 client: one request per connection (`Connection: close`), bodies with
+/// Content-Length or chunked.
+pub async fn http(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: Option<&[u8]>,
+) -> HttpResponse {
+    let mut stream = tokio::net::TcpStream::connect(addr).await.expect("connect");
+    let mut request = format!("{method} {path} HTTP/1.1\r\nhost: {addr}\r\nconnection: close\r\n");
+    for (name, value) in headers {
+        request.push_str(&format!("{name}: {value}\r\n"));
+    }
+    if let Some(body) = body {
+        request.push_str(&format!(
+            "content-type: application/json\r\ncontent-length: {}\r\n",
+            body.len()
+        ));
+    }
+    request.push_str("\r\n");
+    stream.write_all(request.as_bytes()).await.expect("write");
+    if let Some(body) = body {
+        // A server may answer (413) before reading a large body; that is not our error.
+        let _ = stream.write_all(body).await;
+    }
+    let mut raw = Vec::new();
+    let read = tokio::time::timeout(Duration::from_secs(60), stream.read_to_end(&mut raw)).await;
+    if let Ok(Err(e)) = read {
+        // A reset after the response arrived (body refused early) still leaves the answer.
+        assert!(!raw.is_empty(), "reading the response: {e}");
+    }
+    let split = raw
+        .windows(4)
+        .position(|w| w == b"\r\n\r\n")
+        .expect("a complete header");
+    let head = String::from_utf8_lossy(&raw[..split]).into_owned();
+    let mut lines = head.split("\r\n");
+    let status = lines
+        .next()
+        .unwrap()
+        .split(' ')
+        .nth(1)
+        .unwrap()
+        .parse()
+        .unwrap();
+    let headers: Vec<(String, String)> = lines
+        .filter_map(|l| l.split_once(':'))
+        .map(|(n, v)| (n.trim().to_owned(), v.trim().to_owned()))
+        .collect();
+    let mut body = raw[split + 4..].to_vec();
+    let chunked = headers
+        .iter()
+        .any(|(n, v)| n.eq_ignore_ascii_case("transfer-encoding") && v.contains("chunked"));
+    if chunked {
+        body = dechunk(&body);
+    }
+    HttpResponse {
+        status,
+        headers,
+        body,
+    }
+}
+
+fn dechunk(mut data: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    loop {
+        let Some(end) = data.windows(2).position(|w| w == b"\r\n") else {
+            return out;
+        };
+        let size =
+            usize::from_str_radix(String::from_utf8_lossy(&data[..end]).trim(), 16).unwrap_or(0);
+        if size == 0 {
+            return out;
+        }
+        out.extend_from_slice(&data[end + 2..end + 2 + size]);
+        data = &data[end + 2 + size + 2..];
+    }
+}
+
+/// A websocket to the server.
+pub type Socket =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+impl TestServer {
+    /// Opens `/ws` with an optional session cookie and Origin header.
+    pub async fn ws(
+        &self,
+        cookie: Option<&str>,
+        origin: Option<&str>,
+    ) -> Result<Socket, tokio_tungstenite::tungstenite::Error> {
+        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+        let mut request = self.ws_url().into_client_request()?;
+        if let Some(cookie) = cookie {
+            request
+                .headers_mut()
+                .insert("cookie", cookie.parse().expect("cookie header"));
+        }
+        if let Some(origin) = origin {
+            request
+                .headers_mut()
+                .insert("origin", origin.parse().expect("origin header"));
+        }
+        tokio_tungstenite::connect_async(request)
+            .await
+            .map(|(socket, _)| socket)
     }
 }

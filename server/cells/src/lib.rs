@@ -1,16 +1,16 @@
 //! `scoopnet-cells`: running a cell. [`RecordedCell`] wraps any [`Cell`] (the simulator, a
 //! replay, a real arm) with perception and a [`Recorder`], so that every state estimate, goal,
 //! action, prediction and event lands in the cell's MCAP file as it happens. [`CellStatus`]
-//! is a cell's state machine and [`Latest`] the latest-value slot it publishes through (the
-//! server's cell runtime is built on both).
+//! is a cell's state machine, and [`runtime`] runs a cell on its own thread at the camera's
+//! rate under a supervisor, publishing its live frames and state (what the server serves).
 
 pub mod collect;
-mod latest;
+pub mod runtime;
 mod session;
 mod status;
 
 pub use collect::{CollectReport, CollectSpec, collect};
-pub use latest::Latest;
+pub use runtime::{CellHandle, CellSnapshot, CellSource, LiveFrame, ModelSet, RuntimeOptions};
 pub use session::{CellSessionError, RecordedCell, SessionOptions};
 pub use status::{CellEventKind, CellStatus, TransitionError};
 

@@ -134,6 +134,29 @@ impl<C: Cell> RecordedCell<C> {
         Ok(())
     }
 
+    /// One live camera frame (recorded at the recorder's live rate) and what perception makes
+    /// of it on its own: the server's 30 Hz stream.
+    pub fn live_frame(&mut self) -> Result<(DepthFrame, HeightMap), CellSessionError> {
+        let (frame, t) = self.frame()?;
+        self.recorder.live_depth(&frame, t)?;
+        let map = self
+            .perceiver
+            .perceive(std::slice::from_ref(&frame))?
+            .height_map;
+        Ok((frame, map))
+    }
+
+    /// Sets a new goal outside an episode start (an operator's), recording it.
+    pub fn set_goal(
+        &mut self,
+        goal: &HeightMap,
+        by: Option<String>,
+    ) -> Result<(), CellSessionError> {
+        let t = self.last_time_ns;
+        self.recorder.goal(goal, t)?;
+        self.event(EventKind::GoalSet, by, "goal set".to_owned())
+    }
+
     /// Resets the tray (on a simulator) and starts episode `episode` towards `goal`; returns
     /// the first state estimate.
     pub fn start_episode(

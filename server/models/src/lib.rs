@@ -63,6 +63,21 @@ pub trait Dynamics: Send + Sync {
     }
 }
 
+/// A boxed model is a model (so a server can batch whichever nets it loaded).
+impl<M: Dynamics + ?Sized> Dynamics for Box<M> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+
+    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
+        (**self).predict(state, actions)
+    }
+
+    fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
+        (**self).predict_many(requests)
+    }
+}
+
 /// A model that scores actions against a goal directly (the paper's value-net): the predicted
 /// change in mean absolute error to the goal, negative when the action helps.
 pub trait Value: Send + Sync {

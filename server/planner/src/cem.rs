@@ -118,6 +118,9 @@ pub struct Plan {
     pub iteration_best: Vec<f64>,
     /// Candidates scored in all.
     pub evaluated: usize,
+    /// The best candidates seen, best first (`top` of [`plan_top`]; just the chosen action for
+    /// [`plan`]), each with its score.
+    pub top: Vec<(ScoopDump, f64)>,
 }
 
 /// Plans one action from `state` towards `goal`.
@@ -129,7 +132,24 @@ pub fn plan(
     config: &CemConfig,
     rng: &mut SimRng,
 ) -> Result<Plan, CemError> {
+    plan_top(state, goal, scorer, bounds, config, rng, 1)
+}
+
+/// As [`plan`], and keeps the `top` best candidates seen over all iterations (an operator's
+/// preview shows them side by side). The search itself is the same: the same seed picks the
+/// same action whatever `top` is.
+pub fn plan_top(
+    state: &HeightMap,
+    goal: &HeightMap,
+    scorer: Scorer<'_>,
+    bounds: &ActionBounds,
+    config: &CemConfig,
+    rng: &mut SimRng,
+    top: usize,
+) -> Result<Plan, CemError> {
     config.validate()?;
+    let keep = top.max(1);
+    let mut kept: Vec<(ScoopDump, f64)> = Vec::with_capacity(keep * 2);
     let mut candidates: Vec<ScoopDump> =
         (0..config.candidates).map(|_| bounds.sample(rng)).collect();
     let mut best: Option<(f64, ScoopDump)> = None;
@@ -138,10 +158,17 @@ pub fn plan(
         let scores = scorer.score(state, goal, &candidates);
         let mut order: Vec<usize> = (0..candidates.len()).collect();
         order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
-        let top = order[0];
-        if best.as_ref().is_none_or(|(score, _)| scores[top] < *score) {
-            best = Some((scores[top], candidates[top]));
+        let first = order[0];
+        if best
+            .as_ref()
+            .is_none_or(|(score, _)| scores[first] < *score)
+        {
+            best = Some((scores[first], candidates[first]));
         }
+        kept.extend(order.iter().take(keep).map(|&k| (candidates[k], scores[k])));
+        kept.sort_by(|a, b| a.1.total_cmp(&b.1));
+        kept.dedup_by(|a, b| a.0 == b.0);
+        kept.truncate(keep);
         iteration_best.push(best.as_ref().map(|(s, _)| *s).unwrap_or(f64::INFINITY));
         if iteration + 1 == config.iterations {
             break;
@@ -177,6 +204,7 @@ pub fn plan(
         score_mm,
         iteration_best,
         evaluated: config.candidates * config.iterations,
+        top: kept,
     })
 }
 

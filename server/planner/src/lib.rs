@@ -22,7 +22,7 @@ mod cem;
 mod goal;
 pub mod metrics;
 
-pub use cem::{CemConfig, CemError, Plan, Scorer, plan};
+pub use cem::{CemConfig, CemError, Plan, Scorer, plan, plan_top};
 pub use goal::{
     GlyphSpec, GoalError, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal,
     validate_goal,

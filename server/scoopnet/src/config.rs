@@ -27,6 +27,14 @@ pub enum ConfigError {
 /// addr = "127.0.0.1:3000"
 /// site_root = "target/site"
 /// users_file = "users.toml"
+/// data_dir = "data"          # recordings/ and runs/ go here
+/// cells = 7
+/// fps = 30.0
+/// seed = 1
+/// record_live_depth_hz = 0.5
+/// allowed_origins = []       # beside the server's own
+/// session_hours = 12
+/// fault_injection = false
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -38,6 +46,67 @@ pub struct ServeConfig {
     pub site_root: PathBuf,
     /// Operator accounts (created with one random-password operator on a first start).
     pub users_file: PathBuf,
+    /// Recordings (`recordings/`) and run history (`runs/`).
+    pub data_dir: PathBuf,
+    /// Simulated cells (ignored when `--replay` gives recordings instead).
+    pub cells: u8,
+    /// Camera frames per second per cell.
+    pub fps: f64,
+    /// Seeds the simulated trays (cell n gets seed + n).
+    pub seed: u64,
+    /// Simulator settings (TOML, as `scoopnet sim config` prints); default: the built-in.
+    pub sim_config: Option<PathBuf>,
+    /// Live depth frames recorded per second per cell, beside every frame of a state estimate
+    /// (a 640 × 480 frame is about 0.3 MB compressed).
+    pub record_live_depth_hz: f64,
+    /// Origins, beside the server's own, allowed to make mutating requests and open `/ws`.
+    pub allowed_origins: Vec<String>,
+    /// Login sessions last this long.
+    pub session_hours: u64,
+    /// Lets operators make a cell panic (`POST /api/cells/N/fault`): for tests of the
+    /// supervisor only.
+    pub fault_injection: bool,
+    /// Recordings to run as cells instead of simulators (`--replay`).
+    pub replay: Vec<PathBuf>,
+}
+
+impl ServeConfig {
+    /// Checks ranges, naming the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.replay.is_empty() && !(1..=16).contains(&self.cells) {
+            return Err(format!(
+                "server.cells: must be in [1, 16], got {}",
+                self.cells
+            ));
+        }
+        if self.replay.len() > 16 {
+            return Err(format!(
+                "--replay: at most 16 files, got {}",
+                self.replay.len()
+            ));
+        }
+        if !(self.fps.is_finite() && (0.5..=120.0).contains(&self.fps)) {
+            return Err(format!(
+                "server.fps: must be in [0.5, 120], got {}",
+                self.fps
+            ));
+        }
+        if !(self.record_live_depth_hz.is_finite()
+            && (0.0..=30.0).contains(&self.record_live_depth_hz))
+        {
+            return Err(format!(
+                "server.record_live_depth_hz: must be in [0, 30], got {}",
+                self.record_live_depth_hz
+            ));
+        }
+        if !(1..=24 * 30).contains(&self.session_hours) {
+            return Err(format!(
+                "server.session_hours: must be in [1, 720], got {}",
+                self.session_hours
+            ));
+        }
+        Ok(())
+    }
 }
 
 impl Default for ServeConfig {
@@ -46,6 +115,16 @@ impl Default for ServeConfig {
             addr: SocketAddr::from(([127, 0, 0, 1], 3000)),
             site_root: PathBuf::from("target/site"),
             users_file: PathBuf::from("users.toml"),
+            data_dir: PathBuf::from("data"),
+            cells: 7,
+            fps: 30.0,
+            seed: 1,
+            sim_config: None,
+            record_live_depth_hz: 0.5,
+            allowed_origins: Vec::new(),
+            session_hours: 12,
+            fault_injection: false,
+            replay: Vec::new(),
         }
     }
 }

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use scoopnet::config::ConfigFile;
-use scoopnet::web::{self, WebState};
+use scoopnet::web;
 use scoopnet::{images, plan, sim_report};
 use scoopnet_planner::CemConfig;
 use scoopnet_world::{ActionBounds, Cell, SimConfig, SimRng, Simulator};
@@ -368,6 +368,12 @@ struct ServeArgs {
     /// the shipped weights in assets/models).
     #[arg(long, value_name = "DIR")]
     weights: Option<PathBuf>,
+    /// Run one cell per recording instead of the simulated cells (each file plays in a loop).
+    #[arg(long, value_name = "FILE", num_args = 1..)]
+    replay: Vec<PathBuf>,
+    /// Recordings and run history go here (default: the config's data_dir, `data`).
+    #[arg(long, value_name = "DIR")]
+    data_dir: Option<PathBuf>,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -439,6 +445,13 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     if let Some(site_root) = args.site_root {
         config.site_root = site_root;
     }
+    if let Some(data_dir) = args.data_dir {
+        config.data_dir = data_dir;
+    }
+    if !args.replay.is_empty() {
+        config.replay = args.replay;
+    }
+    config.validate().map_err(anyhow::Error::msg)?;
     if !config
         .site_root
         .join("pkg")
@@ -450,6 +463,11 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             "no browser bundle found; pages render but will not hydrate (run `make site`)"
         );
     }
+    let sim = match &config.sim_config {
+        Some(path) => SimConfig::from_toml_file(path)
+            .with_context(|| format!("server.sim_config {}", path.display()))?,
+        None => SimConfig::default(),
+    };
 
     let (users, first_password) = scoopnet::users::Users::ensure_initial(&config.users_file)?;
     if let Some(password) = first_password {
@@ -459,7 +477,7 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         );
     }
     tracing::info!(accounts = users.users.len(), "users loaded");
-    let hosted = plan::HostedModels::load(&SimConfig::default(), args.weights.as_deref(), 1);
+    let hosted = plan::HostedModels::load(&sim, args.weights.as_deref(), config.seed);
     if hosted.missing.is_empty() {
         tracing::info!(models = ?hosted.names(), "models loaded");
     } else {
@@ -471,26 +489,37 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             "serving without the nets above: run `scoopnet experiment --ship assets/models` or pass --weights"
         );
     }
+    let cells = if config.replay.is_empty() {
+        usize::from(config.cells)
+    } else {
+        config.replay.len()
+    };
+    let (models, missing) = hosted.into_model_set(cells);
     let runtime = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
     runtime.block_on(async move {
         let listener = tokio::net::TcpListener::bind(config.addr)
             .await
             .with_context(|| format!("binding {}", config.addr))?;
         let local_addr = listener.local_addr()?;
-        let state = WebState::new(&config);
-        let shutdown_state = state.clone();
+        let state = web::start(&config, sim, models, missing)?;
+        let fleet = state.fleet.clone();
         tracing::info!(
             boot_id = format!("{:016x}", state.boot_id()),
+            cells = fleet.cells.len(),
+            data = %config.data_dir.display(),
             "listening on http://{local_addr}"
         );
-        axum::serve(listener, web::router(state))
-            .with_graceful_shutdown(async move {
-                shutdown_signal().await;
-                tracing::info!("shutting down");
-                shutdown_state.begin_shutdown();
-            })
+        web::serve(listener, state, async {
+            shutdown_signal().await;
+            tracing::info!("shutting down: closing sockets, stopping runs, finishing recordings");
+        })
+        .await
+        .context("serving")?;
+        tokio::task::spawn_blocking(move || fleet.shutdown())
             .await
-            .context("serving")
+            .context("stopping the cells")?;
+        tracing::info!("stopped");
+        Ok(())
     })
 }
 

@@ -6,7 +6,10 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use scoopnet_models::nets::{Checkpoint, NetDynamics, NetKind, NetValue};
-use scoopnet_models::{Dynamics, Heuristic, Oracle, Value};
+use std::sync::Arc;
+
+use scoopnet_cells::ModelSet;
+use scoopnet_models::{BatchedDynamics, Dynamics, Heuristic, Oracle, Value};
 use scoopnet_planner::{CemConfig, PileSpec, Scorer, pile_goal, plan};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng, Simulator};
 use serde::Serialize;
@@ -224,6 +227,32 @@ impl HostedModels {
 
     pub fn names(&self) -> Vec<&'static str> {
         self.models.iter().map(|(m, _)| m.name()).collect()
+    }
+
+    /// The models as a cell runtime uses them, shared by `cells` cells: each net behind a
+    /// [`BatchedDynamics`], so that concurrent CEM requests from several cells share batches.
+    /// Also returns the missing nets' names and reasons.
+    pub fn into_model_set(self, cells: usize) -> (ModelSet, Vec<(String, String)>) {
+        let mut set = ModelSet {
+            dynamics: Vec::new(),
+            value: None,
+        };
+        for (choice, model) in self.models {
+            match model {
+                LoadedModel::Dynamics(m) if choice.is_net() => set
+                    .dynamics
+                    .push(Arc::new(BatchedDynamics::new(m, cells.max(1)))),
+                LoadedModel::Dynamics(m) => set.dynamics.push(Arc::from(m)),
+                LoadedModel::Value(v) => set.value = Some(Arc::from(v)),
+                LoadedModel::Random => {}
+            }
+        }
+        let missing = self
+            .missing
+            .into_iter()
+            .map(|(m, why)| (m.name().to_owned(), why))
+            .collect();
+        (set, missing)
     }
 }
 

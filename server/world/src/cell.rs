@@ -46,3 +46,26 @@ pub trait Cell: Send {
     /// Puts the tray back to the start of an episode (a person does it on a real cell).
     fn reset_episode(&mut self) -> Result<(), CellError>;
 }
+
+/// A boxed cell is a cell, so a runtime can hold simulators, replays and real arms alike.
+impl<C: Cell + ?Sized> Cell for Box<C> {
+    fn calibration(&self) -> CameraCalibration {
+        (**self).calibration()
+    }
+
+    fn tray_config(&self) -> TrayConfig {
+        (**self).tray_config()
+    }
+
+    fn execute(&mut self, action: &ScoopDump) -> Result<Executed, CellError> {
+        (**self).execute(action)
+    }
+
+    fn depth_frame(&mut self) -> Result<DepthFrame, CellError> {
+        (**self).depth_frame()
+    }
+
+    fn reset_episode(&mut self) -> Result<(), CellError> {
+        (**self).reset_episode()
+    }
+}

@@ -1,0 +1,335 @@
+//! Logins, sessions, roles, the Origin check and the login rate limit.
+//!
+//! A login sets `scoopnet_session`, an HttpOnly, SameSite=Strict cookie holding a random
+//! 256-bit token; the server keeps the token's account and role in memory (a restart logs
+//! everyone out). [`Viewer`] and [`Operator`] are extractors: a handler that takes one refuses
+//! requests without a session (401) or with too small a role (403).
+
+use std::collections::{HashMap, VecDeque};
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use app::wire::{LoginRequest, Me, Role};
+use axum::extract::{ConnectInfo, FromRequest, FromRequestParts, Request, State};
+use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, header, request::Parts};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+
+use super::WebState;
+use super::error::{ApiFailure, Body};
+use crate::users::Users;
+
+/// The session cookie's name.
+pub const SESSION_COOKIE: &str = "scoopnet_session";
+
+/// Failed logins allowed per account name in [`LOGIN_WINDOW`].
+pub const LOGIN_FAILURES_PER_ACCOUNT: usize = 5;
+/// Failed logins allowed per client address in [`LOGIN_WINDOW`] (several people may share one).
+pub const LOGIN_FAILURES_PER_ADDRESS: usize = 20;
+pub const LOGIN_WINDOW: Duration = Duration::from_secs(60);
+
+#[derive(Debug, Clone)]
+struct Session {
+    user: String,
+    role: Role,
+    expires: Instant,
+}
+
+/// Logged-in sessions by token.
+pub struct Sessions {
+    map: Mutex<HashMap<String, Session>>,
+    ttl: Duration,
+}
+
+impl Sessions {
+    pub fn new(ttl: Duration) -> Self {
+        Self {
+            map: Mutex::new(HashMap::new()),
+            ttl,
+        }
+    }
+
+    fn create(&self, user: String, role: Role) -> anyhow::Result<String> {
+        let mut bytes = [0u8; 32];
+        getrandom::fill(&mut bytes).map_err(|e| anyhow::anyhow!("no randomness: {e}"))?;
+        let token: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+        let mut map = self.map.lock().expect("sessions");
+        let now = Instant::now();
+        map.retain(|_, s| s.expires > now);
+        map.insert(
+            token.clone(),
+            Session {
+                user,
+                role,
+                expires: now + self.ttl,
+            },
+        );
+        Ok(token)
+    }
+
+    fn get(&self, token: &str) -> Option<Session> {
+        let map = self.map.lock().expect("sessions");
+        map.get(token)
+            .filter(|s| s.expires > Instant::now())
+            .cloned()
+    }
+
+    fn remove(&self, token: &str) {
+        self.map.lock().expect("sessions").remove(token);
+    }
+
+    fn ttl(&self) -> Duration {
+        self.ttl
+    }
+}
+
+/// Sliding-window counts of failed logins, by client address and by account name.
+#[derive(Default)]
+pub struct LoginLimiter {
+    failures: Mutex<HashMap<String, VecDeque<Instant>>>,
+}
+
+impl LoginLimiter {
+    /// `Err(seconds to wait)` when any key is over its allowance.
+    fn check(&self, keys: &[(String, usize)]) -> Result<(), u64> {
+        let mut map = self.failures.lock().expect("login limiter");
+        let now = Instant::now();
+        let mut wait = 0;
+        for (key, allowed) in keys {
+            if let Some(times) = map.get_mut(key) {
+                while times.front().is_some_and(|t| now - *t > LOGIN_WINDOW) {
+                    times.pop_front();
+                }
+                if times.len() >= *allowed {
+                    let oldest = *times.front().expect("non-empty");
+                    let left = LOGIN_WINDOW.saturating_sub(now - oldest);
+                    wait = wait.max(left.as_secs().max(1));
+                }
+            }
+        }
+        map.retain(|_, times| !times.is_empty());
+        if wait > 0 { Err(wait) } else { Ok(()) }
+    }
+
+    fn fail(&self, keys: &[(String, usize)]) {
+        let mut map = self.failures.lock().expect("login limiter");
+        for (key, _) in keys {
+            map.entry(key.clone())
+                .or_default()
+                .push_back(Instant::now());
+        }
+    }
+}
+
+/// A logged-in account of either role.
+#[derive(Debug, Clone)]
+pub struct Viewer {
+    pub user: String,
+    pub role: Role,
+}
+
+/// A logged-in operator.
+#[derive(Debug, Clone)]
+pub struct Operator {
+    pub user: String,
+}
+
+fn session_token(headers: &HeaderMap) -> Option<String> {
+    headers
+        .get_all(header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(';'))
+        .filter_map(|pair| pair.trim().split_once('='))
+        .find(|(name, _)| *name == SESSION_COOKIE)
+        .map(|(_, value)| value.to_owned())
+}
+
+impl FromRequestParts<WebState> for Viewer {
+    type Rejection = ApiFailure;
+
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &WebState,
+    ) -> Result<Self, Self::Rejection> {
+        let session = session_token(&parts.headers)
+            .and_then(|token| state.sessions.get(&token))
+            .ok_or_else(|| {
+                ApiFailure::new(StatusCode::UNAUTHORIZED, Some("session"), "log in first")
+            })?;
+        Ok(Viewer {
+            user: session.user,
+            role: session.role,
+        })
+    }
+}
+
+impl FromRequestParts<WebState> for Operator {
+    type Rejection = ApiFailure;
+
+    async fn from_request_parts(
+        parts: &mut Parts,
+        state: &WebState,
+    ) -> Result<Self, Self::Rejection> {
+        let viewer = Viewer::from_request_parts(parts, state).await?;
+        if viewer.role != Role::Operator {
+            tracing::warn!(target: "audit", user = viewer.user, path = %parts.uri.path(), "refused: operator role needed");
+            return Err(ApiFailure::new(
+                StatusCode::FORBIDDEN,
+                Some("role"),
+                format!("{} is a viewer: this needs the operator role", viewer.user),
+            ));
+        }
+        Ok(Operator { user: viewer.user })
+    }
+}
+
+fn client_ip(parts_ext: &axum::http::Extensions) -> Option<IpAddr> {
+    parts_ext
+        .get::<ConnectInfo<SocketAddr>>()
+        .map(|ConnectInfo(addr)| addr.ip())
+}
+
+fn session_cookie(token: &str, max_age: Duration) -> HeaderValue {
+    HeaderValue::from_str(&format!(
+        "{SESSION_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={}",
+        max_age.as_secs()
+    ))
+    .expect("a cookie of hex and ascii")
+}
+
+/// `POST /api/login`: checks the password against the users file (re-read each time, so
+/// `scoopnet users add` takes effect at once) and sets the session cookie.
+pub async fn login(
+    State(state): State<WebState>,
+    request: Request,
+) -> Result<Response, ApiFailure> {
+    let ip = client_ip(request.extensions());
+    let Body(body) = Body::<LoginRequest>::from_request(request, &state).await?;
+    let keys = [
+        (
+            format!("ip:{}", ip.map(|ip| ip.to_string()).unwrap_or_default()),
+            LOGIN_FAILURES_PER_ADDRESS,
+        ),
+        (
+            format!("user:{}", body.username),
+            LOGIN_FAILURES_PER_ACCOUNT,
+        ),
+    ];
+    if let Err(wait_s) = state.login_limiter.check(&keys) {
+        tracing::warn!(target: "audit", user = body.username, ?ip, "login refused: too many failures");
+        let mut response = ApiFailure::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            Some("username"),
+            format!("too many failed logins; try again in {wait_s} s"),
+        )
+        .into_response();
+        response
+            .headers_mut()
+            .insert(header::RETRY_AFTER, HeaderValue::from(wait_s));
+        return Ok(response);
+    }
+    let users_file: PathBuf = state.config.users_file.clone();
+    let (name, password) = (body.username.clone(), body.password);
+    // Argon2 costs tens of milliseconds: off the async runtime.
+    let verified = tokio::task::spawn_blocking(move || {
+        Users::load(&users_file).map(|users| users.and_then(|u| u.verify(&name, &password)))
+    })
+    .await
+    .map_err(|e| ApiFailure::internal(format!("login check: {e}")))?
+    .map_err(|e| ApiFailure::internal(format!("reading the users file: {e:#}")))?;
+    let Some(role) = verified else {
+        state.login_limiter.fail(&keys);
+        tracing::warn!(target: "audit", user = body.username, ?ip, "login failed");
+        return Err(ApiFailure::new(
+            StatusCode::UNAUTHORIZED,
+            Some("password"),
+            "wrong username or password",
+        ));
+    };
+    let role = Role::from(role);
+    let token = state
+        .sessions
+        .create(body.username.clone(), role)
+        .map_err(|e| ApiFailure::internal(e.to_string()))?;
+    tracing::info!(target: "audit", user = body.username, ?role, ?ip, "logged in");
+    let mut response = axum::Json(Me {
+        user: body.username,
+        role,
+    })
+    .into_response();
+    response.headers_mut().insert(
+        header::SET_COOKIE,
+        session_cookie(&token, state.sessions.ttl()),
+    );
+    Ok(response)
+}
+
+/// `POST /api/logout`: ends the session and clears the cookie.
+pub async fn logout(State(state): State<WebState>, headers: HeaderMap) -> Response {
+    if let Some(token) = session_token(&headers) {
+        state.sessions.remove(&token);
+    }
+    let mut response = StatusCode::NO_CONTENT.into_response();
+    response
+        .headers_mut()
+        .insert(header::SET_COOKIE, session_cookie("", Duration::ZERO));
+    response
+}
+
+/// `GET /api/me`.
+pub async fn me(viewer: Viewer) -> axum::Json<Me> {
+    axum::Json(Me {
+        user: viewer.user,
+        role: viewer.role,
+    })
+}
+
+impl From<crate::users::Role> for Role {
+    fn from(role: crate::users::Role) -> Self {
+        match role {
+            crate::users::Role::Viewer => Role::Viewer,
+            crate::users::Role::Operator => Role::Operator,
+        }
+    }
+}
+
+/// Refuses mutating requests and websocket upgrades whose `Origin` is neither this server
+/// nor one of `allowed_origins`. (Requests without an Origin come from non-browser clients,
+/// which cannot be made to send someone else's cookie.)
+pub async fn check_origin(State(state): State<WebState>, request: Request, next: Next) -> Response {
+    let upgrade = request
+        .headers()
+        .get(header::UPGRADE)
+        .is_some_and(|v| v.as_bytes().eq_ignore_ascii_case(b"websocket"));
+    let safe = matches!(
+        *request.method(),
+        Method::GET | Method::HEAD | Method::OPTIONS
+    );
+    if safe && !upgrade {
+        return next.run(request).await;
+    }
+    if let Some(origin) = request.headers().get(header::ORIGIN) {
+        let origin = origin.to_str().unwrap_or("");
+        let host = request
+            .headers()
+            .get(header::HOST)
+            .and_then(|h| h.to_str().ok())
+            .unwrap_or("");
+        let own = [format!("http://{host}"), format!("https://{host}")];
+        let allowed = own.iter().any(|o| o == origin)
+            || state.config.allowed_origins.iter().any(|o| o == origin);
+        if !allowed {
+            tracing::warn!(target: "audit", origin, path = %request.uri().path(), "cross-origin request refused");
+            return ApiFailure::new(
+                StatusCode::FORBIDDEN,
+                Some("origin"),
+                format!("cross-origin request from {origin} refused"),
+            )
+            .into_response();
+        }
+    }
+    next.run(request).await
+}
