@@ -22,7 +22,7 @@ pub enum ServerMessage {
     /// Sent first on every socket: who is logged in and how many cells there are.
     Hello(Hello),
     /// A subscribed cell's state changed (status, goal, run progress, last action).
-    Cell(CellInfo),
+    Cell(Box<CellInfo>),
     /// A message from the browser was refused; the socket stays open.
     Error { message: String },
 }

@@ -1,8 +1,16 @@
 // Starts and stops a real `scoopnet serve` process on a free loopback port.
 //
 // The Makefile passes the binary and the built site in SCOOPNET_BIN and SCOOPNET_SITE_ROOT.
-import { ChildProcess, spawn } from 'node:child_process';
+import { ChildProcess, spawn, spawnSync } from 'node:child_process';
+import fs from 'node:fs';
 import net from 'node:net';
+import os from 'node:os';
+import path from 'node:path';
+import type { Page } from '@playwright/test';
+
+/** The accounts every test server has. */
+export const OPERATOR = { username: 'e2e-operator', password: 'operator password 1' };
+export const VIEWER = { username: 'e2e-viewer', password: 'viewer password 1' };
 
 export async function freePort(): Promise<number> {
   return new Promise((resolve, reject) => {
@@ -22,8 +30,35 @@ export async function freePort(): Promise<number> {
 export class ScoopnetServer {
   private child: ChildProcess | null = null;
   private log = '';
+  /** Scratch folder: users file, config, recordings, run history, sessions. */
+  readonly dir = fs.mkdtempSync(path.join(os.tmpdir(), 'scoopnet-e2e-'));
 
   constructor(readonly port: number) {}
+
+  /** Logs the page's browser context in (the cookie then rides on every request and /ws). */
+  async login(page: Page, account = OPERATOR): Promise<void> {
+    const response = await page.request.post(`${this.url}/api/login`, {
+      data: account,
+      headers: { origin: this.url },
+    });
+    if (!response.ok()) throw new Error(`login as ${account.username}: ${response.status()} ${await response.text()}`);
+  }
+
+  private prepare(bin: string): string {
+    const users = path.join(this.dir, 'users.toml');
+    for (const [account, role] of [[OPERATOR, 'operator'], [VIEWER, 'viewer']] as const) {
+      const added = spawnSync(bin, ['users', 'add', account.username, '--role', role, '--replace', '--file', users], {
+        input: `${account.password}\n`,
+      });
+      if (added.status !== 0) throw new Error(`users add: ${added.stderr}`);
+    }
+    const config = path.join(this.dir, 'serve.toml');
+    fs.writeFileSync(
+      config,
+      `[server]\nusers_file = ${JSON.stringify(users)}\ndata_dir = ${JSON.stringify(path.join(this.dir, 'data'))}\n`,
+    );
+    return config;
+  }
 
   get url(): string {
     return `http://127.0.0.1:${this.port}`;
@@ -41,7 +76,8 @@ export class ScoopnetServer {
     if (!bin || !siteRoot) {
       throw new Error('SCOOPNET_BIN and SCOOPNET_SITE_ROOT must be set (run the tests with `make test`)');
     }
-    const child = spawn(bin, ['serve', '--addr', `127.0.0.1:${this.port}`, '--site-root', siteRoot], {
+    const config = this.prepare(bin);
+    const child = spawn(bin, ['serve', '--config', config, '--addr', `127.0.0.1:${this.port}`, '--site-root', siteRoot], {
       stdio: ['ignore', 'pipe', 'pipe'],
       env: { ...process.env, RUST_LOG: 'info' },
     });

@@ -30,6 +30,7 @@ test('the shell is rendered on the server, before any script runs', async ({ bro
 test('the page hydrates: client-side interactions work', async ({ page }) => {
   const errors: string[] = [];
   page.on('pageerror', (error) => errors.push(String(error)));
+  await server.login(page);
   await page.goto(`${server.url}/`);
   const shell = page.locator('.shell');
   await expect(shell).toHaveAttribute('data-theme', 'light');
@@ -50,6 +51,7 @@ test('the page hydrates: client-side interactions work', async ({ page }) => {
 });
 
 test('heartbeats arrive over the websocket', async ({ page }) => {
+  await server.login(page);
   await page.goto(`${server.url}/cells`);
   await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
   const beat = page.locator('#last-heartbeat');
@@ -61,6 +63,7 @@ test('heartbeats arrive over the websocket', async ({ page }) => {
 });
 
 test('the client reconnects by itself after the server restarts', async ({ page }) => {
+  await server.login(page);
   await page.goto(`${server.url}/cells`);
   const indicator = page.locator('.conn');
   await expect(indicator).toHaveAttribute('data-state', 'connected');

@@ -1,19 +1,18 @@
 //! Helpers for scoopnet's headless cross-crate tests: start the real server on a free port
 //! (cells from replayed fixture recordings, or small simulated trays), log in, and talk to it
-//! over real TCP: a minimal HTTP/1.1 client and websocket connections with the session cookie.
+//! over real TCP with [`scoopnet::client`].
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Duration;
 
+pub use scoopnet::client::{HttpResponse, Socket};
 use scoopnet::config::ServeConfig;
 use scoopnet::users::{Role, Users};
 use scoopnet::web::{self, WebState};
 use scoopnet_cells::ModelSet;
 use scoopnet_models::{Heuristic, Oracle};
 use scoopnet_world::SimConfig;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 /// The operator account every test server has.
 pub const OPERATOR: (&str, &str) = ("ada", "analytical engine");
@@ -126,11 +125,9 @@ impl TestServer {
 
     /// Logs in and returns the session cookie (`name=value`).
     pub async fn login(&self, (user, password): (&str, &str)) -> String {
-        let body = serde_json::json!({ "username": user, "password": password }).to_string();
-        let response = self.request("POST", "/api/login", None, Some(&body)).await;
-        assert_eq!(response.status, 200, "login as {user}: {}", response.text());
-        let cookie = response.header("set-cookie").expect("a session cookie");
-        cookie.split(';').next().unwrap().to_owned()
+        scoopnet::client::login(self.addr, user, password)
+            .await
+            .expect("login")
     }
 
     /// One HTTP request over a fresh connection, with this server's own Origin on requests
@@ -151,6 +148,15 @@ impl TestServer {
             headers.push(("origin", &origin));
         }
         http(self.addr, method, path, &headers, body.map(str::as_bytes)).await
+    }
+
+    /// Opens `/ws` with an optional session cookie and Origin header.
+    pub async fn ws(
+        &self,
+        cookie: Option<&str>,
+        origin: Option<&str>,
+    ) -> Result<Socket, tokio_tungstenite::tungstenite::Error> {
+        scoopnet::client::websocket(self.addr, cookie, origin).await
     }
 
     /// GET with a session.
@@ -187,34 +193,7 @@ impl Drop for TestServer {
     }
 }
 
-/// A complete HTTP response.
-#[derive(Debug)]
-pub struct HttpResponse {
-    pub status: u16,
-    pub headers: Vec<(String, String)>,
-    pub body: Vec<u8>,
-}
-
-impl HttpResponse {
-    pub fn header(&self, name: &str) -> Option<&str> {
-        self.headers
-            .iter()
-            .find(|(n, _)| n.eq_ignore_ascii_case(name))
-            .map(|(_, v)| v.as_str())
-    }
-
-    pub fn text(&self) -> String {
-        String::from_utf8_lossy(&self.body).into_owned()
-    }
-
-    pub fn json(&self) -> serde_json::Value {
-        serde_json::from_slice(&self.body)
-            .unwrap_or_else(|e| panic!("not JSON ({e}): {}", self.text()))
-    }
-}
-
-/// A minimal HTTP/1.1 client: one request per connection (`Connection: close`), bodies with
-/// Content-Length or chunked.
+/// One HTTP request (panics if the server does not answer).
 pub async fn http(
     addr: SocketAddr,
     method: &str,
@@ -222,102 +201,7 @@ pub async fn http(
     headers: &[(&str, &str)],
     body: Option<&[u8]>,
 ) -> HttpResponse {
-    let mut stream = tokio::net::TcpStream::connect(addr).await.expect("connect");
-    let mut request = format!("{method} {path} HTTP/1.1\r\nhost: {addr}\r\nconnection: close\r\n");
-    for (name, value) in headers {
-        request.push_str(&format!("{name}: {value}\r\n"));
-    }
-    if let Some(body) = body {
-        request.push_str(&format!(
-            "content-type: application/json\r\ncontent-length: {}\r\n",
-            body.len()
-        ));
-    }
-    request.push_str("\r\n");
-    stream.write_all(request.as_bytes()).await.expect("write");
-    if let Some(body) = body {
-        // A server may answer (413) before reading a large body; that is not our error.
-        let _ = stream.write_all(body).await;
-    }
-    let mut raw = Vec::new();
-    let read = tokio::time::timeout(Duration::from_secs(60), stream.read_to_end(&mut raw)).await;
-    if let Ok(Err(e)) = read {
-        // A reset after the response arrived (body refused early) still leaves the answer.
-        assert!(!raw.is_empty(), "reading the response: {e}");
-    }
-    let split = raw
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .expect("a complete header");
-    let head = String::from_utf8_lossy(&raw[..split]).into_owned();
-    let mut lines = head.split("\r\n");
-    let status = lines
-        .next()
-        .unwrap()
-        .split(' ')
-        .nth(1)
-        .unwrap()
-        .parse()
-        .unwrap();
-    let headers: Vec<(String, String)> = lines
-        .filter_map(|l| l.split_once(':'))
-        .map(|(n, v)| (n.trim().to_owned(), v.trim().to_owned()))
-        .collect();
-    let mut body = raw[split + 4..].to_vec();
-    let chunked = headers
-        .iter()
-        .any(|(n, v)| n.eq_ignore_ascii_case("transfer-encoding") && v.contains("chunked"));
-    if chunked {
-        body = dechunk(&body);
-    }
-    HttpResponse {
-        status,
-        headers,
-        body,
-    }
-}
-
-fn dechunk(mut data: &[u8]) -> Vec<u8> {
-    let mut out = Vec::new();
-    loop {
-        let Some(end) = data.windows(2).position(|w| w == b"\r\n") else {
-            return out;
-        };
-        let size =
-            usize::from_str_radix(String::from_utf8_lossy(&data[..end]).trim(), 16).unwrap_or(0);
-        if size == 0 {
-            return out;
-        }
-        out.extend_from_slice(&data[end + 2..end + 2 + size]);
-        data = &data[end + 2 + size + 2..];
-    }
-}
-
-/// A websocket to the server.
-pub type Socket =
-    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
-
-impl TestServer {
-    /// Opens `/ws` with an optional session cookie and Origin header.
-    pub async fn ws(
-        &self,
-        cookie: Option<&str>,
-        origin: Option<&str>,
-    ) -> Result<Socket, tokio_tungstenite::tungstenite::Error> {
-        use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-        let mut request = self.ws_url().into_client_request()?;
-        if let Some(cookie) = cookie {
-            request
-                .headers_mut()
-                .insert("cookie", cookie.parse().expect("cookie header"));
-        }
-        if let Some(origin) = origin {
-            request
-                .headers_mut()
-                .insert("origin", origin.parse().expect("origin header"));
-        }
-        tokio_tungstenite::connect_async(request)
-            .await
-            .map(|(socket, _)| socket)
-    }
+    scoopnet::client::http(addr, method, path, headers, body)
+        .await
+        .expect("an HTTP answer")
 }

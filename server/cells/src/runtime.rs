@@ -42,7 +42,7 @@ use crate::status::{CellEventKind, CellStatus, TransitionError};
 #[derive(Debug, Clone)]
 pub enum CellSource {
     /// A simulated tray and camera.
-    Simulated { config: SimConfig, seed: u64 },
+    Simulated { config: Box<SimConfig>, seed: u64 },
     /// A recording, played back in a loop at the runtime's frame rate. It can be previewed but
     /// not acted on.
     Replay { path: PathBuf, cell: Option<u32> },
@@ -52,8 +52,8 @@ impl CellSource {
     fn open(&self) -> Result<(Box<dyn Cell>, SimConfig), String> {
         match self {
             CellSource::Simulated { config, seed } => Ok((
-                Box::new(Simulator::new(config.clone(), *seed)),
-                config.clone(),
+                Box::new(Simulator::new((**config).clone(), *seed)),
+                (**config).clone(),
             )),
             CellSource::Replay { path, cell } => {
                 let replay = ReplayCell::open(path, *cell, Pacing::AsFastAsPossible)
@@ -775,7 +775,7 @@ impl<'s> Worker<'s> {
         let (jobs, job_rx) = mpsc::channel();
         let (result_tx, results) = mpsc::channel();
         let models = sup.models.clone();
-        let planner_bounds = bounds.clone();
+        let planner_bounds = bounds;
         let planner = std::thread::Builder::new()
             .name(format!("cell{}-planner", sup.cell))
             .spawn(move || run_planner(models, planner_bounds, job_rx, result_tx))
@@ -1346,4 +1346,33 @@ pub fn recordings_in(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
     };
     files.sort();
     Ok(files)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn depth_previews_subsample_to_the_width_limit() {
+        let frame = DepthFrame {
+            timestamp_ns: 0,
+            width_px: 640,
+            height_px: 480,
+            depth_mm: (0..640 * 480).map(|k| (k % 640) as u16).collect(),
+        };
+        let preview = DepthPreview::of(&frame, 160);
+        assert_eq!((preview.width, preview.height), (160, 120));
+        assert_eq!(preview.mm.len(), 160 * 120);
+        // Every 4th column of every 4th row.
+        assert_eq!(&preview.mm[..3], &[0, 4, 8]);
+        assert_eq!(preview.mm[160], 0);
+        let odd = DepthFrame {
+            width_px: 5,
+            height_px: 3,
+            depth_mm: vec![1; 15],
+            ..frame
+        };
+        let small = DepthPreview::of(&odd, 2);
+        assert_eq!((small.width, small.height), (2, 1));
+    }
 }

@@ -243,6 +243,44 @@ mod tests {
     }
 
     #[test]
+    fn plan_top_keeps_the_best_distinct_candidates_and_picks_what_plan_picks() {
+        let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
+        let model = Heuristic::new(&config);
+        let cem = CemConfig::with_candidates(48);
+        let rng = || SimRng::seed_from_u64(11);
+        let one = plan(
+            &state,
+            &goal,
+            Scorer::Dynamics(&model),
+            &bounds,
+            &cem,
+            &mut rng(),
+        )
+        .unwrap();
+        let top = plan_top(
+            &state,
+            &goal,
+            Scorer::Dynamics(&model),
+            &bounds,
+            &cem,
+            &mut rng(),
+            5,
+        )
+        .unwrap();
+        assert_eq!(
+            one.action, top.action,
+            "keeping more does not change the search"
+        );
+        assert_eq!(one.top, vec![(one.action, one.score_mm)]);
+        assert_eq!(top.top.len(), 5);
+        assert_eq!(top.top[0], (top.action, top.score_mm));
+        assert!(top.top.windows(2).all(|w| w[0].1 <= w[1].1), "best first");
+        for (k, (a, _)) in top.top.iter().enumerate() {
+            assert!(top.top[k + 1..].iter().all(|(b, _)| b != a), "distinct");
+        }
+    }
+
+    #[test]
     fn cem_never_proposes_out_of_bounds_actions_and_batches_each_iteration() {
         let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
         let spy = Spy {

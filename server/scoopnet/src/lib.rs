@@ -13,10 +13,12 @@
 //! ```
 
 pub mod bench;
+pub mod client;
 pub mod config;
 pub mod experiment;
 pub mod goals;
 pub mod images;
+pub mod load;
 pub mod plan;
 pub mod record;
 pub mod sim_report;
@@ -24,3 +26,19 @@ pub mod tradeoff;
 pub mod train;
 pub mod users;
 pub mod web;
+
+/// A progress bar for long CLI work; `{msg}` may be replaced as the work goes (e.g. with the
+/// current loss).
+pub fn progress_bar(
+    len: u64,
+    message: impl Into<std::borrow::Cow<'static, str>>,
+) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} ({per_sec}, ETA {eta})",
+        )
+        .expect("valid template"),
+    );
+    bar.set_message(message);
+    bar
+}

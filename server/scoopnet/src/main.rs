@@ -9,8 +9,8 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use scoopnet::config::ConfigFile;
-use scoopnet::web;
 use scoopnet::{images, plan, sim_report};
+use scoopnet::{progress_bar, web};
 use scoopnet_planner::CemConfig;
 use scoopnet_world::{ActionBounds, Cell, SimConfig, SimRng, Simulator};
 use tracing_subscriber::EnvFilter;
@@ -53,6 +53,12 @@ enum Command {
         #[arg(long, conflicts_with = "tradeoff")]
         cells: Option<usize>,
     },
+    /// Load-test the server on loopback: start `scoopnet serve` with simulated cells, connect
+    /// websocket viewers that subscribe to every cell, and report frames per second, capture-to-
+    /// arrival latency (p50/p90/p99), each cell's frame rate and longest gap, and the server's
+    /// CPU and memory; then stop it with SIGTERM. Bounded: it ends after the warm-up and
+    /// `--seconds`.
+    Load(LoadArgs),
     /// The simulated cell: print its configuration, measure it, render it.
     Sim {
         #[command(subcommand)]
@@ -354,6 +360,26 @@ impl SimArgs {
 }
 
 #[derive(Debug, clap::Args)]
+struct LoadArgs {
+    /// Simulated cells the server runs.
+    #[arg(long, default_value_t = 7)]
+    cells: u8,
+    /// Websocket viewers, each subscribed to every cell.
+    #[arg(long, default_value_t = 50)]
+    viewers: usize,
+    /// Measured seconds, after a 5 s warm-up.
+    #[arg(long, default_value_t = 60.0)]
+    seconds: f64,
+    /// Scratch folder for the server's users file, recordings and run history (default: a
+    /// fresh temporary folder, removed afterwards).
+    #[arg(long, value_name = "DIR")]
+    dir: Option<PathBuf>,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// TOML configuration file; its `[server]` table sets the defaults for the flags below.
     #[arg(long, value_name = "FILE")]
@@ -388,6 +414,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => serve(args),
         Command::Sim { command } => sim(command),
+        Command::Load(args) => load(args),
         Command::Record { command } => record(command),
         Command::Collect(args) => collect(args),
         Command::Train(args) => train(args),
@@ -938,19 +965,26 @@ fn record(command: RecordCommand) -> anyhow::Result<()> {
     }
 }
 
-fn progress_bar(
-    len: u64,
-    message: impl Into<std::borrow::Cow<'static, str>>,
-) -> indicatif::ProgressBar {
-    // `{msg}` may be replaced as the work goes (e.g. with the current loss).
-    let bar = indicatif::ProgressBar::new(len).with_style(
-        indicatif::ProgressStyle::with_template(
-            "{msg} [{bar:30}] {pos}/{len} ({per_sec}, ETA {eta})",
-        )
-        .expect("valid template"),
-    );
-    bar.set_message(message);
-    bar
+fn load(args: LoadArgs) -> anyhow::Result<()> {
+    let spec = scoopnet::load::LoadSpec {
+        cells: args.cells,
+        viewers: args.viewers,
+        seconds: args.seconds,
+        ..Default::default()
+    };
+    let (dir, temporary) = match args.dir {
+        Some(dir) => (dir, false),
+        None => (
+            std::env::temp_dir().join(format!("scoopnet-load-{}", std::process::id())),
+            true,
+        ),
+    };
+    let runtime = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
+    let report = runtime.block_on(scoopnet::load::run(&spec, &dir));
+    if temporary {
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+    print_report(&report?, args.json)
 }
 
 fn print_report(report: &impl serde::Serialize, json: bool) -> anyhow::Result<()> {

@@ -95,7 +95,7 @@ pub async fn goal(
 /// The tray config goals are checked against: the cell's own tray.
 fn cell_config(served: &ServedCell, base: &SimConfig) -> SimConfig {
     match served.handle.source() {
-        scoopnet_cells::CellSource::Simulated { config, .. } => config.clone(),
+        scoopnet_cells::CellSource::Simulated { config, .. } => (**config).clone(),
         scoopnet_cells::CellSource::Replay { .. } => base.clone(),
     }
 }

@@ -1,15 +1,17 @@
 //! Logins, sessions, roles, the Origin check and the login rate limit.
 //!
 //! A login sets `scoopnet_session`, an HttpOnly, SameSite=Strict cookie holding a random
-//! 256-bit token; the server keeps the token's account and role in memory (a restart logs
-//! everyone out). [`Viewer`] and [`Operator`] are extractors: a handler that takes one refuses
+//! 256-bit token; the server keeps the token's account, role and expiry in
+//! `data_dir/sessions.json` (mode 0600), so a restart keeps everyone logged in. [`Viewer`] and [`Operator`] are extractors: a handler that takes one refuses
 //! requests without a session (401) or with too small a role (403).
 
 use std::collections::{HashMap, VecDeque};
 use std::net::{IpAddr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use serde::{Deserialize, Serialize};
 
 use app::wire::{LoginRequest, Me, Role};
 use axum::extract::{ConnectInfo, FromRequest, FromRequestParts, Request, State};
@@ -30,24 +32,62 @@ pub const LOGIN_FAILURES_PER_ACCOUNT: usize = 5;
 pub const LOGIN_FAILURES_PER_ADDRESS: usize = 20;
 pub const LOGIN_WINDOW: Duration = Duration::from_secs(60);
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct Session {
     user: String,
     role: Role,
-    expires: Instant,
+    /// Seconds since the Unix epoch.
+    expires_unix_s: u64,
 }
 
-/// Logged-in sessions by token.
+fn now_unix_s() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
+}
+
+/// Logged-in sessions by token, kept in `data_dir/sessions.json` (mode 0600) so that a server
+/// restart does not log everyone out.
 pub struct Sessions {
     map: Mutex<HashMap<String, Session>>,
     ttl: Duration,
+    file: Option<PathBuf>,
 }
 
 impl Sessions {
-    pub fn new(ttl: Duration) -> Self {
+    /// Sessions saved in `file` (read now, dropping expired ones), or in memory only.
+    pub fn open(file: Option<PathBuf>, ttl: Duration) -> Self {
+        let mut map: HashMap<String, Session> = file
+            .as_ref()
+            .and_then(|f| std::fs::read_to_string(f).ok())
+            .and_then(|text| serde_json::from_str(&text).ok())
+            .unwrap_or_default();
+        let now = now_unix_s();
+        map.retain(|_, s| s.expires_unix_s > now);
         Self {
-            map: Mutex::new(HashMap::new()),
+            map: Mutex::new(map),
             ttl,
+            file,
+        }
+    }
+
+    fn save(&self, map: &HashMap<String, Session>) {
+        let Some(file) = &self.file else { return };
+        let write = || -> std::io::Result<()> {
+            if let Some(dir) = file.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            let tmp = file.with_extension("json.tmp");
+            std::fs::write(&tmp, serde_json::to_vec(map).expect("sessions serialise"))?;
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::PermissionsExt as _;
+                std::fs::set_permissions(&tmp, std::fs::Permissions::from_mode(0o600))?;
+            }
+            std::fs::rename(&tmp, file)
+        };
+        if let Err(e) = write() {
+            tracing::error!(file = %file.display(), "saving sessions: {e}");
         }
     }
 
@@ -56,28 +96,32 @@ impl Sessions {
         getrandom::fill(&mut bytes).map_err(|e| anyhow::anyhow!("no randomness: {e}"))?;
         let token: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
         let mut map = self.map.lock().expect("sessions");
-        let now = Instant::now();
-        map.retain(|_, s| s.expires > now);
+        let now = now_unix_s();
+        map.retain(|_, s| s.expires_unix_s > now);
         map.insert(
             token.clone(),
             Session {
                 user,
                 role,
-                expires: now + self.ttl,
+                expires_unix_s: now + self.ttl.as_secs(),
             },
         );
+        self.save(&map);
         Ok(token)
     }
 
     fn get(&self, token: &str) -> Option<Session> {
         let map = self.map.lock().expect("sessions");
         map.get(token)
-            .filter(|s| s.expires > Instant::now())
+            .filter(|s| s.expires_unix_s > now_unix_s())
             .cloned()
     }
 
     fn remove(&self, token: &str) {
-        self.map.lock().expect("sessions").remove(token);
+        let mut map = self.map.lock().expect("sessions");
+        if map.remove(token).is_some() {
+            self.save(&map);
+        }
     }
 
     fn ttl(&self) -> Duration {
@@ -332,4 +376,63 @@ pub async fn check_origin(State(state): State<WebState>, request: Request, next:
         }
     }
     next.run(request).await
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sessions_survive_a_reopen_and_expire() {
+        let dir = std::env::temp_dir().join(format!("scoopnet-sessions-{}", std::process::id()));
+        let file = dir.join("sessions.json");
+        let _ = std::fs::remove_dir_all(&dir);
+        let sessions = Sessions::open(Some(file.clone()), Duration::from_secs(3600));
+        let token = sessions.create("ada".into(), Role::Operator).unwrap();
+        assert_eq!(token.len(), 64);
+        let reopened = Sessions::open(Some(file.clone()), Duration::from_secs(3600));
+        let session = reopened.get(&token).expect("kept across a restart");
+        assert_eq!(
+            (session.user.as_str(), session.role),
+            ("ada", Role::Operator)
+        );
+        assert!(reopened.get("not-a-token").is_none());
+        reopened.remove(&token);
+        assert!(
+            Sessions::open(Some(file.clone()), Duration::from_secs(3600))
+                .get(&token)
+                .is_none()
+        );
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt as _;
+            let mode = std::fs::metadata(&file).unwrap().permissions().mode();
+            assert_eq!(mode & 0o777, 0o600);
+        }
+        let short = Sessions::open(None, Duration::ZERO);
+        let token = short.create("vic".into(), Role::Viewer).unwrap();
+        assert!(
+            short.get(&token).is_none(),
+            "a zero-length session has expired"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_limiter_counts_failures_per_key_in_a_window() {
+        let limiter = LoginLimiter::default();
+        let keys = [("user:ada".to_owned(), 2), ("ip:1".to_owned(), 10)];
+        assert!(limiter.check(&keys).is_ok());
+        limiter.fail(&keys);
+        assert!(limiter.check(&keys).is_ok());
+        limiter.fail(&keys);
+        let wait = limiter.check(&keys).unwrap_err();
+        assert!((1..=60).contains(&wait), "{wait}");
+        // Another account from the same address is not held up by ada's failures.
+        assert!(
+            limiter
+                .check(&[("user:bob".to_owned(), 2), ("ip:1".to_owned(), 10)])
+                .is_ok()
+        );
+    }
 }

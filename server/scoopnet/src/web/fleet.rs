@@ -204,7 +204,7 @@ fn encode_info(
             .map(|n| n.to_string_lossy().into_owned()),
         restarts: snapshot.restarts,
     };
-    let json = Bytes::from(ServerMessage::Cell(info.clone()).to_json());
+    let json = Bytes::from(ServerMessage::Cell(Box::new(info.clone())).to_json());
     // The goal frame is encoded only when the goal changes.
     let (goal, goal_map) = match previous {
         Some(p) if p.goal_seq == snapshot.goal_seq => (p.goal.clone(), p.goal_map.clone()),

@@ -86,9 +86,10 @@ impl WebState {
             clock: ServerClock::start(),
             shutdown,
             shutdown_tx: Arc::new(shutdown_tx),
-            sessions: Arc::new(Sessions::new(Duration::from_secs(
-                config.session_hours * 3600,
-            ))),
+            sessions: Arc::new(Sessions::open(
+                Some(config.data_dir.join("sessions.json")),
+                Duration::from_secs(config.session_hours * 3600),
+            )),
             login_limiter: Arc::new(LoginLimiter::default()),
             config: Arc::new(config.clone()),
             sim_config: Arc::new(sim_config),
@@ -223,7 +224,7 @@ pub fn cell_sources(config: &ServeConfig, sim: &SimConfig) -> Vec<scoopnet_cells
     if config.replay.is_empty() {
         (1..=u64::from(config.cells))
             .map(|n| CellSource::Simulated {
-                config: sim.clone(),
+                config: Box::new(sim.clone()),
                 seed: config.seed + n,
             })
             .collect()
