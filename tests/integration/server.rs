@@ -688,3 +688,114 @@ async fn a_panicking_cell_is_contained_keeps_its_recording_and_restarts() {
     assert_eq!(back["restarts"], 1);
     server.stop().await;
 }
+
+#[tokio::test]
+async fn recordings_are_listed_and_downloaded_byte_for_byte() {
+    let server = TestServer::replaying("recordings", 1).await;
+    let viewer = server.login(VIEWER).await;
+    let listed = wait_for(&server, &viewer, "/api/recordings", "a recording", |r| {
+        r.as_array().is_some_and(|files| !files.is_empty())
+    })
+    .await;
+    let file = &listed[0];
+    assert_eq!(file["cell"], 1);
+    assert_eq!(file["active"], true, "the cell is still recording it");
+    let name = file["name"].as_str().unwrap().to_owned();
+
+    // Once the cell has stopped, the download is the finished file, byte for byte.
+    let (addr, dir) = (server.addr, server.dir.clone());
+    let on_disk_path = dir.join("data/recordings").join(&name);
+    server.state.fleet.cells[0].handle.shutdown();
+    let on_disk = std::fs::read(&on_disk_path).unwrap();
+    let download = scoopnet_tests::http(
+        addr,
+        "GET",
+        &format!("/api/recordings/{name}"),
+        &[("cookie", &viewer)],
+        None,
+    )
+    .await;
+    assert_eq!(download.status, 200);
+    assert!(
+        download
+            .header("content-disposition")
+            .unwrap()
+            .contains(&name)
+    );
+    assert_eq!(download.body.len(), on_disk.len());
+    assert!(
+        download.body == on_disk,
+        "the download differs from the file"
+    );
+    assert!(inspect(&on_disk_path).unwrap().complete);
+
+    for bad in ["..%2Fusers.toml", "users.toml", "nope.mcap"] {
+        let response = server.get(&format!("/api/recordings/{bad}"), &viewer).await;
+        assert!(
+            matches!(response.status, 404 | 422),
+            "{bad}: {}",
+            response.status
+        );
+        assert_eq!(response.json()["field"], "name");
+    }
+    let anonymous =
+        scoopnet_tests::http(addr, "GET", &format!("/api/recordings/{name}"), &[], None).await;
+    assert_eq!(anonymous.status, 401);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn with_the_shipped_nets_a_preview_shows_every_model_side_by_side() {
+    let weights = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/models");
+    let server = TestServer::with_models(
+        "nets",
+        |config| config.cells = 1,
+        |sim| scoopnet::plan::HostedModels::load(sim, Some(&weights), 1).into_model_set(1),
+    )
+    .await;
+    let op = server.login(OPERATOR).await;
+    let models = server.get("/api/models", &op).await.json();
+    assert_eq!(models["missing"].as_array().unwrap().len(), 0, "{models}");
+    let pile = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
+    assert_eq!(
+        server
+            .send("PUT", "/api/cells/1/goal", &op, &pile)
+            .await
+            .status,
+        200
+    );
+    let request = json!({"model": "scoop-dump", "cem": {"candidates": 16, "elites": 4, "iterations": 2}, "top": 2});
+    let preview = server
+        .send("POST", "/api/cells/1/preview", &op, &request)
+        .await;
+    assert_eq!(preview.status, 200, "{}", preview.text());
+    let preview = preview.json();
+    for candidate in preview["candidates"].as_array().unwrap() {
+        let mut models: Vec<&str> = candidate["predictions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| p["model"].as_str().unwrap())
+            .collect();
+        models.sort_unstable();
+        assert_eq!(models, ["heuristic", "oracle", "scoop-dump", "single"]);
+        assert!(
+            candidate["value_score"]
+                .as_f64()
+                .is_some_and(f64::is_finite),
+            "{candidate}"
+        );
+        // The planning model's score is its own prediction's error.
+        let own = candidate["predictions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["model"] == "scoop-dump")
+            .unwrap();
+        assert!(
+            (own["error_mm"].as_f64().unwrap() - candidate["score"].as_f64().unwrap()).abs() < 1e-3
+        );
+    }
+    assert!(preview["missing_models"].as_array().unwrap().is_empty());
+    server.stop().await;
+}

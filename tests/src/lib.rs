@@ -81,8 +81,19 @@ impl TestServer {
         Self::start(name, |config| config.cells = cells).await
     }
 
-    /// A server with its own data dir and users file; `adjust` changes the config first.
+    /// A server with its own data dir and users file, the heuristic and the oracle; `adjust`
+    /// changes the config first.
     pub async fn start(name: &str, adjust: impl FnOnce(&mut ServeConfig)) -> Self {
+        Self::with_models(name, adjust, |sim| (basic_models(sim), Vec::new())).await
+    }
+
+    /// As [`TestServer::start`], with the models `models` builds (and the nets it says are
+    /// missing).
+    pub async fn with_models(
+        name: &str,
+        adjust: impl FnOnce(&mut ServeConfig),
+        models: impl FnOnce(&SimConfig) -> (ModelSet, Vec<(String, String)>),
+    ) -> Self {
         let dir = temp_dir(name);
         let users_file = dir.join("users.toml");
         write_users(&users_file);
@@ -95,8 +106,8 @@ impl TestServer {
         };
         adjust(&mut config);
         let sim = small_sim();
-        let state = web::start(&config, sim.clone(), basic_models(&sim), Vec::new())
-            .expect("server starts");
+        let (models, missing) = models(&sim);
+        let state = web::start(&config, sim.clone(), models, missing).expect("server starts");
         let listener = tokio::net::TcpListener::bind(config.addr)
             .await
             .expect("bind port 0");

@@ -88,6 +88,19 @@ pub struct LoadReport {
     pub server_rss_peak_mb: f64,
     /// The server exited 0 on SIGTERM within 20 s.
     pub clean_shutdown: bool,
+    /// What the cells recorded, MB per second of the server's life (all cells).
+    pub recorded_mb_per_s: f64,
+}
+
+fn folder_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir)
+        .map(|entries| {
+            entries
+                .filter_map(|e| e.ok()?.metadata().ok())
+                .map(|m| m.len())
+                .sum()
+        })
+        .unwrap_or(0)
 }
 
 fn unix_us() -> u64 {
@@ -291,6 +304,7 @@ pub async fn run(spec: &LoadSpec, dir: &Path) -> anyhow::Result<LoadReport> {
     // Keep draining its log so it never blocks on a full pipe.
     let drain = tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
 
+    let served_from = Instant::now();
     let cookie = crate::client::login(addr, "bench", &password).await?;
     let start = Instant::now() + Duration::from_secs_f64(spec.warmup_seconds);
     let end = start + Duration::from_secs_f64(spec.seconds);
@@ -331,6 +345,9 @@ pub async fn run(spec: &LoadSpec, dir: &Path) -> anyhow::Result<LoadReport> {
             .await
             .is_ok_and(|status| status.is_ok_and(|s| s.success()));
     drain.abort();
+    let recorded_mb_per_s = folder_bytes(&dir.join("data/recordings")) as f64
+        / 1e6
+        / served_from.elapsed().as_secs_f64();
 
     let frames: u64 = seen.iter().map(|s| s.frames).sum();
     let fps: Vec<f64> = seen.iter().map(|s| s.frames as f64 / window).collect();
@@ -381,5 +398,6 @@ pub async fn run(spec: &LoadSpec, dir: &Path) -> anyhow::Result<LoadReport> {
         server_rss_end_mb: rss_end,
         server_rss_peak_mb: rss_peak,
         clean_shutdown,
+        recorded_mb_per_s,
     })
 }
