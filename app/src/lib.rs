@@ -10,6 +10,11 @@
 //! assert_eq!(reconnect_backoff_ms(0), 250);
 //! ```
 
+mod api;
+pub mod colormap;
+pub mod contour;
+mod draw;
+pub mod goal_edit;
 mod live;
 mod pages;
 mod shell;

@@ -3,12 +3,14 @@
 use leptos::prelude::*;
 use leptos_meta::{MetaTags, Stylesheet, Title, provide_meta_context};
 use leptos_router::{
-    StaticSegment,
+    ParamSegment, StaticSegment,
     components::{A, Route, Router, Routes},
 };
 
 use crate::live::{self, LiveLink};
-use crate::pages::{CellsPage, GoalsPage, NotFound, RecordingsPage, RunsPage};
+use crate::pages::{
+    CellPage, CellsPage, GoalsPage, LoginPage, NotFound, RecordingsPage, ReplayPage, RunsPage,
+};
 
 /// The whole HTML document the server streams for a page request.
 pub fn shell(options: LeptosOptions) -> impl IntoView {
@@ -54,6 +56,7 @@ pub fn App() -> impl IntoView {
                         <A href="/recordings">"Recordings"</A>
                     </nav>
                     <div class="header-tools">
+                        <UserMenu link />
                         <ConnectionIndicator link />
                         <button
                             id="theme-toggle"
@@ -69,6 +72,9 @@ pub fn App() -> impl IntoView {
                     <Routes fallback=NotFound>
                         <Route path=StaticSegment("") view=CellsPage />
                         <Route path=StaticSegment("cells") view=CellsPage />
+                        <Route path=(StaticSegment("cells"), ParamSegment("cell")) view=CellPage />
+                        <Route path=StaticSegment("login") view=LoginPage />
+                        <Route path=(StaticSegment("recordings"), ParamSegment("name")) view=ReplayPage />
                         <Route path=StaticSegment("goals") view=GoalsPage />
                         <Route path=StaticSegment("runs") view=RunsPage />
                         <Route path=StaticSegment("recordings") view=RecordingsPage />
@@ -76,6 +82,30 @@ pub fn App() -> impl IntoView {
                 </main>
             </div>
         </Router>
+    }
+}
+
+/// Who is logged in, as what, and the way out.
+#[component]
+fn UserMenu(link: LiveLink) -> impl IntoView {
+    let logout = move |_| {
+        leptos::task::spawn_local(async move {
+            let _ = crate::api::call_unit("POST", "/api/logout", &serde_json::json!({})).await;
+            let _ = web_sys::window().map(|w| w.location().set_href("/login"));
+        });
+    };
+    view! {
+        <span class="user" id="user-menu">
+            {move || match link.me.get() {
+                Some(me) => view! {
+                    <span class="user-name">{me.user}</span>
+                    <span class="role" data-role=format!("{:?}", me.role).to_lowercase()>{format!("{:?}", me.role).to_lowercase()}</span>
+                    <button id="logout" type="button" on:click=logout>"Log out"</button>
+                }
+                .into_any(),
+                None => view! { <a href="/login">"Log in"</a> }.into_any(),
+            }}
+        </span>
     }
 }
 

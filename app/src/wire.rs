@@ -443,7 +443,7 @@ pub fn reconnect_backoff_ms(attempt: u32) -> u32 {
 }
 
 /// What a binary grid frame carries.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum GridKind {
     /// A cell's live height-map: f32 mm per cell.
@@ -713,4 +713,26 @@ mod tests {
         assert_eq!(reconnect_backoff_ms(5), 5_000);
         assert_eq!(reconnect_backoff_ms(100), 5_000);
     }
+}
+
+/// The tray goals are drawn on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrayInfo {
+    pub width: usize,
+    pub height: usize,
+    pub cell_cm: f32,
+    /// Goals may not rise above the walls.
+    pub wall_mm: f32,
+    pub divider_x_cm: f64,
+    /// The media in a tray, cm³ (a goal should hold about as much).
+    pub media_volume_cm3: f64,
+}
+
+/// A goal saved on the server by name.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SavedGoal {
+    pub name: String,
+    pub volume_cm3: f64,
+    pub max_mm: f32,
+    pub modified_unix_ms: u64,
 }

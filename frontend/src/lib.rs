@@ -3,6 +3,8 @@
 //! Built by `make site` with `cargo build -p frontend --target wasm32-unknown-unknown` and then
 //! `wasm-bindgen --target web`; the server's `<HydrationScripts>` loads the result from `/pkg`.
 #![cfg(target_arch = "wasm32")]
+// The app's view types nest deeply.
+#![recursion_limit = "256"]
 
 use wasm_bindgen::prelude::wasm_bindgen;
 

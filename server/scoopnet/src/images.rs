@@ -7,26 +7,8 @@ use anyhow::Context;
 use scoopnet_models::ActionMap;
 use scoopnet_world::{DepthFrame, HeightMap};
 
-/// Samples of the viridis colour map (perceptually uniform), interpolated linearly.
-const VIRIDIS: [[f32; 3]; 9] = [
-    [68.0, 1.0, 84.0],
-    [71.0, 44.0, 122.0],
-    [59.0, 81.0, 139.0],
-    [44.0, 113.0, 142.0],
-    [33.0, 144.0, 141.0],
-    [39.0, 173.0, 129.0],
-    [92.0, 200.0, 99.0],
-    [170.0, 220.0, 50.0],
-    [253.0, 231.0, 37.0],
-];
-
-/// The colour of `t` ∈ [0, 1].
-pub fn viridis(t: f32) -> [u8; 3] {
-    let t = t.clamp(0.0, 1.0) * (VIRIDIS.len() - 1) as f32;
-    let k = (t.floor() as usize).min(VIRIDIS.len() - 2);
-    let f = t - k as f32;
-    std::array::from_fn(|c| (VIRIDIS[k][c] * (1.0 - f) + VIRIDIS[k + 1][c] * f).round() as u8)
-}
+/// The colour map of every height-map image: the browser's canvases use the same one.
+pub use app::colormap::viridis;
 
 /// 3 × 5 pixel glyphs for the legend's labels.
 fn glyph(ch: char) -> [u8; 5] {

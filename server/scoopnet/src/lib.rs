@@ -1,16 +1,22 @@
-//! scoopnet's server side: configuration and the axum router that serves the Leptos app.
+//! scoopnet's server side: configuration, the web layer over the cell runtime, and every
+//! command-line tool's work.
 //!
 //! The binary (`src/main.rs`) parses the command line and calls into this library, so that
-//! headless tests can build the same [`web::router`] and serve it on port 0.
+//! headless tests start the same server ([`web::start`], [`web::serve`]) on port 0.
 //!
 //! ```no_run
 //! # async fn demo() -> anyhow::Result<()> {
+//! use scoopnet_world::SimConfig;
 //! let config = scoopnet::config::ServeConfig::default();
-//! let state = scoopnet::web::WebState::new(&config);
+//! let hosted = scoopnet::plan::HostedModels::load(&SimConfig::default(), None, 1);
+//! let (models, missing) = hosted.into_model_set(7);
+//! let state = scoopnet::web::start(&config, SimConfig::default(), models, missing)?;
 //! let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-//! axum::serve(listener, scoopnet::web::router(state)).await?;
+//! scoopnet::web::serve(listener, state, std::future::pending()).await?;
 //! # Ok(()) }
 //! ```
+
+#![recursion_limit = "256"]
 
 pub mod bench;
 pub mod client;

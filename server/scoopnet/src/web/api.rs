@@ -15,7 +15,7 @@ use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use scoopnet_cells::runtime::{PreviewRequest, RunSpec, recordings_in};
 use scoopnet_planner::{
-    GlyphSpec, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal,
+    GlyphSpec, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal, validate_goal,
 };
 use scoopnet_world::{HeightMap, SimConfig};
 
@@ -548,6 +548,200 @@ impl WebState {
     pub fn recordings_dir(&self) -> std::path::PathBuf {
         recordings_dir(&self.config.data_dir)
     }
+
+    fn goals_dir(&self) -> std::path::PathBuf {
+        self.config.data_dir.join("goals")
+    }
+}
+
+/// `GET /api/recordings/NAME/heightmaps`: the recording's state estimates, as binary
+/// height-map grid frames one after another (seq = index, capture time = log time), for the
+/// replay scrubber.
+pub async fn recording_heightmaps(
+    _: Viewer,
+    State(state): State<WebState>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiFailure> {
+    if !safe_name(&name) {
+        return Err(ApiFailure::invalid("name", format!("{name:?} is not a recording name")));
+    }
+    let path = state.recordings_dir().join(&name);
+    if !path.is_file() {
+        return Err(ApiFailure::not_found("name", format!("no recording {name}")));
+    }
+    let bytes = tokio::task::spawn_blocking(move || heightmap_frames(&path))
+        .await
+        .map_err(|e| ApiFailure::internal(e.to_string()))?
+        .map_err(|e| ApiFailure::new(StatusCode::UNPROCESSABLE_ENTITY, Some("name"), e))?;
+    let mut response = bytes.into_response();
+    response
+        .headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream"));
+    Ok(response)
+}
+
+/// The most state estimates one replay request returns.
+pub const MAX_REPLAY_FRAMES: usize = 20_000;
+
+fn heightmap_frames(path: &FsPath) -> Result<Vec<u8>, String> {
+    use scoopnet_recording::{CellMessage, RecordingReader, Topic};
+    let mut reader = RecordingReader::open(path).map_err(|e| e.to_string())?;
+    let mut out = Vec::new();
+    let mut seq = 0u64;
+    // A recording still being written ends in an unfinished chunk: stop there.
+    while let Some(Ok(raw)) = reader.next() {
+        if raw.topic().is_none_or(|(_, t)| t != Topic::HeightMap) {
+            continue;
+        }
+        let Ok((cell, CellMessage::HeightMap(map))) = raw.decode(reader.path()) else {
+            continue;
+        };
+        let frame = app::wire::GridFrame {
+            kind: app::wire::GridKind::HeightMap,
+            cell: cell as u8,
+            seq,
+            width: map.width() as u16,
+            height: map.height() as u16,
+            cell_cm: map.cell_cm(),
+            captured_us: raw.log_time_ns / 1000,
+            values: app::wire::GridValues::F32(map.into_vec()),
+        };
+        out.extend_from_slice(&frame.encode());
+        seq += 1;
+        if seq as usize >= MAX_REPLAY_FRAMES {
+            break;
+        }
+    }
+    Ok(out)
+}
+
+/// `GET /api/tray`: the grid goals are drawn on, and how much media a tray holds.
+pub async fn tray(_: Viewer, State(state): State<WebState>) -> Json<app::wire::TrayInfo> {
+    let sim = &state.sim_config;
+    let grid = scoopnet_world::HeightMap::zeros(
+        (sim.tray.length_x_cm / sim.tray.cell_cm).round() as usize,
+        (sim.tray.width_y_cm / sim.tray.cell_cm).round() as usize,
+        sim.tray.cell_cm as f32,
+    );
+    Json(app::wire::TrayInfo {
+        width: grid.width(),
+        height: grid.height(),
+        cell_cm: grid.cell_cm(),
+        wall_mm: (sim.tray.wall_height_cm * 10.0) as f32,
+        divider_x_cm: sim.tray.divider_x_cm,
+        media_volume_cm3: sim.media.initial_mass_g / sim.media.bulk_density_g_cm3,
+    })
+}
+
+/// A goal name: 1 to 64 letters, digits, `-`, `_` or `.` (not leading).
+fn goal_name_ok(name: &str) -> bool {
+    (1..=64).contains(&name.len())
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
+fn goal_path(state: &WebState, name: &str) -> Result<std::path::PathBuf, ApiFailure> {
+    if !goal_name_ok(name) {
+        return Err(ApiFailure::invalid(
+            "name",
+            format!("goal name {name:?}: 1 to 64 letters, digits, '-', '_' or '.'"),
+        ));
+    }
+    Ok(state.goals_dir().join(format!("{name}.json")))
+}
+
+/// `GET /api/goals`: the saved goals, by name.
+pub async fn goals(_: Viewer, State(state): State<WebState>) -> ApiResult<Vec<app::wire::SavedGoal>> {
+    let dir = state.goals_dir();
+    let mut out = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(&dir) {
+        for path in entries.filter_map(|e| e.ok().map(|e| e.path())) {
+            let Some(name) = path
+                .file_name()
+                .and_then(|n| n.to_str())
+                .and_then(|n| n.strip_suffix(".json"))
+            else {
+                continue;
+            };
+            let Ok(grid) = std::fs::read(&path).map_err(|e| e.to_string()).and_then(|b| {
+                serde_json::from_slice::<Grid>(&b).map_err(|e| e.to_string())
+            }) else {
+                continue;
+            };
+            let modified_unix_ms = std::fs::metadata(&path)
+                .and_then(|m| m.modified())
+                .ok()
+                .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+                .map_or(0, |d| d.as_millis() as u64);
+            out.push(app::wire::SavedGoal {
+                name: name.to_owned(),
+                volume_cm3: grid.volume_cm3(),
+                max_mm: grid.max_mm(),
+                modified_unix_ms,
+            });
+        }
+    }
+    out.sort_by(|a, b| a.name.cmp(&b.name));
+    Ok(Json(out))
+}
+
+pub async fn saved_goal(_: Viewer, State(state): State<WebState>, Path(name): Path<String>) -> ApiResult<Grid> {
+    let path = goal_path(&state, &name)?;
+    let bytes = std::fs::read(&path).map_err(|_| ApiFailure::not_found("name", format!("no goal {name}")))?;
+    serde_json::from_slice(&bytes)
+        .map(Json)
+        .map_err(|e| ApiFailure::internal(format!("goal {name}: {e}")))
+}
+
+/// `PUT /api/goals/NAME`: saves a grid (validated against the tray) under a name.
+pub async fn save_goal(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(name): Path<String>,
+    Body(grid): Body<Grid>,
+) -> ApiResult<app::wire::SavedGoal> {
+    let path = goal_path(&state, &name)?;
+    let map = build_goal(GoalRequest::Grid(grid), &state.sim_config)?;
+    validate_goal(&state.sim_config, &map)
+        .map_err(|e| ApiFailure::invalid(&format!("goal.{}", e.field), e.to_string()))?;
+    let grid = self::grid(&map);
+    let write = || -> std::io::Result<()> {
+        std::fs::create_dir_all(state.goals_dir())?;
+        let tmp = path.with_extension("json.tmp");
+        std::fs::write(&tmp, serde_json::to_vec(&grid).expect("a grid serialises"))?;
+        std::fs::rename(&tmp, &path)
+    };
+    write().map_err(|e| ApiFailure::internal(format!("saving goal {name}: {e}")))?;
+    tracing::info!(target: "audit", user = operator.user, goal = name, "goal saved");
+    Ok(Json(app::wire::SavedGoal {
+        name,
+        volume_cm3: grid.volume_cm3(),
+        max_mm: grid.max_mm(),
+        modified_unix_ms: super::runs::unix_ms(),
+    }))
+}
+
+/// `POST /api/goals/render`: the grid a goal request describes (a glyph in Libre Baskerville
+/// Bold, a pile), validated, without setting it anywhere: the designer adds it to its canvas.
+pub async fn render_goal(
+    _: Viewer,
+    State(state): State<WebState>,
+    Body(body): Body<serde_json::Map<String, serde_json::Value>>,
+) -> ApiResult<Grid> {
+    let request = parse_goal(body)?;
+    let map = build_goal(request, &state.sim_config)?;
+    Ok(Json(grid(&map)))
+}
+
+/// `GET /assets/fonts/LibreBaskerville-Bold.ttf`: the font glyph goals are set in (OFL).
+pub async fn font() -> Response {
+    let mut response = LIBRE_BASKERVILLE_BOLD.into_response();
+    let headers = response.headers_mut();
+    headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("font/ttf"));
+    headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("public, max-age=86400"));
+    response
 }
 
 pub fn recordings_dir(data_dir: &FsPath) -> std::path::PathBuf {

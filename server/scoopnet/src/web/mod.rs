@@ -171,12 +171,18 @@ pub fn router(state: WebState) -> Router {
         .route("/runs/{id}/abort", post(api::abort))
         .route("/recordings", get(api::recordings))
         .route("/recordings/{name}", get(api::download))
+        .route("/recordings/{name}/heightmaps", get(api::recording_heightmaps))
+        .route("/tray", get(api::tray))
+        .route("/goals", get(api::goals))
+        .route("/goals/render", post(api::render_goal))
+        .route("/goals/{name}", get(api::saved_goal).put(api::save_goal))
         .fallback(|| async { error::ApiFailure::not_found("path", "no such API route") })
         .layer(DefaultBodyLimit::max(error::MAX_BODY_BYTES));
     Router::new()
         .nest("/api", api)
         .route(WS_PATH, get(ws_upgrade))
         .route("/healthz", get(|| async { "ok" }))
+        .route("/assets/fonts/LibreBaskerville-Bold.ttf", get(api::font))
         .leptos_routes(&state, routes, move || app::shell(options.clone()))
         .fallback(leptos_axum::file_and_error_handler::<WebState, _>(
             app::shell,

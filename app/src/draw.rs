@@ -1,0 +1,230 @@
+//! Drawing grids, contours and actions on canvases, and the small SVG charts.
+//!
+//! A grid canvas has one pixel per cell (CSS scales it up, `image-rendering: pixelated`); an
+//! overlay canvas of [`OVERLAY_PX`] pixels per cell on top of it carries goal contours and
+//! actions. Both keep a fixed CSS size, so redrawing never moves the layout.
+
+use leptos::prelude::*;
+use wasm_bindgen::{Clamped, JsCast};
+use web_sys::{CanvasRenderingContext2d, HtmlCanvasElement, ImageData};
+
+use crate::colormap::{Scale, grid_rgba, hex, legend_ticks, viridis};
+use crate::contour::contour;
+use crate::wire::Action;
+
+/// Overlay resolution, pixels per grid cell.
+pub const OVERLAY_PX: f64 = 8.0;
+
+fn context(canvas: &HtmlCanvasElement) -> Option<CanvasRenderingContext2d> {
+    canvas.get_context("2d").ok()??.dyn_into().ok()
+}
+
+/// Draws a grid of values, one pixel per cell (y up for maps, y down for depth images).
+pub fn draw_grid(canvas: &HtmlCanvasElement, values: &[f32], width: usize, height: usize, scale: Scale, y_up: bool) {
+    if values.len() != width * height || width == 0 {
+        return;
+    }
+    if canvas.width() != width as u32 || canvas.height() != height as u32 {
+        canvas.set_width(width as u32);
+        canvas.set_height(height as u32);
+    }
+    let Some(ctx) = context(canvas) else { return };
+    let rgba = grid_rgba(values, width, height, scale, y_up);
+    if let Ok(image) = ImageData::new_with_u8_clamped_array_and_sh(Clamped(&rgba), width as u32, height as u32) {
+        let _ = ctx.put_image_data(&image, 0.0, 0.0);
+    }
+}
+
+/// Clears an overlay canvas and sizes it for a `width` × `height` grid.
+pub fn clear_overlay(canvas: &HtmlCanvasElement, width: usize, height: usize) -> Option<CanvasRenderingContext2d> {
+    let (w, h) = ((width as f64 * OVERLAY_PX) as u32, (height as f64 * OVERLAY_PX) as u32);
+    if canvas.width() != w || canvas.height() != h {
+        canvas.set_width(w);
+        canvas.set_height(h);
+    }
+    let ctx = context(canvas)?;
+    ctx.clear_rect(0.0, 0.0, f64::from(w), f64::from(h));
+    Some(ctx)
+}
+
+/// Goal contours at a few levels (white lines with a dark edge, readable on viridis).
+pub fn draw_contours(ctx: &CanvasRenderingContext2d, goal: &[f32], width: usize, height: usize) {
+    let max = goal.iter().copied().fold(0.0f32, f32::max);
+    if max <= 0.5 {
+        return;
+    }
+    let h = height as f64 * OVERLAY_PX;
+    for (k, fraction) in [0.1f32, 0.4, 0.7].into_iter().enumerate() {
+        let segments = contour(goal, width, height, max * fraction);
+        for (colour, line_width) in [("rgba(0,0,0,0.6)", 3.0), ("#ffffff", 1.5)] {
+            ctx.begin_path();
+            for ((x0, y0), (x1, y1)) in &segments {
+                ctx.move_to(f64::from(*x0) * OVERLAY_PX, h - f64::from(*y0) * OVERLAY_PX);
+                ctx.line_to(f64::from(*x1) * OVERLAY_PX, h - f64::from(*y1) * OVERLAY_PX);
+            }
+            ctx.set_stroke_style_str(colour);
+            ctx.set_line_width(line_width + k as f64 * 0.25);
+            ctx.stroke();
+        }
+    }
+}
+
+/// An action as the paper's action map draws it: the scoop as a line from red (start) to
+/// green (end), and a dot where it dumps. Coordinates in cm, the grid's cell size `cell_cm`.
+pub fn draw_action(ctx: &CanvasRenderingContext2d, action: &Action, height: usize, cell_cm: f64, alpha: f64) {
+    let h = height as f64 * OVERLAY_PX;
+    let px = |x_cm: f64, y_cm: f64| (x_cm / cell_cm * OVERLAY_PX, h - y_cm / cell_cm * OVERLAY_PX);
+    let (x0, y0) = px(action.start_x_cm, action.start_y_cm);
+    let (x1, y1) = px(action.end_x_cm, action.end_y_cm);
+    let steps = 12;
+    ctx.set_line_width(4.0);
+    ctx.set_line_cap("round");
+    for k in 0..steps {
+        let (a, b) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
+        let red = (255.0 * (1.0 - a)).round();
+        let green = (200.0 * a + 55.0).round();
+        ctx.set_stroke_style_str(&format!("rgba({red},{green},40,{alpha})"));
+        ctx.begin_path();
+        ctx.move_to(x0 + (x1 - x0) * a, y0 + (y1 - y0) * a);
+        ctx.line_to(x0 + (x1 - x0) * b, y0 + (y1 - y0) * b);
+        ctx.stroke();
+    }
+    let (dx, dy) = px(action.dump_x_cm, action.dump_y_cm);
+    ctx.begin_path();
+    let _ = ctx.arc(dx, dy, 6.0, 0.0, std::f64::consts::TAU);
+    ctx.set_fill_style_str(&format!("rgba(30,120,255,{alpha})"));
+    ctx.fill();
+    ctx.set_stroke_style_str(&format!("rgba(255,255,255,{alpha})"));
+    ctx.set_line_width(2.0);
+    ctx.stroke();
+}
+
+/// The legend under a height-map: a viridis bar from 0 to `max` mm with five ticks.
+#[component]
+pub fn Legend(#[prop(into)] max_mm: Signal<f32>) -> impl IntoView {
+    let gradient = (0..=8)
+        .map(|k| hex(viridis(k as f32 / 8.0)))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let style = format!("background: linear-gradient(to right, {gradient})");
+    view! {
+        <div class="legend" aria-label="colour scale in millimetres">
+            <div class="legend-bar" style=style></div>
+            <div class="legend-ticks">
+                {move || {
+                    legend_ticks(max_mm.get())
+                        .into_iter()
+                        .map(|t| view! { <span>{format!("{t:.0}")}</span> })
+                        .collect_view()
+                }}
+                <span class="legend-unit">"mm"</span>
+            </div>
+        </div>
+    }
+}
+
+/// Points of a polyline through `values` in a `w` × `h` box (lowest value at the bottom).
+pub fn polyline(values: &[f64], w: f64, h: f64, lo: f64, hi: f64) -> String {
+    let span = (hi - lo).max(1e-9);
+    let n = values.len().max(2) - 1;
+    values
+        .iter()
+        .enumerate()
+        .filter(|(_, v)| v.is_finite())
+        .map(|(k, v)| {
+            let x = w * k as f64 / n as f64;
+            let y = h - h * ((v - lo) / span).clamp(0.0, 1.0);
+            format!("{x:.1},{y:.1}")
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// A sparkline of errors (mm), fixed size.
+#[component]
+pub fn Sparkline(#[prop(into)] values: Signal<Vec<f64>>) -> impl IntoView {
+    let points = move || {
+        let values = values.get();
+        let (lo, hi) = values
+            .iter()
+            .filter(|v| v.is_finite())
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        if !lo.is_finite() {
+            return String::new();
+        }
+        polyline(&values, 120.0, 28.0, lo, hi)
+    };
+    view! {
+        <svg class="sparkline" viewBox="0 0 120 28" width="120" height="28" role="img" aria-label="error over the run">
+            <polyline points=points fill="none" stroke="currentColor" stroke-width="1.5" />
+        </svg>
+    }
+}
+
+/// Error over actions: a labelled line chart.
+#[component]
+pub fn ErrorChart(#[prop(into)] series: Signal<Vec<(String, Vec<f64>)>>) -> impl IntoView {
+    let (w, h) = (480.0, 160.0);
+    let bounds = move || {
+        let series = series.get();
+        let all = series.iter().flat_map(|(_, v)| v.iter().copied()).filter(|v| v.is_finite());
+        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
+        if lo.is_finite() { (lo.min(0.0_f64.max(lo - 1.0)), hi) } else { (0.0, 1.0) }
+    };
+    let colours = ["var(--accent)", "#c2410c", "#15803d", "#7e22ce"];
+    view! {
+        <figure class="chart">
+            <svg viewBox=format!("0 0 {w} {}", h + 20.0) role="img" aria-label="L1 error to the goal over actions, mm">
+                <line x1="0" y1=h x2=w y2=h class="axis" />
+                {move || {
+                    let (lo, hi) = bounds();
+                    series
+                        .get()
+                        .into_iter()
+                        .enumerate()
+                        .map(|(k, (_, values))| {
+                            view! {
+                                <polyline
+                                    points=polyline(&values, w, h, lo, hi)
+                                    fill="none"
+                                    stroke=colours[k % colours.len()]
+                                    stroke-width="2"
+                                />
+                            }
+                        })
+                        .collect_view()
+                }}
+                <text x="0" y=h + 16.0 class="tick">{move || format!("{:.1} mm", bounds().0)}</text>
+                <text x=w y="12" text-anchor="end" class="tick">{move || format!("{:.1} mm", bounds().1)}</text>
+            </svg>
+            <figcaption>
+                {move || {
+                    series
+                        .get()
+                        .into_iter()
+                        .enumerate()
+                        .map(|(k, (name, values))| {
+                            let last = values.last().copied().unwrap_or(f64::NAN);
+                            view! {
+                                <span class="series" style=format!("color: {}", colours[k % colours.len()])>
+                                    {format!("{name}: {} actions, last {last:.2} mm", values.len())}
+                                </span>
+                            }
+                        })
+                        .collect_view()
+                }}
+            </figcaption>
+        </figure>
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn polylines_span_the_box_lowest_at_the_bottom() {
+        assert_eq!(polyline(&[10.0, 5.0], 100.0, 20.0, 5.0, 10.0), "0.0,0.0 100.0,20.0");
+        assert_eq!(polyline(&[1.0, f64::NAN, 1.0], 10.0, 10.0, 0.0, 2.0), "0.0,5.0 10.0,5.0");
+    }
+}

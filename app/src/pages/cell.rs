@@ -1,0 +1,282 @@
+//! One cell: the large live map (goal contours, or the difference to the goal), the depth
+//! image, the last action, the error over the run, the preview and the run controls.
+
+use leptos::html::Canvas;
+use leptos::prelude::*;
+use leptos_router::hooks::use_params_map;
+
+use crate::colormap::{Scale, stable_max_mm};
+use crate::draw::{ErrorChart, draw_grid};
+use crate::live::LiveLink;
+use crate::pages::runs::{RunsPanel, models_resource};
+use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, mm};
+use crate::wire::{
+    Action, ActionInfo, CellState, CemSettings, ExecuteRequest, GridKind, GridValues, PreviewRequest,
+    PreviewResponse,
+};
+
+#[component]
+pub fn CellPage() -> impl IntoView {
+    let params = use_params_map();
+    let cell = move || params.with(|p| p.get("cell").and_then(|c| c.parse::<u8>().ok()).unwrap_or(1));
+    view! { {move || view! { <CellView cell=cell() /> }} }
+}
+
+#[component]
+fn CellView(cell: u8) -> impl IntoView {
+    let link = expect_context::<LiveLink>();
+    Effect::new(move |_| link.depth_cell.set(Some(cell)));
+    on_cleanup(move || link.depth_cell.set(None));
+    let info = Signal::derive(move || link.info(cell));
+    let state = Signal::derive(move || info.get().map(|i| i.status));
+    let mode = RwSignal::new(MapMode::Height);
+    let candidate = RwSignal::new(None::<Action>);
+    let error = RwSignal::new(None::<String>);
+    let restart = move |_| {
+        leptos::task::spawn_local(async move {
+            let result = crate::api::call_unit("POST", &format!("/api/cells/{cell}/restart"), &serde_json::json!({})).await;
+            error.set(result.err().map(|f| f.message()));
+        });
+    };
+    let chart = Signal::derive(move || {
+        info.get()
+            .and_then(|i| i.run)
+            .map(|r| vec![(format!("run {} ({})", r.id, r.model), r.errors_mm)])
+            .unwrap_or_default()
+    });
+    view! {
+        <section class="page cell-page" aria-labelledby="page-title">
+            <header class="cell-head">
+                <h1 id="page-title">{format!("Cell {cell}")}</h1>
+                <StateBadge state />
+                <span class="muted">{move || info.get().map(|i| i.source).unwrap_or_default()}</span>
+                <span class="muted">{move || info.get().and_then(|i| i.recording).map(|r| format!("recording {r}")).unwrap_or_default()}</span>
+                <strong class="error-mm">{move || mm(info.get().and_then(|i| i.error_mm))}</strong>
+                <Show when=move || link.is_operator() && matches!(state.get(), Some(CellState::Error { .. }))>
+                    <button class="danger" on:click=restart>"Restart cell"</button>
+                </Show>
+            </header>
+            <Show when=move || matches!(state.get(), Some(CellState::Error { .. }))>
+                <p class="error" role="alert">
+                    {move || match state.get() { Some(CellState::Error { message }) => message, _ => String::new() }}
+                </p>
+            </Show>
+            <p class="error" role="alert">{move || error.get().unwrap_or_default()}</p>
+            <div class="cell-grid">
+                <div class="panel">
+                    <fieldset class="toggle" aria-label="map">
+                        <label>
+                            <input type="radio" name="map-mode" checked=move || mode.get() == MapMode::Height
+                                on:change=move |_| mode.set(MapMode::Height) />
+                            "height-map with goal contours"
+                        </label>
+                        <label>
+                            <input type="radio" name="map-mode" id="mode-difference" checked=move || mode.get() == MapMode::Difference
+                                on:change=move |_| mode.set(MapMode::Difference) />
+                            "difference to the goal"
+                        </label>
+                    </fieldset>
+                    <LiveMap cell mode action=Signal::derive(move || candidate.get()) large=true />
+                </div>
+                <div class="side">
+                    <div class="panel">
+                        <h2>"Depth camera"</h2>
+                        <DepthView cell />
+                    </div>
+                    <div class="panel">
+                        <h2>"Last action"</h2>
+                        <LastAction action=Signal::derive(move || info.get().and_then(|i| i.last_action)) />
+                    </div>
+                    <div class="panel">
+                        <h2>"Error over the run"</h2>
+                        <ErrorChart series=chart />
+                    </div>
+                </div>
+            </div>
+            <PreviewPanel cell candidate />
+            <div class="panel">
+                <h2>"Runs on this cell"</h2>
+                <Show when=move || info.get().is_none_or(|i| i.can_act) fallback=|| view! { <p class="muted">"A replayed cell can be previewed, not acted on."</p> }>
+                    <RunsPanel cell=Some(cell) />
+                </Show>
+            </div>
+        </section>
+    }
+}
+
+/// The live depth image (the subsampled preview), grey near to far.
+#[component]
+fn DepthView(cell: u8) -> impl IntoView {
+    let link = expect_context::<LiveLink>();
+    let canvas = NodeRef::<Canvas>::new();
+    let last = std::rc::Rc::new(std::cell::Cell::new(u64::MAX));
+    Effect::new(move |_| {
+        link.tick.track();
+        let Some(node) = canvas.get() else { return };
+        let _ = link.with_frame(cell, GridKind::Depth, |frame| {
+            if last.replace(frame.seq) == frame.seq {
+                return;
+            }
+            if let GridValues::U16(values) = &frame.values {
+                let values: Vec<f32> = values.iter().map(|&v| f32::from(v)).collect();
+                let valid = values.iter().copied().filter(|&v| v > 0.0);
+                let (near, far) = valid.fold((f32::MAX, 0.0f32), |(a, b), v| (a.min(v), b.max(v)));
+                draw_grid(&node, &values, usize::from(frame.width), usize::from(frame.height), Scale::Depth { near, far }, false);
+            }
+        });
+    });
+    view! { <canvas node_ref=canvas class="depth" aria-label=format!("cell {cell} depth image")></canvas> }
+}
+
+#[component]
+fn LastAction(#[prop(into)] action: Signal<Option<ActionInfo>>) -> impl IntoView {
+    view! {
+        {move || match action.get() {
+            None => view! { <p class="muted">"No action yet."</p> }.into_any(),
+            Some(a) => view! {
+                <dl class="facts">
+                    <dt>"action"</dt><dd class="num">{format!("#{} by {}", a.index, a.by.clone().unwrap_or_else(|| a.model.clone()))}</dd>
+                    <dt>"scoop"</dt><dd class="num">{format!("({:.1}, {:.1}) → ({:.1}, {:.1}) cm", a.action.start_x_cm, a.action.start_y_cm, a.action.end_x_cm, a.action.end_y_cm)}</dd>
+                    <dt>"dump"</dt><dd class="num">{format!("({:.1}, {:.1}) cm", a.action.dump_x_cm, a.action.dump_y_cm)}</dd>
+                    <dt>"error"</dt><dd class="num">{format!("{} → {}", mm(a.error_before_mm), mm(a.error_after_mm))}</dd>
+                    <dt>"predicted"</dt><dd class="num">{mm(a.predicted_error_mm)}</dd>
+                </dl>
+            }.into_any(),
+        }}
+    }
+}
+
+/// Plan without acting; every model's prediction of each candidate; execute one.
+#[component]
+fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView {
+    let link = expect_context::<LiveLink>();
+    let models = models_resource();
+    let model = RwSignal::new("heuristic".to_owned());
+    let candidates = RwSignal::new(64usize);
+    let preview = RwSignal::new(None::<PreviewResponse>);
+    let chosen = RwSignal::new(0usize);
+    let busy = RwSignal::new(false);
+    let error = RwSignal::new(None::<String>);
+    let executed = RwSignal::new(None::<(ActionInfo, Option<f64>)>);
+    let run_preview = move |_| {
+        busy.set(true);
+        error.set(None);
+        executed.set(None);
+        let n = candidates.get_untracked();
+        let request = PreviewRequest {
+            model: model.get_untracked(),
+            cem: CemSettings {
+                candidates: n,
+                elites: (n / 8).max(2),
+                ..CemSettings::default()
+            },
+            top: 3,
+            seed: 1,
+        };
+        leptos::task::spawn_local(async move {
+            match crate::api::call::<PreviewResponse>("POST", &format!("/api/cells/{cell}/preview"), &request).await {
+                Ok(answer) => {
+                    candidate.set(answer.candidates.first().map(|c| c.action));
+                    chosen.set(0);
+                    preview.set(Some(answer));
+                }
+                Err(failure) => error.set(Some(failure.message())),
+            }
+            busy.set(false);
+        });
+    };
+    let execute = move |_| {
+        let Some(answer) = preview.get_untracked() else { return };
+        let Some(pick) = answer.candidates.get(chosen.get_untracked()).cloned() else { return };
+        let predicted = pick.predictions.iter().find(|p| p.model == answer.model).map(|p| p.error_mm);
+        busy.set(true);
+        leptos::task::spawn_local(async move {
+            let request = ExecuteRequest { action: pick.action };
+            match crate::api::call::<ActionInfo>("POST", &format!("/api/cells/{cell}/execute"), &request).await {
+                Ok(info) => executed.set(Some((info, predicted))),
+                Err(failure) => error.set(Some(failure.message())),
+            }
+            busy.set(false);
+        });
+    };
+    let max_mm = Signal::derive(move || {
+        preview.get().map_or(40.0, |p| {
+            let top = p.candidates.iter().flat_map(|c| c.predictions.iter()).map(|m| m.grid.max_mm()).fold(p.goal.max_mm(), f32::max);
+            stable_max_mm(top)
+        })
+    });
+    view! {
+        <div class="panel preview" aria-labelledby="preview-title">
+            <h2 id="preview-title">"Preview"</h2>
+            <div class="row">
+                <label>
+                    "Plan with"
+                    <select id="preview-model" on:change=move |ev| model.set(event_target_value(&ev))>
+                        {move || models.get().map(|m| m.loaded).unwrap_or_else(|| vec!["heuristic".to_owned()]).into_iter()
+                            .map(|name| view! { <option value=name.clone() selected=name == "heuristic">{name.clone()}</option> })
+                            .collect_view()}
+                    </select>
+                </label>
+                <label>
+                    "CEM candidates"
+                    <input id="preview-candidates" type="number" min="8" max="1024" prop:value=move || candidates.get().to_string()
+                        on:input=move |ev| candidates.set(event_target_value(&ev).parse().unwrap_or(0)) />
+                </label>
+                <button id="run-preview" class="primary" on:click=run_preview disabled=busy>"Preview"</button>
+                <span class="muted">{move || preview.get().map(|p| format!("planned in {:.0} ms from {}", p.elapsed_ms, mm(Some(p.error_mm)))).unwrap_or_default()}</span>
+            </div>
+            <p class="error" role="alert">{move || error.get().unwrap_or_default()}</p>
+            <Show when=move || preview.get().is_some_and(|p| !p.missing_models.is_empty())>
+                <p class="muted">{move || format!("not loaded on this server: {}", preview.get().map(|p| p.missing_models.join(", ")).unwrap_or_default())}</p>
+            </Show>
+            {move || preview.get().map(|answer| {
+                let model_name = answer.model.clone();
+                view! {
+                    <div class="candidates" role="radiogroup" aria-label="candidate actions">
+                        {answer.candidates.iter().enumerate().map(|(k, c)| {
+                            let action = c.action;
+                            let score = c.score;
+                            view! {
+                                <label class="candidate">
+                                    <input type="radio" name="candidate" checked=move || chosen.get() == k
+                                        on:change=move |_| { chosen.set(k); candidate.set(Some(action)); } />
+                                    {format!("candidate {}: {} predicts {}", k + 1, model_name, mm(score))}
+                                </label>
+                            }
+                        }).collect_view()}
+                    </div>
+                    <div class="predictions" data-testid="predictions">
+                        {move || {
+                            let answer = preview.get()?;
+                            let pick = answer.candidates.get(chosen.get())?.clone();
+                            Some(view! {
+                                <figure class="prediction">
+                                    <GridView grid=Signal::derive(move || preview.get().map(|p| p.goal)) max_mm label="goal" />
+                                    <figcaption>"goal"</figcaption>
+                                </figure>
+                                {pick.predictions.into_iter().map(|p| {
+                                    let grid = p.grid.clone();
+                                    view! {
+                                        <figure class="prediction" data-model=p.model.clone()>
+                                            <GridView grid=Signal::derive(move || Some(grid.clone())) max_mm label=format!("{} prediction", p.model) />
+                                            <figcaption><strong>{p.model.clone()}</strong> " " <span class="num">{mm(Some(p.error_mm))}</span></figcaption>
+                                        </figure>
+                                    }
+                                }).collect_view()}
+                                <p class="value-score">{pick.value_score.map(|v| format!("value-net: {v:+.2} mm predicted change")).unwrap_or_else(|| "value-net not loaded".to_owned())}</p>
+                            })
+                        }}
+                    </div>
+                }
+            })}
+            <Show when=move || link.is_operator() && preview.get().is_some() && link.info(cell).is_none_or(|i| i.can_act)>
+                <button id="execute" class="primary" on:click=execute disabled=busy>"Execute the chosen candidate"</button>
+            </Show>
+            {move || executed.get().map(|(info, predicted)| view! {
+                <p class="executed" data-testid="executed">
+                    {format!("predicted {}, actual {} (was {})", mm(predicted), mm(info.error_after_mm), mm(info.error_before_mm))}
+                </p>
+            })}
+        </div>
+    }
+}

@@ -1,0 +1,87 @@
+//! The cells dashboard: one tile per cell.
+
+use leptos::prelude::*;
+
+use crate::draw::Sparkline;
+use crate::live::LiveLink;
+use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, goal_grid, mm};
+use crate::wire::{ConnectionState, GridKind};
+
+#[component]
+pub fn CellsPage() -> impl IntoView {
+    let link = expect_context::<LiveLink>();
+    let last_beat = move || {
+        link.heartbeat
+            .get()
+            .map(|beat| format!("heartbeat #{} from server {:016x}", beat.seq, beat.boot_id))
+            .unwrap_or_else(|| "no heartbeat yet".to_owned())
+    };
+    Effect::new(move |_| link.depth_cell.set(None));
+    view! {
+        <section class="page" aria-labelledby="page-title">
+            <h1 id="page-title">"Cells"</h1>
+            <p class="lede">"Live height-maps, goals and errors of the seven cells."</p>
+            <div class="tiles">
+                <For each=move || link.cells.get() key=|n| *n let:cell>
+                    <CellTile cell />
+                </For>
+            </div>
+            <p class="muted" id="last-heartbeat">{last_beat}</p>
+        </section>
+    }
+}
+
+/// "live", "stale" (no frame for a second) or the link's own state.
+fn stream_state(link: LiveLink, cell: u8) -> Signal<&'static str> {
+    let now = RwSignal::new(0.0);
+    Effect::new(move |_| {
+        link.tick.track();
+        now.set(crate::live::browser::now_ms());
+    });
+    Signal::derive(move || {
+        if link.state.get() != ConnectionState::Connected {
+            return link.state.get().label();
+        }
+        let age = link.frames.with_value(|f| f.borrow().age_ms(cell, now.get()));
+        match age {
+            Some(age) if age < 1000.0 => "live",
+            Some(_) => "stale",
+            None => "waiting",
+        }
+    })
+}
+
+#[component]
+fn CellTile(cell: u8) -> AnyView {
+    let link = expect_context::<LiveLink>();
+    let info = Signal::derive(move || link.info(cell));
+    let state = Signal::derive(move || info.get().map(|i| i.status));
+    let errors = Signal::derive(move || info.get().and_then(|i| i.run).map(|r| r.errors_mm).unwrap_or_default());
+    let goal = goal_grid(link, cell);
+    let stream = stream_state(link, cell);
+    let _ = GridKind::Goal;
+    view! {
+        <article class="tile panel" data-cell=cell aria-labelledby=format!("tile-{cell}")>
+            <header class="tile-head">
+                <h2 id=format!("tile-{cell}")>
+                    <a href=format!("/cells/{cell}")>{format!("Cell {cell}")}</a>
+                </h2>
+                <StateBadge state />
+                <span class="stream" data-stream=stream>{stream}</span>
+            </header>
+            <LiveMap cell mode=MapMode::Height />
+            <div class="tile-foot">
+                <div class="goal-thumb">
+                    <span class="muted">"goal"</span>
+                    <GridView grid=goal label=format!("cell {cell} goal") />
+                </div>
+                <div class="tile-error">
+                    <span class="muted">"error"</span>
+                    <strong class="error-mm" data-testid="error-mm">{move || mm(info.get().and_then(|i| i.error_mm))}</strong>
+                    <Sparkline values=errors />
+                </div>
+            </div>
+        </article>
+    }
+    .into_any()
+}

@@ -1,0 +1,337 @@
+//! The goal designer: draw on the tray's grid with piles, glyphs and brushes; compare the
+//! goal's volume with the media in the tray; save goals by name; assign them to cells.
+
+use leptos::html::Canvas;
+use leptos::prelude::*;
+
+use crate::colormap::{Scale, stable_max_mm};
+use crate::draw::{Legend, draw_grid};
+use crate::goal_edit::Brush;
+use crate::live::LiveLink;
+use crate::wire::{GlyphGoal, GoalRequest, Grid, SavedGoal, TrayInfo};
+
+/// The designer's tools.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Tool {
+    Pile,
+    Text,
+    Raise,
+    Lower,
+    Smooth,
+    Erase,
+}
+
+impl Tool {
+    const ALL: [Tool; 6] = [Tool::Pile, Tool::Text, Tool::Raise, Tool::Lower, Tool::Smooth, Tool::Erase];
+
+    fn label(self) -> &'static str {
+        match self {
+            Tool::Pile => "pile",
+            Tool::Text => "text",
+            Tool::Raise => "raise",
+            Tool::Lower => "lower",
+            Tool::Smooth => "smooth",
+            Tool::Erase => "erase",
+        }
+    }
+
+    fn brush(self) -> Option<Brush> {
+        match self {
+            Tool::Raise => Some(Brush::Raise),
+            Tool::Lower => Some(Brush::Lower),
+            Tool::Smooth => Some(Brush::Smooth),
+            Tool::Erase => Some(Brush::Erase),
+            _ => None,
+        }
+    }
+}
+
+#[component]
+pub fn GoalsPage() -> impl IntoView {
+    let link = expect_context::<LiveLink>();
+    let tray = RwSignal::new(None::<TrayInfo>);
+    let goal = RwSignal::new(None::<Grid>);
+    let saved = RwSignal::new(Vec::<SavedGoal>::new());
+    let message = RwSignal::new(None::<String>);
+    let refresh_saved = move || {
+        leptos::task::spawn_local(async move {
+            if let Ok(list) = crate::api::get::<Vec<SavedGoal>>("/api/goals").await {
+                saved.set(list);
+            }
+        });
+    };
+    Effect::new(move |_| {
+        leptos::task::spawn_local(async move {
+            if let Ok(info) = crate::api::get::<TrayInfo>("/api/tray").await {
+                goal.set(Some(Grid::zeros(info.width, info.height, info.cell_cm)));
+                tray.set(Some(info));
+            }
+        });
+        refresh_saved();
+    });
+    let tool = RwSignal::new(Tool::Pile);
+    let volume = RwSignal::new(1000.0f64);
+    let radius = RwSignal::new(3.0f64);
+    let strength = RwSignal::new(2.0f32);
+    let text = RwSignal::new("G".to_owned());
+    let size = RwSignal::new(20.0f64);
+    let name = RwSignal::new(String::new());
+    let assign_to = RwSignal::new(Vec::<u8>::new());
+
+    let canvas = NodeRef::<Canvas>::new();
+    let max_mm = Signal::derive(move || goal.with(|g| g.as_ref().map_or(20.0, |g| stable_max_mm(g.max_mm()))));
+    Effect::new(move |_| {
+        let Some(node) = canvas.get() else { return };
+        goal.with(|g| {
+            if let Some(g) = g {
+                draw_grid(&node, &g.heights_mm, g.width, g.height, Scale::Sequential { max: max_mm.get_untracked() }, true);
+            }
+        });
+    });
+
+    // Pointer position in tray cm (y up).
+    let position = move |ev: &leptos::ev::PointerEvent| -> Option<(f64, f64)> {
+        let node = canvas.get_untracked()?;
+        let rect = node.get_bounding_client_rect();
+        let info = tray.get_untracked()?;
+        let cell = f64::from(info.cell_cm);
+        let x = (f64::from(ev.client_x()) - rect.left()) / rect.width() * info.width as f64 * cell;
+        let y = (1.0 - (f64::from(ev.client_y()) - rect.top()) / rect.height()) * info.height as f64 * cell;
+        Some((x, y))
+    };
+    let drag = RwSignal::new(None::<(f64, f64)>);
+    let wall = move || tray.get_untracked().map_or(100.0, |t| t.wall_mm);
+    let dab = move |x: f64, y: f64| {
+        if let Some(brush) = tool.get_untracked().brush() {
+            goal.update(|g| {
+                if let Some(g) = g {
+                    g.brush(brush, x, y, radius.get_untracked(), strength.get_untracked());
+                    g.clamp(wall());
+                }
+            });
+        }
+    };
+    let place_text = move |x: f64, y: f64| {
+        let request = GoalRequest::Glyph(GlyphGoal {
+            text: text.get_untracked(),
+            x_cm: x,
+            y_cm: y,
+            size_cm: size.get_untracked(),
+            volume_cm3: volume.get_untracked(),
+        });
+        leptos::task::spawn_local(async move {
+            match crate::api::call::<Grid>("POST", "/api/goals/render", &request).await {
+                Ok(glyph) => goal.update(|g| {
+                    if let Some(g) = g {
+                        g.add(&glyph);
+                        g.clamp(wall());
+                    }
+                }),
+                Err(failure) => message.set(Some(failure.message())),
+            }
+        });
+    };
+    let on_down = move |ev: leptos::ev::PointerEvent| {
+        let Some((x, y)) = position(&ev) else { return };
+        drag.set(Some((x, y)));
+        match tool.get_untracked() {
+            Tool::Text => place_text(x, y),
+            Tool::Pile => {}
+            _ => dab(x, y),
+        }
+    };
+    let on_move = move |ev: leptos::ev::PointerEvent| {
+        if drag.get_untracked().is_none() || ev.buttons() == 0 {
+            return;
+        }
+        if let Some((x, y)) = position(&ev)
+            && tool.get_untracked().brush().is_some()
+        {
+            dab(x, y);
+        }
+    };
+    let on_up = move |ev: leptos::ev::PointerEvent| {
+        let Some((x0, y0)) = drag.get_untracked() else { return };
+        drag.set(None);
+        if tool.get_untracked() == Tool::Pile {
+            // The drag's length sets the pile's width (a click gives 4 cm).
+            let (x1, y1) = position(&ev).unwrap_or((x0, y0));
+            let sigma = ((x1 - x0).hypot(y1 - y0) / 2.0).max(4.0);
+            goal.update(|g| {
+                if let Some(g) = g {
+                    g.add_pile(x0, y0, sigma, volume.get_untracked());
+                    g.clamp(wall());
+                }
+            });
+        }
+    };
+    // Keyboard: arrows move a cursor, Enter applies the tool there.
+    let cursor = RwSignal::new((16.0f64, 24.0f64));
+    let on_key = move |ev: leptos::ev::KeyboardEvent| {
+        let (x, y) = cursor.get_untracked();
+        let step = 2.0;
+        let next = match ev.key().as_str() {
+            "ArrowLeft" => (x - step, y),
+            "ArrowRight" => (x + step, y),
+            "ArrowUp" => (x, y + step),
+            "ArrowDown" => (x, y - step),
+            "Enter" | " " => {
+                ev.prevent_default();
+                match tool.get_untracked() {
+                    Tool::Pile => goal.update(|g| {
+                        if let Some(g) = g {
+                            g.add_pile(x, y, 4.0, volume.get_untracked());
+                            g.clamp(wall());
+                        }
+                    }),
+                    Tool::Text => place_text(x, y),
+                    _ => dab(x, y),
+                }
+                return;
+            }
+            _ => return,
+        };
+        ev.prevent_default();
+        cursor.set(next);
+    };
+
+    let goal_volume = Signal::derive(move || goal.with(|g| g.as_ref().map_or(0.0, Grid::volume_cm3)));
+    let media = Signal::derive(move || tray.get().map_or(0.0, |t| t.media_volume_cm3));
+    let meter = move || {
+        let (g, m) = (goal_volume.get(), media.get());
+        if m <= 0.0 { 0.0 } else { (g / m * 100.0).min(200.0) }
+    };
+    let save = move |_| {
+        let (Some(grid), label) = (goal.get_untracked(), name.get_untracked()) else { return };
+        leptos::task::spawn_local(async move {
+            match crate::api::call::<SavedGoal>("PUT", &format!("/api/goals/{label}"), &grid).await {
+                Ok(s) => message.set(Some(format!("saved {} ({:.0} cm³)", s.name, s.volume_cm3))),
+                Err(failure) => message.set(Some(failure.message())),
+            }
+            refresh_saved();
+        });
+    };
+    let load = move |label: String| {
+        leptos::task::spawn_local(async move {
+            match crate::api::get::<Grid>(&format!("/api/goals/{label}")).await {
+                Ok(grid) => {
+                    goal.set(Some(grid));
+                    name.set(label);
+                }
+                Err(failure) => message.set(Some(failure.message())),
+            }
+        });
+    };
+    let assign = move |_| {
+        let Some(grid) = goal.get_untracked() else { return };
+        let cells = assign_to.get_untracked();
+        leptos::task::spawn_local(async move {
+            let mut done = Vec::new();
+            for cell in cells {
+                let request = GoalRequest::Grid(grid.clone());
+                match crate::api::call_unit("PUT", &format!("/api/cells/{cell}/goal"), &request).await {
+                    Ok(()) => done.push(cell.to_string()),
+                    Err(failure) => {
+                        message.set(Some(format!("cell {cell}: {}", failure.message())));
+                        return;
+                    }
+                }
+            }
+            message.set(Some(format!("assigned to cell {}", done.join(", "))));
+        });
+    };
+
+    view! {
+        <section class="page goals" aria-labelledby="page-title">
+            <h1 id="page-title">"Goals"</h1>
+            <p class="lede">"Goal height-maps: piles, glyphs and free brush strokes."</p>
+            <div class="designer">
+                <div class="panel">
+                    <div class="tools" role="radiogroup" aria-label="tool">
+                        {Tool::ALL.into_iter().map(|t| view! {
+                            <label class="tool">
+                                <input type="radio" name="tool" id=format!("tool-{}", t.label())
+                                    checked=move || tool.get() == t on:change=move |_| tool.set(t) />
+                                {t.label()}
+                            </label>
+                        }).collect_view()}
+                        <button id="tool-clear" on:click=move |_| goal.update(|g| if let Some(g) = g { g.clear() })>"clear"</button>
+                    </div>
+                    <div class="map map-large">
+                        <div class="map-stack">
+                            <canvas
+                                node_ref=canvas
+                                id="designer-canvas"
+                                class="map-grid designer-canvas"
+                                tabindex="0"
+                                aria-label="goal canvas: click or drag to draw; arrow keys move the cursor, Enter applies the tool"
+                                on:pointerdown=on_down
+                                on:pointermove=on_move
+                                on:pointerup=on_up
+                                on:keydown=on_key
+                            ></canvas>
+                        </div>
+                        <Legend max_mm />
+                    </div>
+                    <p class="muted num">{move || { let (x, y) = cursor.get(); format!("keyboard cursor at ({x:.0}, {y:.0}) cm") }}</p>
+                </div>
+                <div class="side">
+                    <div class="panel settings">
+                        <label>"Volume (pile, text), cm³" <input id="goal-volume" type="number" min="10" max="20000" step="10"
+                            prop:value=move || volume.get().to_string() on:input=move |ev| volume.set(event_target_value(&ev).parse().unwrap_or(0.0)) /></label>
+                        <label>"Text" <input id="goal-text" class="baskerville" maxlength="12"
+                            prop:value=text on:input=move |ev| text.set(event_target_value(&ev)) /></label>
+                        <label>"Text size, cm" <input id="goal-size" type="number" min="2" max="48"
+                            prop:value=move || size.get().to_string() on:input=move |ev| size.set(event_target_value(&ev).parse().unwrap_or(0.0)) /></label>
+                        <label>"Brush radius, cm" <input id="brush-radius" type="number" min="1" max="20"
+                            prop:value=move || radius.get().to_string() on:input=move |ev| radius.set(event_target_value(&ev).parse().unwrap_or(0.0)) /></label>
+                        <label>"Brush strength, mm" <input id="brush-strength" type="number" min="0.5" max="20" step="0.5"
+                            prop:value=move || strength.get().to_string() on:input=move |ev| strength.set(event_target_value(&ev).parse().unwrap_or(0.0)) /></label>
+                    </div>
+                    <div class="panel volume">
+                        <h2>"Volume"</h2>
+                        <meter id="volume-meter" min="0" max="200" low="80" high="120" optimum="100" value=meter></meter>
+                        <p class="num" id="goal-volume-text">
+                            {move || format!("goal {:.0} cm³ of {:.0} cm³ in the tray ({:.0} %)", goal_volume.get(), media.get(), meter())}
+                        </p>
+                    </div>
+                    <div class="panel">
+                        <h2>"Save and assign"</h2>
+                        <Show when=move || link.is_operator() fallback=|| view! { <p class="muted">"Operators save goals and assign them to cells."</p> }>
+                            <label>"Name" <input id="goal-name" prop:value=name on:input=move |ev| name.set(event_target_value(&ev)) /></label>
+                            <button id="goal-save" on:click=save>"Save"</button>
+                            <fieldset class="assign" aria-label="assign to cells">
+                                {move || link.cells.get().into_iter().map(|n| view! {
+                                    <label>
+                                        <input type="checkbox" id=format!("assign-{n}")
+                                            on:change=move |ev| {
+                                                let on = event_target_checked(&ev);
+                                                assign_to.update(|a| { a.retain(|c| *c != n); if on { a.push(n) } });
+                                            } />
+                                        {format!("cell {n}")}
+                                    </label>
+                                }).collect_view()}
+                            </fieldset>
+                            <button id="goal-assign" class="primary" on:click=assign>"Assign"</button>
+                        </Show>
+                        <p class="status" role="status" id="goal-message">{move || message.get().unwrap_or_default()}</p>
+                        <h3>"Saved goals"</h3>
+                        <ul class="saved-goals">
+                            <For each=move || saved.get() key=|g| (g.name.clone(), g.modified_unix_ms) let:g>
+                                {
+                                    let label = g.name.clone();
+                                    view! {
+                                        <li>
+                                            <button class="link" on:click=move |_| load(label.clone())>{g.name.clone()}</button>
+                                            <span class="muted num">{format!(" {:.0} cm³", g.volume_cm3)}</span>
+                                        </li>
+                                    }
+                                }
+                            </For>
+                        </ul>
+                    </div>
+                </div>
+            </div>
+        </section>
+    }
+}

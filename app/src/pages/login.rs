@@ -1,0 +1,69 @@
+//! The login page.
+
+use leptos::prelude::*;
+
+use crate::live::LiveLink;
+use crate::wire::{LoginRequest, Me};
+
+#[component]
+pub fn LoginPage() -> impl IntoView {
+    let link = expect_context::<LiveLink>();
+    let username = RwSignal::new(String::new());
+    let password = RwSignal::new(String::new());
+    let error = RwSignal::new(None::<String>);
+    let busy = RwSignal::new(false);
+    let submit = move |ev: leptos::ev::SubmitEvent| {
+        ev.prevent_default();
+        busy.set(true);
+        error.set(None);
+        let request = LoginRequest {
+            username: username.get_untracked(),
+            password: password.get_untracked(),
+        };
+        leptos::task::spawn_local(async move {
+            match crate::api::call::<Me>("POST", "/api/login", &request).await {
+                Ok(me) => {
+                    link.me.set(Some(me));
+                    // A full load: the socket opens with the new session.
+                    let _ = web_sys::window().map(|w| w.location().set_href("/cells"));
+                }
+                Err(failure) => {
+                    error.set(Some(failure.message()));
+                    busy.set(false);
+                }
+            }
+        });
+    };
+    view! {
+        <section class="page login" aria-labelledby="page-title">
+            <h1 id="page-title">"Log in"</h1>
+            <form class="panel login-form" on:submit=submit>
+                <label>
+                    "Username"
+                    <input
+                        id="login-username"
+                        name="username"
+                        autocomplete="username"
+                        required
+                        prop:value=username
+                        on:input=move |ev| username.set(event_target_value(&ev))
+                    />
+                </label>
+                <label>
+                    "Password"
+                    <input
+                        id="login-password"
+                        name="password"
+                        type="password"
+                        autocomplete="current-password"
+                        required
+                        prop:value=password
+                        on:input=move |ev| password.set(event_target_value(&ev))
+                    />
+                </label>
+                <p class="error" id="login-error" role="alert">{move || error.get().unwrap_or_default()}</p>
+                <button type="submit" class="primary" disabled=busy>"Log in"</button>
+            </form>
+        </section>
+    }
+}

@@ -1,0 +1,132 @@
+//! Recordings: the list, downloads, and a replay of a recording's state estimates with a
+//! timeline scrubber.
+
+use leptos::html::Canvas;
+use leptos::prelude::*;
+use leptos_router::hooks::use_params_map;
+
+use crate::colormap::{Scale, stable_max_mm};
+use crate::draw::{Legend, draw_grid};
+use crate::wire::{GridFrame, GridValues, RecordingInfo};
+
+fn megabytes(bytes: u64) -> String {
+    format!("{:.1} MB", bytes as f64 / 1e6)
+}
+
+#[component]
+pub fn RecordingsPage() -> impl IntoView {
+    let files = RwSignal::new(Vec::<RecordingInfo>::new());
+    Effect::new(move |_| {
+        leptos::task::spawn_local(async move {
+            if let Ok(list) = crate::api::get::<Vec<RecordingInfo>>("/api/recordings").await {
+                files.set(list);
+            }
+        });
+    });
+    view! {
+        <section class="page" aria-labelledby="page-title">
+            <h1 id="page-title">"Recordings"</h1>
+            <p class="lede">"Every cell's sensor stream, recorded to MCAP (opens in Foxglove)."</p>
+            <table class="recordings">
+                <thead><tr><th>"file"</th><th>"cell"</th><th>"size"</th><th>"state"</th><th></th><th></th></tr></thead>
+                <tbody>
+                    <For each=move || files.get() key=|f| (f.name.clone(), f.bytes) let:file>
+                        <tr data-name=file.name.clone()>
+                            <td class="num">{file.name.clone()}</td>
+                            <td>{file.cell.map(|c| c.to_string()).unwrap_or_default()}</td>
+                            <td class="num">{megabytes(file.bytes)}</td>
+                            <td>{if file.active { "recording" } else { "finished" }}</td>
+                            <td><a href=format!("/api/recordings/{}", file.name) download=file.name.clone()>"download"</a></td>
+                            <td><a href=format!("/recordings/{}", file.name)>"replay"</a></td>
+                        </tr>
+                    </For>
+                </tbody>
+            </table>
+        </section>
+    }
+}
+
+/// One recording's state estimates, scrubbed with a slider (or the arrow keys on it).
+#[component]
+pub fn ReplayPage() -> impl IntoView {
+    let params = use_params_map();
+    let name = move || params.with(|p| p.get("name").unwrap_or_default());
+    let frames = RwSignal::new(Vec::<GridFrame>::new());
+    let error = RwSignal::new(None::<String>);
+    let at = RwSignal::new(0usize);
+    Effect::new(move |_| {
+        let name = name();
+        leptos::task::spawn_local(async move {
+            match crate::api::get_bytes(&format!("/api/recordings/{name}/heightmaps")).await {
+                Ok(bytes) => {
+                    let mut out = Vec::new();
+                    let mut rest = &bytes[..];
+                    while rest.len() >= crate::wire::GRID_HEADER_BYTES {
+                        let w = usize::from(u16::from_le_bytes([rest[12], rest[13]]));
+                        let h = usize::from(u16::from_le_bytes([rest[14], rest[15]]));
+                        let len = crate::wire::GRID_HEADER_BYTES + w * h * 4;
+                        match GridFrame::decode(&rest[..len.min(rest.len())]) {
+                            Ok(frame) => out.push(frame),
+                            Err(e) => {
+                                error.set(Some(e.to_string()));
+                                break;
+                            }
+                        }
+                        rest = &rest[len.min(rest.len())..];
+                    }
+                    frames.set(out);
+                }
+                Err(failure) => error.set(Some(failure.message())),
+            }
+        });
+    });
+    let canvas = NodeRef::<Canvas>::new();
+    let max_mm = Signal::derive(move || {
+        frames.with(|f| {
+            let top = f.iter().filter_map(|fr| match &fr.values {
+                GridValues::F32(v) => v.iter().copied().reduce(f32::max),
+                GridValues::U16(_) => None,
+            });
+            stable_max_mm(top.fold(0.0, f32::max))
+        })
+    });
+    Effect::new(move |_| {
+        let k = at.get();
+        let Some(node) = canvas.get() else { return };
+        frames.with(|f| {
+            if let Some(frame) = f.get(k)
+                && let GridValues::F32(v) = &frame.values
+            {
+                draw_grid(&node, v, usize::from(frame.width), usize::from(frame.height), Scale::Sequential { max: max_mm.get_untracked() }, true);
+            }
+        });
+    });
+    let time = move || {
+        frames.with(|f| {
+            let (first, current) = (f.first()?.captured_us, f.get(at.get())?.captured_us);
+            Some(format!("state {} of {} · t = {:.1} s", at.get() + 1, f.len(), (current - first) as f64 / 1e6))
+        })
+    };
+    view! {
+        <section class="page" aria-labelledby="page-title">
+            <h1 id="page-title">{move || format!("Replay of {}", name())}</h1>
+            <p class="error" role="alert">{move || error.get().unwrap_or_default()}</p>
+            <div class="panel">
+                <div class="map map-large">
+                    <div class="map-stack">
+                        <canvas node_ref=canvas class="map-grid" aria-label="recorded height-map"></canvas>
+                    </div>
+                    <Legend max_mm />
+                </div>
+                <label class="scrubber">
+                    "Timeline"
+                    <input id="scrubber" type="range" min="0"
+                        max=move || frames.with(|f| f.len().saturating_sub(1)).to_string()
+                        prop:value=move || at.get().to_string()
+                        on:input=move |ev| at.set(event_target_value(&ev).parse().unwrap_or(0)) />
+                </label>
+                <p class="num" id="replay-position">{move || time().unwrap_or_else(|| "loading".to_owned())}</p>
+            </div>
+        </section>
+    }
+}

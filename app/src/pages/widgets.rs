@@ -1,0 +1,191 @@
+//! Pieces several pages share: the live height-map canvas, state badges, number formatting.
+
+use std::cell::Cell;
+use std::rc::Rc;
+
+use leptos::html::Canvas;
+use leptos::prelude::*;
+
+use crate::colormap::{Scale, stable_max_mm};
+use crate::draw::{Legend, clear_overlay, draw_action, draw_contours, draw_grid};
+use crate::live::LiveLink;
+use crate::wire::{Action, CellState, GridFrame, GridKind, GridValues};
+
+/// What a map canvas shows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MapMode {
+    /// The live height-map (viridis, 0 to the legend's maximum).
+    Height,
+    /// Live minus goal (red over the goal, blue under it).
+    Difference,
+}
+
+/// Millimetres with two decimals, or a dash.
+pub fn mm(value: Option<f64>) -> String {
+    value
+        .filter(|v| v.is_finite())
+        .map_or_else(|| "–".to_owned(), |v| format!("{v:.2} mm"))
+}
+
+fn f32_values(frame: &GridFrame) -> Option<&[f32]> {
+    match &frame.values {
+        GridValues::F32(v) => Some(v),
+        GridValues::U16(_) => None,
+    }
+}
+
+/// The state badge (`idle`, `autonomous 12/100`, `error`...).
+#[component]
+pub fn StateBadge(#[prop(into)] state: Signal<Option<CellState>>) -> impl IntoView {
+    let label = move || match state.get() {
+        None => "unknown".to_owned(),
+        Some(CellState::Autonomous { done, total, paused }) => {
+            format!("{} {done}/{total}", if paused { "paused" } else { "autonomous" })
+        }
+        Some(s) => s.label().to_owned(),
+    };
+    let kind = move || state.get().map_or("unknown", |s| s.label());
+    view! { <span class="badge" data-state=kind>{label}</span> }
+}
+
+/// A cell's live height-map with the goal's contours and the last action over it, and the
+/// legend. Redraws on the animation frame after a new frame arrives; never re-renders.
+#[component]
+pub fn LiveMap(
+    cell: u8,
+    #[prop(into)] mode: Signal<MapMode>,
+    /// Also draw this action (a preview candidate) over the map.
+    #[prop(optional, into)]
+    action: Option<Signal<Option<Action>>>,
+    #[prop(optional)] large: bool,
+) -> impl IntoView {
+    let link = expect_context::<LiveLink>();
+    let grid = NodeRef::<Canvas>::new();
+    let overlay = NodeRef::<Canvas>::new();
+    let max_mm = RwSignal::new(40.0f32);
+    let drawn = Rc::new(Cell::new((u64::MAX, u64::MAX, false)));
+    Effect::new(move |_| {
+        link.tick.track();
+        let mode = mode.get();
+        let Some(canvas) = grid.get() else { return };
+        let goal = link.with_frame(cell, GridKind::Goal, |g| (g.seq, f32_values(g).map(<[f32]>::to_vec)));
+        let (goal_seq, goal_values) = goal.unwrap_or((u64::MAX, None));
+        let _ = link.with_frame(cell, GridKind::HeightMap, |frame| {
+            let key = (frame.seq, goal_seq, mode == MapMode::Difference);
+            if drawn.get() == key {
+                return;
+            }
+            drawn.set(key);
+            let Some(values) = f32_values(frame) else { return };
+            let (w, h) = (usize::from(frame.width), usize::from(frame.height));
+            match (mode, &goal_values) {
+                (MapMode::Difference, Some(goal)) if goal.len() == values.len() => {
+                    let diff: Vec<f32> = values.iter().zip(goal).map(|(v, g)| v - g).collect();
+                    draw_grid(&canvas, &diff, w, h, Scale::Diverging { span: 20.0 }, true);
+                }
+                _ => {
+                    let top = values.iter().copied().fold(0.0f32, f32::max);
+                    let goal_top = goal_values.as_ref().map_or(0.0, |g| g.iter().copied().fold(0.0, f32::max));
+                    let max = stable_max_mm(top.max(goal_top));
+                    if (max - max_mm.get_untracked()).abs() > 0.1 {
+                        max_mm.set(max);
+                    }
+                    draw_grid(&canvas, values, w, h, Scale::Sequential { max: max_mm.get_untracked() }, true);
+                }
+            }
+        });
+    });
+    let overlay_key = Rc::new(Cell::new(None::<(u64, Option<u64>, String)>));
+    Effect::new(move |_| {
+        link.tick.track();
+        let last = link.infos.with(|i| i.get(&cell).and_then(|c| c.last_action.clone()));
+        let extra = action.and_then(|a| a.get());
+        let Some(canvas) = overlay.get() else { return };
+        let goal = link.with_frame(cell, GridKind::Goal, |g| g.clone());
+        let key = (
+            goal.as_ref().map_or(0, |g| g.seq),
+            last.as_ref().map(|a| a.index),
+            format!("{extra:?}"),
+        );
+        if overlay_key.take().as_ref() == Some(&key) {
+            overlay_key.set(Some(key));
+            return;
+        }
+        overlay_key.set(Some(key));
+        let (w, h, cell_cm) = link
+            .with_frame(cell, GridKind::HeightMap, |f| (usize::from(f.width), usize::from(f.height), f64::from(f.cell_cm)))
+            .unwrap_or((64, 48, 1.0));
+        let Some(ctx) = clear_overlay(&canvas, w, h) else { return };
+        if let Some(goal) = &goal
+            && let Some(values) = f32_values(goal)
+        {
+            draw_contours(&ctx, values, usize::from(goal.width), usize::from(goal.height));
+        }
+        if let Some(last) = &last {
+            draw_action(&ctx, &last.action, h, cell_cm, 0.55);
+        }
+        if let Some(extra) = &extra {
+            draw_action(&ctx, extra, h, cell_cm, 1.0);
+        }
+    });
+    let class = if large { "map map-large" } else { "map" };
+    let legend = Signal::derive(move || if mode.get() == MapMode::Difference { 20.0 } else { max_mm.get() });
+    view! {
+        <div class=class>
+            <div class="map-stack">
+                <canvas node_ref=grid class="map-grid" aria-label=format!("cell {cell} live height-map")></canvas>
+                <canvas node_ref=overlay class="map-overlay" aria-hidden="true"></canvas>
+            </div>
+            <Show
+                when=move || mode.get() == MapMode::Height
+                fallback=move || view! { <p class="legend diff-legend">"blue: under the goal · red: over it · ±" {move || format!("{:.0}", legend.get())} " mm"</p> }
+            >
+                <Legend max_mm=Signal::derive(move || max_mm.get()) />
+            </Show>
+        </div>
+    }
+}
+
+/// A static grid (a goal thumbnail, a model's prediction), drawn once per change of `grid`.
+#[component]
+pub fn GridView(
+    #[prop(into)] grid: Signal<Option<crate::wire::Grid>>,
+    #[prop(optional, into)] max_mm: Option<Signal<f32>>,
+    #[prop(into)] label: String,
+) -> impl IntoView {
+    let canvas = NodeRef::<Canvas>::new();
+    Effect::new(move |_| {
+        let grid = grid.get();
+        let Some(node) = canvas.get() else { return };
+        if let Some(grid) = grid {
+            let max = max_mm.map_or_else(|| stable_max_mm(grid.max_mm()), |m| m.get());
+            draw_grid(&node, &grid.heights_mm, grid.width, grid.height, Scale::Sequential { max }, true);
+        }
+    });
+    view! { <canvas node_ref=canvas class="thumb" aria-label=label></canvas> }
+}
+
+/// A cell's goal as a grid, from its latest goal frame (moves with `tick`).
+pub fn goal_grid(link: LiveLink, cell: u8) -> Signal<Option<crate::wire::Grid>> {
+    let seen = RwSignal::new(None::<(u64, crate::wire::Grid)>);
+    Effect::new(move |_| {
+        link.tick.track();
+        let current = link.with_frame(cell, GridKind::Goal, |g| {
+            (g.seq, f32_values(g).map(<[f32]>::to_vec), g.width, g.height, g.cell_cm)
+        });
+        if let Some((seq, Some(values), w, h, cell_cm)) = current
+            && seen.with_untracked(|s| s.as_ref().map(|(k, _)| *k)) != Some(seq)
+        {
+            seen.set(Some((
+                seq,
+                crate::wire::Grid {
+                    width: usize::from(w),
+                    height: usize::from(h),
+                    cell_cm,
+                    heights_mm: values,
+                },
+            )));
+        }
+    });
+    Signal::derive(move || seen.get().map(|(_, g)| g))
+}
