@@ -37,12 +37,20 @@ fn js_error(value: wasm_bindgen::JsValue) -> Failure {
     Failure::network(
         value
             .as_string()
-            .or_else(|| js_sys::JSON::stringify(&value).ok().and_then(|s| s.as_string()))
+            .or_else(|| {
+                js_sys::JSON::stringify(&value)
+                    .ok()
+                    .and_then(|s| s.as_string())
+            })
             .unwrap_or_else(|| "network error".to_owned()),
     )
 }
 
-async fn send(method: &str, path: &str, body: Option<String>) -> Result<web_sys::Response, Failure> {
+async fn send(
+    method: &str,
+    path: &str,
+    body: Option<String>,
+) -> Result<web_sys::Response, Failure> {
     let init = web_sys::RequestInit::new();
     init.set_method(method);
     if let Some(body) = &body {
@@ -66,7 +74,10 @@ async fn send(method: &str, path: &str, body: Option<String>) -> Result<web_sys:
     }
     let status = response.status();
     let text = match response.text() {
-        Ok(promise) => JsFuture::from(promise).await.ok().and_then(|t| t.as_string()),
+        Ok(promise) => JsFuture::from(promise)
+            .await
+            .ok()
+            .and_then(|t| t.as_string()),
         Err(_) => None,
     }
     .unwrap_or_default();
@@ -101,7 +112,11 @@ pub async fn get_bytes(path: &str) -> Result<Vec<u8>, Failure> {
 }
 
 /// `method path` with a JSON body, answered with JSON.
-pub async fn call<T: DeserializeOwned>(method: &str, path: &str, body: &impl Serialize) -> Result<T, Failure> {
+pub async fn call<T: DeserializeOwned>(
+    method: &str,
+    path: &str,
+    body: &impl Serialize,
+) -> Result<T, Failure> {
     let body = serde_json::to_string(body).map_err(|e| Failure::network(e.to_string()))?;
     json(send(method, path, Some(body)).await?).await
 }

@@ -24,7 +24,11 @@ const DIVERGING: [[f32; 3]; 5] = [
 ];
 
 fn sample(table: &[[f32; 3]], t: f32) -> [u8; 3] {
-    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 } * (table.len() - 1) as f32;
+    let t = if t.is_finite() {
+        t.clamp(0.0, 1.0)
+    } else {
+        0.0
+    } * (table.len() - 1) as f32;
     let k = (t.floor() as usize).min(table.len() - 2);
     let f = t - k as f32;
     std::array::from_fn(|c| (table[k][c] * (1.0 - f) + table[k + 1][c] * f).round() as u8)
@@ -58,7 +62,7 @@ impl Scale {
             Scale::Diverging { span } => diverging(value / span.max(1e-6)),
             Scale::Depth { near, far } => {
                 if value <= 0.0 {
-                    return [90, 20, 20];
+                    return [36, 40, 52];
                 }
                 let t = ((value - near) / (far - near).max(1e-6)).clamp(0.0, 1.0);
                 let g = (235.0 - 215.0 * t).round() as u8;
@@ -90,9 +94,20 @@ pub fn legend_ticks(max: f32) -> [f32; 5] {
     std::array::from_fn(|k| max * k as f32 / 4.0)
 }
 
-/// A colour-scale maximum that does not flicker: `max` rounded up to the next 5 mm.
+/// A colour-scale maximum that does not flicker and gives round ticks: `max` rounded up to
+/// the next 20 mm (ticks every 5 mm).
 pub fn stable_max_mm(max: f32) -> f32 {
-    ((max.max(1.0) / 5.0).ceil() * 5.0).max(5.0)
+    ((max.max(1.0) / 20.0).ceil() * 20.0).max(20.0)
+}
+
+/// The `q` quantile of the finite values (robust against a few outliers at the walls).
+pub fn quantile(values: &[f32], q: f32) -> f32 {
+    let mut v: Vec<f32> = values.iter().copied().filter(|x| x.is_finite()).collect();
+    if v.is_empty() {
+        return 0.0;
+    }
+    let k = ((v.len() - 1) as f32 * q.clamp(0.0, 1.0)).round() as usize;
+    *v.select_nth_unstable_by(k, f32::total_cmp).1
 }
 
 /// `#rrggbb`.
@@ -111,7 +126,9 @@ mod tests {
         assert_eq!(viridis(-3.0), viridis(0.0));
         assert_eq!(viridis(f32::NAN), viridis(0.0));
         // Perceptually uniform maps get brighter all the way.
-        let luma = |[r, g, b]: [u8; 3]| 0.2126 * f32::from(r) + 0.7152 * f32::from(g) + 0.0722 * f32::from(b);
+        let luma = |[r, g, b]: [u8; 3]| {
+            0.2126 * f32::from(r) + 0.7152 * f32::from(g) + 0.0722 * f32::from(b)
+        };
         let mut last = -1.0;
         for k in 0..=20 {
             let l = luma(viridis(k as f32 / 20.0));
@@ -134,15 +151,32 @@ mod tests {
         // The top-left pixel is row 1 of the grid (10 mm: yellow).
         assert_eq!(&pixels[..4], &[253, 231, 37, 255]);
         assert_eq!(&pixels[8..12], &[68, 1, 84, 255]);
-        let depth = grid_rgba(&values, 2, 2, Scale::Depth { near: 0.0, far: 10.0 }, false);
-        assert_eq!(&depth[..4], &[90, 20, 20, 255], "no return");
+        let depth = grid_rgba(
+            &values,
+            2,
+            2,
+            Scale::Depth {
+                near: 0.0,
+                far: 10.0,
+            },
+            false,
+        );
+        assert_eq!(&depth[..4], &[36, 40, 52, 255], "no return");
     }
 
     #[test]
     fn legend_maxima_are_stable() {
-        assert_eq!(stable_max_mm(0.2), 5.0);
-        assert_eq!(stable_max_mm(41.0), 45.0);
-        assert_eq!(stable_max_mm(45.0), 45.0);
+        assert_eq!(stable_max_mm(0.2), 20.0);
+        assert_eq!(stable_max_mm(41.0), 60.0);
+        assert_eq!(stable_max_mm(40.0), 40.0);
+        let mut values = vec![10.0; 99];
+        values.push(500.0);
+        assert_eq!(
+            quantile(&values, 0.98),
+            10.0,
+            "one outlier does not move it"
+        );
+        assert_eq!(quantile(&[], 0.5), 0.0);
         assert_eq!(legend_ticks(40.0), [0.0, 10.0, 20.0, 30.0, 40.0]);
         assert_eq!(hex([255, 0, 16]), "#ff0010");
     }

@@ -72,7 +72,13 @@ mod tests {
                 assert!((r - 2.35).abs() < 0.35, "point at r = {r}");
             }
         }
-        assert!(contour(&values, w, h, 50.0).is_empty(), "no contour above the peak");
-        assert!(contour(&values[..5], w, h, 5.0).is_empty(), "a wrong size draws nothing");
+        assert!(
+            contour(&values, w, h, 50.0).is_empty(),
+            "no contour above the peak"
+        );
+        assert!(
+            contour(&values[..5], w, h, 5.0).is_empty(),
+            "a wrong size draws nothing"
+        );
     }
 }

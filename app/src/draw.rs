@@ -20,7 +20,14 @@ fn context(canvas: &HtmlCanvasElement) -> Option<CanvasRenderingContext2d> {
 }
 
 /// Draws a grid of values, one pixel per cell (y up for maps, y down for depth images).
-pub fn draw_grid(canvas: &HtmlCanvasElement, values: &[f32], width: usize, height: usize, scale: Scale, y_up: bool) {
+pub fn draw_grid(
+    canvas: &HtmlCanvasElement,
+    values: &[f32],
+    width: usize,
+    height: usize,
+    scale: Scale,
+    y_up: bool,
+) {
     if values.len() != width * height || width == 0 {
         return;
     }
@@ -30,14 +37,23 @@ pub fn draw_grid(canvas: &HtmlCanvasElement, values: &[f32], width: usize, heigh
     }
     let Some(ctx) = context(canvas) else { return };
     let rgba = grid_rgba(values, width, height, scale, y_up);
-    if let Ok(image) = ImageData::new_with_u8_clamped_array_and_sh(Clamped(&rgba), width as u32, height as u32) {
+    if let Ok(image) =
+        ImageData::new_with_u8_clamped_array_and_sh(Clamped(&rgba), width as u32, height as u32)
+    {
         let _ = ctx.put_image_data(&image, 0.0, 0.0);
     }
 }
 
 /// Clears an overlay canvas and sizes it for a `width` × `height` grid.
-pub fn clear_overlay(canvas: &HtmlCanvasElement, width: usize, height: usize) -> Option<CanvasRenderingContext2d> {
-    let (w, h) = ((width as f64 * OVERLAY_PX) as u32, (height as f64 * OVERLAY_PX) as u32);
+pub fn clear_overlay(
+    canvas: &HtmlCanvasElement,
+    width: usize,
+    height: usize,
+) -> Option<CanvasRenderingContext2d> {
+    let (w, h) = (
+        (width as f64 * OVERLAY_PX) as u32,
+        (height as f64 * OVERLAY_PX) as u32,
+    );
     if canvas.width() != w || canvas.height() != h {
         canvas.set_width(w);
         canvas.set_height(h);
@@ -71,7 +87,13 @@ pub fn draw_contours(ctx: &CanvasRenderingContext2d, goal: &[f32], width: usize,
 
 /// An action as the paper's action map draws it: the scoop as a line from red (start) to
 /// green (end), and a dot where it dumps. Coordinates in cm, the grid's cell size `cell_cm`.
-pub fn draw_action(ctx: &CanvasRenderingContext2d, action: &Action, height: usize, cell_cm: f64, alpha: f64) {
+pub fn draw_action(
+    ctx: &CanvasRenderingContext2d,
+    action: &Action,
+    height: usize,
+    cell_cm: f64,
+    alpha: f64,
+) {
     let h = height as f64 * OVERLAY_PX;
     let px = |x_cm: f64, y_cm: f64| (x_cm / cell_cm * OVERLAY_PX, h - y_cm / cell_cm * OVERLAY_PX);
     let (x0, y0) = px(action.start_x_cm, action.start_y_cm);
@@ -148,7 +170,9 @@ pub fn Sparkline(#[prop(into)] values: Signal<Vec<f64>>) -> impl IntoView {
         let (lo, hi) = values
             .iter()
             .filter(|v| v.is_finite())
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
         if !lo.is_finite() {
             return String::new();
         }
@@ -167,9 +191,18 @@ pub fn ErrorChart(#[prop(into)] series: Signal<Vec<(String, Vec<f64>)>>) -> impl
     let (w, h) = (480.0, 160.0);
     let bounds = move || {
         let series = series.get();
-        let all = series.iter().flat_map(|(_, v)| v.iter().copied()).filter(|v| v.is_finite());
-        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(v), b.max(v)));
-        if lo.is_finite() { (lo.min(0.0_f64.max(lo - 1.0)), hi) } else { (0.0, 1.0) }
+        let all = series
+            .iter()
+            .flat_map(|(_, v)| v.iter().copied())
+            .filter(|v| v.is_finite());
+        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+        if lo.is_finite() {
+            (lo.min(0.0_f64.max(lo - 1.0)), hi)
+        } else {
+            (0.0, 1.0)
+        }
     };
     let colours = ["var(--accent)", "#c2410c", "#15803d", "#7e22ce"];
     view! {
@@ -224,7 +257,13 @@ mod tests {
 
     #[test]
     fn polylines_span_the_box_lowest_at_the_bottom() {
-        assert_eq!(polyline(&[10.0, 5.0], 100.0, 20.0, 5.0, 10.0), "0.0,0.0 100.0,20.0");
-        assert_eq!(polyline(&[1.0, f64::NAN, 1.0], 10.0, 10.0, 0.0, 2.0), "0.0,5.0 10.0,5.0");
+        assert_eq!(
+            polyline(&[10.0, 5.0], 100.0, 20.0, 5.0, 10.0),
+            "0.0,0.0 100.0,20.0"
+        );
+        assert_eq!(
+            polyline(&[1.0, f64::NAN, 1.0], 10.0, 10.0, 0.0, 2.0),
+            "0.0,5.0 10.0,5.0"
+        );
     }
 }

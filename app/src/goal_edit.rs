@@ -79,7 +79,11 @@ impl Grid {
                         let mut n = 0.0;
                         for (di, dj) in [(0i64, 0i64), (-1, 0), (1, 0), (0, -1), (0, 1)] {
                             let (ni, nj) = (i as i64 + di, j as i64 + dj);
-                            if ni >= 0 && nj >= 0 && (ni as usize) < self.width && (nj as usize) < self.height {
+                            if ni >= 0
+                                && nj >= 0
+                                && (ni as usize) < self.width
+                                && (nj as usize) < self.height
+                            {
                                 sum += before[nj as usize * self.width + ni as usize];
                                 n += 1.0;
                             }
@@ -121,8 +125,18 @@ mod tests {
     fn a_pile_has_the_volume_asked_for_and_peaks_where_placed() {
         let mut grid = Grid::zeros(64, 48, 1.0);
         grid.add_pile(20.0, 24.0, 4.0, 500.0);
-        assert!((grid.volume_cm3() - 500.0).abs() < 1e-3, "{}", grid.volume_cm3());
-        let peak = grid.heights_mm.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).unwrap().0;
+        assert!(
+            (grid.volume_cm3() - 500.0).abs() < 1e-3,
+            "{}",
+            grid.volume_cm3()
+        );
+        let peak = grid
+            .heights_mm
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap()
+            .0;
         assert_eq!((peak % 64, peak / 64), (19, 23));
     }
 
@@ -138,7 +152,10 @@ mod tests {
         assert!(grid.max_mm() < peak, "smoothing lowers the peak");
         assert!((grid.volume_cm3() - raised).abs() < raised * 0.2);
         grid.brush(Brush::Lower, 10.0, 10.0, 3.0, 100.0);
-        assert!(grid.heights_mm.iter().all(|&h| h >= 0.0), "never below the floor");
+        assert!(
+            grid.heights_mm.iter().all(|&h| h >= 0.0),
+            "never below the floor"
+        );
         grid.brush(Brush::Raise, 5.0, 5.0, 2.0, 5.0);
         grid.brush(Brush::Erase, 5.0, 5.0, 4.0, 0.0);
         assert!(grid.heights_mm[4 * 20 + 4] < 1e-3);

@@ -35,7 +35,8 @@ impl Frames {
     }
 
     pub fn put(&mut self, frame: GridFrame, now_ms: f64) {
-        self.latest.insert((frame.cell, frame.kind), (frame, now_ms));
+        self.latest
+            .insert((frame.cell, frame.kind), (frame, now_ms));
     }
 }
 
@@ -83,7 +84,12 @@ impl LiveLink {
     }
 
     /// Runs `f` on the newest frame of `kind` for `cell`, if any.
-    pub fn with_frame<R>(&self, cell: u8, kind: GridKind, f: impl FnOnce(&GridFrame) -> R) -> Option<R> {
+    pub fn with_frame<R>(
+        &self,
+        cell: u8,
+        kind: GridKind,
+        f: impl FnOnce(&GridFrame) -> R,
+    ) -> Option<R> {
         self.frames
             .with_value(|frames| frames.borrow().get(cell, kind).map(f))
     }

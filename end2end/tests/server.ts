@@ -52,6 +52,10 @@ export class ScoopnetServer {
       });
       if (added.status !== 0) throw new Error(`users add: ${added.stderr}`);
     }
+    // A finished recording to replay, beside what the cells record.
+    const recordings = path.join(this.dir, 'data', 'recordings');
+    fs.mkdirSync(recordings, { recursive: true });
+    fs.copyFileSync(path.join(__dirname, '..', '..', 'tests', 'fixtures', 'cell1-sim-seed7.mcap'), path.join(recordings, 'cell1-sim-seed7.mcap'));
     const config = path.join(this.dir, 'serve.toml');
     fs.writeFileSync(
       config,

@@ -11,14 +11,20 @@ use crate::live::LiveLink;
 use crate::pages::runs::{RunsPanel, models_resource};
 use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, mm};
 use crate::wire::{
-    Action, ActionInfo, CellState, CemSettings, ExecuteRequest, GridKind, GridValues, PreviewRequest,
-    PreviewResponse,
+    Action, ActionInfo, CellState, CemSettings, ExecuteRequest, GridKind, GridValues,
+    PreviewRequest, PreviewResponse,
 };
 
 #[component]
 pub fn CellPage() -> impl IntoView {
     let params = use_params_map();
-    let cell = move || params.with(|p| p.get("cell").and_then(|c| c.parse::<u8>().ok()).unwrap_or(1));
+    let cell = move || {
+        params.with(|p| {
+            p.get("cell")
+                .and_then(|c| c.parse::<u8>().ok())
+                .unwrap_or(1)
+        })
+    };
     view! { {move || view! { <CellView cell=cell() /> }} }
 }
 
@@ -34,7 +40,12 @@ fn CellView(cell: u8) -> impl IntoView {
     let error = RwSignal::new(None::<String>);
     let restart = move |_| {
         leptos::task::spawn_local(async move {
-            let result = crate::api::call_unit("POST", &format!("/api/cells/{cell}/restart"), &serde_json::json!({})).await;
+            let result = crate::api::call_unit(
+                "POST",
+                &format!("/api/cells/{cell}/restart"),
+                &serde_json::json!({}),
+            )
+            .await;
             error.set(result.err().map(|f| f.message()));
         });
     };
@@ -121,7 +132,14 @@ fn DepthView(cell: u8) -> impl IntoView {
                 let values: Vec<f32> = values.iter().map(|&v| f32::from(v)).collect();
                 let valid = values.iter().copied().filter(|&v| v > 0.0);
                 let (near, far) = valid.fold((f32::MAX, 0.0f32), |(a, b), v| (a.min(v), b.max(v)));
-                draw_grid(&node, &values, usize::from(frame.width), usize::from(frame.height), Scale::Depth { near, far }, false);
+                draw_grid(
+                    &node,
+                    &values,
+                    usize::from(frame.width),
+                    usize::from(frame.height),
+                    Scale::Depth { near, far },
+                    false,
+                );
             }
         });
     });
@@ -174,7 +192,13 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
             seed: 1,
         };
         leptos::task::spawn_local(async move {
-            match crate::api::call::<PreviewResponse>("POST", &format!("/api/cells/{cell}/preview"), &request).await {
+            match crate::api::call::<PreviewResponse>(
+                "POST",
+                &format!("/api/cells/{cell}/preview"),
+                &request,
+            )
+            .await
+            {
                 Ok(answer) => {
                     candidate.set(answer.candidates.first().map(|c| c.action));
                     chosen.set(0);
@@ -186,13 +210,29 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
         });
     };
     let execute = move |_| {
-        let Some(answer) = preview.get_untracked() else { return };
-        let Some(pick) = answer.candidates.get(chosen.get_untracked()).cloned() else { return };
-        let predicted = pick.predictions.iter().find(|p| p.model == answer.model).map(|p| p.error_mm);
+        let Some(answer) = preview.get_untracked() else {
+            return;
+        };
+        let Some(pick) = answer.candidates.get(chosen.get_untracked()).cloned() else {
+            return;
+        };
+        let predicted = pick
+            .predictions
+            .iter()
+            .find(|p| p.model == answer.model)
+            .map(|p| p.error_mm);
         busy.set(true);
         leptos::task::spawn_local(async move {
-            let request = ExecuteRequest { action: pick.action };
-            match crate::api::call::<ActionInfo>("POST", &format!("/api/cells/{cell}/execute"), &request).await {
+            let request = ExecuteRequest {
+                action: pick.action,
+            };
+            match crate::api::call::<ActionInfo>(
+                "POST",
+                &format!("/api/cells/{cell}/execute"),
+                &request,
+            )
+            .await
+            {
                 Ok(info) => executed.set(Some((info, predicted))),
                 Err(failure) => error.set(Some(failure.message())),
             }
@@ -201,7 +241,12 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
     };
     let max_mm = Signal::derive(move || {
         preview.get().map_or(40.0, |p| {
-            let top = p.candidates.iter().flat_map(|c| c.predictions.iter()).map(|m| m.grid.max_mm()).fold(p.goal.max_mm(), f32::max);
+            let top = p
+                .candidates
+                .iter()
+                .flat_map(|c| c.predictions.iter())
+                .map(|m| m.grid.max_mm())
+                .fold(p.goal.max_mm(), f32::max);
             stable_max_mm(top)
         })
     });

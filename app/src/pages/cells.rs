@@ -42,7 +42,9 @@ fn stream_state(link: LiveLink, cell: u8) -> Signal<&'static str> {
         if link.state.get() != ConnectionState::Connected {
             return link.state.get().label();
         }
-        let age = link.frames.with_value(|f| f.borrow().age_ms(cell, now.get()));
+        let age = link
+            .frames
+            .with_value(|f| f.borrow().age_ms(cell, now.get()));
         match age {
             Some(age) if age < 1000.0 => "live",
             Some(_) => "stale",
@@ -56,7 +58,12 @@ fn CellTile(cell: u8) -> AnyView {
     let link = expect_context::<LiveLink>();
     let info = Signal::derive(move || link.info(cell));
     let state = Signal::derive(move || info.get().map(|i| i.status));
-    let errors = Signal::derive(move || info.get().and_then(|i| i.run).map(|r| r.errors_mm).unwrap_or_default());
+    let errors = Signal::derive(move || {
+        info.get()
+            .and_then(|i| i.run)
+            .map(|r| r.errors_mm)
+            .unwrap_or_default()
+    });
     let goal = goal_grid(link, cell);
     let stream = stream_state(link, cell);
     let _ = GridKind::Goal;

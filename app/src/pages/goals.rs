@@ -22,7 +22,14 @@ enum Tool {
 }
 
 impl Tool {
-    const ALL: [Tool; 6] = [Tool::Pile, Tool::Text, Tool::Raise, Tool::Lower, Tool::Smooth, Tool::Erase];
+    const ALL: [Tool; 6] = [
+        Tool::Pile,
+        Tool::Text,
+        Tool::Raise,
+        Tool::Lower,
+        Tool::Smooth,
+        Tool::Erase,
+    ];
 
     fn label(self) -> &'static str {
         match self {
@@ -79,12 +86,23 @@ pub fn GoalsPage() -> impl IntoView {
     let assign_to = RwSignal::new(Vec::<u8>::new());
 
     let canvas = NodeRef::<Canvas>::new();
-    let max_mm = Signal::derive(move || goal.with(|g| g.as_ref().map_or(20.0, |g| stable_max_mm(g.max_mm()))));
+    let max_mm = Signal::derive(move || {
+        goal.with(|g| g.as_ref().map_or(20.0, |g| stable_max_mm(g.max_mm())))
+    });
     Effect::new(move |_| {
         let Some(node) = canvas.get() else { return };
         goal.with(|g| {
             if let Some(g) = g {
-                draw_grid(&node, &g.heights_mm, g.width, g.height, Scale::Sequential { max: max_mm.get_untracked() }, true);
+                draw_grid(
+                    &node,
+                    &g.heights_mm,
+                    g.width,
+                    g.height,
+                    Scale::Sequential {
+                        max: max_mm.get_untracked(),
+                    },
+                    true,
+                );
             }
         });
     });
@@ -96,7 +114,9 @@ pub fn GoalsPage() -> impl IntoView {
         let info = tray.get_untracked()?;
         let cell = f64::from(info.cell_cm);
         let x = (f64::from(ev.client_x()) - rect.left()) / rect.width() * info.width as f64 * cell;
-        let y = (1.0 - (f64::from(ev.client_y()) - rect.top()) / rect.height()) * info.height as f64 * cell;
+        let y = (1.0 - (f64::from(ev.client_y()) - rect.top()) / rect.height())
+            * info.height as f64
+            * cell;
         Some((x, y))
     };
     let drag = RwSignal::new(None::<(f64, f64)>);
@@ -105,7 +125,13 @@ pub fn GoalsPage() -> impl IntoView {
         if let Some(brush) = tool.get_untracked().brush() {
             goal.update(|g| {
                 if let Some(g) = g {
-                    g.brush(brush, x, y, radius.get_untracked(), strength.get_untracked());
+                    g.brush(
+                        brush,
+                        x,
+                        y,
+                        radius.get_untracked(),
+                        strength.get_untracked(),
+                    );
                     g.clamp(wall());
                 }
             });
@@ -151,7 +177,9 @@ pub fn GoalsPage() -> impl IntoView {
         }
     };
     let on_up = move |ev: leptos::ev::PointerEvent| {
-        let Some((x0, y0)) = drag.get_untracked() else { return };
+        let Some((x0, y0)) = drag.get_untracked() else {
+            return;
+        };
         drag.set(None);
         if tool.get_untracked() == Tool::Pile {
             // The drag's length sets the pile's width (a click gives 4 cm).
@@ -195,16 +223,24 @@ pub fn GoalsPage() -> impl IntoView {
         cursor.set(next);
     };
 
-    let goal_volume = Signal::derive(move || goal.with(|g| g.as_ref().map_or(0.0, Grid::volume_cm3)));
+    let goal_volume =
+        Signal::derive(move || goal.with(|g| g.as_ref().map_or(0.0, Grid::volume_cm3)));
     let media = Signal::derive(move || tray.get().map_or(0.0, |t| t.media_volume_cm3));
     let meter = move || {
         let (g, m) = (goal_volume.get(), media.get());
-        if m <= 0.0 { 0.0 } else { (g / m * 100.0).min(200.0) }
+        if m <= 0.0 {
+            0.0
+        } else {
+            (g / m * 100.0).min(200.0)
+        }
     };
     let save = move |_| {
-        let (Some(grid), label) = (goal.get_untracked(), name.get_untracked()) else { return };
+        let (Some(grid), label) = (goal.get_untracked(), name.get_untracked()) else {
+            return;
+        };
         leptos::task::spawn_local(async move {
-            match crate::api::call::<SavedGoal>("PUT", &format!("/api/goals/{label}"), &grid).await {
+            match crate::api::call::<SavedGoal>("PUT", &format!("/api/goals/{label}"), &grid).await
+            {
                 Ok(s) => message.set(Some(format!("saved {} ({:.0} cm³)", s.name, s.volume_cm3))),
                 Err(failure) => message.set(Some(failure.message())),
             }
@@ -223,13 +259,17 @@ pub fn GoalsPage() -> impl IntoView {
         });
     };
     let assign = move |_| {
-        let Some(grid) = goal.get_untracked() else { return };
+        let Some(grid) = goal.get_untracked() else {
+            return;
+        };
         let cells = assign_to.get_untracked();
         leptos::task::spawn_local(async move {
             let mut done = Vec::new();
             for cell in cells {
                 let request = GoalRequest::Grid(grid.clone());
-                match crate::api::call_unit("PUT", &format!("/api/cells/{cell}/goal"), &request).await {
+                match crate::api::call_unit("PUT", &format!("/api/cells/{cell}/goal"), &request)
+                    .await
+                {
                     Ok(()) => done.push(cell.to_string()),
                     Err(failure) => {
                         message.set(Some(format!("cell {cell}: {}", failure.message())));

@@ -97,14 +97,28 @@ pub fn ReplayPage() -> impl IntoView {
             if let Some(frame) = f.get(k)
                 && let GridValues::F32(v) = &frame.values
             {
-                draw_grid(&node, v, usize::from(frame.width), usize::from(frame.height), Scale::Sequential { max: max_mm.get_untracked() }, true);
+                draw_grid(
+                    &node,
+                    v,
+                    usize::from(frame.width),
+                    usize::from(frame.height),
+                    Scale::Sequential {
+                        max: max_mm.get_untracked(),
+                    },
+                    true,
+                );
             }
         });
     });
     let time = move || {
         frames.with(|f| {
             let (first, current) = (f.first()?.captured_us, f.get(at.get())?.captured_us);
-            Some(format!("state {} of {} · t = {:.1} s", at.get() + 1, f.len(), (current - first) as f64 / 1e6))
+            Some(format!(
+                "state {} of {} · t = {:.1} s",
+                at.get() + 1,
+                f.len(),
+                (current - first) as f64 / 1e6
+            ))
         })
     };
     view! {

@@ -73,7 +73,12 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
     let act = move |id: u64, verb: &'static str| {
         error.set(None);
         leptos::task::spawn_local(async move {
-            let result = crate::api::call::<RunInfo>("POST", &format!("/api/runs/{id}/{verb}"), &serde_json::json!({})).await;
+            let result = crate::api::call::<RunInfo>(
+                "POST",
+                &format!("/api/runs/{id}/{verb}"),
+                &serde_json::json!({}),
+            )
+            .await;
             if let Err(failure) = result {
                 error.set(Some(failure.message()));
             }
@@ -226,13 +231,15 @@ fn ProposeForm(
         };
         error.set(None);
         leptos::task::spawn_local(async move {
-            if let Err(failure) = crate::api::call::<RunInfo>("POST", "/api/runs", &proposal).await {
+            if let Err(failure) = crate::api::call::<RunInfo>("POST", "/api/runs", &proposal).await
+            {
                 error.set(Some(failure.message()));
             }
             on_done();
         });
     };
-    let number = |signal: RwSignal<u32>| move |ev| signal.set(event_target_value(&ev).parse().unwrap_or(0));
+    let number =
+        |signal: RwSignal<u32>| move |ev| signal.set(event_target_value(&ev).parse().unwrap_or(0));
     view! {
         <form class="panel propose" on:submit=submit aria-label="propose a run">
             <Show when=move || cell.is_none()>

@@ -39,8 +39,15 @@ fn f32_values(frame: &GridFrame) -> Option<&[f32]> {
 pub fn StateBadge(#[prop(into)] state: Signal<Option<CellState>>) -> impl IntoView {
     let label = move || match state.get() {
         None => "unknown".to_owned(),
-        Some(CellState::Autonomous { done, total, paused }) => {
-            format!("{} {done}/{total}", if paused { "paused" } else { "autonomous" })
+        Some(CellState::Autonomous {
+            done,
+            total,
+            paused,
+        }) => {
+            format!(
+                "{} {done}/{total}",
+                if paused { "paused" } else { "autonomous" }
+            )
         }
         Some(s) => s.label().to_owned(),
     };
@@ -68,7 +75,9 @@ pub fn LiveMap(
         link.tick.track();
         let mode = mode.get();
         let Some(canvas) = grid.get() else { return };
-        let goal = link.with_frame(cell, GridKind::Goal, |g| (g.seq, f32_values(g).map(<[f32]>::to_vec)));
+        let goal = link.with_frame(cell, GridKind::Goal, |g| {
+            (g.seq, f32_values(g).map(<[f32]>::to_vec))
+        });
         let (goal_seq, goal_values) = goal.unwrap_or((u64::MAX, None));
         let _ = link.with_frame(cell, GridKind::HeightMap, |frame| {
             let key = (frame.seq, goal_seq, mode == MapMode::Difference);
@@ -76,7 +85,9 @@ pub fn LiveMap(
                 return;
             }
             drawn.set(key);
-            let Some(values) = f32_values(frame) else { return };
+            let Some(values) = f32_values(frame) else {
+                return;
+            };
             let (w, h) = (usize::from(frame.width), usize::from(frame.height));
             match (mode, &goal_values) {
                 (MapMode::Difference, Some(goal)) if goal.len() == values.len() => {
@@ -84,13 +95,25 @@ pub fn LiveMap(
                     draw_grid(&canvas, &diff, w, h, Scale::Diverging { span: 20.0 }, true);
                 }
                 _ => {
-                    let top = values.iter().copied().fold(0.0f32, f32::max);
-                    let goal_top = goal_values.as_ref().map_or(0.0, |g| g.iter().copied().fold(0.0, f32::max));
+                    // Robust to the few bright cells perception leaves at the walls.
+                    let top = crate::colormap::quantile(values, 0.98);
+                    let goal_top = goal_values
+                        .as_ref()
+                        .map_or(0.0, |g| g.iter().copied().fold(0.0, f32::max));
                     let max = stable_max_mm(top.max(goal_top));
                     if (max - max_mm.get_untracked()).abs() > 0.1 {
                         max_mm.set(max);
                     }
-                    draw_grid(&canvas, values, w, h, Scale::Sequential { max: max_mm.get_untracked() }, true);
+                    draw_grid(
+                        &canvas,
+                        values,
+                        w,
+                        h,
+                        Scale::Sequential {
+                            max: max_mm.get_untracked(),
+                        },
+                        true,
+                    );
                 }
             }
         });
@@ -98,7 +121,9 @@ pub fn LiveMap(
     let overlay_key = Rc::new(Cell::new(None::<(u64, Option<u64>, String)>));
     Effect::new(move |_| {
         link.tick.track();
-        let last = link.infos.with(|i| i.get(&cell).and_then(|c| c.last_action.clone()));
+        let last = link
+            .infos
+            .with(|i| i.get(&cell).and_then(|c| c.last_action.clone()));
         let extra = action.and_then(|a| a.get());
         let Some(canvas) = overlay.get() else { return };
         let goal = link.with_frame(cell, GridKind::Goal, |g| g.clone());
@@ -113,13 +138,26 @@ pub fn LiveMap(
         }
         overlay_key.set(Some(key));
         let (w, h, cell_cm) = link
-            .with_frame(cell, GridKind::HeightMap, |f| (usize::from(f.width), usize::from(f.height), f64::from(f.cell_cm)))
+            .with_frame(cell, GridKind::HeightMap, |f| {
+                (
+                    usize::from(f.width),
+                    usize::from(f.height),
+                    f64::from(f.cell_cm),
+                )
+            })
             .unwrap_or((64, 48, 1.0));
-        let Some(ctx) = clear_overlay(&canvas, w, h) else { return };
+        let Some(ctx) = clear_overlay(&canvas, w, h) else {
+            return;
+        };
         if let Some(goal) = &goal
             && let Some(values) = f32_values(goal)
         {
-            draw_contours(&ctx, values, usize::from(goal.width), usize::from(goal.height));
+            draw_contours(
+                &ctx,
+                values,
+                usize::from(goal.width),
+                usize::from(goal.height),
+            );
         }
         if let Some(last) = &last {
             draw_action(&ctx, &last.action, h, cell_cm, 0.55);
@@ -129,7 +167,13 @@ pub fn LiveMap(
         }
     });
     let class = if large { "map map-large" } else { "map" };
-    let legend = Signal::derive(move || if mode.get() == MapMode::Difference { 20.0 } else { max_mm.get() });
+    let legend = Signal::derive(move || {
+        if mode.get() == MapMode::Difference {
+            20.0
+        } else {
+            max_mm.get()
+        }
+    });
     view! {
         <div class=class>
             <div class="map-stack">
@@ -159,7 +203,14 @@ pub fn GridView(
         let Some(node) = canvas.get() else { return };
         if let Some(grid) = grid {
             let max = max_mm.map_or_else(|| stable_max_mm(grid.max_mm()), |m| m.get());
-            draw_grid(&node, &grid.heights_mm, grid.width, grid.height, Scale::Sequential { max }, true);
+            draw_grid(
+                &node,
+                &grid.heights_mm,
+                grid.width,
+                grid.height,
+                Scale::Sequential { max },
+                true,
+            );
         }
     });
     view! { <canvas node_ref=canvas class="thumb" aria-label=label></canvas> }
@@ -171,7 +222,13 @@ pub fn goal_grid(link: LiveLink, cell: u8) -> Signal<Option<crate::wire::Grid>> 
     Effect::new(move |_| {
         link.tick.track();
         let current = link.with_frame(cell, GridKind::Goal, |g| {
-            (g.seq, f32_values(g).map(<[f32]>::to_vec), g.width, g.height, g.cell_cm)
+            (
+                g.seq,
+                f32_values(g).map(<[f32]>::to_vec),
+                g.width,
+                g.height,
+                g.cell_cm,
+            )
         });
         if let Some((seq, Some(values), w, h, cell_cm)) = current
             && seen.with_untracked(|s| s.as_ref().map(|(k, _)| *k)) != Some(seq)

@@ -194,8 +194,8 @@ impl GlyphSpec {
 const GLYPH_SUPERSAMPLE: f32 = 4.0;
 
 /// Rasterises `spec` with the TrueType/OpenType font `font` (the media is confined to the
-/// half the text's centre lies on). Row `j` of the grid is image row `j`, so the text reads
-/// upright in exported height-map images.
+/// half the text's centre lies on). The font's rows run down and the tray's y runs up, so
+/// the text reads upright seen from above with y up (as every height-map image draws it).
 pub fn glyph_goal(
     config: &SimConfig,
     spec: &GlyphSpec,
@@ -284,7 +284,11 @@ pub fn glyph_goal(
         outline.draw(|x, y, c| {
             let px = b.min.x - bounds.min.x + x as f32 + 0.5;
             let py = b.min.y - bounds.min.y + y as f32 + 0.5;
-            let (xc, yc) = (origin_x + px / px_per_cm, origin_y + py / px_per_cm);
+            // The glyph's top row (py = 0) goes to the largest y.
+            let (xc, yc) = (
+                origin_x + px / px_per_cm,
+                origin_y + (bounds.height() - py) / px_per_cm,
+            );
             let (i, j) = (
                 (xc as f64 / grid.cell_cm).floor(),
                 (yc as f64 / grid.cell_cm).floor(),
@@ -469,8 +473,9 @@ mod tests {
                 .filter(|&j| (i0..i0 + 3).any(|i| inked(i, j)))
                 .count()
         };
-        let upper = column_ink(cx + r / 3, cy - r / 2, cy);
-        let lower = column_ink(cx + r / 3, cy, cy + r / 2);
+        // y (row j) runs up: the upper half of the G is above its centre row.
+        let upper = column_ink(cx + r / 3, cy, cy + r / 2);
+        let lower = column_ink(cx + r / 3, cy - r / 2, cy);
         assert!(
             lower > upper,
             "the bar of the G is on the lower right (upper {upper}, lower {lower})"

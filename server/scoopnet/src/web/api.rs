@@ -563,20 +563,27 @@ pub async fn recording_heightmaps(
     Path(name): Path<String>,
 ) -> Result<Response, ApiFailure> {
     if !safe_name(&name) {
-        return Err(ApiFailure::invalid("name", format!("{name:?} is not a recording name")));
+        return Err(ApiFailure::invalid(
+            "name",
+            format!("{name:?} is not a recording name"),
+        ));
     }
     let path = state.recordings_dir().join(&name);
     if !path.is_file() {
-        return Err(ApiFailure::not_found("name", format!("no recording {name}")));
+        return Err(ApiFailure::not_found(
+            "name",
+            format!("no recording {name}"),
+        ));
     }
     let bytes = tokio::task::spawn_blocking(move || heightmap_frames(&path))
         .await
         .map_err(|e| ApiFailure::internal(e.to_string()))?
         .map_err(|e| ApiFailure::new(StatusCode::UNPROCESSABLE_ENTITY, Some("name"), e))?;
     let mut response = bytes.into_response();
-    response
-        .headers_mut()
-        .insert(header::CONTENT_TYPE, HeaderValue::from_static("application/octet-stream"));
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/octet-stream"),
+    );
     Ok(response)
 }
 
@@ -653,7 +660,10 @@ fn goal_path(state: &WebState, name: &str) -> Result<std::path::PathBuf, ApiFail
 }
 
 /// `GET /api/goals`: the saved goals, by name.
-pub async fn goals(_: Viewer, State(state): State<WebState>) -> ApiResult<Vec<app::wire::SavedGoal>> {
+pub async fn goals(
+    _: Viewer,
+    State(state): State<WebState>,
+) -> ApiResult<Vec<app::wire::SavedGoal>> {
     let dir = state.goals_dir();
     let mut out = Vec::new();
     if let Ok(entries) = std::fs::read_dir(&dir) {
@@ -665,9 +675,10 @@ pub async fn goals(_: Viewer, State(state): State<WebState>) -> ApiResult<Vec<ap
             else {
                 continue;
             };
-            let Ok(grid) = std::fs::read(&path).map_err(|e| e.to_string()).and_then(|b| {
-                serde_json::from_slice::<Grid>(&b).map_err(|e| e.to_string())
-            }) else {
+            let Ok(grid) = std::fs::read(&path)
+                .map_err(|e| e.to_string())
+                .and_then(|b| serde_json::from_slice::<Grid>(&b).map_err(|e| e.to_string()))
+            else {
                 continue;
             };
             let modified_unix_ms = std::fs::metadata(&path)
@@ -687,9 +698,14 @@ pub async fn goals(_: Viewer, State(state): State<WebState>) -> ApiResult<Vec<ap
     Ok(Json(out))
 }
 
-pub async fn saved_goal(_: Viewer, State(state): State<WebState>, Path(name): Path<String>) -> ApiResult<Grid> {
+pub async fn saved_goal(
+    _: Viewer,
+    State(state): State<WebState>,
+    Path(name): Path<String>,
+) -> ApiResult<Grid> {
     let path = goal_path(&state, &name)?;
-    let bytes = std::fs::read(&path).map_err(|_| ApiFailure::not_found("name", format!("no goal {name}")))?;
+    let bytes = std::fs::read(&path)
+        .map_err(|_| ApiFailure::not_found("name", format!("no goal {name}")))?;
     serde_json::from_slice(&bytes)
         .map(Json)
         .map_err(|e| ApiFailure::internal(format!("goal {name}: {e}")))
@@ -740,7 +756,10 @@ pub async fn font() -> Response {
     let mut response = LIBRE_BASKERVILLE_BOLD.into_response();
     let headers = response.headers_mut();
     headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("font/ttf"));
-    headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("public, max-age=86400"));
+    headers.insert(
+        header::CACHE_CONTROL,
+        HeaderValue::from_static("public, max-age=86400"),
+    );
     response
 }
 

@@ -171,7 +171,10 @@ pub fn router(state: WebState) -> Router {
         .route("/runs/{id}/abort", post(api::abort))
         .route("/recordings", get(api::recordings))
         .route("/recordings/{name}", get(api::download))
-        .route("/recordings/{name}/heightmaps", get(api::recording_heightmaps))
+        .route(
+            "/recordings/{name}/heightmaps",
+            get(api::recording_heightmaps),
+        )
         .route("/tray", get(api::tray))
         .route("/goals", get(api::goals))
         .route("/goals/render", post(api::render_goal))

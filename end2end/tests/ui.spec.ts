@@ -1,0 +1,256 @@
+// The operator UI: login, live tiles, the goal designer, previews, runs, roles and replays.
+// Each test saves a screenshot (test-results/<test>/<name>.png).
+import { expect, Page, test } from '@playwright/test';
+import { OPERATOR, ScoopnetServer, VIEWER } from './server';
+
+let server: ScoopnetServer;
+
+test.beforeAll(async () => {
+  server = await ScoopnetServer.start();
+});
+
+test.afterAll(async () => {
+  await server?.stop();
+});
+
+async function shot(page: Page, name: string) {
+  await page.screenshot({ path: test.info().outputPath(`${name}.png`), fullPage: true });
+}
+
+async function loginThroughTheForm(page: Page, account: { username: string; password: string }) {
+  await page.goto(`${server.url}/login`);
+  await page.locator('#login-username').fill(account.username);
+  await page.locator('#login-password').fill(account.password);
+  await page.getByRole('button', { name: 'Log in' }).click();
+}
+
+/** Sets a cell's goal through the API with the page's session. */
+async function setPile(page: Page, cell: number) {
+  const response = await page.request.put(`${server.url}/api/cells/${cell}/goal`, {
+    data: { kind: 'pile', x_cm: 14, y_cm: 24, sigma_cm: 5, volume_cm3: 800 },
+    headers: { origin: server.url },
+  });
+  expect(response.ok(), await response.text()).toBeTruthy();
+}
+
+function volumeOf(text: string | null): number {
+  const match = text?.match(/goal (\d+) cm³/);
+  return match ? Number(match[1]) : NaN;
+}
+
+test('login refuses a wrong password, then lets the operator in', async ({ page }) => {
+  await loginThroughTheForm(page, { username: OPERATOR.username, password: 'not the password' });
+  await expect(page.locator('#login-error')).toContainText('wrong username or password');
+  await shot(page, 'login-refused');
+  await loginThroughTheForm(page, OPERATOR);
+  await expect(page).toHaveURL(/\/cells$/);
+  await expect(page.locator('#user-menu')).toContainText(OPERATOR.username);
+  await expect(page.locator('#user-menu .role')).toHaveText('operator');
+  await shot(page, 'logged-in');
+});
+
+test('pages without a session send the browser to the login page', async ({ page }) => {
+  await page.goto(`${server.url}/runs`);
+  await expect(page).toHaveURL(/\/login$/);
+});
+
+test('the dashboard shows seven live tiles that keep updating', async ({ page }) => {
+  await server.login(page);
+  await setPile(page, 2);
+  await page.goto(`${server.url}/cells`);
+  const tiles = page.locator('article.tile');
+  await expect(tiles).toHaveCount(7);
+  for (let cell = 1; cell <= 7; cell++) {
+    await expect(page.locator(`article.tile[data-cell="${cell}"] .stream`)).toHaveText('live');
+  }
+  const canvas = page.locator('article.tile[data-cell="1"] canvas.map-grid');
+  const before = await canvas.evaluate((c: HTMLCanvasElement) => c.toDataURL());
+  await expect
+    .poll(async () => (await canvas.evaluate((c: HTMLCanvasElement) => c.toDataURL())) !== before, { timeout: 5_000 })
+    .toBe(true);
+  // Cell 2 has a goal: its error shows in mm.
+  await expect(page.locator('article.tile[data-cell="2"] .error-mm')).toHaveText(/\d+\.\d\d mm/);
+  // Live updates do not move the layout.
+  const box = await page.locator('article.tile[data-cell="7"]').boundingBox();
+  await page.waitForTimeout(1_000);
+  expect(await page.locator('article.tile[data-cell="7"]').boundingBox()).toEqual(box);
+  // Seven cells at 30 Hz leave the page above 30 frames per second.
+  const fps = await page.evaluate(
+    () =>
+      new Promise<number>((resolve) => {
+        let frames = 0;
+        const start = performance.now();
+        const step = () => {
+          frames++;
+          const elapsed = performance.now() - start;
+          if (elapsed < 3000) requestAnimationFrame(step);
+          else resolve((frames * 1000) / elapsed);
+        };
+        requestAnimationFrame(step);
+      }),
+  );
+  console.log(`dashboard: ${fps.toFixed(1)} frames per second with seven live cells`);
+  expect(fps).toBeGreaterThanOrEqual(30);
+  await shot(page, 'dashboard');
+  // At tablet width the tiles reflow and nothing overflows sideways.
+  await page.setViewportSize({ width: 820, height: 1180 });
+  await page.goto(`${server.url}/cells/2`);
+  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
+  expect(await page.evaluate(() => document.documentElement.scrollWidth)).toBeLessThanOrEqual(820);
+  await shot(page, 'cell-tablet');
+  // Keyboard: the first tile's link is reachable and opens the cell.
+  await page.goto(`${server.url}/cells`);
+  await page.locator('article.tile[data-cell="1"] h2 a').focus();
+  await page.keyboard.press('Enter');
+  await expect(page).toHaveURL(/\/cells\/1$/);
+});
+
+test('drawing a goal with each tool changes its volume; it saves and assigns', async ({ page }) => {
+  await server.login(page);
+  await page.goto(`${server.url}/goals`);
+  const canvas = page.locator('#designer-canvas');
+  const volume = page.locator('#goal-volume-text');
+  await expect(volume).toContainText('goal 0 cm³');
+  const box = (await canvas.boundingBox())!;
+  const at = (fx: number, fy: number) => ({ x: box.x + box.width * fx, y: box.y + box.height * fy });
+  const stroke = async (from: [number, number], to: [number, number]) => {
+    const a = at(...from);
+    const b = at(...to);
+    await page.mouse.move(a.x, a.y);
+    await page.mouse.down();
+    for (let k = 1; k <= 6; k++) await page.mouse.move(a.x + ((b.x - a.x) * k) / 6, a.y + ((b.y - a.y) * k) / 6);
+    await page.mouse.up();
+  };
+  const read = async () => volumeOf(await volume.textContent());
+
+  await page.locator('#tool-pile').check();
+  await stroke([0.2, 0.5], [0.3, 0.5]);
+  await expect.poll(read).toBeGreaterThan(900);
+  const pile = await read();
+
+  await page.locator('#tool-text').check();
+  await page.locator('#goal-text').fill('S');
+  await page.locator('#goal-volume').fill('500');
+  await canvas.click({ position: { x: box.width * 0.75, y: box.height * 0.5 } });
+  await expect.poll(read).toBeGreaterThan(pile + 400);
+  const text = await read();
+
+  await page.locator('#tool-raise').check();
+  await stroke([0.6, 0.2], [0.9, 0.2]);
+  await expect.poll(read).toBeGreaterThan(text);
+  const raised = await read();
+
+  await page.locator('#tool-smooth').check();
+  await stroke([0.6, 0.2], [0.9, 0.2]);
+  await page.locator('#tool-lower').check();
+  await stroke([0.6, 0.2], [0.9, 0.2]);
+  await expect.poll(read).toBeLessThan(raised);
+
+  await page.locator('#tool-erase').check();
+  await stroke([0.15, 0.5], [0.35, 0.5]);
+  await expect.poll(read).toBeLessThan(text);
+  await shot(page, 'designer');
+
+  await page.locator('#goal-name').fill('e2e-goal');
+  await page.locator('#goal-save').click();
+  await expect(page.locator('#goal-message')).toContainText('saved e2e-goal');
+  await expect(page.locator('.saved-goals')).toContainText('e2e-goal');
+  await page.locator('#assign-3').check();
+  await page.locator('#goal-assign').click();
+  await expect(page.locator('#goal-message')).toContainText('assigned to cell 3');
+
+  await page.locator('#tool-clear').click();
+  await expect(volume).toContainText('goal 0 cm³');
+});
+
+test('a preview shows every model’s prediction; executing shows predicted against actual', async ({ page }) => {
+  await server.login(page);
+  await setPile(page, 1);
+  await page.goto(`${server.url}/cells/1`);
+  await expect(page.locator('canvas.depth')).toBeVisible();
+  await page.locator('#preview-candidates').fill('16');
+  await page.locator('#run-preview').click();
+  const predictions = page.locator('[data-testid="predictions"]');
+  for (const model of ['heuristic', 'single', 'scoop-dump', 'oracle']) {
+    await expect(predictions.locator(`[data-model="${model}"]`)).toContainText(/\d+\.\d\d mm/, { timeout: 30_000 });
+  }
+  await expect(predictions.locator('.value-score')).toContainText('value-net');
+  await page.locator('.candidate input').nth(1).check();
+  await shot(page, 'preview');
+  await page.locator('#execute').click();
+  await expect(page.locator('[data-testid="executed"]')).toContainText(/predicted \d+\.\d\d mm, actual \d+\.\d\d mm/);
+  await page.locator('#mode-difference').check();
+  await shot(page, 'executed-difference');
+});
+
+test('an operator proposes, approves and aborts a run', async ({ page }) => {
+  await server.login(page);
+  await setPile(page, 4);
+  await page.goto(`${server.url}/runs`);
+  await page.locator('#run-cell').selectOption('4');
+  await page.locator('#run-actions').fill('500');
+  await page.locator('#run-candidates').fill('16');
+  await page.locator('#run-iterations').fill('2');
+  await page.locator('#propose-run').click();
+  const pending = page.locator('.runs.pending .run').first();
+  await expect(pending).toContainText(`proposed by ${OPERATOR.username}`);
+  await expect(pending).toContainText(`approve as ${OPERATOR.username}`);
+  await shot(page, 'proposed');
+  await pending.getByRole('button', { name: 'Approve' }).click();
+  const running = page.locator('.runs.running .run').first();
+  await expect(running).toContainText(`approved by ${OPERATOR.username}`);
+  await expect(running.locator('.num').first()).toHaveText(/^[1-9]\d*\/500$/, { timeout: 20_000 });
+  await shot(page, 'running');
+  await running.getByRole('button', { name: 'Abort' }).click();
+  const history = page.locator('table.history tbody tr').first();
+  await expect(history).toContainText('aborted');
+  await expect(history).toContainText(OPERATOR.username);
+  await shot(page, 'aborted');
+});
+
+test('a viewer sees the pages but no control that would be refused', async ({ page, browser }) => {
+  // An operator proposes a run for the viewer to look at.
+  const operator = await browser.newPage();
+  await server.login(operator);
+  const proposed = await operator.request.post(`${server.url}/api/runs`, {
+    data: { cell: 5, model: 'heuristic', actions: 10 },
+    headers: { origin: server.url },
+  });
+  expect(proposed.ok()).toBeTruthy();
+  await operator.close();
+
+  await loginThroughTheForm(page, VIEWER);
+  await expect(page.locator('#user-menu .role')).toHaveText('viewer');
+  await page.goto(`${server.url}/runs`);
+  await expect(page.locator('.runs.pending .run').first()).toContainText('proposed by');
+  await expect(page.getByRole('button', { name: 'Approve' })).toHaveCount(0);
+  await expect(page.locator('#propose-run')).toHaveCount(0);
+  await shot(page, 'viewer-runs');
+  await page.goto(`${server.url}/goals`);
+  await expect(page.locator('#goal-save')).toHaveCount(0);
+  await page.goto(`${server.url}/cells/1`);
+  await expect(page.locator('#run-preview')).toBeVisible();
+  await expect(page.locator('#execute')).toHaveCount(0);
+  // And the server refuses what the page does not offer.
+  const approve = await page.request.post(`${server.url}/api/runs/1/approve`, { headers: { origin: server.url } });
+  expect(approve.status()).toBe(403);
+});
+
+test('a recording replays with a timeline scrubber', async ({ page }) => {
+  await server.login(page);
+  await page.goto(`${server.url}/recordings`);
+  const row = page.locator('tr[data-name="cell1-sim-seed7.mcap"]');
+  await expect(row).toContainText('finished');
+  await expect(row.getByRole('link', { name: 'download' })).toHaveAttribute('href', '/api/recordings/cell1-sim-seed7.mcap');
+  await row.getByRole('link', { name: 'replay' }).click();
+  const position = page.locator('#replay-position');
+  await expect(position).toContainText(/state 1 of \d+/);
+  const first = await page.locator('canvas.map-grid').evaluate((c: HTMLCanvasElement) => c.toDataURL());
+  const scrubber = page.locator('#scrubber');
+  await scrubber.focus();
+  await page.keyboard.press('End');
+  await expect(position).not.toContainText('state 1 of');
+  const last = await page.locator('canvas.map-grid').evaluate((c: HTMLCanvasElement) => c.toDataURL());
+  expect(last).not.toBe(first);
+  await shot(page, 'replay');
+});
