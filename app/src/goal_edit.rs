@@ -73,7 +73,8 @@ impl Grid {
                 match brush {
                     Brush::Raise => *h += strength_mm * falloff,
                     Brush::Lower => *h = (*h - strength_mm * falloff).max(0.0),
-                    Brush::Erase => *h *= 1.0 - falloff,
+                    // Clears the inner half of the radius, fading out beyond.
+                    Brush::Erase => *h *= 1.0 - (2.0 * falloff).min(1.0),
                     Brush::Smooth => {
                         let mut sum = 0.0;
                         let mut n = 0.0;
@@ -124,7 +125,7 @@ mod tests {
     #[test]
     fn a_pile_has_the_volume_asked_for_and_peaks_where_placed() {
         let mut grid = Grid::zeros(64, 48, 1.0);
-        grid.add_pile(20.0, 24.0, 4.0, 500.0);
+        grid.add_pile(20.5, 24.5, 4.0, 500.0);
         assert!(
             (grid.volume_cm3() - 500.0).abs() < 1e-3,
             "{}",
@@ -137,7 +138,11 @@ mod tests {
             .max_by(|a, b| a.1.total_cmp(b.1))
             .unwrap()
             .0;
-        assert_eq!((peak % 64, peak / 64), (19, 23));
+        assert_eq!(
+            (peak % 64, peak / 64),
+            (20, 24),
+            "the cell whose centre it is on"
+        );
     }
 
     #[test]

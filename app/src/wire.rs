@@ -191,6 +191,9 @@ impl RunState {
 pub struct RunInfo {
     pub id: u64,
     pub cell: u8,
+    /// What the run goes toward, in words (`pile at (12, 20) cm, ...`, `the cell's goal`).
+    #[serde(default)]
+    pub goal: String,
     pub model: String,
     pub actions: u32,
     pub cem: CemSettings,
@@ -334,6 +337,10 @@ pub struct RunProposal {
     pub cem: CemSettings,
     #[serde(default = "default_seed")]
     pub seed: u64,
+    /// The goal to run toward (set on the cell when the run is approved); without one the
+    /// run goes toward whatever goal the cell has then.
+    #[serde(default)]
+    pub goal: Option<GoalRequest>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -220,6 +220,7 @@ test('a viewer sees the pages but no control that would be refused', async ({ pa
   await operator.close();
 
   await loginThroughTheForm(page, VIEWER);
+  await expect(page).toHaveURL(/\/cells$/);
   await expect(page.locator('#user-menu .role')).toHaveText('viewer');
   await page.goto(`${server.url}/runs`);
   await expect(page.locator('.runs.pending .run').first()).toContainText('proposed by');

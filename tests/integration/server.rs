@@ -925,3 +925,62 @@ async fn the_designer_api_saves_renders_and_replays() {
     assert_eq!(&font.body[..4], &[0, 1, 0, 0], "a TrueType file");
     server.stop().await;
 }
+
+#[tokio::test]
+async fn a_run_proposed_with_a_goal_sets_that_goal_when_approved() {
+    let server = TestServer::simulated("run-goal", 1).await;
+    let op = server.login(OPERATOR).await;
+    let cem = json!({"candidates": 8, "elites": 2, "iterations": 1});
+    // A bad goal is refused at the proposal, naming it.
+    let flat = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 0, "volume_cm3": 400});
+    let bad = json!({"cell": 1, "model": "heuristic", "actions": 3, "cem": cem, "goal": flat});
+    let refused = server.send("POST", "/api/runs", &op, &bad).await;
+    assert_eq!(refused.status, 422, "{}", refused.text());
+    assert!(
+        refused.json()["field"]
+            .as_str()
+            .unwrap()
+            .starts_with("goal.")
+    );
+
+    let pile = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
+    let proposal = json!({"cell": 1, "model": "heuristic", "actions": 3, "cem": cem, "goal": pile});
+    let run = server
+        .send("POST", "/api/runs", &op, &proposal)
+        .await
+        .json();
+    assert!(
+        run["goal"]
+            .as_str()
+            .unwrap()
+            .starts_with("pile at (12, 20) cm"),
+        "{run}"
+    );
+    // Nothing happens to the cell until the approval.
+    assert_eq!(server.get("/api/cells/1", &op).await.json()["goal_seq"], 0);
+    let id = run["id"].as_u64().unwrap();
+    let approved = server
+        .send("POST", &format!("/api/runs/{id}/approve"), &op, &json!({}))
+        .await;
+    assert_eq!(approved.status, 200, "{}", approved.text());
+    let done = wait_for(
+        &server,
+        &op,
+        &format!("/api/runs/{id}"),
+        "the run to finish",
+        |r| r["state"] == "finished",
+    )
+    .await;
+    assert_eq!(done["errors_mm"].as_array().unwrap().len(), 3);
+    assert_eq!(server.get("/api/cells/1", &op).await.json()["goal_seq"], 1);
+    let goal = server.get("/api/cells/1/goal", &op).await.json();
+    let volume: f64 = goal["heights_mm"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|h| h.as_f64().unwrap())
+        .sum::<f64>()
+        / 10.0;
+    assert!((volume - 400.0).abs() < 1.0, "{volume}");
+    server.stop().await;
+}

@@ -120,6 +120,8 @@ pub fn GoalsPage() -> impl IntoView {
         Some((x, y))
     };
     let drag = RwSignal::new(None::<(f64, f64)>);
+    // Where the pointer is during a pile drag (the preview circle follows it).
+    let drag_to = RwSignal::new(None::<(f64, f64)>);
     let wall = move || tray.get_untracked().map_or(100.0, |t| t.wall_mm);
     let dab = move |x: f64, y: f64| {
         if let Some(brush) = tool.get_untracked().brush() {
@@ -170,10 +172,11 @@ pub fn GoalsPage() -> impl IntoView {
         if drag.get_untracked().is_none() || ev.buttons() == 0 {
             return;
         }
-        if let Some((x, y)) = position(&ev)
-            && tool.get_untracked().brush().is_some()
-        {
+        let Some((x, y)) = position(&ev) else { return };
+        if tool.get_untracked().brush().is_some() {
             dab(x, y);
+        } else if tool.get_untracked() == Tool::Pile {
+            drag_to.set(Some((x, y)));
         }
     };
     let on_up = move |ev: leptos::ev::PointerEvent| {
@@ -181,6 +184,7 @@ pub fn GoalsPage() -> impl IntoView {
             return;
         };
         drag.set(None);
+        drag_to.set(None);
         if tool.get_untracked() == Tool::Pile {
             // The drag's length sets the pile's width (a click gives 4 cm).
             let (x1, y1) = position(&ev).unwrap_or((x0, y0));
@@ -222,6 +226,42 @@ pub fn GoalsPage() -> impl IntoView {
         ev.prevent_default();
         cursor.set(next);
     };
+
+    // The overlay: the pile being dragged (its 2σ circle) and the keyboard cursor.
+    let overlay = NodeRef::<Canvas>::new();
+    Effect::new(move |_| {
+        let (from, to, (cx, cy)) = (drag.get(), drag_to.get(), cursor.get());
+        let (Some(node), Some(info)) = (overlay.get(), tray.get()) else {
+            return;
+        };
+        let Some(ctx) = crate::draw::clear_overlay(&node, info.width, info.height) else {
+            return;
+        };
+        let px = crate::draw::OVERLAY_PX / f64::from(info.cell_cm);
+        let h = info.height as f64 * crate::draw::OVERLAY_PX;
+        if let (Some((x0, y0)), Some((x1, y1)), Tool::Pile) = (from, to, tool.get()) {
+            let sigma = ((x1 - x0).hypot(y1 - y0) / 2.0).max(4.0);
+            ctx.begin_path();
+            let _ = ctx.arc(
+                x0 * px,
+                h - y0 * px,
+                2.0 * sigma * px,
+                0.0,
+                std::f64::consts::TAU,
+            );
+            ctx.set_stroke_style_str("#ffffff");
+            ctx.set_line_width(2.0);
+            ctx.stroke();
+        }
+        ctx.begin_path();
+        ctx.move_to(cx * px - 8.0, h - cy * px);
+        ctx.line_to(cx * px + 8.0, h - cy * px);
+        ctx.move_to(cx * px, h - cy * px - 8.0);
+        ctx.line_to(cx * px, h - cy * px + 8.0);
+        ctx.set_stroke_style_str("rgba(255,255,255,0.8)");
+        ctx.set_line_width(1.5);
+        ctx.stroke();
+    });
 
     let goal_volume =
         Signal::derive(move || goal.with(|g| g.as_ref().map_or(0.0, Grid::volume_cm3)));
@@ -310,6 +350,7 @@ pub fn GoalsPage() -> impl IntoView {
                                 on:pointerup=on_up
                                 on:keydown=on_key
                             ></canvas>
+                            <canvas node_ref=overlay class="map-overlay" aria-hidden="true"></canvas>
                         </div>
                         <Legend max_mm />
                     </div>

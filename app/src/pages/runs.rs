@@ -5,7 +5,9 @@ use leptos::prelude::*;
 use crate::draw::{ErrorChart, Sparkline};
 use crate::live::LiveLink;
 use crate::pages::widgets::mm;
-use crate::wire::{CemSettings, ModelsInfo, RunInfo, RunProposal, RunState};
+use crate::wire::{
+    CemSettings, GoalRequest, Grid, ModelsInfo, RunInfo, RunProposal, RunState, SavedGoal,
+};
 
 /// The loaded models (for the pickers), fetched once per page.
 pub fn models_resource() -> RwSignal<Option<ModelsInfo>> {
@@ -117,6 +119,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
             >
                 <li class="panel run" data-run=run.id>
                     <span>{format!("Run {} · cell {} · {} × {} · CEM {}×{}", run.id, run.cell, run.actions, run.model, run.cem.candidates, run.cem.iterations)}</span>
+                    <span class="muted">{format!("toward {}", run.goal)}</span>
                     <span class="muted">{format!("proposed by {}", run.proposed_by)}</span>
                     <Show when=move || link.is_operator()>
                         <span class="approver">
@@ -162,7 +165,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
         <table class="history">
             <thead>
                 <tr>
-                    <th>"run"</th><th>"cell"</th><th>"model"</th><th>"state"</th><th>"actions"</th>
+                    <th>"run"</th><th>"cell"</th><th>"model"</th><th>"goal"</th><th>"state"</th><th>"actions"</th>
                     <th>"start"</th><th>"final L1"</th><th>"in-goal"</th><th>"approved by"</th><th>"error"</th>
                 </tr>
             </thead>
@@ -176,6 +179,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
                         <td>{run.id}</td>
                         <td>{run.cell}</td>
                         <td>{run.model.clone()}</td>
+                        <td>{run.goal.clone()}</td>
                         <td title=run.message.clone().unwrap_or_default()>{state_label(run.state)}</td>
                         <td class="num">{format!("{}/{}", run.done, run.actions)}</td>
                         <td class="num">{mm(run.start_error_mm)}</td>
@@ -214,10 +218,21 @@ fn ProposeForm(
     let actions = RwSignal::new(100u32);
     let candidates = RwSignal::new(CemSettings::default().candidates);
     let iterations = RwSignal::new(CemSettings::default().iterations);
+    // The goal: the cell's own (empty name) or a saved one.
+    let goal_name = RwSignal::new(String::new());
+    let saved = RwSignal::new(Vec::<SavedGoal>::new());
+    Effect::new(move |_| {
+        leptos::task::spawn_local(async move {
+            if let Ok(list) = crate::api::get::<Vec<SavedGoal>>("/api/goals").await {
+                saved.set(list);
+            }
+        });
+    });
     let submit = move |ev: leptos::ev::SubmitEvent| {
         ev.prevent_default();
         let candidates = candidates.get_untracked();
-        let proposal = RunProposal {
+        let goal_name = goal_name.get_untracked();
+        let mut proposal = RunProposal {
             cell: target.get_untracked(),
             model: model.get_untracked(),
             actions: actions.get_untracked(),
@@ -228,9 +243,19 @@ fn ProposeForm(
                 ..CemSettings::default()
             },
             seed: 1,
+            goal: None,
         };
         error.set(None);
         leptos::task::spawn_local(async move {
+            if !goal_name.is_empty() {
+                match crate::api::get::<Grid>(&format!("/api/goals/{goal_name}")).await {
+                    Ok(grid) => proposal.goal = Some(GoalRequest::Grid(grid)),
+                    Err(failure) => {
+                        error.set(Some(failure.message()));
+                        return;
+                    }
+                }
+            }
             if let Err(failure) = crate::api::call::<RunInfo>("POST", "/api/runs", &proposal).await
             {
                 error.set(Some(failure.message()));
@@ -250,6 +275,13 @@ fn ProposeForm(
                     </select>
                 </label>
             </Show>
+            <label>
+                "Goal"
+                <select id="run-goal" on:change=move |ev| goal_name.set(event_target_value(&ev))>
+                    <option value="">"the cell's goal"</option>
+                    {move || saved.get().into_iter().map(|g| view! { <option value=g.name.clone()>{g.name.clone()}</option> }).collect_view()}
+                </select>
+            </label>
             <label>
                 "Model"
                 <select id="run-model" on:change=move |ev| model.set(event_target_value(&ev))>

@@ -349,7 +349,18 @@ pub async fn propose(
             format!("cell {} replays a recording: it cannot run", proposal.cell),
         ));
     }
-    let run = state.runs.propose(&proposal, &operator.user);
+    // A goal given with the proposal is checked now and set on the cell at approval.
+    let goal = match &proposal.goal {
+        Some(request) => {
+            let config = cell_config(served, &state.sim_config);
+            let map = build_goal(request.clone(), &config)?;
+            validate_goal(&config, &map)
+                .map_err(|e| ApiFailure::invalid(&format!("goal.{}", e.field), e.to_string()))?;
+            Some(grid(&map))
+        }
+        None => None,
+    };
+    let run = state.runs.propose(&proposal, &operator.user, goal.as_ref());
     tracing::info!(target: "audit", run = run.id, cell = run.cell, user = operator.user, model = run.model, actions = run.actions, "run proposed");
     Ok(Json(run))
 }
@@ -367,6 +378,11 @@ pub async fn approve(
         ));
     }
     let served = served(&state, run.cell)?;
+    if let Some(goal) = state.runs.goal_of(id) {
+        let config = cell_config(served, &state.sim_config);
+        let map = build_goal(GoalRequest::Grid(goal), &config)?;
+        served.handle.set_goal(map, &operator.user).await?;
+    }
     served
         .handle
         .start_run(RunSpec {

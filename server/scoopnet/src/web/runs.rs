@@ -22,6 +22,23 @@ pub struct RunBook {
     runs: Mutex<BTreeMap<u64, RunInfo>>,
 }
 
+/// How a goal request reads in the run history.
+pub fn describe_goal(goal: Option<&app::wire::GoalRequest>) -> String {
+    use app::wire::GoalRequest;
+    match goal {
+        None => "the cell's goal".to_owned(),
+        Some(GoalRequest::Pile(p)) => format!(
+            "pile at ({:.0}, {:.0}) cm, σ {:.1} cm, {:.0} cm³",
+            p.x_cm, p.y_cm, p.sigma_cm, p.volume_cm3
+        ),
+        Some(GoalRequest::Glyph(g)) => format!(
+            "{:?} at ({:.0}, {:.0}) cm, {:.0} cm tall, {:.0} cm³",
+            g.text, g.x_cm, g.y_cm, g.size_cm, g.volume_cm3
+        ),
+        Some(GoalRequest::Grid(g)) => format!("a drawn goal of {:.0} cm³", g.volume_cm3()),
+    }
+}
+
 impl RunBook {
     /// Loads the history in `dir`. Runs that were live when the server stopped are marked
     /// failed.
@@ -30,7 +47,9 @@ impl RunBook {
         let mut runs = BTreeMap::new();
         for entry in std::fs::read_dir(dir)? {
             let path = entry?.path();
-            if path.extension().is_none_or(|e| e != "json") {
+            // `<id>.json` is a run; `<id>.goal.json` the goal it was proposed with.
+            let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            if path.extension().is_none_or(|e| e != "json") || stem.contains('.') {
                 continue;
             }
             let parsed = std::fs::read_to_string(&path)
@@ -63,13 +82,28 @@ impl RunBook {
         }
     }
 
-    /// Records a proposal; it waits for an approval.
-    pub fn propose(&self, proposal: &RunProposal, by: &str) -> RunInfo {
+    /// Records a proposal (with the goal grid it runs toward, if one was given); it waits for
+    /// an approval.
+    pub fn propose(
+        &self,
+        proposal: &RunProposal,
+        by: &str,
+        goal: Option<&app::wire::Grid>,
+    ) -> RunInfo {
         let mut runs = self.runs.lock().expect("run book");
         let id = runs.keys().next_back().map_or(1, |last| last + 1);
+        if let Some(goal) = goal {
+            let path = self.dir.join(format!("{id}.goal.json"));
+            if let Err(e) =
+                std::fs::write(&path, serde_json::to_vec(goal).expect("a grid serialises"))
+            {
+                tracing::error!(file = %path.display(), "saving run {id}'s goal: {e}");
+            }
+        }
         let run = RunInfo {
             id,
             cell: proposal.cell,
+            goal: describe_goal(proposal.goal.as_ref()),
             model: proposal.model.clone(),
             actions: proposal.actions,
             cem: proposal.cem.clone(),
@@ -89,6 +123,12 @@ impl RunBook {
         runs.insert(id, run.clone());
         self.save(&run);
         run
+    }
+
+    /// The goal run `id` was proposed with, if any.
+    pub fn goal_of(&self, id: u64) -> Option<app::wire::Grid> {
+        let bytes = std::fs::read(self.dir.join(format!("{id}.goal.json"))).ok()?;
+        serde_json::from_slice(&bytes).ok()
     }
 
     pub fn get(&self, id: u64) -> Option<RunInfo> {
@@ -181,6 +221,7 @@ mod tests {
             actions: 5,
             cem: CemSettings::default(),
             seed: 3,
+            goal: None,
         }
     }
 
@@ -189,8 +230,12 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("scoopnet-runbook-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let book = RunBook::open(&dir).unwrap();
-        let first = book.propose(&proposal(), "ada");
-        let second = book.propose(&proposal(), "ada");
+        let first = book.propose(&proposal(), "ada", None);
+        let goal = app::wire::Grid::zeros(4, 3, 1.0);
+        let second = book.propose(&proposal(), "ada", Some(&goal));
+        assert_eq!(book.goal_of(2), Some(goal));
+        assert_eq!(book.goal_of(1), None);
+        assert_eq!(first.goal, "the cell's goal");
         assert_eq!((first.id, second.id), (1, 2));
         book.update(1, |run| {
             run.state = RunState::Finished;
@@ -206,7 +251,7 @@ mod tests {
         assert_eq!(runs[0].state, RunState::Failed);
         assert_eq!(runs[0].approved_by.as_deref(), Some("bob"));
         assert_eq!(runs[1].state, RunState::Finished);
-        assert_eq!(reopened.propose(&proposal(), "ada").id, 3);
+        assert_eq!(reopened.propose(&proposal(), "ada", None).id, 3);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
