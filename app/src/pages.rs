@@ -14,7 +14,7 @@ pub use cell::CellPage;
 pub use cells::CellsPage;
 pub use goals::GoalsPage;
 pub use login::LoginPage;
-pub use recordings::{RecordingsPage, ReplayPage};
+pub use recordings::{RecordingsPage, ReplayPage, ReplayViewer};
 pub use runs::RunsPage;
 
 /// Any path the router does not know.

@@ -237,21 +237,24 @@ test('a viewer sees the pages but no control that would be refused', async ({ pa
   expect(approve.status()).toBe(403);
 });
 
-test('a recording replays with a timeline scrubber', async ({ page }) => {
+test('a recording replays in the cell view with a timeline scrubber', async ({ page }) => {
   await server.login(page);
   await page.goto(`${server.url}/recordings`);
   const row = page.locator('tr[data-name="cell1-sim-seed7.mcap"]');
   await expect(row).toContainText('finished');
   await expect(row.getByRole('link', { name: 'download' })).toHaveAttribute('href', '/api/recordings/cell1-sim-seed7.mcap');
   await row.getByRole('link', { name: 'replay' }).click();
-  const position = page.locator('#replay-position');
+  await expect(page).toHaveURL(/\/cells\/1\?replay=cell1-sim-seed7\.mcap$/);
+  const replay = page.locator('#cell-replay');
+  const position = replay.locator('#replay-position');
   await expect(position).toContainText(/state 1 of \d+/);
-  const first = await page.locator('canvas.map-grid').evaluate((c: HTMLCanvasElement) => c.toDataURL());
-  const scrubber = page.locator('#scrubber');
-  await scrubber.focus();
+  const canvas = replay.locator('canvas.map-grid');
+  const first = await canvas.evaluate((c: HTMLCanvasElement) => c.toDataURL());
+  await replay.locator('#scrubber').focus();
   await page.keyboard.press('End');
   await expect(position).not.toContainText('state 1 of');
-  const last = await page.locator('canvas.map-grid').evaluate((c: HTMLCanvasElement) => c.toDataURL());
+  const last = await canvas.evaluate((c: HTMLCanvasElement) => c.toDataURL());
   expect(last).not.toBe(first);
+  await replay.scrollIntoViewIfNeeded();
   await shot(page, 'replay');
 });

@@ -3,16 +3,17 @@
 
 use leptos::html::Canvas;
 use leptos::prelude::*;
-use leptos_router::hooks::use_params_map;
+use leptos_router::hooks::{use_params_map, use_query_map};
 
 use crate::colormap::{Scale, stable_max_mm};
 use crate::draw::{ErrorChart, draw_grid};
 use crate::live::LiveLink;
+use crate::pages::ReplayViewer;
 use crate::pages::runs::{RunsPanel, models_resource};
 use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, mm};
 use crate::wire::{
     Action, ActionInfo, CellState, CemSettings, ExecuteRequest, GridKind, GridValues,
-    PreviewRequest, PreviewResponse,
+    PreviewRequest, PreviewResponse, RecordingInfo,
 };
 
 #[component]
@@ -105,6 +106,7 @@ fn CellView(cell: u8) -> impl IntoView {
                 </div>
             </div>
             <PreviewPanel cell candidate />
+            <CellRecordings cell />
             <div class="panel">
                 <h2>"Runs on this cell"</h2>
                 <Show when=move || info.get().is_none_or(|i| i.can_act) fallback=|| view! { <p class="muted">"A replayed cell can be previewed, not acted on."</p> }>
@@ -322,6 +324,46 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                     {format!("predicted {}, actual {} (was {})", mm(predicted), mm(info.error_after_mm), mm(info.error_before_mm))}
                 </p>
             })}
+        </div>
+    }
+}
+
+/// This cell's recordings, one of them replayed with the timeline scrubber (`?replay=NAME`
+/// opens it directly).
+#[component]
+fn CellRecordings(cell: u8) -> impl IntoView {
+    let query = use_query_map();
+    let chosen = RwSignal::new(query.with_untracked(|q| q.get("replay").unwrap_or_default()));
+    let files = RwSignal::new(Vec::<RecordingInfo>::new());
+    Effect::new(move |_| {
+        leptos::task::spawn_local(async move {
+            if let Ok(list) = crate::api::get::<Vec<RecordingInfo>>("/api/recordings").await {
+                files.set(list.into_iter().filter(|f| f.cell == Some(cell)).collect());
+            }
+        });
+    });
+    view! {
+        <div class="panel" id="cell-replay">
+            <h2>"Recordings of this cell"</h2>
+            <label>
+                "Replay"
+                <select id="replay-select" on:change=move |ev| chosen.set(event_target_value(&ev))>
+                    <option value="">"choose a recording"</option>
+                    {move || {
+                        files
+                            .get()
+                            .into_iter()
+                            .map(|f| {
+                                let selected = chosen.get_untracked() == f.name;
+                                view! { <option value=f.name.clone() selected=selected>{f.name.clone()}</option> }
+                            })
+                            .collect_view()
+                    }}
+                </select>
+            </label>
+            <Show when=move || !chosen.get().is_empty()>
+                <ReplayViewer name=Signal::derive(move || chosen.get()) />
+            </Show>
         </div>
     }
 }

@@ -5,7 +5,7 @@ use leptos::prelude::*;
 use crate::draw::Sparkline;
 use crate::live::LiveLink;
 use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, goal_grid, mm};
-use crate::wire::{ConnectionState, GridKind};
+use crate::wire::ConnectionState;
 
 #[component]
 pub fn CellsPage() -> impl IntoView {
@@ -66,7 +66,6 @@ fn CellTile(cell: u8) -> AnyView {
     });
     let goal = goal_grid(link, cell);
     let stream = stream_state(link, cell);
-    let _ = GridKind::Goal;
     view! {
         <article class="tile panel" data-cell=cell aria-labelledby=format!("tile-{cell}")>
             <header class="tile-head">

@@ -37,7 +37,12 @@ pub fn RecordingsPage() -> impl IntoView {
                             <td class="num">{megabytes(file.bytes)}</td>
                             <td>{if file.active { "recording" } else { "finished" }}</td>
                             <td><a href=format!("/api/recordings/{}", file.name) download=file.name.clone()>"download"</a></td>
-                            <td><a href=format!("/recordings/{}", file.name)>"replay"</a></td>
+                            <td>
+                                <a href=match file.cell {
+                                    Some(cell) => format!("/cells/{cell}?replay={}", file.name),
+                                    None => format!("/recordings/{}", file.name),
+                                }>"replay"</a>
+                            </td>
                         </tr>
                     </For>
                 </tbody>
@@ -46,16 +51,33 @@ pub fn RecordingsPage() -> impl IntoView {
     }
 }
 
-/// One recording's state estimates, scrubbed with a slider (or the arrow keys on it).
+/// A recording on its own page (`/recordings/NAME`).
 #[component]
 pub fn ReplayPage() -> impl IntoView {
     let params = use_params_map();
-    let name = move || params.with(|p| p.get("name").unwrap_or_default());
+    let name = Signal::derive(move || params.with(|p| p.get("name").unwrap_or_default()));
+    view! {
+        <section class="page" aria-labelledby="page-title">
+            <h1 id="page-title">{move || format!("Replay of {}", name.get())}</h1>
+            <ReplayViewer name />
+        </section>
+    }
+}
+
+/// One recording's state estimates, scrubbed with a slider (or the arrow keys on it).
+#[component]
+pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
+    let name = move || name.get();
     let frames = RwSignal::new(Vec::<GridFrame>::new());
     let error = RwSignal::new(None::<String>);
     let at = RwSignal::new(0usize);
     Effect::new(move |_| {
         let name = name();
+        frames.set(Vec::new());
+        at.set(0);
+        if name.is_empty() {
+            return;
+        }
         leptos::task::spawn_local(async move {
             match crate::api::get_bytes(&format!("/api/recordings/{name}/heightmaps")).await {
                 Ok(bytes) => {
@@ -122,8 +144,7 @@ pub fn ReplayPage() -> impl IntoView {
         })
     };
     view! {
-        <section class="page" aria-labelledby="page-title">
-            <h1 id="page-title">{move || format!("Replay of {}", name())}</h1>
+        <div class="replay">
             <p class="error" role="alert">{move || error.get().unwrap_or_default()}</p>
             <div class="panel">
                 <div class="map map-large">
@@ -141,6 +162,6 @@ pub fn ReplayPage() -> impl IntoView {
                 </label>
                 <p class="num" id="replay-position">{move || time().unwrap_or_else(|| "loading".to_owned())}</p>
             </div>
-        </section>
+        </div>
     }
 }
