@@ -105,8 +105,9 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
     let canvas = NodeRef::<Canvas>::new();
     let max_mm = Signal::derive(move || {
         frames.with(|f| {
+            // Robust to the few bright cells at the walls, like the live maps.
             let top = f.iter().filter_map(|fr| match &fr.values {
-                GridValues::F32(v) => v.iter().copied().reduce(f32::max),
+                GridValues::F32(v) => Some(crate::colormap::quantile(v, 0.98)),
                 GridValues::U16(_) => None,
             });
             stable_max_mm(top.fold(0.0, f32::max))
