@@ -109,6 +109,48 @@ pub struct Action {
     pub dump_y_cm: f64,
 }
 
+impl Action {
+    /// The 9 parameters in the engine's order (`ScoopDump::to_array`).
+    pub fn to_array(&self) -> [f64; 9] {
+        [
+            self.start_x_cm,
+            self.start_y_cm,
+            self.start_angle_deg,
+            self.end_x_cm,
+            self.end_y_cm,
+            self.end_angle_deg,
+            self.roll_deg,
+            self.dump_x_cm,
+            self.dump_y_cm,
+        ]
+    }
+
+    pub fn from_array(v: [f64; 9]) -> Self {
+        let [
+            start_x_cm,
+            start_y_cm,
+            start_angle_deg,
+            end_x_cm,
+            end_y_cm,
+            end_angle_deg,
+            roll_deg,
+            dump_x_cm,
+            dump_y_cm,
+        ] = v;
+        Self {
+            start_x_cm,
+            start_y_cm,
+            start_angle_deg,
+            end_x_cm,
+            end_y_cm,
+            end_angle_deg,
+            roll_deg,
+            dump_x_cm,
+            dump_y_cm,
+        }
+    }
+}
+
 /// One executed action and its errors to the goal.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ActionInfo {

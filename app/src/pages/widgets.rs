@@ -75,12 +75,18 @@ pub fn LiveMap(
         link.tick.track();
         let mode = mode.get();
         let Some(canvas) = grid.get() else { return };
-        let goal = link.with_frame(cell, GridKind::Goal, |g| {
-            (g.seq, f32_values(g).map(<[f32]>::to_vec))
-        });
-        let (goal_seq, goal_values) = goal.unwrap_or((u64::MAX, None));
-        let _ = link.with_frame(cell, GridKind::HeightMap, |frame| {
-            let key = (frame.seq, goal_seq, mode == MapMode::Difference);
+        // Borrow both frames from the store: nothing is copied unless something is drawn.
+        link.frames.with_value(|frames| {
+            let frames = frames.borrow();
+            let Some(frame) = frames.get(cell, GridKind::HeightMap) else {
+                return;
+            };
+            let goal = frames.get(cell, GridKind::Goal);
+            let key = (
+                frame.seq,
+                goal.map_or(u64::MAX, |g| g.seq),
+                mode == MapMode::Difference,
+            );
             if drawn.get() == key {
                 return;
             }
@@ -88,8 +94,9 @@ pub fn LiveMap(
             let Some(values) = f32_values(frame) else {
                 return;
             };
+            let goal_values = goal.and_then(f32_values);
             let (w, h) = (usize::from(frame.width), usize::from(frame.height));
-            match (mode, &goal_values) {
+            match (mode, goal_values) {
                 (MapMode::Difference, Some(goal)) if goal.len() == values.len() => {
                     let diff: Vec<f32> = values.iter().zip(goal).map(|(v, g)| v - g).collect();
                     draw_grid(&canvas, &diff, w, h, Scale::Diverging { span: 20.0 }, true);
@@ -97,9 +104,8 @@ pub fn LiveMap(
                 _ => {
                     // Robust to the few bright cells perception leaves at the walls.
                     let top = crate::colormap::quantile(values, 0.98);
-                    let goal_top = goal_values
-                        .as_ref()
-                        .map_or(0.0, |g| g.iter().copied().fold(0.0, f32::max));
+                    let goal_top =
+                        goal_values.map_or(0.0, |g| g.iter().copied().fold(0.0, f32::max));
                     let max = stable_max_mm(top.max(goal_top));
                     if (max - max_mm.get_untracked()).abs() > 0.1 {
                         max_mm.set(max);
@@ -118,7 +124,7 @@ pub fn LiveMap(
             }
         });
     });
-    let overlay_key = Rc::new(Cell::new(None::<(u64, Option<u64>, String)>));
+    let overlay_key = Rc::new(Cell::new(None::<(u64, Option<u64>, Option<Action>)>));
     Effect::new(move |_| {
         link.tick.track();
         let last = link
@@ -126,17 +132,11 @@ pub fn LiveMap(
             .with(|i| i.get(&cell).and_then(|c| c.last_action.clone()));
         let extra = action.and_then(|a| a.get());
         let Some(canvas) = overlay.get() else { return };
-        let goal = link.with_frame(cell, GridKind::Goal, |g| g.clone());
-        let key = (
-            goal.as_ref().map_or(0, |g| g.seq),
-            last.as_ref().map(|a| a.index),
-            format!("{extra:?}"),
-        );
-        if overlay_key.take().as_ref() == Some(&key) {
-            overlay_key.set(Some(key));
+        let goal_seq = link.with_frame(cell, GridKind::Goal, |g| g.seq);
+        let key = (goal_seq.unwrap_or(0), last.as_ref().map(|a| a.index), extra);
+        if overlay_key.replace(Some(key)) == Some(key) {
             return;
         }
-        overlay_key.set(Some(key));
         let (w, h, cell_cm) = link
             .with_frame(cell, GridKind::HeightMap, |f| {
                 (
@@ -149,16 +149,16 @@ pub fn LiveMap(
         let Some(ctx) = clear_overlay(&canvas, w, h) else {
             return;
         };
-        if let Some(goal) = &goal
-            && let Some(values) = f32_values(goal)
-        {
-            draw_contours(
-                &ctx,
-                values,
-                usize::from(goal.width),
-                usize::from(goal.height),
-            );
-        }
+        let _ = link.with_frame(cell, GridKind::Goal, |goal| {
+            if let Some(values) = f32_values(goal) {
+                draw_contours(
+                    &ctx,
+                    values,
+                    usize::from(goal.width),
+                    usize::from(goal.height),
+                );
+            }
+        });
         if let Some(last) = &last {
             draw_action(&ctx, &last.action, h, cell_cm, 0.55);
         }
@@ -221,6 +221,10 @@ pub fn goal_grid(link: LiveLink, cell: u8) -> Signal<Option<crate::wire::Grid>> 
     let seen = RwSignal::new(None::<(u64, crate::wire::Grid)>);
     Effect::new(move |_| {
         link.tick.track();
+        let seen_seq = seen.with_untracked(|s| s.as_ref().map(|(k, _)| *k));
+        if link.with_frame(cell, GridKind::Goal, |g| g.seq) == seen_seq {
+            return;
+        }
         let current = link.with_frame(cell, GridKind::Goal, |g| {
             (
                 g.seq,
@@ -230,9 +234,7 @@ pub fn goal_grid(link: LiveLink, cell: u8) -> Signal<Option<crate::wire::Grid>> 
                 g.cell_cm,
             )
         });
-        if let Some((seq, Some(values), w, h, cell_cm)) = current
-            && seen.with_untracked(|s| s.as_ref().map(|(k, _)| *k)) != Some(seq)
-        {
+        if let Some((seq, Some(values), w, h, cell_cm)) = current {
             seen.set(Some((
                 seq,
                 crate::wire::Grid {

@@ -287,6 +287,16 @@ pub enum CommandError {
 
 type Reply<T> = oneshot::Sender<Result<T, CommandError>>;
 
+/// What an operator can do to a run or a failed cell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Control {
+    Pause,
+    Resume,
+    Abort,
+    /// Leave the error state.
+    Restart,
+}
+
 /// What an operator asks a preview for.
 #[derive(Debug, Clone)]
 pub struct PreviewRequest {
@@ -337,19 +347,8 @@ enum Command {
         spec: RunSpec,
         reply: Reply<()>,
     },
-    Pause {
-        by: String,
-        reply: Reply<()>,
-    },
-    Resume {
-        by: String,
-        reply: Reply<()>,
-    },
-    Abort {
-        by: String,
-        reply: Reply<()>,
-    },
-    Restart {
+    Control {
+        control: Control,
         by: String,
         reply: Reply<()>,
     },
@@ -369,10 +368,7 @@ impl Command {
         match self {
             Command::SetGoal { reply, .. }
             | Command::StartRun { reply, .. }
-            | Command::Pause { reply, .. }
-            | Command::Resume { reply, .. }
-            | Command::Abort { reply, .. }
-            | Command::Restart { reply, .. } => {
+            | Command::Control { reply, .. } => {
                 let _ = reply.send(Err(refused("do that")));
             }
             Command::Preview { reply, .. } => {
@@ -499,25 +495,12 @@ impl CellHandle {
         self.ask(|reply| Command::StartRun { spec, reply }).await
     }
 
-    pub async fn pause(&self, by: &str) -> Result<(), CommandError> {
+    /// Pauses, resumes or aborts the run, or restarts a failed cell (which opens the source
+    /// again into a new recording); `by` is audited.
+    pub async fn control(&self, control: Control, by: &str) -> Result<(), CommandError> {
         let by = by.to_owned();
-        self.ask(|reply| Command::Pause { by, reply }).await
-    }
-
-    pub async fn resume(&self, by: &str) -> Result<(), CommandError> {
-        let by = by.to_owned();
-        self.ask(|reply| Command::Resume { by, reply }).await
-    }
-
-    pub async fn abort(&self, by: &str) -> Result<(), CommandError> {
-        let by = by.to_owned();
-        self.ask(|reply| Command::Abort { by, reply }).await
-    }
-
-    /// Leaves the error state: opens the source again into a new recording.
-    pub async fn restart(&self, by: &str) -> Result<(), CommandError> {
-        let by = by.to_owned();
-        self.ask(|reply| Command::Restart { by, reply }).await
+        self.ask(|reply| Command::Control { control, by, reply })
+            .await
     }
 
     /// Makes the cell thread panic (fault-injection tests of the supervisor).
@@ -612,7 +595,11 @@ impl Supervisor {
             // In the error state only a restart or a shutdown does anything.
             loop {
                 match self.inbox.recv() {
-                    Ok(Command::Restart { by, reply }) => {
+                    Ok(Command::Control {
+                        control: Control::Restart,
+                        by,
+                        reply,
+                    }) => {
                         tracing::info!(target: "audit", cell = self.cell, by, "cell restarted");
                         restart += 1;
                         self.snapshot.restarts = restart;
@@ -926,11 +913,8 @@ impl<'s> Worker<'s> {
             Command::InjectPanic => {
                 panic!("fault injection: cell {} asked to panic", self.sup.cell)
             }
-            Command::Restart { reply, .. } => {
-                let _ = reply.send(Err(CommandError::Transition(TransitionError {
-                    state: self.status().name(),
-                    event: "restart".into(),
-                })));
+            Command::Control { control, by, reply } => {
+                let _ = reply.send(self.control(control, &by));
             }
             Command::SetGoal { goal, by, reply } => {
                 let result = self.set_goal(goal, &by);
@@ -969,25 +953,21 @@ impl<'s> Worker<'s> {
                 let result = self.start_run(spec);
                 let _ = reply.send(result);
             }
-            Command::Pause { by, reply } => {
-                let result = self.transition(CellEventKind::Pause).map(|()| {
-                    tracing::info!(target: "audit", cell = self.sup.cell, by, "run paused");
-                    self.sync_run_paused();
-                });
-                let _ = reply.send(result);
-            }
-            Command::Resume { by, reply } => {
-                let result = self.transition(CellEventKind::Resume).map(|()| {
-                    tracing::info!(target: "audit", cell = self.sup.cell, by, "run resumed");
-                    self.sync_run_paused();
-                });
-                let _ = reply.send(result);
-            }
-            Command::Abort { by, reply } => {
-                let result = self.abort(&by, "aborted by an operator");
-                let _ = reply.send(result);
-            }
         }
+        Ok(())
+    }
+
+    fn control(&mut self, control: Control, by: &str) -> Result<(), CommandError> {
+        let (event, verb) = match control {
+            Control::Abort => return self.abort(by, "aborted by an operator"),
+            Control::Pause => (CellEventKind::Pause, "run paused"),
+            Control::Resume => (CellEventKind::Resume, "run resumed"),
+            // Only the supervisor's error state takes a restart; this refuses it by name.
+            Control::Restart => (CellEventKind::Restart, "cell restarted"),
+        };
+        self.transition(event)?;
+        tracing::info!(target: "audit", cell = self.sup.cell, by, "{verb}");
+        self.sync_run_paused();
         Ok(())
     }
 

@@ -13,7 +13,7 @@ use axum::body::Body as HttpBody;
 use axum::extract::{Path, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use scoopnet_cells::runtime::{PreviewRequest, RunSpec, recordings_in};
+use scoopnet_cells::runtime::{Control, PreviewRequest, RunSpec, recordings_in};
 use scoopnet_planner::{
     GlyphSpec, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal, validate_goal,
 };
@@ -271,7 +271,10 @@ pub async fn restart(
     Path(cell): Path<u8>,
 ) -> ApiResult<CellInfo> {
     let served = served(&state, cell)?;
-    served.handle.restart(&operator.user).await?;
+    served
+        .handle
+        .control(Control::Restart, &operator.user)
+        .await?;
     Ok(Json(served.info.borrow().info.clone()))
 }
 
@@ -421,14 +424,18 @@ async fn live_run(state: &WebState, id: u64) -> Result<(RunInfo, &ServedCell), A
     Ok((run, served))
 }
 
+async fn control_run(state: &WebState, id: u64, control: Control, by: &str) -> ApiResult<RunInfo> {
+    let (_, served) = live_run(state, id).await?;
+    served.handle.control(control, by).await?;
+    Ok(Json(run_of(state, id)?))
+}
+
 pub async fn pause(
     operator: Operator,
     State(state): State<WebState>,
     Path(id): Path<u64>,
 ) -> ApiResult<RunInfo> {
-    let (_, served) = live_run(&state, id).await?;
-    served.handle.pause(&operator.user).await?;
-    Ok(Json(run_of(&state, id)?))
+    control_run(&state, id, Control::Pause, &operator.user).await
 }
 
 pub async fn resume(
@@ -436,9 +443,7 @@ pub async fn resume(
     State(state): State<WebState>,
     Path(id): Path<u64>,
 ) -> ApiResult<RunInfo> {
-    let (_, served) = live_run(&state, id).await?;
-    served.handle.resume(&operator.user).await?;
-    Ok(Json(run_of(&state, id)?))
+    control_run(&state, id, Control::Resume, &operator.user).await
 }
 
 /// Aborts a running run, or withdraws a proposed one.
@@ -460,7 +465,10 @@ pub async fn abort(
         return Ok(Json(run));
     }
     let (_, served) = live_run(&state, id).await?;
-    served.handle.abort(&operator.user).await?;
+    served
+        .handle
+        .control(Control::Abort, &operator.user)
+        .await?;
     // The cell's monitor folds the outcome in; wait for it so the answer shows it.
     let mut info = served.info.clone();
     let _ = tokio::time::timeout(std::time::Duration::from_secs(2), async {

@@ -246,32 +246,13 @@ pub fn cell_state(status: &CellStatus) -> CellState {
     }
 }
 
+/// The wire's action (the engine's parameters in the same order; `app` cannot see the engine).
 pub fn wire_action(a: &ScoopDump) -> Action {
-    Action {
-        start_x_cm: a.start_x_cm,
-        start_y_cm: a.start_y_cm,
-        start_angle_deg: a.start_angle_deg,
-        end_x_cm: a.end_x_cm,
-        end_y_cm: a.end_y_cm,
-        end_angle_deg: a.end_angle_deg,
-        roll_deg: a.roll_deg,
-        dump_x_cm: a.dump_x_cm,
-        dump_y_cm: a.dump_y_cm,
-    }
+    Action::from_array(a.to_array())
 }
 
 pub fn engine_action(a: &Action) -> ScoopDump {
-    ScoopDump {
-        start_x_cm: a.start_x_cm,
-        start_y_cm: a.start_y_cm,
-        start_angle_deg: a.start_angle_deg,
-        end_x_cm: a.end_x_cm,
-        end_y_cm: a.end_y_cm,
-        end_angle_deg: a.end_angle_deg,
-        roll_deg: a.roll_deg,
-        dump_x_cm: a.dump_x_cm,
-        dump_y_cm: a.dump_y_cm,
-    }
+    ScoopDump::from_array(a.to_array())
 }
 
 pub fn action_info(summary: &ActionSummary) -> ActionInfo {
@@ -283,5 +264,22 @@ pub fn action_info(summary: &ActionSummary) -> ActionInfo {
         error_after_mm: summary.error_after_mm,
         predicted_error_mm: summary.predicted_error_mm,
         by: summary.by.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn actions_cross_the_wire_field_for_field() {
+        let engine = ScoopDump::from_array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]);
+        let wire = wire_action(&engine);
+        // Same names, same values: the JSON of both sides is identical.
+        assert_eq!(
+            serde_json::to_value(wire).unwrap(),
+            serde_json::to_value(engine).unwrap()
+        );
+        assert_eq!(engine_action(&wire), engine);
     }
 }
