@@ -211,10 +211,14 @@ impl Default for CemSettings {
 pub enum RunState {
     /// Waiting for an operator's approval.
     Proposed,
+    /// Approved; its cell is about to start it.
+    Approved,
     Running,
     Paused,
     Finished,
     Aborted,
+    /// Withdrawn before it was approved: it never moved the arm.
+    Withdrawn,
     /// The cell failed during the run.
     Failed,
 }
@@ -223,7 +227,7 @@ impl RunState {
     pub fn is_over(self) -> bool {
         matches!(
             self,
-            RunState::Finished | RunState::Aborted | RunState::Failed
+            RunState::Finished | RunState::Aborted | RunState::Withdrawn | RunState::Failed
         )
     }
 }

@@ -530,7 +530,17 @@ async fn preview_execute_and_a_run_through_approval_pause_and_abort() {
         200
     );
     let paused = wait_for(&server, &op, &path, "paused", |r| r["state"] == "paused").await;
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    // Half a second of the cell's own frames: each frame is a chance for a run to act.
+    let mut socket = server.ws(Some(&op), Some(&server.origin())).await.unwrap();
+    subscribe(&mut socket, &[1], &[]).await;
+    let mut frames = 0;
+    while frames < 15 {
+        if let Message::Binary(bytes) = next(&mut socket).await
+            && GridFrame::decode(&bytes).is_ok_and(|f| f.kind == GridKind::HeightMap)
+        {
+            frames += 1;
+        }
+    }
     let still = server.get(&path, &op).await.json();
     assert_eq!(
         still["done"], paused["done"],
@@ -750,7 +760,7 @@ async fn with_the_shipped_nets_a_preview_shows_every_model_side_by_side() {
     let server = TestServer::with_models(
         "nets",
         |config| config.cells = 1,
-        |sim| scoopnet::plan::HostedModels::load(sim, Some(&weights), 1).into_model_set(1),
+        |sim| scoopnet_planner::ModelRegistry::load(sim, Some(&weights), 1).batched(1),
     )
     .await;
     let op = server.login(OPERATOR).await;
@@ -982,5 +992,78 @@ async fn a_run_proposed_with_a_goal_sets_that_goal_when_approved() {
         .sum::<f64>()
         / 10.0;
     assert!((volume - 400.0).abs() < 1.0, "{volume}");
+    server.stop().await;
+}
+
+/// Regression: an approval and a withdrawal of one proposed run used to both succeed, and the
+/// "withdrawn" run then moved the arm. Now exactly one wins, and a confirmed withdrawal
+/// never leads to an action.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn racing_approve_and_withdraw_have_one_winner_and_a_withdrawn_run_never_acts() {
+    let server = TestServer::simulated("race", 1).await;
+    let op = server.login(OPERATOR).await;
+    let pile = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
+    assert_eq!(
+        server
+            .send("PUT", "/api/cells/1/goal", &op, &pile)
+            .await
+            .status,
+        200
+    );
+    let cem = json!({"candidates": 8, "elites": 2, "iterations": 1});
+    let proposal = json!({"cell": 1, "model": "heuristic", "actions": 1, "cem": cem, "seed": 2});
+    let actions = |cell: &Value| cell["actions"].as_u64().unwrap();
+    let (mut approvals, mut withdrawals) = (0, 0);
+    for round in 0..16 {
+        let before = actions(&server.get("/api/cells/1", &op).await.json());
+        let id = server.send("POST", "/api/runs", &op, &proposal).await.json()["id"]
+            .as_u64()
+            .unwrap();
+        let approve_path = format!("/api/runs/{id}/approve");
+        let withdraw_path = format!("/api/runs/{id}/withdraw");
+        // Both requests in flight at once; which goes first varies by round.
+        let empty = json!({});
+        let approve = server.send("POST", &approve_path, &op, &empty);
+        let withdraw = server.send("POST", &withdraw_path, &op, &empty);
+        let (approved, withdrawn) = if round % 2 == 0 {
+            tokio::join!(approve, withdraw)
+        } else {
+            let (w, a) = tokio::join!(withdraw, approve);
+            (a, w)
+        };
+        let (approved, withdrawn) = (approved.status == 200, withdrawn.status == 200);
+        assert!(
+            approved != withdrawn,
+            "round {round}: approve {approved}, withdraw {withdrawn}"
+        );
+        let run_path = format!("/api/runs/{id}");
+        if withdrawn {
+            withdrawals += 1;
+            let run = server.get(&run_path, &op).await.json();
+            assert_eq!(run["state"], "withdrawn", "{run}");
+            assert_eq!(run["done"], 0);
+            let cell = server.get("/api/cells/1", &op).await.json();
+            assert_eq!(actions(&cell), before, "a withdrawn run moved the arm: {cell}");
+            assert!(cell["status"]["state"] == "idle", "{cell}");
+        } else {
+            approvals += 1;
+            wait_for(&server, &op, &run_path, "the approved run to finish", |r| {
+                r["state"] == "finished"
+            })
+            .await;
+            let cell = server.get("/api/cells/1", &op).await.json();
+            assert_eq!(actions(&cell), before + 1);
+        }
+    }
+    assert_eq!(approvals + withdrawals, 16);
+    // The book on disk agrees with every answer.
+    let runs = server.get("/api/runs", &op).await.json();
+    let withdrawn_on_record = runs
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|r| r["state"] == "withdrawn")
+        .count();
+    assert_eq!(withdrawn_on_record, withdrawals);
     server.stop().await;
 }

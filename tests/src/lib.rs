@@ -1,17 +1,15 @@
 //! Helpers for scoopnet's headless cross-crate tests: start the real server on a free port
 //! (cells from replayed fixture recordings, or small simulated trays), log in, and talk to it
-//! over real TCP with [`scoopnet::client`].
+//! over real TCP with [`scoopnet_web::client`].
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
-pub use scoopnet::client::{HttpResponse, Socket};
-use scoopnet::config::ServeConfig;
-use scoopnet::users::{Role, Users};
-use scoopnet::web::{self, WebState};
-use scoopnet_cells::ModelSet;
-use scoopnet_models::{Heuristic, Oracle};
+pub use scoopnet_web::client::{HttpResponse, Socket};
+use scoopnet_planner::ModelRegistry;
+use scoopnet_web::config::ServeConfig;
+use scoopnet_web::users::{Role, Users};
+use scoopnet_web::{self as web, WebState};
 use scoopnet_world::SimConfig;
 
 /// The operator account every test server has.
@@ -50,15 +48,9 @@ pub fn write_users(path: &Path) {
     users.save(path).unwrap();
 }
 
-/// The heuristic and the oracle: the models a server has without weights.
-pub fn basic_models(sim: &SimConfig) -> ModelSet {
-    ModelSet {
-        dynamics: vec![
-            Arc::new(Heuristic::new(sim)),
-            Arc::new(Oracle::new(sim.clone(), 7)),
-        ],
-        value: None,
-    }
+/// The heuristic, the oracle and the random policy: the models a server has without weights.
+pub fn basic_models(sim: &SimConfig) -> ModelRegistry {
+    ModelRegistry::without_nets(sim, 7)
 }
 
 /// A server running on `127.0.0.1:0` inside the test's runtime. Dropping it stops serving
@@ -84,15 +76,14 @@ impl TestServer {
     /// A server with its own data dir and users file, the heuristic and the oracle; `adjust`
     /// changes the config first.
     pub async fn start(name: &str, adjust: impl FnOnce(&mut ServeConfig)) -> Self {
-        Self::with_models(name, adjust, |sim| (basic_models(sim), Vec::new())).await
+        Self::with_models(name, adjust, basic_models).await
     }
 
-    /// As [`TestServer::start`], with the models `models` builds (and the nets it says are
-    /// missing).
+    /// As [`TestServer::start`], with the models `models` builds.
     pub async fn with_models(
         name: &str,
         adjust: impl FnOnce(&mut ServeConfig),
-        models: impl FnOnce(&SimConfig) -> (ModelSet, Vec<(String, String)>),
+        models: impl FnOnce(&SimConfig) -> ModelRegistry,
     ) -> Self {
         let dir = temp_dir(name);
         let users_file = dir.join("users.toml");
@@ -106,8 +97,8 @@ impl TestServer {
         };
         adjust(&mut config);
         let sim = small_sim();
-        let (models, missing) = models(&sim);
-        let state = web::start(&config, sim.clone(), models, missing).expect("server starts");
+        let models = models(&sim);
+        let state = web::start(&config, sim.clone(), models).expect("server starts");
         let listener = tokio::net::TcpListener::bind(config.addr)
             .await
             .expect("bind port 0");
@@ -136,7 +127,7 @@ impl TestServer {
 
     /// Logs in and returns the session cookie (`name=value`).
     pub async fn login(&self, (user, password): (&str, &str)) -> String {
-        scoopnet::client::login(self.addr, user, password)
+        scoopnet_web::client::login(self.addr, user, password)
             .await
             .expect("login")
     }
@@ -167,7 +158,7 @@ impl TestServer {
         cookie: Option<&str>,
         origin: Option<&str>,
     ) -> Result<Socket, tokio_tungstenite::tungstenite::Error> {
-        scoopnet::client::websocket(self.addr, cookie, origin).await
+        scoopnet_web::client::websocket(self.addr, cookie, origin).await
     }
 
     /// GET with a session.
@@ -212,7 +203,7 @@ pub async fn http(
     headers: &[(&str, &str)],
     body: Option<&[u8]>,
 ) -> HttpResponse {
-    scoopnet::client::http(addr, method, path, headers, body)
+    scoopnet_web::client::http(addr, method, path, headers, body)
         .await
         .expect("an HTTP answer")
 }

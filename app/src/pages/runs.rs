@@ -45,10 +45,12 @@ fn runs_resource() -> (RwSignal<Vec<RunInfo>>, impl Fn() + Copy) {
 fn state_label(state: RunState) -> &'static str {
     match state {
         RunState::Proposed => "awaiting approval",
+        RunState::Approved => "starting",
         RunState::Running => "running",
         RunState::Paused => "paused",
         RunState::Finished => "finished",
         RunState::Aborted => "aborted",
+        RunState::Withdrawn => "withdrawn",
         RunState::Failed => "failed",
     }
 }
@@ -103,7 +105,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
         }
     };
     let pending = select(|s| s == RunState::Proposed);
-    let running = select(|s| matches!(s, RunState::Running | RunState::Paused));
+    let running = select(|s| matches!(s, RunState::Approved | RunState::Running | RunState::Paused));
     let finished = select(RunState::is_over);
     view! {
         <Show when=move || link.is_operator()>
@@ -126,7 +128,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
                             {move || format!("approve as {}", link.me.get().map(|m| m.user).unwrap_or_default())}
                         </span>
                         <button class="primary" on:click=move |_| act(run.id, "approve")>"Approve"</button>
-                        <button on:click=move |_| act(run.id, "abort")>"Withdraw"</button>
+                        <button on:click=move |_| act(run.id, "withdraw")>"Withdraw"</button>
                     </Show>
                 </li>
             </For>

@@ -63,8 +63,8 @@ pub trait Dynamics: Send + Sync {
     }
 }
 
-/// A boxed model is a model (so a server can batch whichever nets it loaded).
-impl<M: Dynamics + ?Sized> Dynamics for Box<M> {
+/// A shared model is a model (so a server can batch whichever nets it loaded).
+impl<M: Dynamics + ?Sized> Dynamics for std::sync::Arc<M> {
     fn name(&self) -> &str {
         (**self).name()
     }

@@ -238,7 +238,7 @@ mod tests {
         let config = SimConfig::default();
         let bounds = ActionBounds::for_tray(&config.tray);
         let state = Simulator::new(config.clone(), 1).height_map();
-        let goal = crate::pile_goal(&config, &crate::PileSpec::paper_default(&config));
+        let goal = scoopnet_goals::paper_pile(&config);
         (config, bounds, state, goal)
     }
 
@@ -338,7 +338,7 @@ mod tests {
     fn on_the_oracle_cem_reduces_the_error_within_a_few_actions() {
         let config = SimConfig::default();
         let bounds = ActionBounds::for_tray(&config.tray);
-        let goal = crate::pile_goal(&config, &crate::PileSpec::paper_default(&config));
+        let goal = scoopnet_goals::paper_pile(&config);
         let mut sim = Simulator::new(config.clone(), 2);
         let oracle = Oracle::new(config.clone(), 3);
         let cem = CemConfig {

@@ -1,11 +1,14 @@
-//! `scoopnet-planner`: the greedy cross-entropy-method policy of the paper (§5.1), and goals.
+//! `scoopnet-planner`: the greedy cross-entropy-method policy of the paper (§5.1), the goal
+//! metrics of the evaluation, and the model registry. Goals arrive as plain height-maps
+//! (`scoopnet-goals` makes them).
 //!
 //! The planner sees models only through [`scoopnet_models::Dynamics`] and
 //! [`scoopnet_models::Value`]; all candidates of an iteration go to the model as one batch.
 //!
 //! ```
 //! use scoopnet_models::Oracle;
-//! use scoopnet_planner::{CemConfig, Scorer, pile_goal, plan, PileSpec};
+//! use scoopnet_goals::{PileSpec, pile_goal};
+//! use scoopnet_planner::{CemConfig, Scorer, plan};
 //! use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
 //!
 //! let config = SimConfig::default();
@@ -19,11 +22,8 @@
 //! ```
 
 mod cem;
-mod goal;
 pub mod metrics;
+pub mod registry;
 
 pub use cem::{CemConfig, CemError, Plan, Scorer, plan, plan_top};
-pub use goal::{
-    GlyphSpec, GoalError, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal,
-    validate_goal,
-};
+pub use registry::{LoadedModel, ModelChoice, ModelRegistry, RANDOM, cores};

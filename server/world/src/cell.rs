@@ -5,6 +5,36 @@ use crate::camera::{CameraCalibration, DepthFrame};
 use crate::config::TrayConfig;
 use crate::scoop::ActionOutcome;
 
+/// A cell's number, from 1 (`cell3` in topics, file names and logs).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(transparent)]
+pub struct CellId(pub u8);
+
+impl CellId {
+    /// The cell's number as the recordings' metadata stores it.
+    pub fn number(self) -> u32 {
+        u32::from(self.0)
+    }
+
+    /// The `n`-th cell of a list, numbered from 1 (`None` past 255).
+    pub fn nth(index: usize) -> Option<Self> {
+        u8::try_from(index + 1).ok().map(Self)
+    }
+
+    /// Its place in a list of cells numbered from 1 (`None` for cell 0).
+    pub fn index(self) -> Option<usize> {
+        usize::from(self.0).checked_sub(1)
+    }
+}
+
+impl std::fmt::Display for CellId {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}", self.0)
+    }
+}
+
 /// Why a cell could not do what it was asked.
 #[derive(Debug, thiserror::Error)]
 pub enum CellError {

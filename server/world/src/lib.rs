@@ -21,7 +21,9 @@
 mod action;
 mod camera;
 mod cell;
+pub mod clock;
 mod config;
+pub mod files;
 mod geometry;
 mod heightmap;
 mod rng;
@@ -33,7 +35,7 @@ pub use action::{
     ANGLE_RANGE_DEG, ActionBounds, ActionError, PARAMETER_NAMES, ROLL_RANGE_DEG, ScoopDump,
 };
 pub use camera::{CameraCalibration, DepthFrame, DepthRenderer};
-pub use cell::{Cell, CellError, Executed};
+pub use cell::{Cell, CellError, CellId, Executed};
 pub use config::{
     CameraConfig, ConfigError, DepthNoiseConfig, Half, MediaConfig, SimConfig, SpoonConfig,
     TrayConfig,

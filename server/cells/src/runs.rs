@@ -1,0 +1,518 @@
+//! Autonomous runs and their one owner, the [`RunBook`].
+//!
+//! A run is a state machine:
+//!
+//! ```text
+//!   Proposed ──approve──► Approved ──start──► Running ⇄ Paused ──► Finished | Failed | Aborted
+//!      │                     │
+//!      └──withdraw──► Withdrawn   └──abort──► Aborted (never started)
+//! ```
+//!
+//! Every transition happens under the book's one lock and is written to
+//! `dir/<id>.json` (atomically) before the lock is released, so two requests racing on one run
+//! see one order: approve and withdraw of a proposed run cannot both succeed, and a run that
+//! was withdrawn or aborted before it started can never be started ([`RunBook::start`] is the
+//! only way into `Running`, and the cell calls it before its first action).
+//!
+//! The cell that runs a run reports its progress here ([`RunBook::progress`],
+//! [`RunBook::end`]); the web layer only reads, and maps each [`RunRecord`] to its wire type.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+use scoopnet_goals::GoalGrid;
+use scoopnet_planner::CemConfig;
+use scoopnet_world::CellId;
+use scoopnet_world::clock::unix_ms;
+use scoopnet_world::files::{Access, write_atomic};
+use serde::{Deserialize, Serialize};
+
+/// Where a run is in its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunState {
+    /// Waiting for an operator's approval.
+    Proposed,
+    /// Approved; the cell has not started it yet.
+    Approved,
+    Running,
+    Paused,
+    Finished,
+    /// Stopped by an operator (or by the server shutting down).
+    Aborted,
+    /// Withdrawn before it was approved.
+    Withdrawn,
+    /// The cell failed during the run, or the server stopped during it.
+    Failed,
+}
+
+impl RunState {
+    pub fn is_over(self) -> bool {
+        matches!(
+            self,
+            RunState::Finished | RunState::Aborted | RunState::Withdrawn | RunState::Failed
+        )
+    }
+
+    /// Approved, running or paused: the cell owns what happens next.
+    pub fn is_live(self) -> bool {
+        matches!(
+            self,
+            RunState::Approved | RunState::Running | RunState::Paused
+        )
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            RunState::Proposed => "proposed",
+            RunState::Approved => "approved",
+            RunState::Running => "running",
+            RunState::Paused => "paused",
+            RunState::Finished => "finished",
+            RunState::Aborted => "aborted",
+            RunState::Withdrawn => "withdrawn",
+            RunState::Failed => "failed",
+        }
+    }
+}
+
+/// How a finished (or aborted) run left the tray.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FinalMetrics {
+    pub l1_mm: f64,
+    /// Mean height error where the goal has media, mm (none for an empty goal).
+    pub in_goal_mm: Option<f64>,
+    pub volume_moved_cm3: f64,
+}
+
+/// What an operator proposes.
+#[derive(Debug, Clone)]
+pub struct RunPlan {
+    pub cell: CellId,
+    /// What the run goes toward, in words.
+    pub goal_label: String,
+    /// The goal to set on the cell at approval (`None`: the cell's goal then).
+    pub goal: Option<GoalGrid>,
+    pub model: String,
+    pub actions: u32,
+    pub cem: CemConfig,
+    pub seed: u64,
+}
+
+/// One run, as stored in `<id>.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunRecord {
+    pub id: u64,
+    pub cell: CellId,
+    /// What the run goes toward, in words (`pile at (12, 20) cm, ...`, `the cell's goal`).
+    #[serde(default)]
+    pub goal: String,
+    pub model: String,
+    pub actions: u32,
+    pub cem: CemConfig,
+    pub seed: u64,
+    pub state: RunState,
+    pub proposed_by: String,
+    pub proposed_unix_ms: u64,
+    pub approved_by: Option<String>,
+    pub started_unix_ms: Option<u64>,
+    pub ended_unix_ms: Option<u64>,
+    pub done: u32,
+    /// L1 to the goal before the first action, mm.
+    pub start_error_mm: Option<f64>,
+    /// L1 to the goal after each action, mm.
+    pub errors_mm: Vec<f64>,
+    /// Why it stopped, for aborted, withdrawn and failed runs.
+    pub message: Option<String>,
+    pub final_metrics: Option<FinalMetrics>,
+}
+
+/// How a live run ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RunOutcome {
+    Finished,
+    Aborted { by: String, reason: String },
+    Failed { message: String },
+}
+
+/// A transition the run's state does not allow, or no such run.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RunError {
+    #[error("no run {0}")]
+    NotFound(u64),
+    #[error("run {id} is {state}: cannot {action}", state = .state.name())]
+    Refused {
+        id: u64,
+        state: RunState,
+        action: &'static str,
+    },
+    #[error("saving run {id}: {reason}")]
+    Storage { id: u64, reason: String },
+}
+
+/// The runs of a server: proposals, live runs and the history, kept in memory and on disk.
+pub struct RunBook {
+    dir: PathBuf,
+    runs: Mutex<BTreeMap<u64, RunRecord>>,
+}
+
+impl RunBook {
+    /// Loads the history in `dir` (created if missing). Runs that were live when the server
+    /// stopped are marked failed.
+    pub fn open(dir: &Path) -> std::io::Result<Self> {
+        std::fs::create_dir_all(dir)?;
+        let mut runs = BTreeMap::new();
+        for entry in std::fs::read_dir(dir)? {
+            let path = entry?.path();
+            // `<id>.json` is a run; `<id>.goal.json` the goal it was proposed with.
+            let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            if path.extension().is_none_or(|e| e != "json") || stem.contains('.') {
+                continue;
+            }
+            let parsed = std::fs::read_to_string(&path)
+                .map_err(|e| e.to_string())
+                .and_then(|text| {
+                    serde_json::from_str::<RunRecord>(&text).map_err(|e| e.to_string())
+                });
+            match parsed {
+                Ok(mut run) => {
+                    if run.state.is_live() {
+                        run.state = RunState::Failed;
+                        run.message = Some("the server stopped during the run".into());
+                    }
+                    runs.insert(run.id, run);
+                }
+                Err(e) => tracing::warn!(file = %path.display(), "skipping a run file: {e}"),
+            }
+        }
+        Ok(Self {
+            dir: dir.to_owned(),
+            runs: Mutex::new(runs),
+        })
+    }
+
+    fn save(&self, run: &RunRecord) -> Result<(), RunError> {
+        let path = self.dir.join(format!("{}.json", run.id));
+        let bytes = serde_json::to_vec_pretty(run).expect("a run serialises");
+        write_atomic(&path, &bytes, Access::Default).map_err(|e| RunError::Storage {
+            id: run.id,
+            reason: format!("{}: {e}", path.display()),
+        })
+    }
+
+    /// Records a proposal (and the goal it runs toward, if one was given); it waits for an
+    /// approval.
+    pub fn propose(&self, plan: RunPlan, by: &str) -> Result<RunRecord, RunError> {
+        let mut runs = self.runs.lock().expect("run book");
+        let id = runs.keys().next_back().map_or(1, |last| last + 1);
+        if let Some(goal) = &plan.goal {
+            let path = self.dir.join(format!("{id}.goal.json"));
+            let bytes = serde_json::to_vec(goal).expect("a grid serialises");
+            write_atomic(&path, &bytes, Access::Default).map_err(|e| RunError::Storage {
+                id,
+                reason: format!("{}: {e}", path.display()),
+            })?;
+        }
+        let run = RunRecord {
+            id,
+            cell: plan.cell,
+            goal: plan.goal_label,
+            model: plan.model,
+            actions: plan.actions,
+            cem: plan.cem,
+            seed: plan.seed,
+            state: RunState::Proposed,
+            proposed_by: by.to_owned(),
+            proposed_unix_ms: unix_ms(),
+            approved_by: None,
+            started_unix_ms: None,
+            ended_unix_ms: None,
+            done: 0,
+            start_error_mm: None,
+            errors_mm: Vec::new(),
+            message: None,
+            final_metrics: None,
+        };
+        self.save(&run)?;
+        runs.insert(id, run.clone());
+        Ok(run)
+    }
+
+    /// The goal run `id` was proposed with, if any.
+    pub fn goal_of(&self, id: u64) -> Option<GoalGrid> {
+        let bytes = std::fs::read(self.dir.join(format!("{id}.goal.json"))).ok()?;
+        serde_json::from_slice(&bytes).ok()
+    }
+
+    pub fn get(&self, id: u64) -> Option<RunRecord> {
+        self.runs.lock().expect("run book").get(&id).cloned()
+    }
+
+    /// Newest first.
+    pub fn list(&self) -> Vec<RunRecord> {
+        let runs = self.runs.lock().expect("run book");
+        runs.values().rev().cloned().collect()
+    }
+
+    /// One transition: `change` runs under the lock only if the run's state is one of `from`,
+    /// and the changed run is saved before the lock is released. A failed save leaves the run
+    /// as it was.
+    fn transition(
+        &self,
+        id: u64,
+        from: &[RunState],
+        action: &'static str,
+        change: impl FnOnce(&mut RunRecord),
+    ) -> Result<RunRecord, RunError> {
+        let mut runs = self.runs.lock().expect("run book");
+        let run = runs.get_mut(&id).ok_or(RunError::NotFound(id))?;
+        if !from.contains(&run.state) {
+            return Err(RunError::Refused {
+                id,
+                state: run.state,
+                action,
+            });
+        }
+        let mut changed = run.clone();
+        change(&mut changed);
+        self.save(&changed)?;
+        *run = changed.clone();
+        Ok(changed)
+    }
+
+    /// Approves a proposed run. Exactly one of a racing approval and withdrawal succeeds.
+    pub fn approve(&self, id: u64, by: &str) -> Result<RunRecord, RunError> {
+        self.transition(id, &[RunState::Proposed], "approve it", |run| {
+            run.state = RunState::Approved;
+            run.approved_by = Some(by.to_owned());
+        })
+    }
+
+    /// Takes back an approval that could not be carried out (the cell refused the goal or the
+    /// run): the run awaits approval again, as if never approved.
+    pub fn unapprove(&self, id: u64) -> Result<RunRecord, RunError> {
+        self.transition(id, &[RunState::Approved], "take back its approval", |run| {
+            run.state = RunState::Proposed;
+            run.approved_by = None;
+        })
+    }
+
+    /// Withdraws a proposed run. Exactly one of a racing approval and withdrawal succeeds.
+    pub fn withdraw(&self, id: u64, by: &str) -> Result<RunRecord, RunError> {
+        self.transition(id, &[RunState::Proposed], "withdraw it", |run| {
+            run.ended_unix_ms = Some(unix_ms());
+            run.state = RunState::Withdrawn;
+            run.message = Some(format!("withdrawn before approval ({by})"));
+        })
+    }
+
+    /// Stops a run its cell has not started: a proposed one is withdrawn, an approved one
+    /// aborted (it will never start). A running or paused run is refused: its cell must
+    /// abort it.
+    pub fn stop_unstarted(&self, id: u64, by: &str) -> Result<RunRecord, RunError> {
+        self.transition(
+            id,
+            &[RunState::Proposed, RunState::Approved],
+            "stop it before it starts",
+            |run| {
+                run.ended_unix_ms = Some(unix_ms());
+                if run.state == RunState::Proposed {
+                    run.state = RunState::Withdrawn;
+                    run.message = Some(format!("withdrawn before approval ({by})"));
+                } else {
+                    run.state = RunState::Aborted;
+                    run.message = Some(format!("aborted before it started ({by})"));
+                }
+            },
+        )
+    }
+
+    /// The cell starts an approved run: the only way into `Running`. Refused once the run
+    /// was withdrawn or aborted, so such a run never issues an action.
+    pub fn start(&self, id: u64, start_error_mm: f64) -> Result<RunRecord, RunError> {
+        self.transition(id, &[RunState::Approved], "start it", |run| {
+            run.state = RunState::Running;
+            run.started_unix_ms = Some(unix_ms());
+            run.start_error_mm = Some(start_error_mm);
+        })
+    }
+
+    /// One action of a running run is done; `error_mm` is the L1 to the goal after it.
+    pub fn progress(&self, id: u64, error_mm: f64) -> Result<RunRecord, RunError> {
+        self.transition(id, &[RunState::Running], "record an action", |run| {
+            run.done += 1;
+            run.errors_mm.push(error_mm);
+        })
+    }
+
+    /// Pauses (`true`) or resumes (`false`) a live run.
+    pub fn set_paused(&self, id: u64, paused: bool) -> Result<RunRecord, RunError> {
+        let (from, action) = if paused {
+            (RunState::Running, "pause it")
+        } else {
+            (RunState::Paused, "resume it")
+        };
+        self.transition(id, &[from], action, |run| {
+            run.state = if paused {
+                RunState::Paused
+            } else {
+                RunState::Running
+            };
+        })
+    }
+
+    /// A live run ended, with the metrics of the state it left (if known).
+    pub fn end(
+        &self,
+        id: u64,
+        outcome: RunOutcome,
+        metrics: Option<FinalMetrics>,
+    ) -> Result<RunRecord, RunError> {
+        self.transition(
+            id,
+            &[RunState::Approved, RunState::Running, RunState::Paused],
+            "end it",
+            |run| {
+                run.ended_unix_ms = Some(unix_ms());
+                run.final_metrics = metrics;
+                match outcome {
+                    RunOutcome::Finished => run.state = RunState::Finished,
+                    RunOutcome::Aborted { by, reason } => {
+                        run.state = RunState::Aborted;
+                        run.message = Some(format!("{reason} ({by})"));
+                    }
+                    RunOutcome::Failed { message } => {
+                        run.state = RunState::Failed;
+                        run.message = Some(message);
+                    }
+                }
+            },
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plan() -> RunPlan {
+        RunPlan {
+            cell: CellId(2),
+            goal_label: "the cell's goal".into(),
+            goal: None,
+            model: "heuristic".into(),
+            actions: 5,
+            cem: CemConfig::default(),
+            seed: 3,
+        }
+    }
+
+    fn temp_book(name: &str) -> (PathBuf, RunBook) {
+        let dir = std::env::temp_dir().join(format!("scoopnet-runbook-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let book = RunBook::open(&dir).unwrap();
+        (dir, book)
+    }
+
+    #[test]
+    fn proposals_get_increasing_ids_and_survive_a_reopen_as_failed_if_live() {
+        let (dir, book) = temp_book("reopen");
+        let first = book.propose(plan(), "ada").unwrap();
+        let goal = GoalGrid {
+            width: 4,
+            height: 3,
+            cell_cm: 1.0,
+            heights_mm: vec![0.0; 12],
+        };
+        let second = book
+            .propose(
+                RunPlan {
+                    goal: Some(goal.clone()),
+                    ..plan()
+                },
+                "ada",
+            )
+            .unwrap();
+        assert_eq!(book.goal_of(2), Some(goal));
+        assert_eq!(book.goal_of(1), None);
+        assert_eq!(first.goal, "the cell's goal");
+        assert_eq!((first.id, second.id), (1, 2));
+        book.approve(1, "bob").unwrap();
+        book.start(1, 9.0).unwrap();
+        book.end(1, RunOutcome::Finished, None).unwrap();
+        book.approve(2, "bob").unwrap();
+        book.start(2, 9.0).unwrap();
+        let reopened = RunBook::open(&dir).unwrap();
+        let runs = reopened.list();
+        assert_eq!(runs.len(), 2);
+        assert_eq!(runs[0].id, 2, "newest first");
+        assert_eq!(runs[0].state, RunState::Failed);
+        assert_eq!(runs[0].approved_by.as_deref(), Some("bob"));
+        assert_eq!(runs[1].state, RunState::Finished);
+        assert_eq!(reopened.propose(plan(), "ada").unwrap().id, 3);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_withdrawn_or_aborted_run_can_never_start_and_each_transition_is_checked() {
+        let (dir, book) = temp_book("machine");
+        let id = book.propose(plan(), "ada").unwrap().id;
+        assert_eq!(book.withdraw(id, "ada").unwrap().state, RunState::Withdrawn);
+        assert!(matches!(
+            book.approve(id, "bob"),
+            Err(RunError::Refused { state: RunState::Withdrawn, .. })
+        ));
+        assert!(book.start(id, 1.0).is_err());
+
+        let id = book.propose(plan(), "ada").unwrap().id;
+        book.approve(id, "bob").unwrap();
+        assert!(book.withdraw(id, "ada").is_err(), "approved: no longer withdrawable");
+        let aborted = book.stop_unstarted(id, "ada").unwrap();
+        assert_eq!(aborted.state, RunState::Aborted);
+        assert!(book.start(id, 1.0).is_err(), "aborted before it started");
+
+        let id = book.propose(plan(), "ada").unwrap().id;
+        book.approve(id, "bob").unwrap();
+        book.start(id, 10.0).unwrap();
+        assert!(
+            book.stop_unstarted(id, "ada").is_err(),
+            "a running run is the cell's to abort"
+        );
+        book.progress(id, 9.0).unwrap();
+        book.set_paused(id, true).unwrap();
+        assert!(book.progress(id, 8.0).is_err(), "no actions while paused");
+        assert!(book.set_paused(id, true).is_err());
+        book.set_paused(id, false).unwrap();
+        let ended = book
+            .end(
+                id,
+                RunOutcome::Aborted {
+                    by: "ada".into(),
+                    reason: "aborted by an operator".into(),
+                },
+                None,
+            )
+            .unwrap();
+        assert_eq!((ended.state, ended.done), (RunState::Aborted, 1));
+        assert!(book.end(id, RunOutcome::Finished, None).is_err(), "ends once");
+        assert_eq!(book.approve(99, "bob"), Err(RunError::NotFound(99)));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn racing_approvals_and_withdrawals_have_exactly_one_winner() {
+        let (dir, book) = temp_book("race");
+        for _ in 0..50 {
+            let id = book.propose(plan(), "ada").unwrap().id;
+            let (approved, withdrawn) = std::thread::scope(|scope| {
+                let a = scope.spawn(|| book.approve(id, "bob").is_ok());
+                let w = scope.spawn(|| book.withdraw(id, "ada").is_ok());
+                (a.join().unwrap(), w.join().unwrap())
+            });
+            assert!(approved != withdrawn, "exactly one wins");
+            assert_eq!(book.start(id, 1.0).is_ok(), approved);
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

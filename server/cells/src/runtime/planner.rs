@@ -1,0 +1,113 @@
+//! The planner thread of a cell: CEM jobs from the worker, answered with the best candidates
+//! and every model's view of them. It finishes its current job before it sees a closed
+//! channel, so a shutdown waits for at most one CEM.
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::sync::Arc;
+use std::sync::mpsc::{Receiver, Sender};
+use std::time::Instant;
+
+use scoopnet_planner::{CemConfig, ModelRegistry, RANDOM, plan_top};
+use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
+
+use super::supervisor::panic_message;
+use super::{CommandError, PreviewCandidate, PreviewResult};
+
+/// A job for the planner thread.
+pub(super) struct Job {
+    pub(super) id: u64,
+    pub(super) state: Arc<HeightMap>,
+    pub(super) goal: Arc<HeightMap>,
+    pub(super) model: String,
+    pub(super) cem: CemConfig,
+    pub(super) top: usize,
+    pub(super) seed: u64,
+    /// Previews want every model's prediction of every candidate.
+    pub(super) preview: bool,
+}
+
+pub(super) struct JobResult {
+    pub(super) id: u64,
+    pub(super) outcome: Result<PreviewResult, CommandError>,
+}
+
+/// The planner thread's loop: until the worker drops its job sender.
+pub(super) fn run_planner(
+    models: Arc<ModelRegistry>,
+    bounds: ActionBounds,
+    jobs: Receiver<Job>,
+    results: Sender<JobResult>,
+) {
+    for job in jobs {
+        let id = job.id;
+        let outcome = catch_unwind(AssertUnwindSafe(|| plan_job(&models, &bounds, job)))
+            .unwrap_or_else(|payload| {
+                Err(CommandError::Failed(format!(
+                    "planning panicked: {}",
+                    panic_message(payload.as_ref())
+                )))
+            });
+        if results.send(JobResult { id, outcome }).is_err() {
+            return;
+        }
+    }
+}
+
+fn plan_job(
+    models: &ModelRegistry,
+    bounds: &ActionBounds,
+    job: Job,
+) -> Result<PreviewResult, CommandError> {
+    let started = Instant::now();
+    let mut rng = SimRng::seed_from_u64(job.seed);
+    let (state, goal) = (job.state.as_ref(), job.goal.as_ref());
+    let top: Vec<(ScoopDump, f64)> = if job.model == RANDOM {
+        (0..job.top.max(1))
+            .map(|_| (bounds.sample(&mut rng), f64::NAN))
+            .collect()
+    } else {
+        let scorer = models
+            .scorer(&job.model)
+            .ok_or_else(|| CommandError::UnknownModel(job.model.clone()))?;
+        plan_top(state, goal, scorer, bounds, &job.cem, &mut rng, job.top)?.top
+    };
+    let actions: Vec<ScoopDump> = top.iter().map(|(a, _)| *a).collect();
+    let mut candidates: Vec<PreviewCandidate> = top
+        .iter()
+        .map(|&(action, score)| PreviewCandidate {
+            action,
+            score,
+            predictions: Vec::new(),
+            value_score: None,
+        })
+        .collect();
+    // A run step wants only the choosing model's prediction (to record and report).
+    for model in models.dynamics() {
+        if !job.preview && model.name() != job.model {
+            continue;
+        }
+        for (candidate, prediction) in candidates.iter_mut().zip(model.predict(state, &actions)) {
+            let error = prediction.next.mean_abs_diff_mm(goal);
+            candidate
+                .predictions
+                .push((model.name().to_owned(), prediction.next, error));
+        }
+    }
+    if job.preview
+        && let Some(value) = models.value()
+    {
+        for (candidate, score) in candidates
+            .iter_mut()
+            .zip(value.score(state, goal, &actions))
+        {
+            candidate.value_score = Some(f64::from(score));
+        }
+    }
+    Ok(PreviewResult {
+        state: state.clone(),
+        goal: goal.clone(),
+        error_mm: state.mean_abs_diff_mm(goal),
+        candidates,
+        elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
+    })
+}

@@ -1,0 +1,629 @@
+//! The cell thread's state while the cell is up: it takes commands between camera frames,
+//! streams each frame, hands CEM jobs to the planner thread and carries out the actions of a
+//! run. The one place a cell acts ([`Worker::act`]).
+
+use std::sync::Arc;
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use scoopnet_goals::validate_goal;
+use scoopnet_planner::metrics::{in_goal_error_mm, volume_moved_cm3};
+use scoopnet_recording::{EventKind, Recorder};
+use scoopnet_world::clock::Clock;
+use scoopnet_world::{ActionBounds, Cell, CellError, HeightMap, ScoopDump, SimConfig, SimRng};
+
+use super::handle::{Command, Reply};
+use super::planner::{Job, JobResult, run_planner};
+use super::supervisor::Supervisor;
+use super::{
+    ActionSummary, CellSource, CommandError, Control, DepthPreview, LiveFrame, PreviewRequest,
+    PreviewResult,
+};
+use crate::runs::{FinalMetrics, RunOutcome, RunRecord};
+use crate::session::{CellSessionError, RecordedCell, SessionOptions};
+use crate::status::{CellEventKind, CellStatus, TransitionError};
+
+/// Why the worker stopped.
+pub(super) enum Exit {
+    Shutdown,
+    Failed(String),
+}
+
+/// Who waits for the planner's answer.
+enum Pending {
+    Preview(Reply<PreviewResult>),
+    RunStep,
+}
+
+/// The run the cell is carrying out: what the run book said at its start, and what the cell
+/// needs to drive it and to measure how it ended.
+struct ActiveRun {
+    id: u64,
+    model: String,
+    cem: scoopnet_planner::CemConfig,
+    goal: Arc<HeightMap>,
+    start_state: Arc<HeightMap>,
+    rng: SimRng,
+}
+
+pub(super) struct Worker<'s> {
+    sup: &'s mut Supervisor,
+    clock: Arc<dyn Clock>,
+    recorded: Option<RecordedCell<Box<dyn Cell>>>,
+    config: SimConfig,
+    bounds: ActionBounds,
+    jobs: Option<Sender<Job>>,
+    results: Receiver<JobResult>,
+    planner: Option<JoinHandle<()>>,
+    next_job: u64,
+    /// The job in flight and who waits for it.
+    pending: Option<(u64, Pending)>,
+    frame_seq: u64,
+    next_frame: Instant,
+    last_state: Option<Arc<HeightMap>>,
+    last_error_refresh: Instant,
+    run: Option<ActiveRun>,
+}
+
+impl<'s> Worker<'s> {
+    /// Opens the source into a new recording and starts the planner thread.
+    pub(super) fn start(sup: &'s mut Supervisor, restart: u32) -> Result<Self, String> {
+        let clock = sup.options.clock.clone();
+        let (cell, config) = sup.source.open()?;
+        let started_s = clock.unix_us() / 1_000_000;
+        let path = sup
+            .options
+            .recordings_dir
+            .join(format!("cell{}-{started_s}-{restart}.mcap", sup.cell));
+        let recorder = Recorder::create(
+            &path,
+            sup.cell.number(),
+            &cell.tray_config(),
+            sup.options.recorder.clone(),
+        )
+        .map_err(|e| format!("starting the recording: {e}"))?;
+        let session = SessionOptions {
+            frames_per_estimate: sup.options.frames_per_estimate,
+            live_frames_per_action: 0,
+            epoch_ns: clock.unix_us() * 1000,
+            realtime_fps: None,
+        };
+        let recorded = RecordedCell::new(cell, recorder, session).map_err(|e| e.to_string())?;
+        let bounds = ActionBounds::for_tray(&config.tray);
+        let (jobs, job_rx) = mpsc::channel();
+        let (result_tx, results) = mpsc::channel();
+        let models = sup.shared.models.clone();
+        let planner = std::thread::Builder::new()
+            .name(format!("cell{}-planner", sup.cell))
+            .spawn(move || run_planner(models, bounds, job_rx, result_tx))
+            .map_err(|e| format!("starting the planner thread: {e}"))?;
+        sup.snapshot.recording = Some(path.clone());
+        sup.publish();
+        tracing::info!(cell = %sup.cell, source = sup.source.label(), recording = %path.display(), "cell started");
+        let now = clock.now();
+        Ok(Self {
+            sup,
+            clock,
+            recorded: Some(recorded),
+            config,
+            bounds,
+            jobs: Some(jobs),
+            results,
+            planner: Some(planner),
+            next_job: 0,
+            pending: None,
+            frame_seq: 0,
+            next_frame: now,
+            last_state: None,
+            last_error_refresh: now,
+            run: None,
+        })
+    }
+
+    fn recorded(&mut self) -> &mut RecordedCell<Box<dyn Cell>> {
+        self.recorded
+            .as_mut()
+            .expect("the recording is open while the worker runs")
+    }
+
+    fn status(&self) -> &CellStatus {
+        &self.sup.snapshot.status
+    }
+
+    /// Moves the state machine, or says why not.
+    fn transition(&mut self, event: CellEventKind) -> Result<(), CommandError> {
+        let next = self.sup.snapshot.status.next(&event)?;
+        self.sup.snapshot.status = next;
+        self.sup.publish();
+        Ok(())
+    }
+
+    /// The cell thread's loop: commands whenever they come, a frame whenever one is due.
+    pub(super) fn run(&mut self) -> Exit {
+        loop {
+            // Commands arrive any time; wait for them until the next frame is due.
+            let wait = self.next_frame.saturating_duration_since(self.clock.now());
+            match self.sup.inbox.recv_timeout(wait) {
+                Ok(command) => {
+                    if let Err(exit) = self.handle(command) {
+                        return exit;
+                    }
+                    continue;
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => return Exit::Shutdown,
+            }
+            if let Err(exit) = self.frame() {
+                return exit;
+            }
+        }
+    }
+
+    /// One frame period's work: a finished plan, a camera frame, the run's next job.
+    pub(super) fn frame(&mut self) -> Result<(), Exit> {
+        self.poll_planner(None)?;
+        self.camera_tick().map_err(Exit::Failed)?;
+        self.drive_run().map_err(Exit::Failed)?;
+        // Skip frames that were missed rather than bursting to catch up.
+        let period = Duration::from_secs_f64(1.0 / self.sup.options.fps.clamp(0.1, 240.0));
+        self.next_frame += period;
+        let now = self.clock.now();
+        if self.next_frame < now {
+            self.next_frame = now + period;
+        }
+        Ok(())
+    }
+
+    fn camera_tick(&mut self) -> Result<(), String> {
+        let (frame, map) = match self.recorded().live_frame() {
+            Ok(ok) => ok,
+            Err(CellSessionError::Cell(CellError::Exhausted))
+                if matches!(self.sup.source, CellSource::Replay { .. }) =>
+            {
+                // A replay plays in a loop: open the file again from its start.
+                let (cell, _) = self.sup.source.open()?;
+                *self.recorded().cell_mut() = cell;
+                tracing::debug!(cell = %self.sup.cell, "replay: starting again from the top");
+                return Ok(());
+            }
+            Err(e) => return Err(e.to_string()),
+        };
+        self.frame_seq += 1;
+        let now = self.clock.now();
+        if now.duration_since(self.last_error_refresh) >= self.sup.options.error_refresh
+            && let Some(goal) = &self.sup.snapshot.goal
+        {
+            self.last_error_refresh = now;
+            self.sup.snapshot.error_mm = Some(map.mean_abs_diff_mm(goal));
+            self.sup.publish();
+        }
+        let live = LiveFrame {
+            seq: self.frame_seq,
+            captured_unix_us: self.clock.unix_us(),
+            depth: DepthPreview::of(&frame, self.sup.options.depth_preview_width),
+            height_map: map,
+        };
+        self.sup.live.send_replace(Some(Arc::new(live)));
+        Ok(())
+    }
+
+    /// A fused state estimate (recorded), kept as the cell's latest state.
+    fn observe(&mut self) -> Result<Arc<HeightMap>, String> {
+        let state = Arc::new(self.recorded().observe().map_err(|e| e.to_string())?);
+        self.last_state = Some(state.clone());
+        Ok(state)
+    }
+
+    fn goal(&self) -> Result<Arc<HeightMap>, CommandError> {
+        self.sup.snapshot.goal.clone().ok_or(CommandError::NoGoal)
+    }
+
+    fn cannot_act(&self) -> Result<(), CommandError> {
+        if self.sup.source.can_act() {
+            Ok(())
+        } else {
+            Err(CommandError::CannotAct(format!(
+                "cell {} is a {}: it can be previewed but not acted on",
+                self.sup.cell,
+                self.sup.source.label()
+            )))
+        }
+    }
+
+    fn send_job(&mut self, job: Job, pending: Pending) -> Result<(), String> {
+        let id = job.id;
+        self.jobs
+            .as_ref()
+            .expect("the planner runs while the worker runs")
+            .send(job)
+            .map_err(|_| "the planner thread stopped".to_owned())?;
+        self.pending = Some((id, pending));
+        Ok(())
+    }
+
+    /// Carries out one command. `Err` ends the worker.
+    pub(super) fn handle(&mut self, command: Command) -> Result<(), Exit> {
+        match command {
+            Command::Shutdown => return Err(Exit::Shutdown),
+            Command::InjectPanic => {
+                panic!("fault injection: cell {} asked to panic", self.sup.cell)
+            }
+            Command::Control { control, by, reply } => {
+                let _ = reply.send(self.control(control, &by));
+            }
+            Command::SetGoal { goal, by, reply } => {
+                let result = self.set_goal(goal, &by);
+                answer_or_fail(reply, result)?;
+            }
+            Command::Preview { request, reply } => match self.preview_job(request) {
+                Ok(job) => self
+                    .send_job(job, Pending::Preview(reply))
+                    .map_err(Exit::Failed)?,
+                Err(e) => {
+                    let _ = reply.send(Err(e));
+                }
+            },
+            Command::Execute { action, by, reply } => {
+                let result = self.execute(action, &by);
+                answer_or_fail(reply, result)?;
+            }
+            Command::StartRun { id, reply } => {
+                let _ = reply.send(self.start_run(id));
+            }
+        }
+        Ok(())
+    }
+
+    fn control(&mut self, control: Control, by: &str) -> Result<(), CommandError> {
+        let (event, paused, verb) = match control {
+            Control::Abort => return self.abort(by, "aborted by an operator"),
+            Control::Pause => (CellEventKind::Pause, true, "run paused"),
+            Control::Resume => (CellEventKind::Resume, false, "run resumed"),
+            // Only the supervisor's error state takes a restart; this refuses it by name.
+            Control::Restart => {
+                self.transition(CellEventKind::Restart)?;
+                return Ok(());
+            }
+        };
+        self.transition(event)?;
+        tracing::info!(target: "audit", cell = %self.sup.cell, by, "{verb}");
+        if let Some(id) = self.run.as_ref().map(|r| r.id) {
+            let record = self.sup.shared.runs.set_paused(id, paused)?;
+            self.sup.snapshot.run = Some(record);
+            self.sup.publish();
+        }
+        Ok(())
+    }
+
+    fn set_goal(&mut self, goal: HeightMap, by: &str) -> Result<(), CommandError> {
+        if matches!(self.status(), CellStatus::Autonomous { .. }) {
+            return Err(CommandError::Transition(TransitionError {
+                state: self.status().name(),
+                event: "change the goal".into(),
+            }));
+        }
+        validate_goal(&self.config, &goal).map_err(|e| CommandError::Invalid {
+            field: format!("goal.{}", e.field),
+            reason: e.reason,
+        })?;
+        self.recorded()
+            .set_goal(&goal, Some(by.to_owned()))
+            .map_err(|e| CommandError::Failed(e.to_string()))?;
+        tracing::info!(target: "audit", cell = %self.sup.cell, by, volume_cm3 = goal.volume_cm3(), "goal set");
+        let goal = Arc::new(goal);
+        self.sup.snapshot.error_mm = self.last_state.as_ref().map(|s| s.mean_abs_diff_mm(&goal));
+        self.sup.snapshot.goal = Some(goal);
+        self.sup.snapshot.goal_seq += 1;
+        self.sup.publish();
+        Ok(())
+    }
+
+    fn preview_job(&mut self, request: PreviewRequest) -> Result<Job, CommandError> {
+        request.cem.validate()?;
+        if !self.sup.shared.models.knows(&request.model) {
+            return Err(CommandError::UnknownModel(request.model));
+        }
+        if !(1..=16).contains(&request.top) {
+            return Err(CommandError::Invalid {
+                field: "top".into(),
+                reason: format!("must be in [1, 16], got {}", request.top),
+            });
+        }
+        let goal = self.goal()?;
+        self.transition(CellEventKind::Preview)?;
+        let state = self.observe().map_err(CommandError::Failed)?;
+        self.next_job += 1;
+        Ok(Job {
+            id: self.next_job,
+            state,
+            goal,
+            model: request.model,
+            cem: request.cem,
+            top: request.top,
+            seed: request.seed,
+            preview: true,
+        })
+    }
+
+    fn execute(&mut self, action: ScoopDump, by: &str) -> Result<ActionSummary, CommandError> {
+        self.cannot_act()?;
+        action
+            .validate(&self.bounds)
+            .map_err(|e| CommandError::Invalid {
+                field: format!("action.{}", e.field),
+                reason: e.to_string(),
+            })?;
+        self.transition(CellEventKind::Execute)?;
+        let summary = self
+            .act(&action, "operator", None, &[], Some(by.to_owned()))
+            .map_err(CommandError::Failed)?;
+        self.transition(CellEventKind::Finished)?;
+        Ok(summary)
+    }
+
+    /// Observes, acts, observes: the one place actions happen.
+    fn act(
+        &mut self,
+        action: &ScoopDump,
+        model: &str,
+        predicted_error_mm: Option<f64>,
+        predictions: &[(String, HeightMap, f64)],
+        by: Option<String>,
+    ) -> Result<ActionSummary, String> {
+        let goal = self.sup.snapshot.goal.clone();
+        let before = self.observe()?;
+        let error_before_mm = goal.as_ref().map(|g| before.mean_abs_diff_mm(g));
+        let named: Vec<(&str, &HeightMap)> = predictions
+            .iter()
+            .map(|(n, m, _)| (n.as_str(), m))
+            .collect();
+        let (_, after) = self
+            .recorded()
+            .act(action, model, error_before_mm, predicted_error_mm, &named)
+            .map_err(|e| e.to_string())?;
+        let error_after_mm = goal.as_ref().map(|g| after.mean_abs_diff_mm(g));
+        self.last_state = Some(Arc::new(after));
+        let summary = ActionSummary {
+            index: self.sup.snapshot.actions,
+            action: *action,
+            model: model.to_owned(),
+            error_before_mm,
+            error_after_mm,
+            predicted_error_mm,
+            by,
+        };
+        self.sup.snapshot.actions += 1;
+        self.sup.snapshot.error_mm = error_after_mm;
+        self.sup.snapshot.last_action = Some(summary.clone());
+        self.sup.publish();
+        Ok(summary)
+    }
+
+    /// Starts approved run `id`. The run book's [`crate::RunBook::start`] is the gate: a
+    /// run withdrawn or aborted since its approval is refused here and never acts.
+    fn start_run(&mut self, id: u64) -> Result<(), CommandError> {
+        self.cannot_act()?;
+        let runs = self.sup.shared.runs.clone();
+        let record = runs.get(id).ok_or(crate::runs::RunError::NotFound(id))?;
+        record.cem.validate()?;
+        if !self.sup.shared.models.knows(&record.model) {
+            return Err(CommandError::UnknownModel(record.model));
+        }
+        let goal = self.goal()?;
+        let start_run = CellEventKind::StartRun {
+            total: record.actions,
+        };
+        // The cell's state must allow a run before anything is observed or recorded.
+        self.status().next(&start_run)?;
+        let start = self.observe().map_err(CommandError::Failed)?;
+        let record = runs.start(id, start.mean_abs_diff_mm(&goal))?;
+        self.transition(start_run)?;
+        let message = format!(
+            "run {}: {} actions with {}, proposed by {}",
+            record.id, record.actions, record.model, record.proposed_by
+        );
+        self.recorded()
+            .event(EventKind::RunApproved, record.approved_by.clone(), message)
+            .map_err(|e| CommandError::Failed(e.to_string()))?;
+        self.run = Some(ActiveRun {
+            id,
+            model: record.model.clone(),
+            cem: record.cem.clone(),
+            goal,
+            start_state: start,
+            rng: SimRng::seed_from_u64(record.seed),
+        });
+        self.sup.snapshot.run = Some(record);
+        self.sup.publish();
+        Ok(())
+    }
+
+    /// Ends the active run in the run book, with the metrics of the state it left.
+    fn end_run(&mut self, outcome: RunOutcome) {
+        let Some(run) = self.run.take() else {
+            return;
+        };
+        let metrics = self.last_state.as_ref().map(|state| FinalMetrics {
+            l1_mm: state.mean_abs_diff_mm(&run.goal),
+            in_goal_mm: in_goal_error_mm(state, &run.goal),
+            volume_moved_cm3: volume_moved_cm3(&run.start_state, state),
+        });
+        match self.sup.shared.runs.end(run.id, outcome, metrics) {
+            Ok(record) => self.sup.snapshot.run = Some(record),
+            Err(e) => tracing::error!(cell = %self.sup.cell, "ending run {}: {e}", run.id),
+        }
+        self.sup.publish();
+    }
+
+    fn abort(&mut self, by: &str, reason: &str) -> Result<(), CommandError> {
+        self.transition(CellEventKind::Abort)?;
+        // A plan in flight is dropped when it arrives.
+        if matches!(self.pending, Some((_, Pending::RunStep))) {
+            self.pending = None;
+        }
+        let id = self.run.as_ref().map_or(0, |r| r.id);
+        tracing::info!(target: "audit", cell = %self.sup.cell, by, run = id, reason, "run aborted");
+        let recorded = self.recorded().event(
+            EventKind::RunAborted,
+            Some(by.to_owned()),
+            format!("run {id}: {reason}"),
+        );
+        self.end_run(RunOutcome::Aborted {
+            by: by.to_owned(),
+            reason: reason.to_owned(),
+        });
+        recorded.map_err(|e| CommandError::Failed(e.to_string()))
+    }
+
+    /// Sends the next planning job of a running, unpaused run.
+    fn drive_run(&mut self) -> Result<(), String> {
+        if self.pending.is_some()
+            || !matches!(self.status(), CellStatus::Autonomous { paused: false, .. })
+        {
+            return Ok(());
+        }
+        let state = self.observe()?;
+        let Some(run) = self.run.as_mut() else {
+            return Ok(());
+        };
+        self.next_job += 1;
+        let job = Job {
+            id: self.next_job,
+            state,
+            goal: run.goal.clone(),
+            model: run.model.clone(),
+            cem: run.cem.clone(),
+            top: 1,
+            seed: run.rng.next_u64(),
+            preview: false,
+        };
+        self.send_job(job, Pending::RunStep)
+    }
+
+    /// Takes a finished plan if one is waiting (or arrives within `wait`).
+    pub(super) fn poll_planner(&mut self, wait: Option<Duration>) -> Result<(), Exit> {
+        let received = match wait {
+            None => self.results.try_recv().map_err(|e| e == TryRecvError::Disconnected),
+            Some(wait) => self
+                .results
+                .recv_timeout(wait)
+                .map_err(|e| e == RecvTimeoutError::Disconnected),
+        };
+        let result = match received {
+            Ok(result) => result,
+            Err(false) => return Ok(()),
+            Err(true) => return Err(Exit::Failed("the planner thread stopped".into())),
+        };
+        let Some((id, pending)) = self.pending.take() else {
+            return Ok(());
+        };
+        if id != result.id {
+            // An aborted run's plan: drop it, keep waiting for ours.
+            self.pending = Some((id, pending));
+            return Ok(());
+        }
+        match pending {
+            Pending::Preview(reply) => {
+                let _ = self.transition(CellEventKind::Finished);
+                if let Err(CommandError::Failed(message)) = &result.outcome {
+                    let message = message.clone();
+                    let _ = reply.send(result.outcome);
+                    return Err(Exit::Failed(message));
+                }
+                let _ = reply.send(result.outcome);
+                Ok(())
+            }
+            Pending::RunStep => self.run_step(result.outcome),
+        }
+    }
+
+    /// Carries out a run's planned action.
+    fn run_step(&mut self, plan: Result<PreviewResult, CommandError>) -> Result<(), Exit> {
+        // Paused or aborted since the plan was asked for: drop it (a resumed run plans again
+        // from the state it finds).
+        if !matches!(self.status(), CellStatus::Autonomous { paused: false, .. }) {
+            return Ok(());
+        }
+        let Some((id, model)) = self.run.as_ref().map(|r| (r.id, r.model.clone())) else {
+            return Ok(());
+        };
+        let plan = match plan {
+            Ok(plan) => plan,
+            Err(e) => {
+                self.end_run(RunOutcome::Failed {
+                    message: e.to_string(),
+                });
+                return Err(Exit::Failed(format!("run step: {e}")));
+            }
+        };
+        let candidate = &plan.candidates[0];
+        let predicted = candidate.predictions.first().map(|p| p.2);
+        let summary = self
+            .act(
+                &candidate.action,
+                &model,
+                predicted,
+                &candidate.predictions,
+                None,
+            )
+            .map_err(Exit::Failed)?;
+        let record: Result<RunRecord, _> = self
+            .sup
+            .shared
+            .runs
+            .progress(id, summary.error_after_mm.unwrap_or(f64::NAN));
+        match record {
+            Ok(record) => self.sup.snapshot.run = Some(record),
+            Err(e) => tracing::error!(cell = %self.sup.cell, "run {id}: {e}"),
+        }
+        self.transition(CellEventKind::ActionDone)
+            .map_err(|e| Exit::Failed(e.to_string()))?;
+        if matches!(self.status(), CellStatus::Idle) {
+            self.recorded()
+                .end_episode(format!("run {id} finished"))
+                .map_err(|e| Exit::Failed(e.to_string()))?;
+            self.end_run(RunOutcome::Finished);
+        } else {
+            self.sup.publish();
+        }
+        Ok(())
+    }
+
+    /// Stops the planner and finishes the recording, noting a failure in it first.
+    pub(super) fn finish(&mut self, failure: Option<&str>) {
+        if failure.is_none() && matches!(self.status(), CellStatus::Autonomous { .. }) {
+            let _ = self.abort("server", "server shutting down");
+        }
+        self.jobs = None;
+        if let Some(planner) = self.planner.take() {
+            // The planner finishes its current job (at most one CEM) and exits.
+            let _ = planner.join();
+        }
+        let Some(mut recorded) = self.recorded.take() else {
+            return;
+        };
+        if let Some(message) = failure {
+            let _ = recorded.event(EventKind::Error, None, message.to_owned());
+        }
+        match recorded.finish() {
+            Ok((_, path)) => {
+                tracing::info!(cell = %self.sup.cell, recording = %path.display(), "recording finished")
+            }
+            Err(e) => tracing::error!(
+                cell = %self.sup.cell,
+                "finishing the recording: {e} (the file is readable up to its last closed chunk)"
+            ),
+        }
+    }
+}
+
+/// Sends a command's answer; a `Failed` answer also ends the worker (the cell goes to error).
+fn answer_or_fail<T>(reply: Reply<T>, result: Result<T, CommandError>) -> Result<(), Exit> {
+    let failed = match &result {
+        Err(CommandError::Failed(message)) => Some(message.clone()),
+        _ => None,
+    };
+    let _ = reply.send(result);
+    failed.map_or(Ok(()), |message| Err(Exit::Failed(message)))
+}

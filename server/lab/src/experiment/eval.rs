@@ -1,0 +1,400 @@
+//! The paper's evaluation (§6): (a) multi-step prediction error on the test episodes, and
+//! the pile and letter-G tasks with every model, each run on a fresh simulated tray.
+
+use std::path::PathBuf;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use anyhow::Context as _;
+use scoopnet_models::Dynamics;
+use scoopnet_planner::CemConfig;
+use scoopnet_planner::metrics::{
+    SinkhornConfig, in_goal_error_mm, sinkhorn_emd_cm, volume_moved_cm3,
+};
+use scoopnet_recording::Episode;
+use scoopnet_world::{HeightMap, SimConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::plan::{PlanRequest, run_with};
+use scoopnet_planner::{LoadedModel, ModelChoice};
+
+/// How much evaluation to do.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EvalSpec {
+    /// Runs per model per task (paper: 3).
+    pub runs: usize,
+    /// Actions per run (paper: 100).
+    pub actions: usize,
+    pub cem: CemConfig,
+    /// Longest chain in the multi-step test (paper: 10).
+    pub multistep_steps: usize,
+    /// Chains started in the test episodes (spread evenly over them).
+    pub multistep_starts: usize,
+    /// The EMD is computed after every this many actions (and after the last).
+    pub emd_every: usize,
+    /// Runs in parallel.
+    pub workers: usize,
+    pub seed: u64,
+}
+
+impl Default for EvalSpec {
+    fn default() -> Self {
+        Self {
+            runs: 3,
+            actions: 100,
+            cem: CemConfig::default(),
+            multistep_steps: 10,
+            multistep_starts: 200,
+            emd_every: 10,
+            workers: scoopnet_planner::cores(),
+            seed: 1,
+        }
+    }
+}
+
+/// The weights of the three nets (`None`: the shipped ones).
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Weights {
+    pub single: Option<PathBuf>,
+    pub scoop_dump: Option<PathBuf>,
+    pub value: Option<PathBuf>,
+}
+
+impl Weights {
+    /// `dir/single`, `dir/scoop-dump`, `dir/value`.
+    pub fn in_dir(dir: &std::path::Path) -> Self {
+        Self {
+            single: Some(dir.join("single")),
+            scoop_dump: Some(dir.join("scoop-dump")),
+            value: Some(dir.join("value")),
+        }
+    }
+
+    pub fn for_model(&self, model: ModelChoice) -> Option<PathBuf> {
+        match model {
+            ModelChoice::Single => self.single.clone(),
+            ModelChoice::ScoopDump => self.scoop_dump.clone(),
+            ModelChoice::Value => self.value.clone(),
+            _ => None,
+        }
+    }
+
+    pub fn load(
+        &self,
+        model: ModelChoice,
+        config: &SimConfig,
+        seed: u64,
+    ) -> anyhow::Result<LoadedModel> {
+        model.load(config, seed, self.for_model(model).as_deref())
+    }
+}
+
+/// One row of the multi-step test: a model's error after `steps` of its own predictions.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct MultiStepRow {
+    pub model: String,
+    pub steps: usize,
+    pub mean_mm: f64,
+    pub std_mm: f64,
+    pub chains: usize,
+}
+
+/// Chains of consecutive recorded transitions: `(episode, first transition, length ≤
+/// steps)`, spread evenly over every start in the episodes.
+fn chains(episodes: &[&Episode], steps: usize, wanted: usize) -> Vec<(usize, usize, usize)> {
+    let mut all = Vec::new();
+    for (e, episode) in episodes.iter().enumerate() {
+        let t = &episode.transitions;
+        for start in 0..t.len() {
+            let length = (start..t.len().min(start + steps))
+                .take_while(|&k| t[k].index == t[start].index + (k - start) as u32)
+                .count();
+            all.push((e, start, length));
+        }
+    }
+    if all.len() <= wanted {
+        return all;
+    }
+    (0..wanted).map(|k| all[k * all.len() / wanted]).collect()
+}
+
+/// (a) For each model, start from recorded states of the test episodes and predict 1..=K
+/// steps ahead (fewer near an episode's end: each row counts its chains) with the recorded actions, each step from the model's own last prediction;
+/// the error is the mean |prediction − recorded state| in mm. "no-change" (the state before
+/// the chain) is the reference every model must beat.
+pub fn multistep(
+    config: &SimConfig,
+    episodes: &[&Episode],
+    models: &[ModelChoice],
+    weights: &Weights,
+    spec: &EvalSpec,
+) -> anyhow::Result<Vec<MultiStepRow>> {
+    let k_max = spec.multistep_steps.max(1);
+    let starts = chains(episodes, k_max, spec.multistep_starts);
+    anyhow::ensure!(!starts.is_empty(), "the test episodes have no transitions");
+    let mut rows = Vec::new();
+    let mut evaluate =
+        |name: &str, predict: &dyn Fn(&HeightMap, &scoopnet_world::ScoopDump) -> HeightMap| {
+            let mut errors = vec![Vec::with_capacity(starts.len()); k_max];
+            for &(e, start, length) in &starts {
+                let t = &episodes[e].transitions;
+                let mut state = t[start].before.clone();
+                for k in 0..length {
+                    state = predict(&state, &t[start + k].action);
+                    errors[k].push(state.mean_abs_diff_mm(&t[start + k].after));
+                }
+            }
+            for (k, e) in errors.iter().enumerate().filter(|(_, e)| !e.is_empty()) {
+                let (mean_mm, std_mm) = (
+                    super::stats::mean(e.iter().copied()),
+                    super::stats::std(e),
+                );
+                rows.push(MultiStepRow {
+                    model: name.to_string(),
+                    steps: k + 1,
+                    mean_mm,
+                    std_mm,
+                    chains: e.len(),
+                });
+            }
+        };
+    evaluate("no-change", &|state, _| state.clone());
+    for &model in models {
+        let loaded = weights.load(model, config, spec.seed)?;
+        let LoadedModel::Dynamics(dynamics) = loaded else {
+            continue;
+        };
+        let dynamics: &dyn Dynamics = dynamics.as_ref();
+        evaluate(model.name(), &|state, action| {
+            dynamics.predict(state, &[*action]).remove(0).next
+        });
+    }
+    Ok(rows)
+}
+
+/// One run of a task with one model.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TaskRun {
+    pub task: String,
+    pub model: String,
+    pub run: usize,
+    pub seed: u64,
+    /// L1 to the goal, mm: before the first action, then after each.
+    pub l1_mm: Vec<f64>,
+    /// Mean |h − g| over the goal's cells, mm, at the same points.
+    pub in_goal_mm: Vec<f64>,
+    /// Sinkhorn EMD, cm: `(actions done, distance)` every `emd_every` actions.
+    pub emd_cm: Vec<(usize, f64)>,
+    /// Volume the actions displaced, cumulative, cm³ (after each action).
+    pub moved_cm3: Vec<f64>,
+    /// Media lost from the tray so far, cm³ (after each action).
+    pub spilled_cm3: Vec<f64>,
+    pub planning_s_per_action: f64,
+    /// The tray after the last action (for pictures; not serialised).
+    #[serde(skip)]
+    pub final_state: Option<HeightMap>,
+}
+
+/// A task: a named goal.
+#[derive(Debug, Clone)]
+pub struct Task {
+    pub name: String,
+    pub goal: HeightMap,
+    pub models: Vec<ModelChoice>,
+}
+
+/// Runs every model of every task `spec.runs` times on `spec.workers` threads (each with its
+/// own copy of the model). Run `r` of every model starts from the same tray (seed
+/// `spec.seed + r`). `progress(actions done, actions in all)`.
+pub fn run_tasks(
+    config: &SimConfig,
+    tasks: &[Task],
+    weights: &Weights,
+    spec: &EvalSpec,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> anyhow::Result<Vec<TaskRun>> {
+    spec.cem.validate()?;
+    let jobs: Vec<(usize, ModelChoice, usize)> = tasks
+        .iter()
+        .enumerate()
+        .flat_map(|(t, task)| {
+            task.models
+                .iter()
+                .flat_map(move |&m| (0..spec.runs).map(move |r| (t, m, r)))
+        })
+        .collect();
+    // The slow nets first, so the workers finish together.
+    let mut jobs = jobs;
+    jobs.sort_by_key(|&(_, m, _)| match m {
+        ModelChoice::ScoopDump => 0,
+        ModelChoice::Value => 1,
+        ModelChoice::Single => 2,
+        ModelChoice::Oracle => 3,
+        _ => 4,
+    });
+    let total = jobs.len() * spec.actions;
+    let done = AtomicUsize::new(0);
+    let next = AtomicUsize::new(0);
+    let results = Mutex::new(Vec::with_capacity(jobs.len()));
+    let first_error = Mutex::new(None);
+    std::thread::scope(|scope| {
+        for _ in 0..spec.workers.clamp(1, jobs.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&(t, model, run)) = jobs.get(k) else {
+                        break;
+                    };
+                    if first_error.lock().expect("lock").is_some() {
+                        break;
+                    }
+                    let result = run_one(config, &tasks[t], model, run, weights, spec, &|| {
+                        progress(done.fetch_add(1, Ordering::Relaxed) + 1, total)
+                    });
+                    match result {
+                        Ok(r) => results.lock().expect("lock").push(r),
+                        Err(e) => {
+                            first_error.lock().expect("lock").get_or_insert(e);
+                        }
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = first_error.into_inner().expect("lock") {
+        return Err(e);
+    }
+    let mut results = results.into_inner().expect("lock");
+    results.sort_by(|a, b| {
+        (
+            tasks.iter().position(|t| t.name == a.task),
+            model_rank(&a.model),
+            a.run,
+        )
+            .cmp(&(
+                tasks.iter().position(|t| t.name == b.task),
+                model_rank(&b.model),
+                b.run,
+            ))
+    });
+    Ok(results)
+}
+
+/// Report order of a model name.
+pub fn model_rank(name: &str) -> usize {
+    ModelChoice::ALL
+        .iter()
+        .position(|m| m.name() == name)
+        .unwrap_or(usize::MAX)
+}
+
+fn run_one(
+    config: &SimConfig,
+    task: &Task,
+    model: ModelChoice,
+    run: usize,
+    weights: &Weights,
+    spec: &EvalSpec,
+    tick: &dyn Fn(),
+) -> anyhow::Result<TaskRun> {
+    let seed = spec.seed + run as u64;
+    let loaded = weights
+        .load(model, config, seed)
+        .with_context(|| format!("{} task", task.name))?;
+    let request = PlanRequest {
+        model,
+        weights: None,
+        goal_name: task.name.clone(),
+        goal: task.goal.clone(),
+        cem: spec.cem.clone(),
+        actions: spec.actions,
+        seed,
+    };
+    let sinkhorn = SinkhornConfig::default();
+    let goal = &task.goal;
+    let initial = scoopnet_world::Simulator::new(
+        config.clone(),
+        scoopnet_world::SimRng::seed_from_u64(seed).next_u64(),
+    )
+    .height_map();
+    let start_volume = initial.volume_cm3();
+    let emd = |state: &HeightMap| sinkhorn_emd_cm(state, goal, &sinkhorn).unwrap_or(f64::NAN);
+    let in_goal = |state: &HeightMap| in_goal_error_mm(state, goal).unwrap_or(f64::NAN);
+    let mut in_goal_mm = vec![in_goal(&initial)];
+    let mut emd_cm = vec![(0, emd(&initial))];
+    let (mut moved_cm3, mut spilled_cm3) = (Vec::new(), Vec::new());
+    let mut previous = initial;
+    let mut last = None;
+    let mut moved = 0.0;
+    let report = run_with(config, &request, &loaded, |step, state, _| {
+        moved += volume_moved_cm3(&previous, state);
+        moved_cm3.push(moved);
+        spilled_cm3.push((start_volume - state.volume_cm3()).max(0.0));
+        in_goal_mm.push(in_goal(state));
+        let n = step + 1;
+        if n % spec.emd_every.max(1) == 0 || n == spec.actions {
+            emd_cm.push((n, emd(state)));
+        }
+        previous = state.clone();
+        last = Some(state.clone());
+        tick();
+    })?;
+    Ok(TaskRun {
+        task: task.name.clone(),
+        model: model.name().to_string(),
+        run,
+        seed,
+        l1_mm: report.errors_mm,
+        in_goal_mm,
+        emd_cm,
+        moved_cm3,
+        spilled_cm3,
+        planning_s_per_action: report.mean_planning_s_per_action,
+        final_state: last,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_model_of_a_task_starts_from_the_same_tray_and_metrics_line_up() {
+        let config = SimConfig::default();
+        let goal = scoopnet_goals::paper_pile(&config);
+        let spec = EvalSpec {
+            runs: 2,
+            actions: 3,
+            cem: CemConfig::with_candidates(16),
+            emd_every: 2,
+            workers: 2,
+            ..EvalSpec::default()
+        };
+        let task = Task {
+            name: "pile".into(),
+            goal,
+            models: vec![
+                ModelChoice::Heuristic,
+                ModelChoice::Random,
+                ModelChoice::Oracle,
+            ],
+        };
+        let runs = run_tasks(&config, &[task], &Weights::default(), &spec, &|_, _| {}).unwrap();
+        assert_eq!(runs.len(), 6);
+        let order: Vec<_> = runs.iter().map(|r| (r.model.as_str(), r.run)).collect();
+        assert_eq!(order[0], ("heuristic", 0));
+        assert_eq!(order[5], ("random", 1));
+        for r in &runs {
+            assert_eq!(r.l1_mm.len(), 4);
+            assert_eq!(r.in_goal_mm.len(), 4);
+            assert_eq!(r.moved_cm3.len(), 3);
+            assert_eq!(r.emd_cm.iter().map(|e| e.0).collect::<Vec<_>>(), [0, 2, 3]);
+            assert!(r.moved_cm3.windows(2).all(|w| w[1] >= w[0]));
+            assert!(r.emd_cm.iter().all(|e| e.1.is_finite() && e.1 > 0.0));
+            let same_start = runs.iter().find(|o| o.run == r.run).unwrap();
+            assert_eq!(r.l1_mm[0], same_start.l1_mm[0]);
+        }
+        assert_ne!(runs[0].l1_mm, runs[1].l1_mm, "runs differ in their seeds");
+    }
+}

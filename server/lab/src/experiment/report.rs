@@ -1,0 +1,382 @@
+//! Summaries, CSV, JSON, plots and `report.md` of an evaluation.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::Context as _;
+use scoopnet_world::SimConfig;
+use serde::{Deserialize, Serialize};
+
+use super::eval::{EvalSpec, MultiStepRow, Task, TaskRun};
+use super::stats::{mean, std};
+use super::plot::{Chart, Series, model_colour};
+
+/// One model's result on one task, over its runs.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TaskSummary {
+    pub task: String,
+    pub model: String,
+    pub runs: usize,
+    pub start_l1_mm: f64,
+    pub final_l1_mm: f64,
+    pub final_l1_std_mm: f64,
+    pub final_in_goal_mm: f64,
+    pub final_emd_cm: f64,
+    pub moved_cm3: f64,
+    pub spilled_cm3: f64,
+    /// Actions until the mean error first reached the heuristic's final mean error (`None`:
+    /// never within the run).
+    pub actions_to_heuristic_final: Option<usize>,
+    /// The share of the oracle's error reduction this model achieved: (start − final) /
+    /// (start − oracle's final). 1 is as good as the simulator itself.
+    pub fraction_of_oracle: Option<f64>,
+    pub planning_s_per_action: f64,
+}
+
+/// What an evaluation found.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct EvalResults {
+    pub spec: EvalSpec,
+    pub multistep: Vec<MultiStepRow>,
+    pub runs: Vec<TaskRun>,
+    pub summaries: Vec<TaskSummary>,
+    pub seconds: f64,
+}
+
+/// The mean curve of a metric over runs (`curve(run)` gives one run's values).
+fn mean_curve(runs: &[&TaskRun], curve: impl Fn(&TaskRun) -> &[f64]) -> Vec<(f64, f64)> {
+    let len = runs.iter().map(|r| curve(r).len()).min().unwrap_or(0);
+    (0..len)
+        .map(|k| {
+            let values: Vec<f64> = runs.iter().map(|r| curve(r)[k]).collect();
+            (mean(values.iter().copied()), std(&values))
+        })
+        .collect()
+}
+
+/// Per task and model: final metrics, actions to the heuristic's final error, closeness to
+/// the oracle.
+pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
+    let mut out = Vec::new();
+    for task in tasks {
+        let of = |model: &str| -> Vec<&TaskRun> {
+            runs.iter()
+                .filter(|r| r.task == task.name && r.model == model)
+                .collect()
+        };
+        let final_mean = |model: &str| {
+            let r = of(model);
+            (!r.is_empty()).then(|| mean(r.iter().map(|r| *r.l1_mm.last().expect("l1"))))
+        };
+        let heuristic_final = final_mean("heuristic");
+        let oracle_final = final_mean("oracle");
+        for model in &task.models {
+            let name = model.name();
+            let r = of(name);
+            if r.is_empty() {
+                continue;
+            }
+            let curve = mean_curve(&r, |r| &r.l1_mm);
+            let finals: Vec<f64> = r.iter().map(|r| *r.l1_mm.last().expect("l1")).collect();
+            let start = curve.first().map_or(f64::NAN, |c| c.0);
+            let final_l1 = mean(finals.iter().copied());
+            out.push(TaskSummary {
+                task: task.name.clone(),
+                model: name.to_string(),
+                runs: r.len(),
+                start_l1_mm: start,
+                final_l1_mm: final_l1,
+                final_l1_std_mm: std(&finals),
+                final_in_goal_mm: mean(r.iter().map(|r| *r.in_goal_mm.last().expect("in goal"))),
+                final_emd_cm: mean(r.iter().filter_map(|r| r.emd_cm.last().map(|e| e.1))),
+                moved_cm3: mean(r.iter().map(|r| r.moved_cm3.last().copied().unwrap_or(0.0))),
+                spilled_cm3: mean(
+                    r.iter()
+                        .map(|r| r.spilled_cm3.last().copied().unwrap_or(0.0)),
+                ),
+                actions_to_heuristic_final: heuristic_final
+                    .and_then(|h| curve.iter().position(|c| c.0 <= h + 1e-9)),
+                fraction_of_oracle: oracle_final
+                    .filter(|o| start - o > 1e-9)
+                    .map(|o| (start - final_l1) / (start - o)),
+                planning_s_per_action: mean(r.iter().map(|r| r.planning_s_per_action)),
+            });
+        }
+    }
+    out
+}
+
+fn write(path: &Path, text: &str) -> anyhow::Result<()> {
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
+}
+
+/// The paper's panel (a): error against steps of prediction.
+fn multistep_chart(rows: &[MultiStepRow]) -> Chart {
+    let mut names: Vec<&str> = rows.iter().map(|r| r.model.as_str()).collect();
+    names.dedup();
+    Chart {
+        title: "(a) test-set multi-step prediction error".into(),
+        x_label: "steps predicted (each from the model's own last prediction)".into(),
+        y_label: "L1 error (mm)".into(),
+        series: names
+            .iter()
+            .map(|&name| Series {
+                name: name.to_string(),
+                colour: model_colour(name),
+                dashed: name == "oracle" || name == "no-change",
+                points: rows
+                    .iter()
+                    .filter(|r| r.model == name)
+                    .map(|r| (r.steps as f64, r.mean_mm, r.std_mm))
+                    .collect(),
+            })
+            .collect(),
+    }
+}
+
+fn task_chart(task: &Task, runs: &[TaskRun], panel: &str) -> Chart {
+    Chart {
+        title: format!("({panel}) {} task: error to the goal", task.name),
+        x_label: "scoop & dump actions".into(),
+        y_label: "L1 error to goal (mm)".into(),
+        series: task
+            .models
+            .iter()
+            .filter_map(|m| {
+                let r: Vec<&TaskRun> = runs
+                    .iter()
+                    .filter(|r| r.task == task.name && r.model == m.name())
+                    .collect();
+                (!r.is_empty()).then(|| Series {
+                    name: m.name().to_string(),
+                    colour: model_colour(m.name()),
+                    dashed: matches!(m.name(), "oracle" | "random"),
+                    points: mean_curve(&r, |r| &r.l1_mm)
+                        .into_iter()
+                        .enumerate()
+                        .map(|(k, (m, s))| (k as f64, m, s))
+                        .collect(),
+                })
+            })
+            .collect(),
+    }
+}
+
+/// Writes every output file of an evaluation into `out`.
+pub fn write_all(
+    config: &SimConfig,
+    tasks: &[Task],
+    results: &EvalResults,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let mut csv = String::from("model,steps,mean_mm,std_mm,chains\n");
+    for r in &results.multistep {
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{}",
+            r.model, r.steps, r.mean_mm, r.std_mm, r.chains
+        );
+    }
+    write(&out.join("multistep.csv"), &csv)?;
+    let mut csv =
+        String::from("task,model,run,actions,l1_mm,in_goal_mm,moved_cm3,spilled_cm3,emd_cm\n");
+    for r in &results.runs {
+        for (k, l1) in r.l1_mm.iter().enumerate() {
+            let emd = r
+                .emd_cm
+                .iter()
+                .find(|e| e.0 == k)
+                .map_or(String::new(), |e| format!("{}", e.1));
+            let moved = if k == 0 { 0.0 } else { r.moved_cm3[k - 1] };
+            let spilled = if k == 0 { 0.0 } else { r.spilled_cm3[k - 1] };
+            let _ = writeln!(
+                csv,
+                "{},{},{},{k},{l1},{},{moved},{spilled},{emd}",
+                r.task, r.model, r.run, r.in_goal_mm[k]
+            );
+        }
+    }
+    write(&out.join("tasks.csv"), &csv)?;
+    write(
+        &out.join("eval.json"),
+        &serde_json::to_string_pretty(results)?,
+    )?;
+    if !results.multistep.is_empty() {
+        write(
+            &out.join("fig5a-multistep.svg"),
+            &multistep_chart(&results.multistep).to_svg(),
+        )?;
+    }
+    let panels = ["b", "c", "d", "e"];
+    let max_mm = (config.tray.wall_height_cm * 10.0) as f32 * 0.6;
+    for (k, task) in tasks.iter().enumerate() {
+        let slug = task.name.to_lowercase();
+        write(
+            &out.join(format!("fig5-{slug}.svg")),
+            &task_chart(task, &results.runs, panels[k.min(panels.len() - 1)]).to_svg(),
+        )?;
+        crate::images::save_height_map(
+            &task.goal,
+            max_mm,
+            6,
+            &out.join(format!("goal-{slug}.png")),
+        )?;
+        for r in results
+            .runs
+            .iter()
+            .filter(|r| r.task == task.name && r.run == 0)
+        {
+            if let Some(state) = &r.final_state {
+                crate::images::save_height_map(
+                    state,
+                    max_mm,
+                    6,
+                    &out.join(format!("final-{slug}-{}.png", r.model)),
+                )?;
+            }
+        }
+    }
+    write(&out.join("report.md"), &report_md(tasks, results))?;
+    Ok(())
+}
+
+fn fmt_opt(v: Option<f64>, digits: usize) -> String {
+    match v {
+        Some(v) if v.is_finite() => format!("{v:.digits$}"),
+        _ => "–".into(),
+    }
+}
+
+/// `report.md`: the tables and what they say.
+pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
+    let spec = &results.spec;
+    let mut md = String::from("# scoopnet evaluation\n\n");
+    let _ = writeln!(
+        md,
+        "{} runs × {} actions per model and task; CEM N = {}, K = {}, I = {}; seed {}. \
+         Every run r of every model starts from the same simulated tray (3.75 kg levelled in one half). \
+         Errors are L1 (mean absolute height error over the tray, mm), the paper's metric.\n",
+        spec.runs,
+        spec.actions,
+        spec.cem.candidates,
+        spec.cem.elites,
+        spec.cem.iterations,
+        spec.seed
+    );
+    if !results.multistep.is_empty() {
+        md.push_str(
+            "## (a) Test-set multi-step prediction error\n\n![multi-step](fig5a-multistep.svg)\n\n",
+        );
+        let mut names: Vec<&str> = results.multistep.iter().map(|r| r.model.as_str()).collect();
+        names.dedup();
+        let steps: Vec<usize> = {
+            let mut s: Vec<usize> = results.multistep.iter().map(|r| r.steps).collect();
+            s.sort_unstable();
+            s.dedup();
+            s
+        };
+        let _ = write!(md, "| model |");
+        for s in &steps {
+            let _ = write!(md, " {s} |");
+        }
+        md.push('\n');
+        md.push_str(&format!("|---|{}\n", "---:|".repeat(steps.len())));
+        for name in names {
+            let _ = write!(md, "| {name} |");
+            for s in &steps {
+                let row = results
+                    .multistep
+                    .iter()
+                    .find(|r| r.model == name && r.steps == *s);
+                let _ = write!(
+                    md,
+                    " {} |",
+                    row.map_or("–".into(), |r| format!(
+                        "{:.2} ± {:.2}",
+                        r.mean_mm, r.std_mm
+                    ))
+                );
+            }
+            md.push('\n');
+        }
+        let chains = results.multistep.first().map_or(0, |r| r.chains);
+        let _ = writeln!(
+            md,
+            "\nmm, mean ± std over {chains} chains of recorded test-episode transitions; \"no-change\" predicts the state before the chain.\n"
+        );
+    }
+    for (k, task) in tasks.iter().enumerate() {
+        let slug = task.name.to_lowercase();
+        let panel = ["b", "c", "d", "e"][k.min(3)];
+        let _ = writeln!(
+            md,
+            "## ({panel}) The {} task\n\n![{}](fig5-{slug}.svg) ![goal](goal-{slug}.png)\n",
+            task.name, task.name
+        );
+        md.push_str("| model | final L1 (mm) | in-goal error (mm) | EMD (cm) | moved (cm³) | spilled (cm³) | actions to heuristic's final | share of oracle's gain | planning (s/action) |\n");
+        md.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        let summaries: Vec<&TaskSummary> = results
+            .summaries
+            .iter()
+            .filter(|s| s.task == task.name)
+            .collect();
+        for s in &summaries {
+            let _ = writeln!(
+                md,
+                "| {} | {:.2} ± {:.2} | {:.2} | {} | {:.0} | {:.0} | {} | {} | {:.3} |",
+                s.model,
+                s.final_l1_mm,
+                s.final_l1_std_mm,
+                s.final_in_goal_mm,
+                fmt_opt(Some(s.final_emd_cm), 2),
+                s.moved_cm3,
+                s.spilled_cm3,
+                s.actions_to_heuristic_final
+                    .map_or("never".into(), |a| a.to_string()),
+                s.fraction_of_oracle
+                    .map_or("–".into(), |f| format!("{:.0} %", 100.0 * f)),
+                s.planning_s_per_action
+            );
+        }
+        md.push('\n');
+        let find = |m: &str| summaries.iter().find(|s| s.model == m);
+        if let (Some(h), Some(o)) = (find("heuristic"), find("oracle")) {
+            let _ = writeln!(
+                md,
+                "Start {:.2} mm. The heuristic ends at {:.2} mm, the oracle (the simulator as the model) at {:.2} mm.",
+                h.start_l1_mm, h.final_l1_mm, o.final_l1_mm
+            );
+            let mut ranked: Vec<&&TaskSummary> = summaries.iter().collect();
+            ranked.sort_by(|a, b| a.final_l1_mm.total_cmp(&b.final_l1_mm));
+            let order: Vec<String> = ranked
+                .iter()
+                .map(|s| format!("{} {:.2}", s.model, s.final_l1_mm))
+                .collect();
+            let _ = writeln!(md, "Final error, best first: {}.", order.join(", "));
+            for s in &summaries {
+                if matches!(s.model.as_str(), "oracle" | "heuristic") {
+                    continue;
+                }
+                let verdict = if s.final_l1_mm < h.final_l1_mm {
+                    "beats"
+                } else {
+                    "does not beat"
+                };
+                let _ = writeln!(
+                    md,
+                    "- {} {verdict} the heuristic ({:+.2} mm) and is {:.2} mm from the oracle{}.",
+                    s.model,
+                    s.final_l1_mm - h.final_l1_mm,
+                    s.final_l1_mm - o.final_l1_mm,
+                    s.actions_to_heuristic_final
+                        .map_or(String::new(), |a| format!(
+                            "; it reached the heuristic's final error after {a} actions"
+                        )),
+                );
+            }
+            md.push('\n');
+        }
+    }
+    let _ = writeln!(md, "Evaluation took {:.0} s.", results.seconds);
+    md
+}

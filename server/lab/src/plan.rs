@@ -1,0 +1,133 @@
+//! `scoopnet plan`: run a fresh simulated cell toward a goal with the CEM policy.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice};
+use scoopnet_world::{ActionBounds, HeightMap, SimConfig, SimRng, Simulator};
+use serde::Serialize;
+
+/// What `plan --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct PlanReport {
+    pub model: ModelChoice,
+    pub goal: String,
+    pub seed: u64,
+    pub cem: CemConfig,
+    /// L1 error to the goal in mm: before the first action, then after each action.
+    pub errors_mm: Vec<f64>,
+    /// Seconds spent planning each action.
+    pub planning_s: Vec<f64>,
+    pub mean_planning_s_per_action: f64,
+}
+
+/// One planning run: a model, a goal, CEM settings, how many actions, a seed.
+#[derive(Debug, Clone)]
+pub struct PlanRequest {
+    pub model: ModelChoice,
+    /// Checkpoint folder for the nets.
+    pub weights: Option<PathBuf>,
+    pub goal_name: String,
+    pub goal: HeightMap,
+    pub cem: CemConfig,
+    pub actions: usize,
+    pub seed: u64,
+}
+
+/// Runs the planned actions on a fresh simulated cell. `on_action(step, state, error_mm)` is
+/// called after each with the state it left.
+pub fn run(
+    config: &SimConfig,
+    request: &PlanRequest,
+    on_action: impl FnMut(usize, &HeightMap, f64),
+) -> anyhow::Result<PlanReport> {
+    let model = request
+        .model
+        .load(config, request.seed, request.weights.as_deref())?;
+    run_with(config, request, &model, on_action)
+}
+
+/// [`run`] with a model already loaded (it must be `request.model`). The simulator and the
+/// planner draw from `request.seed` alone, so every model starts from the same tray.
+pub fn run_with(
+    config: &SimConfig,
+    request: &PlanRequest,
+    scorer_model: &LoadedModel,
+    mut on_action: impl FnMut(usize, &HeightMap, f64),
+) -> anyhow::Result<PlanReport> {
+    let PlanRequest {
+        model,
+        weights: _,
+        goal_name,
+        goal,
+        cem,
+        actions,
+        seed,
+    } = request;
+    let (model, actions, seed) = (*model, *actions, *seed);
+    cem.validate()?;
+    let mut rng = SimRng::seed_from_u64(seed);
+    let mut sim = Simulator::new(config.clone(), rng.next_u64());
+    let bounds = ActionBounds::for_tray(&config.tray);
+    let mut errors_mm = vec![sim.height_map().mean_abs_diff_mm(goal)];
+    let mut planning_s = Vec::with_capacity(actions);
+    for step in 0..actions {
+        let started = Instant::now();
+        let action = scorer_model.next_action(&sim.height_map(), goal, &bounds, cem, &mut rng)?;
+        planning_s.push(started.elapsed().as_secs_f64());
+        sim.step(&action)?;
+        let state = sim.height_map();
+        let error = state.mean_abs_diff_mm(goal);
+        errors_mm.push(error);
+        on_action(step, &state, error);
+    }
+    let mean_planning_s_per_action =
+        planning_s.iter().sum::<f64>() / planning_s.len().max(1) as f64;
+    Ok(PlanReport {
+        model,
+        goal: goal_name.clone(),
+        seed,
+        cem: cem.clone(),
+        errors_mm,
+        planning_s,
+        mean_planning_s_per_action,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_oracle_ends_at_least_as_close_to_the_pile_as_the_heuristic() {
+        let config = SimConfig::default();
+        let goal = scoopnet_goals::paper_pile(&config);
+        let cem = CemConfig {
+            candidates: 64,
+            elites: 8,
+            iterations: 3,
+            ..CemConfig::default()
+        };
+        let run_model = |model| {
+            let request = PlanRequest {
+                weights: None,
+                model,
+                goal_name: "pile".into(),
+                goal: goal.clone(),
+                cem: cem.clone(),
+                actions: 6,
+                seed: 11,
+            };
+            run(&config, &request, |_, _, _| {}).unwrap()
+        };
+        let oracle = run_model(ModelChoice::Oracle);
+        let heuristic = run_model(ModelChoice::Heuristic);
+        assert_eq!(oracle.errors_mm.len(), 7);
+        let (o, h) = (
+            *oracle.errors_mm.last().unwrap(),
+            *heuristic.errors_mm.last().unwrap(),
+        );
+        assert!(o <= h, "oracle {o} mm, heuristic {h} mm");
+        assert!(o < oracle.errors_mm[0], "the oracle made progress");
+    }
+}

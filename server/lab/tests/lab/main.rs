@@ -1,0 +1,4 @@
+//! The lab against real data: training on recordings, and the shipped weights.
+
+mod shipped_weights;
+mod train;

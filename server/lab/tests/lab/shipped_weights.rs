@@ -1,0 +1,68 @@
+//! The weights in `assets/models/` (the default profile's, see its `provenance.json`): they
+//! load by default, and the scoop & dump-net beats the heuristic on a seeded pile run.
+
+use std::path::PathBuf;
+
+use scoopnet_goals::paper_pile as default_pile;
+use scoopnet_lab::plan::{PlanRequest, run};
+use scoopnet_planner::{CemConfig, ModelChoice, ModelRegistry};
+use scoopnet_world::SimConfig;
+
+fn models_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../assets/models")
+}
+
+#[test]
+fn the_shipped_weights_load_by_default_and_say_where_they_came_from() {
+    let config = SimConfig::default();
+    let hosted = ModelRegistry::load(&config, None, 1);
+    assert!(hosted.missing().is_empty(), "{:?}", hosted.missing());
+    assert_eq!(
+        hosted.names(),
+        ["heuristic", "single", "scoop-dump", "value", "oracle", "random"]
+    );
+    let provenance: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(models_dir().join("provenance.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(provenance["profile"], "default");
+    assert!(provenance["data"]["phase1_actions"].as_u64().unwrap() >= 5_000);
+    assert!(provenance["git_revision"].as_str().unwrap().len() == 40);
+    assert!(provenance["total_seconds"].as_f64().unwrap() > 0.0);
+    let pile = provenance["final_metrics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["task"] == "pile" && s["model"] == "scoop-dump")
+        .expect("the pile task's scoop & dump-net result");
+    assert!(pile["final_l1_mm"].as_f64().unwrap() > 0.0);
+}
+
+/// Run 0 of the pile task as `scoopnet eval` runs it (seed 1, default CEM, 100 actions).
+#[test]
+fn the_shipped_scoop_dump_net_ends_the_seeded_pile_run_below_the_heuristic() {
+    let config = SimConfig::default();
+    let goal = default_pile(&config);
+    let final_error = |model| {
+        let request = PlanRequest {
+            model,
+            weights: None,
+            goal_name: "pile".into(),
+            goal: goal.clone(),
+            cem: CemConfig::default(),
+            actions: 100,
+            seed: 1,
+        };
+        *run(&config, &request, |_, _, _| {})
+            .unwrap()
+            .errors_mm
+            .last()
+            .unwrap()
+    };
+    let heuristic = final_error(ModelChoice::Heuristic);
+    let scoop_dump = final_error(ModelChoice::ScoopDump);
+    assert!(
+        scoop_dump < heuristic,
+        "scoop & dump-net {scoop_dump:.2} mm, heuristic {heuristic:.2} mm"
+    );
+}

@@ -1,0 +1,326 @@
+//! The model registry: which models exist ([`ModelChoice`]), how each is built or loaded from
+//! its weights ([`ModelChoice::load`]), and the set a server or an evaluation plans with
+//! ([`ModelRegistry`]). The one place that knows model names.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::Context as _;
+use scoopnet_models::nets::{Checkpoint, NetDynamics, NetKind, NetValue};
+use scoopnet_models::{BatchedDynamics, Dynamics, Heuristic, Oracle, Value};
+use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng};
+use serde::Serialize;
+
+use crate::cem::{CemConfig, Scorer, plan};
+
+/// Which model scores the candidates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelChoice {
+    /// The paper's hand-coded baseline (§4.3).
+    Heuristic,
+    /// The simulator itself: the upper bound.
+    Oracle,
+    /// The single-net (needs `--weights`).
+    Single,
+    /// The scoop & dump-net (needs `--weights`).
+    ScoopDump,
+    /// The value-net (needs `--weights`).
+    Value,
+    /// No model: uniformly random actions (the floor in the paper's comparisons).
+    Random,
+}
+
+/// The name of the policy that needs no model.
+pub const RANDOM: &str = "random";
+
+/// A model ready to score candidates (or none, for random actions).
+#[derive(Clone)]
+pub enum LoadedModel {
+    Dynamics(Arc<dyn Dynamics>),
+    Value(Arc<dyn Value>),
+    Random,
+}
+
+impl LoadedModel {
+    /// What CEM scores with; `None` for the random policy.
+    pub fn scorer(&self) -> Option<Scorer<'_>> {
+        match self {
+            LoadedModel::Dynamics(model) => Some(Scorer::Dynamics(model.as_ref())),
+            LoadedModel::Value(model) => Some(Scorer::Value(model.as_ref())),
+            LoadedModel::Random => None,
+        }
+    }
+
+    /// The policy's next action: CEM over the model, or a uniformly random one.
+    pub fn next_action(
+        &self,
+        state: &HeightMap,
+        goal: &HeightMap,
+        bounds: &ActionBounds,
+        cem: &CemConfig,
+        rng: &mut SimRng,
+    ) -> anyhow::Result<ScoopDump> {
+        Ok(match self.scorer() {
+            Some(scorer) => plan(state, goal, scorer, bounds, cem, rng)?.action,
+            None => bounds.sample(rng),
+        })
+    }
+}
+
+/// CPU cores available to this process (2 when unknown).
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
+}
+
+/// Where the shipped weights live: `$SCOOPNET_MODELS`, else `assets/models` in the working
+/// directory, else the source tree's `assets/models`.
+pub fn shipped_models_dir() -> PathBuf {
+    if let Some(dir) = std::env::var_os("SCOOPNET_MODELS") {
+        return PathBuf::from(dir);
+    }
+    let local = PathBuf::from("assets/models");
+    if local.is_dir() {
+        return local;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/models")
+}
+
+impl ModelChoice {
+    /// Every model, in the order reports and the server list them.
+    pub const ALL: [ModelChoice; 6] = [
+        ModelChoice::Heuristic,
+        ModelChoice::Single,
+        ModelChoice::ScoopDump,
+        ModelChoice::Value,
+        ModelChoice::Oracle,
+        ModelChoice::Random,
+    ];
+
+    /// The name used on the command line, in files, in reports and on the wire.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelChoice::Heuristic => "heuristic",
+            ModelChoice::Oracle => "oracle",
+            ModelChoice::Single => "single",
+            ModelChoice::ScoopDump => "scoop-dump",
+            ModelChoice::Value => "value",
+            ModelChoice::Random => RANDOM,
+        }
+    }
+
+    /// The model a name means.
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == name)
+    }
+
+    /// Whether this is a trained net (and needs weights).
+    pub fn is_net(self) -> bool {
+        matches!(
+            self,
+            ModelChoice::Single | ModelChoice::ScoopDump | ModelChoice::Value
+        )
+    }
+
+    /// `copies` independent copies of a dynamics model (a net serves one batch at a time, so
+    /// parallel cells want one per core).
+    pub fn load_dynamics_copies(
+        self,
+        config: &SimConfig,
+        seed: u64,
+        weights: Option<&Path>,
+        copies: usize,
+    ) -> anyhow::Result<Vec<Arc<dyn Dynamics>>> {
+        (0..copies.max(1))
+            .map(|_| match self.load(config, seed, weights)? {
+                LoadedModel::Dynamics(model) => Ok(model),
+                _ => anyhow::bail!(
+                    "--model {}: a dynamics model is needed (heuristic, oracle, single or scoop-dump)",
+                    self.name()
+                ),
+            })
+            .collect()
+    }
+
+    /// The weights a net loads when none are given: `shipped_models_dir()/<name>`.
+    pub fn shipped_weights(self) -> Option<PathBuf> {
+        self.is_net()
+            .then(|| shipped_models_dir().join(self.name()))
+    }
+
+    /// Builds the model; the nets load their checkpoint from `weights` (default: the
+    /// shipped weights) onto the flex CPU backend.
+    pub fn load(
+        self,
+        config: &SimConfig,
+        seed: u64,
+        weights: Option<&Path>,
+    ) -> anyhow::Result<LoadedModel> {
+        let net_kind = match self {
+            ModelChoice::Heuristic => {
+                return Ok(LoadedModel::Dynamics(Arc::new(Heuristic::new(config))));
+            }
+            ModelChoice::Oracle => {
+                return Ok(LoadedModel::Dynamics(Arc::new(Oracle::new(
+                    config.clone(),
+                    seed ^ 0x0AC1E,
+                ))));
+            }
+            ModelChoice::Random => return Ok(LoadedModel::Random),
+            ModelChoice::Single => NetKind::Single,
+            ModelChoice::ScoopDump => NetKind::ScoopDump,
+            ModelChoice::Value => NetKind::Value,
+        };
+        let shipped = self.shipped_weights().expect("a net");
+        let weights = weights.unwrap_or(&shipped);
+        let device = scoopnet_models::nets::cpu_device();
+        let checkpoint = Checkpoint::load(weights, &device, Some(net_kind)).with_context(|| {
+            format!(
+                "--model {}: loading weights from {} (pass --weights DIR, a checkpoint folder with config.json and weights.bpk)",
+                self.name(),
+                weights.display()
+            )
+        })?;
+        Ok(match checkpoint {
+            Checkpoint::Single { net, config } => {
+                LoadedModel::Dynamics(Arc::new(NetDynamics::single(net, &config, device)))
+            }
+            Checkpoint::ScoopDump { net, config } => {
+                LoadedModel::Dynamics(Arc::new(NetDynamics::scoop_dump(net, &config, device)))
+            }
+            Checkpoint::Value { net, config } => {
+                LoadedModel::Value(Arc::new(NetValue::new(net, &config, device)))
+            }
+        })
+    }
+}
+
+/// The models a server hosts or an evaluation compares: the heuristic and the oracle always,
+/// the nets when their weights load, and the random policy. Shared by every cell.
+#[derive(Clone)]
+pub struct ModelRegistry {
+    models: Vec<(ModelChoice, LoadedModel)>,
+    /// Nets whose weights did not load, and why.
+    missing: Vec<(ModelChoice, String)>,
+}
+
+impl ModelRegistry {
+    /// Loads every model; nets from `weights` (a folder with single/, scoop-dump/, value/),
+    /// by default the shipped weights. A net that does not load is listed in
+    /// [`ModelRegistry::missing`].
+    pub fn load(config: &SimConfig, weights: Option<&Path>, seed: u64) -> Self {
+        let mut registry = Self {
+            models: Vec::new(),
+            missing: Vec::new(),
+        };
+        for model in ModelChoice::ALL {
+            let dir = weights.map(|w| w.join(model.name()));
+            match model.load(config, seed, dir.as_deref()) {
+                Ok(loaded) => registry.models.push((model, loaded)),
+                Err(e) => registry.missing.push((model, format!("{e:#}"))),
+            }
+        }
+        registry
+    }
+
+    /// The heuristic, the oracle (seeded with `seed`) and the random policy: what a server
+    /// has without any weights.
+    pub fn without_nets(config: &SimConfig, seed: u64) -> Self {
+        let models = [ModelChoice::Heuristic, ModelChoice::Oracle, ModelChoice::Random]
+            .into_iter()
+            .map(|m| (m, m.load(config, seed, None).expect("needs no weights")))
+            .collect();
+        Self {
+            models,
+            missing: Vec::new(),
+        }
+    }
+
+    /// Each net behind a [`BatchedDynamics`] for `cells` cells, so that concurrent CEM
+    /// requests from several cells share batches.
+    pub fn batched(mut self, cells: usize) -> Self {
+        for (choice, model) in &mut self.models {
+            if let LoadedModel::Dynamics(m) = model
+                && choice.is_net()
+            {
+                *m = Arc::new(BatchedDynamics::new(m.clone(), cells.max(1)));
+            }
+        }
+        self
+    }
+
+    /// The model `choice`, if it is loaded.
+    pub fn get(&self, choice: ModelChoice) -> Option<&LoadedModel> {
+        self.models
+            .iter()
+            .find(|(m, _)| *m == choice)
+            .map(|(_, l)| l)
+    }
+
+    /// The model called `name`, if it is loaded.
+    pub fn by_name(&self, name: &str) -> Option<&LoadedModel> {
+        self.get(ModelChoice::from_name(name)?)
+    }
+
+    /// What CEM scores with for model `name` (`None` for random or an unknown name).
+    pub fn scorer(&self, name: &str) -> Option<Scorer<'_>> {
+        self.by_name(name)?.scorer()
+    }
+
+    /// Whether `name` names a loaded model (or the random policy).
+    pub fn knows(&self, name: &str) -> bool {
+        self.by_name(name).is_some()
+    }
+
+    /// Every loaded model's name, in [`ModelChoice::ALL`]'s order.
+    pub fn names(&self) -> Vec<String> {
+        self.models.iter().map(|(m, _)| m.name().to_owned()).collect()
+    }
+
+    /// The loaded dynamics models.
+    pub fn dynamics(&self) -> impl Iterator<Item = &dyn Dynamics> {
+        self.models.iter().filter_map(|(_, m)| match m {
+            LoadedModel::Dynamics(d) => Some(d.as_ref()),
+            _ => None,
+        })
+    }
+
+    /// The value-net, if its weights loaded.
+    pub fn value(&self) -> Option<&dyn Value> {
+        self.models.iter().find_map(|(_, m)| match m {
+            LoadedModel::Value(v) => Some(v.as_ref()),
+            _ => None,
+        })
+    }
+
+    /// Nets that did not load, and why.
+    pub fn missing(&self) -> &[(ModelChoice, String)] {
+        &self.missing
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_a_registry_without_nets_knows_what_it_has() {
+        for model in ModelChoice::ALL {
+            assert_eq!(ModelChoice::from_name(model.name()), Some(model));
+        }
+        assert_eq!(ModelChoice::from_name("scoop_dump"), None);
+        let config = SimConfig::default();
+        let registry = ModelRegistry::without_nets(&config, 1);
+        assert_eq!(registry.names(), ["heuristic", "oracle", "random"]);
+        assert!(registry.knows("random") && registry.knows("oracle"));
+        assert!(!registry.knows("value") && !registry.knows("bogus"));
+        assert!(registry.scorer("random").is_none());
+        assert!(registry.scorer("heuristic").is_some());
+        assert_eq!(registry.dynamics().count(), 2);
+        assert!(registry.value().is_none());
+        let missing = ModelRegistry::load(&config, Some(Path::new("/nonexistent")), 1);
+        assert_eq!(missing.missing().len(), 3, "three nets, no weights");
+        assert_eq!(missing.names(), ["heuristic", "oracle", "random"]);
+    }
+}

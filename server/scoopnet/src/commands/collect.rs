@@ -1,0 +1,92 @@
+//! `scoopnet collect`: the paper's data collection on simulated cells in parallel.
+
+use std::path::PathBuf;
+
+use scoopnet_lab::progress_bar;
+use scoopnet_planner::ModelChoice;
+
+use super::{SimArgs, print_report};
+
+#[derive(Debug, clap::Args)]
+pub struct CollectArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// Output folder: cellN/episode-NNNN.mcap.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Cells in parallel.
+    #[arg(long, default_value_t = 7)]
+    cells: u32,
+    /// Groups of two episodes per cell (a goal on each half, then the tray is reset).
+    #[arg(long, default_value_t = 5)]
+    groups: u32,
+    /// Scoop & dumps per episode.
+    #[arg(long, default_value_t = 75)]
+    actions_per_episode: u32,
+    /// The policy's model: phase 1 uses the heuristic, phase 2 a trained scoop & dump-net.
+    #[arg(long, value_enum, default_value = "heuristic")]
+    model: ModelChoice,
+    /// Checkpoint folder for a net model.
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
+    /// CEM candidates per iteration.
+    #[arg(long, default_value_t = 128)]
+    candidates: usize,
+    /// Share of actions drawn uniformly at random instead of planned (0 to 1).
+    #[arg(long, default_value_t = 0.0)]
+    explore: f64,
+    /// Live depth frames streamed per action (recorded at 2 Hz).
+    #[arg(long, default_value_t = 30)]
+    live_frames: usize,
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: CollectArgs) -> anyhow::Result<()> {
+    let config = args.sim.load()?;
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.explore),
+        "--explore must be in [0, 1], got {}",
+        args.explore
+    );
+    // A net serves one batch at a time: one copy per core keeps the cores busy.
+    let copies = if args.model.is_net() {
+        scoopnet_planner::cores()
+    } else {
+        1
+    };
+    let models =
+        args.model
+            .load_dynamics_copies(&config, args.sim.seed, args.weights.as_deref(), copies)?;
+    let models: Vec<&dyn scoopnet_models::Dynamics> = models.iter().map(|m| m.as_ref()).collect();
+    let cem = scoopnet_planner::CemConfig::with_candidates(args.candidates);
+    cem.validate()?;
+    let spec = scoopnet_cells::CollectSpec {
+        cells: args.cells,
+        groups_per_cell: args.groups,
+        actions_per_episode: args.actions_per_episode,
+        seed: args.sim.seed,
+        out_dir: args.out,
+        cem,
+        explore: args.explore,
+        session: scoopnet_cells::SessionOptions {
+            live_frames_per_action: args.live_frames,
+            epoch_ns: 1_765_584_000_000_000_000,
+            ..Default::default()
+        },
+        recorder: Default::default(),
+    };
+    let bar = progress_bar(spec.total_actions(), "collecting");
+    let started = std::time::Instant::now();
+    let report = scoopnet_cells::collect(&config, &spec, &models, &|n| bar.set_position(n))?;
+    bar.finish_and_clear();
+    tracing::info!(
+        recorded = report.episodes_recorded,
+        kept = report.episodes_kept,
+        actions = report.actions,
+        seconds = started.elapsed().as_secs_f64(),
+        "collection done"
+    );
+    print_report(&report, args.json)
+}
+

@@ -1,0 +1,183 @@
+//! `scoopnet experiment` and `scoopnet eval`: the paper's experiments end to end, and the
+//! evaluation alone.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use scoopnet_lab::progress_bar;
+use scoopnet_planner::ModelChoice;
+
+use super::SimArgs;
+use crate::goal_args::GoalArgs;
+
+#[derive(Debug, clap::Args)]
+pub struct ExperimentArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// How much data, training and evaluation: quick (minutes), default (the shipped CPU
+    /// weights, under 3 h on 2 cores), paper (the paper's sizes, for a GPU).
+    #[arg(long, value_enum, default_value = "default")]
+    profile: scoopnet_lab::experiment::ProfileName,
+    /// Output folder: data/, nets/, eval/, profile.toml, experiment.json.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    /// Also copy the final weights, with provenance.json, here (e.g. assets/models).
+    #[arg(long, value_name = "DIR")]
+    ship: Option<PathBuf>,
+    /// Print the profile as TOML and exit.
+    #[arg(long)]
+    print_profile: bool,
+    /// A profile as TOML (start from `--print-profile`) in place of --profile.
+    #[arg(long, value_name = "FILE")]
+    profile_file: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// Runs, actions and CEM settings of this profile's evaluation.
+    #[arg(long, value_enum, default_value = "default")]
+    profile: scoopnet_lab::experiment::ProfileName,
+    /// A folder with single/, scoop-dump/ and value/ checkpoints (default: the shipped
+    /// weights in assets/models).
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
+    /// Recordings whose test episodes feed the multi-step test (split by episode as
+    /// `scoopnet train` splits them, with its default seed and fractions). None: skip it.
+    #[arg(long, value_name = "DIR")]
+    data: Vec<PathBuf>,
+    /// Runs per model (overrides the profile).
+    #[arg(long)]
+    runs: Option<usize>,
+    /// Actions per run (overrides the profile).
+    #[arg(long)]
+    actions: Option<usize>,
+    /// Only these models (default: all of each task's).
+    #[arg(long, value_enum, value_delimiter = ',')]
+    models: Vec<ModelChoice>,
+    /// Instead of the pile and G tasks, one task with this goal.
+    #[command(flatten)]
+    goal: GoalArgs,
+    /// Output folder.
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+}
+
+/// One progress bar per stage, in a shared MultiProgress. Without a terminal (a run in the
+/// background) each stage logs its progress every 30 s instead.
+fn stage_bars() -> impl Fn(&str, u64, u64) + Sync {
+    use std::io::IsTerminal as _;
+    let terminal = std::io::stderr().is_terminal();
+    let multi = indicatif::MultiProgress::new();
+    let bars: std::sync::Mutex<Vec<(String, indicatif::ProgressBar, std::time::Instant)>> =
+        Default::default();
+    move |stage: &str, done: u64, total: u64| {
+        let mut bars = bars.lock().expect("progress lock");
+        let k = match bars.iter().position(|(s, _, _)| s == stage) {
+            Some(k) => k,
+            None => {
+                let bar = multi.add(progress_bar(total, stage.to_string()));
+                bars.push((stage.to_string(), bar, std::time::Instant::now()));
+                bars.len() - 1
+            }
+        };
+        let (_, bar, logged) = &mut bars[k];
+        bar.set_length(total);
+        bar.set_position(done);
+        let finished = done >= total;
+        if !terminal && (finished || logged.elapsed().as_secs() >= 30) {
+            *logged = std::time::Instant::now();
+            let eta = bar.eta().as_secs();
+            tracing::info!(stage, done, total, eta_s = eta, "progress");
+        }
+        if finished {
+            bar.finish();
+        }
+    }
+}
+
+pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
+    use scoopnet_lab::experiment::{self, Profile};
+    let profile = match &args.profile_file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing profile {}", path.display()))?
+        }
+        None => Profile::get(args.profile),
+    };
+    if args.print_profile {
+        print!("{}", toml::to_string(&profile)?);
+        return Ok(());
+    }
+    let config = args.sim.load()?;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let progress = stage_bars();
+    let (results, log) = experiment::run(&config, &profile, args.sim.seed, &args.out, &progress)?;
+    if let Some(ship) = &args.ship {
+        experiment::ship(&args.out, ship, &command, &log, &results)?;
+        tracing::info!(to = %ship.display(), "weights shipped with provenance.json");
+    }
+    println!(
+        "{}",
+        std::fs::read_to_string(args.out.join("eval/report.md"))?
+    );
+    Ok(())
+}
+
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    use scoopnet_lab::experiment::{self, Profile, Task, Weights};
+    let config = args.sim.load()?;
+    let mut spec = Profile::get(args.profile).eval;
+    spec.seed = args.sim.seed;
+    spec.runs = args.runs.unwrap_or(spec.runs);
+    spec.actions = args.actions.unwrap_or(spec.actions);
+    let mut tasks = if args.goal.is_set() {
+        let (name, goal) = args.goal.resolve(&config)?;
+        vec![Task {
+            name,
+            goal,
+            models: experiment::pile_models(),
+        }]
+    } else {
+        experiment::paper_tasks(&config)?
+    };
+    if !args.models.is_empty() {
+        for task in &mut tasks {
+            task.models.retain(|m| args.models.contains(m));
+        }
+    }
+    let weights = args
+        .weights
+        .as_deref()
+        .map(Weights::in_dir)
+        .unwrap_or_default();
+    let files = scoopnet_lab::experiment::mcap_files(&args.data)?;
+    let dataset = if files.is_empty() {
+        None
+    } else {
+        Some(scoopnet_recording::Dataset::load(&files)?)
+    };
+    let defaults = scoopnet_lab::train::TrainConfig::default();
+    let test: Vec<&scoopnet_recording::Episode> = match &dataset {
+        Some(d) => d
+            .split(
+                defaults.validation_fraction,
+                defaults.test_fraction,
+                defaults.seed,
+            )
+            .test
+            .iter()
+            .map(|&e| &d.episodes[e])
+            .collect(),
+        None => Vec::new(),
+    };
+    let progress = stage_bars();
+    experiment::evaluate(
+        &config, &tasks, &test, &weights, &spec, &args.out, &progress,
+    )?;
+    println!("{}", std::fs::read_to_string(args.out.join("report.md"))?);
+    Ok(())
+}
+

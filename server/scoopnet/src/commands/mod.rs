@@ -1,0 +1,51 @@
+//! One module per subcommand: its clap arguments beside the code that runs it.
+
+pub mod bench;
+pub mod collect;
+pub mod experiment;
+pub mod load;
+pub mod plan;
+pub mod record;
+pub mod serve;
+pub mod sim;
+pub mod train;
+pub mod users;
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use scoopnet_world::SimConfig;
+
+/// The simulator options most commands share.
+#[derive(Debug, clap::Args)]
+pub struct SimArgs {
+    /// Simulator TOML overriding the defaults (see `scoopnet sim config`).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Seed for everything random.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+impl SimArgs {
+    pub fn load(&self) -> anyhow::Result<SimConfig> {
+        match &self.config {
+            Some(path) => SimConfig::from_toml_file(path)
+                .with_context(|| format!("loading simulator config {}", path.display())),
+            None => Ok(SimConfig::default()),
+        }
+    }
+}
+
+/// Prints a report as pretty JSON, or as an aligned key/value table.
+pub fn print_report(report: &impl serde::Serialize, json: bool) -> anyhow::Result<()> {
+    let value = serde_json::to_value(report)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&value)?);
+    } else {
+        for (key, value) in value.as_object().expect("reports are objects") {
+            println!("{key:>28}  {value}");
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,82 @@
+//! `scoopnet plan`: a fresh simulated cell toward a goal with the CEM policy.
+
+use std::path::PathBuf;
+
+use scoopnet_lab::plan;
+use scoopnet_planner::{CemConfig, ModelChoice};
+
+use super::SimArgs;
+use crate::goal_args::GoalArgs;
+
+#[derive(Debug, clap::Args)]
+pub struct PlanArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// The model that scores CEM's candidates.
+    #[arg(long, value_enum, default_value = "heuristic")]
+    model: ModelChoice,
+    /// Checkpoint folder (config.json + weights.bpk) for the single, scoop-dump and value nets
+    /// (default: the shipped weights, assets/models/<model>).
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
+    /// The goal (default: the pile task's Gaussian pile on the empty half).
+    #[command(flatten)]
+    goal: GoalArgs,
+    /// Scoop & dump actions to run.
+    #[arg(long, default_value_t = 20)]
+    actions: usize,
+    /// CEM: candidates per iteration (N).
+    #[arg(long, default_value_t = CemConfig::default().candidates)]
+    candidates: usize,
+    /// CEM: elites the Gaussian is fitted to (K).
+    #[arg(long, default_value_t = CemConfig::default().elites)]
+    elites: usize,
+    /// CEM: iterations (I).
+    #[arg(long, default_value_t = CemConfig::default().iterations)]
+    iterations: usize,
+    /// Print one JSON object (errors_mm, planning times) instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: PlanArgs) -> anyhow::Result<()> {
+    let config = args.sim.load()?;
+    let (goal_name, goal) = args.goal.resolve(&config)?;
+    let cem = CemConfig {
+        candidates: args.candidates,
+        elites: args.elites,
+        iterations: args.iterations,
+        ..CemConfig::default()
+    };
+    let bar = indicatif::ProgressBar::new(args.actions as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} actions  {msg}  eta {eta}")
+            .expect("valid template"),
+    );
+    let request = plan::PlanRequest {
+        model: args.model,
+        weights: args.weights.clone(),
+        goal_name,
+        goal,
+        cem,
+        actions: args.actions,
+        seed: args.sim.seed,
+    };
+    let report = plan::run(&config, &request, |_, _, error| {
+        bar.set_message(format!("error {error:.2} mm"));
+        bar.inc(1);
+    })?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        for (step, error) in report.errors_mm.iter().enumerate() {
+            println!("after {step:>3} actions: {error:7.3} mm");
+        }
+        println!(
+            "planning: {:.3} s per action",
+            report.mean_planning_s_per_action
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,144 @@
+//! `scoopnet serve`: the web app, its API and the cells (seven simulated ones by default).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use scoopnet_planner::ModelRegistry;
+use scoopnet_web::config::ConfigFile;
+use scoopnet_world::SimConfig;
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// TOML configuration file; its `[server]` table sets the defaults for the flags below.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Address to listen on, e.g. 127.0.0.1:3000 (port 0 picks a free port).
+    #[arg(long, value_name = "HOST:PORT")]
+    addr: Option<SocketAddr>,
+    /// Folder with the built browser bundle (`pkg/scoopnet.js`, `pkg/scoopnet_bg.wasm`).
+    #[arg(long, value_name = "DIR", env = "SCOOPNET_SITE_ROOT")]
+    site_root: Option<PathBuf>,
+    /// Model weights: a folder with single/, scoop-dump/ and value/ checkpoints (default:
+    /// the shipped weights in assets/models).
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
+    /// Run one cell per recording instead of the simulated cells (each file plays in a loop).
+    #[arg(long, value_name = "FILE", num_args = 1..)]
+    replay: Vec<PathBuf>,
+    /// Recordings and run history go here (default: the config's data_dir, `data`).
+    #[arg(long, value_name = "DIR")]
+    data_dir: Option<PathBuf>,
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let mut config = match &args.config {
+        Some(path) => ConfigFile::load(path)?,
+        None => ConfigFile::default(),
+    }
+    .server;
+    if let Some(addr) = args.addr {
+        config.addr = addr;
+    }
+    if let Some(site_root) = args.site_root {
+        config.site_root = site_root;
+    }
+    if let Some(data_dir) = args.data_dir {
+        config.data_dir = data_dir;
+    }
+    if !args.replay.is_empty() {
+        config.replay = args.replay;
+    }
+    config.validate().map_err(anyhow::Error::msg)?;
+    if !config
+        .site_root
+        .join("pkg")
+        .join("scoopnet_bg.wasm")
+        .exists()
+    {
+        tracing::warn!(
+            site_root = %config.site_root.display(),
+            "no browser bundle found; pages render but will not hydrate (run `make site`)"
+        );
+    }
+    let sim = match &config.sim_config {
+        Some(path) => SimConfig::from_toml_file(path)
+            .with_context(|| format!("server.sim_config {}", path.display()))?,
+        None => SimConfig::default(),
+    };
+
+    let (users, first_password) = scoopnet_web::users::Users::ensure_initial(&config.users_file)?;
+    if let Some(password) = first_password {
+        tracing::warn!(
+            file = %config.users_file.display(),
+            "created account `operator` with password {password} (shown only now; change it with `scoopnet users add operator --role operator --replace`)"
+        );
+    }
+    tracing::info!(accounts = users.users.len(), "users loaded");
+    let models = ModelRegistry::load(&sim, args.weights.as_deref(), config.seed);
+    if models.missing().is_empty() {
+        tracing::info!(models = ?models.names(), "models loaded");
+    } else {
+        for (model, why) in models.missing() {
+            tracing::warn!(model = model.name(), "not loaded: {why}");
+        }
+        tracing::warn!(
+            models = ?models.names(),
+            "serving without the nets above: run `scoopnet experiment --ship assets/models` or pass --weights"
+        );
+    }
+    let cells = if config.replay.is_empty() {
+        usize::from(config.cells)
+    } else {
+        config.replay.len()
+    };
+    let models = models.batched(cells);
+    let runtime = tokio::runtime::Runtime::new().context("starting the tokio runtime")?;
+    runtime.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(config.addr)
+            .await
+            .with_context(|| format!("binding {}", config.addr))?;
+        let local_addr = listener.local_addr()?;
+        let state = scoopnet_web::start(&config, sim, models)?;
+        let fleet = state.fleet.clone();
+        tracing::info!(
+            boot_id = format!("{:016x}", state.boot_id()),
+            cells = fleet.cells.len(),
+            data = %config.data_dir.display(),
+            "listening on http://{local_addr}"
+        );
+        scoopnet_web::serve(listener, state, async {
+            shutdown_signal().await;
+            tracing::info!("shutting down: closing sockets, stopping runs, finishing recordings");
+        })
+        .await
+        .context("serving")?;
+        tokio::task::spawn_blocking(move || fleet.shutdown())
+            .await
+            .context("stopping the cells")?;
+        tracing::info!("stopped");
+        Ok(())
+    })
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let terminate = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut signal) => {
+                signal.recv().await;
+            }
+            Err(_) => std::future::pending().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let terminate = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = terminate => {}
+    }
+}
+

@@ -1,0 +1,57 @@
+//! The goal options of `plan` and `eval`: `--goal FILE` (a 16-bit grey PNG in mm, or a JSON
+//! grid), `--glyph TEXT [--font FILE]`, or `--pile x,y,sigma,volume`; none of them means the
+//! pile task's pile. What they mean is [`scoopnet_goals::GoalSource`]'s to say.
+
+use std::path::PathBuf;
+
+use scoopnet_goals::{GoalSource, PileSpec};
+use scoopnet_world::{HeightMap, SimConfig};
+
+/// The goal options shared by `plan` and `eval`.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct GoalArgs {
+    /// A goal height-map: a 16-bit greyscale PNG (one pixel per 1 cm cell, row 0 at y = 0,
+    /// values in mm) or a JSON grid {"width","height","cell_cm","heights_mm":[row-major]}.
+    #[arg(long, value_name = "FILE", group = "goal_source")]
+    pub goal: Option<PathBuf>,
+    /// Text as the goal, e.g. G: its ink over the empty half, 1000 cm³ of media, in Libre
+    /// Baskerville Bold unless --font is given.
+    #[arg(long, value_name = "TEXT", group = "goal_source")]
+    pub glyph: Option<String>,
+    /// A TrueType/OpenType font for --glyph.
+    #[arg(long, value_name = "FILE", requires = "glyph")]
+    pub font: Option<PathBuf>,
+    /// A Gaussian pile: centre x,y (cm, tray frame), sigma (cm), volume (cm³),
+    /// e.g. 48,24,6,1000.
+    #[arg(long, value_name = "X,Y,SIGMA,VOLUME", group = "goal_source")]
+    pub pile: Option<PileSpec>,
+}
+
+impl GoalArgs {
+    /// Whether any goal option was given.
+    pub fn is_set(&self) -> bool {
+        self.goal.is_some() || self.glyph.is_some() || self.pile.is_some()
+    }
+
+    /// Where the goal comes from (the pile task's pile when nothing was given).
+    pub fn source(&self) -> GoalSource {
+        if let Some(path) = &self.goal {
+            GoalSource::File(path.clone())
+        } else if let Some(text) = &self.glyph {
+            GoalSource::Glyph {
+                text: text.clone(),
+                font: self.font.clone(),
+            }
+        } else if let Some(pile) = &self.pile {
+            GoalSource::Pile(pile.clone())
+        } else {
+            GoalSource::PaperPile
+        }
+    }
+
+    /// The goal's short name (for reports and file names) and its height-map, checked
+    /// against the tray.
+    pub fn resolve(&self, config: &SimConfig) -> anyhow::Result<(String, HeightMap)> {
+        self.source().resolve(config)
+    }
+}

@@ -1,0 +1,5 @@
+//! The `scoopnet` binary end to end: one test binary, one module per command.
+
+mod experiment;
+mod record;
+mod serve;

@@ -1,0 +1,102 @@
+//! `scoopnet serve` as a process: a first start creates the operator account, `--replay`
+//! serves recordings, and SIGTERM stops it cleanly with every recording finished.
+
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/cell1-sim-seed7.mcap")
+}
+
+#[test]
+fn sigterm_stops_the_server_cleanly_and_finishes_every_recording() {
+    let dir = std::env::temp_dir().join(format!("scoopnet-serve-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let fixture = fixture();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
+        .current_dir(&dir)
+        .args([
+            "serve",
+            "--addr",
+            "127.0.0.1:0",
+            "--data-dir",
+            "data",
+            "--replay",
+        ])
+        .arg(&fixture)
+        .arg(&fixture)
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starts scoopnet serve");
+    let mut log = BufReader::new(child.stderr.take().unwrap()).lines();
+    let mut seen = Vec::new();
+    let addr: SocketAddr = loop {
+        let line = log
+            .next()
+            .expect("the server logs until it listens")
+            .unwrap();
+        seen.push(line.clone());
+        if let Some(rest) = line.split("listening on http://").nth(1) {
+            let addr: String = rest
+                .chars()
+                .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':')
+                .collect();
+            break addr.parse().unwrap();
+        }
+    };
+    let first_start = seen
+        .iter()
+        .find(|l| l.contains("created account `operator`"));
+    assert!(first_start.is_some(), "no first-start account in {seen:#?}");
+    assert!(dir.join("users.toml").exists());
+
+    // It serves: the health check answers over TCP.
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let health = runtime
+        .block_on(scoopnet_web::client::http(addr, "GET", "/healthz", &[], None))
+        .unwrap();
+    assert_eq!((health.status, health.text().as_str()), (200, "ok"));
+    std::thread::sleep(Duration::from_millis(1500));
+
+    let pid = child.id().to_string();
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let rest: Vec<String> = log.map_while(Result::ok).collect();
+    let status = child.wait().unwrap();
+    assert!(status.success(), "exit {status:?}; log: {rest:#?}");
+    assert!(rest.iter().any(|l| l.contains("stopped")), "{rest:#?}");
+
+    // Both cells' recordings are finished (summary and indexes written).
+    let recordings: Vec<PathBuf> = std::fs::read_dir(dir.join("data/recordings"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(recordings.len(), 2, "{recordings:?}");
+    for path in &recordings {
+        let summary = scoopnet_recording::inspect(path).unwrap();
+        assert!(summary.complete, "{} is not finished", path.display());
+        assert!(
+            summary
+                .topics
+                .iter()
+                .any(|t| t.topic.ends_with("/depth") && t.messages > 0),
+            "{} recorded no depth",
+            path.display()
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

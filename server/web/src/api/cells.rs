@@ -1,0 +1,174 @@
+//! Cells: what runs here, goals, previews with every model, single actions, restarts.
+
+use app::wire::{
+    CellInfo, ExecuteRequest, Grid, MissingModel, ModelPrediction, ModelsInfo, PreviewCandidate,
+    PreviewResponse,
+};
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use scoopnet_cells::runtime::{Control, PreviewRequest};
+
+use super::goals::parse_goal;
+use super::{ApiResult, cell_config, invalid_goal, served};
+use crate::WebState;
+use crate::auth::{Operator, Viewer};
+use crate::convert::{action_info, cem_config, engine_action, goal_map, grid, wire_action};
+use crate::error::{ApiFailure, Body};
+
+pub async fn models(_: Viewer, State(state): State<WebState>) -> Json<ModelsInfo> {
+    let models = &state.fleet.shared.models;
+    Json(ModelsInfo {
+        loaded: models.names(),
+        missing: models
+            .missing()
+            .iter()
+            .map(|(model, reason)| MissingModel {
+                model: model.name().to_owned(),
+                reason: reason.clone(),
+            })
+            .collect(),
+    })
+}
+
+pub async fn cells(_: Viewer, State(state): State<WebState>) -> Json<Vec<CellInfo>> {
+    Json(
+        state
+            .fleet
+            .cells
+            .iter()
+            .map(|c| c.info.borrow().info.clone())
+            .collect(),
+    )
+}
+
+pub async fn cell(
+    _: Viewer,
+    State(state): State<WebState>,
+    Path(cell): Path<u8>,
+) -> ApiResult<CellInfo> {
+    Ok(Json(served(&state, cell)?.info.borrow().info.clone()))
+}
+
+pub async fn goal(
+    _: Viewer,
+    State(state): State<WebState>,
+    Path(cell): Path<u8>,
+) -> ApiResult<Grid> {
+    let info = served(&state, cell)?.info.borrow().goal_map.clone();
+    info.map(|g| Json(grid(&g)))
+        .ok_or_else(|| ApiFailure::not_found("goal", format!("cell {cell} has no goal yet")))
+}
+
+pub async fn set_goal(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(cell): Path<u8>,
+    Body(body): Body<serde_json::Map<String, serde_json::Value>>,
+) -> ApiResult<CellInfo> {
+    let request = parse_goal(body)?;
+    let served = served(&state, cell)?;
+    let config = cell_config(served, &state.sim_config);
+    let goal = goal_map(request, &config).map_err(invalid_goal)?;
+    served.handle.set_goal(goal, &operator.user).await?;
+    Ok(Json(served.info.borrow().info.clone()))
+}
+
+pub async fn preview(
+    _viewer: Viewer,
+    State(state): State<WebState>,
+    Path(cell): Path<u8>,
+    Body(request): Body<app::wire::PreviewRequest>,
+) -> ApiResult<PreviewResponse> {
+    let served = served(&state, cell)?;
+    let result = served
+        .handle
+        .preview(PreviewRequest {
+            model: request.model.clone(),
+            cem: cem_config(&request.cem),
+            top: request.top,
+            seed: request.seed,
+        })
+        .await?;
+    let candidates = result
+        .candidates
+        .iter()
+        .map(|c| PreviewCandidate {
+            action: wire_action(&c.action),
+            score: c.score.is_finite().then_some(c.score),
+            predictions: c
+                .predictions
+                .iter()
+                .map(|(model, map, error_mm)| ModelPrediction {
+                    model: model.clone(),
+                    error_mm: *error_mm,
+                    grid: grid(map),
+                })
+                .collect(),
+            value_score: c.value_score,
+        })
+        .collect();
+    Ok(Json(PreviewResponse {
+        cell,
+        model: request.model,
+        elapsed_ms: result.elapsed_ms,
+        error_mm: result.error_mm,
+        state: grid(&result.state),
+        goal: grid(&result.goal),
+        candidates,
+        missing_models: state
+            .fleet
+            .shared
+            .models
+            .missing()
+            .iter()
+            .map(|(m, _)| m.name().to_owned())
+            .collect(),
+    }))
+}
+
+pub async fn execute(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(cell): Path<u8>,
+    Body(request): Body<ExecuteRequest>,
+) -> ApiResult<app::wire::ActionInfo> {
+    let served = served(&state, cell)?;
+    let summary = served
+        .handle
+        .execute(engine_action(&request.action), &operator.user)
+        .await?;
+    tracing::info!(target: "audit", cell, user = operator.user, "action executed");
+    Ok(Json(action_info(&summary)))
+}
+
+pub async fn restart(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(cell): Path<u8>,
+) -> ApiResult<CellInfo> {
+    let served = served(&state, cell)?;
+    served
+        .handle
+        .control(Control::Restart, &operator.user)
+        .await?;
+    Ok(Json(served.info.borrow().info.clone()))
+}
+
+/// Fault injection (only with `fault_injection = true`): the cell's thread panics.
+pub async fn fault(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(cell): Path<u8>,
+) -> Result<StatusCode, ApiFailure> {
+    if !state.config.fault_injection {
+        return Err(ApiFailure::not_found(
+            "fault_injection",
+            "fault injection is off (server.fault_injection = false)",
+        ));
+    }
+    let served = served(&state, cell)?;
+    tracing::warn!(target: "audit", cell, user = operator.user, "fault injected");
+    served.handle.inject_panic();
+    Ok(StatusCode::ACCEPTED)
+}

@@ -1,0 +1,190 @@
+//! Recordings: the list, streamed downloads, and a recording's state estimates for replay.
+
+use std::path::Path as FsPath;
+
+use app::wire::RecordingInfo;
+use axum::Json;
+use axum::body::Body as HttpBody;
+use axum::extract::{Path, State};
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use scoopnet_cells::runtime::recordings_in;
+use scoopnet_world::clock::unix_ms_of;
+
+use super::ApiResult;
+use crate::WebState;
+use crate::auth::Viewer;
+use crate::error::ApiFailure;
+
+fn recording_cell(name: &str) -> Option<u8> {
+    name.strip_prefix("cell")?
+        .split(|c: char| !c.is_ascii_digit())
+        .next()?
+        .parse()
+        .ok()
+}
+
+pub async fn recordings(_: Viewer, State(state): State<WebState>) -> ApiResult<Vec<RecordingInfo>> {
+    let dir = state.recordings_dir();
+    let active: Vec<String> = state
+        .fleet
+        .cells
+        .iter()
+        .filter_map(|c| c.info.borrow().info.recording.clone())
+        .collect();
+    let files = recordings_in(&dir)
+        .map_err(|e| ApiFailure::internal(format!("listing {}: {e}", dir.display())))?;
+    let mut out: Vec<RecordingInfo> = files
+        .iter()
+        .filter_map(|path| {
+            let meta = std::fs::metadata(path).ok()?;
+            let name = path.file_name()?.to_string_lossy().into_owned();
+            Some(RecordingInfo {
+                cell: recording_cell(&name),
+                bytes: meta.len(),
+                modified_unix_ms: meta.modified().map_or(0, unix_ms_of),
+                active: active.contains(&name),
+                name,
+            })
+        })
+        .collect();
+    out.sort_by(|a, b| {
+        b.modified_unix_ms
+            .cmp(&a.modified_unix_ms)
+            .then(a.name.cmp(&b.name))
+    });
+    Ok(Json(out))
+}
+
+/// A recording's name must be a plain `*.mcap` file name: no separators, no `..`.
+fn safe_name(name: &str) -> bool {
+    name.ends_with(".mcap")
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
+pub async fn download(
+    _: Viewer,
+    State(state): State<WebState>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiFailure> {
+    if !safe_name(&name) {
+        return Err(ApiFailure::invalid(
+            "name",
+            format!("{name:?} is not a recording name"),
+        ));
+    }
+    let path = state.recordings_dir().join(&name);
+    let file = tokio::fs::File::open(&path)
+        .await
+        .map_err(|_| ApiFailure::not_found("name", format!("no recording {name}")))?;
+    let length = file.metadata().await.map(|m| m.len()).unwrap_or(0);
+    let stream = tokio_util::io::ReaderStream::new(file);
+    let mut response = HttpBody::from_stream(stream).into_response();
+    let headers = response.headers_mut();
+    headers.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/octet-stream"),
+    );
+    headers.insert(header::CONTENT_LENGTH, HeaderValue::from(length));
+    if let Ok(value) = HeaderValue::from_str(&format!("attachment; filename=\"{name}\"")) {
+        headers.insert(header::CONTENT_DISPOSITION, value);
+    }
+    Ok(response)
+}
+
+/// `GET /api/recordings/NAME/heightmaps`: the recording's state estimates, as binary
+/// height-map grid frames one after another (seq = index, capture time = log time), for the
+/// replay scrubber.
+pub async fn recording_heightmaps(
+    _: Viewer,
+    State(state): State<WebState>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiFailure> {
+    if !safe_name(&name) {
+        return Err(ApiFailure::invalid(
+            "name",
+            format!("{name:?} is not a recording name"),
+        ));
+    }
+    let path = state.recordings_dir().join(&name);
+    if !path.is_file() {
+        return Err(ApiFailure::not_found(
+            "name",
+            format!("no recording {name}"),
+        ));
+    }
+    let bytes = tokio::task::spawn_blocking(move || heightmap_frames(&path))
+        .await
+        .map_err(|e| ApiFailure::internal(e.to_string()))?
+        .map_err(|e| ApiFailure::new(StatusCode::UNPROCESSABLE_ENTITY, Some("name"), e))?;
+    let mut response = bytes.into_response();
+    response.headers_mut().insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static("application/octet-stream"),
+    );
+    Ok(response)
+}
+
+/// The most state estimates one replay request returns.
+pub const MAX_REPLAY_FRAMES: usize = 20_000;
+
+fn heightmap_frames(path: &FsPath) -> Result<Vec<u8>, String> {
+    use scoopnet_recording::{CellMessage, RecordingReader, Topic};
+    let mut reader = RecordingReader::open(path).map_err(|e| e.to_string())?;
+    let mut out = Vec::new();
+    let mut seq = 0u64;
+    // A recording still being written ends in an unfinished chunk: stop there.
+    while let Some(Ok(raw)) = reader.next() {
+        if raw.topic().is_none_or(|(_, t)| t != Topic::HeightMap) {
+            continue;
+        }
+        let Ok((cell, CellMessage::HeightMap(map))) = raw.decode(reader.path()) else {
+            continue;
+        };
+        let frame = app::wire::GridFrame {
+            kind: app::wire::GridKind::HeightMap,
+            cell: cell as u8,
+            seq,
+            width: map.width() as u16,
+            height: map.height() as u16,
+            cell_cm: map.cell_cm(),
+            captured_us: raw.log_time_ns / 1000,
+            values: app::wire::GridValues::F32(map.into_vec()),
+        };
+        out.extend_from_slice(&frame.encode());
+        seq += 1;
+        if seq as usize >= MAX_REPLAY_FRAMES {
+            break;
+        }
+    }
+    Ok(out)
+}
+
+impl WebState {
+    pub fn recordings_dir(&self) -> std::path::PathBuf {
+        recordings_dir(&self.config.data_dir)
+    }
+}
+
+pub fn recordings_dir(data_dir: &FsPath) -> std::path::PathBuf {
+    data_dir.join("recordings")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recording_names_are_plain_mcap_files() {
+        assert!(safe_name("cell3-1765584000-0.mcap"));
+        assert!(!safe_name("../users.toml"));
+        assert!(!safe_name("..mcap"));
+        assert!(!safe_name("a/b.mcap"));
+        assert!(!safe_name("cell1.txt"));
+        assert_eq!(recording_cell("cell12-1-0.mcap"), Some(12));
+        assert_eq!(recording_cell("other.mcap"), None);
+    }
+}

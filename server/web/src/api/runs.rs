@@ -1,0 +1,186 @@
+//! Runs: proposals, approvals, withdrawals and the controls of a live run. The run book
+//! ([`scoopnet_cells::RunBook`]) decides every transition atomically; these handlers only
+//! check the request, ask, and answer with what the book then holds. None of them waits for
+//! an outcome by polling: a cell updates the book before it answers a command.
+
+use app::wire::{RunInfo, RunProposal};
+use axum::Json;
+use axum::extract::{Path, State};
+use scoopnet_cells::runtime::Control;
+use scoopnet_cells::{RunError, RunPlan, RunState};
+
+use super::{ApiResult, cell_config, invalid_goal, served};
+use crate::WebState;
+use crate::auth::{Operator, Viewer};
+use crate::convert::{cell_id, cem_config, describe_goal, goal_map, run_info, wire_cell};
+use crate::error::{ApiFailure, Body};
+
+/// The largest run an operator may propose.
+pub const MAX_RUN_ACTIONS: u32 = 10_000;
+
+pub async fn runs(_: Viewer, State(state): State<WebState>) -> Json<Vec<RunInfo>> {
+    Json(state.runs.list().iter().map(run_info).collect())
+}
+
+fn run_of(state: &WebState, id: u64) -> Result<scoopnet_cells::RunRecord, ApiFailure> {
+    state.runs.get(id).ok_or_else(|| RunError::NotFound(id).into())
+}
+
+pub async fn run(
+    _: Viewer,
+    State(state): State<WebState>,
+    Path(id): Path<u64>,
+) -> ApiResult<RunInfo> {
+    Ok(Json(run_info(&run_of(&state, id)?)))
+}
+
+pub async fn propose(
+    operator: Operator,
+    State(state): State<WebState>,
+    Body(proposal): Body<RunProposal>,
+) -> ApiResult<RunInfo> {
+    let served = served(&state, proposal.cell)?;
+    if !(1..=MAX_RUN_ACTIONS).contains(&proposal.actions) {
+        return Err(ApiFailure::invalid(
+            "actions",
+            format!(
+                "actions: must be in [1, {MAX_RUN_ACTIONS}], got {}",
+                proposal.actions
+            ),
+        ));
+    }
+    let models = &state.fleet.shared.models;
+    if !models.knows(&proposal.model) {
+        return Err(ApiFailure::invalid(
+            "model",
+            format!(
+                "model {} is not loaded (loaded: {})",
+                proposal.model,
+                models.names().join(", ")
+            ),
+        ));
+    }
+    let cem = cem_config(&proposal.cem);
+    cem.validate()
+        .map_err(|e| ApiFailure::invalid(&format!("cem.{}", e.field), e.to_string()))?;
+    if !served.handle.source().can_act() {
+        return Err(ApiFailure::conflict(
+            "cell",
+            format!("cell {} replays a recording: it cannot run", proposal.cell),
+        ));
+    }
+    // A goal given with the proposal is checked now and set on the cell at approval.
+    let goal = match &proposal.goal {
+        Some(request) => {
+            let config = cell_config(served, &state.sim_config);
+            let map = goal_map(request.clone(), &config).map_err(invalid_goal)?;
+            Some(scoopnet_goals::GoalGrid::from_map(&map))
+        }
+        None => None,
+    };
+    let plan = RunPlan {
+        cell: cell_id(proposal.cell),
+        goal_label: describe_goal(proposal.goal.as_ref()),
+        goal,
+        model: proposal.model,
+        actions: proposal.actions,
+        cem,
+        seed: proposal.seed,
+    };
+    let run = state.runs.propose(plan, &operator.user)?;
+    tracing::info!(target: "audit", run = run.id, cell = %run.cell, user = operator.user, model = run.model, actions = run.actions, "run proposed");
+    Ok(Json(run_info(&run)))
+}
+
+/// Approves a proposed run and starts it on its cell. Exactly one of a racing approval and
+/// withdrawal succeeds; a run that is withdrawn or aborted first never starts.
+pub async fn approve(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(id): Path<u64>,
+) -> ApiResult<RunInfo> {
+    let served = served(&state, wire_cell(run_of(&state, id)?.cell))?;
+    let run = state.runs.approve(id, &operator.user)?;
+    let started = async {
+        if let Some(goal) = state.runs.goal_of(id) {
+            let config = cell_config(served, &state.sim_config);
+            let map = goal.into_map(&config).map_err(invalid_goal)?;
+            served.handle.set_goal(map, &operator.user).await?;
+        }
+        served.handle.start_run(id).await?;
+        Ok::<(), ApiFailure>(())
+    }
+    .await;
+    if let Err(failure) = started {
+        // The cell did not take it: the run waits for approval again (unless it was stopped
+        // meanwhile, which the book keeps).
+        let _ = state.runs.unapprove(id);
+        return Err(failure);
+    }
+    tracing::info!(target: "audit", run = id, cell = %run.cell, user = operator.user, proposed_by = run.proposed_by, "run approved");
+    Ok(Json(run_info(&run_of(&state, id)?)))
+}
+
+/// Withdraws a proposed run: refused (409) once it is approved.
+pub async fn withdraw(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(id): Path<u64>,
+) -> ApiResult<RunInfo> {
+    let run = state.runs.withdraw(id, &operator.user)?;
+    tracing::info!(target: "audit", run = id, user = operator.user, "proposal withdrawn");
+    Ok(Json(run_info(&run)))
+}
+
+/// The cell of a run that is running or paused, or a 409 saying what the run is.
+fn live_cell(state: &WebState, id: u64) -> Result<&crate::fleet::ServedCell, ApiFailure> {
+    let run = run_of(state, id)?;
+    if !matches!(run.state, RunState::Running | RunState::Paused) {
+        return Err(ApiFailure::conflict(
+            "state",
+            format!("run {id} is not running (it is {})", run.state.name()),
+        ));
+    }
+    served(state, wire_cell(run.cell))
+}
+
+async fn control_run(state: &WebState, id: u64, control: Control, by: &str) -> ApiResult<RunInfo> {
+    let served = live_cell(state, id)?;
+    served.handle.control(control, by).await?;
+    Ok(Json(run_info(&run_of(state, id)?)))
+}
+
+pub async fn pause(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(id): Path<u64>,
+) -> ApiResult<RunInfo> {
+    control_run(&state, id, Control::Pause, &operator.user).await
+}
+
+pub async fn resume(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(id): Path<u64>,
+) -> ApiResult<RunInfo> {
+    control_run(&state, id, Control::Resume, &operator.user).await
+}
+
+/// Aborts a run whatever its state: a proposed one is withdrawn, an approved one that its
+/// cell has not started is aborted (it never starts), a running or paused one is aborted by
+/// its cell. The answer shows the run as the book has it after.
+pub async fn abort(
+    operator: Operator,
+    State(state): State<WebState>,
+    Path(id): Path<u64>,
+) -> ApiResult<RunInfo> {
+    match state.runs.stop_unstarted(id, &operator.user) {
+        Ok(run) => {
+            tracing::info!(target: "audit", run = id, user = operator.user, state = run.state.name(), "run stopped before it started");
+            return Ok(Json(run_info(&run)));
+        }
+        Err(RunError::Refused { .. }) => {}
+        Err(e) => return Err(e.into()),
+    }
+    control_run(&state, id, Control::Abort, &operator.user).await
+}

@@ -1,0 +1,311 @@
+//! `scoopnet-web`: the web layer over the engine. The axum router serves server-side rendered
+//! pages, the built browser bundle, the JSON API under `/api` and the live socket at `/ws`;
+//! the engine (cells, runs, models) never depends on anything here.
+//!
+//! | module | what |
+//! | --- | --- |
+//! | [`auth`] | logins, sessions (HttpOnly SameSite=Strict cookies), roles, the Origin check ([`auth::check_origin`]), the login rate limit ([`auth::LoginLimiter`]) |
+//! | [`api`] | the JSON routes: cells, runs, recordings, goals |
+//! | [`ws`] | `/ws`: subscriptions, binary grid frames, bounded per-client queues |
+//! | [`fleet`] | the served cells and their encoded publications (the frame encoder) |
+//! | [`convert`] | every wire ↔ engine conversion |
+//! | [`error`] | JSON errors naming the field; body size limit |
+//! | [`config`] | `[server]` settings from TOML |
+//! | [`users`] | operator accounts (users TOML, Argon2id) |
+//! | [`client`], [`load`] | the loopback client of the tests and the load benchmark |
+//!
+//! Runs are persisted by their owner, [`scoopnet_cells::RunBook`], not here.
+//!
+//! ```no_run
+//! # async fn demo() -> anyhow::Result<()> {
+//! use scoopnet_planner::ModelRegistry;
+//! use scoopnet_world::SimConfig;
+//! let config = scoopnet_web::config::ServeConfig::default();
+//! let models = ModelRegistry::load(&SimConfig::default(), None, 1).batched(7);
+//! let state = scoopnet_web::start(&config, SimConfig::default(), models)?;
+//! let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+//! scoopnet_web::serve(listener, state, std::future::pending()).await?;
+//! # Ok(()) }
+//! ```
+
+#![recursion_limit = "256"]
+
+pub mod api;
+pub mod auth;
+pub mod client;
+pub mod config;
+pub mod convert;
+pub mod error;
+pub mod fleet;
+pub mod load;
+pub mod users;
+pub mod ws;
+
+use std::collections::hash_map::RandomState;
+use std::hash::{BuildHasher, Hasher};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use app::wire::{Heartbeat, WIRE_VERSION, WS_PATH};
+use axum::Router;
+use axum::extract::ws::WebSocketUpgrade;
+use axum::extract::{DefaultBodyLimit, FromRef, State};
+use axum::response::Response;
+use axum::routing::{get, post};
+use leptos::prelude::LeptosOptions;
+use leptos_axum::{LeptosRoutes, generate_route_list};
+use scoopnet_cells::RunBook;
+use scoopnet_planner::ModelRegistry;
+use scoopnet_world::SimConfig;
+use scoopnet_world::clock::{unix_ms, unix_us};
+use tokio::sync::watch;
+
+use crate::config::ServeConfig;
+use auth::{LoginLimiter, Sessions, Viewer};
+use fleet::Fleet;
+
+/// The largest websocket message the server accepts from a browser.
+pub const MAX_WS_MESSAGE_BYTES: usize = 64 * 1024;
+
+/// How often each socket gets a heartbeat.
+pub const HEARTBEAT_PERIOD: Duration = Duration::from_secs(1);
+
+/// Shared state of every request handler. Cheap to clone.
+#[derive(Clone)]
+pub struct WebState {
+    leptos_options: LeptosOptions,
+    clock: ServerClock,
+    shutdown: watch::Receiver<bool>,
+    shutdown_tx: Arc<watch::Sender<bool>>,
+    pub config: Arc<ServeConfig>,
+    /// The simulator settings the cells run with (goals are checked against its tray).
+    pub sim_config: Arc<SimConfig>,
+    pub fleet: Arc<Fleet>,
+    pub runs: Arc<RunBook>,
+    pub sessions: Arc<Sessions>,
+    pub login_limiter: Arc<LoginLimiter>,
+}
+
+impl FromRef<WebState> for LeptosOptions {
+    fn from_ref(state: &WebState) -> Self {
+        state.leptos_options.clone()
+    }
+}
+
+impl WebState {
+    pub fn new(
+        config: &ServeConfig,
+        sim_config: SimConfig,
+        fleet: Arc<Fleet>,
+        runs: Arc<RunBook>,
+    ) -> Self {
+        let leptos_options = LeptosOptions::builder()
+            .output_name("scoopnet")
+            .site_root(config.site_root.to_string_lossy().into_owned())
+            .site_pkg_dir("pkg")
+            .site_addr(config.addr)
+            .build();
+        let (shutdown_tx, shutdown) = watch::channel(false);
+        Self {
+            leptos_options,
+            clock: ServerClock::start(),
+            shutdown,
+            shutdown_tx: Arc::new(shutdown_tx),
+            sessions: Arc::new(Sessions::open(
+                Some(config.data_dir.join("sessions.json")),
+                Duration::from_secs(config.session_hours * 3600),
+            )),
+            login_limiter: Arc::new(LoginLimiter::default()),
+            config: Arc::new(config.clone()),
+            sim_config: Arc::new(sim_config),
+            fleet,
+            runs,
+        }
+    }
+
+    /// Tells every open websocket to close; call before graceful shutdown.
+    pub fn begin_shutdown(&self) {
+        self.shutdown_tx.send_replace(true);
+    }
+
+    /// This process's identifier, as sent in heartbeats.
+    pub fn boot_id(&self) -> u64 {
+        self.clock.boot_id
+    }
+}
+
+/// When and as which instance this server process started.
+#[derive(Clone, Copy, Debug)]
+pub struct ServerClock {
+    started: Instant,
+    boot_id: u64,
+}
+
+impl ServerClock {
+    pub fn start() -> Self {
+        // RandomState is seeded from the OS: a fresh value per process.
+        let mut hasher = RandomState::new().build_hasher();
+        hasher.write_u64(unix_us());
+        Self {
+            started: Instant::now(),
+            boot_id: hasher.finish(),
+        }
+    }
+
+    pub(crate) fn heartbeat(&self, seq: u64) -> Heartbeat {
+        Heartbeat {
+            wire_version: WIRE_VERSION,
+            server_time_ms: unix_ms(),
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            boot_id: self.boot_id,
+            seq,
+        }
+    }
+}
+
+/// Builds the whole HTTP surface. The built bundle is served from `site_root/pkg`.
+pub fn router(state: WebState) -> Router {
+    use api::{cells, goals, recordings, runs};
+    let routes = generate_route_list(app::App);
+    let options = state.leptos_options.clone();
+    let api = Router::new()
+        .route("/login", post(auth::login))
+        .route("/logout", post(auth::logout))
+        .route("/me", get(auth::me))
+        .route("/models", get(cells::models))
+        .route("/cells", get(cells::cells))
+        .route("/cells/{cell}", get(cells::cell))
+        .route("/cells/{cell}/goal", get(cells::goal).put(cells::set_goal))
+        .route("/cells/{cell}/preview", post(cells::preview))
+        .route("/cells/{cell}/execute", post(cells::execute))
+        .route("/cells/{cell}/restart", post(cells::restart))
+        .route("/cells/{cell}/fault", post(cells::fault))
+        .route("/runs", get(runs::runs).post(runs::propose))
+        .route("/runs/{id}", get(runs::run))
+        .route("/runs/{id}/approve", post(runs::approve))
+        .route("/runs/{id}/withdraw", post(runs::withdraw))
+        .route("/runs/{id}/pause", post(runs::pause))
+        .route("/runs/{id}/resume", post(runs::resume))
+        .route("/runs/{id}/abort", post(runs::abort))
+        .route("/recordings", get(recordings::recordings))
+        .route("/recordings/{name}", get(recordings::download))
+        .route(
+            "/recordings/{name}/heightmaps",
+            get(recordings::recording_heightmaps),
+        )
+        .route("/tray", get(goals::tray))
+        .route("/goals", get(goals::goals))
+        .route("/goals/render", post(goals::render_goal))
+        .route(
+            "/goals/{name}",
+            get(goals::saved_goal_grid).put(goals::save_goal),
+        )
+        .fallback(|| async { error::ApiFailure::not_found("path", "no such API route") })
+        .layer(DefaultBodyLimit::max(error::MAX_BODY_BYTES));
+    Router::new()
+        .nest("/api", api)
+        .route(WS_PATH, get(ws_upgrade))
+        .route("/healthz", get(|| async { "ok" }))
+        .route("/assets/fonts/LibreBaskerville-Bold.ttf", get(api::goals::font))
+        .leptos_routes(&state, routes, move || app::shell(options.clone()))
+        .fallback(leptos_axum::file_and_error_handler::<WebState, _>(
+            app::shell,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            auth::check_origin,
+        ))
+        .with_state(state)
+}
+
+/// Serves the router on `listener` (with client addresses, for the login rate limit) until
+/// `shutdown` resolves; open sockets are told to close first.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    state: WebState,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let closing = state.clone();
+    axum::serve(
+        listener,
+        router(state).into_make_service_with_connect_info::<SocketAddr>(),
+    )
+    .with_graceful_shutdown(async move {
+        shutdown.await;
+        closing.begin_shutdown();
+    })
+    .await
+}
+
+async fn ws_upgrade(
+    upgrade: WebSocketUpgrade,
+    viewer: Viewer,
+    State(state): State<WebState>,
+) -> Response {
+    let (fleet, clock, shutdown) = (state.fleet.clone(), state.clock, state.shutdown.clone());
+    upgrade
+        .max_message_size(MAX_WS_MESSAGE_BYTES)
+        .on_upgrade(move |socket| ws::run(socket, viewer, fleet, clock, shutdown))
+}
+
+/// What a server runs: its cells' sources, from the config.
+pub fn cell_sources(config: &ServeConfig, sim: &SimConfig) -> Vec<scoopnet_cells::CellSource> {
+    use scoopnet_cells::CellSource;
+    if config.replay.is_empty() {
+        (1..=u64::from(config.cells))
+            .map(|n| CellSource::Simulated {
+                config: Box::new(sim.clone()),
+                seed: config.seed + n,
+            })
+            .collect()
+    } else {
+        config
+            .replay
+            .iter()
+            .map(|path| CellSource::Replay {
+                path: path.clone(),
+                cell: None,
+            })
+            .collect()
+    }
+}
+
+/// Starts the cells and builds the state every handler shares. Call inside the tokio runtime.
+pub fn start(
+    config: &ServeConfig,
+    sim: SimConfig,
+    models: ModelRegistry,
+) -> anyhow::Result<WebState> {
+    use anyhow::Context as _;
+    config.validate().map_err(anyhow::Error::msg)?;
+    for path in &config.replay {
+        // Open each once here so that a bad file is a clear start-up error, not a failed cell.
+        scoopnet_recording::ReplayCell::open(
+            path,
+            None,
+            scoopnet_recording::Pacing::AsFastAsPossible,
+        )
+        .with_context(|| format!("--replay {}", path.display()))?;
+    }
+    let runs_dir = config.data_dir.join("runs");
+    let runs = Arc::new(
+        RunBook::open(&runs_dir)
+            .with_context(|| format!("opening the run history in {}", runs_dir.display()))?,
+    );
+    let options = scoopnet_cells::RuntimeOptions {
+        fps: config.fps,
+        recordings_dir: api::recordings::recordings_dir(&config.data_dir),
+        recorder: scoopnet_recording::RecorderOptions {
+            live_depth_hz: config.record_live_depth_hz,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let shared = scoopnet_cells::Shared {
+        models: Arc::new(models),
+        runs: runs.clone(),
+    };
+    let fleet = Arc::new(Fleet::start(cell_sources(config, &sim), shared, &options));
+    Ok(WebState::new(config, sim, fleet, runs))
+}
