@@ -43,7 +43,7 @@ run: toolchain wasm-bindgen wasm-opt server site ## build in release mode and se
 	exec $(TARGET)/release/scoopnet serve --addr $(ADDR) --site-root $(SITE)
 
 test: toolchain wasm-bindgen wasm-opt chromium e2e-deps mcap-venv ## every check: fmt, clippy (host + wasm), cargo tests, MCAP files through Python's reader, browser tests
-	$(MAKE) --no-print-directory fmt-check clippy clippy-wasm cargo-test mcap-python site e2e
+	$(MAKE) --no-print-directory fmt-check cargo-test mcap-python SITE_LINT=1 site e2e
 
 # ---------------------------------------------------------------------------------------------
 # Installs (each is a no-op when the tool is already there)
@@ -79,8 +79,8 @@ e2e-deps: ## the end2end npm packages (Playwright without its browser download)
 # ---------------------------------------------------------------------------------------------
 # Builds
 
-site: ## the browser bundle in $(SITE)/pkg (release wasm, wasm-opt'ed)
-	cargo build -p frontend --target wasm32-unknown-unknown --profile wasm-release
+site: ## the browser bundle in $(SITE)/pkg (release wasm, wasm-opt'ed); SITE_LINT=1 lints app and frontend as they build
+	$(if $(SITE_LINT),$(LINTED)) cargo build -p frontend --target wasm32-unknown-unknown --profile wasm-release
 	@mkdir -p $(SITE)/pkg
 	@if [ ! $(SITE)/pkg/scoopnet_bg.wasm -nt $(WASM_RAW) ]; then \
 		echo "wasm-bindgen + wasm-opt -> $(SITE)/pkg"; \
@@ -107,17 +107,25 @@ wasm-size: site ## print the bundle's size, raw and gzipped
 fmt-check:
 	cargo fmt --all -- --check
 
+# `cargo clippy` is `cargo check` with clippy-driver compiling the workspace's own crates. In
+# `make test` the same driver compiles them for the build and the tests instead (with the lints
+# `cargo clippy -- -D warnings` would pass), so every dependency is compiled once, not once
+# checked for clippy and once more built for the tests. `make clippy`/`clippy-wasm` remain for
+# a quick look without building.
+CLIPPY_DRIVER = $(shell rustup which --toolchain $(RUST_TOOLCHAIN) clippy-driver)
+LINTED = RUSTC_WORKSPACE_WRAPPER=$(CLIPPY_DRIVER) CLIPPY_ARGS=-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__
+
 clippy:
 	cargo clippy --workspace --all-targets -- -D warnings
 
 clippy-wasm:
 	cargo clippy -p app -p frontend --target wasm32-unknown-unknown -- -D warnings
 
-# One build of every target (the server binary included, with the same feature set the tests
-# resolve), then the tests reuse it: no dependency is compiled twice.
+# One linted build of every target (the server binary included, with the same feature set the
+# tests resolve), then the tests reuse it: no dependency is compiled twice.
 cargo-test:
-	cargo build --workspace --all-targets
-	cargo test --workspace
+	$(LINTED) cargo build --workspace --all-targets
+	$(LINTED) cargo test --workspace
 
 # Our recordings through the official Python reader: the fixture, a fresh recording, and one
 # whose recorder was killed with SIGKILL (which must read to the same message count as ours).

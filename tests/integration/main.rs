@@ -1,6 +1,8 @@
 //! Headless tests of the whole server: one binary, one module per area.
 
+mod goals;
 mod replay;
+mod runs;
 mod server;
 mod shell;
 mod websocket;

@@ -5,8 +5,8 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
-pub use scoopnet_web::client::{HttpResponse, Socket};
 use scoopnet_planner::ModelRegistry;
+pub use scoopnet_web::client::{HttpResponse, Socket};
 use scoopnet_web::config::ServeConfig;
 use scoopnet_web::users::{Role, Users};
 use scoopnet_web::{self as web, WebState};
@@ -176,6 +176,13 @@ impl TestServer {
     ) -> HttpResponse {
         self.request(method, path, Some(cookie), Some(&body.to_string()))
             .await
+    }
+
+    /// Sets cell `cell`'s goal (a `GoalRequest` as JSON); panics unless the server takes it.
+    pub async fn set_goal(&self, cell: u8, cookie: &str, goal: &serde_json::Value) {
+        let path = format!("/api/cells/{cell}/goal");
+        let answer = self.send("PUT", &path, cookie, goal).await;
+        assert_eq!(answer.status, 200, "setting a goal: {}", answer.text());
     }
 
     /// Stops the cells (runs aborted, recordings finished) and the server.

@@ -105,7 +105,8 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
         }
     };
     let pending = select(|s| s == RunState::Proposed);
-    let running = select(|s| matches!(s, RunState::Approved | RunState::Running | RunState::Paused));
+    let running =
+        select(|s| matches!(s, RunState::Approved | RunState::Running | RunState::Paused));
     let finished = select(RunState::is_over);
     view! {
         <Show when=move || link.is_operator()>

@@ -10,8 +10,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use scoopnet_models::Dynamics;
 use scoopnet_goals::{PileSpec, pile_goal};
+use scoopnet_models::Dynamics;
 use scoopnet_planner::{CemConfig, Scorer, plan};
 use scoopnet_recording::{Recorder, RecorderOptions};
 use scoopnet_world::{ActionBounds, Half, SimConfig, SimRng, Simulator, TrayGrid};

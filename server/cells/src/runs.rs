@@ -409,7 +409,8 @@ mod tests {
     }
 
     fn temp_book(name: &str) -> (PathBuf, RunBook) {
-        let dir = std::env::temp_dir().join(format!("scoopnet-runbook-{name}-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("scoopnet-runbook-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let book = RunBook::open(&dir).unwrap();
         (dir, book)
@@ -461,13 +462,19 @@ mod tests {
         assert_eq!(book.withdraw(id, "ada").unwrap().state, RunState::Withdrawn);
         assert!(matches!(
             book.approve(id, "bob"),
-            Err(RunError::Refused { state: RunState::Withdrawn, .. })
+            Err(RunError::Refused {
+                state: RunState::Withdrawn,
+                ..
+            })
         ));
         assert!(book.start(id, 1.0).is_err());
 
         let id = book.propose(plan(), "ada").unwrap().id;
         book.approve(id, "bob").unwrap();
-        assert!(book.withdraw(id, "ada").is_err(), "approved: no longer withdrawable");
+        assert!(
+            book.withdraw(id, "ada").is_err(),
+            "approved: no longer withdrawable"
+        );
         let aborted = book.stop_unstarted(id, "ada").unwrap();
         assert_eq!(aborted.state, RunState::Aborted);
         assert!(book.start(id, 1.0).is_err(), "aborted before it started");
@@ -495,7 +502,10 @@ mod tests {
             )
             .unwrap();
         assert_eq!((ended.state, ended.done), (RunState::Aborted, 1));
-        assert!(book.end(id, RunOutcome::Finished, None).is_err(), "ends once");
+        assert!(
+            book.end(id, RunOutcome::Finished, None).is_err(),
+            "ends once"
+        );
         assert_eq!(book.approve(99, "bob"), Err(RunError::NotFound(99)));
         std::fs::remove_dir_all(&dir).unwrap();
     }

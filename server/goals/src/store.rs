@@ -15,7 +15,9 @@ pub const MAX_NAME_CHARS: usize = 64;
 /// Why a store request failed.
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
-    #[error("goal name {name:?}: 1 to {MAX_NAME_CHARS} letters, digits, '-', '_' or '.' (not first)")]
+    #[error(
+        "goal name {name:?}: 1 to {MAX_NAME_CHARS} letters, digits, '-', '_' or '.' (not first)"
+    )]
     BadName { name: String },
     #[error("no goal {name}")]
     NotFound { name: String },
@@ -160,7 +162,10 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         let store = GoalStore::new(&dir);
         let config = SimConfig::default();
-        assert!(store.list().is_empty(), "a missing folder is an empty store");
+        assert!(
+            store.list().is_empty(),
+            "a missing folder is an empty store"
+        );
         let pile = pile_goal(&config, &PileSpec::paper_default(&config));
         let saved = store
             .save("pile-1", GoalGrid::from_map(&pile), &config)
@@ -171,14 +176,20 @@ mod tests {
         assert_eq!(store.list()[0].name, "pile-1");
         for bad in ["", "../x", ".hidden", "a/b", &"x".repeat(65)] {
             assert!(
-                matches!(store.save(bad, GoalGrid::from_map(&pile), &config), Err(StoreError::BadName { .. })),
+                matches!(
+                    store.save(bad, GoalGrid::from_map(&pile), &config),
+                    Err(StoreError::BadName { .. })
+                ),
                 "{bad:?}"
             );
         }
         let tiny = GoalGrid::from_map(&HeightMap::zeros(3, 3, 1.0));
         let e = store.save("tiny", tiny, &config).unwrap_err();
         assert!(e.to_string().contains("shape"), "{e}");
-        assert!(matches!(store.load("nope"), Err(StoreError::NotFound { .. })));
+        assert!(matches!(
+            store.load("nope"),
+            Err(StoreError::NotFound { .. })
+        ));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -10,8 +10,8 @@ use scoopnet_planner::{CemConfig, Scorer, plan};
 use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
-use scoopnet_goals::paper_pile as default_pile;
 use crate::sim_report::noise_floor;
+use scoopnet_goals::paper_pile as default_pile;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {

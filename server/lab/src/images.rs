@@ -3,8 +3,8 @@
 
 use std::path::Path;
 
-use scoopnet_models::ActionMap;
 use scoopnet_goals::files::write_png;
+use scoopnet_models::ActionMap;
 use scoopnet_world::{DepthFrame, HeightMap};
 
 /// The colour maps of the browser's canvases, compiled in from the `app` crate's own source

@@ -160,7 +160,6 @@ mod tests {
         }
         fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
             self.calls.fetch_add(1, Ordering::Relaxed);
-            std::thread::sleep(Duration::from_millis(5));
             requests
                 .iter()
                 .map(|(s, a)| self.inner.predict(s, a))
@@ -173,14 +172,18 @@ mod tests {
         let config = SimConfig::default();
         let bounds = ActionBounds::for_tray(&config.tray);
         let heuristic = Heuristic::new(&config);
-        let batched = BatchedDynamics::new(
+        let threads = 7;
+        let mut batched = BatchedDynamics::new(
             Counting {
                 inner: heuristic.clone(),
                 calls: AtomicUsize::new(0),
             },
-            7,
+            threads,
         );
-        let threads = 7;
+        // No timing: a batch runs when all seven requests are queued (the linger only bounds
+        // a broken test). Each thread waits for its answer before its next request, so the
+        // rounds go in lockstep: one batch of seven per round.
+        batched.linger = Duration::from_secs(60);
         let rounds = 4;
         std::thread::scope(|scope| {
             for t in 0..threads {
@@ -202,8 +205,9 @@ mod tests {
             stats.batches as usize,
             batched.inner().calls.load(Ordering::Relaxed)
         );
-        assert!(
-            stats.batches < stats.requests && stats.largest > 1,
+        assert_eq!(
+            (stats.batches, stats.largest),
+            (rounds as u64, threads),
             "requests were merged: {stats:?}"
         );
     }

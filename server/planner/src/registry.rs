@@ -227,10 +227,14 @@ impl ModelRegistry {
     /// The heuristic, the oracle (seeded with `seed`) and the random policy: what a server
     /// has without any weights.
     pub fn without_nets(config: &SimConfig, seed: u64) -> Self {
-        let models = [ModelChoice::Heuristic, ModelChoice::Oracle, ModelChoice::Random]
-            .into_iter()
-            .map(|m| (m, m.load(config, seed, None).expect("needs no weights")))
-            .collect();
+        let models = [
+            ModelChoice::Heuristic,
+            ModelChoice::Oracle,
+            ModelChoice::Random,
+        ]
+        .into_iter()
+        .map(|m| (m, m.load(config, seed, None).expect("needs no weights")))
+        .collect();
         Self {
             models,
             missing: Vec::new(),
@@ -275,7 +279,10 @@ impl ModelRegistry {
 
     /// Every loaded model's name, in [`ModelChoice::ALL`]'s order.
     pub fn names(&self) -> Vec<String> {
-        self.models.iter().map(|(m, _)| m.name().to_owned()).collect()
+        self.models
+            .iter()
+            .map(|(m, _)| m.name().to_owned())
+            .collect()
     }
 
     /// The loaded dynamics models.

@@ -265,7 +265,10 @@ mod tests {
 
     #[test]
     fn the_wire_defaults_are_the_engine_defaults() {
-        assert_eq!(cem_config(&wire::CemSettings::default()), CemConfig::default());
+        assert_eq!(
+            cem_config(&wire::CemSettings::default()),
+            CemConfig::default()
+        );
         // Both serialise alike, so stored runs and wire runs read each other.
         assert_eq!(
             serde_json::to_value(wire::CemSettings::default()).unwrap(),
@@ -297,7 +300,12 @@ mod tests {
             sigma_cm: 6.0,
             volume_cm3: 1e9,
         });
-        assert!(goal_map(too_much, &config).unwrap_err().field.contains("volume"));
+        assert!(
+            goal_map(too_much, &config)
+                .unwrap_err()
+                .field
+                .contains("volume")
+        );
     }
 
     #[test]

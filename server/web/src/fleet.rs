@@ -80,7 +80,10 @@ impl Fleet {
     }
 
     pub fn numbers(&self) -> Vec<u8> {
-        self.cells.iter().map(|c| wire_cell(c.handle.cell())).collect()
+        self.cells
+            .iter()
+            .map(|c| wire_cell(c.handle.cell()))
+            .collect()
     }
 
     /// Stops every cell (runs aborted, recordings finished). Blocking.

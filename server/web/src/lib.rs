@@ -207,7 +207,10 @@ pub fn router(state: WebState) -> Router {
         .nest("/api", api)
         .route(WS_PATH, get(ws_upgrade))
         .route("/healthz", get(|| async { "ok" }))
-        .route("/assets/fonts/LibreBaskerville-Bold.ttf", get(api::goals::font))
+        .route(
+            "/assets/fonts/LibreBaskerville-Bold.ttf",
+            get(api::goals::font),
+        )
         .leptos_routes(&state, routes, move || app::shell(options.clone()))
         .fallback(leptos_axum::file_and_error_handler::<WebState, _>(
             app::shell,

@@ -100,6 +100,9 @@ mod tests {
         other.advance(Duration::from_millis(250));
         assert_eq!(clock.now() - t0, Duration::from_millis(250));
         assert_eq!(clock.unix_us() - u0, 250_000);
-        assert!(unix_ms() > 1_700_000_000_000, "the system clock is past 2023");
+        assert!(
+            unix_ms() > 1_700_000_000_000,
+            "the system clock is past 2023"
+        );
     }
 }

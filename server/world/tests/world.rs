@@ -235,10 +235,16 @@ fn seeded_rollout_snapshot() {
     let got = lines.join("\n") + "\n";
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("tests/snapshots/rollout_seed2024.txt");
-    if std::env::var_os("UPDATE_SNAPSHOTS").is_some() || !path.exists() {
+    if std::env::var_os("UPDATE_SNAPSHOTS").is_some() {
         std::fs::write(&path, &got).unwrap();
     }
-    let expected = std::fs::read_to_string(&path).unwrap();
+    let expected = std::fs::read_to_string(&path).unwrap_or_else(|e| {
+        panic!(
+            "the pinned rollout {} is missing ({e}): a missing snapshot is a failure, not a \
+             new baseline; regenerate it deliberately with UPDATE_SNAPSHOTS=1",
+            path.display()
+        )
+    });
     assert_eq!(
         got, expected,
         "the seeded rollout changed; see the test's doc comment"

@@ -87,9 +87,15 @@ pub struct CellHandle {
 impl CellHandle {
     /// Starts cell `cell` from `source`, planning with the shared models and carrying out runs
     /// of the shared run book.
-    pub fn spawn(cell: CellId, source: CellSource, shared: Shared, options: RuntimeOptions) -> Self {
+    pub fn spawn(
+        cell: CellId,
+        source: CellSource,
+        shared: Shared,
+        options: RuntimeOptions,
+    ) -> Self {
         let (commands, inbox) = mpsc::channel();
-        let (supervisor, live, snapshot) = Supervisor::new(cell, source.clone(), shared, options, inbox);
+        let (supervisor, live, snapshot) =
+            Supervisor::new(cell, source.clone(), shared, options, inbox);
         let thread = std::thread::Builder::new()
             .name(format!("cell{cell}"))
             .spawn(move || supervisor.run())

@@ -319,30 +319,4 @@ pub fn recordings_in(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn depth_previews_subsample_to_the_width_limit() {
-        let frame = DepthFrame {
-            timestamp_ns: 0,
-            width_px: 640,
-            height_px: 480,
-            depth_mm: (0..640 * 480).map(|k| (k % 640) as u16).collect(),
-        };
-        let preview = DepthPreview::of(&frame, 160);
-        assert_eq!((preview.width, preview.height), (160, 120));
-        assert_eq!(preview.mm.len(), 160 * 120);
-        // Every 4th column of every 4th row.
-        assert_eq!(&preview.mm[..3], &[0, 4, 8]);
-        assert_eq!(preview.mm[160], 0);
-        let odd = DepthFrame {
-            width_px: 5,
-            height_px: 3,
-            depth_mm: vec![1; 15],
-            ..frame
-        };
-        let small = DepthPreview::of(&odd, 2);
-        assert_eq!((small.width, small.height), (2, 1));
-    }
-}
+mod tests;

@@ -504,7 +504,10 @@ impl<'s> Worker<'s> {
     /// Takes a finished plan if one is waiting (or arrives within `wait`).
     pub(super) fn poll_planner(&mut self, wait: Option<Duration>) -> Result<(), Exit> {
         let received = match wait {
-            None => self.results.try_recv().map_err(|e| e == TryRecvError::Disconnected),
+            None => self
+                .results
+                .try_recv()
+                .map_err(|e| e == TryRecvError::Disconnected),
             Some(wait) => self
                 .results
                 .recv_timeout(wait)

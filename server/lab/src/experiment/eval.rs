@@ -146,10 +146,8 @@ pub fn multistep(
                 }
             }
             for (k, e) in errors.iter().enumerate().filter(|(_, e)| !e.is_empty()) {
-                let (mean_mm, std_mm) = (
-                    super::stats::mean(e.iter().copied()),
-                    super::stats::std(e),
-                );
+                let (mean_mm, std_mm) =
+                    (super::stats::mean(e.iter().copied()), super::stats::std(e));
                 rows.push(MultiStepRow {
                     model: name.to_string(),
                     steps: k + 1,

@@ -19,19 +19,19 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context as _;
-use scoopnet_models::nets::NetKind;
 use scoopnet_goals::{GlyphSpec, LIBRE_BASKERVILLE_BOLD, glyph_goal};
+use scoopnet_models::nets::NetKind;
 use scoopnet_recording::Dataset;
 use scoopnet_world::SimConfig;
 use serde::{Deserialize, Serialize};
 
 pub use eval::{EvalSpec, MultiStepRow, Task, TaskRun, Weights};
-pub use report::EvalResults;
 pub use profile::{Profile, ProfileName};
+pub use report::EvalResults;
 
+use crate::train::TrainConfig;
 use scoopnet_goals::paper_pile as default_pile;
 use scoopnet_planner::ModelChoice;
-use crate::train::TrainConfig;
 
 /// Progress reporting for the long stages: `(stage, done, total)`.
 pub type Progress<'a> = &'a (dyn Fn(&str, u64, u64) + Sync);

@@ -8,8 +8,8 @@ use scoopnet_world::SimConfig;
 use serde::{Deserialize, Serialize};
 
 use super::eval::{EvalSpec, MultiStepRow, Task, TaskRun};
-use super::stats::{mean, std};
 use super::plot::{Chart, Series, model_colour};
+use super::stats::{mean, std};
 
 /// One model's result on one task, over its runs.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -19,7 +19,14 @@ fn the_shipped_weights_load_by_default_and_say_where_they_came_from() {
     assert!(hosted.missing().is_empty(), "{:?}", hosted.missing());
     assert_eq!(
         hosted.names(),
-        ["heuristic", "single", "scoop-dump", "value", "oracle", "random"]
+        [
+            "heuristic",
+            "single",
+            "scoop-dump",
+            "value",
+            "oracle",
+            "random"
+        ]
     );
     let provenance: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(models_dir().join("provenance.json")).unwrap(),

@@ -89,4 +89,3 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
     );
     print_report(&report, args.json)
 }
-

@@ -180,4 +180,3 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     println!("{}", std::fs::read_to_string(args.out.join("report.md"))?);
     Ok(())
 }
-

@@ -53,4 +53,3 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
     }
     print_report(&report?, args.json)
 }
-

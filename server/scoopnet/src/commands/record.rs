@@ -141,4 +141,3 @@ pub fn run(command: RecordCommand) -> anyhow::Result<()> {
         }
     }
 }
-

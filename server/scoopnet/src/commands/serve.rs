@@ -141,4 +141,3 @@ async fn shutdown_signal() {
         _ = terminate => {}
     }
 }
-

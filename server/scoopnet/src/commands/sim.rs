@@ -96,4 +96,3 @@ pub fn run(command: SimCommand) -> anyhow::Result<()> {
         }
     }
 }
-

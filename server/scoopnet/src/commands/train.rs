@@ -85,4 +85,3 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     bar.finish_and_clear();
     print_report(&report, args.json)
 }
-

@@ -45,4 +45,3 @@ pub fn run(file: &std::path::Path, command: UsersCommand) -> anyhow::Result<()> 
     }
     Ok(())
 }
-

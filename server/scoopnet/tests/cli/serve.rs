@@ -62,10 +62,59 @@ fn sigterm_stops_the_server_cleanly_and_finishes_every_recording() {
         .build()
         .unwrap();
     let health = runtime
-        .block_on(scoopnet_web::client::http(addr, "GET", "/healthz", &[], None))
+        .block_on(scoopnet_web::client::http(
+            addr,
+            "GET",
+            "/healthz",
+            &[],
+            None,
+        ))
         .unwrap();
     assert_eq!((health.status, health.text().as_str()), (200, "ok"));
-    std::thread::sleep(Duration::from_millis(1500));
+    // Wait until both cells have streamed a frame (and so recorded their first depth frame),
+    // as the operator the first start created sees them.
+    let password = first_start
+        .unwrap()
+        .split("with password ")
+        .nth(1)
+        .and_then(|rest| rest.split_whitespace().next())
+        .expect("the first password in the log")
+        .to_owned();
+    runtime.block_on(async {
+        use futures_util::{SinkExt, StreamExt};
+        let cookie = scoopnet_web::client::login(addr, "operator", &password)
+            .await
+            .unwrap();
+        let origin = format!("http://{addr}");
+        let mut socket = scoopnet_web::client::websocket(addr, Some(&cookie), Some(&origin))
+            .await
+            .unwrap();
+        let subscribe = app::wire::ClientMessage::Subscribe {
+            cells: vec![1, 2],
+            depth: Vec::new(),
+        };
+        socket
+            .send(tokio_tungstenite::tungstenite::Message::Text(
+                subscribe.to_json().into(),
+            ))
+            .await
+            .unwrap();
+        let mut streamed = [false; 2];
+        let frames = async {
+            while streamed != [true; 2] {
+                let message = socket.next().await.expect("socket open").unwrap();
+                if let tokio_tungstenite::tungstenite::Message::Binary(bytes) = message
+                    && let Ok(frame) = app::wire::GridFrame::decode(&bytes)
+                    && frame.kind == app::wire::GridKind::HeightMap
+                {
+                    streamed[usize::from(frame.cell) - 1] = true;
+                }
+            }
+        };
+        tokio::time::timeout(Duration::from_secs(30), frames)
+            .await
+            .expect("both cells stream within 30 s");
+    });
 
     let pid = child.id().to_string();
     assert!(

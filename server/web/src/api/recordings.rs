@@ -65,18 +65,31 @@ fn safe_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
 }
 
-pub async fn download(
-    _: Viewer,
-    State(state): State<WebState>,
-    Path(name): Path<String>,
-) -> Result<Response, ApiFailure> {
-    if !safe_name(&name) {
+/// The file of recording `name`: a 422 for a name that is not a plain `*.mcap` file name, a
+/// 404 for one that is not there.
+fn recording_path(state: &WebState, name: &str) -> Result<std::path::PathBuf, ApiFailure> {
+    if !safe_name(name) {
         return Err(ApiFailure::invalid(
             "name",
             format!("{name:?} is not a recording name"),
         ));
     }
-    let path = state.recordings_dir().join(&name);
+    let path = state.recordings_dir().join(name);
+    if !path.is_file() {
+        return Err(ApiFailure::not_found(
+            "name",
+            format!("no recording {name}"),
+        ));
+    }
+    Ok(path)
+}
+
+pub async fn download(
+    _: Viewer,
+    State(state): State<WebState>,
+    Path(name): Path<String>,
+) -> Result<Response, ApiFailure> {
+    let path = recording_path(&state, &name)?;
     let file = tokio::fs::File::open(&path)
         .await
         .map_err(|_| ApiFailure::not_found("name", format!("no recording {name}")))?;
@@ -103,19 +116,7 @@ pub async fn recording_heightmaps(
     State(state): State<WebState>,
     Path(name): Path<String>,
 ) -> Result<Response, ApiFailure> {
-    if !safe_name(&name) {
-        return Err(ApiFailure::invalid(
-            "name",
-            format!("{name:?} is not a recording name"),
-        ));
-    }
-    let path = state.recordings_dir().join(&name);
-    if !path.is_file() {
-        return Err(ApiFailure::not_found(
-            "name",
-            format!("no recording {name}"),
-        ));
-    }
+    let path = recording_path(&state, &name)?;
     let bytes = tokio::task::spawn_blocking(move || heightmap_frames(&path))
         .await
         .map_err(|e| ApiFailure::internal(e.to_string()))?

@@ -23,7 +23,10 @@ pub async fn runs(_: Viewer, State(state): State<WebState>) -> Json<Vec<RunInfo>
 }
 
 fn run_of(state: &WebState, id: u64) -> Result<scoopnet_cells::RunRecord, ApiFailure> {
-    state.runs.get(id).ok_or_else(|| RunError::NotFound(id).into())
+    state
+        .runs
+        .get(id)
+        .ok_or_else(|| RunError::NotFound(id).into())
 }
 
 pub async fn run(

@@ -1,0 +1,314 @@
+//! The worker without HTTP or threads of its own: a scripted cell and a manual clock, commands
+//! in, frames, snapshots, run-book records and the cell's actions out.
+
+use std::path::PathBuf;
+use std::sync::mpsc::{self, Sender};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use scoopnet_planner::{CemConfig, ModelRegistry};
+use scoopnet_world::clock::ManualClock;
+use scoopnet_world::{
+    CameraCalibration, Cell, CellError, CellId, DepthFrame, Executed, ScoopDump, SimConfig,
+    Simulator, TrayConfig,
+};
+use tokio::sync::{oneshot, watch};
+
+use super::handle::Command;
+use super::supervisor::Supervisor;
+use super::worker::Worker;
+use super::*;
+use crate::runs::{RunBook, RunPlan, RunState};
+use crate::status::CellStatus;
+
+/// A simulated tray that logs every action it is asked to execute.
+struct ScriptedCell {
+    sim: Simulator,
+    executed: Arc<Mutex<Vec<ScoopDump>>>,
+}
+
+impl Cell for ScriptedCell {
+    fn calibration(&self) -> CameraCalibration {
+        self.sim.calibration()
+    }
+
+    fn tray_config(&self) -> TrayConfig {
+        self.sim.tray_config()
+    }
+
+    fn execute(&mut self, action: &ScoopDump) -> Result<Executed, CellError> {
+        self.executed.lock().unwrap().push(*action);
+        self.sim.execute(action)
+    }
+
+    fn depth_frame(&mut self) -> Result<DepthFrame, CellError> {
+        self.sim.depth_frame()
+    }
+
+    fn reset_episode(&mut self) -> Result<(), CellError> {
+        self.sim.reset_episode()
+    }
+}
+
+struct Rig {
+    supervisor: Supervisor,
+    _inbox: Sender<Command>,
+    live: watch::Receiver<Option<Arc<LiveFrame>>>,
+    snapshot: watch::Receiver<Arc<CellSnapshot>>,
+    clock: ManualClock,
+    executed: Arc<Mutex<Vec<ScoopDump>>>,
+    runs: Arc<RunBook>,
+    config: SimConfig,
+    dir: PathBuf,
+}
+
+fn rig(name: &str) -> Rig {
+    let dir = std::env::temp_dir().join(format!("scoopnet-worker-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let config = SimConfig::from_toml_file(
+        &PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../../tests/fixtures/half-res-camera.toml"),
+    )
+    .unwrap();
+    let executed = Arc::new(Mutex::new(Vec::new()));
+    let (log, sim_config) = (executed.clone(), config.clone());
+    let source = CellSource::Driver {
+        label: "scripted".into(),
+        config: Box::new(config.clone()),
+        open: Arc::new(move || {
+            Ok(Box::new(ScriptedCell {
+                sim: Simulator::new(sim_config.clone(), 3),
+                executed: log.clone(),
+            }) as Box<dyn Cell>)
+        }),
+    };
+    let runs = Arc::new(RunBook::open(&dir.join("runs")).unwrap());
+    let shared = Shared {
+        models: Arc::new(ModelRegistry::without_nets(&config, 1)),
+        runs: runs.clone(),
+    };
+    let clock = ManualClock::at(1_765_584_000_000_000);
+    let options = RuntimeOptions {
+        recordings_dir: dir.clone(),
+        frames_per_estimate: 1,
+        clock: Arc::new(clock.clone()),
+        ..RuntimeOptions::default()
+    };
+    let (inbox, commands) = mpsc::channel();
+    let (supervisor, live, snapshot) =
+        Supervisor::new(CellId(1), source, shared, options, commands);
+    Rig {
+        supervisor,
+        _inbox: inbox,
+        live,
+        snapshot,
+        clock,
+        executed,
+        runs,
+        config,
+        dir,
+    }
+}
+
+/// Sends a command straight to the worker and takes its answer.
+fn ask<T>(
+    worker: &mut Worker<'_>,
+    make: impl FnOnce(oneshot::Sender<Result<T, CommandError>>) -> Command,
+) -> Result<T, CommandError> {
+    let (reply, mut answer) = oneshot::channel();
+    assert!(
+        worker.handle(make(reply)).is_ok(),
+        "the worker keeps running"
+    );
+    answer.try_recv().expect("answered at once")
+}
+
+fn set_pile_goal(worker: &mut Worker<'_>, config: &SimConfig) {
+    let goal = scoopnet_goals::paper_pile(config);
+    ask(worker, |reply| Command::SetGoal {
+        goal,
+        by: "ada".into(),
+        reply,
+    })
+    .unwrap();
+}
+
+fn propose(runs: &RunBook, actions: u32) -> u64 {
+    let plan = RunPlan {
+        cell: CellId(1),
+        goal_label: "the cell's goal".into(),
+        goal: None,
+        model: "heuristic".into(),
+        actions,
+        cem: CemConfig {
+            candidates: 8,
+            elites: 2,
+            iterations: 1,
+            ..CemConfig::default()
+        },
+        seed: 4,
+    };
+    runs.propose(plan, "ada").unwrap().id
+}
+
+/// One frame, then (if a plan was asked for) its answer, acted on.
+fn step(worker: &mut Worker<'_>, clock: &ManualClock) {
+    clock.advance(Duration::from_millis(34));
+    assert!(worker.frame().is_ok());
+    assert!(worker.poll_planner(Some(Duration::from_secs(30))).is_ok());
+}
+
+#[test]
+fn frames_carry_the_manual_clocks_time_and_the_live_error_refreshes_on_its_schedule() {
+    let mut rig = rig("frames");
+    let (clock, config) = (rig.clock.clone(), rig.config.clone());
+    let mut worker = Worker::start(&mut rig.supervisor, 0).unwrap();
+    assert!(worker.frame().is_ok());
+    let first = rig.live.borrow().clone().expect("a frame");
+    assert_eq!((first.seq, first.captured_unix_us), (1, clock.unix_us()));
+    clock.advance(Duration::from_secs(1));
+    assert!(worker.frame().is_ok());
+    let second = rig.live.borrow().clone().unwrap();
+    assert_eq!(second.seq, 2);
+    assert_eq!(second.captured_unix_us - first.captured_unix_us, 1_000_000);
+
+    set_pile_goal(&mut worker, &config);
+    let set_at = rig.snapshot.borrow().error_mm;
+    // Within the refresh period the live error stays; past it, the next frame refreshes it.
+    clock.advance(Duration::from_millis(100));
+    assert!(worker.frame().is_ok());
+    assert_eq!(rig.snapshot.borrow().error_mm, set_at);
+    clock.advance(Duration::from_millis(500));
+    assert!(worker.frame().is_ok());
+    assert!(rig.snapshot.borrow().error_mm.is_some());
+    assert_eq!(rig.snapshot.borrow().goal_seq, 1);
+    worker.finish(None);
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+#[test]
+fn an_approved_run_acts_once_per_planned_step_and_pausing_stops_it_between_frames() {
+    let mut rig = rig("run");
+    let (clock, config, runs) = (rig.clock.clone(), rig.config.clone(), rig.runs.clone());
+    let mut worker = Worker::start(&mut rig.supervisor, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    let id = propose(&runs, 3);
+    runs.approve(id, "bob").unwrap();
+    ask(&mut worker, |reply| Command::StartRun { id, reply }).unwrap();
+    assert_eq!(runs.get(id).unwrap().state, RunState::Running);
+    step(&mut worker, &clock);
+    assert_eq!(rig.executed.lock().unwrap().len(), 1);
+    assert_eq!(runs.get(id).unwrap().done, 1);
+
+    ask(&mut worker, |reply| Command::Control {
+        control: Control::Pause,
+        by: "ada".into(),
+        reply,
+    })
+    .unwrap();
+    assert_eq!(runs.get(id).unwrap().state, RunState::Paused);
+    for _ in 0..20 {
+        clock.advance(Duration::from_millis(34));
+        assert!(worker.frame().is_ok());
+        assert!(worker.poll_planner(Some(Duration::from_millis(5))).is_ok());
+    }
+    assert_eq!(
+        rig.executed.lock().unwrap().len(),
+        1,
+        "no action while paused"
+    );
+
+    ask(&mut worker, |reply| Command::Control {
+        control: Control::Resume,
+        by: "ada".into(),
+        reply,
+    })
+    .unwrap();
+    step(&mut worker, &clock);
+    step(&mut worker, &clock);
+    let record = runs.get(id).unwrap();
+    assert_eq!((record.state, record.done), (RunState::Finished, 3));
+    assert_eq!(record.errors_mm.len(), 3);
+    assert!(record.final_metrics.is_some());
+    assert_eq!(rig.executed.lock().unwrap().len(), 3);
+    let snapshot = rig.snapshot.borrow().clone();
+    assert_eq!(snapshot.status, CellStatus::Idle);
+    assert_eq!(
+        snapshot.run.as_ref().map(|r| r.state),
+        Some(RunState::Finished)
+    );
+    assert_eq!(snapshot.actions, 3);
+    worker.finish(None);
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+#[test]
+fn a_run_stopped_before_it_started_is_refused_by_the_cell_and_never_acts() {
+    let mut rig = rig("stopped");
+    let (clock, config, runs) = (rig.clock.clone(), rig.config.clone(), rig.runs.clone());
+    let mut worker = Worker::start(&mut rig.supervisor, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    let id = propose(&runs, 3);
+    runs.approve(id, "bob").unwrap();
+    runs.stop_unstarted(id, "ada").unwrap();
+    let refused = ask(&mut worker, |reply| Command::StartRun { id, reply });
+    assert!(matches!(refused, Err(CommandError::Run(_))), "{refused:?}");
+    let withdrawn = propose(&runs, 3);
+    runs.withdraw(withdrawn, "ada").unwrap();
+    assert!(
+        ask(&mut worker, |reply| Command::StartRun {
+            id: withdrawn,
+            reply
+        })
+        .is_err()
+    );
+    for _ in 0..10 {
+        step(&mut worker, &clock);
+    }
+    assert!(rig.executed.lock().unwrap().is_empty());
+    assert_eq!(rig.snapshot.borrow().status, CellStatus::Idle);
+    assert_eq!(runs.get(id).unwrap().state, RunState::Aborted);
+    worker.finish(None);
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+#[test]
+fn shutting_down_aborts_a_live_run_in_the_book() {
+    let mut rig = rig("shutdown");
+    let (clock, config, runs) = (rig.clock.clone(), rig.config.clone(), rig.runs.clone());
+    let mut worker = Worker::start(&mut rig.supervisor, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    let id = propose(&runs, 100);
+    runs.approve(id, "bob").unwrap();
+    ask(&mut worker, |reply| Command::StartRun { id, reply }).unwrap();
+    step(&mut worker, &clock);
+    worker.finish(None);
+    let record = runs.get(id).unwrap();
+    assert_eq!(record.state, RunState::Aborted);
+    assert!(record.message.unwrap().contains("server"));
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+#[test]
+fn depth_previews_subsample_to_the_width_limit() {
+    let frame = DepthFrame {
+        timestamp_ns: 0,
+        width_px: 640,
+        height_px: 480,
+        depth_mm: (0..640 * 480).map(|k| (k % 640) as u16).collect(),
+    };
+    let preview = DepthPreview::of(&frame, 160);
+    assert_eq!((preview.width, preview.height), (160, 120));
+    assert_eq!(preview.mm.len(), 160 * 120);
+    // Every 4th column of every 4th row.
+    assert_eq!(&preview.mm[..3], &[0, 4, 8]);
+    assert_eq!(preview.mm[160], 0);
+    let odd = DepthFrame {
+        width_px: 5,
+        height_px: 3,
+        depth_mm: vec![1; 15],
+        ..frame
+    };
+    let small = DepthPreview::of(&odd, 2);
+    assert_eq!((small.width, small.height), (2, 1));
+}
