@@ -7,7 +7,7 @@ use scoopnet_perception::Perceiver;
 use scoopnet_recording::{
     CellMessage, Dataset, Pacing, RecordingReader, ReplayCell, Topic, inspect,
 };
-use scoopnet_world::{Cell, CellError, DepthFrame};
+use scoopnet_world::{Cell, CellError, CellId, DepthFrame};
 
 fn fixture() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("fixtures/cell1-sim-seed7.mcap")
@@ -49,8 +49,8 @@ fn replayed_depth_frames_reproduce_the_recorded_state_estimates() {
     for raw in RecordingReader::open(&path).unwrap() {
         let raw = raw.unwrap();
         match raw.topic() {
-            Some((1, Topic::Depth)) => frames_before += 1,
-            Some((1, Topic::HeightMap)) => match raw.decode(&path).unwrap().1 {
+            Some((CellId(1), Topic::Depth)) => frames_before += 1,
+            Some((CellId(1), Topic::HeightMap)) => match raw.decode(&path).unwrap().1 {
                 CellMessage::HeightMap(map) => recorded.push((frames_before, map)),
                 _ => unreachable!(),
             },

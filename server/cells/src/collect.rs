@@ -14,7 +14,7 @@ use scoopnet_goals::{PileSpec, pile_goal};
 use scoopnet_models::Dynamics;
 use scoopnet_planner::{CemConfig, Scorer, plan};
 use scoopnet_recording::{Recorder, RecorderOptions};
-use scoopnet_world::{ActionBounds, Half, SimConfig, SimRng, Simulator, TrayGrid};
+use scoopnet_world::{ActionBounds, CellId, Half, SimConfig, SimRng, Simulator, TrayGrid};
 
 use crate::{CellSessionError, RecordedCell, SessionOptions};
 
@@ -59,7 +59,7 @@ pub struct CollectReport {
 }
 
 /// `out/cellN/episode-NNNN.mcap`.
-pub fn episode_path(out_dir: &Path, cell: u32, episode: u32) -> PathBuf {
+pub fn episode_path(out_dir: &Path, cell: CellId, episode: u32) -> PathBuf {
     out_dir
         .join(format!("cell{cell}"))
         .join(format!("episode-{episode:04}.mcap"))
@@ -92,8 +92,8 @@ pub fn random_pile(config: &SimConfig, half: Half, rng: &mut SimRng) -> PileSpec
     }
 }
 
-fn seed_for(seed: u64, cell: u32, group: u32) -> u64 {
-    let mut rng = SimRng::seed_from_u64(seed ^ (u64::from(cell) << 32) ^ u64::from(group));
+fn seed_for(seed: u64, cell: CellId, group: u32) -> u64 {
+    let mut rng = SimRng::seed_from_u64(seed ^ (u64::from(cell.0) << 32) ^ u64::from(group));
     rng.next_u64()
 }
 
@@ -110,10 +110,11 @@ pub fn collect(
     assert!(!models.is_empty(), "collect needs at least one model");
     let done = AtomicU64::new(0);
     let results: Vec<Result<CellResult, CellSessionError>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (1..=spec.cells)
+        let handles: Vec<_> = (0..spec.cells as usize)
+            .map_while(CellId::nth)
             .map(|cell| {
                 let done = &done;
-                let model = models[(cell as usize - 1) % models.len()];
+                let model = models[cell.index().expect("numbered from 1") % models.len()];
                 scope.spawn(move || {
                     collect_cell(config, spec, cell, model, &|n| {
                         progress(done.fetch_add(n, Ordering::Relaxed) + n)
@@ -153,7 +154,7 @@ struct CellResult {
 fn collect_cell(
     config: &SimConfig,
     spec: &CollectSpec,
-    cell: u32,
+    cell: CellId,
     model: &dyn Dynamics,
     progress: &dyn Fn(u64),
 ) -> Result<CellResult, CellSessionError> {

@@ -8,7 +8,7 @@ use scoopnet_cells::{CollectSpec, SessionOptions, collect};
 use scoopnet_models::Heuristic;
 use scoopnet_planner::CemConfig;
 use scoopnet_recording::{Dataset, inspect};
-use scoopnet_world::SimConfig;
+use scoopnet_world::{CellId, SimConfig};
 
 fn spec(out: PathBuf) -> CollectSpec {
     CollectSpec {
@@ -45,7 +45,7 @@ fn collection_writes_one_file_per_episode_and_resumes_exactly() {
     assert_eq!(first.actions, 8);
     for cell in 1..=2 {
         for episode in 0..2 {
-            let path = episode_path(&out, cell, episode);
+            let path = episode_path(&out, CellId(cell), episode);
             let summary = inspect(&path).unwrap();
             assert!(summary.complete, "{}", path.display());
             assert_eq!(summary.episodes.len(), 1);
@@ -63,7 +63,7 @@ fn collection_writes_one_file_per_episode_and_resumes_exactly() {
     assert!((left(&goals[0]) > 0.0) != (left(&goals[1]) > 0.0));
 
     // An interruption: cell 2's second episode never finished, and a partial file is left.
-    let lost = episode_path(&out, 2, 1);
+    let lost = episode_path(&out, CellId(2), 1);
     let before = std::fs::read(&lost).unwrap();
     std::fs::remove_file(&lost).unwrap();
     let mut partial = lost.as_os_str().to_owned();

@@ -8,7 +8,7 @@ use scoopnet_cells::{RecordedCell, SessionOptions};
 use scoopnet_models::{Dynamics, Heuristic};
 use scoopnet_planner::{CemConfig, Scorer, plan};
 use scoopnet_recording::{CellMessage, Recorder, RecorderOptions, RecordingReader};
-use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
+use scoopnet_world::{ActionBounds, CellId, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
 use scoopnet_goals::paper_pile as default_pile;
@@ -43,7 +43,7 @@ pub fn record_sim(
     mut progress: impl FnMut(usize),
 ) -> anyhow::Result<RecordSimReport> {
     let simulator = Simulator::new(config.clone(), spec.seed);
-    let recorder = Recorder::create(&spec.out, 1, &config.tray, spec.recorder.clone())?;
+    let recorder = Recorder::create(&spec.out, CellId(1), &config.tray, spec.recorder.clone())?;
     let mut cell = RecordedCell::new(simulator, recorder, spec.session.clone())?;
     let heuristic = Heuristic::new(config);
     let bounds = ActionBounds::for_tray(&config.tray);

@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use scoopnet_world::{HeightMap, ScoopDump, SimRng};
+use scoopnet_world::{CellId, HeightMap, ScoopDump, SimRng};
 
 use crate::RecordingError;
 use crate::messages::{CellMessage, Topic};
@@ -31,7 +31,7 @@ pub struct DatasetTransition {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Episode {
     pub source: PathBuf,
-    pub cell: u32,
+    pub cell: CellId,
     pub episode: u32,
     /// The first state estimate of the episode (for pre-training on the heuristic).
     pub initial: Option<HeightMap>,
@@ -71,8 +71,8 @@ impl Dataset {
 
     fn add_file(&mut self, path: &Path) -> Result<(), RecordingError> {
         let mut reader = RecordingReader::open(path)?;
-        let mut cells: BTreeMap<u32, CellState> = BTreeMap::new();
-        let mut episodes: BTreeMap<(u32, u32), Episode> = BTreeMap::new();
+        let mut cells: BTreeMap<CellId, CellState> = BTreeMap::new();
+        let mut episodes: BTreeMap<(CellId, u32), Episode> = BTreeMap::new();
         let mut order = Vec::new();
         for raw in &mut reader {
             let raw = raw?;

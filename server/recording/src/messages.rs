@@ -9,7 +9,7 @@ use foxglove::messages::{
     Quaternion, RawImage, Timestamp, Vector2, Vector3, packed_element_field::NumericType,
 };
 use prost::Message as _;
-use scoopnet_world::{CameraCalibration, DepthFrame, HeightMap, ScoopDump};
+use scoopnet_world::{CameraCalibration, CellId, DepthFrame, HeightMap, ScoopDump};
 use serde::{Deserialize, Serialize};
 
 /// The topics of cell `n` (numbered from 1).
@@ -38,7 +38,7 @@ pub enum Topic {
 }
 
 impl Topic {
-    pub fn name(&self, cell: u32) -> String {
+    pub fn name(&self, cell: CellId) -> String {
         let suffix = match self {
             Topic::Depth => "depth".to_owned(),
             Topic::CameraInfo => "camera_info".to_owned(),
@@ -54,10 +54,10 @@ impl Topic {
     }
 
     /// Parses `/cellN/...` into the cell number and the topic; `None` for a foreign topic.
-    pub fn parse(topic: &str) -> Option<(u32, Topic)> {
+    pub fn parse(topic: &str) -> Option<(CellId, Topic)> {
         let rest = topic.strip_prefix("/cell")?;
         let (cell, suffix) = rest.split_once('/')?;
-        let cell = cell.parse().ok()?;
+        let cell = CellId(cell.parse().ok()?);
         let topic = match suffix {
             "depth" => Topic::Depth,
             "camera_info" => Topic::CameraInfo,
@@ -267,16 +267,16 @@ pub fn timestamp(ns: u64) -> Option<Timestamp> {
     ))
 }
 
-pub fn tray_frame(cell: u32) -> String {
+pub fn tray_frame(cell: CellId) -> String {
     format!("cell{cell}/tray")
 }
 
-pub fn camera_frame(cell: u32) -> String {
+pub fn camera_frame(cell: CellId) -> String {
     format!("cell{cell}/camera")
 }
 
 /// `/cellN/depth`.
-pub fn encode_depth(cell: u32, frame: &DepthFrame, log_time_ns: u64) -> Vec<u8> {
+pub fn encode_depth(cell: CellId, frame: &DepthFrame, log_time_ns: u64) -> Vec<u8> {
     let mut data = Vec::with_capacity(frame.depth_mm.len() * 2);
     for d in &frame.depth_mm {
         data.extend_from_slice(&d.to_le_bytes());
@@ -331,7 +331,7 @@ pub fn decode_depth(bytes: &[u8], timestamp_ns: u64) -> Result<DepthFrame, Decod
 }
 
 /// `/cellN/camera_info` (no distortion: the simulated camera is an ideal pinhole).
-pub fn encode_camera_info(cell: u32, c: &CameraCalibration, log_time_ns: u64) -> Vec<u8> {
+pub fn encode_camera_info(cell: CellId, c: &CameraCalibration, log_time_ns: u64) -> Vec<u8> {
     FoxCalibration {
         timestamp: timestamp(log_time_ns),
         frame_id: camera_frame(cell),
@@ -424,7 +424,11 @@ fn rotation(q: &Quaternion) -> [[f64; 3]; 3] {
 }
 
 /// `/cellN/tf`: the camera frame in the tray frame, metres.
-pub fn encode_tf(cell: u32, tray_from_camera: &scoopnet_world::Pose, log_time_ns: u64) -> Vec<u8> {
+pub fn encode_tf(
+    cell: CellId,
+    tray_from_camera: &scoopnet_world::Pose,
+    log_time_ns: u64,
+) -> Vec<u8> {
     let t = tray_from_camera.translation_cm;
     FrameTransform {
         timestamp: timestamp(log_time_ns),
@@ -459,7 +463,7 @@ const HEIGHT_FIELD: &str = "height_mm";
 
 /// A height-map as a `foxglove.Grid` in the tray frame: origin at the floor corner, cells of
 /// `cell_cm`, one float32 field `height_mm`.
-pub fn encode_grid(cell: u32, map: &HeightMap, log_time_ns: u64) -> Vec<u8> {
+pub fn encode_grid(cell: CellId, map: &HeightMap, log_time_ns: u64) -> Vec<u8> {
     let mut data = Vec::with_capacity(map.heights_mm().len() * 4);
     for h in map.heights_mm() {
         data.extend_from_slice(&h.to_le_bytes());
@@ -586,7 +590,10 @@ mod tests {
             Topic::Action,
             Topic::Events,
         ] {
-            assert_eq!(Topic::parse(&topic.name(3)), Some((3, topic)));
+            assert_eq!(
+                Topic::parse(&topic.name(CellId(3))),
+                Some((CellId(3), topic))
+            );
         }
         assert_eq!(Topic::parse("/camera/depth"), None);
         assert_eq!(Topic::parse("/cellx/depth"), None);
@@ -621,7 +628,7 @@ mod tests {
     fn the_camera_pose_survives_the_quaternion() {
         let sim = Simulator::new(SimConfig::default(), 1);
         let pose = scoopnet_world::Cell::calibration(&sim).tray_from_camera;
-        let back = decode_tf(&encode_tf(1, &pose, 5)).unwrap();
+        let back = decode_tf(&encode_tf(CellId(1), &pose, 5)).unwrap();
         for r in 0..3 {
             for c in 0..3 {
                 assert!((pose.rotation[r][c] - back.rotation[r][c]).abs() < 1e-9);
@@ -634,7 +641,7 @@ mod tests {
     fn malformed_payloads_are_errors_not_panics() {
         assert!(decode_grid(b"\xff\xff\xff").is_err());
         assert!(decode_depth(&[0x0a, 0x05, 1], 0).is_err());
-        let mut grid = encode_grid(1, &HeightMap::zeros(4, 3, 1.0), 0);
+        let mut grid = encode_grid(CellId(1), &HeightMap::zeros(4, 3, 1.0), 0);
         grid.truncate(grid.len() - 5);
         assert!(decode_grid(&grid).is_err());
         assert!(decode_json::<ActionRecord>(ACTION_SCHEMA_NAME, b"{\"episode\": 1}").is_err());

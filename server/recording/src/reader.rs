@@ -7,6 +7,7 @@ use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 use mcap::records::{self, Record};
+use scoopnet_world::CellId;
 
 use crate::RecordingError;
 use crate::messages::{CellMessage, Topic};
@@ -45,13 +46,13 @@ pub struct RawMessage {
 
 impl RawMessage {
     /// The cell and topic, if this is one of ours.
-    pub fn topic(&self) -> Option<(u32, Topic)> {
+    pub fn topic(&self) -> Option<(CellId, Topic)> {
         Topic::parse(&self.channel.topic)
     }
 
     /// Decodes one of our messages; a foreign topic or a malformed payload is an error that
     /// names the file and offset.
-    pub fn decode(&self, path: &Path) -> Result<(u32, CellMessage), RecordingError> {
+    pub fn decode(&self, path: &Path) -> Result<(CellId, CellMessage), RecordingError> {
         let (cell, topic) = self.topic().ok_or_else(|| RecordingError::Corrupt {
             path: path.to_owned(),
             offset: self.offset,
@@ -84,7 +85,7 @@ pub enum Ending {
 /// The `scoopnet` metadata record: which cell, and its tray (JSON of `TrayConfig`).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct RecordingMetadata {
-    pub cell: Option<u32>,
+    pub cell: Option<CellId>,
     pub tray_json: Option<String>,
     /// Every key, as written.
     pub raw: std::collections::BTreeMap<String, String>,

@@ -5,7 +5,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use scoopnet_world::{
-    CameraCalibration, Cell, CellError, DepthFrame, Executed, ScoopDump, TrayConfig,
+    CameraCalibration, Cell, CellError, CellId, DepthFrame, Executed, ScoopDump, TrayConfig,
 };
 
 use crate::RecordingError;
@@ -33,7 +33,7 @@ enum Item {
 /// moves on to the next recorded action and returns that.
 pub struct ReplayCell {
     reader: RecordingReader,
-    cell: u32,
+    cell: CellId,
     calibration: CameraCalibration,
     tray: TrayConfig,
     queue: VecDeque<(u64, Item)>,
@@ -45,7 +45,7 @@ pub struct ReplayCell {
 
 impl ReplayCell {
     /// Opens cell `cell` of `path` (by default the cell the file's metadata names).
-    pub fn open(path: &Path, cell: Option<u32>, pacing: Pacing) -> Result<Self, RecordingError> {
+    pub fn open(path: &Path, cell: Option<CellId>, pacing: Pacing) -> Result<Self, RecordingError> {
         let unusable = |reason: String| RecordingError::Unusable {
             path: path.to_owned(),
             reason,
@@ -98,7 +98,7 @@ impl ReplayCell {
         Ok(replay)
     }
 
-    pub fn cell(&self) -> u32 {
+    pub fn cell(&self) -> CellId {
         self.cell
     }
 
@@ -198,7 +198,7 @@ impl Cell for ReplayCell {
                 self.pace(t);
                 if record.action != *requested {
                     tracing::debug!(
-                        cell = self.cell,
+                        cell = %self.cell,
                         "replay: the recorded action differs from the requested one"
                     );
                 }

@@ -3,6 +3,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use scoopnet_world::CellId;
 use serde::Serialize;
 
 use crate::RecordingError;
@@ -20,7 +21,7 @@ pub struct TopicSummary {
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct EpisodeSummary {
-    pub cell: u32,
+    pub cell: CellId,
     pub episode: u32,
     pub actions: u32,
     pub start_ns: u64,
@@ -46,7 +47,7 @@ pub struct RecordingSummary {
 pub fn inspect(path: &Path) -> Result<RecordingSummary, RecordingError> {
     let mut reader = RecordingReader::open(path)?;
     let mut topics: BTreeMap<String, TopicSummary> = BTreeMap::new();
-    let mut episodes: BTreeMap<(u32, u32), EpisodeSummary> = BTreeMap::new();
+    let mut episodes: BTreeMap<(CellId, u32), EpisodeSummary> = BTreeMap::new();
     let (mut start, mut end, mut messages) = (None::<u64>, None::<u64>, 0u64);
     for message in &mut reader {
         let message = message?;

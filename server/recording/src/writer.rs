@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{WriteOptions, Writer};
-use scoopnet_world::{CameraCalibration, DepthFrame, HeightMap, TrayConfig};
+use scoopnet_world::{CameraCalibration, CellId, DepthFrame, HeightMap, TrayConfig};
 
 use crate::RecordingError;
 use crate::messages::{
@@ -46,7 +46,7 @@ impl Default for RecorderOptions {
 /// its last closed chunk (see [`crate::recover`]).
 pub struct Recorder {
     path: PathBuf,
-    cell: u32,
+    cell: CellId,
     writer: Writer<BufWriter<File>>,
     channels: BTreeMap<Topic, u16>,
     sequence: u32,
@@ -60,7 +60,7 @@ impl Recorder {
     /// Creates (truncates) `path` and writes the header and the cell's metadata.
     pub fn create(
         path: &Path,
-        cell: u32,
+        cell: CellId,
         tray: &TrayConfig,
         options: RecorderOptions,
     ) -> Result<Self, RecordingError> {
@@ -110,7 +110,7 @@ impl Recorder {
         &self.path
     }
 
-    pub fn cell(&self) -> u32 {
+    pub fn cell(&self) -> CellId {
         self.cell
     }
 

@@ -7,7 +7,7 @@ use scoopnet_recording::{
     ActionRecord, CellEvent, CellMessage, Ending, EventKind, Recorder, RecorderOptions,
     RecordingError, RecordingReader, Topic, inspect, recover,
 };
-use scoopnet_world::{ActionBounds, Cell, HeightMap, SimConfig, SimRng, Simulator};
+use scoopnet_world::{ActionBounds, Cell, CellId, HeightMap, SimConfig, SimRng, Simulator};
 
 fn temp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("scoopnet-recording-{}", std::process::id()));
@@ -25,7 +25,8 @@ fn write_sample(path: &Path, actions: usize) -> Written {
     let mut sim = Simulator::new(config.clone(), 7);
     let bounds = ActionBounds::for_tray(&config.tray);
     let mut rng = SimRng::seed_from_u64(3);
-    let mut recorder = Recorder::create(path, 2, &config.tray, RecorderOptions::default()).unwrap();
+    let mut recorder =
+        Recorder::create(path, CellId(2), &config.tray, RecorderOptions::default()).unwrap();
     let mut messages = Vec::new();
     let calibration = sim.calibration();
     recorder.calibration(&calibration, 1_000).unwrap();
@@ -90,7 +91,7 @@ fn read_all(path: &Path) -> (Vec<(u64, CellMessage)>, Option<Ending>) {
     for raw in &mut reader {
         let raw = raw.unwrap();
         let (cell, message) = raw.decode(path).unwrap();
-        assert_eq!(cell, 2);
+        assert_eq!(cell, CellId(2));
         out.push((raw.log_time_ns, message));
     }
     (out, reader.ending().cloned())
@@ -147,7 +148,7 @@ fn an_unfinished_file_is_readable_up_to_its_last_closed_chunk_and_recovers() {
     let path = temp("unfinished.mcap");
     let snapshot = temp("unfinished-snapshot.mcap");
     let mut recorder =
-        Recorder::create(&path, 1, &config.tray, RecorderOptions::default()).unwrap();
+        Recorder::create(&path, CellId(1), &config.tray, RecorderOptions::default()).unwrap();
     let map = HeightMap::zeros(64, 48, 1.0);
     for k in 0..5 {
         recorder.height_map(&map, k * 100).unwrap();

@@ -29,6 +29,15 @@ impl CellId {
     }
 }
 
+impl std::str::FromStr for CellId {
+    type Err = std::num::ParseIntError;
+
+    /// A cell number as topics and metadata write it (`3`).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        s.parse().map(Self)
+    }
+}
+
 impl std::fmt::Display for CellId {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}", self.0)

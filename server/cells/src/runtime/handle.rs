@@ -1,5 +1,5 @@
-//! [`CellHandle`]: starts a cell's thread and talks to it. Every request is a [`Command`]
-//! on the cell's channel, answered on a oneshot; nothing outside the thread changes a cell.
+//! [`CellHandle`]: starts a cell's thread and talks to it. Every request is a `Command` on the
+//! cell's channel, answered on a oneshot; nothing outside the thread changes a cell.
 
 use std::sync::Arc;
 use std::sync::mpsc::{self, Sender};
@@ -8,70 +8,13 @@ use std::thread::JoinHandle;
 use scoopnet_world::{CellId, HeightMap, ScoopDump};
 use tokio::sync::{oneshot, watch};
 
+use super::command::{Command, Reply};
+use super::context::CellContext;
 use super::supervisor::Supervisor;
 use super::{
     ActionSummary, CellSnapshot, CellSource, CommandError, Control, LiveFrame, PreviewRequest,
     PreviewResult, RuntimeOptions, Shared,
 };
-use crate::status::{CellStatus, TransitionError};
-
-pub(super) type Reply<T> = oneshot::Sender<Result<T, CommandError>>;
-
-/// What the cell thread is asked to do.
-pub(super) enum Command {
-    SetGoal {
-        goal: HeightMap,
-        by: String,
-        reply: Reply<()>,
-    },
-    Preview {
-        request: PreviewRequest,
-        reply: Reply<PreviewResult>,
-    },
-    Execute {
-        action: ScoopDump,
-        by: String,
-        reply: Reply<ActionSummary>,
-    },
-    /// Start approved run `id` of the run book.
-    StartRun {
-        id: u64,
-        reply: Reply<()>,
-    },
-    Control {
-        control: Control,
-        by: String,
-        reply: Reply<()>,
-    },
-    InjectPanic,
-    Shutdown,
-}
-
-impl Command {
-    /// Answers a command that cannot run in the error state.
-    pub(super) fn refuse(self, status: &CellStatus) {
-        let refused = |event: &str| {
-            CommandError::Transition(TransitionError {
-                state: status.name(),
-                event: event.to_owned(),
-            })
-        };
-        match self {
-            Command::SetGoal { reply, .. }
-            | Command::StartRun { reply, .. }
-            | Command::Control { reply, .. } => {
-                let _ = reply.send(Err(refused("do that")));
-            }
-            Command::Preview { reply, .. } => {
-                let _ = reply.send(Err(refused("preview")));
-            }
-            Command::Execute { reply, .. } => {
-                let _ = reply.send(Err(refused("execute")));
-            }
-            Command::InjectPanic | Command::Shutdown => {}
-        }
-    }
-}
 
 /// A handle on one running cell. Dropping it does not stop the cell; [`CellHandle::shutdown`]
 /// does.
@@ -94,8 +37,9 @@ impl CellHandle {
         options: RuntimeOptions,
     ) -> Self {
         let (commands, inbox) = mpsc::channel();
-        let (supervisor, live, snapshot) =
-            Supervisor::new(cell, source.clone(), shared, options, inbox);
+        let (context, live, snapshot) =
+            CellContext::new(cell, source.clone(), shared, options, inbox);
+        let supervisor = Supervisor::new(context);
         let thread = std::thread::Builder::new()
             .name(format!("cell{cell}"))
             .spawn(move || supervisor.run())

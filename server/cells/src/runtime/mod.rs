@@ -15,7 +15,9 @@
 //!
 //! | module | what |
 //! | --- | --- |
-//! | [`handle`] | [`CellHandle`]: spawning a cell, the commands it takes, its publications |
+//! | [`handle`] | [`CellHandle`]: spawning a cell, asking it things, its publications |
+//! | `command` | the commands a cell's thread takes, with their answers' channels |
+//! | `context` | what the cell thread works with and publishes |
 //! | `supervisor` | owns the cell thread: a panic or error marks the cell `error`, writes the error into its recording and finishes the file; a restart opens the source again into a new recording |
 //! | `worker` | the cell thread's loop while the cell is up: commands, camera ticks, runs |
 //! | `planner` | the planner thread: CEM jobs from the worker, answered with candidates |
@@ -23,6 +25,8 @@
 //! Publication is latest-value (`tokio::sync::watch`): a slow reader skips values, and the
 //! cell never waits for a reader.
 
+mod command;
+mod context;
 mod handle;
 mod planner;
 mod supervisor;
@@ -53,7 +57,7 @@ pub enum CellSource {
     Simulated { config: Box<SimConfig>, seed: u64 },
     /// A recording, played back in a loop at the runtime's frame rate. It can be previewed but
     /// not acted on.
-    Replay { path: PathBuf, cell: Option<u32> },
+    Replay { path: PathBuf, cell: Option<CellId> },
     /// Any other [`Cell`]: a hardware driver, or a scripted cell in tests. `config` describes
     /// its tray (goals and action bounds are checked against it).
     Driver {

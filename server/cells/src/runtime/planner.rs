@@ -10,7 +10,7 @@ use std::time::Instant;
 use scoopnet_planner::{CemConfig, ModelRegistry, RANDOM, plan_top};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
 
-use super::supervisor::panic_message;
+use super::context::panic_message;
 use super::{CommandError, PreviewCandidate, PreviewResult};
 
 /// A job for the planner thread.

@@ -3,82 +3,27 @@
 //! its recording; only a restart or a shutdown leaves that state.
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::sync::Arc;
-use std::sync::mpsc::Receiver;
 
-use scoopnet_world::CellId;
-use tokio::sync::watch;
-
-use super::handle::Command;
+use super::Control;
+use super::command::Command;
+use super::context::{CellContext, panic_message};
 use super::worker::{Exit, Worker};
-use super::{CellSnapshot, CellSource, Control, LiveFrame, RuntimeOptions, Shared};
 use crate::runs::RunOutcome;
 use crate::status::CellStatus;
 
 pub(super) struct Supervisor {
-    pub(super) cell: CellId,
-    pub(super) source: CellSource,
-    pub(super) shared: Shared,
-    pub(super) options: RuntimeOptions,
-    pub(super) inbox: Receiver<Command>,
-    pub(super) live: watch::Sender<Option<Arc<LiveFrame>>>,
-    snapshot_tx: watch::Sender<Arc<CellSnapshot>>,
-    /// What the cell publishes; the worker changes it and calls [`Supervisor::publish`].
-    pub(super) snapshot: CellSnapshot,
+    context: CellContext,
 }
 
-pub(super) type Publications = (
-    Supervisor,
-    watch::Receiver<Option<Arc<LiveFrame>>>,
-    watch::Receiver<Arc<CellSnapshot>>,
-);
-
 impl Supervisor {
-    pub(super) fn new(
-        cell: CellId,
-        source: CellSource,
-        shared: Shared,
-        options: RuntimeOptions,
-        inbox: Receiver<Command>,
-    ) -> Publications {
-        let (live, live_rx) = watch::channel(None);
-        let snapshot = CellSnapshot {
-            cell,
-            source: source.label(),
-            can_act: source.can_act(),
-            status: CellStatus::Idle,
-            goal_seq: 0,
-            goal: None,
-            error_mm: None,
-            actions: 0,
-            last_action: None,
-            run: None,
-            recording: None,
-            restarts: 0,
-        };
-        let (snapshot_tx, snapshot_rx) = watch::channel(Arc::new(snapshot.clone()));
-        let supervisor = Self {
-            cell,
-            source,
-            shared,
-            options,
-            inbox,
-            live,
-            snapshot_tx,
-            snapshot,
-        };
-        (supervisor, live_rx, snapshot_rx)
-    }
-
-    pub(super) fn publish(&self) {
-        self.snapshot_tx
-            .send_replace(Arc::new(self.snapshot.clone()));
+    pub(super) fn new(context: CellContext) -> Self {
+        Self { context }
     }
 
     pub(super) fn run(mut self) {
         let mut restart = 0u32;
         loop {
-            let message = match Worker::start(&mut self, restart) {
+            let message = match Worker::start(&mut self.context, restart) {
                 Ok(mut worker) => {
                     let outcome = catch_unwind(AssertUnwindSafe(|| worker.run()));
                     let exit = match outcome {
@@ -101,27 +46,27 @@ impl Supervisor {
                 }
                 Err(message) => message,
             };
-            tracing::error!(cell = %self.cell, "cell failed: {message}");
-            self.snapshot.status = CellStatus::Error { message };
+            tracing::error!(cell = %self.context.cell, "cell failed: {message}");
+            self.context.snapshot.status = CellStatus::Error { message };
             self.fail_run();
-            self.publish();
+            self.context.publish();
             // In the error state only a restart or a shutdown does anything.
             loop {
-                match self.inbox.recv() {
+                match self.context.inbox.recv() {
                     Ok(Command::Control {
                         control: Control::Restart,
                         by,
                         reply,
                     }) => {
-                        tracing::info!(target: "audit", cell = %self.cell, by, "cell restarted");
+                        tracing::info!(target: "audit", cell = %self.context.cell, by, "cell restarted");
                         restart += 1;
-                        self.snapshot.restarts = restart;
-                        self.snapshot.status = CellStatus::Idle;
+                        self.context.snapshot.restarts = restart;
+                        self.context.snapshot.status = CellStatus::Idle;
                         let _ = reply.send(Ok(()));
                         break;
                     }
                     Ok(Command::Shutdown) | Err(_) => return,
-                    Ok(other) => other.refuse(&self.snapshot.status),
+                    Ok(other) => other.refuse(&self.context.snapshot.status),
                 }
             }
         }
@@ -129,23 +74,21 @@ impl Supervisor {
 
     /// A run that was live when the cell failed ends failed.
     fn fail_run(&mut self) {
-        let Some(run) = self.snapshot.run.as_ref().filter(|r| r.state.is_live()) else {
+        let Some(run) = self
+            .context
+            .snapshot
+            .run
+            .as_ref()
+            .filter(|r| r.state.is_live())
+        else {
             return;
         };
         let failed = RunOutcome::Failed {
             message: "the cell failed".into(),
         };
-        match self.shared.runs.end(run.id, failed, None) {
-            Ok(record) => self.snapshot.run = Some(record),
-            Err(e) => tracing::error!(cell = %self.cell, "ending run {}: {e}", run.id),
+        match self.context.shared.runs.end(run.id, failed, None) {
+            Ok(record) => self.context.snapshot.run = Some(record),
+            Err(e) => tracing::error!(cell = %self.context.cell, "ending run {}: {e}", run.id),
         }
     }
-}
-
-pub(super) fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
-    payload
-        .downcast_ref::<&str>()
-        .map(|s| (*s).to_owned())
-        .or_else(|| payload.downcast_ref::<String>().cloned())
-        .unwrap_or_else(|| "panic".to_owned())
 }

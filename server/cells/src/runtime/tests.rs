@@ -14,8 +14,8 @@ use scoopnet_world::{
 };
 use tokio::sync::{oneshot, watch};
 
-use super::handle::Command;
-use super::supervisor::Supervisor;
+use super::command::Command;
+use super::context::CellContext;
 use super::worker::Worker;
 use super::*;
 use crate::runs::{RunBook, RunPlan, RunState};
@@ -51,7 +51,7 @@ impl Cell for ScriptedCell {
 }
 
 struct Rig {
-    supervisor: Supervisor,
+    context: CellContext,
     _inbox: Sender<Command>,
     live: watch::Receiver<Option<Arc<LiveFrame>>>,
     snapshot: watch::Receiver<Arc<CellSnapshot>>,
@@ -95,10 +95,9 @@ fn rig(name: &str) -> Rig {
         ..RuntimeOptions::default()
     };
     let (inbox, commands) = mpsc::channel();
-    let (supervisor, live, snapshot) =
-        Supervisor::new(CellId(1), source, shared, options, commands);
+    let (context, live, snapshot) = CellContext::new(CellId(1), source, shared, options, commands);
     Rig {
-        supervisor,
+        context,
         _inbox: inbox,
         live,
         snapshot,
@@ -162,7 +161,7 @@ fn step(worker: &mut Worker<'_>, clock: &ManualClock) {
 fn frames_carry_the_manual_clocks_time_and_the_live_error_refreshes_on_its_schedule() {
     let mut rig = rig("frames");
     let (clock, config) = (rig.clock.clone(), rig.config.clone());
-    let mut worker = Worker::start(&mut rig.supervisor, 0).unwrap();
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
     assert!(worker.frame().is_ok());
     let first = rig.live.borrow().clone().expect("a frame");
     assert_eq!((first.seq, first.captured_unix_us), (1, clock.unix_us()));
@@ -173,14 +172,23 @@ fn frames_carry_the_manual_clocks_time_and_the_live_error_refreshes_on_its_sched
     assert_eq!(second.captured_unix_us - first.captured_unix_us, 1_000_000);
 
     set_pile_goal(&mut worker, &config);
-    let set_at = rig.snapshot.borrow().error_mm;
-    // Within the refresh period the live error stays; past it, the next frame refreshes it.
+    let goal = scoopnet_goals::paper_pile(&config);
+    let live = rig.live.clone();
+    let live_error = || {
+        let frame = live.borrow().clone().unwrap();
+        frame.height_map.mean_abs_diff_mm(&goal)
+    };
+    // More than the refresh period since the worker started: this frame refreshes the error.
+    assert!(worker.frame().is_ok());
+    let refreshed = rig.snapshot.borrow().error_mm;
+    assert_eq!(refreshed, Some(live_error()));
+    // Within the period the next frame leaves it; past it, the next frame refreshes it again.
     clock.advance(Duration::from_millis(100));
     assert!(worker.frame().is_ok());
-    assert_eq!(rig.snapshot.borrow().error_mm, set_at);
+    assert_eq!(rig.snapshot.borrow().error_mm, refreshed);
     clock.advance(Duration::from_millis(500));
     assert!(worker.frame().is_ok());
-    assert!(rig.snapshot.borrow().error_mm.is_some());
+    assert_eq!(rig.snapshot.borrow().error_mm, Some(live_error()));
     assert_eq!(rig.snapshot.borrow().goal_seq, 1);
     worker.finish(None);
     std::fs::remove_dir_all(&rig.dir).unwrap();
@@ -190,7 +198,7 @@ fn frames_carry_the_manual_clocks_time_and_the_live_error_refreshes_on_its_sched
 fn an_approved_run_acts_once_per_planned_step_and_pausing_stops_it_between_frames() {
     let mut rig = rig("run");
     let (clock, config, runs) = (rig.clock.clone(), rig.config.clone(), rig.runs.clone());
-    let mut worker = Worker::start(&mut rig.supervisor, 0).unwrap();
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
     set_pile_goal(&mut worker, &config);
     let id = propose(&runs, 3);
     runs.approve(id, "bob").unwrap();
@@ -246,7 +254,7 @@ fn an_approved_run_acts_once_per_planned_step_and_pausing_stops_it_between_frame
 fn a_run_stopped_before_it_started_is_refused_by_the_cell_and_never_acts() {
     let mut rig = rig("stopped");
     let (clock, config, runs) = (rig.clock.clone(), rig.config.clone(), rig.runs.clone());
-    let mut worker = Worker::start(&mut rig.supervisor, 0).unwrap();
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
     set_pile_goal(&mut worker, &config);
     let id = propose(&runs, 3);
     runs.approve(id, "bob").unwrap();
@@ -276,7 +284,7 @@ fn a_run_stopped_before_it_started_is_refused_by_the_cell_and_never_acts() {
 fn shutting_down_aborts_a_live_run_in_the_book() {
     let mut rig = rig("shutdown");
     let (clock, config, runs) = (rig.clock.clone(), rig.config.clone(), rig.runs.clone());
-    let mut worker = Worker::start(&mut rig.supervisor, 0).unwrap();
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
     set_pile_goal(&mut worker, &config);
     let id = propose(&runs, 100);
     runs.approve(id, "bob").unwrap();

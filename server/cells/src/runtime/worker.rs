@@ -13,9 +13,9 @@ use scoopnet_recording::{EventKind, Recorder};
 use scoopnet_world::clock::Clock;
 use scoopnet_world::{ActionBounds, Cell, CellError, HeightMap, ScoopDump, SimConfig, SimRng};
 
-use super::handle::{Command, Reply};
+use super::command::{Command, Reply};
+use super::context::CellContext;
 use super::planner::{Job, JobResult, run_planner};
-use super::supervisor::Supervisor;
 use super::{
     ActionSummary, CellSource, CommandError, Control, DepthPreview, LiveFrame, PreviewRequest,
     PreviewResult,
@@ -48,7 +48,7 @@ struct ActiveRun {
 }
 
 pub(super) struct Worker<'s> {
-    sup: &'s mut Supervisor,
+    ctx: &'s mut CellContext,
     clock: Arc<dyn Clock>,
     recorded: Option<RecordedCell<Box<dyn Cell>>>,
     config: SimConfig,
@@ -68,23 +68,23 @@ pub(super) struct Worker<'s> {
 
 impl<'s> Worker<'s> {
     /// Opens the source into a new recording and starts the planner thread.
-    pub(super) fn start(sup: &'s mut Supervisor, restart: u32) -> Result<Self, String> {
-        let clock = sup.options.clock.clone();
-        let (cell, config) = sup.source.open()?;
+    pub(super) fn start(ctx: &'s mut CellContext, restart: u32) -> Result<Self, String> {
+        let clock = ctx.options.clock.clone();
+        let (cell, config) = ctx.source.open()?;
         let started_s = clock.unix_us() / 1_000_000;
-        let path = sup
+        let path = ctx
             .options
             .recordings_dir
-            .join(format!("cell{}-{started_s}-{restart}.mcap", sup.cell));
+            .join(format!("cell{}-{started_s}-{restart}.mcap", ctx.cell));
         let recorder = Recorder::create(
             &path,
-            sup.cell.number(),
+            ctx.cell,
             &cell.tray_config(),
-            sup.options.recorder.clone(),
+            ctx.options.recorder.clone(),
         )
         .map_err(|e| format!("starting the recording: {e}"))?;
         let session = SessionOptions {
-            frames_per_estimate: sup.options.frames_per_estimate,
+            frames_per_estimate: ctx.options.frames_per_estimate,
             live_frames_per_action: 0,
             epoch_ns: clock.unix_us() * 1000,
             realtime_fps: None,
@@ -93,17 +93,17 @@ impl<'s> Worker<'s> {
         let bounds = ActionBounds::for_tray(&config.tray);
         let (jobs, job_rx) = mpsc::channel();
         let (result_tx, results) = mpsc::channel();
-        let models = sup.shared.models.clone();
+        let models = ctx.shared.models.clone();
         let planner = std::thread::Builder::new()
-            .name(format!("cell{}-planner", sup.cell))
+            .name(format!("cell{}-planner", ctx.cell))
             .spawn(move || run_planner(models, bounds, job_rx, result_tx))
             .map_err(|e| format!("starting the planner thread: {e}"))?;
-        sup.snapshot.recording = Some(path.clone());
-        sup.publish();
-        tracing::info!(cell = %sup.cell, source = sup.source.label(), recording = %path.display(), "cell started");
+        ctx.snapshot.recording = Some(path.clone());
+        ctx.publish();
+        tracing::info!(cell = %ctx.cell, source = ctx.source.label(), recording = %path.display(), "cell started");
         let now = clock.now();
         Ok(Self {
-            sup,
+            ctx,
             clock,
             recorded: Some(recorded),
             config,
@@ -128,14 +128,14 @@ impl<'s> Worker<'s> {
     }
 
     fn status(&self) -> &CellStatus {
-        &self.sup.snapshot.status
+        &self.ctx.snapshot.status
     }
 
     /// Moves the state machine, or says why not.
     fn transition(&mut self, event: CellEventKind) -> Result<(), CommandError> {
-        let next = self.sup.snapshot.status.next(&event)?;
-        self.sup.snapshot.status = next;
-        self.sup.publish();
+        let next = self.ctx.snapshot.status.next(&event)?;
+        self.ctx.snapshot.status = next;
+        self.ctx.publish();
         Ok(())
     }
 
@@ -144,7 +144,7 @@ impl<'s> Worker<'s> {
         loop {
             // Commands arrive any time; wait for them until the next frame is due.
             let wait = self.next_frame.saturating_duration_since(self.clock.now());
-            match self.sup.inbox.recv_timeout(wait) {
+            match self.ctx.inbox.recv_timeout(wait) {
                 Ok(command) => {
                     if let Err(exit) = self.handle(command) {
                         return exit;
@@ -166,7 +166,7 @@ impl<'s> Worker<'s> {
         self.camera_tick().map_err(Exit::Failed)?;
         self.drive_run().map_err(Exit::Failed)?;
         // Skip frames that were missed rather than bursting to catch up.
-        let period = Duration::from_secs_f64(1.0 / self.sup.options.fps.clamp(0.1, 240.0));
+        let period = Duration::from_secs_f64(1.0 / self.ctx.options.fps.clamp(0.1, 240.0));
         self.next_frame += period;
         let now = self.clock.now();
         if self.next_frame < now {
@@ -179,32 +179,32 @@ impl<'s> Worker<'s> {
         let (frame, map) = match self.recorded().live_frame() {
             Ok(ok) => ok,
             Err(CellSessionError::Cell(CellError::Exhausted))
-                if matches!(self.sup.source, CellSource::Replay { .. }) =>
+                if matches!(self.ctx.source, CellSource::Replay { .. }) =>
             {
                 // A replay plays in a loop: open the file again from its start.
-                let (cell, _) = self.sup.source.open()?;
+                let (cell, _) = self.ctx.source.open()?;
                 *self.recorded().cell_mut() = cell;
-                tracing::debug!(cell = %self.sup.cell, "replay: starting again from the top");
+                tracing::debug!(cell = %self.ctx.cell, "replay: starting again from the top");
                 return Ok(());
             }
             Err(e) => return Err(e.to_string()),
         };
         self.frame_seq += 1;
         let now = self.clock.now();
-        if now.duration_since(self.last_error_refresh) >= self.sup.options.error_refresh
-            && let Some(goal) = &self.sup.snapshot.goal
+        if now.duration_since(self.last_error_refresh) >= self.ctx.options.error_refresh
+            && let Some(goal) = &self.ctx.snapshot.goal
         {
             self.last_error_refresh = now;
-            self.sup.snapshot.error_mm = Some(map.mean_abs_diff_mm(goal));
-            self.sup.publish();
+            self.ctx.snapshot.error_mm = Some(map.mean_abs_diff_mm(goal));
+            self.ctx.publish();
         }
         let live = LiveFrame {
             seq: self.frame_seq,
             captured_unix_us: self.clock.unix_us(),
-            depth: DepthPreview::of(&frame, self.sup.options.depth_preview_width),
+            depth: DepthPreview::of(&frame, self.ctx.options.depth_preview_width),
             height_map: map,
         };
-        self.sup.live.send_replace(Some(Arc::new(live)));
+        self.ctx.live.send_replace(Some(Arc::new(live)));
         Ok(())
     }
 
@@ -216,17 +216,17 @@ impl<'s> Worker<'s> {
     }
 
     fn goal(&self) -> Result<Arc<HeightMap>, CommandError> {
-        self.sup.snapshot.goal.clone().ok_or(CommandError::NoGoal)
+        self.ctx.snapshot.goal.clone().ok_or(CommandError::NoGoal)
     }
 
     fn cannot_act(&self) -> Result<(), CommandError> {
-        if self.sup.source.can_act() {
+        if self.ctx.source.can_act() {
             Ok(())
         } else {
             Err(CommandError::CannotAct(format!(
                 "cell {} is a {}: it can be previewed but not acted on",
-                self.sup.cell,
-                self.sup.source.label()
+                self.ctx.cell,
+                self.ctx.source.label()
             )))
         }
     }
@@ -247,7 +247,7 @@ impl<'s> Worker<'s> {
         match command {
             Command::Shutdown => return Err(Exit::Shutdown),
             Command::InjectPanic => {
-                panic!("fault injection: cell {} asked to panic", self.sup.cell)
+                panic!("fault injection: cell {} asked to panic", self.ctx.cell)
             }
             Command::Control { control, by, reply } => {
                 let _ = reply.send(self.control(control, &by));
@@ -287,11 +287,11 @@ impl<'s> Worker<'s> {
             }
         };
         self.transition(event)?;
-        tracing::info!(target: "audit", cell = %self.sup.cell, by, "{verb}");
+        tracing::info!(target: "audit", cell = %self.ctx.cell, by, "{verb}");
         if let Some(id) = self.run.as_ref().map(|r| r.id) {
-            let record = self.sup.shared.runs.set_paused(id, paused)?;
-            self.sup.snapshot.run = Some(record);
-            self.sup.publish();
+            let record = self.ctx.shared.runs.set_paused(id, paused)?;
+            self.ctx.snapshot.run = Some(record);
+            self.ctx.publish();
         }
         Ok(())
     }
@@ -310,18 +310,18 @@ impl<'s> Worker<'s> {
         self.recorded()
             .set_goal(&goal, Some(by.to_owned()))
             .map_err(|e| CommandError::Failed(e.to_string()))?;
-        tracing::info!(target: "audit", cell = %self.sup.cell, by, volume_cm3 = goal.volume_cm3(), "goal set");
+        tracing::info!(target: "audit", cell = %self.ctx.cell, by, volume_cm3 = goal.volume_cm3(), "goal set");
         let goal = Arc::new(goal);
-        self.sup.snapshot.error_mm = self.last_state.as_ref().map(|s| s.mean_abs_diff_mm(&goal));
-        self.sup.snapshot.goal = Some(goal);
-        self.sup.snapshot.goal_seq += 1;
-        self.sup.publish();
+        self.ctx.snapshot.error_mm = self.last_state.as_ref().map(|s| s.mean_abs_diff_mm(&goal));
+        self.ctx.snapshot.goal = Some(goal);
+        self.ctx.snapshot.goal_seq += 1;
+        self.ctx.publish();
         Ok(())
     }
 
     fn preview_job(&mut self, request: PreviewRequest) -> Result<Job, CommandError> {
         request.cem.validate()?;
-        if !self.sup.shared.models.knows(&request.model) {
+        if !self.ctx.shared.models.knows(&request.model) {
             return Err(CommandError::UnknownModel(request.model));
         }
         if !(1..=16).contains(&request.top) {
@@ -371,7 +371,7 @@ impl<'s> Worker<'s> {
         predictions: &[(String, HeightMap, f64)],
         by: Option<String>,
     ) -> Result<ActionSummary, String> {
-        let goal = self.sup.snapshot.goal.clone();
+        let goal = self.ctx.snapshot.goal.clone();
         let before = self.observe()?;
         let error_before_mm = goal.as_ref().map(|g| before.mean_abs_diff_mm(g));
         let named: Vec<(&str, &HeightMap)> = predictions
@@ -385,7 +385,7 @@ impl<'s> Worker<'s> {
         let error_after_mm = goal.as_ref().map(|g| after.mean_abs_diff_mm(g));
         self.last_state = Some(Arc::new(after));
         let summary = ActionSummary {
-            index: self.sup.snapshot.actions,
+            index: self.ctx.snapshot.actions,
             action: *action,
             model: model.to_owned(),
             error_before_mm,
@@ -393,10 +393,10 @@ impl<'s> Worker<'s> {
             predicted_error_mm,
             by,
         };
-        self.sup.snapshot.actions += 1;
-        self.sup.snapshot.error_mm = error_after_mm;
-        self.sup.snapshot.last_action = Some(summary.clone());
-        self.sup.publish();
+        self.ctx.snapshot.actions += 1;
+        self.ctx.snapshot.error_mm = error_after_mm;
+        self.ctx.snapshot.last_action = Some(summary.clone());
+        self.ctx.publish();
         Ok(summary)
     }
 
@@ -404,10 +404,10 @@ impl<'s> Worker<'s> {
     /// run withdrawn or aborted since its approval is refused here and never acts.
     fn start_run(&mut self, id: u64) -> Result<(), CommandError> {
         self.cannot_act()?;
-        let runs = self.sup.shared.runs.clone();
+        let runs = self.ctx.shared.runs.clone();
         let record = runs.get(id).ok_or(crate::runs::RunError::NotFound(id))?;
         record.cem.validate()?;
-        if !self.sup.shared.models.knows(&record.model) {
+        if !self.ctx.shared.models.knows(&record.model) {
             return Err(CommandError::UnknownModel(record.model));
         }
         let goal = self.goal()?;
@@ -434,8 +434,8 @@ impl<'s> Worker<'s> {
             start_state: start,
             rng: SimRng::seed_from_u64(record.seed),
         });
-        self.sup.snapshot.run = Some(record);
-        self.sup.publish();
+        self.ctx.snapshot.run = Some(record);
+        self.ctx.publish();
         Ok(())
     }
 
@@ -449,11 +449,11 @@ impl<'s> Worker<'s> {
             in_goal_mm: in_goal_error_mm(state, &run.goal),
             volume_moved_cm3: volume_moved_cm3(&run.start_state, state),
         });
-        match self.sup.shared.runs.end(run.id, outcome, metrics) {
-            Ok(record) => self.sup.snapshot.run = Some(record),
-            Err(e) => tracing::error!(cell = %self.sup.cell, "ending run {}: {e}", run.id),
+        match self.ctx.shared.runs.end(run.id, outcome, metrics) {
+            Ok(record) => self.ctx.snapshot.run = Some(record),
+            Err(e) => tracing::error!(cell = %self.ctx.cell, "ending run {}: {e}", run.id),
         }
-        self.sup.publish();
+        self.ctx.publish();
     }
 
     fn abort(&mut self, by: &str, reason: &str) -> Result<(), CommandError> {
@@ -463,7 +463,7 @@ impl<'s> Worker<'s> {
             self.pending = None;
         }
         let id = self.run.as_ref().map_or(0, |r| r.id);
-        tracing::info!(target: "audit", cell = %self.sup.cell, by, run = id, reason, "run aborted");
+        tracing::info!(target: "audit", cell = %self.ctx.cell, by, run = id, reason, "run aborted");
         let recorded = self.recorded().event(
             EventKind::RunAborted,
             Some(by.to_owned()),
@@ -504,14 +504,15 @@ impl<'s> Worker<'s> {
     /// Takes a finished plan if one is waiting (or arrives within `wait`).
     pub(super) fn poll_planner(&mut self, wait: Option<Duration>) -> Result<(), Exit> {
         let received = match wait {
-            None => self
-                .results
-                .try_recv()
-                .map_err(|e| e == TryRecvError::Disconnected),
-            Some(wait) => self
+            // Only a job in flight is worth waiting for.
+            Some(wait) if self.pending.is_some() => self
                 .results
                 .recv_timeout(wait)
                 .map_err(|e| e == RecvTimeoutError::Disconnected),
+            _ => self
+                .results
+                .try_recv()
+                .map_err(|e| e == TryRecvError::Disconnected),
         };
         let result = match received {
             Ok(result) => result,
@@ -572,13 +573,13 @@ impl<'s> Worker<'s> {
             )
             .map_err(Exit::Failed)?;
         let record: Result<RunRecord, _> = self
-            .sup
+            .ctx
             .shared
             .runs
             .progress(id, summary.error_after_mm.unwrap_or(f64::NAN));
         match record {
-            Ok(record) => self.sup.snapshot.run = Some(record),
-            Err(e) => tracing::error!(cell = %self.sup.cell, "run {id}: {e}"),
+            Ok(record) => self.ctx.snapshot.run = Some(record),
+            Err(e) => tracing::error!(cell = %self.ctx.cell, "run {id}: {e}"),
         }
         self.transition(CellEventKind::ActionDone)
             .map_err(|e| Exit::Failed(e.to_string()))?;
@@ -588,7 +589,7 @@ impl<'s> Worker<'s> {
                 .map_err(|e| Exit::Failed(e.to_string()))?;
             self.end_run(RunOutcome::Finished);
         } else {
-            self.sup.publish();
+            self.ctx.publish();
         }
         Ok(())
     }
@@ -611,10 +612,10 @@ impl<'s> Worker<'s> {
         }
         match recorded.finish() {
             Ok((_, path)) => {
-                tracing::info!(cell = %self.sup.cell, recording = %path.display(), "recording finished")
+                tracing::info!(cell = %self.ctx.cell, recording = %path.display(), "recording finished")
             }
             Err(e) => tracing::error!(
-                cell = %self.sup.cell,
+                cell = %self.ctx.cell,
                 "finishing the recording: {e} (the file is readable up to its last closed chunk)"
             ),
         }

@@ -147,7 +147,7 @@ fn heightmap_frames(path: &FsPath) -> Result<Vec<u8>, String> {
         };
         let frame = app::wire::GridFrame {
             kind: app::wire::GridKind::HeightMap,
-            cell: cell as u8,
+            cell: crate::convert::wire_cell(cell),
             seq,
             width: map.width() as u16,
             height: map.height() as u16,
