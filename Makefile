@@ -11,7 +11,8 @@ SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
 .DEFAULT_GOAL := help
 
-CARGO_TARGET_DIR ?= $(CURDIR)/target
+# The same build cache as CI's (.ci/run), so `make test` and `make run` warm what CI reuses.
+CARGO_TARGET_DIR ?= $(HOME)/.cache/scoopnet/target
 export CARGO_TARGET_DIR
 TARGET := $(CARGO_TARGET_DIR)
 

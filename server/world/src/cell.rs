@@ -13,11 +13,6 @@ use crate::scoop::ActionOutcome;
 pub struct CellId(pub u8);
 
 impl CellId {
-    /// The cell's number as the recordings' metadata stores it.
-    pub fn number(self) -> u32 {
-        u32::from(self.0)
-    }
-
     /// The `n`-th cell of a list, numbered from 1 (`None` past 255).
     pub fn nth(index: usize) -> Option<Self> {
         u8::try_from(index + 1).ok().map(Self)
