@@ -1,5 +1,6 @@
 //! Headless tests of the whole server: one binary, one module per area.
 
+mod abuse;
 mod goals;
 mod replay;
 mod runs;

@@ -90,7 +90,7 @@ impl TestServer {
         write_users(&users_file);
         let mut config = ServeConfig {
             addr: SocketAddr::from(([127, 0, 0, 1], 0)),
-            users_file,
+            users: Some(users_file),
             data_dir: dir.join("data"),
             fps: 30.0,
             ..ServeConfig::default()

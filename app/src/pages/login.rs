@@ -37,7 +37,9 @@ pub fn LoginPage() -> impl IntoView {
     view! {
         <section class="page login" aria-labelledby="page-title">
             <h1 id="page-title">"Log in"</h1>
-            <form class="panel login-form" on:submit=submit>
+            // Before the app's script runs, the browser posts the form itself (to the server's
+            // form login, never as a GET with the password in the URL).
+            <form class="panel login-form" method="post" action="/api/login/form" on:submit=submit>
                 <label>
                     "Username"
                     <input

@@ -147,6 +147,30 @@ pub fn plan_top(
     rng: &mut SimRng,
     top: usize,
 ) -> Result<Plan, CemError> {
+    let never = || false;
+    let plan = plan_cancellable(state, goal, scorer, bounds, config, rng, top, &never)?;
+    Ok(plan.expect("never cancelled"))
+}
+
+/// Candidates scored per model call when a search may be cancelled: the cancellation is
+/// checked between such batches, so a cancelled search stops within one batch (a fraction of
+/// a second for the nets on two cores). The default N = 128 is one batch, as in [`plan`].
+pub const CANCEL_CHECK_CANDIDATES: usize = 256;
+
+/// As [`plan_top`], checking `cancelled` between batches of [`CANCEL_CHECK_CANDIDATES`]:
+/// `Ok(None)` once it says so. The same seed gives the same plan as [`plan_top`] when it
+/// runs to the end.
+#[allow(clippy::too_many_arguments)]
+pub fn plan_cancellable(
+    state: &HeightMap,
+    goal: &HeightMap,
+    scorer: Scorer<'_>,
+    bounds: &ActionBounds,
+    config: &CemConfig,
+    rng: &mut SimRng,
+    top: usize,
+    cancelled: &dyn Fn() -> bool,
+) -> Result<Option<Plan>, CemError> {
     config.validate()?;
     let keep = top.max(1);
     let mut kept: Vec<(ScoopDump, f64)> = Vec::with_capacity(keep * 2);
@@ -155,7 +179,13 @@ pub fn plan_top(
     let mut best: Option<(f64, ScoopDump)> = None;
     let mut iteration_best = Vec::with_capacity(config.iterations);
     for iteration in 0..config.iterations {
-        let scores = scorer.score(state, goal, &candidates);
+        let mut scores = Vec::with_capacity(candidates.len());
+        for batch in candidates.chunks(CANCEL_CHECK_CANDIDATES) {
+            if cancelled() {
+                return Ok(None);
+            }
+            scores.extend(scorer.score(state, goal, batch));
+        }
         let mut order: Vec<usize> = (0..candidates.len()).collect();
         order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
         let first = order[0];
@@ -199,13 +229,13 @@ pub fn plan_top(
             .collect();
     }
     let (score_mm, action) = best.expect("at least one iteration ran");
-    Ok(Plan {
+    Ok(Some(Plan {
         action,
         score_mm,
         iteration_best,
         evaluated: config.candidates * config.iterations,
         top: kept,
-    })
+    }))
 }
 
 #[cfg(test)]
@@ -374,5 +404,54 @@ mod tests {
         let error = cem.validate().unwrap_err();
         assert_eq!(error.field, "elites");
         assert!(error.to_string().starts_with("cem.elites"), "{error}");
+    }
+
+    #[test]
+    fn a_cancelled_search_stops_between_batches_and_an_uncancelled_one_is_plan_top() {
+        let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
+        let heuristic = Heuristic::new(&config);
+        let cem = CemConfig {
+            candidates: 3 * CANCEL_CHECK_CANDIDATES,
+            elites: 8,
+            iterations: 4,
+            ..CemConfig::default()
+        };
+        let scorer = Scorer::Dynamics(&heuristic);
+        let calls = std::cell::Cell::new(0);
+        let after_two = || {
+            calls.set(calls.get() + 1);
+            calls.get() > 2
+        };
+        let mut rng = SimRng::seed_from_u64(5);
+        let cancelled = plan_cancellable(
+            &state, &goal, scorer, &bounds, &cem, &mut rng, 2, &after_two,
+        )
+        .unwrap();
+        assert!(cancelled.is_none());
+        assert_eq!(calls.get(), 3, "stopped at the third batch's check");
+        let never = || false;
+        let full = plan_cancellable(
+            &state,
+            &goal,
+            scorer,
+            &bounds,
+            &cem,
+            &mut SimRng::seed_from_u64(5),
+            2,
+            &never,
+        )
+        .unwrap()
+        .unwrap();
+        let top = plan_top(
+            &state,
+            &goal,
+            scorer,
+            &bounds,
+            &cem,
+            &mut SimRng::seed_from_u64(5),
+            2,
+        )
+        .unwrap();
+        assert_eq!(full, top);
     }
 }

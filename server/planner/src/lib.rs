@@ -3,7 +3,9 @@
 //! (`scoopnet-goals` makes them).
 //!
 //! The planner sees models only through [`scoopnet_models::Dynamics`] and
-//! [`scoopnet_models::Value`]; all candidates of an iteration go to the model as one batch.
+//! [`scoopnet_models::Value`]; the candidates of an iteration go to the model in batches of up to
+//! [`CANCEL_CHECK_CANDIDATES`] (one batch at the default N = 128), and a search can be cancelled
+//! between batches ([`plan_cancellable`]).
 //!
 //! ```
 //! use scoopnet_models::Oracle;
@@ -25,5 +27,7 @@ mod cem;
 pub mod metrics;
 pub mod registry;
 
-pub use cem::{CemConfig, CemError, Plan, Scorer, plan, plan_top};
+pub use cem::{
+    CANCEL_CHECK_CANDIDATES, CemConfig, CemError, Plan, Scorer, plan, plan_cancellable, plan_top,
+};
 pub use registry::{LoadedModel, ModelChoice, ModelRegistry, RANDOM, cores};

@@ -56,6 +56,11 @@ pub enum RecordingError {
 }
 
 impl RecordingError {
+    /// Whether this is [`Recorder::create_new`] finding its file already there.
+    pub fn already_exists(&self) -> bool {
+        matches!(self, Self::Io { source, .. } if source.kind() == std::io::ErrorKind::AlreadyExists)
+    }
+
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
         Self::Io {
             path: path.to_owned(),

@@ -64,11 +64,39 @@ impl Recorder {
         tray: &TrayConfig,
         options: RecorderOptions,
     ) -> Result<Self, RecordingError> {
+        Self::open(path, cell, tray, options, false)
+    }
+
+    /// As [`Recorder::create`], but never replaces a file: an existing `path` is an
+    /// [`std::io::ErrorKind::AlreadyExists`] error (see [`RecordingError::already_exists`]), so
+    /// two recorders can never write over each other's recording.
+    pub fn create_new(
+        path: &Path,
+        cell: CellId,
+        tray: &TrayConfig,
+        options: RecorderOptions,
+    ) -> Result<Self, RecordingError> {
+        Self::open(path, cell, tray, options, true)
+    }
+
+    fn open(
+        path: &Path,
+        cell: CellId,
+        tray: &TrayConfig,
+        options: RecorderOptions,
+        new: bool,
+    ) -> Result<Self, RecordingError> {
         let io = |e: std::io::Error| RecordingError::io(path, e);
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
-        let file = File::create(path).map_err(io)?;
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create(!new)
+            .create_new(new)
+            .truncate(!new)
+            .open(path)
+            .map_err(io)?;
         let mcap = |e: mcap::McapError| RecordingError::write(path, e);
         let mut writer = WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))

@@ -62,8 +62,13 @@ enum Command {
     Eval(commands::experiment::EvalArgs),
     /// Operator accounts in the users file (Argon2id hashes).
     Users {
-        /// The users file (default: the server config's, users.toml).
-        #[arg(long, value_name = "FILE", default_value = "users.toml", global = true)]
+        /// The users file (default: `serve`'s, users.toml in its data dir `data`).
+        #[arg(
+            long,
+            value_name = "FILE",
+            default_value = "data/users.toml",
+            global = true
+        )]
         file: PathBuf,
         #[command(subcommand)]
         command: commands::users::UsersCommand,

@@ -1,7 +1,7 @@
 //! Logins, sessions, roles, the Origin check and the login rate limit.
 //!
 //! A login sets `scoopnet_session`, an HttpOnly, SameSite=Strict cookie holding a random
-//! 256-bit token; the server keeps the token's account, role and expiry in
+//! 256-bit token; the server keeps the account, role and expiry under a hash of the token in
 //! `data_dir/sessions.json` (mode 0600), so a restart keeps everyone logged in. [`Viewer`] and [`Operator`] are extractors: a handler that takes one refuses
 //! requests without a session (401) or with too small a role (403).
 
@@ -46,8 +46,18 @@ fn now_unix_s() -> u64 {
     scoopnet_world::clock::unix_us() / 1_000_000
 }
 
-/// Logged-in sessions by token, kept in `data_dir/sessions.json` (mode 0600) so that a server
-/// restart does not log everyone out.
+/// What a session is filed under: a BLAKE2s-256 hash of its token, so that neither memory nor
+/// `sessions.json` holds a working login (a copied file logs nobody in).
+fn token_key(token: &str) -> String {
+    use blake2::Digest as _;
+    blake2::Blake2s256::digest(token.as_bytes())
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+/// Logged-in sessions by the hash of their token, kept in `data_dir/sessions.json` (mode 0600)
+/// so that a server restart does not log everyone out.
 pub struct Sessions {
     map: Mutex<HashMap<String, Session>>,
     ttl: Duration,
@@ -93,7 +103,7 @@ impl Sessions {
         let now = now_unix_s();
         map.retain(|_, s| s.expires_unix_s > now);
         map.insert(
-            token.clone(),
+            token_key(&token),
             Session {
                 user,
                 role,
@@ -106,14 +116,14 @@ impl Sessions {
 
     fn get(&self, token: &str) -> Option<Session> {
         let map = self.map.lock().expect("sessions");
-        map.get(token)
+        map.get(&token_key(token))
             .filter(|s| s.expires_unix_s > now_unix_s())
             .cloned()
     }
 
     fn remove(&self, token: &str) {
         let mut map = self.map.lock().expect("sessions");
-        if map.remove(token).is_some() {
+        if map.remove(&token_key(token)).is_some() {
             self.save(&map);
         }
     }
@@ -123,16 +133,45 @@ impl Sessions {
     }
 }
 
-/// Sliding-window counts of failed logins, by client address and by account name.
-#[derive(Default)]
+/// Password checks (Argon2id, ~19 MiB and tens of ms each) running at once; the rest queue.
+pub const LOGIN_CHECKS_AT_ONCE: usize = 2;
+/// Logins that may wait for a check; beyond it a login gets 503 at once.
+pub const LOGIN_QUEUE: usize = 8;
+
+/// Sliding-window counts of login attempts, by client address and by account name. An
+/// attempt is counted *before* its password is checked (and forgiven once it succeeds), so a
+/// burst of simultaneous guesses gets no more checks than the allowance; the checks
+/// themselves go through a small fixed pool with a bounded queue, so no burst can make the
+/// server run more than [`LOGIN_CHECKS_AT_ONCE`] Argon2 checks at a time.
 pub struct LoginLimiter {
-    failures: Mutex<HashMap<String, VecDeque<Instant>>>,
+    attempts: Mutex<HashMap<String, VecDeque<Instant>>>,
+    checks: tokio::sync::Semaphore,
+    queue: tokio::sync::Semaphore,
+}
+
+impl Default for LoginLimiter {
+    fn default() -> Self {
+        Self {
+            attempts: Mutex::new(HashMap::new()),
+            checks: tokio::sync::Semaphore::new(LOGIN_CHECKS_AT_ONCE),
+            queue: tokio::sync::Semaphore::new(LOGIN_QUEUE),
+        }
+    }
+}
+
+/// Why a login was not even checked.
+enum Refusal {
+    /// Over the allowance: retry after this many seconds.
+    TooMany(u64),
+    /// The check queue is full.
+    Busy,
 }
 
 impl LoginLimiter {
-    /// `Err(seconds to wait)` when any key is over its allowance.
-    fn check(&self, keys: &[(String, usize)]) -> Result<(), u64> {
-        let mut map = self.failures.lock().expect("login limiter");
+    /// Counts an attempt for every key, unless one is over its allowance (`Err(seconds to
+    /// wait)`), in one step: of simultaneous attempts at most the allowance get through.
+    fn admit(&self, keys: &[(String, usize)]) -> Result<(), u64> {
+        let mut map = self.attempts.lock().expect("login limiter");
         let now = Instant::now();
         let mut wait = 0;
         for (key, allowed) in keys {
@@ -148,18 +187,55 @@ impl LoginLimiter {
             }
         }
         map.retain(|_, times| !times.is_empty());
-        if wait > 0 { Err(wait) } else { Ok(()) }
+        if wait > 0 {
+            return Err(wait);
+        }
+        for (key, _) in keys {
+            map.entry(key.clone()).or_default().push_back(now);
+        }
+        Ok(())
     }
 
-    fn fail(&self, keys: &[(String, usize)]) {
-        let mut map = self.failures.lock().expect("login limiter");
+    /// A successful login's attempt does not count against its keys.
+    fn forgive(&self, keys: &[(String, usize)]) {
+        let mut map = self.attempts.lock().expect("login limiter");
         for (key, _) in keys {
-            map.entry(key.clone())
-                .or_default()
-                .push_back(Instant::now());
+            if let Some(times) = map.get_mut(key) {
+                times.pop_back();
+            }
         }
     }
+
+    /// Admits an attempt and waits for a check slot; the slot is held while the returned
+    /// permits live.
+    async fn slot(
+        &self,
+        keys: &[(String, usize)],
+    ) -> Result<
+        (
+            tokio::sync::SemaphorePermit<'_>,
+            tokio::sync::SemaphorePermit<'_>,
+        ),
+        Refusal,
+    > {
+        self.admit(keys).map_err(Refusal::TooMany)?;
+        let queued = self.queue.try_acquire().map_err(|_| Refusal::Busy)?;
+        let checking = self.checks.acquire().await.map_err(|_| Refusal::Busy)?;
+        Ok((queued, checking))
+    }
 }
+
+/// User input as it may appear in a log line: at most [`LOGGED_CHARS`] characters, quoted and
+/// escaped, with `…` where it was cut.
+pub fn clip(input: &str) -> String {
+    let mut chars = input.chars();
+    let kept: String = chars.by_ref().take(LOGGED_CHARS).collect();
+    let more = if chars.next().is_some() { "…" } else { "" };
+    format!("{kept:?}{more}")
+}
+
+/// The most characters of user input a log line carries.
+pub const LOGGED_CHARS: usize = 64;
 
 /// A logged-in account of either role.
 #[derive(Debug, Clone)]
@@ -197,9 +273,17 @@ impl FromRequestParts<WebState> for Viewer {
             .ok_or_else(|| {
                 ApiFailure::new(StatusCode::UNAUTHORIZED, Some("session"), "log in first")
             })?;
+        // The account as it is now: a demotion or a removal counts at once.
+        let role = state.accounts.role_of(&session.user).ok_or_else(|| {
+            ApiFailure::new(
+                StatusCode::UNAUTHORIZED,
+                Some("session"),
+                "this account no longer exists: log in again",
+            )
+        })?;
         Ok(Viewer {
             user: session.user,
-            role: session.role,
+            role: Role::from(role),
         })
     }
 }
@@ -246,6 +330,48 @@ pub async fn login(
 ) -> Result<Response, ApiFailure> {
     let ip = client_ip(request.extensions());
     let Body(body) = Body::<LoginRequest>::from_request(request, &state).await?;
+    let (me, cookie) = match authenticate(&state, ip, body).await {
+        Ok(ok) => ok,
+        Err(refusal) => return Ok(refusal),
+    };
+    let mut response = axum::Json(me).into_response();
+    response.headers_mut().insert(header::SET_COOKIE, cookie);
+    Ok(response)
+}
+
+/// `POST /api/login/form`: the login form as the browser sends it before (or without) the app's
+/// script: the same check, then a redirect to the cells (`303`, cookie set) or back to the
+/// form (`/login?failed`). Credentials travel in the body, never in a URL.
+pub async fn login_form(State(state): State<WebState>, request: Request) -> Response {
+    let ip = client_ip(request.extensions());
+    let redirect = |to: &'static str| {
+        (
+            StatusCode::SEE_OTHER,
+            [(header::LOCATION, HeaderValue::from_static(to))],
+        )
+            .into_response()
+    };
+    let Ok(axum::Form(body)) = axum::Form::<LoginRequest>::from_request(request, &state).await
+    else {
+        return redirect("/login?failed");
+    };
+    match authenticate(&state, ip, body).await {
+        Ok((_, cookie)) => {
+            let mut response = redirect("/cells");
+            response.headers_mut().insert(header::SET_COOKIE, cookie);
+            response
+        }
+        Err(_) => redirect("/login?failed"),
+    }
+}
+
+/// Checks a login against the limits and the users file: the account and its session cookie,
+/// or the refusal to answer with (429, 503, 401, 500).
+async fn authenticate(
+    state: &WebState,
+    ip: Option<IpAddr>,
+    body: LoginRequest,
+) -> Result<(Me, HeaderValue), Response> {
     let keys = [
         (
             format!("ip:{}", ip.map(|ip| ip.to_string()).unwrap_or_default()),
@@ -256,53 +382,66 @@ pub async fn login(
             LOGIN_FAILURES_PER_ACCOUNT,
         ),
     ];
-    if let Err(wait_s) = state.login_limiter.check(&keys) {
-        tracing::warn!(target: "audit", user = body.username, ?ip, "login refused: too many failures");
-        let mut response = ApiFailure::new(
-            StatusCode::TOO_MANY_REQUESTS,
-            Some("username"),
-            format!("too many failed logins; try again in {wait_s} s"),
-        )
-        .into_response();
-        response
-            .headers_mut()
-            .insert(header::RETRY_AFTER, HeaderValue::from(wait_s));
-        return Ok(response);
-    }
-    let users_file: PathBuf = state.config.users_file.clone();
+    let logged_user = clip(&body.username);
+    let _slot = match state.login_limiter.slot(&keys).await {
+        Ok(slot) => slot,
+        Err(Refusal::TooMany(wait_s)) => {
+            tracing::warn!(target: "audit", user = logged_user, ?ip, "login refused: too many attempts");
+            let mut response = ApiFailure::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                Some("username"),
+                format!("too many failed logins; try again in {wait_s} s"),
+            )
+            .into_response();
+            response
+                .headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(wait_s));
+            return Err(response);
+        }
+        Err(Refusal::Busy) => {
+            tracing::warn!(target: "audit", user = logged_user, ?ip, "login refused: checks busy");
+            let mut response = ApiFailure::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                Some("username"),
+                "too many logins at once; try again in a second",
+            )
+            .into_response();
+            response
+                .headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(1));
+            return Err(response);
+        }
+    };
+    let users_file: PathBuf = state.config.users_file();
     let (name, password) = (body.username.clone(), body.password);
-    // Argon2 costs tens of milliseconds: off the async runtime.
+    // Argon2 costs tens of milliseconds: off the async runtime, one of a fixed few at a time.
     let verified = tokio::task::spawn_blocking(move || {
         Users::load(&users_file).map(|users| users.and_then(|u| u.verify(&name, &password)))
     })
     .await
-    .map_err(|e| ApiFailure::internal(format!("login check: {e}")))?
-    .map_err(|e| ApiFailure::internal(format!("reading the users file: {e:#}")))?;
+    .map_err(|e| ApiFailure::internal(format!("login check: {e}")).into_response())?
+    .map_err(|e| ApiFailure::internal(format!("reading the users file: {e:#}")).into_response())?;
     let Some(role) = verified else {
-        state.login_limiter.fail(&keys);
-        tracing::warn!(target: "audit", user = body.username, ?ip, "login failed");
+        tracing::warn!(target: "audit", user = logged_user, ?ip, "login failed");
         return Err(ApiFailure::new(
             StatusCode::UNAUTHORIZED,
             Some("password"),
             "wrong username or password",
-        ));
+        )
+        .into_response());
     };
+    state.login_limiter.forgive(&keys);
     let role = Role::from(role);
     let token = state
         .sessions
         .create(body.username.clone(), role)
-        .map_err(|e| ApiFailure::internal(e.to_string()))?;
-    tracing::info!(target: "audit", user = body.username, ?role, ?ip, "logged in");
-    let mut response = axum::Json(Me {
+        .map_err(|e| ApiFailure::internal(e.to_string()).into_response())?;
+    tracing::info!(target: "audit", user = logged_user, ?role, ?ip, "logged in");
+    let me = Me {
         user: body.username,
         role,
-    })
-    .into_response();
-    response.headers_mut().insert(
-        header::SET_COOKIE,
-        session_cookie(&token, state.sessions.ttl()),
-    );
-    Ok(response)
+    };
+    Ok((me, session_cookie(&token, state.sessions.ttl())))
 }
 
 /// `POST /api/logout`: ends the session and clears the cookie.
@@ -315,6 +454,17 @@ pub async fn logout(State(state): State<WebState>, headers: HeaderMap) -> Respon
         .headers_mut()
         .insert(header::SET_COOKIE, session_cookie("", Duration::ZERO));
     response
+}
+
+/// Whether the session behind `headers` still stands, with the same account and role: what
+/// an open socket checks every heartbeat (a logout or a role change closes it).
+pub fn session_still_valid(state: &WebState, headers: &HeaderMap, as_viewer: &Viewer) -> bool {
+    session_token(headers)
+        .and_then(|token| state.sessions.get(&token))
+        .is_some_and(|session| {
+            session.user == as_viewer.user
+                && state.accounts.role_of(&session.user).map(Role::from) == Some(as_viewer.role)
+        })
 }
 
 /// `GET /api/me`.
@@ -334,8 +484,25 @@ impl From<crate::users::Role> for Role {
     }
 }
 
-/// Refuses mutating requests and websocket upgrades whose `Origin` is neither this server
-/// nor one of `allowed_origins`. (Requests without an Origin come from non-browser clients,
+/// Whether a mutating request's `Host` may be this server: an IP address, `localhost`, or the
+/// host of an allowed origin. A name that merely resolves here (DNS rebinding: a hostile page
+/// whose name points at 127.0.0.1, so that its origin equals its host) is not.
+pub fn host_allowed(host: &str, allowed_origins: &[String]) -> bool {
+    let name = match host.rsplit_once(':') {
+        Some((name, port)) if port.bytes().all(|b| b.is_ascii_digit()) => name,
+        _ => host,
+    };
+    let name = name.trim_start_matches('[').trim_end_matches(']');
+    name.parse::<IpAddr>().is_ok()
+        || name.eq_ignore_ascii_case("localhost")
+        || allowed_origins.iter().any(|origin| {
+            let allowed = origin.split_once("://").map_or(origin.as_str(), |(_, h)| h);
+            allowed.eq_ignore_ascii_case(host)
+        })
+}
+
+/// Refuses mutating requests and websocket upgrades whose `Host` is not this server (see
+/// [`host_allowed`]) or whose `Origin` is neither this server nor one of `allowed_origins`. (Requests without an Origin come from non-browser clients,
 /// which cannot be made to send someone else's cookie.)
 pub async fn check_origin(State(state): State<WebState>, request: Request, next: Next) -> Response {
     let upgrade = request
@@ -349,6 +516,23 @@ pub async fn check_origin(State(state): State<WebState>, request: Request, next:
     if safe && !upgrade {
         return next.run(request).await;
     }
+    let host = request
+        .headers()
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .unwrap_or("");
+    if !host_allowed(host, &state.config.allowed_origins) {
+        let host = clip(host);
+        tracing::warn!(target: "audit", host, path = clip(request.uri().path()), "request for a foreign host refused");
+        return ApiFailure::new(
+            StatusCode::FORBIDDEN,
+            Some("host"),
+            format!(
+                "host {host} is not this server's: use its address, or add the origin to server.allowed_origins"
+            ),
+        )
+        .into_response();
+    }
     if let Some(origin) = request.headers().get(header::ORIGIN) {
         let origin = origin.to_str().unwrap_or("");
         let host = request
@@ -360,7 +544,8 @@ pub async fn check_origin(State(state): State<WebState>, request: Request, next:
         let allowed = own.iter().any(|o| o == origin)
             || state.config.allowed_origins.iter().any(|o| o == origin);
         if !allowed {
-            tracing::warn!(target: "audit", origin, path = %request.uri().path(), "cross-origin request refused");
+            let origin = clip(origin);
+            tracing::warn!(target: "audit", origin, path = clip(request.uri().path()), "cross-origin request refused");
             return ApiFailure::new(
                 StatusCode::FORBIDDEN,
                 Some("origin"),
@@ -391,6 +576,9 @@ mod tests {
             ("ada", Role::Operator)
         );
         assert!(reopened.get("not-a-token").is_none());
+        let stored = std::fs::read_to_string(&file).unwrap();
+        assert!(!stored.contains(&token), "the file holds no working token");
+        assert!(stored.contains(&token_key(&token)));
         reopened.remove(&token);
         assert!(
             Sessions::open(Some(file.clone()), Duration::from_secs(3600))
@@ -413,20 +601,70 @@ mod tests {
     }
 
     #[test]
-    fn the_limiter_counts_failures_per_key_in_a_window() {
+    fn the_limiter_counts_attempts_per_key_in_a_window_before_they_are_checked() {
         let limiter = LoginLimiter::default();
         let keys = [("user:ada".to_owned(), 2), ("ip:1".to_owned(), 10)];
-        assert!(limiter.check(&keys).is_ok());
-        limiter.fail(&keys);
-        assert!(limiter.check(&keys).is_ok());
-        limiter.fail(&keys);
-        let wait = limiter.check(&keys).unwrap_err();
+        assert!(limiter.admit(&keys).is_ok());
+        assert!(limiter.admit(&keys).is_ok());
+        let wait = limiter.admit(&keys).unwrap_err();
         assert!((1..=60).contains(&wait), "{wait}");
-        // Another account from the same address is not held up by ada's failures.
+        // A success is forgiven: ada may try again.
+        limiter.forgive(&keys);
+        assert!(limiter.admit(&keys).is_ok());
+        // Another account from the same address is not held up by ada's attempts.
         assert!(
             limiter
-                .check(&[("user:bob".to_owned(), 2), ("ip:1".to_owned(), 10)])
+                .admit(&[("user:bob".to_owned(), 2), ("ip:1".to_owned(), 10)])
                 .is_ok()
         );
+    }
+
+    #[test]
+    fn a_burst_of_simultaneous_attempts_gets_no_more_than_the_allowance() {
+        let limiter = LoginLimiter::default();
+        let keys = [("user:ada".to_owned(), LOGIN_FAILURES_PER_ACCOUNT)];
+        let admitted = std::thread::scope(|scope| {
+            let handles: Vec<_> = (0..24)
+                .map(|_| scope.spawn(|| limiter.admit(&keys).is_ok()))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap())
+                .filter(|ok| *ok)
+                .count()
+        });
+        assert_eq!(admitted, LOGIN_FAILURES_PER_ACCOUNT);
+    }
+
+    #[test]
+    fn logged_input_is_clipped_and_escaped() {
+        assert_eq!(clip("ada"), "\"ada\"");
+        let long = "x".repeat(1_000_000);
+        let clipped = clip(&long);
+        assert!(clipped.len() < 80, "{}", clipped.len());
+        assert!(clipped.ends_with('…'));
+        assert_eq!(clip("a\nb"), "\"a\\nb\"", "newlines cannot forge log lines");
+    }
+
+    #[test]
+    fn only_addresses_localhost_and_allowed_origins_are_this_servers_hosts() {
+        let allowed = vec!["https://lab.example.org".to_owned()];
+        for host in [
+            "127.0.0.1:3000",
+            "[::1]:3000",
+            "10.0.0.7",
+            "localhost:3000",
+            "lab.example.org",
+        ] {
+            assert!(host_allowed(host, &allowed), "{host}");
+        }
+        for host in [
+            "evil.example.com:3000",
+            "127.0.0.1.evil.com",
+            "",
+            "lab.example.org.evil:80",
+        ] {
+            assert!(!host_allowed(host, &allowed), "{host}");
+        }
     }
 }

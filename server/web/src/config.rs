@@ -26,8 +26,8 @@ pub enum ConfigError {
 /// [server]
 /// addr = "127.0.0.1:3000"
 /// site_root = "target/site"
-/// users_file = "users.toml"
-/// data_dir = "data"          # recordings/ and runs/ go here
+/// data_dir = "data"          # users.toml, sessions.json, recordings/, runs/, goals/
+/// users_file = "data/users.toml"   # default: users.toml in data_dir
 /// cells = 7
 /// fps = 30.0
 /// seed = 1
@@ -44,9 +44,12 @@ pub struct ServeConfig {
     /// Folder holding the built browser bundle: `pkg/scoopnet.js`, `pkg/scoopnet_bg.wasm`
     /// and `pkg/scoopnet.css` (written by `make site`).
     pub site_root: PathBuf,
-    /// Operator accounts (created with one random-password operator on a first start).
-    pub users_file: PathBuf,
-    /// Recordings (`recordings/`) and run history (`runs/`).
+    /// Operator accounts (created with one random-password operator on a first start);
+    /// default `data_dir/users.toml`. See [`ServeConfig::users_file`].
+    #[serde(rename = "users_file")]
+    pub users: Option<PathBuf>,
+    /// The server's state: accounts (`users.toml`), sessions, recordings (`recordings/`), run
+    /// history (`runs/`) and saved goals (`goals/`).
     pub data_dir: PathBuf,
     /// Simulated cells (ignored when `--replay` gives recordings instead).
     pub cells: u8,
@@ -71,6 +74,14 @@ pub struct ServeConfig {
 }
 
 impl ServeConfig {
+    /// The accounts file: `users_file` if set, else `users.toml` in the data dir (so that two
+    /// servers on two data dirs never share accounts by accident).
+    pub fn users_file(&self) -> PathBuf {
+        self.users
+            .clone()
+            .unwrap_or_else(|| self.data_dir.join("users.toml"))
+    }
+
     /// Checks ranges, naming the field.
     pub fn validate(&self) -> Result<(), String> {
         if self.replay.is_empty() && !(1..=16).contains(&self.cells) {
@@ -114,7 +125,7 @@ impl Default for ServeConfig {
         Self {
             addr: SocketAddr::from(([127, 0, 0, 1], 3000)),
             site_root: PathBuf::from("target/site"),
-            users_file: PathBuf::from("users.toml"),
+            users: None,
             data_dir: PathBuf::from("data"),
             cells: 7,
             fps: 30.0,

@@ -2,8 +2,9 @@
 
 use app::wire::ApiError;
 use axum::body::Bytes;
-use axum::extract::{FromRequest, Request};
+use axum::extract::{FromRequest, FromRequestParts, Request};
 use axum::http::StatusCode;
+use axum::http::request::Parts;
 use axum::response::{IntoResponse, Response};
 use scoopnet_cells::RunError;
 use scoopnet_cells::runtime::CommandError;
@@ -68,7 +69,9 @@ impl From<CommandError> for ApiFailure {
             CommandError::UnknownModel(_) => Self::invalid("model", message),
             CommandError::Run(e) => e.into(),
             CommandError::Failed(_) => Self::internal(message),
-            CommandError::Gone => Self::new(StatusCode::SERVICE_UNAVAILABLE, Some("cell"), message),
+            CommandError::Gone | CommandError::Cancelled => {
+                Self::new(StatusCode::SERVICE_UNAVAILABLE, Some("cell"), message)
+            }
         }
     }
 }
@@ -81,6 +84,23 @@ impl From<RunError> for ApiFailure {
             RunError::Refused { .. } => Self::conflict("state", message),
             RunError::Storage { .. } => Self::internal(message),
         }
+    }
+}
+
+/// A path parameter (`/api/cells/{cell}`). A value that does not parse is a 400 JSON refusal
+/// naming `path`, like every other refusal (axum's own is plain text).
+pub struct ApiPath<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned + Send> FromRequestParts<S> for ApiPath<T> {
+    type Rejection = ApiFailure;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        axum::extract::Path::<T>::from_request_parts(parts, state)
+            .await
+            .map(|axum::extract::Path(value)| ApiPath(value))
+            .map_err(|rejection| {
+                ApiFailure::new(StatusCode::BAD_REQUEST, Some("path"), rejection.body_text())
+            })
     }
 }
 

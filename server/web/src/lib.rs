@@ -84,6 +84,10 @@ pub struct WebState {
     pub fleet: Arc<Fleet>,
     pub runs: Arc<RunBook>,
     pub sessions: Arc<Sessions>,
+    /// The accounts, re-read when `users.toml` changes.
+    pub accounts: Arc<users::Accounts>,
+    /// Replay streams being read (bounded: [`api::recordings::REPLAY_STREAMS`]).
+    pub replay_streams: Arc<tokio::sync::Semaphore>,
     pub login_limiter: Arc<LoginLimiter>,
 }
 
@@ -116,6 +120,8 @@ impl WebState {
                 Some(config.data_dir.join("sessions.json")),
                 Duration::from_secs(config.session_hours * 3600),
             )),
+            accounts: Arc::new(users::Accounts::new(config.users_file())),
+            replay_streams: Arc::new(tokio::sync::Semaphore::new(api::recordings::REPLAY_STREAMS)),
             login_limiter: Arc::new(LoginLimiter::default()),
             config: Arc::new(config.clone()),
             sim_config: Arc::new(sim_config),
@@ -171,6 +177,7 @@ pub fn router(state: WebState) -> Router {
     let options = state.leptos_options.clone();
     let api = Router::new()
         .route("/login", post(auth::login))
+        .route("/login/form", post(auth::login_form))
         .route("/logout", post(auth::logout))
         .route("/me", get(auth::me))
         .route("/models", get(cells::models))
@@ -219,7 +226,29 @@ pub fn router(state: WebState) -> Router {
             state.clone(),
             auth::check_origin,
         ))
+        .layer(axum::middleware::from_fn(security_headers))
         .with_state(state)
+}
+
+/// Headers on every answer: no framing by other sites (clickjacking), no content sniffing,
+/// no referrer leaving the server.
+async fn security_headers(
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    use axum::http::{HeaderValue, header};
+    let mut response = next.run(request).await;
+    let headers = response.headers_mut();
+    headers.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
+    headers.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
+    headers.insert(
+        header::REFERRER_POLICY,
+        HeaderValue::from_static("same-origin"),
+    );
+    response
 }
 
 /// Serves the router on `listener` (with client addresses, for the login rate limit) until
@@ -245,11 +274,15 @@ async fn ws_upgrade(
     upgrade: WebSocketUpgrade,
     viewer: Viewer,
     State(state): State<WebState>,
+    headers: axum::http::HeaderMap,
 ) -> Response {
     let (fleet, clock, shutdown) = (state.fleet.clone(), state.clock, state.shutdown.clone());
+    let as_viewer = viewer.clone();
+    // Checked every heartbeat: a logout or a change of the account's role closes the socket.
+    let still_valid = move || auth::session_still_valid(&state, &headers, &as_viewer);
     upgrade
         .max_message_size(MAX_WS_MESSAGE_BYTES)
-        .on_upgrade(move |socket| ws::run(socket, viewer, fleet, clock, shutdown))
+        .on_upgrade(move |socket| ws::run(socket, viewer, fleet, clock, shutdown, still_valid))
 }
 
 /// What a server runs: its cells' sources, from the config.

@@ -31,6 +31,43 @@ pub struct LoadSpec {
     pub seconds: f64,
     pub warmup_seconds: f64,
     pub fps: f64,
+    /// Also run the hostile mix during the measured window (see [`Hostile`]).
+    pub hostile: bool,
+}
+
+/// The hostile mix `--hostile` adds beside the normal viewers: sockets that subscribe to
+/// every cell and never read, sockets that name every cell thousands of times in one
+/// subscription, and a burst of wrong logins every second. All on loopback, all ending with
+/// the window.
+#[derive(Debug, Clone, Serialize)]
+pub struct Hostile {
+    pub unread_sockets: usize,
+    pub duplicate_subscribers: usize,
+    /// Each duplicate subscriber names every cell this many times.
+    pub duplicates_per_cell: usize,
+    /// Wrong logins sent at once, once a second.
+    pub login_burst: usize,
+    /// Logins sent, and how they were answered.
+    pub logins_sent: u64,
+    pub logins_refused_429_503: u64,
+    pub logins_checked_401: u64,
+    /// Unread sockets the server closed (stalled) before the window ended.
+    pub unread_closed_by_server: u64,
+}
+
+impl Default for Hostile {
+    fn default() -> Self {
+        Self {
+            unread_sockets: 100,
+            duplicate_subscribers: 10,
+            duplicates_per_cell: 2_000,
+            login_burst: 30,
+            logins_sent: 0,
+            logins_refused_429_503: 0,
+            logins_checked_401: 0,
+            unread_closed_by_server: 0,
+        }
+    }
 }
 
 impl Default for LoadSpec {
@@ -41,6 +78,7 @@ impl Default for LoadSpec {
             seconds: 60.0,
             warmup_seconds: 5.0,
             fps: 30.0,
+            hostile: false,
         }
     }
 }
@@ -92,6 +130,104 @@ pub struct LoadReport {
     pub clean_shutdown: bool,
     /// What the cells recorded, MB per second of the server's life (all cells).
     pub recorded_mb_per_s: f64,
+    /// The hostile mix and how the server answered it, with `--hostile`.
+    pub hostile: Option<Hostile>,
+}
+
+/// A socket that subscribes to every cell and never reads; true if the server closed it.
+async fn unread_socket(addr: SocketAddr, cookie: String, cells: u8, end: Instant) -> bool {
+    let origin = format!("http://{addr}");
+    let Ok(mut socket) = crate::client::websocket(addr, Some(&cookie), Some(&origin)).await else {
+        return false;
+    };
+    let subscribe = ClientMessage::Subscribe {
+        cells: (1..=cells).collect(),
+        depth: (1..=cells).collect(),
+    };
+    if socket
+        .send(Message::Text(subscribe.to_json().into()))
+        .await
+        .is_err()
+    {
+        return false;
+    }
+    tokio::time::sleep_until(end.into()).await;
+    // Whatever is buffered is read only now: a close frame from the server shows it gave up.
+    let drained = tokio::time::timeout(Duration::from_secs(2), async {
+        while let Some(message) = socket.next().await {
+            match message {
+                Ok(Message::Close(_)) | Err(_) => return true,
+                Ok(_) => {}
+            }
+        }
+        true
+    })
+    .await;
+    drained.unwrap_or(false)
+}
+
+/// A socket whose one subscription names every cell `copies` times; it reads what it gets.
+async fn duplicate_subscriber(
+    addr: SocketAddr,
+    cookie: String,
+    cells: u8,
+    copies: usize,
+    end: Instant,
+) {
+    let origin = format!("http://{addr}");
+    let Ok(mut socket) = crate::client::websocket(addr, Some(&cookie), Some(&origin)).await else {
+        return;
+    };
+    let subscribe = ClientMessage::Subscribe {
+        cells: (1..=cells)
+            .cycle()
+            .take(usize::from(cells) * copies)
+            .collect(),
+        depth: Vec::new(),
+    };
+    let _ = socket.send(Message::Text(subscribe.to_json().into())).await;
+    let _ = tokio::time::timeout(end.saturating_duration_since(Instant::now()), async {
+        while socket.next().await.is_some() {}
+    })
+    .await;
+}
+
+/// Bursts of wrong logins, once a second until `end`: (sent, refused 429/503, checked 401).
+async fn login_bursts(addr: SocketAddr, burst: usize, end: Instant) -> (u64, u64, u64) {
+    let (mut sent, mut refused, mut checked) = (0, 0, 0);
+    let mut round = 0u64;
+    while Instant::now() < end {
+        let bodies: Vec<String> = (0..burst)
+            .map(|k| {
+                serde_json::json!({"username": format!("intruder{round}-{k}"), "password": "not the password"})
+                    .to_string()
+            })
+            .collect();
+        let origin = format!("http://{addr}");
+        let answers = futures_util::future::join_all(bodies.iter().map(|body| {
+            let headers = [("origin", origin.as_str())];
+            async move {
+                crate::client::http(addr, "POST", "/api/login", &headers, Some(body.as_bytes()))
+                    .await
+                    .map(|a| a.status)
+            }
+        }))
+        .await;
+        for status in answers.into_iter().flatten() {
+            sent += 1;
+            match status {
+                429 | 503 => refused += 1,
+                401 => checked += 1,
+                _ => {}
+            }
+        }
+        round += 1;
+        tokio::time::sleep(
+            Duration::from_secs(1).min(end.saturating_duration_since(Instant::now())),
+        )
+        .await;
+    }
+    (sent, refused, checked)
 }
 
 fn folder_bytes(dir: &Path) -> u64 {
@@ -311,6 +447,29 @@ pub async fn run(
     let viewers: Vec<_> = (0..spec.viewers)
         .map(|_| tokio::spawn(viewer(addr, cookie.clone(), spec.cells, start, end)))
         .collect();
+    let mut hostile = spec.hostile.then(Hostile::default);
+    let mut hostile_tasks = None;
+    if let Some(mix) = &hostile {
+        let unread: Vec<_> = (0..mix.unread_sockets)
+            .map(|_| tokio::spawn(unread_socket(addr, cookie.clone(), spec.cells, end)))
+            .collect();
+        let duplicates: Vec<_> = (0..mix.duplicate_subscribers)
+            .map(|_| {
+                tokio::spawn(duplicate_subscriber(
+                    addr,
+                    cookie.clone(),
+                    spec.cells,
+                    mix.duplicates_per_cell,
+                    end,
+                ))
+            })
+            .collect();
+        let logins = tokio::spawn(async move {
+            tokio::time::sleep_until(start.into()).await;
+            login_bursts(addr, Hostile::default().login_burst, end).await
+        });
+        hostile_tasks = Some((unread, duplicates, logins));
+    }
 
     tokio::time::sleep_until(start.into()).await;
     let (cpu0, own0) = (cpu_seconds(&pid)?, cpu_seconds("self")?);
@@ -335,6 +494,20 @@ pub async fn run(
     let mut seen = Vec::new();
     for task in viewers {
         seen.push(task.await.context("a viewer task")??);
+    }
+    if let (Some(mix), Some((unread, duplicates, logins))) = (hostile.as_mut(), hostile_tasks) {
+        for task in unread {
+            mix.unread_closed_by_server += u64::from(task.await.unwrap_or(false));
+        }
+        for task in duplicates {
+            let _ = task.await;
+        }
+        let (sent, refused, checked) = logins.await.unwrap_or_default();
+        (
+            mix.logins_sent,
+            mix.logins_refused_429_503,
+            mix.logins_checked_401,
+        ) = (sent, refused, checked);
     }
 
     // Stop the server the way an operator's init system would.
@@ -400,5 +573,6 @@ pub async fn run(
         server_rss_peak_mb: rss_peak,
         clean_shutdown,
         recorded_mb_per_s,
+        hostile,
     })
 }

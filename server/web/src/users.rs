@@ -43,6 +43,39 @@ pub struct Users {
     pub users: Vec<User>,
 }
 
+/// The users file as the server last read it, read again whenever the file changes: every
+/// request checks its account's current role here, so a demotion or removal in `users.toml`
+/// takes effect at once, not when the session expires.
+pub struct Accounts {
+    path: std::path::PathBuf,
+    cached: std::sync::Mutex<Option<(std::time::SystemTime, u64, Users)>>,
+}
+
+impl Accounts {
+    pub fn new(path: std::path::PathBuf) -> Self {
+        Self {
+            path,
+            cached: std::sync::Mutex::new(None),
+        }
+    }
+
+    /// The current role of `name`; `None` once the account is gone (or the file unreadable).
+    pub fn role_of(&self, name: &str) -> Option<Role> {
+        let meta = std::fs::metadata(&self.path).ok()?;
+        let stamp = (meta.modified().ok()?, meta.len());
+        let mut cached = self.cached.lock().expect("accounts");
+        let fresh = cached
+            .as_ref()
+            .is_some_and(|(modified, len, _)| (*modified, *len) == stamp);
+        if !fresh {
+            let users = Users::load(&self.path).ok().flatten()?;
+            *cached = Some((stamp.0, stamp.1, users));
+        }
+        let (_, _, users) = cached.as_ref()?;
+        users.users.iter().find(|u| u.name == name).map(|u| u.role)
+    }
+}
+
 /// Shortest password accepted.
 pub const MIN_PASSWORD_CHARS: usize = 10;
 

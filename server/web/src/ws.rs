@@ -25,52 +25,151 @@ use crate::convert::cell_id;
 
 /// Messages a socket may have queued; beyond it the oldest grid frame goes.
 pub const CLIENT_QUEUE_MESSAGES: usize = 32;
+/// Bytes a socket may have queued; beyond it the oldest grid frames go.
+pub const CLIENT_QUEUE_BYTES: usize = 2 << 20;
+/// A socket whose queued messages have not moved for this long is closed (1008).
+pub const STALLED_SOCKET: Duration = Duration::from_secs(5);
+
+/// What a queued state message is the newest state of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StateKey {
+    /// A cell's `CellInfo`.
+    Cell(u8),
+    /// A cell's goal grid (binary).
+    Goal(u8),
+    Heartbeat,
+}
 
 enum Queued {
-    /// A grid frame: may be dropped.
+    /// A live grid frame: may be dropped.
     Frame(Bytes),
-    /// JSON: kept.
+    /// The newest state of one thing: replaces an older one of the same key still queued, so
+    /// there is at most one per key.
+    State {
+        key: StateKey,
+        bytes: Bytes,
+        binary: bool,
+    },
+    /// JSON that is neither (the hello, errors): kept while there is room, else dropped.
     Text(Bytes),
     Close(CloseFrame),
 }
 
-/// A bounded per-client queue that drops the oldest frames when full.
+impl Queued {
+    fn len(&self) -> usize {
+        match self {
+            Queued::Frame(b) | Queued::Text(b) | Queued::State { bytes: b, .. } => b.len(),
+            Queued::Close(_) => 0,
+        }
+    }
+}
+
 #[derive(Default)]
+struct Items {
+    queue: VecDeque<Queued>,
+    bytes: usize,
+}
+
+/// A bounded per-client queue: at most [`CLIENT_QUEUE_MESSAGES`] messages and
+/// [`CLIENT_QUEUE_BYTES`] bytes, whatever the client does. Live frames go first when it is
+/// full (oldest first); state messages replace their own older copy instead of queueing.
 pub struct ClientQueue {
-    items: Mutex<VecDeque<Queued>>,
+    items: Mutex<Items>,
     ready: Notify,
-    /// Grid frames dropped because the client was behind.
+    /// Messages dropped because the client was behind.
     pub dropped: AtomicU64,
+    /// When the writer last took a message (or the queue was created).
+    moved: Mutex<tokio::time::Instant>,
+}
+
+impl Default for ClientQueue {
+    fn default() -> Self {
+        Self {
+            items: Mutex::default(),
+            ready: Notify::new(),
+            dropped: AtomicU64::new(0),
+            moved: Mutex::new(tokio::time::Instant::now()),
+        }
+    }
 }
 
 impl ClientQueue {
     fn push(&self, item: Queued) {
         let mut items = self.items.lock().expect("client queue");
-        if items.len() >= CLIENT_QUEUE_MESSAGES {
-            if let Some(k) = items.iter().position(|i| matches!(i, Queued::Frame(_))) {
-                items.remove(k);
-                self.dropped.fetch_add(1, Ordering::Relaxed);
-            } else if matches!(item, Queued::Frame(_)) {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
+        if let Queued::State { key, .. } = &item {
+            let key = *key;
+            if let Some(k) = items
+                .queue
+                .iter()
+                .position(|q| matches!(q, Queued::State { key: old, .. } if *old == key))
+            {
+                let old = std::mem::replace(&mut items.queue[k], item);
+                items.bytes = items.bytes - old.len() + items.queue[k].len();
+                drop(items);
+                self.ready.notify_one();
                 return;
             }
         }
-        items.push_back(item);
+        let full = |items: &Items, extra: usize| {
+            items.queue.len() >= CLIENT_QUEUE_MESSAGES || items.bytes + extra > CLIENT_QUEUE_BYTES
+        };
+        while full(&items, item.len()) {
+            let Some(k) = items
+                .queue
+                .iter()
+                .position(|i| matches!(i, Queued::Frame(_)))
+            else {
+                break;
+            };
+            let old = items.queue.remove(k).expect("a frame");
+            items.bytes -= old.len();
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+        // Only states (one per key) and the close frame may go over the bounds.
+        if full(&items, item.len()) && matches!(item, Queued::Frame(_) | Queued::Text(_)) {
+            self.dropped.fetch_add(1, Ordering::Relaxed);
+            return;
+        }
+        items.bytes += item.len();
+        items.queue.push_back(item);
         drop(items);
         self.ready.notify_one();
     }
 
     async fn pop(&self) -> Queued {
         loop {
-            if let Some(item) = self.items.lock().expect("client queue").pop_front() {
+            let popped = {
+                let mut items = self.items.lock().expect("client queue");
+                let popped = items.queue.pop_front();
+                if let Some(item) = &popped {
+                    items.bytes -= item.len();
+                }
+                popped
+            };
+            if let Some(item) = popped {
                 return item;
             }
             self.ready.notified().await;
         }
     }
 
+    /// The writer took a message (or sent it).
+    fn moved(&self) {
+        *self.moved.lock().expect("client queue") = tokio::time::Instant::now();
+    }
+
+    /// Whether messages are waiting and none has moved for [`STALLED_SOCKET`].
+    fn stalled(&self) -> bool {
+        !self.is_empty() && self.moved.lock().expect("client queue").elapsed() >= STALLED_SOCKET
+    }
+
     pub fn len(&self) -> usize {
-        self.items.lock().expect("client queue").len()
+        self.items.lock().expect("client queue").queue.len()
+    }
+
+    /// Bytes queued.
+    pub fn bytes(&self) -> usize {
+        self.items.lock().expect("client queue").bytes
     }
 
     pub fn is_empty(&self) -> bool {
@@ -93,11 +192,19 @@ fn forward(
         let mut goal_seq = None;
         let mut push_info = |info: &watch::Receiver<Arc<EncodedInfo>>| {
             let current = info.borrow().clone();
-            queue.push(Queued::Text(current.json.clone()));
+            queue.push(Queued::State {
+                key: StateKey::Cell(cell),
+                bytes: current.json.clone(),
+                binary: false,
+            });
             if goal_seq != Some(current.goal_seq) {
                 goal_seq = Some(current.goal_seq);
                 if let Some(goal) = &current.goal {
-                    queue.push(Queued::Frame(goal.clone()));
+                    queue.push(Queued::State {
+                        key: StateKey::Goal(cell),
+                        bytes: goal.clone(),
+                        binary: true,
+                    });
                 }
             }
         };
@@ -152,6 +259,7 @@ pub async fn live_socket<Si, St>(
     fleet: Arc<Fleet>,
     clock: ServerClock,
     mut shutdown: watch::Receiver<bool>,
+    still_valid: impl Fn() -> bool + Send,
 ) -> Result<(), axum::Error>
 where
     Si: Sink<Message, Error = axum::Error> + Unpin + Send + 'static,
@@ -160,18 +268,26 @@ where
     let queue = Arc::new(ClientQueue::default());
     let writer_queue = queue.clone();
     let writer = tokio::spawn(async move {
+        let text = |bytes: Bytes| {
+            Message::Text(String::from_utf8(bytes.to_vec()).unwrap_or_default().into())
+        };
         loop {
             let message = match writer_queue.pop().await {
                 Queued::Frame(bytes) => Message::Binary(bytes),
-                Queued::Text(bytes) => {
-                    Message::Text(String::from_utf8(bytes.to_vec()).unwrap_or_default().into())
-                }
+                Queued::State {
+                    bytes,
+                    binary: true,
+                    ..
+                } => Message::Binary(bytes),
+                Queued::State { bytes, .. } | Queued::Text(bytes) => text(bytes),
                 Queued::Close(frame) => {
                     let _ = sink.send(Message::Close(Some(frame))).await;
                     return Ok::<(), axum::Error>(());
                 }
             };
+            writer_queue.moved();
             sink.send(message).await?;
+            writer_queue.moved();
         }
     });
     let hello = ServerMessage::Hello(Hello {
@@ -188,8 +304,23 @@ where
     let result = loop {
         tokio::select! {
             _ = ticks.tick() => {
+                if !still_valid() {
+                    let reason = "the session ended or the account's role changed: log in again";
+                    queue.push(Queued::Close(CloseFrame { code: 1008, reason: reason.into() }));
+                    break Ok(());
+                }
+                if queue.stalled() {
+                    tracing::debug!(user = viewer.user, queued = queue.len(), "closing a socket that stopped reading");
+                    let reason = format!("closed: nothing was read for {} s", STALLED_SOCKET.as_secs());
+                    queue.push(Queued::Close(CloseFrame { code: 1008, reason: reason.into() }));
+                    break Ok(());
+                }
                 let beat = ServerMessage::Heartbeat(clock.heartbeat(seq));
-                queue.push(Queued::Text(beat.to_json().into()));
+                queue.push(Queued::State {
+                    key: StateKey::Heartbeat,
+                    bytes: beat.to_json().into(),
+                    binary: false,
+                });
                 seq += 1;
             }
             incoming = stream.next() => match incoming {
@@ -203,6 +334,9 @@ where
                 Some(Err(error)) => break Err(error),
                 Some(Ok(Message::Text(text))) => match ClientMessage::from_json(&text) {
                     Ok(ClientMessage::Subscribe { cells, depth }) => {
+                                // A subscription is a set: a cell named twice is one forwarder.
+                                let cells: std::collections::BTreeSet<u8> = cells.into_iter().collect();
+                                let cells: Vec<u8> = cells.into_iter().collect();
                         match check_subscription(&fleet, &cells, &depth) {
                             Ok(()) => {
                                 forwarders.drain(..).for_each(|f| f.abort());
@@ -264,9 +398,11 @@ pub async fn run(
     fleet: Arc<Fleet>,
     clock: ServerClock,
     shutdown: watch::Receiver<bool>,
+    still_valid: impl Fn() -> bool + Send,
 ) {
     let (sink, stream) = socket.split();
-    if let Err(error) = live_socket(sink, stream, viewer, fleet, clock, shutdown).await {
+    if let Err(error) = live_socket(sink, stream, viewer, fleet, clock, shutdown, still_valid).await
+    {
         tracing::debug!(%error, "websocket closed with an error");
     }
 }
@@ -316,6 +452,7 @@ mod tests {
             empty_fleet(),
             clock,
             shutdown_rx,
+            || true,
         ));
 
         let ServerMessage::Hello(hello) = next_text(&mut sink_rx).await else {
@@ -355,6 +492,7 @@ mod tests {
             empty_fleet(),
             ServerClock::start(),
             shutdown_rx,
+            || true,
         ));
         let _hello = next_text(&mut sink_rx).await;
         stream_tx
@@ -377,21 +515,81 @@ mod tests {
         task.await.unwrap().unwrap();
     }
 
+    fn state(key: StateKey, text: &'static [u8]) -> Queued {
+        Queued::State {
+            key,
+            bytes: Bytes::from_static(text),
+            binary: false,
+        }
+    }
+
     #[test]
-    fn a_full_queue_drops_its_oldest_frame_but_keeps_text() {
+    fn a_full_queue_drops_its_oldest_frame_but_keeps_state() {
         let queue = ClientQueue::default();
-        queue.push(Queued::Text(Bytes::from_static(b"state")));
+        queue.push(state(StateKey::Cell(1), b"state"));
         for k in 0..CLIENT_QUEUE_MESSAGES as u8 + 5 {
             queue.push(Queued::Frame(Bytes::from(vec![k])));
         }
         assert_eq!(queue.len(), CLIENT_QUEUE_MESSAGES);
         assert_eq!(queue.dropped.load(Ordering::Relaxed), 6);
         let items = queue.items.lock().unwrap();
-        assert!(matches!(&items[0], Queued::Text(t) if &t[..] == b"state"));
+        assert!(matches!(&items.queue[0], Queued::State { bytes, .. } if &bytes[..] == b"state"));
         // The oldest frames went: the first left is frame 6, the last the newest.
-        assert!(matches!(&items[1], Queued::Frame(f) if f[0] == 6));
+        assert!(matches!(&items.queue[1], Queued::Frame(f) if f[0] == 6));
         assert!(
-            matches!(items.back(), Some(Queued::Frame(f)) if f[0] == CLIENT_QUEUE_MESSAGES as u8 + 4)
+            matches!(items.queue.back(), Some(Queued::Frame(f)) if f[0] == CLIENT_QUEUE_MESSAGES as u8 + 4)
         );
+    }
+
+    /// Regression: a socket that never read held 46 heartbeats and ~600 cell messages though
+    /// the cap was 32.
+    #[test]
+    fn states_replace_their_older_copy_and_every_kind_is_bounded() {
+        let queue = ClientQueue::default();
+        for _ in 0..1000 {
+            queue.push(state(StateKey::Heartbeat, b"beat"));
+            queue.push(state(StateKey::Cell(1), b"one"));
+            queue.push(state(StateKey::Cell(2), b"two"));
+            queue.push(Queued::Text(Bytes::from_static(b"error")));
+        }
+        assert_eq!(queue.len(), CLIENT_QUEUE_MESSAGES);
+        let items = queue.items.lock().unwrap();
+        let states = items
+            .queue
+            .iter()
+            .filter(|i| matches!(i, Queued::State { .. }))
+            .count();
+        assert_eq!(states, 3, "one per key");
+        drop(items);
+        // Bytes: a few large frames never exceed the byte bound.
+        let queue = ClientQueue::default();
+        for _ in 0..10 {
+            queue.push(Queued::Frame(Bytes::from(vec![0u8; 900 << 10])));
+        }
+        assert!(queue.bytes() <= CLIENT_QUEUE_BYTES, "{}", queue.bytes());
+        assert!(queue.len() >= 2);
+    }
+
+    /// A client that stops reading is closed once nothing moves for [`STALLED_SOCKET`]; its
+    /// queue stays bounded meanwhile.
+    #[tokio::test(start_paused = true)]
+    async fn a_socket_that_never_reads_is_closed_after_it_stalls() {
+        // A zero-capacity channel nobody reads: the writer blocks on its second message.
+        let (sink_tx, _never_read) = mpsc::channel::<Message>(0);
+        let (_stream_tx, stream_rx) = mpsc::unbounded::<Result<Message, axum::Error>>();
+        let (_shutdown_tx, shutdown_rx) = watch::channel(false);
+        let sink = sink_tx.sink_map_err(axum::Error::new);
+        let task = tokio::spawn(live_socket(
+            sink,
+            stream_rx,
+            viewer(),
+            empty_fleet(),
+            ServerClock::start(),
+            shutdown_rx,
+            || true,
+        ));
+        let ended = tokio::time::timeout(STALLED_SOCKET * 3, task).await;
+        assert!(ended.is_ok(), "the stalled socket was not closed");
+        assert!(ended.unwrap().unwrap().is_ok());
     }
 }

@@ -265,6 +265,8 @@ pub enum CommandError {
     Failed(String),
     #[error("the cell stopped before it answered")]
     Gone,
+    #[error("cancelled: nobody waits for the answer any more")]
+    Cancelled,
 }
 
 /// What an operator can do to a run or a failed cell.

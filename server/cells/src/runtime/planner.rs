@@ -4,10 +4,11 @@
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
-use scoopnet_planner::{CemConfig, ModelRegistry, RANDOM, plan_top};
+use scoopnet_planner::{CemConfig, ModelRegistry, RANDOM, plan_cancellable};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
 
 use super::context::panic_message;
@@ -24,6 +25,9 @@ pub(super) struct Job {
     pub(super) seed: u64,
     /// Previews want every model's prediction of every candidate.
     pub(super) preview: bool,
+    /// Set by the worker when nobody waits for the answer any more (the HTTP request went
+    /// away, the run was aborted, the server is stopping): the search stops within one batch.
+    pub(super) cancel: Arc<AtomicBool>,
 }
 
 pub(super) struct JobResult {
@@ -69,7 +73,12 @@ fn plan_job(
         let scorer = models
             .scorer(&job.model)
             .ok_or_else(|| CommandError::UnknownModel(job.model.clone()))?;
-        plan_top(state, goal, scorer, bounds, &job.cem, &mut rng, job.top)?.top
+        let cancelled = || job.cancel.load(Ordering::Relaxed);
+        plan_cancellable(
+            state, goal, scorer, bounds, &job.cem, &mut rng, job.top, &cancelled,
+        )?
+        .ok_or(CommandError::Cancelled)?
+        .top
     };
     let actions: Vec<ScoopDump> = top.iter().map(|(a, _)| *a).collect();
     let mut candidates: Vec<PreviewCandidate> = top

@@ -320,3 +320,102 @@ fn depth_previews_subsample_to_the_width_limit() {
     let small = DepthPreview::of(&odd, 2);
     assert_eq!((small.width, small.height), (2, 1));
 }
+
+#[test]
+fn two_starts_in_one_second_never_write_over_each_others_recording() {
+    let mut rig = rig("names");
+    let mut paths = Vec::new();
+    for _ in 0..3 {
+        let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+        assert!(worker.frame().is_ok());
+        worker.finish(None);
+        paths.push(rig.snapshot.borrow().recording.clone().unwrap());
+    }
+    let names: Vec<_> = paths
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    let stem = format!("cell1-{}-0", rig.clock.unix_us() / 1_000_000);
+    assert_eq!(
+        names,
+        [
+            format!("{stem}.mcap"),
+            format!("{stem}-2.mcap"),
+            format!("{stem}-3.mcap")
+        ]
+    );
+    for path in &paths {
+        assert!(
+            scoopnet_recording::inspect(path).unwrap().complete,
+            "{}",
+            path.display()
+        );
+    }
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+/// A preview of hours (65,536 candidates × 100 iterations).
+fn huge_preview() -> PreviewRequest {
+    PreviewRequest {
+        model: "heuristic".into(),
+        cem: CemConfig {
+            candidates: 65_536,
+            elites: 16,
+            iterations: 100,
+            ..CemConfig::default()
+        },
+        top: 1,
+        seed: 1,
+    }
+}
+
+/// Regression: a dropped preview kept the shared planner busy (and the cell `previewing`) for
+/// hours, and a shutdown waited for it.
+#[test]
+fn a_dropped_preview_stops_planning_and_a_shutdown_never_waits_for_a_search() {
+    let mut rig = rig("cancel");
+    let (clock, config) = (rig.clock.clone(), rig.config.clone());
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    let (reply, answer) = oneshot::channel();
+    assert!(
+        worker
+            .handle(Command::Preview {
+                request: huge_preview(),
+                reply,
+            })
+            .is_ok()
+    );
+    assert_eq!(rig.snapshot.borrow().status, CellStatus::Previewing);
+    drop(answer);
+    let started = std::time::Instant::now();
+    step(&mut worker, &clock);
+    assert!(
+        started.elapsed() < Duration::from_secs(10),
+        "the cancelled search took {:?}",
+        started.elapsed()
+    );
+    assert_eq!(rig.snapshot.borrow().status, CellStatus::Idle);
+
+    // A search still wanted when the server stops: the shutdown cancels it.
+    let (reply, _answer) = oneshot::channel();
+    assert!(
+        worker
+            .handle(Command::Preview {
+                request: huge_preview(),
+                reply,
+            })
+            .is_ok()
+    );
+    assert!(worker.frame().is_ok());
+    let started = std::time::Instant::now();
+    worker.finish(None);
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "shutting down took {:?}",
+        started.elapsed()
+    );
+    let recording = rig.snapshot.borrow().recording.clone().unwrap();
+    assert!(scoopnet_recording::inspect(&recording).unwrap().complete);
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}

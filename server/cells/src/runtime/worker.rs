@@ -3,6 +3,7 @@
 //! run. The one place a cell acts ([`Worker::act`]).
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -59,6 +60,9 @@ pub(super) struct Worker<'s> {
     next_job: u64,
     /// The job in flight and who waits for it.
     pending: Option<(u64, Pending)>,
+    /// The cancellation flag of the job the planner works on (which may be one whose answer
+    /// nobody waits for any more).
+    in_flight: Option<Arc<AtomicBool>>,
     frame_seq: u64,
     next_frame: Instant,
     last_state: Option<Arc<HeightMap>>,
@@ -71,18 +75,7 @@ impl<'s> Worker<'s> {
     pub(super) fn start(ctx: &'s mut CellContext, restart: u32) -> Result<Self, String> {
         let clock = ctx.options.clock.clone();
         let (cell, config) = ctx.source.open()?;
-        let started_s = clock.unix_us() / 1_000_000;
-        let path = ctx
-            .options
-            .recordings_dir
-            .join(format!("cell{}-{started_s}-{restart}.mcap", ctx.cell));
-        let recorder = Recorder::create(
-            &path,
-            ctx.cell,
-            &cell.tray_config(),
-            ctx.options.recorder.clone(),
-        )
-        .map_err(|e| format!("starting the recording: {e}"))?;
+        let (path, recorder) = new_recording(ctx, &cell.tray_config(), clock.unix_us(), restart)?;
         let session = SessionOptions {
             frames_per_estimate: ctx.options.frames_per_estimate,
             live_frames_per_action: 0,
@@ -113,6 +106,7 @@ impl<'s> Worker<'s> {
             planner: Some(planner),
             next_job: 0,
             pending: None,
+            in_flight: None,
             frame_seq: 0,
             next_frame: now,
             last_state: None,
@@ -162,6 +156,10 @@ impl<'s> Worker<'s> {
 
     /// One frame period's work: a finished plan, a camera frame, the run's next job.
     pub(super) fn frame(&mut self) -> Result<(), Exit> {
+        // A preview whose asker went away (the HTTP request was dropped) stops planning.
+        if matches!(&self.pending, Some((_, Pending::Preview(reply))) if reply.is_closed()) {
+            self.cancel_in_flight();
+        }
         self.poll_planner(None)?;
         self.camera_tick().map_err(Exit::Failed)?;
         self.drive_run().map_err(Exit::Failed)?;
@@ -231,8 +229,16 @@ impl<'s> Worker<'s> {
         }
     }
 
+    /// Stops the planner's current search (within one batch of candidates).
+    fn cancel_in_flight(&mut self) {
+        if let Some(cancel) = self.in_flight.take() {
+            cancel.store(true, Ordering::Relaxed);
+        }
+    }
+
     fn send_job(&mut self, job: Job, pending: Pending) -> Result<(), String> {
         let id = job.id;
+        self.in_flight = Some(job.cancel.clone());
         self.jobs
             .as_ref()
             .expect("the planner runs while the worker runs")
@@ -343,6 +349,7 @@ impl<'s> Worker<'s> {
             top: request.top,
             seed: request.seed,
             preview: true,
+            cancel: Arc::default(),
         })
     }
 
@@ -458,9 +465,10 @@ impl<'s> Worker<'s> {
 
     fn abort(&mut self, by: &str, reason: &str) -> Result<(), CommandError> {
         self.transition(CellEventKind::Abort)?;
-        // A plan in flight is dropped when it arrives.
+        // A plan in flight is cancelled, and dropped when it arrives.
         if matches!(self.pending, Some((_, Pending::RunStep))) {
             self.pending = None;
+            self.cancel_in_flight();
         }
         let id = self.run.as_ref().map_or(0, |r| r.id);
         tracing::info!(target: "audit", cell = %self.ctx.cell, by, run = id, reason, "run aborted");
@@ -497,6 +505,7 @@ impl<'s> Worker<'s> {
             top: 1,
             seed: run.rng.next_u64(),
             preview: false,
+            cancel: Arc::default(),
         };
         self.send_job(job, Pending::RunStep)
     }
@@ -522,6 +531,9 @@ impl<'s> Worker<'s> {
         let Some((id, pending)) = self.pending.take() else {
             return Ok(());
         };
+        if id == result.id {
+            self.in_flight = None;
+        }
         if id != result.id {
             // An aborted run's plan: drop it, keep waiting for ours.
             self.pending = Some((id, pending));
@@ -600,8 +612,9 @@ impl<'s> Worker<'s> {
             let _ = self.abort("server", "server shutting down");
         }
         self.jobs = None;
+        self.cancel_in_flight();
         if let Some(planner) = self.planner.take() {
-            // The planner finishes its current job (at most one CEM) and exits.
+            // The planner stops its current search within one batch and exits.
             let _ = planner.join();
         }
         let Some(mut recorded) = self.recorded.take() else {
@@ -620,6 +633,37 @@ impl<'s> Worker<'s> {
             ),
         }
     }
+}
+
+/// The most names [`new_recording`] tries before it gives up.
+const RECORDING_NAME_TRIES: u32 = 100;
+
+/// A new recording `cellN-<unix s>-<restart>.mcap` (`-2`, `-3`, ... appended while the name is
+/// taken): never over another recording, even for two starts in one second or two servers on
+/// one data dir.
+fn new_recording(
+    ctx: &CellContext,
+    tray: &scoopnet_world::TrayConfig,
+    unix_us: u64,
+    restart: u32,
+) -> Result<(std::path::PathBuf, Recorder), String> {
+    let stem = format!("cell{}-{}-{restart}", ctx.cell, unix_us / 1_000_000);
+    for k in 1..=RECORDING_NAME_TRIES {
+        let name = if k == 1 {
+            format!("{stem}.mcap")
+        } else {
+            format!("{stem}-{k}.mcap")
+        };
+        let path = ctx.options.recordings_dir.join(name);
+        match Recorder::create_new(&path, ctx.cell, tray, ctx.options.recorder.clone()) {
+            Ok(recorder) => return Ok((path, recorder)),
+            Err(e) if e.already_exists() => continue,
+            Err(e) => return Err(format!("starting the recording: {e}")),
+        }
+    }
+    Err(format!(
+        "starting the recording: {RECORDING_NAME_TRIES} names taken for {stem}"
+    ))
 }
 
 /// Sends a command's answer; a `Failed` answer also ends the worker (the cell goes to error).

@@ -22,6 +22,10 @@ pub struct LoadArgs {
     /// fresh temporary folder, removed afterwards).
     #[arg(long, value_name = "DIR")]
     dir: Option<PathBuf>,
+    /// Also run the hostile mix during the window: 100 sockets that never read, 10 that name
+    /// every cell 2,000 times in one subscription, 30 wrong logins a second.
+    #[arg(long)]
+    hostile: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
@@ -32,6 +36,7 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
         cells: args.cells,
         viewers: args.viewers,
         seconds: args.seconds,
+        hostile: args.hostile,
         ..Default::default()
     };
     let (dir, temporary) = match args.dir {

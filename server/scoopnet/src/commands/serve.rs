@@ -26,9 +26,13 @@ pub struct ServeArgs {
     /// Run one cell per recording instead of the simulated cells (each file plays in a loop).
     #[arg(long, value_name = "FILE", num_args = 1..)]
     replay: Vec<PathBuf>,
-    /// Recordings and run history go here (default: the config's data_dir, `data`).
+    /// The server's state goes here: accounts, sessions, recordings, run history, saved goals
+    /// (default: the config's data_dir, `data`).
     #[arg(long, value_name = "DIR")]
     data_dir: Option<PathBuf>,
+    /// The accounts file (default: users.toml in the data dir).
+    #[arg(long, value_name = "FILE")]
+    users: Option<PathBuf>,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -45,6 +49,9 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     if let Some(data_dir) = args.data_dir {
         config.data_dir = data_dir;
+    }
+    if let Some(users) = args.users {
+        config.users = Some(users);
     }
     if !args.replay.is_empty() {
         config.replay = args.replay;
@@ -67,10 +74,11 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         None => SimConfig::default(),
     };
 
-    let (users, first_password) = scoopnet_web::users::Users::ensure_initial(&config.users_file)?;
+    let users_file = config.users_file();
+    let (users, first_password) = scoopnet_web::users::Users::ensure_initial(&users_file)?;
     if let Some(password) = first_password {
         tracing::warn!(
-            file = %config.users_file.display(),
+            file = %users_file.display(),
             "created account `operator` with password {password} (shown only now; change it with `scoopnet users add operator --role operator --replace`)"
         );
     }

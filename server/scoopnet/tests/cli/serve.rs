@@ -54,7 +54,10 @@ fn sigterm_stops_the_server_cleanly_and_finishes_every_recording() {
         .iter()
         .find(|l| l.contains("created account `operator`"));
     assert!(first_start.is_some(), "no first-start account in {seen:#?}");
-    assert!(dir.join("users.toml").exists());
+    assert!(
+        dir.join("data/users.toml").exists(),
+        "accounts live in the data dir"
+    );
 
     // It serves: the health check answers over TCP.
     let runtime = tokio::runtime::Builder::new_current_thread()

@@ -2,10 +2,10 @@
 
 use app::wire::{
     CellInfo, ExecuteRequest, Grid, MissingModel, ModelPrediction, ModelsInfo, PreviewCandidate,
-    PreviewResponse,
+    PreviewResponse, Role,
 };
 use axum::Json;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::StatusCode;
 use scoopnet_cells::runtime::{Control, PreviewRequest};
 
@@ -14,7 +14,7 @@ use super::{ApiResult, cell_config, invalid_goal, served};
 use crate::WebState;
 use crate::auth::{Operator, Viewer};
 use crate::convert::{action_info, cem_config, engine_action, goal_map, grid, wire_action};
-use crate::error::{ApiFailure, Body};
+use crate::error::{ApiFailure, ApiPath, Body};
 
 pub async fn models(_: Viewer, State(state): State<WebState>) -> Json<ModelsInfo> {
     let models = &state.fleet.shared.models;
@@ -45,7 +45,7 @@ pub async fn cells(_: Viewer, State(state): State<WebState>) -> Json<Vec<CellInf
 pub async fn cell(
     _: Viewer,
     State(state): State<WebState>,
-    Path(cell): Path<u8>,
+    ApiPath(cell): ApiPath<u8>,
 ) -> ApiResult<CellInfo> {
     Ok(Json(served(&state, cell)?.info.borrow().info.clone()))
 }
@@ -53,7 +53,7 @@ pub async fn cell(
 pub async fn goal(
     _: Viewer,
     State(state): State<WebState>,
-    Path(cell): Path<u8>,
+    ApiPath(cell): ApiPath<u8>,
 ) -> ApiResult<Grid> {
     let info = served(&state, cell)?.info.borrow().goal_map.clone();
     info.map(|g| Json(grid(&g)))
@@ -63,7 +63,7 @@ pub async fn goal(
 pub async fn set_goal(
     operator: Operator,
     State(state): State<WebState>,
-    Path(cell): Path<u8>,
+    ApiPath(cell): ApiPath<u8>,
     Body(body): Body<serde_json::Map<String, serde_json::Value>>,
 ) -> ApiResult<CellInfo> {
     let request = parse_goal(body)?;
@@ -74,12 +74,38 @@ pub async fn set_goal(
     Ok(Json(served.info.borrow().info.clone()))
 }
 
+/// The largest preview a viewer may ask for: candidates per iteration and iterations (about
+/// a minute of the scoop & dump-net on two cores). Operators are held only to the planner's
+/// own limits.
+pub const VIEWER_MAX_CANDIDATES: usize = 1024;
+pub const VIEWER_MAX_ITERATIONS: usize = 5;
+
 pub async fn preview(
-    _viewer: Viewer,
+    viewer: Viewer,
     State(state): State<WebState>,
-    Path(cell): Path<u8>,
+    ApiPath(cell): ApiPath<u8>,
     Body(request): Body<app::wire::PreviewRequest>,
 ) -> ApiResult<PreviewResponse> {
+    if viewer.role != Role::Operator {
+        if request.cem.candidates > VIEWER_MAX_CANDIDATES {
+            return Err(ApiFailure::invalid(
+                "cem.candidates",
+                format!(
+                    "cem.candidates: a viewer's preview takes at most {VIEWER_MAX_CANDIDATES}, got {}",
+                    request.cem.candidates
+                ),
+            ));
+        }
+        if request.cem.iterations > VIEWER_MAX_ITERATIONS {
+            return Err(ApiFailure::invalid(
+                "cem.iterations",
+                format!(
+                    "cem.iterations: a viewer's preview takes at most {VIEWER_MAX_ITERATIONS}, got {}",
+                    request.cem.iterations
+                ),
+            ));
+        }
+    }
     let served = served(&state, cell)?;
     let result = served
         .handle
@@ -130,7 +156,7 @@ pub async fn preview(
 pub async fn execute(
     operator: Operator,
     State(state): State<WebState>,
-    Path(cell): Path<u8>,
+    ApiPath(cell): ApiPath<u8>,
     Body(request): Body<ExecuteRequest>,
 ) -> ApiResult<app::wire::ActionInfo> {
     let served = served(&state, cell)?;
@@ -145,7 +171,7 @@ pub async fn execute(
 pub async fn restart(
     operator: Operator,
     State(state): State<WebState>,
-    Path(cell): Path<u8>,
+    ApiPath(cell): ApiPath<u8>,
 ) -> ApiResult<CellInfo> {
     let served = served(&state, cell)?;
     served
@@ -159,7 +185,7 @@ pub async fn restart(
 pub async fn fault(
     operator: Operator,
     State(state): State<WebState>,
-    Path(cell): Path<u8>,
+    ApiPath(cell): ApiPath<u8>,
 ) -> Result<StatusCode, ApiFailure> {
     if !state.config.fault_injection {
         return Err(ApiFailure::not_found(

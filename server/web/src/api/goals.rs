@@ -3,7 +3,7 @@
 
 use app::wire::{GoalRequest, Grid, SavedGoal, TrayInfo};
 use axum::Json;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use scoopnet_goals::{GoalStore, LIBRE_BASKERVILLE_BOLD, StoreError};
@@ -12,7 +12,7 @@ use super::{ApiResult, invalid_goal};
 use crate::WebState;
 use crate::auth::{Operator, Viewer};
 use crate::convert::{goal_grid, goal_map, grid, saved_goal, wire_grid};
-use crate::error::{ApiFailure, Body};
+use crate::error::{ApiFailure, ApiPath, Body};
 
 impl From<StoreError> for ApiFailure {
     fn from(error: StoreError) -> Self {
@@ -100,7 +100,7 @@ pub async fn goals(_: Viewer, State(state): State<WebState>) -> ApiResult<Vec<Sa
 pub async fn saved_goal_grid(
     _: Viewer,
     State(state): State<WebState>,
-    Path(name): Path<String>,
+    ApiPath(name): ApiPath<String>,
 ) -> ApiResult<Grid> {
     Ok(Json(wire_grid(state.goal_store().load(&name)?)))
 }
@@ -109,7 +109,7 @@ pub async fn saved_goal_grid(
 pub async fn save_goal(
     operator: Operator,
     State(state): State<WebState>,
-    Path(name): Path<String>,
+    ApiPath(name): ApiPath<String>,
     Body(grid): Body<Grid>,
 ) -> ApiResult<SavedGoal> {
     GoalStore::check_name(&name)?;

@@ -5,16 +5,18 @@ use std::path::Path as FsPath;
 use app::wire::RecordingInfo;
 use axum::Json;
 use axum::body::Body as HttpBody;
-use axum::extract::{Path, State};
+use axum::body::Bytes;
+use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use scoopnet_cells::runtime::recordings_in;
+use scoopnet_recording::RecordingReader;
 use scoopnet_world::clock::unix_ms_of;
 
 use super::ApiResult;
 use crate::WebState;
 use crate::auth::Viewer;
-use crate::error::ApiFailure;
+use crate::error::{ApiFailure, ApiPath};
 
 fn recording_cell(name: &str) -> Option<u8> {
     name.strip_prefix("cell")?
@@ -87,7 +89,7 @@ fn recording_path(state: &WebState, name: &str) -> Result<std::path::PathBuf, Ap
 pub async fn download(
     _: Viewer,
     State(state): State<WebState>,
-    Path(name): Path<String>,
+    ApiPath(name): ApiPath<String>,
 ) -> Result<Response, ApiFailure> {
     let path = recording_path(&state, &name)?;
     let file = tokio::fs::File::open(&path)
@@ -110,18 +112,46 @@ pub async fn download(
 
 /// `GET /api/recordings/NAME/heightmaps`: the recording's state estimates, as binary
 /// height-map grid frames one after another (seq = index, capture time = log time), for the
-/// replay scrubber.
+/// replay scrubber. Streamed as they are read (a few frames in memory, not the whole
+/// recording), at most [`REPLAY_STREAMS`] at once (503 beyond).
 pub async fn recording_heightmaps(
     _: Viewer,
     State(state): State<WebState>,
-    Path(name): Path<String>,
+    ApiPath(name): ApiPath<String>,
 ) -> Result<Response, ApiFailure> {
     let path = recording_path(&state, &name)?;
-    let bytes = tokio::task::spawn_blocking(move || heightmap_frames(&path))
+    let permit = state
+        .replay_streams
+        .clone()
+        .try_acquire_owned()
+        .map_err(|_| {
+            ApiFailure::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                Some("name"),
+                format!("{REPLAY_STREAMS} replays are being read already; try again shortly"),
+            )
+        })?;
+    // Open it first, so that a file that is no recording is a 422, not a broken stream.
+    let reader = tokio::task::spawn_blocking(move || RecordingReader::open(&path))
         .await
         .map_err(|e| ApiFailure::internal(e.to_string()))?
-        .map_err(|e| ApiFailure::new(StatusCode::UNPROCESSABLE_ENTITY, Some("name"), e))?;
-    let mut response = bytes.into_response();
+        .map_err(|e| {
+            ApiFailure::new(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                Some("name"),
+                e.to_string(),
+            )
+        })?;
+    let (frames, receiver) = tokio::sync::mpsc::channel::<Bytes>(REPLAY_FRAMES_IN_FLIGHT);
+    tokio::task::spawn_blocking(move || {
+        let _permit = permit;
+        heightmap_frames(reader, |frame| frames.blocking_send(frame).is_ok());
+    });
+    let stream = futures_util::stream::unfold(receiver, |mut receiver| async move {
+        let frame = receiver.recv().await?;
+        Some((Ok::<Bytes, std::io::Error>(frame), receiver))
+    });
+    let mut response = HttpBody::from_stream(stream).into_response();
     response.headers_mut().insert(
         header::CONTENT_TYPE,
         HeaderValue::from_static("application/octet-stream"),
@@ -131,11 +161,15 @@ pub async fn recording_heightmaps(
 
 /// The most state estimates one replay request returns.
 pub const MAX_REPLAY_FRAMES: usize = 20_000;
+/// Replay streams read at once.
+pub const REPLAY_STREAMS: usize = 2;
+/// Frames read ahead of a replay stream's client.
+const REPLAY_FRAMES_IN_FLIGHT: usize = 8;
 
-fn heightmap_frames(path: &FsPath) -> Result<Vec<u8>, String> {
-    use scoopnet_recording::{CellMessage, RecordingReader, Topic};
-    let mut reader = RecordingReader::open(path).map_err(|e| e.to_string())?;
-    let mut out = Vec::new();
+/// Sends each state estimate of `reader` as an encoded grid frame to `send` until it says
+/// stop (the client went away) or [`MAX_REPLAY_FRAMES`] went out.
+fn heightmap_frames(mut reader: RecordingReader, mut send: impl FnMut(Bytes) -> bool) {
+    use scoopnet_recording::{CellMessage, Topic};
     let mut seq = 0u64;
     // A recording still being written ends in an unfinished chunk: stop there.
     while let Some(Ok(raw)) = reader.next() {
@@ -155,13 +189,14 @@ fn heightmap_frames(path: &FsPath) -> Result<Vec<u8>, String> {
             captured_us: raw.log_time_ns / 1000,
             values: app::wire::GridValues::F32(map.into_vec()),
         };
-        out.extend_from_slice(&frame.encode());
+        if !send(Bytes::from(frame.encode())) {
+            return;
+        }
         seq += 1;
         if seq as usize >= MAX_REPLAY_FRAMES {
-            break;
+            return;
         }
     }
-    Ok(out)
 }
 
 impl WebState {

@@ -5,7 +5,7 @@
 
 use app::wire::{RunInfo, RunProposal};
 use axum::Json;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use scoopnet_cells::runtime::Control;
 use scoopnet_cells::{RunError, RunPlan, RunState};
 
@@ -13,7 +13,7 @@ use super::{ApiResult, cell_config, invalid_goal, served};
 use crate::WebState;
 use crate::auth::{Operator, Viewer};
 use crate::convert::{cell_id, cem_config, describe_goal, goal_map, run_info, wire_cell};
-use crate::error::{ApiFailure, Body};
+use crate::error::{ApiFailure, ApiPath, Body};
 
 /// The largest run an operator may propose.
 pub const MAX_RUN_ACTIONS: u32 = 10_000;
@@ -32,7 +32,7 @@ fn run_of(state: &WebState, id: u64) -> Result<scoopnet_cells::RunRecord, ApiFai
 pub async fn run(
     _: Viewer,
     State(state): State<WebState>,
-    Path(id): Path<u64>,
+    ApiPath(id): ApiPath<u64>,
 ) -> ApiResult<RunInfo> {
     Ok(Json(run_info(&run_of(&state, id)?)))
 }
@@ -100,7 +100,7 @@ pub async fn propose(
 pub async fn approve(
     operator: Operator,
     State(state): State<WebState>,
-    Path(id): Path<u64>,
+    ApiPath(id): ApiPath<u64>,
 ) -> ApiResult<RunInfo> {
     let served = served(&state, wire_cell(run_of(&state, id)?.cell))?;
     let run = state.runs.approve(id, &operator.user)?;
@@ -128,7 +128,7 @@ pub async fn approve(
 pub async fn withdraw(
     operator: Operator,
     State(state): State<WebState>,
-    Path(id): Path<u64>,
+    ApiPath(id): ApiPath<u64>,
 ) -> ApiResult<RunInfo> {
     let run = state.runs.withdraw(id, &operator.user)?;
     tracing::info!(target: "audit", run = id, user = operator.user, "proposal withdrawn");
@@ -156,7 +156,7 @@ async fn control_run(state: &WebState, id: u64, control: Control, by: &str) -> A
 pub async fn pause(
     operator: Operator,
     State(state): State<WebState>,
-    Path(id): Path<u64>,
+    ApiPath(id): ApiPath<u64>,
 ) -> ApiResult<RunInfo> {
     control_run(&state, id, Control::Pause, &operator.user).await
 }
@@ -164,7 +164,7 @@ pub async fn pause(
 pub async fn resume(
     operator: Operator,
     State(state): State<WebState>,
-    Path(id): Path<u64>,
+    ApiPath(id): ApiPath<u64>,
 ) -> ApiResult<RunInfo> {
     control_run(&state, id, Control::Resume, &operator.user).await
 }
@@ -175,7 +175,7 @@ pub async fn resume(
 pub async fn abort(
     operator: Operator,
     State(state): State<WebState>,
-    Path(id): Path<u64>,
+    ApiPath(id): ApiPath<u64>,
 ) -> ApiResult<RunInfo> {
     match state.runs.stop_unstarted(id, &operator.user) {
         Ok(run) => {
