@@ -31,13 +31,7 @@ async fn the_designer_api_saves_renders_and_replays() {
         .await;
     assert_eq!(rendered.status, 200, "{}", rendered.text());
     let grid = rendered.json();
-    let volume: f64 = grid["heights_mm"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|h| h.as_f64().unwrap())
-        .sum::<f64>()
-        / 10.0;
+    let volume = scoopnet_tests::grid_volume_cm3(&grid);
     assert!((volume - 600.0).abs() < 1.0, "{volume}");
     assert_eq!(server.get("/api/cells/1", &op).await.json()["goal_seq"], 0);
 

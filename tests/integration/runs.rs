@@ -244,13 +244,7 @@ async fn a_run_proposed_with_a_goal_sets_that_goal_when_approved() {
     assert_eq!(done["errors_mm"].as_array().unwrap().len(), 3);
     assert_eq!(server.get("/api/cells/1", &op).await.json()["goal_seq"], 1);
     let goal = server.get("/api/cells/1/goal", &op).await.json();
-    let volume: f64 = goal["heights_mm"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|h| h.as_f64().unwrap())
-        .sum::<f64>()
-        / 10.0;
+    let volume = scoopnet_tests::grid_volume_cm3(&goal);
     assert!((volume - 400.0).abs() < 1.0, "{volume}");
     server.stop().await;
 }

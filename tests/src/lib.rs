@@ -30,6 +30,17 @@ pub fn small_sim() -> SimConfig {
     .expect("fixture sim config")
 }
 
+/// The volume of a JSON grid (`heights_mm` in mm over 1 cm cells), cm³.
+pub fn grid_volume_cm3(grid: &serde_json::Value) -> f64 {
+    grid["heights_mm"]
+        .as_array()
+        .expect("a grid")
+        .iter()
+        .map(|h| h.as_f64().expect("a height"))
+        .sum::<f64>()
+        / 10.0
+}
+
 /// A fresh, empty folder under the system temp dir.
 pub fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("scoopnet-test-{name}-{}", std::process::id()));

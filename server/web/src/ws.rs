@@ -431,6 +431,34 @@ mod tests {
         }
     }
 
+    type Incoming = mpsc::UnboundedSender<Result<Message, axum::Error>>;
+
+    /// A socket over channels: its task, what the browser sends, and the shutdown switch.
+    fn spawn_socket<Si>(
+        sink: Si,
+        clock: ServerClock,
+    ) -> (
+        tokio::task::JoinHandle<Result<(), axum::Error>>,
+        Incoming,
+        watch::Sender<bool>,
+    )
+    where
+        Si: Sink<Message, Error = axum::Error> + Unpin + Send + 'static,
+    {
+        let (stream_tx, stream_rx) = mpsc::unbounded::<Result<Message, axum::Error>>();
+        let (shutdown_tx, shutdown_rx) = watch::channel(false);
+        let task = tokio::spawn(live_socket(
+            sink,
+            stream_rx,
+            viewer(),
+            empty_fleet(),
+            clock,
+            shutdown_rx,
+            || true,
+        ));
+        (task, stream_tx, shutdown_tx)
+    }
+
     async fn next_text(rx: &mut mpsc::UnboundedReceiver<Message>) -> ServerMessage {
         match rx.next().await {
             Some(Message::Text(text)) => ServerMessage::from_json(&text).unwrap(),
@@ -441,19 +469,9 @@ mod tests {
     #[tokio::test(start_paused = true)]
     async fn socket_says_hello_sends_numbered_heartbeats_then_closes_on_shutdown() {
         let (sink_tx, mut sink_rx) = mpsc::unbounded::<Message>();
-        let (_stream_tx, stream_rx) = mpsc::unbounded::<Result<Message, axum::Error>>();
-        let (shutdown_tx, shutdown_rx) = watch::channel(false);
         let clock = ServerClock::start();
-        let sink = sink_tx.sink_map_err(axum::Error::new);
-        let task = tokio::spawn(live_socket(
-            sink,
-            stream_rx,
-            viewer(),
-            empty_fleet(),
-            clock,
-            shutdown_rx,
-            || true,
-        ));
+        let (task, _incoming, shutdown_tx) =
+            spawn_socket(sink_tx.sink_map_err(axum::Error::new), clock);
 
         let ServerMessage::Hello(hello) = next_text(&mut sink_rx).await else {
             panic!("no hello first")
@@ -482,18 +500,8 @@ mod tests {
     #[tokio::test(start_paused = true)]
     async fn bad_messages_get_an_error_and_the_socket_stays_open() {
         let (sink_tx, mut sink_rx) = mpsc::unbounded::<Message>();
-        let (stream_tx, stream_rx) = mpsc::unbounded::<Result<Message, axum::Error>>();
-        let (_shutdown_tx, shutdown_rx) = watch::channel(false);
-        let sink = sink_tx.sink_map_err(axum::Error::new);
-        let task = tokio::spawn(live_socket(
-            sink,
-            stream_rx,
-            viewer(),
-            empty_fleet(),
-            ServerClock::start(),
-            shutdown_rx,
-            || true,
-        ));
+        let (task, stream_tx, _shutdown_tx) =
+            spawn_socket(sink_tx.sink_map_err(axum::Error::new), ServerClock::start());
         let _hello = next_text(&mut sink_rx).await;
         stream_tx
             .unbounded_send(Ok(Message::Text(
@@ -576,18 +584,8 @@ mod tests {
     async fn a_socket_that_never_reads_is_closed_after_it_stalls() {
         // A zero-capacity channel nobody reads: the writer blocks on its second message.
         let (sink_tx, _never_read) = mpsc::channel::<Message>(0);
-        let (_stream_tx, stream_rx) = mpsc::unbounded::<Result<Message, axum::Error>>();
-        let (_shutdown_tx, shutdown_rx) = watch::channel(false);
-        let sink = sink_tx.sink_map_err(axum::Error::new);
-        let task = tokio::spawn(live_socket(
-            sink,
-            stream_rx,
-            viewer(),
-            empty_fleet(),
-            ServerClock::start(),
-            shutdown_rx,
-            || true,
-        ));
+        let (task, _incoming, _shutdown_tx) =
+            spawn_socket(sink_tx.sink_map_err(axum::Error::new), ServerClock::start());
         let ended = tokio::time::timeout(STALLED_SOCKET * 3, task).await;
         assert!(ended.is_ok(), "the stalled socket was not closed");
         assert!(ended.unwrap().unwrap().is_ok());

@@ -150,6 +150,24 @@ fn propose(runs: &RunBook, actions: u32) -> u64 {
     runs.propose(plan, "ada").unwrap().id
 }
 
+/// Proposes, approves and starts a run of `actions` on the worker's cell.
+fn start_run(worker: &mut Worker<'_>, runs: &RunBook, actions: u32) -> u64 {
+    let id = propose(runs, actions);
+    runs.approve(id, "bob").unwrap();
+    ask(worker, |reply| Command::StartRun { id, reply }).unwrap();
+    id
+}
+
+/// Asks for a preview without waiting for it; the answer comes on the receiver.
+fn begin_preview(
+    worker: &mut Worker<'_>,
+    request: PreviewRequest,
+) -> oneshot::Receiver<Result<PreviewResult, CommandError>> {
+    let (reply, answer) = oneshot::channel();
+    assert!(worker.handle(Command::Preview { request, reply }).is_ok());
+    answer
+}
+
 /// One frame, then (if a plan was asked for) its answer, acted on.
 fn step(worker: &mut Worker<'_>, clock: &ManualClock) {
     clock.advance(Duration::from_millis(34));
@@ -200,9 +218,7 @@ fn an_approved_run_acts_once_per_planned_step_and_pausing_stops_it_between_frame
     let (clock, config, runs) = (rig.clock.clone(), rig.config.clone(), rig.runs.clone());
     let mut worker = Worker::start(&mut rig.context, 0).unwrap();
     set_pile_goal(&mut worker, &config);
-    let id = propose(&runs, 3);
-    runs.approve(id, "bob").unwrap();
-    ask(&mut worker, |reply| Command::StartRun { id, reply }).unwrap();
+    let id = start_run(&mut worker, &runs, 3);
     assert_eq!(runs.get(id).unwrap().state, RunState::Running);
     step(&mut worker, &clock);
     assert_eq!(rig.executed.lock().unwrap().len(), 1);
@@ -286,9 +302,7 @@ fn shutting_down_aborts_a_live_run_in_the_book() {
     let (clock, config, runs) = (rig.clock.clone(), rig.config.clone(), rig.runs.clone());
     let mut worker = Worker::start(&mut rig.context, 0).unwrap();
     set_pile_goal(&mut worker, &config);
-    let id = propose(&runs, 100);
-    runs.approve(id, "bob").unwrap();
-    ask(&mut worker, |reply| Command::StartRun { id, reply }).unwrap();
+    let id = start_run(&mut worker, &runs, 100);
     step(&mut worker, &clock);
     worker.finish(None);
     let record = runs.get(id).unwrap();
@@ -377,15 +391,7 @@ fn a_dropped_preview_stops_planning_and_a_shutdown_never_waits_for_a_search() {
     let (clock, config) = (rig.clock.clone(), rig.config.clone());
     let mut worker = Worker::start(&mut rig.context, 0).unwrap();
     set_pile_goal(&mut worker, &config);
-    let (reply, answer) = oneshot::channel();
-    assert!(
-        worker
-            .handle(Command::Preview {
-                request: huge_preview(),
-                reply,
-            })
-            .is_ok()
-    );
+    let answer = begin_preview(&mut worker, huge_preview());
     assert_eq!(rig.snapshot.borrow().status, CellStatus::Previewing);
     drop(answer);
     let started = std::time::Instant::now();
@@ -398,15 +404,7 @@ fn a_dropped_preview_stops_planning_and_a_shutdown_never_waits_for_a_search() {
     assert_eq!(rig.snapshot.borrow().status, CellStatus::Idle);
 
     // A search still wanted when the server stops: the shutdown cancels it.
-    let (reply, _answer) = oneshot::channel();
-    assert!(
-        worker
-            .handle(Command::Preview {
-                request: huge_preview(),
-                reply,
-            })
-            .is_ok()
-    );
+    let _answer = begin_preview(&mut worker, huge_preview());
     assert!(worker.frame().is_ok());
     let started = std::time::Instant::now();
     worker.finish(None);

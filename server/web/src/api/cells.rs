@@ -87,23 +87,17 @@ pub async fn preview(
     Body(request): Body<app::wire::PreviewRequest>,
 ) -> ApiResult<PreviewResponse> {
     if viewer.role != Role::Operator {
-        if request.cem.candidates > VIEWER_MAX_CANDIDATES {
-            return Err(ApiFailure::invalid(
-                "cem.candidates",
-                format!(
-                    "cem.candidates: a viewer's preview takes at most {VIEWER_MAX_CANDIDATES}, got {}",
-                    request.cem.candidates
-                ),
-            ));
-        }
-        if request.cem.iterations > VIEWER_MAX_ITERATIONS {
-            return Err(ApiFailure::invalid(
-                "cem.iterations",
-                format!(
-                    "cem.iterations: a viewer's preview takes at most {VIEWER_MAX_ITERATIONS}, got {}",
-                    request.cem.iterations
-                ),
-            ));
+        let cem = &request.cem;
+        for (field, got, most) in [
+            ("cem.candidates", cem.candidates, VIEWER_MAX_CANDIDATES),
+            ("cem.iterations", cem.iterations, VIEWER_MAX_ITERATIONS),
+        ] {
+            if got > most {
+                return Err(ApiFailure::invalid(
+                    field,
+                    format!("{field}: a viewer's preview takes at most {most}, got {got}"),
+                ));
+            }
         }
     }
     let served = served(&state, cell)?;
