@@ -25,8 +25,9 @@ use crate::convert::cell_id;
 
 /// Messages a socket may have queued; beyond it the oldest grid frame goes.
 pub const CLIENT_QUEUE_MESSAGES: usize = 32;
-/// Bytes a socket may have queued; beyond it the oldest grid frames go.
-pub const CLIENT_QUEUE_BYTES: usize = 2 << 20;
+/// Bytes a socket may have queued; beyond it the oldest grid frames go (a 160 px depth preview
+/// is 38 KB, a height-map 12 KB).
+pub const CLIENT_QUEUE_BYTES: usize = 512 << 10;
 /// A socket whose queued messages have not moved for this long is closed (1008).
 pub const STALLED_SOCKET: Duration = Duration::from_secs(5);
 
@@ -572,7 +573,10 @@ mod tests {
         // Bytes: a few large frames never exceed the byte bound.
         let queue = ClientQueue::default();
         for _ in 0..10 {
-            queue.push(Queued::Frame(Bytes::from(vec![0u8; 900 << 10])));
+            queue.push(Queued::Frame(Bytes::from(vec![
+                0u8;
+                CLIENT_QUEUE_BYTES / 3
+            ])));
         }
         assert!(queue.bytes() <= CLIENT_QUEUE_BYTES, "{}", queue.bytes());
         assert!(queue.len() >= 2);
