@@ -3,6 +3,7 @@
 mod abuse;
 mod goals;
 mod replay;
+mod retention;
 mod runs;
 mod server;
 mod shell;

@@ -509,10 +509,10 @@ async fn recordings_are_listed_and_downloaded_byte_for_byte() {
     let server = TestServer::replaying("recordings", 1).await;
     let viewer = server.login(VIEWER).await;
     let listed = wait_for(&server, &viewer, "/api/recordings", "a recording", |r| {
-        r.as_array().is_some_and(|files| !files.is_empty())
+        r["files"].as_array().is_some_and(|files| !files.is_empty())
     })
     .await;
-    let file = &listed[0];
+    let file = &listed["files"][0];
     assert_eq!(file["cell"], 1);
     assert_eq!(file["active"], true, "the cell is still recording it");
     let name = file["name"].as_str().unwrap().to_owned();

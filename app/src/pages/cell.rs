@@ -13,7 +13,7 @@ use crate::pages::runs::{RunsPanel, models_resource};
 use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, mm};
 use crate::wire::{
     Action, ActionInfo, CellState, CemSettings, ExecuteRequest, GridKind, GridValues,
-    PreviewRequest, PreviewResponse, RecordingInfo,
+    PreviewRequest, PreviewResponse, RecordingInfo, RecordingsInfo,
 };
 
 #[component]
@@ -73,6 +73,9 @@ fn CellView(cell: u8) -> impl IntoView {
                     {move || match state.get() { Some(CellState::Error { message }) => message, _ => String::new() }}
                 </p>
             </Show>
+            {move || info.get().and_then(|i| i.recording_stopped).map(|reason| view! {
+                <p class="error" id="recording-stopped" role="alert">{format!("Not recording, so not acting: {reason}")}</p>
+            })}
             <p class="error" role="alert">{move || error.get().unwrap_or_default()}</p>
             <div class="cell-grid">
                 <div class="panel">
@@ -337,8 +340,13 @@ fn CellRecordings(cell: u8) -> impl IntoView {
     let files = RwSignal::new(Vec::<RecordingInfo>::new());
     Effect::new(move |_| {
         leptos::task::spawn_local(async move {
-            if let Ok(list) = crate::api::get::<Vec<RecordingInfo>>("/api/recordings").await {
-                files.set(list.into_iter().filter(|f| f.cell == Some(cell)).collect());
+            if let Ok(list) = crate::api::get::<RecordingsInfo>("/api/recordings").await {
+                files.set(
+                    list.files
+                        .into_iter()
+                        .filter(|f| f.cell == Some(cell))
+                        .collect(),
+                );
             }
         });
     });

@@ -74,6 +74,9 @@ fn CellTile(cell: u8) -> AnyView {
                 </h2>
                 <StateBadge state />
                 <span class="stream" data-stream=stream>{stream}</span>
+                {move || info.get().and_then(|i| i.recording_stopped).map(|reason| view! {
+                    <span class="badge not-recording" title=reason>"not recording"</span>
+                })}
             </header>
             <LiveMap cell mode=MapMode::Height />
             <div class="tile-foot">

@@ -7,19 +7,64 @@ use leptos_router::hooks::use_params_map;
 
 use crate::colormap::{Scale, stable_max_mm};
 use crate::draw::{Legend, draw_grid};
-use crate::wire::{GridFrame, GridValues, RecordingInfo};
+use crate::wire::{GridFrame, GridValues, RecordingInfo, RecordingsInfo, RecordingsUsage};
 
 fn megabytes(bytes: u64) -> String {
     format!("{:.1} MB", bytes as f64 / 1e6)
 }
 
+fn gigabytes(bytes: u64) -> String {
+    format!("{:.2} GB", bytes as f64 / 1e9)
+}
+
+/// The recordings' budget: a bar of what is used, what retention deleted, and the full state.
+#[component]
+fn DiskBudget(usage: RecordingsUsage) -> impl IntoView {
+    let share = if usage.budget_bytes == 0 {
+        0.0
+    } else {
+        usage.used_bytes as f64 / usage.budget_bytes as f64
+    };
+    let percent = (share * 100.0).min(100.0);
+    let class = if usage.full {
+        "budget full"
+    } else if share > 0.8 {
+        "budget high"
+    } else {
+        "budget"
+    };
+    view! {
+        <div class=class id="recordings-budget" role="group" aria-label="disk budget">
+            <p>
+                <strong>{format!("{} of {} used", gigabytes(usage.used_bytes), gigabytes(usage.budget_bytes))}</strong>
+                {format!(
+                    " · {} files with actions or events are kept; idle recordings go after {} h, oldest first when over budget · {} deleted so far ({})",
+                    usage.work_files,
+                    usage.idle_keep_hours,
+                    usage.deleted_files,
+                    megabytes(usage.deleted_bytes),
+                )}
+            </p>
+            <progress max="100" value=format!("{percent:.1}") aria-label="share of the budget used"></progress>
+            {usage.full.then(|| view! {
+                <p class="error" role="alert">
+                    "The budget is full of recordings that hold work: the cells neither record nor act until space is freed (delete recordings, or raise recordings.budget_gb)."
+                </p>
+            })}
+            {usage.error.map(|e| view! { <p class="error" role="alert">{format!("Sweeping the recordings failed: {e}")}</p> })}
+        </div>
+    }
+}
+
 #[component]
 pub fn RecordingsPage() -> impl IntoView {
     let files = RwSignal::new(Vec::<RecordingInfo>::new());
+    let usage = RwSignal::new(None::<RecordingsUsage>);
     Effect::new(move |_| {
         leptos::task::spawn_local(async move {
-            if let Ok(list) = crate::api::get::<Vec<RecordingInfo>>("/api/recordings").await {
-                files.set(list);
+            if let Ok(list) = crate::api::get::<RecordingsInfo>("/api/recordings").await {
+                usage.set(Some(list.usage));
+                files.set(list.files);
             }
         });
     });
@@ -27,6 +72,7 @@ pub fn RecordingsPage() -> impl IntoView {
         <section class="page" aria-labelledby="page-title">
             <h1 id="page-title">"Recordings"</h1>
             <p class="lede">"Every cell's sensor stream, recorded to MCAP (opens in Foxglove)."</p>
+            {move || usage.get().map(|usage| view! { <DiskBudget usage=usage /> })}
             <table class="recordings">
                 <thead><tr><th>"file"</th><th>"cell"</th><th>"size"</th><th>"state"</th><th></th><th></th></tr></thead>
                 <tbody>

@@ -184,6 +184,8 @@ pub struct CellInfo {
     pub run: Option<RunInfo>,
     /// The file being recorded now.
     pub recording: Option<String>,
+    /// Why the cell does not record (and so does not act): a full budget, a failed write.
+    pub recording_stopped: Option<String>,
     pub restarts: u32,
 }
 
@@ -412,6 +414,31 @@ pub struct ApiError {
     pub error: String,
     /// The request field at fault (`goal.heights_mm`, `cem.candidates`, `origin`, ...).
     pub field: Option<String>,
+}
+
+/// `GET /api/recordings`: the files, newest first, and what they use of their budget.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordingsInfo {
+    pub usage: RecordingsUsage,
+    pub files: Vec<RecordingInfo>,
+}
+
+/// The recordings' disk as retention saw it at its last sweep.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RecordingsUsage {
+    pub budget_bytes: u64,
+    pub used_bytes: u64,
+    /// Files holding actions or events: never deleted by retention.
+    pub work_files: usize,
+    /// Idle recordings (no actions, no events) are deleted after this long.
+    pub idle_keep_hours: f64,
+    /// Deleted by retention since the server started.
+    pub deleted_files: u64,
+    pub deleted_bytes: u64,
+    /// Over budget with nothing idle left to delete: the cells neither record nor act.
+    pub full: bool,
+    /// A sweep that failed, and why.
+    pub error: Option<String>,
 }
 
 /// One MCAP file on the server.

@@ -5,12 +5,14 @@
 //! rate under a supervisor, publishing its live frames and state (what the server serves).
 
 pub mod collect;
+pub mod disk;
 pub mod runs;
 pub mod runtime;
 mod session;
 mod status;
 
 pub use collect::{CollectReport, CollectSpec, collect};
+pub use disk::{DiskUsage, RecordingsDisk};
 pub use runs::{RunBook, RunError, RunPlan, RunRecord, RunState};
 pub use runtime::{CellHandle, CellSnapshot, CellSource, LiveFrame, RuntimeOptions, Shared};
 pub use session::{CellSessionError, RecordedCell, SessionOptions};

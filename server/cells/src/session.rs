@@ -1,5 +1,6 @@
 //! One cell, observed and recorded: the loop a data-collection run or the server drives.
 
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use scoopnet_perception::{Perceiver, PerceptionError};
@@ -15,6 +16,9 @@ pub enum CellSessionError {
     Perception(#[from] PerceptionError),
     #[error(transparent)]
     Recording(#[from] RecordingError),
+    /// The cell acts only while it records (see [`RecordedCell::stop_recording`]).
+    #[error("the cell is not recording, so it does not act")]
+    NotRecording,
 }
 
 /// How a recorded cell observes.
@@ -47,7 +51,8 @@ impl Default for SessionOptions {
 pub struct RecordedCell<C: Cell> {
     cell: C,
     perceiver: Perceiver,
-    recorder: Recorder,
+    /// `None` while recording is stopped (a full disk or budget): the cell still streams.
+    recorder: Option<Recorder>,
     options: SessionOptions,
     episode: u32,
     index: u32,
@@ -60,23 +65,29 @@ impl<C: Cell> RecordedCell<C> {
     /// Starts recording `cell`: its calibration goes out first.
     pub fn new(
         cell: C,
-        mut recorder: Recorder,
+        recorder: Recorder,
         options: SessionOptions,
     ) -> Result<Self, CellSessionError> {
-        let calibration = cell.calibration();
-        let perceiver = Perceiver::new(&calibration, &cell.tray_config());
-        recorder.calibration(&calibration, options.epoch_ns)?;
-        Ok(Self {
+        let mut recorded = Self::without_recording(cell, options);
+        recorded.start_recording(recorder, None)?;
+        Ok(recorded)
+    }
+
+    /// A cell that streams and perceives but does not record (nor act) until
+    /// [`RecordedCell::start_recording`].
+    pub fn without_recording(cell: C, options: SessionOptions) -> Self {
+        let perceiver = Perceiver::new(&cell.calibration(), &cell.tray_config());
+        Self {
             cell,
             perceiver,
-            recorder,
+            recorder: None,
             last_time_ns: options.epoch_ns,
             options,
             episode: 0,
             index: 0,
             started: Instant::now(),
             frames: 0,
-        })
+        }
     }
 
     pub fn cell(&self) -> &C {
@@ -108,7 +119,9 @@ impl<C: Cell> RecordedCell<C> {
         }
         let t = self.options.epoch_ns + frame.timestamp_ns;
         self.last_time_ns = self.last_time_ns.max(t);
-        self.recorder.tick()?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.tick()?;
+        }
         Ok((frame, self.last_time_ns))
     }
 
@@ -117,11 +130,15 @@ impl<C: Cell> RecordedCell<C> {
         let mut frames = Vec::with_capacity(self.options.frames_per_estimate);
         for _ in 0..self.options.frames_per_estimate.max(1) {
             let (frame, t) = self.frame()?;
-            self.recorder.depth(&frame, t)?;
+            if let Some(r) = self.recorder.as_mut() {
+                r.depth(&frame, t)?;
+            }
             frames.push(frame);
         }
         let map = self.perceiver.perceive(&frames)?.height_map;
-        self.recorder.height_map(&map, self.last_time_ns)?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.height_map(&map, self.last_time_ns)?;
+        }
         Ok(map)
     }
 
@@ -129,7 +146,9 @@ impl<C: Cell> RecordedCell<C> {
     pub fn stream(&mut self, frames: usize) -> Result<(), CellSessionError> {
         for _ in 0..frames {
             let (frame, t) = self.frame()?;
-            self.recorder.live_depth(&frame, t)?;
+            if let Some(r) = self.recorder.as_mut() {
+                r.live_depth(&frame, t)?;
+            }
         }
         Ok(())
     }
@@ -138,7 +157,9 @@ impl<C: Cell> RecordedCell<C> {
     /// of it on its own: the server's 30 Hz stream.
     pub fn live_frame(&mut self) -> Result<(DepthFrame, HeightMap), CellSessionError> {
         let (frame, t) = self.frame()?;
-        self.recorder.live_depth(&frame, t)?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.live_depth(&frame, t)?;
+        }
         let map = self
             .perceiver
             .perceive(std::slice::from_ref(&frame))?
@@ -153,7 +174,9 @@ impl<C: Cell> RecordedCell<C> {
         by: Option<String>,
     ) -> Result<(), CellSessionError> {
         let t = self.last_time_ns;
-        self.recorder.goal(goal, t)?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.goal(goal, t)?;
+        }
         self.event(EventKind::GoalSet, by, "goal set".to_owned())
     }
 
@@ -172,7 +195,9 @@ impl<C: Cell> RecordedCell<C> {
         self.index = 0;
         let t = self.last_time_ns;
         self.event(EventKind::EpisodeStart, None, format!("episode {episode}"))?;
-        self.recorder.goal(goal, t)?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.goal(goal, t)?;
+        }
         self.event(EventKind::GoalSet, None, "goal set".to_owned())?;
         self.observe()
     }
@@ -190,7 +215,9 @@ impl<C: Cell> RecordedCell<C> {
             by,
             message,
         };
-        self.recorder.event(&event, self.last_time_ns)?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.event(&event, self.last_time_ns)?;
+        }
         Ok(())
     }
 
@@ -205,9 +232,14 @@ impl<C: Cell> RecordedCell<C> {
         predicted_error_mm: Option<f64>,
         predictions: &[(&str, &HeightMap)],
     ) -> Result<(Executed, HeightMap), CellSessionError> {
+        if self.recorder.is_none() {
+            return Err(CellSessionError::NotRecording);
+        }
         let t = self.last_time_ns;
         for (name, map) in predictions {
-            self.recorder.prediction(name, map, t)?;
+            if let Some(r) = self.recorder.as_mut() {
+                r.prediction(name, map, t)?;
+            }
         }
         let record = ActionRecord {
             episode: self.episode,
@@ -217,7 +249,9 @@ impl<C: Cell> RecordedCell<C> {
             error_before_mm,
             predicted_error_mm,
         };
-        self.recorder.action(&record, t)?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.action(&record, t)?;
+        }
         let executed = match self.cell.execute(action) {
             Ok(e) => e,
             Err(e) => {
@@ -232,16 +266,22 @@ impl<C: Cell> RecordedCell<C> {
         if let Some(frame) = &executed.after_scoop_frame {
             let t = (self.options.epoch_ns + frame.timestamp_ns).max(self.last_time_ns);
             self.last_time_ns = t;
-            self.recorder.depth(frame, t)?;
+            if let Some(r) = self.recorder.as_mut() {
+                r.depth(frame, t)?;
+            }
             let map = self
                 .perceiver
                 .perceive(std::slice::from_ref(frame))?
                 .height_map;
-            self.recorder.after_scoop(&map, t)?;
+            if let Some(r) = self.recorder.as_mut() {
+                r.after_scoop(&map, t)?;
+            }
         }
         self.stream(self.options.live_frames_per_action)?;
         let state = self.observe()?;
-        self.recorder.close_chunk()?;
+        if let Some(r) = self.recorder.as_mut() {
+            r.close_chunk()?;
+        }
         self.index += 1;
         Ok((executed, state))
     }
@@ -251,8 +291,46 @@ impl<C: Cell> RecordedCell<C> {
     }
 
     /// Finishes the recording (summary and indexes) and hands back the cell.
-    pub fn finish(self) -> Result<(C, std::path::PathBuf), CellSessionError> {
-        let path = self.recorder.finish()?;
+    pub fn finish(mut self) -> Result<(C, PathBuf), CellSessionError> {
+        let recorder = self.recorder.take().ok_or(CellSessionError::NotRecording)?;
+        let path = recorder.finish()?;
         Ok((self.cell, path))
+    }
+
+    /// Whether the cell records (and so may act).
+    pub fn is_recording(&self) -> bool {
+        self.recorder.is_some()
+    }
+
+    /// The file being written, while recording.
+    pub fn recording_path(&self) -> Option<&Path> {
+        self.recorder.as_ref().map(|r| r.path())
+    }
+
+    /// Finishes the current recording and goes on without one: the camera still streams and
+    /// perception still runs, but [`RecordedCell::act`] refuses. `None` if it was not
+    /// recording; the path, or why finishing failed (the file stays readable up to its last
+    /// closed chunk), otherwise.
+    pub fn stop_recording(&mut self) -> Option<Result<PathBuf, RecordingError>> {
+        self.recorder.take().map(Recorder::finish)
+    }
+
+    /// Records into `recorder` from here on (finishing any current recording first): the
+    /// calibration goes out first, then `goal` where the cell has one, so that every file
+    /// stands on its own. Returns the finished previous recording, if any.
+    pub fn start_recording(
+        &mut self,
+        mut recorder: Recorder,
+        goal: Option<&HeightMap>,
+    ) -> Result<Option<PathBuf>, CellSessionError> {
+        let previous = self.stop_recording().transpose()?;
+        let t = self.last_time_ns;
+        recorder.calibration(&self.cell.calibration(), t)?;
+        if let Some(goal) = goal {
+            recorder.goal(goal, t)?;
+        }
+        recorder.close_chunk()?;
+        self.recorder = Some(recorder);
+        Ok(previous)
     }
 }

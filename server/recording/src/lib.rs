@@ -16,6 +16,7 @@ pub mod messages;
 mod reader;
 mod recover;
 mod replay;
+pub mod retention;
 mod summary;
 mod writer;
 

@@ -88,7 +88,10 @@ impl Recorder {
     ) -> Result<Self, RecordingError> {
         let io = |e: std::io::Error| RecordingError::io(path, e);
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(io)?;
+            std::fs::create_dir_all(dir).map_err(|e| RecordingError::Unusable {
+                path: dir.to_owned(),
+                reason: format!("creating the recordings folder: {e}"),
+            })?;
         }
         let file = std::fs::OpenOptions::new()
             .write(true)

@@ -3,6 +3,7 @@
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
+use scoopnet_recording::retention::RetentionPolicy;
 use serde::{Deserialize, Serialize};
 
 /// Errors from loading a configuration file.
@@ -35,6 +36,12 @@ pub enum ConfigError {
 /// allowed_origins = []       # beside the server's own
 /// session_hours = 12
 /// fault_injection = false
+///
+/// [server.recordings]        # retention: see scoopnet_recording::retention
+/// budget_gb = 100.0
+/// idle_keep_hours = 24.0
+/// rotate_minutes = 60.0
+/// rotate_mb = 1024.0
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -71,6 +78,8 @@ pub struct ServeConfig {
     pub fault_injection: bool,
     /// Recordings to run as cells instead of simulators (`--replay`).
     pub replay: Vec<PathBuf>,
+    /// How long recordings are kept and how much disk they may use.
+    pub recordings: RetentionPolicy,
 }
 
 impl ServeConfig {
@@ -110,6 +119,9 @@ impl ServeConfig {
                 self.record_live_depth_hz
             ));
         }
+        self.recordings
+            .validate()
+            .map_err(|e| format!("server.{e}"))?;
         if !(1..=24 * 30).contains(&self.session_hours) {
             return Err(format!(
                 "server.session_hours: must be in [1, 720], got {}",
@@ -136,6 +148,7 @@ impl Default for ServeConfig {
             session_hours: 12,
             fault_injection: false,
             replay: Vec::new(),
+            recordings: RetentionPolicy::default(),
         }
     }
 }
@@ -186,6 +199,20 @@ mod tests {
     fn unknown_field_is_rejected_by_name() {
         let error = ConfigFile::from_toml("[server]\nadress = \"x\"\n").unwrap_err();
         assert!(error.to_string().contains("adress"), "{error}");
+    }
+
+    #[test]
+    fn retention_table_parses_and_is_checked_by_name() {
+        let config = ConfigFile::from_toml("[server.recordings]\nbudget_gb = 5.0\n").unwrap();
+        assert_eq!(config.server.recordings.budget_bytes(), 5_000_000_000);
+        assert_eq!(config.server.recordings.idle_keep_hours, 24.0);
+        let mut bad = config.server.clone();
+        bad.recordings.idle_keep_hours = -1.0;
+        let error = bad.validate().unwrap_err();
+        assert!(
+            error.contains("server.recordings.idle_keep_hours"),
+            "{error}"
+        );
     }
 
     #[test]

@@ -163,6 +163,22 @@ pub fn run_info(run: &RunRecord) -> wire::RunInfo {
     }
 }
 
+pub fn recordings_usage(
+    usage: &scoopnet_cells::DiskUsage,
+    policy: &scoopnet_recording::retention::RetentionPolicy,
+) -> wire::RecordingsUsage {
+    wire::RecordingsUsage {
+        budget_bytes: usage.budget_bytes,
+        used_bytes: usage.used_bytes,
+        work_files: usage.work_files,
+        idle_keep_hours: policy.idle_keep_hours,
+        deleted_files: usage.deleted_files,
+        deleted_bytes: usage.deleted_bytes,
+        full: usage.full,
+        error: usage.error.clone(),
+    }
+}
+
 pub fn cell_info(snapshot: &CellSnapshot) -> wire::CellInfo {
     wire::CellInfo {
         cell: wire_cell(snapshot.cell),
@@ -179,6 +195,7 @@ pub fn cell_info(snapshot: &CellSnapshot) -> wire::CellInfo {
             .as_ref()
             .and_then(|p| p.file_name())
             .map(|n| n.to_string_lossy().into_owned()),
+        recording_stopped: snapshot.recording_stopped.clone(),
         restarts: snapshot.restarts,
     }
 }

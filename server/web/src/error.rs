@@ -69,6 +69,9 @@ impl From<CommandError> for ApiFailure {
             CommandError::UnknownModel(_) => Self::invalid("model", message),
             CommandError::Run(e) => e.into(),
             CommandError::Failed(_) => Self::internal(message),
+            CommandError::NotRecording(_) => {
+                Self::new(StatusCode::SERVICE_UNAVAILABLE, Some("recording"), message)
+            }
             CommandError::Gone | CommandError::Cancelled => {
                 Self::new(StatusCode::SERVICE_UNAVAILABLE, Some("cell"), message)
             }

@@ -307,6 +307,9 @@ pub fn cell_sources(config: &ServeConfig, sim: &SimConfig) -> Vec<scoopnet_cells
     }
 }
 
+/// How often the recordings folder is swept by the retention policy.
+const JANITOR_EVERY: Duration = Duration::from_secs(10);
+
 /// Starts the cells and builds the state every handler shares. Call inside the tokio runtime.
 pub fn start(
     config: &ServeConfig,
@@ -331,16 +334,21 @@ pub fn start(
     );
     let options = scoopnet_cells::RuntimeOptions {
         fps: config.fps,
-        recordings_dir: api::recordings::recordings_dir(&config.data_dir),
         recorder: scoopnet_recording::RecorderOptions {
             live_depth_hz: config.record_live_depth_hz,
             ..Default::default()
         },
         ..Default::default()
     };
+    let disk = scoopnet_cells::RecordingsDisk::with_janitor(
+        api::recordings::recordings_dir(&config.data_dir),
+        config.recordings.clone(),
+        JANITOR_EVERY,
+    );
     let shared = scoopnet_cells::Shared {
         models: Arc::new(models),
         runs: runs.clone(),
+        disk,
     };
     let fleet = Arc::new(Fleet::start(cell_sources(config, &sim), shared, &options));
     Ok(WebState::new(config, sim, fleet, runs))

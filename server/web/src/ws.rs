@@ -421,6 +421,10 @@ mod tests {
             shared: scoopnet_cells::Shared {
                 models: Arc::new(scoopnet_planner::ModelRegistry::without_nets(&config, 1)),
                 runs: Arc::new(scoopnet_cells::RunBook::open(&dir).unwrap()),
+                disk: scoopnet_cells::RecordingsDisk::new(
+                    dir.join("recordings"),
+                    Default::default(),
+                ),
             },
         })
     }

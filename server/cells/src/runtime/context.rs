@@ -50,6 +50,7 @@ impl CellContext {
             last_action: None,
             run: None,
             recording: None,
+            recording_stopped: None,
             restarts: 0,
         };
         let (snapshot_tx, snapshot_rx) = watch::channel(Arc::new(snapshot.clone()));

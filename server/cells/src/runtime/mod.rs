@@ -44,6 +44,7 @@ use scoopnet_world::clock::{Clock, SystemClock};
 use scoopnet_world::{Cell, CellId, DepthFrame, HeightMap, ScoopDump, SimConfig, Simulator};
 use serde::Serialize;
 
+use crate::disk::RecordingsDisk;
 use crate::runs::{RunBook, RunError, RunRecord};
 use crate::status::{CellStatus, TransitionError};
 
@@ -126,8 +127,6 @@ pub struct RuntimeOptions {
     pub fps: f64,
     /// The live depth preview is subsampled to at most this width. Default 160.
     pub depth_preview_width: usize,
-    /// Where each cell's MCAP files go (`cellN-<unix s>-<restart>.mcap`).
-    pub recordings_dir: PathBuf,
     pub recorder: RecorderOptions,
     /// Depth frames fused into each state estimate. Default 3.
     pub frames_per_estimate: usize,
@@ -142,7 +141,6 @@ impl std::fmt::Debug for RuntimeOptions {
         f.debug_struct("RuntimeOptions")
             .field("fps", &self.fps)
             .field("depth_preview_width", &self.depth_preview_width)
-            .field("recordings_dir", &self.recordings_dir)
             .field("recorder", &self.recorder)
             .field("frames_per_estimate", &self.frames_per_estimate)
             .field("error_refresh", &self.error_refresh)
@@ -155,7 +153,6 @@ impl Default for RuntimeOptions {
         Self {
             fps: 30.0,
             depth_preview_width: 160,
-            recordings_dir: PathBuf::from("recordings"),
             recorder: RecorderOptions::default(),
             frames_per_estimate: 3,
             error_refresh: Duration::from_millis(500),
@@ -164,11 +161,13 @@ impl Default for RuntimeOptions {
     }
 }
 
-/// What every cell of a runtime shares: the models and the run book.
+/// What every cell of a runtime shares: the models, the run book and the recordings' disk.
 #[derive(Clone)]
 pub struct Shared {
     pub models: Arc<ModelRegistry>,
     pub runs: Arc<RunBook>,
+    /// Where each cell's MCAP files go (`cellN-<unix s>-<restart>.mcap`), and their budget.
+    pub disk: Arc<RecordingsDisk>,
 }
 
 /// One camera frame as the live stream carries it.
@@ -240,6 +239,9 @@ pub struct CellSnapshot {
     /// The current run, or the last one until another starts, as the run book has it.
     pub run: Option<RunRecord>,
     pub recording: Option<PathBuf>,
+    /// Why the cell does not record (and so does not act), when it does not: a full budget or
+    /// disk, or a recording that could not be written. It records again on its own once it can.
+    pub recording_stopped: Option<String>,
     /// Restarts after an error.
     pub restarts: u32,
 }
@@ -259,6 +261,8 @@ pub enum CommandError {
     NoGoal,
     #[error("{0}")]
     CannotAct(String),
+    #[error("not recording, so not acting: {0}")]
+    NotRecording(String),
     #[error("model {0} is not loaded on this server")]
     UnknownModel(String),
     #[error("{0}")]

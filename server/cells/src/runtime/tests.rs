@@ -7,6 +7,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use scoopnet_planner::{CemConfig, ModelRegistry};
+use scoopnet_recording::retention::RetentionPolicy;
 use scoopnet_world::clock::ManualClock;
 use scoopnet_world::{
     CameraCalibration, Cell, CellError, CellId, DepthFrame, Executed, ScoopDump, SimConfig,
@@ -60,9 +61,15 @@ struct Rig {
     runs: Arc<RunBook>,
     config: SimConfig,
     dir: PathBuf,
+    disk: Arc<RecordingsDisk>,
 }
 
 fn rig(name: &str) -> Rig {
+    rig_with(name, RetentionPolicy::default(), None)
+}
+
+/// A rig whose recordings follow `policy` and go to `recordings` (default: the rig's folder).
+fn rig_with(name: &str, policy: RetentionPolicy, recordings: Option<PathBuf>) -> Rig {
     let dir = std::env::temp_dir().join(format!("scoopnet-worker-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let config = SimConfig::from_toml_file(
@@ -83,13 +90,14 @@ fn rig(name: &str) -> Rig {
         }),
     };
     let runs = Arc::new(RunBook::open(&dir.join("runs")).unwrap());
+    let disk = RecordingsDisk::new(recordings.unwrap_or_else(|| dir.clone()), policy);
     let shared = Shared {
         models: Arc::new(ModelRegistry::without_nets(&config, 1)),
         runs: runs.clone(),
+        disk: disk.clone(),
     };
     let clock = ManualClock::at(1_765_584_000_000_000);
     let options = RuntimeOptions {
-        recordings_dir: dir.clone(),
         frames_per_estimate: 1,
         clock: Arc::new(clock.clone()),
         ..RuntimeOptions::default()
@@ -106,6 +114,7 @@ fn rig(name: &str) -> Rig {
         runs,
         config,
         dir,
+        disk,
     }
 }
 
@@ -415,5 +424,159 @@ fn a_dropped_preview_stops_planning_and_a_shutdown_never_waits_for_a_search() {
     );
     let recording = rig.snapshot.borrow().recording.clone().unwrap();
     assert!(scoopnet_recording::inspect(&recording).unwrap().complete);
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+fn operator_action(config: &SimConfig) -> ScoopDump {
+    let bounds = scoopnet_world::ActionBounds::for_tray(&config.tray);
+    bounds.sample(&mut scoopnet_world::SimRng::seed_from_u64(3))
+}
+
+fn execute(worker: &mut Worker<'_>, config: &SimConfig) -> Result<ActionSummary, CommandError> {
+    let action = operator_action(config);
+    ask(worker, |reply| Command::Execute {
+        action,
+        by: "ada".into(),
+        reply,
+    })
+}
+
+fn topics(path: &std::path::Path) -> Vec<String> {
+    let summary = scoopnet_recording::inspect(path).unwrap();
+    assert!(summary.complete, "{} is finished", path.display());
+    summary.topics.into_iter().map(|t| t.topic).collect()
+}
+
+#[test]
+fn recordings_rotate_by_the_policy_and_each_file_stands_on_its_own() {
+    let policy = RetentionPolicy {
+        rotate_minutes: 1.0,
+        ..RetentionPolicy::default()
+    };
+    let mut rig = rig_with("rotate", policy, None);
+    let (clock, config) = (rig.clock.clone(), rig.config.clone());
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    assert!(worker.frame().is_ok());
+    let first = rig.snapshot.borrow().recording.clone().unwrap();
+    clock.advance(Duration::from_secs(30));
+    assert!(worker.frame().is_ok());
+    assert_eq!(rig.snapshot.borrow().recording.as_ref(), Some(&first));
+    clock.advance(Duration::from_secs(31));
+    assert!(worker.frame().is_ok());
+    let second = rig.snapshot.borrow().recording.clone().unwrap();
+    assert_ne!(
+        first, second,
+        "a minute on, the cell records into a new file"
+    );
+    assert!(topics(&first).contains(&"/cell1/events".to_owned()));
+    // The new file has what a reader needs without the old one: calibration and goal.
+    execute(&mut worker, &config).unwrap();
+    worker.finish(None);
+    let topics = topics(&second);
+    for topic in ["/cell1/camera_info", "/cell1/goal", "/cell1/action"] {
+        assert!(topics.contains(&topic.to_owned()), "{topic} in {topics:?}");
+    }
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+#[test]
+fn a_full_budget_stops_recording_and_acting_but_never_the_stream() {
+    // A budget of 1 kB: the first sweep finds the open recording over it.
+    let policy = RetentionPolicy {
+        budget_gb: 1e-6,
+        ..RetentionPolicy::default()
+    };
+    let mut rig = rig_with("full", policy, None);
+    let (clock, config) = (rig.clock.clone(), rig.config.clone());
+    let disk = rig.disk.clone();
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    let id = propose(&rig.runs, 3);
+    rig.runs.approve(id, "bob").unwrap();
+    ask(&mut worker, |reply| Command::StartRun { id, reply }).unwrap();
+    let recording = rig.snapshot.borrow().recording.clone().unwrap();
+    assert!(disk.sweep(std::time::SystemTime::now()).full);
+    assert!(recording.exists(), "an open recording is never deleted");
+
+    step(&mut worker, &clock);
+    let snapshot = rig.snapshot.borrow().clone();
+    let reason = snapshot
+        .recording_stopped
+        .clone()
+        .expect("recording stopped");
+    assert!(reason.contains("budget"), "{reason}");
+    assert_eq!(snapshot.recording, None);
+    assert_eq!(
+        snapshot.status,
+        CellStatus::Idle,
+        "the live run was aborted"
+    );
+    assert!(matches!(
+        rig.runs.get(id).unwrap().state,
+        RunState::Aborted { .. }
+    ));
+    let before = rig.live.borrow().as_ref().unwrap().seq;
+    step(&mut worker, &clock);
+    assert_eq!(
+        rig.live.borrow().as_ref().unwrap().seq,
+        before + 1,
+        "the camera streams"
+    );
+    assert!(matches!(
+        execute(&mut worker, &config),
+        Err(CommandError::NotRecording(_))
+    ));
+    assert!(scoopnet_recording::inspect(&recording).unwrap().complete);
+
+    // Space again (the file is deleted by hand): the cell records and acts again.
+    std::fs::remove_file(&recording).unwrap();
+    assert!(!disk.sweep(std::time::SystemTime::now()).full);
+    clock.advance(Duration::from_secs(11));
+    step(&mut worker, &clock);
+    assert_eq!(rig.snapshot.borrow().recording_stopped, None);
+    assert!(rig.snapshot.borrow().recording.is_some());
+    execute(&mut worker, &config).unwrap();
+    worker.finish(None);
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+#[test]
+fn a_cell_that_cannot_create_its_recording_streams_and_tries_again() {
+    let blocked = std::env::temp_dir().join(format!("scoopnet-blocked-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&blocked);
+    // A file where the recordings folder should be: no recording can be created in it.
+    std::fs::write(&blocked, b"not a folder").unwrap();
+    let mut rig = rig_with("blocked", RetentionPolicy::default(), Some(blocked.clone()));
+    let (clock, config) = (rig.clock.clone(), rig.config.clone());
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    step(&mut worker, &clock);
+    let reason = rig
+        .snapshot
+        .borrow()
+        .recording_stopped
+        .clone()
+        .expect("stopped");
+    assert!(
+        reason.contains("scoopnet-blocked"),
+        "names the path: {reason}"
+    );
+    assert!(rig.live.borrow().is_some(), "the camera streams");
+    assert!(matches!(
+        execute(&mut worker, &config),
+        Err(CommandError::NotRecording(_))
+    ));
+
+    std::fs::remove_file(&blocked).unwrap();
+    std::fs::create_dir(&blocked).unwrap();
+    clock.advance(Duration::from_secs(11));
+    step(&mut worker, &clock);
+    assert_eq!(rig.snapshot.borrow().recording_stopped, None);
+    execute(&mut worker, &config).unwrap();
+    worker.finish(None);
+    let recording = rig.snapshot.borrow().recording.clone().unwrap();
+    assert!(topics(&recording).contains(&"/cell1/goal".to_owned()));
+    std::fs::remove_dir_all(&blocked).unwrap();
     std::fs::remove_dir_all(&rig.dir).unwrap();
 }

@@ -68,21 +68,32 @@ pub(super) struct Worker<'s> {
     last_state: Option<Arc<HeightMap>>,
     last_error_refresh: Instant,
     run: Option<ActiveRun>,
+    /// Which (re)start of the cell this is, for recording names.
+    restart: u32,
+    /// When the open recording was started (it rotates after the policy's time).
+    recording_since: Instant,
+    /// While not recording: when to try to record again.
+    next_recording_try: Instant,
 }
+
+/// How often a cell that cannot record tries again.
+const RECORDING_RETRY: Duration = Duration::from_secs(10);
+
+/// How many frames pass between checks of the open recording's size.
+const SIZE_CHECK_FRAMES: u64 = 30;
 
 impl<'s> Worker<'s> {
     /// Opens the source into a new recording and starts the planner thread.
     pub(super) fn start(ctx: &'s mut CellContext, restart: u32) -> Result<Self, String> {
         let clock = ctx.options.clock.clone();
         let (cell, config) = ctx.source.open()?;
-        let (path, recorder) = new_recording(ctx, &cell.tray_config(), clock.unix_us(), restart)?;
         let session = SessionOptions {
             frames_per_estimate: ctx.options.frames_per_estimate,
             live_frames_per_action: 0,
             epoch_ns: clock.unix_us() * 1000,
             realtime_fps: None,
         };
-        let recorded = RecordedCell::new(cell, recorder, session).map_err(|e| e.to_string())?;
+        let recorded = RecordedCell::without_recording(cell, session);
         let bounds = ActionBounds::for_tray(&config.tray);
         let (jobs, job_rx) = mpsc::channel();
         let (result_tx, results) = mpsc::channel();
@@ -91,11 +102,9 @@ impl<'s> Worker<'s> {
             .name(format!("cell{}-planner", ctx.cell))
             .spawn(move || run_planner(models, bounds, job_rx, result_tx))
             .map_err(|e| format!("starting the planner thread: {e}"))?;
-        ctx.snapshot.recording = Some(path.clone());
-        ctx.publish();
-        tracing::info!(cell = %ctx.cell, source = ctx.source.label(), recording = %path.display(), "cell started");
+        tracing::info!(cell = %ctx.cell, source = ctx.source.label(), "cell started");
         let now = clock.now();
-        Ok(Self {
+        let mut worker = Self {
             ctx,
             clock,
             recorded: Some(recorded),
@@ -112,7 +121,112 @@ impl<'s> Worker<'s> {
             last_state: None,
             last_error_refresh: now,
             run: None,
-        })
+            restart,
+            recording_since: now,
+            next_recording_try: now,
+        };
+        // A cell that cannot record still streams, and says why it does not act.
+        worker.maintain_recording();
+        Ok(worker)
+    }
+
+    /// Starts a new recording (finishing the open one, if any): on a start, on rotation, and
+    /// when recording becomes possible again.
+    fn open_recording(&mut self) -> Result<(), String> {
+        let tray = self.recorded().cell().tray_config();
+        let (path, recorder) = new_recording(self.ctx, &tray, self.clock.unix_us(), self.restart)?;
+        let disk = self.ctx.shared.disk.clone();
+        disk.opened(&path);
+        let goal = self.ctx.snapshot.goal.clone();
+        let previous = self.recorded().start_recording(recorder, goal.as_deref());
+        let previous = match previous {
+            Ok(previous) => previous,
+            Err(e) => {
+                disk.closed(&path);
+                return Err(format!("starting the recording {}: {e}", path.display()));
+            }
+        };
+        if let Some(previous) = previous {
+            disk.closed(&previous);
+            tracing::info!(cell = %self.ctx.cell, recording = %previous.display(), "recording finished");
+        }
+        tracing::info!(cell = %self.ctx.cell, recording = %path.display(), "recording started");
+        self.recording_since = self.clock.now();
+        self.ctx.snapshot.recording = Some(path);
+        self.ctx.snapshot.recording_stopped = None;
+        self.ctx.publish();
+        Ok(())
+    }
+
+    /// Stops recording (and so acting): a live run is aborted, the open file finished as far
+    /// as it can be. The camera keeps streaming; [`Worker::maintain_recording`] tries again.
+    fn stop_recording(&mut self, reason: String) {
+        if self.run.is_some() && matches!(self.status(), CellStatus::Autonomous { .. }) {
+            let _ = self.abort("server", &format!("recording stopped: {reason}"));
+        }
+        if let Some(finished) = self.recorded().stop_recording() {
+            let path = self.ctx.snapshot.recording.clone();
+            if let Some(path) = &path {
+                self.ctx.shared.disk.closed(path);
+            }
+            if let Err(e) = finished {
+                tracing::error!(cell = %self.ctx.cell, "finishing the recording: {e} (the file is readable up to its last closed chunk)");
+            }
+        }
+        tracing::error!(cell = %self.ctx.cell, "recording stopped: {reason}");
+        self.ctx.snapshot.recording = None;
+        self.ctx.snapshot.recording_stopped = Some(reason);
+        self.next_recording_try = self.clock.now() + RECORDING_RETRY;
+        self.ctx.publish();
+    }
+
+    /// Once a frame: stops recording when the recordings are full, rotates the open file by
+    /// the retention policy (so old idle hours can be deleted while the cell runs), and starts
+    /// recording again when it can.
+    fn maintain_recording(&mut self) {
+        let disk = self.ctx.shared.disk.clone();
+        let now = self.clock.now();
+        if self.recorded().is_recording() {
+            if disk.is_full() {
+                self.stop_recording(disk.full_reason());
+                return;
+            }
+            let policy = disk.policy();
+            let too_old = now.duration_since(self.recording_since) >= policy.rotate_every();
+            let too_big = self.frame_seq % SIZE_CHECK_FRAMES == 0
+                && self
+                    .recorded()
+                    .recording_path()
+                    .and_then(|p| std::fs::metadata(p).ok())
+                    .is_some_and(|m| m.len() >= policy.rotate_bytes());
+            if (too_old || too_big)
+                && let Err(e) = self.open_recording()
+            {
+                self.stop_recording(e);
+            }
+        } else if now >= self.next_recording_try {
+            let attempt = if disk.is_full() {
+                Err(disk.full_reason())
+            } else {
+                self.open_recording()
+            };
+            if let Err(reason) = attempt {
+                self.next_recording_try = now + RECORDING_RETRY;
+                if self.ctx.snapshot.recording_stopped.as_ref() != Some(&reason) {
+                    tracing::error!(cell = %self.ctx.cell, "not recording: {reason}");
+                    self.ctx.snapshot.recording_stopped = Some(reason);
+                    self.ctx.publish();
+                }
+            }
+        }
+    }
+
+    /// Refuses to act while the cell does not record.
+    fn ensure_recording(&self) -> Result<(), CommandError> {
+        match &self.ctx.snapshot.recording_stopped {
+            Some(reason) => Err(CommandError::NotRecording(reason.clone())),
+            None => Ok(()),
+        }
     }
 
     fn recorded(&mut self) -> &mut RecordedCell<Box<dyn Cell>> {
@@ -162,6 +276,7 @@ impl<'s> Worker<'s> {
         }
         self.poll_planner(None)?;
         self.camera_tick().map_err(Exit::Failed)?;
+        self.maintain_recording();
         self.drive_run().map_err(Exit::Failed)?;
         // Skip frames that were missed rather than bursting to catch up.
         let period = Duration::from_secs_f64(1.0 / self.ctx.options.fps.clamp(0.1, 240.0));
@@ -183,6 +298,11 @@ impl<'s> Worker<'s> {
                 let (cell, _) = self.ctx.source.open()?;
                 *self.recorded().cell_mut() = cell;
                 tracing::debug!(cell = %self.ctx.cell, "replay: starting again from the top");
+                return Ok(());
+            }
+            Err(CellSessionError::Recording(e)) => {
+                // A full disk or a failed write stops recording, not the cell.
+                self.stop_recording(format!("writing the recording failed: {e}"));
                 return Ok(());
             }
             Err(e) => return Err(e.to_string()),
@@ -208,7 +328,15 @@ impl<'s> Worker<'s> {
 
     /// A fused state estimate (recorded), kept as the cell's latest state.
     fn observe(&mut self) -> Result<Arc<HeightMap>, String> {
-        let state = Arc::new(self.recorded().observe().map_err(|e| e.to_string())?);
+        let state = match self.recorded().observe() {
+            Ok(state) => state,
+            Err(CellSessionError::Recording(e)) => {
+                self.stop_recording(format!("writing the recording failed: {e}"));
+                self.recorded().observe().map_err(|e| e.to_string())?
+            }
+            Err(e) => return Err(e.to_string()),
+        };
+        let state = Arc::new(state);
         self.last_state = Some(state.clone());
         Ok(state)
     }
@@ -355,6 +483,7 @@ impl<'s> Worker<'s> {
 
     fn execute(&mut self, action: ScoopDump, by: &str) -> Result<ActionSummary, CommandError> {
         self.cannot_act()?;
+        self.ensure_recording()?;
         action
             .validate(&self.bounds)
             .map_err(|e| CommandError::Invalid {
@@ -411,6 +540,7 @@ impl<'s> Worker<'s> {
     /// run withdrawn or aborted since its approval is refused here and never acts.
     fn start_run(&mut self, id: u64) -> Result<(), CommandError> {
         self.cannot_act()?;
+        self.ensure_recording()?;
         let runs = self.ctx.shared.runs.clone();
         let record = runs.get(id).ok_or(crate::runs::RunError::NotFound(id))?;
         record.cem.validate()?;
@@ -623,11 +753,15 @@ impl<'s> Worker<'s> {
         if let Some(message) = failure {
             let _ = recorded.event(EventKind::Error, None, message.to_owned());
         }
-        match recorded.finish() {
-            Ok((_, path)) => {
+        if let Some(path) = self.ctx.snapshot.recording.clone() {
+            self.ctx.shared.disk.closed(&path);
+        }
+        match recorded.stop_recording() {
+            None => {}
+            Some(Ok(path)) => {
                 tracing::info!(cell = %self.ctx.cell, recording = %path.display(), "recording finished")
             }
-            Err(e) => tracing::error!(
+            Some(Err(e)) => tracing::error!(
                 cell = %self.ctx.cell,
                 "finishing the recording: {e} (the file is readable up to its last closed chunk)"
             ),
@@ -654,7 +788,7 @@ fn new_recording(
         } else {
             format!("{stem}-{k}.mcap")
         };
-        let path = ctx.options.recordings_dir.join(name);
+        let path = ctx.shared.disk.dir().join(name);
         match Recorder::create_new(&path, ctx.cell, tray, ctx.options.recorder.clone()) {
             Ok(recorder) => return Ok((path, recorder)),
             Err(e) if e.already_exists() => continue,

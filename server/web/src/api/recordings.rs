@@ -2,7 +2,7 @@
 
 use std::path::Path as FsPath;
 
-use app::wire::RecordingInfo;
+use app::wire::{RecordingInfo, RecordingsInfo};
 use axum::Json;
 use axum::body::Body as HttpBody;
 use axum::body::Bytes;
@@ -26,7 +26,7 @@ fn recording_cell(name: &str) -> Option<u8> {
         .ok()
 }
 
-pub async fn recordings(_: Viewer, State(state): State<WebState>) -> ApiResult<Vec<RecordingInfo>> {
+pub async fn recordings(_: Viewer, State(state): State<WebState>) -> ApiResult<RecordingsInfo> {
     let dir = state.recordings_dir();
     let active: Vec<String> = state
         .fleet
@@ -55,7 +55,11 @@ pub async fn recordings(_: Viewer, State(state): State<WebState>) -> ApiResult<V
             .cmp(&a.modified_unix_ms)
             .then(a.name.cmp(&b.name))
     });
-    Ok(Json(out))
+    let disk = &state.fleet.shared.disk;
+    Ok(Json(RecordingsInfo {
+        usage: crate::convert::recordings_usage(&disk.usage(), disk.policy()),
+        files: out,
+    }))
 }
 
 /// A recording's name must be a plain `*.mcap` file name: no separators, no `..`.
@@ -200,8 +204,9 @@ fn heightmap_frames(mut reader: RecordingReader, mut send: impl FnMut(Bytes) -> 
 }
 
 impl WebState {
+    /// The recordings folder, as the cells' disk has it.
     pub fn recordings_dir(&self) -> std::path::PathBuf {
-        recordings_dir(&self.config.data_dir)
+        self.fleet.shared.disk.dir().to_owned()
     }
 }
 
