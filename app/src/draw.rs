@@ -187,8 +187,14 @@ pub fn Sparkline(#[prop(into)] values: Signal<Vec<f64>>) -> impl IntoView {
 
 /// Error over actions: a labelled line chart.
 #[component]
-pub fn ErrorChart(#[prop(into)] series: Signal<Vec<(String, Vec<f64>)>>) -> impl IntoView {
+pub fn ErrorChart(
+    #[prop(into)] series: Signal<Vec<(String, Vec<f64>)>>,
+    /// Said instead of an empty pair of axes when no series has a value.
+    empty: &'static str,
+) -> impl IntoView {
     let (w, h) = (480.0, 160.0);
+    let has_values =
+        move || series.with(|s| s.iter().any(|(_, v)| v.iter().any(|x| x.is_finite())));
     let bounds = move || {
         let series = series.get();
         let all = series
@@ -206,6 +212,7 @@ pub fn ErrorChart(#[prop(into)] series: Signal<Vec<(String, Vec<f64>)>>) -> impl
     };
     let colours = ["var(--accent)", "#c2410c", "#15803d", "#7e22ce"];
     view! {
+        <Show when=has_values fallback=move || view! { <p class="muted chart-empty">{empty}</p> }>
         <figure class="chart">
             <svg viewBox=format!("0 0 {w} {}", h + 20.0) role="img" aria-label="L1 error to the goal over actions, mm">
                 <line x1="0" y1=h x2=w y2=h class="axis" />
@@ -248,6 +255,7 @@ pub fn ErrorChart(#[prop(into)] series: Signal<Vec<(String, Vec<f64>)>>) -> impl
                 }}
             </figcaption>
         </figure>
+        </Show>
     }
 }
 

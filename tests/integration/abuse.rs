@@ -318,7 +318,18 @@ async fn the_login_form_works_as_a_plain_post() {
     assert_eq!(me.json()["user"], OPERATOR.0);
     let bad = post(form("wrong password")).await;
     assert_eq!(bad.status, 303);
-    assert_eq!(bad.header("location"), Some("/login?failed"));
+    assert_eq!(bad.header("location"), Some("/login?failed=credentials"));
     assert!(bad.header("set-cookie").is_none());
+    // The page it goes back to says why, as rendered by the server (no script needed).
+    let again = server
+        .request("GET", "/login?failed=credentials", None, None)
+        .await;
+    assert!(
+        again.text().contains("Wrong username or password."),
+        "{}",
+        again.text()
+    );
+    let incomplete = post("username=ada".to_owned()).await;
+    assert_eq!(incomplete.header("location"), Some("/login?failed=form"));
     server.stop().await;
 }

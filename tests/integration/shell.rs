@@ -59,6 +59,13 @@ async fn every_page_renders_the_shell_and_its_heading_server_side() {
 }
 
 #[tokio::test]
+async fn the_runs_chart_says_there_are_no_runs_instead_of_drawing_empty_axes() {
+    let (_, html) = get("/runs").await;
+    assert!(html.contains("No finished runs yet"), "{html}");
+    assert!(!html.contains("<figure class=\"chart\""), "{html}");
+}
+
+#[tokio::test]
 async fn unknown_path_is_a_404_page_inside_the_shell() {
     let (status, html) = get("/no-such-page").await;
     assert_eq!(status, 404);

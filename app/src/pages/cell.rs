@@ -104,7 +104,7 @@ fn CellView(cell: u8) -> impl IntoView {
                     </div>
                     <div class="panel">
                         <h2>"Error over the run"</h2>
-                        <ErrorChart series=chart />
+                        <ErrorChart series=chart empty="No run on this cell yet: its error per action appears here." />
                     </div>
                 </div>
             </div>

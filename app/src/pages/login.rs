@@ -10,7 +10,12 @@ pub fn LoginPage() -> impl IntoView {
     let link = expect_context::<LiveLink>();
     let username = RwSignal::new(String::new());
     let password = RwSignal::new(String::new());
-    let error = RwSignal::new(None::<String>);
+    // After a form login that failed (posted before the script ran), the server sent the
+    // browser back here with the reason: say it, on the server-rendered page too.
+    let failed = leptos_router::hooks::use_query_map()
+        .with_untracked(|q| q.get("failed"))
+        .map(|reason| crate::wire::login_failure_message(&reason).to_owned());
+    let error = RwSignal::new(failed);
     let busy = RwSignal::new(false);
     let submit = move |ev: leptos::ev::SubmitEvent| {
         ev.prevent_default();

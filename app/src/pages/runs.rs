@@ -202,7 +202,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
                     .take(4)
                     .map(|r| (format!("run {} ({})", r.id, r.model), r.errors_mm))
                     .collect()
-            }) />
+            }) empty="No finished runs yet: the error curves of the last four appear here." />
         </Show>
     }
 }

@@ -16,6 +16,33 @@ pub const WIRE_VERSION: u16 = 2;
 /// The websocket endpoint's path on the server.
 pub const WS_PATH: &str = "/ws";
 
+/// Why a form login (`POST /api/login/form`, no script) failed: the `failed` value of the
+/// `/login?failed=…` it redirects to, with what the login page says.
+pub const LOGIN_FAILURES: [(&str, &str); 5] = [
+    ("credentials", "Wrong username or password."),
+    (
+        "throttled",
+        "Too many failed logins: wait a minute, then try again.",
+    ),
+    (
+        "busy",
+        "The server is checking too many logins at once: try again in a moment.",
+    ),
+    (
+        "form",
+        "The login form was incomplete: give a username and a password.",
+    ),
+    ("error", "The server could not check the login: try again."),
+];
+
+/// What the login page says after a failed form login (`/login?failed=REASON`).
+pub fn login_failure_message(reason: &str) -> &'static str {
+    LOGIN_FAILURES
+        .iter()
+        .find(|(r, _)| *r == reason)
+        .map_or("The login failed: try again.", |(_, message)| message)
+}
+
 /// A message the server pushes to a browser over `/ws`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]

@@ -341,7 +341,8 @@ pub async fn login(
 
 /// `POST /api/login/form`: the login form as the browser sends it before (or without) the app's
 /// script: the same check, then a redirect to the cells (`303`, cookie set) or back to the
-/// form (`/login?failed`). Credentials travel in the body, never in a URL.
+/// form (`/login?failed=REASON`, REASON one of [`app::wire::LOGIN_FAILURES`]). Credentials
+/// travel in the body, never in a URL.
 pub async fn login_form(State(state): State<WebState>, request: Request) -> Response {
     let ip = client_ip(request.extensions());
     let redirect = |to: &'static str| {
@@ -353,7 +354,7 @@ pub async fn login_form(State(state): State<WebState>, request: Request) -> Resp
     };
     let Ok(axum::Form(body)) = axum::Form::<LoginRequest>::from_request(request, &state).await
     else {
-        return redirect("/login?failed");
+        return redirect("/login?failed=form");
     };
     match authenticate(&state, ip, body).await {
         Ok((_, cookie)) => {
@@ -361,7 +362,12 @@ pub async fn login_form(State(state): State<WebState>, request: Request) -> Resp
             response.headers_mut().insert(header::SET_COOKIE, cookie);
             response
         }
-        Err(_) => redirect("/login?failed"),
+        Err(failure) => redirect(match failure.status() {
+            StatusCode::UNAUTHORIZED => "/login?failed=credentials",
+            StatusCode::TOO_MANY_REQUESTS => "/login?failed=throttled",
+            StatusCode::SERVICE_UNAVAILABLE => "/login?failed=busy",
+            _ => "/login?failed=error",
+        }),
     }
 }
 
