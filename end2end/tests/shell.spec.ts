@@ -30,6 +30,10 @@ test('the shell is rendered on the server, before any script runs', async ({ bro
 test('the page hydrates: client-side interactions work', async ({ page }) => {
   const errors: string[] = [];
   page.on('pageerror', (error) => errors.push(String(error)));
+  // The Content-Security-Policy must let the app's own scripts (and its wasm) run.
+  page.on('console', (message) => {
+    if (/Content Security Policy/i.test(message.text())) errors.push(message.text());
+  });
   await server.login(page);
   await page.goto(`${server.url}/`);
   const shell = page.locator('.shell');

@@ -94,8 +94,12 @@ async fn bad_path_values_are_json_refusals_naming_the_path() {
 
 /// A viewer's preview is capped: one viewer's request used to hold the shared net for hours.
 #[tokio::test]
-async fn a_viewers_preview_is_capped_and_an_operators_is_not_held_to_it() {
-    let server = TestServer::simulated("preview-cap", 1).await;
+async fn a_viewers_preview_is_capped_and_an_operators_by_the_configured_budget() {
+    let server = TestServer::start("preview-cap", |config| {
+        config.cells = 1;
+        config.operator_cem_evaluations = 4096;
+    })
+    .await;
     let op = server.login(OPERATOR).await;
     let viewer = server.login(VIEWER).await;
     let pile = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
@@ -126,6 +130,23 @@ async fn a_viewers_preview_is_capped_and_an_operators_is_not_held_to_it() {
         .send("POST", "/api/cells/1/preview", &op, &more)
         .await;
     assert_eq!(answer.status, 200, "{}", answer.text());
+    // ... but not past the server's budget, in a preview or in a run's searches.
+    let refused = server
+        .send("POST", "/api/cells/1/preview", &op, &huge)
+        .await;
+    assert_eq!(refused.status, 422, "{}", refused.text());
+    assert_eq!(refused.json()["field"], "cem");
+    assert!(
+        refused.json()["error"]
+            .as_str()
+            .unwrap()
+            .contains("operator_cem_evaluations")
+    );
+    let run = json!({"cell": 1, "model": "heuristic", "actions": 3,
+        "cem": {"candidates": 4096, "elites": 16, "iterations": 2}});
+    let refused = server.send("POST", "/api/runs", &op, &run).await;
+    assert_eq!(refused.status, 422, "{}", refused.text());
+    assert_eq!(refused.json()["field"], "cem");
     server.stop().await;
 }
 

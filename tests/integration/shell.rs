@@ -6,6 +6,11 @@ use scoopnet_tests::TestServer;
 
 /// Pages need no cells; one replaying server serves every page test of this module.
 async fn get(path: &str) -> (u16, String) {
+    let response = get_response(path).await;
+    (response.status, response.text())
+}
+
+async fn get_response(path: &str) -> scoopnet_tests::HttpResponse {
     static SERVER: OnceLock<std::net::SocketAddr> = OnceLock::new();
     // Its own runtime on its own thread, so it outlives each test's runtime; the first
     // caller starts it and the others wait.
@@ -21,8 +26,7 @@ async fn get(path: &str) -> (u16, String) {
         });
         rx.recv().unwrap()
     });
-    let response = scoopnet_tests::http(addr, "GET", path, &[], None).await;
-    (response.status, response.text())
+    scoopnet_tests::http(addr, "GET", path, &[], None).await
 }
 
 #[tokio::test]
@@ -63,6 +67,49 @@ async fn the_runs_chart_says_there_are_no_runs_instead_of_drawing_empty_axes() {
     let (_, html) = get("/runs").await;
     assert!(html.contains("No finished runs yet"), "{html}");
     assert!(!html.contains("<figure class=\"chart\""), "{html}");
+}
+
+/// The Content-Security-Policy lets the page's own scripts run and nothing else: every inline
+/// script carries the nonce the header names, a new one per page.
+#[tokio::test]
+async fn every_script_of_a_page_carries_the_nonce_its_csp_header_names() {
+    let mut nonces = Vec::new();
+    for path in ["/cells", "/login", "/no-such-page"] {
+        let response = get_response(path).await;
+        let policy = response
+            .header("content-security-policy")
+            .unwrap_or_else(|| panic!("{path}: no CSP"))
+            .to_owned();
+        for directive in [
+            "frame-ancestors 'none'",
+            "object-src 'none'",
+            "'wasm-unsafe-eval'",
+        ] {
+            assert!(policy.contains(directive), "{path}: {policy}");
+        }
+        assert!(!policy.contains("'unsafe-eval'") || policy.contains("'wasm-unsafe-eval'"));
+        let nonce = policy
+            .split("'nonce-")
+            .nth(1)
+            .and_then(|rest| rest.split('\'').next())
+            .unwrap_or_else(|| panic!("{path}: no nonce in {policy}"))
+            .to_owned();
+        assert!(nonce.len() >= 22, "{path}: a short nonce {nonce}");
+        let html = response.text();
+        let scripts: Vec<&str> = html.split("<script").skip(1).collect();
+        assert!(!scripts.is_empty(), "{path}: no scripts");
+        for script in scripts {
+            let tag = script.split('>').next().unwrap();
+            assert!(
+                tag.contains(&format!("nonce=\"{nonce}\"")),
+                "{path}: a script without the page's nonce: <script{tag}>"
+            );
+        }
+        nonces.push(nonce);
+    }
+    nonces.sort();
+    nonces.dedup();
+    assert_eq!(nonces.len(), 3, "a new nonce per page");
 }
 
 #[tokio::test]

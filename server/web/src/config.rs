@@ -35,6 +35,7 @@ pub enum ConfigError {
 /// record_live_depth_hz = 0.5
 /// allowed_origins = []       # beside the server's own
 /// session_hours = 12
+/// operator_cem_evaluations = 65536   # candidates × iterations per search
 /// fault_injection = false
 ///
 /// [server.recordings]        # retention: see scoopnet_recording::retention
@@ -78,6 +79,10 @@ pub struct ServeConfig {
     pub fault_injection: bool,
     /// Recordings to run as cells instead of simulators (`--replay`).
     pub replay: Vec<PathBuf>,
+    /// The largest CEM search (candidates × iterations) an operator's preview, or one action
+    /// of a run, may ask for. 65,536 is about three minutes of the scoop & dump-net on two
+    /// cores; viewers are held to 1,024 × 5.
+    pub operator_cem_evaluations: usize,
     /// How long recordings are kept and how much disk they may use.
     pub recordings: RetentionPolicy,
 }
@@ -119,6 +124,12 @@ impl ServeConfig {
                 self.record_live_depth_hz
             ));
         }
+        if !(1..=65_536 * 100).contains(&self.operator_cem_evaluations) {
+            return Err(format!(
+                "server.operator_cem_evaluations: must be in [1, 6553600], got {}",
+                self.operator_cem_evaluations
+            ));
+        }
         self.recordings
             .validate()
             .map_err(|e| format!("server.{e}"))?;
@@ -148,6 +159,7 @@ impl Default for ServeConfig {
             session_hours: 12,
             fault_injection: false,
             replay: Vec::new(),
+            operator_cem_evaluations: 65_536,
             recordings: RetentionPolicy::default(),
         }
     }

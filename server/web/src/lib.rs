@@ -218,10 +218,13 @@ pub fn router(state: WebState) -> Router {
             "/assets/fonts/LibreBaskerville-Bold.ttf",
             get(api::goals::font),
         )
-        .leptos_routes(&state, routes, move || app::shell(options.clone()))
-        .fallback(leptos_axum::file_and_error_handler::<WebState, _>(
-            app::shell,
-        ))
+        .leptos_routes_with_context(&state, routes, provide_csp_nonce, move || {
+            app::shell(options.clone())
+        })
+        .fallback(leptos_axum::file_and_error_handler_with_context::<
+            WebState,
+            _,
+        >(provide_csp_nonce, app::shell))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             auth::check_origin,
@@ -230,15 +233,61 @@ pub fn router(state: WebState) -> Router {
         .with_state(state)
 }
 
-/// Headers on every answer: no framing by other sites (clickjacking), no content sniffing,
-/// no referrer leaving the server.
+/// This request's Content-Security-Policy nonce: the page's inline scripts (the hydration
+/// bootstrap, streamed resources) carry it, and nothing else inline runs.
+#[derive(Debug, Clone)]
+struct CspNonce(String);
+
+impl CspNonce {
+    fn new() -> Self {
+        let mut bytes = [0u8; 16];
+        // Without randomness the nonce is still unguessable enough to be unique per page, but
+        // a server without a working RNG cannot log anyone in anyway (see `auth`).
+        if getrandom::fill(&mut bytes).is_err() {
+            let t = scoopnet_world::clock::unix_us();
+            bytes[..8].copy_from_slice(&t.to_le_bytes());
+        }
+        Self(bytes.iter().map(|b| format!("{b:02x}")).collect())
+    }
+
+    /// The policy: scripts from the server or with this nonce (and WebAssembly compiled from
+    /// the server's bundle), styles from the server (inline style attributes allowed),
+    /// connections (fetch, `/ws`) to the server only, no plugins, no framing, forms posting
+    /// only to the server.
+    fn policy(&self) -> String {
+        format!(
+            "default-src 'self'; script-src 'self' 'nonce-{}' 'wasm-unsafe-eval'; \
+             style-src 'self' 'unsafe-inline'; img-src 'self' data: blob:; \
+             connect-src 'self'; font-src 'self'; object-src 'none'; base-uri 'self'; \
+             form-action 'self'; frame-ancestors 'none'",
+            self.0
+        )
+    }
+}
+
+/// Hands the request's [`CspNonce`] to Leptos, so the scripts it renders carry the nonce the
+/// `Content-Security-Policy` header names.
+fn provide_csp_nonce() {
+    let nonce = leptos::prelude::use_context::<axum::http::request::Parts>()
+        .and_then(|parts| parts.extensions.get::<CspNonce>().cloned());
+    if let Some(CspNonce(value)) = nonce {
+        leptos::prelude::provide_context(leptos::nonce::Nonce::from_value(value));
+    }
+}
+
+/// Headers on every answer: a Content-Security-Policy with a fresh nonce, no framing by other
+/// sites (clickjacking), no content sniffing, no referrer leaving the server.
 async fn security_headers(
-    request: axum::extract::Request,
+    mut request: axum::extract::Request,
     next: axum::middleware::Next,
 ) -> Response {
     use axum::http::{HeaderValue, header};
+    let nonce = CspNonce::new();
+    let policy = HeaderValue::from_str(&nonce.policy()).expect("a policy of ascii");
+    request.extensions_mut().insert(nonce);
     let mut response = next.run(request).await;
     let headers = response.headers_mut();
+    headers.insert(header::CONTENT_SECURITY_POLICY, policy);
     headers.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
     headers.insert(
         header::X_CONTENT_TYPE_OPTIONS,

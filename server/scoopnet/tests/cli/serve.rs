@@ -1,5 +1,6 @@
 //! `scoopnet serve` as a process: a first start creates the operator account, `--replay`
-//! serves recordings, and SIGTERM stops it cleanly with every recording finished.
+//! serves recordings, and SIGTERM stops it cleanly, within 5 s even while the scoop &
+//! dump-net is in the middle of a long preview, with every recording finished.
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
@@ -25,8 +26,10 @@ fn sigterm_stops_the_server_cleanly_and_finishes_every_recording() {
             "127.0.0.1:0",
             "--data-dir",
             "data",
-            "--replay",
+            "--weights",
         ])
+        .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../assets/models"))
+        .arg("--replay")
         .arg(&fixture)
         .arg(&fixture)
         .env("RUST_LOG", "info")
@@ -119,7 +122,59 @@ fn sigterm_stops_the_server_cleanly_and_finishes_every_recording() {
             .expect("both cells stream within 30 s");
     });
 
+    // A preview as long as an operator may ask for (minutes of the scoop & dump-net), sent
+    // from a thread of its own; the server is stopped while it plans.
+    let cookie = runtime.block_on(cookie_and_goal(addr, &password));
+    let preview = {
+        let cookie = cookie.clone();
+        std::thread::spawn(move || {
+            let body = serde_json::json!({
+                "model": "scoop-dump",
+                "cem": {"candidates": 4096, "elites": 64, "iterations": 16}
+            })
+            .to_string();
+            let origin = format!("http://{addr}");
+            tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .unwrap()
+                .block_on(scoopnet_web::client::http(
+                    addr,
+                    "POST",
+                    "/api/cells/1/preview",
+                    &[("cookie", &cookie), ("origin", &origin)],
+                    Some(body.as_bytes()),
+                ))
+        })
+    };
+    runtime.block_on(async {
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
+        loop {
+            let cell = scoopnet_web::client::http(
+                addr,
+                "GET",
+                "/api/cells/1",
+                &[("cookie", &cookie)],
+                None,
+            )
+            .await
+            .unwrap();
+            let cell: serde_json::Value = serde_json::from_slice(&cell.body).unwrap();
+            if cell["status"]["state"] == "previewing" {
+                break;
+            }
+            assert!(
+                std::time::Instant::now() < deadline,
+                "never previewing: {cell}"
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        // Well into the search.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    });
+
     let pid = child.id().to_string();
+    let terminated = std::time::Instant::now();
     assert!(
         Command::new("kill")
             .args(["-TERM", &pid])
@@ -129,7 +184,14 @@ fn sigterm_stops_the_server_cleanly_and_finishes_every_recording() {
     );
     let rest: Vec<String> = log.map_while(Result::ok).collect();
     let status = child.wait().unwrap();
+    let took = terminated.elapsed();
     assert!(status.success(), "exit {status:?}; log: {rest:#?}");
+    assert!(
+        took < Duration::from_secs(5),
+        "SIGTERM during a preview took {took:?} to exit; log: {rest:#?}"
+    );
+    // The preview's asker got an answer or a closed connection, not a hang.
+    let _ = preview.join().expect("the preview thread ends");
     assert!(rest.iter().any(|l| l.contains("stopped")), "{rest:#?}");
 
     // Both cells' recordings are finished (summary and indexes written).
@@ -151,4 +213,24 @@ fn sigterm_stops_the_server_cleanly_and_finishes_every_recording() {
         );
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Logs in as the first-start operator and gives replayed cell 1 a pile to plan toward.
+async fn cookie_and_goal(addr: SocketAddr, password: &str) -> String {
+    let cookie = scoopnet_web::client::login(addr, "operator", password)
+        .await
+        .unwrap();
+    let origin = format!("http://{addr}");
+    let pile = r#"{"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400}"#;
+    let set = scoopnet_web::client::http(
+        addr,
+        "PUT",
+        "/api/cells/1/goal",
+        &[("cookie", &cookie), ("origin", &origin)],
+        Some(pile.as_bytes()),
+    )
+    .await
+    .unwrap();
+    assert_eq!(set.status, 200, "{}", set.text());
+    cookie
 }

@@ -75,10 +75,31 @@ pub async fn set_goal(
 }
 
 /// The largest preview a viewer may ask for: candidates per iteration and iterations (about
-/// a minute of the scoop & dump-net on two cores). Operators are held only to the planner's
-/// own limits.
+/// a minute of the scoop & dump-net on two cores). Operators are held to the configured
+/// budget instead ([`cem_within_budget`]).
 pub const VIEWER_MAX_CANDIDATES: usize = 1024;
 pub const VIEWER_MAX_ITERATIONS: usize = 5;
+
+/// Refuses a search larger than `server.operator_cem_evaluations` (candidates × iterations):
+/// an operator's preview, or each action's search of a run.
+pub fn cem_within_budget(
+    config: &crate::config::ServeConfig,
+    cem: &app::wire::CemSettings,
+) -> Result<(), ApiFailure> {
+    let asked = cem.candidates.saturating_mul(cem.iterations);
+    let budget = config.operator_cem_evaluations;
+    if asked > budget {
+        return Err(ApiFailure::invalid(
+            "cem",
+            format!(
+                "cem: {} candidates × {} iterations = {asked} model evaluations, over the \
+                 server's budget of {budget} per search (server.operator_cem_evaluations)",
+                cem.candidates, cem.iterations
+            ),
+        ));
+    }
+    Ok(())
+}
 
 pub async fn preview(
     viewer: Viewer,
@@ -100,6 +121,7 @@ pub async fn preview(
             }
         }
     }
+    cem_within_budget(&state.config, &request.cem)?;
     let served = served(&state, cell)?;
     let result = served
         .handle

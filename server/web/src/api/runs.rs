@@ -66,6 +66,7 @@ pub async fn propose(
     let cem = cem_config(&proposal.cem);
     cem.validate()
         .map_err(|e| ApiFailure::invalid(&format!("cem.{}", e.field), e.to_string()))?;
+    super::cells::cem_within_budget(&state.config, &proposal.cem)?;
     if !served.handle.source().can_act() {
         return Err(ApiFailure::conflict(
             "cell",
