@@ -246,6 +246,7 @@ test('a recording replays in the cell view with a timeline scrubber', async ({ p
   const budget = page.locator('#recordings-budget');
   await expect(budget).toContainText(/GB of 100\.00 GB used/);
   await expect(budget).toContainText('idle recordings go after 24 h');
+  await shot(page, 'recordings');
   await expect(row.getByRole('link', { name: 'download' })).toHaveAttribute('href', '/api/recordings/cell1-sim-seed7.mcap');
   await row.getByRole('link', { name: 'replay' }).click();
   await expect(page).toHaveURL(/\/cells\/1\?replay=cell1-sim-seed7\.mcap$/);

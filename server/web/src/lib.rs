@@ -300,23 +300,56 @@ async fn security_headers(
     response
 }
 
+/// How long a shutdown waits for requests in flight before it drops their connections.
+const SHUTDOWN_DRAIN: Duration = Duration::from_secs(2);
+
 /// Serves the router on `listener` (with client addresses, for the login rate limit) until
-/// `shutdown` resolves; open sockets are told to close first.
+/// `shutdown` resolves. Then: open sockets are told to close, the cells stop at once (runs
+/// aborted, searches cancelled, so a preview in flight is answered rather than waited for),
+/// requests still open after [`SHUTDOWN_DRAIN`] are dropped, and it returns once every cell has
+/// finished its recording.
 pub async fn serve(
     listener: tokio::net::TcpListener,
     state: WebState,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    let fleet = state.fleet.clone();
     let closing = state.clone();
-    axum::serve(
+    let began = Arc::new(tokio::sync::Notify::new());
+    let signal = began.clone();
+    let server = axum::serve(
         listener,
         router(state).into_make_service_with_connect_info::<SocketAddr>(),
     )
     .with_graceful_shutdown(async move {
         shutdown.await;
         closing.begin_shutdown();
-    })
-    .await
+        signal.notify_one();
+    });
+    let mut server = std::pin::pin!(server.into_future());
+    let served = tokio::select! {
+        result = &mut server => Some(result),
+        () = began.notified() => None,
+    };
+    // The cells stop now, not after the last request: a preview in flight is cancelled and
+    // answered, so its connection closes instead of holding the shutdown for minutes.
+    let cells = tokio::task::spawn_blocking(move || fleet.shutdown());
+    let result = match served {
+        Some(result) => result,
+        None => match tokio::time::timeout(SHUTDOWN_DRAIN, &mut server).await {
+            Ok(result) => result,
+            Err(_) => {
+                tracing::warn!(
+                    "requests still open {} s after the shutdown began: dropping them",
+                    SHUTDOWN_DRAIN.as_secs()
+                );
+                Ok(())
+            }
+        },
+    };
+    // Every recording is finished before this returns.
+    let _ = cells.await;
+    result
 }
 
 async fn ws_upgrade(

@@ -185,6 +185,7 @@ fn sigterm_stops_the_server_cleanly_and_finishes_every_recording() {
     let rest: Vec<String> = log.map_while(Result::ok).collect();
     let status = child.wait().unwrap();
     let took = terminated.elapsed();
+    eprintln!("SIGTERM to exit, during a scoop & dump-net preview: {took:?}");
     assert!(status.success(), "exit {status:?}; log: {rest:#?}");
     assert!(
         took < Duration::from_secs(5),
