@@ -36,8 +36,12 @@ use crate::messages::Topic;
 /// rotate_mb = 1024.0      # ... or when its file reaches this size
 /// ```
 ///
-/// The defaults keep a week of a busy cell (actions around the clock, about 0.2 GB an hour)
-/// and a day of six idle cells' live stream (about 0.17 GB an hour each) within 100 GB.
+/// Measured (`scoopnet serve`, 640 × 480 camera, live depth at 0.5 Hz): an idle cell writes
+/// 0.17 GB an hour, and each action about 1.0 MB more (its six fused depth frames, state
+/// estimates and predictions). So a cell acting around the clock at a real arm's pace of one
+/// action every 20 s writes 0.35 GB an hour, 59 GB a week; with a day of six idle cells' live
+/// stream (24 GB) that is within the default 100 GB. (A simulated arm acts about 4 times a
+/// second, 14 GB an hour: a 1,000-action run is about 1 GB.)
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RetentionPolicy {
