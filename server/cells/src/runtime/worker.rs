@@ -193,7 +193,7 @@ impl<'s> Worker<'s> {
             }
             let policy = disk.policy();
             let too_old = now.duration_since(self.recording_since) >= policy.rotate_every();
-            let too_big = self.frame_seq % SIZE_CHECK_FRAMES == 0
+            let too_big = self.frame_seq.is_multiple_of(SIZE_CHECK_FRAMES)
                 && self
                     .recorded()
                     .recording_path()
