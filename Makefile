@@ -31,7 +31,7 @@ ADDR ?= 127.0.0.1:3000
 
 export PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD := 1
 
-.PHONY: help run test setup toolchain wasm-bindgen wasm-opt chromium e2e-deps site server \
+.PHONY: help run test setup toolchain wasm-bindgen wasm-opt chromium e2e-deps site server torch-venv bench-torch \
 	server-debug fmt-check clippy clippy-wasm cargo-test e2e dev wasm-size clean mcap-venv mcap-python
 
 help: ## list the targets
@@ -72,6 +72,15 @@ mcap-venv: ## the official Python mcap reader (PyPI), an independent check of ou
 	@[ -x $(MCAP_VENV)/bin/python ] && $(MCAP_VENV)/bin/python -c 'import mcap, mcap_protobuf' 2>/dev/null || { \
 		python3 -m venv $(MCAP_VENV) && \
 		$(MCAP_VENV)/bin/pip install -q --disable-pip-version-check mcap==1.3.0 mcap-protobuf-support==0.5.3; }
+
+TORCH_VENV := $(TOOLS_DIR)/torch-venv
+torch-venv: ## PyTorch from PyPI for the benchmark reference (about 5.4 GB; not needed by run or test)
+	@[ -x $(TORCH_VENV)/bin/python ] && $(TORCH_VENV)/bin/python -c 'import torch' 2>/dev/null || { \
+		python3 -m venv $(TORCH_VENV) && \
+		$(TORCH_VENV)/bin/pip install -q --disable-pip-version-check torch==2.15.0; }
+
+bench-torch: toolchain torch-venv server ## burn's nets against PyTorch on this machine, side by side (release; several minutes)
+	$(TARGET)/release/scoopnet bench --compare-torch --python $(TORCH_VENV)/bin/python
 
 e2e-deps: ## the end2end npm packages (Playwright without its browser download)
 	@[ end2end/node_modules/.package-lock.json -nt end2end/package-lock.json ] || \

@@ -204,3 +204,174 @@ pub fn cells(config: &SimConfig, seed: u64, cells: usize, rounds: usize) -> Cell
         copies,
     }
 }
+
+/// `scoopnet bench --compare-torch`: each net at each size on each CPU backend burn has here,
+/// then the PyTorch reference on the same nets, shapes and batch sizes, and the ratios.
+#[derive(Debug, Clone, Serialize)]
+pub struct TorchComparison {
+    /// Threads both sides use (burn's rayon pool, `torch.set_num_threads`).
+    pub threads: usize,
+    pub torch_version: String,
+    pub rows: Vec<ComparisonRow>,
+}
+
+/// One net, size and backend against PyTorch.
+#[derive(Debug, Clone, Serialize)]
+pub struct ComparisonRow {
+    pub size: &'static str,
+    pub net: scoopnet_models::nets::NetKind,
+    pub backend: &'static str,
+    pub grid: [usize; 2],
+    /// `(batch, burn samples/s, torch samples/s, burn / torch)`.
+    pub infer: Vec<(usize, f64, f64, f64)>,
+    pub train_step_s: f64,
+    pub torch_train_step_s: f64,
+    /// PyTorch's step time over burn's: above 1 means burn is faster.
+    pub train_ratio: f64,
+}
+
+/// The batch sizes inference is compared at.
+pub const COMPARE_BATCHES: [usize; 2] = [64, 256];
+
+/// The CPU backends this build of burn has, by name.
+#[allow(deprecated)]
+pub fn cpu_backends() -> Vec<(&'static str, scoopnet_models::nets::Device)> {
+    use scoopnet_models::nets::Device;
+    vec![("flex", Device::flex()), ("ndarray", Device::ndarray())]
+}
+
+/// Runs the comparison; `python` is the interpreter of a venv with PyTorch (see
+/// `make torch-venv`). `progress` hears each step's name.
+pub fn compare_torch(
+    config: &SimConfig,
+    python: &std::path::Path,
+    seed: u64,
+    mut progress: impl FnMut(&str),
+) -> anyhow::Result<TorchComparison> {
+    use scoopnet_models::nets::NetKind;
+    use scoopnet_models::nets::bench::net_only;
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let state = Simulator::new(config.clone(), seed).height_map();
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/bench/torch_reference.py");
+    let mut rows = Vec::new();
+    let mut torch_version = String::new();
+    for (size, net_config) in [("cpu", NetConfig::cpu()), ("paper", NetConfig::paper())] {
+        let pool = net_config.pool.max(1);
+        let grid = [state.height().div_ceil(pool), state.width().div_ceil(pool)];
+        for net in [NetKind::Single, NetKind::ScoopDump, NetKind::Value] {
+            progress(&format!("{size} {net:?}: PyTorch"));
+            let torch = run_torch(python, &script, net, &net_config, grid, threads, seed)?;
+            torch_version = torch["torch_version"].as_str().unwrap_or("?").to_owned();
+            let torch_infer = |batch: usize| {
+                torch["infer"][batch.to_string()]["samples_per_s"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN)
+            };
+            let torch_train = torch["train_step_s"].as_f64().unwrap_or(f64::NAN);
+            for (backend, device) in cpu_backends() {
+                progress(&format!("{size} {net:?}: burn {backend}"));
+                let burn = net_only(net, &net_config, grid, &COMPARE_BATCHES, &device, seed);
+                rows.push(ComparisonRow {
+                    size,
+                    net,
+                    backend,
+                    grid,
+                    infer: burn
+                        .infer_samples_per_s
+                        .iter()
+                        .map(|&(batch, ours)| {
+                            let theirs = torch_infer(batch);
+                            (batch, ours, theirs, ours / theirs)
+                        })
+                        .collect(),
+                    train_step_s: burn.train_step_s,
+                    torch_train_step_s: torch_train,
+                    train_ratio: torch_train / burn.train_step_s,
+                });
+            }
+        }
+    }
+    Ok(TorchComparison {
+        threads,
+        torch_version,
+        rows,
+    })
+}
+
+fn run_torch(
+    python: &std::path::Path,
+    script: &std::path::Path,
+    net: scoopnet_models::nets::NetKind,
+    config: &NetConfig,
+    [h, w]: [usize; 2],
+    threads: usize,
+    seed: u64,
+) -> anyhow::Result<serde_json::Value> {
+    use anyhow::Context as _;
+    use scoopnet_models::nets::NetKind;
+    use scoopnet_models::nets::bench::{NET_ONLY_ROUNDS, NET_ONLY_TRAIN_BATCH};
+    let name = match net {
+        NetKind::Single => "single",
+        NetKind::ScoopDump => "scoop-dump",
+        NetKind::Value => "value",
+    };
+    let batches = COMPARE_BATCHES.map(|b| b.to_string()).join(",");
+    let output = std::process::Command::new(python)
+        .arg(script)
+        .args(["--net", name])
+        .args(["--channels", &config.channels.to_string()])
+        .args(["--branch-depth", &config.branch_depth.to_string()])
+        .args(["--trunk-depth", &config.trunk_depth.to_string()])
+        .args(["--height", &h.to_string(), "--width", &w.to_string()])
+        .args(["--batch-infer", &batches])
+        .args(["--batch-train", &NET_ONLY_TRAIN_BATCH.to_string()])
+        .args(["--threads", &threads.to_string()])
+        .args(["--rounds", &NET_ONLY_ROUNDS.to_string()])
+        .args(["--train-rounds", &NET_ONLY_ROUNDS.to_string()])
+        .args(["--warmup", "1", "--seed", &seed.to_string()])
+        .output()
+        .with_context(|| {
+            format!(
+                "running the PyTorch reference with {} (make torch-venv installs it)",
+                python.display()
+            )
+        })?;
+    anyhow::ensure!(
+        output.status.success(),
+        "the PyTorch reference failed ({}): {}",
+        output.status,
+        String::from_utf8_lossy(&output.stderr)
+    );
+    serde_json::from_slice(&output.stdout).context("reading the PyTorch reference's JSON")
+}
+
+impl TorchComparison {
+    /// A Markdown table: samples/s (or s per step) for burn and PyTorch, and the ratio.
+    pub fn table(&self) -> String {
+        let mut out = format!(
+            "PyTorch {} on {} threads; ratio = burn / PyTorch speed (above 1: burn is faster)\n\n\
+             | size | net | backend | infer b64 burn / torch (ratio) | infer b256 burn / torch (ratio) | train step b16 burn / torch s (ratio) |\n\
+             | --- | --- | --- | --- | --- | --- |\n",
+            self.torch_version, self.threads
+        );
+        for row in &self.rows {
+            let infer: Vec<String> = row
+                .infer
+                .iter()
+                .map(|(_, ours, theirs, ratio)| format!("{ours:.0} / {theirs:.0} ({ratio:.2}×)"))
+                .collect();
+            out.push_str(&format!(
+                "| {} | {:?} | {} | {} | {:.4} / {:.4} ({:.2}×) |\n",
+                row.size,
+                row.net,
+                row.backend,
+                infer.join(" | "),
+                row.train_step_s,
+                row.torch_train_step_s,
+                row.train_ratio
+            ));
+        }
+        out
+    }
+}

@@ -1,11 +1,12 @@
 #!/usr/bin/env python3
-"""PyTorch CPU reference benchmark of the scoop & dump-net.
+"""PyTorch CPU reference benchmark of scoopnet's three nets.
 
 What it measures
-    Throughput of the same scoop & dump-net that `server/models/src/nets/layers.rs`
-    (`ConvStack`, `DynamicsHalf`) and `server/models/src/nets/dynamics.rs` (`ScoopDumpNet`,
-    `scoop_dump_loss`) build in burn, so the models crate README can state burn's speed as a
-    ratio to PyTorch on the same network and shape:
+    Throughput of the same nets that `server/models/src/nets/layers.rs` (`ConvStack`,
+    `DynamicsHalf`), `dynamics.rs` (`SingleNet`, `ScoopDumpNet` and their losses) and
+    `value.rs` (`ValueNet`, `value_loss`) build in burn, so that `scoopnet bench
+    --compare-torch` can state burn's speed as a ratio to PyTorch on the same network and
+    shape (`--net single|scoop-dump|value`, default scoop-dump). For the scoop & dump-net:
 
     - inference: samples/s of one forward pass over `--batch-infer` candidate action maps from
       one shared `[1, 1, H, W]` state, under `torch.inference_mode()`. As in
@@ -38,9 +39,10 @@ How to run
     needs the CUDA libraries even on CPU, so `--no-deps` does not work; about 5.4 GB):
         python3 -m venv ~/.cache/scoopnet-tools/torch-venv
         ~/.cache/scoopnet-tools/torch-venv/bin/pip install torch==2.15.0
-    Flags: --channels (32) --branch-depth (3) --trunk-depth (10) --height (48) --width (64)
-    --batch-infer (64) --batch-train (16) --threads (2) --channels-last --rounds (20, timed
-    inference passes) --train-rounds (5, timed Adam steps) --warmup (2) --seed (0).
+    Flags: --net (scoop-dump) --channels (32) --branch-depth (3) --trunk-depth (10) --height
+    (48) --width (64) --batch-infer (64; a comma list measures each) --batch-train (16)
+    --threads (2) --channels-last --rounds (20, timed inference passes) --train-rounds (5,
+    timed Adam steps) --warmup (2) --seed (0). `make torch-venv` installs the venv.
 """
 
 import argparse
@@ -123,6 +125,46 @@ class ScoopDumpNet(nn.Module):
         return after_scoop, next_mm
 
 
+class SingleNet(nn.Module):
+    """dynamics.rs `SingleNet`: one half, state in, next state out (mm)."""
+
+    def __init__(self, channels: int, branch_depth: int, trunk_depth: int):
+        super().__init__()
+        self.dynamics = DynamicsHalf(channels, branch_depth, trunk_depth, 1)
+
+    def forward(self, state_mm, actions):
+        batch, _, h, w = actions.shape
+        features = self.dynamics.state_features(state_mm / HEIGHT_SCALE_MM)
+        change = self.dynamics.forward_with_features(features, actions) * HEIGHT_SCALE_MM
+        return state_mm.expand(batch, 1, h, w) + change
+
+
+class ValueNet(nn.Module):
+    """value.rs `ValueNet`: state, goal and action branches, a trunk, two conv + 4x4
+    average-pool stages of 16 channels, one linear layer to the predicted change in error."""
+
+    def __init__(self, channels: int, branch_depth: int, trunk_depth: int, height: int, width: int):
+        super().__init__()
+        c = channels
+        self.state_branch = ConvStack(1, c, branch_depth)
+        self.goal_branch = ConvStack(1, c, branch_depth)
+        self.action_branch = ConvStack(ACTION_CHANNELS, c, branch_depth)
+        self.trunk = ConvStack(3 * c, c, trunk_depth)
+        self.conv_a = nn.Conv2d(c, 16, 3, padding=1)
+        self.conv_b = nn.Conv2d(16, 16, 3, padding=1)
+        self.fc = nn.Linear(16 * (height // 16) * (width // 16), 1)
+
+    def forward(self, state_mm, goal_mm, actions):
+        batch, _, h, w = actions.shape
+        s = self.state_branch(state_mm / HEIGHT_SCALE_MM).expand(batch, -1, h, w)
+        g = self.goal_branch(goal_mm / HEIGHT_SCALE_MM).expand(batch, -1, h, w)
+        a = self.action_branch(actions)
+        x = self.trunk(torch.cat([s, g, a], dim=1))
+        x = F.avg_pool2d(F.relu(self.conv_a(x)), 4)
+        x = F.avg_pool2d(F.relu(self.conv_b(x)), 4)
+        return self.fc(x.flatten(1))
+
+
 def mse(prediction, target):
     return ((prediction - target) / HEIGHT_SCALE_MM).pow(2).mean()
 
@@ -146,12 +188,13 @@ def timed(rounds: int, warmup: int, f):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--net", choices=["single", "scoop-dump", "value"], default="scoop-dump")
     p.add_argument("--channels", type=int, default=32)
     p.add_argument("--branch-depth", type=int, default=3)
     p.add_argument("--trunk-depth", type=int, default=10)
     p.add_argument("--height", type=int, default=48)
     p.add_argument("--width", type=int, default=64)
-    p.add_argument("--batch-infer", type=int, default=64)
+    p.add_argument("--batch-infer", default="64", help="one batch size, or a comma list")
     p.add_argument("--batch-train", type=int, default=16)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--channels-last", action="store_true", help="use torch.channels_last")
@@ -170,34 +213,63 @@ def main():
     def data(*shape, scale=1.0):
         return (torch.rand(*shape) * scale).contiguous(memory_format=fmt)
 
-    # Inference: one shared [1, 1, H, W] state, a batch of candidate action maps.
-    net = ScoopDumpNet(args.channels, args.branch_depth, args.trunk_depth).to(memory_format=fmt)
+    def make():
+        if args.net == "single":
+            net = SingleNet(args.channels, args.branch_depth, args.trunk_depth)
+        elif args.net == "value":
+            net = ValueNet(args.channels, args.branch_depth, args.trunk_depth, h, w)
+        else:
+            net = ScoopDumpNet(args.channels, args.branch_depth, args.trunk_depth)
+        return net.to(memory_format=fmt)
+
+    # Inference: one shared [1, 1, H, W] state (and goal), a batch of candidate action maps.
+    net = make()
     net.eval()
     params = sum(t.numel() for t in net.parameters())
     state = data(1, 1, h, w, scale=40.0)
-    actions = data(args.batch_infer, ACTION_CHANNELS, h, w)
+    goal = data(1, 1, h, w, scale=40.0)
+    batches = [int(b) for b in str(args.batch_infer).split(",")]
+    infer = {}
+    for batch in batches:
+        actions = data(batch, ACTION_CHANNELS, h, w)
 
-    def infer():
-        with torch.inference_mode():
-            after_scoop, next_mm = net(state, actions)
-        return next_mm
+        def forward():
+            with torch.inference_mode():
+                if args.net == "value":
+                    return net(state, goal, actions)
+                return net(state, actions)
 
-    infer_s, infer_min_s = timed(args.rounds, args.warmup, infer)
+        mean_s, min_s = timed(args.rounds, args.warmup, forward)
+        infer[str(batch)] = {
+            "batch_s": round(mean_s, 5),
+            "batch_min_s": round(min_s, 5),
+            "samples_per_s": round(batch / mean_s, 2),
+        }
+    infer_s = infer[str(batches[0])]["batch_s"]
+    infer_min_s = infer[str(batches[0])]["batch_min_s"]
 
-    # Training: batch states, Adam lr 5e-4 on the scoop & dump loss.
-    net = ScoopDumpNet(args.channels, args.branch_depth, args.trunk_depth).to(memory_format=fmt)
+    # Training: batch states, Adam lr 5e-4 on the net's loss.
+    net = make()
     net.train()
     optim = torch.optim.Adam(net.parameters(), lr=5e-4)
     s = data(args.batch_train, 1, h, w, scale=40.0)
     t = data(args.batch_train, 1, h, w, scale=40.0)
     a = data(args.batch_train, ACTION_CHANNELS, h, w)
+    change = torch.zeros(args.batch_train, 1)
+
+    def loss():
+        if args.net == "single":
+            return mse(net(s, a), t)
+        if args.net == "value":
+            return (net(s, t, a) - change).pow(2).mean()
+        return scoop_dump_loss(net, s, a, t, s)
 
     def step():
         optim.zero_grad(set_to_none=True)
-        loss = scoop_dump_loss(net, s, a, t, s)
-        loss.backward()
+        value = loss()
+        value.backward()
         optim.step()
-        return loss
+        return value
 
     train_s, train_min_s = timed(args.train_rounds, args.warmup, step)
 
@@ -209,13 +281,14 @@ def main():
                 "threads": torch.get_num_threads(),
                 "mkldnn": torch.backends.mkldnn.is_available(),
                 "channels_last": args.channels_last,
+                "net": args.net,
                 "config": {
                     "channels": args.channels,
                     "branch_depth": args.branch_depth,
                     "trunk_depth": args.trunk_depth,
                     "height": h,
                     "width": w,
-                    "batch_infer": args.batch_infer,
+                    "batch_infer": batches,
                     "batch_train": args.batch_train,
                 },
                 "params": params,
@@ -224,7 +297,8 @@ def main():
                 "warmup": args.warmup,
                 "infer_batch_s": round(infer_s, 5),
                 "infer_batch_min_s": round(infer_min_s, 5),
-                "infer_samples_per_s": round(args.batch_infer / infer_s, 2),
+                "infer_samples_per_s": round(batches[0] / infer_s, 2),
+                "infer": infer,
                 "train_step_s": round(train_s, 5),
                 "train_step_min_s": round(train_min_s, 5),
                 "train_samples_per_s": round(args.batch_train / train_s, 2),

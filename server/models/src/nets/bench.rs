@@ -9,7 +9,7 @@ use serde::Serialize;
 
 use super::dynamics::{action_tensor, scoop_dump_loss, single_loss};
 use super::{
-    NetConfig, NetDynamics, NetValue, ScoopDumpNet, SingleNet, ValueNetConfig, value_loss,
+    NetConfig, NetDynamics, NetKind, NetValue, ScoopDumpNet, SingleNet, ValueNetConfig, value_loss,
 };
 use crate::{Dynamics, Value};
 
@@ -117,4 +117,120 @@ pub fn ndarray_scoop_dump_forward_samples_per_s(
     let device = Device::ndarray();
     let sd = NetDynamics::scoop_dump(ScoopDumpNet::new(config, &device), config, device);
     actions.len() as f64 / time_per_call(1, || drop(sd.predict(state, actions)))
+}
+
+/// One net alone, timed as `server/models/bench/torch_reference.py` times PyTorch's: forward
+/// passes of the module on tensors (one shared `[1, 1, H, W]` state and goal, a batch of
+/// action maps), and Adam steps at batch 16, with no action-map building or height-map
+/// conversion around them.
+#[derive(Debug, Clone, Serialize)]
+pub struct NetOnlyThroughput {
+    pub net: NetKind,
+    /// The net's grid, height × width.
+    pub grid: [usize; 2],
+    /// Inference samples per second, by batch size.
+    pub infer_samples_per_s: Vec<(usize, f64)>,
+    /// Seconds per Adam step (lr 5e-4) at [`NET_ONLY_TRAIN_BATCH`].
+    pub train_step_s: f64,
+}
+
+/// The training batch of [`net_only`] (and of the PyTorch reference's comparison).
+pub const NET_ONLY_TRAIN_BATCH: usize = 16;
+
+/// Rounds of [`net_only`]: timed calls after one untimed warm-up. Few, because the paper
+/// nets at batch 256 take seconds per call here; the PyTorch reference is run with the same.
+pub const NET_ONLY_ROUNDS: usize = 3;
+
+/// Measures net `kind` of size `config` on `grid` (`[height, width]`, the net's own grid)
+/// on `device`, inference at each of `batches`, and a training step on `device.autodiff()`.
+pub fn net_only(
+    kind: NetKind,
+    config: &NetConfig,
+    grid: [usize; 2],
+    batches: &[usize],
+    device: &Device,
+    seed: u64,
+) -> NetOnlyThroughput {
+    let [h, w] = grid;
+    let mut rng = SimRng::seed_from_u64(seed);
+    let value_config = ValueNetConfig::new(config.clone())
+        .with_height(h)
+        .with_width(w);
+    let forward = |device: &Device, rng: &mut SimRng, batch: usize| -> Box<dyn FnMut()> {
+        let state = random([1, 1, h, w], rng, 40.0, device);
+        let goal = random([1, 1, h, w], rng, 40.0, device);
+        let actions = random([batch, 6, h, w], rng, 1.0, device);
+        match kind {
+            NetKind::Single => {
+                let net = SingleNet::new(config, device);
+                Box::new(move || {
+                    drop(net.forward(state.clone(), actions.clone()).into_data());
+                })
+            }
+            NetKind::ScoopDump => {
+                let net = ScoopDumpNet::new(config, device);
+                Box::new(move || {
+                    drop(net.forward(state.clone(), actions.clone()).next.into_data());
+                })
+            }
+            NetKind::Value => {
+                let net = value_config.init(device);
+                Box::new(move || {
+                    drop(
+                        net.forward(state.clone(), goal.clone(), actions.clone())
+                            .into_data(),
+                    );
+                })
+            }
+        }
+    };
+    let infer_samples_per_s = batches
+        .iter()
+        .map(|&batch| {
+            let mut f = forward(device, &mut rng, batch);
+            (batch, batch as f64 / time_per_call(NET_ONLY_ROUNDS, &mut f))
+        })
+        .collect();
+
+    let train = device.clone().autodiff();
+    let batch = NET_ONLY_TRAIN_BATCH;
+    let s = random([batch, 1, h, w], &mut rng, 40.0, &train);
+    let t = random([batch, 1, h, w], &mut rng, 40.0, &train);
+    let a = random([batch, 6, h, w], &mut rng, 1.0, &train);
+    let change: Tensor<2> = Tensor::zeros([batch, 1], &train);
+    let train_step_s = match kind {
+        NetKind::Single => {
+            let mut optim = AdamConfig::new().init();
+            let mut net = SingleNet::new(config, &train);
+            time_per_call(NET_ONLY_ROUNDS, || {
+                let loss = single_loss(&net, s.clone(), a.clone(), t.clone());
+                let grads = GradientsParams::from_grads(loss.backward(), &net);
+                net = optim.step(5e-4, net.clone(), grads);
+            })
+        }
+        NetKind::ScoopDump => {
+            let mut optim = AdamConfig::new().init();
+            let mut net = ScoopDumpNet::new(config, &train);
+            time_per_call(NET_ONLY_ROUNDS, || {
+                let loss = scoop_dump_loss(&net, s.clone(), a.clone(), t.clone(), s.clone());
+                let grads = GradientsParams::from_grads(loss.backward(), &net);
+                net = optim.step(5e-4, net.clone(), grads);
+            })
+        }
+        NetKind::Value => {
+            let mut optim = AdamConfig::new().init();
+            let mut net = value_config.init(&train);
+            time_per_call(NET_ONLY_ROUNDS, || {
+                let loss = value_loss(&net, s.clone(), t.clone(), a.clone(), change.clone());
+                let grads = GradientsParams::from_grads(loss.backward(), &net);
+                net = optim.step(5e-4, net.clone(), grads);
+            })
+        }
+    };
+    NetOnlyThroughput {
+        net: kind,
+        grid,
+        infer_samples_per_s,
+        train_step_s,
+    }
 }

@@ -22,6 +22,20 @@ pub struct BenchArgs {
     /// it is, one copy per core, and behind the cross-cell batcher.
     #[arg(long, conflicts_with = "tradeoff")]
     cells: Option<usize>,
+    /// Instead: every net (single, scoop & dump, value) at the CPU-default and paper sizes on
+    /// each CPU backend of burn, then the PyTorch reference
+    /// (`server/models/bench/torch_reference.py`) on the same nets, shapes and batch sizes,
+    /// and the ratios: inference at batch 64 and 256, an Adam step at batch 16 (several
+    /// minutes). `make bench-torch` installs PyTorch and runs this.
+    #[arg(long, conflicts_with_all = ["tradeoff", "cells"])]
+    compare_torch: bool,
+    /// The Python with PyTorch for `--compare-torch`.
+    #[arg(
+        long,
+        env = "SCOOPNET_TORCH_PYTHON",
+        default_value = "~/.cache/scoopnet-tools/torch-venv/bin/python"
+    )]
+    python: String,
 }
 
 pub fn run(args: BenchArgs) -> anyhow::Result<()> {
@@ -31,8 +45,32 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         tradeoff,
         steps,
         cells,
+        compare_torch,
+        python,
     } = args;
     let config = sim.load()?;
+    if compare_torch {
+        let python = match python.strip_prefix("~/") {
+            Some(rest) => std::path::PathBuf::from(std::env::var("HOME")?).join(rest),
+            None => std::path::PathBuf::from(python),
+        };
+        let bar = indicatif::ProgressBar::new(2 * 3 * 3);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} ({elapsed})")
+                .expect("a valid template"),
+        );
+        let report = scoopnet_lab::bench::compare_torch(&config, &python, sim.seed, |step| {
+            bar.inc(1);
+            bar.set_message(step.to_owned());
+        })?;
+        bar.finish_and_clear();
+        if json {
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        } else {
+            print!("{}", report.table());
+        }
+        return Ok(());
+    }
     if let Some(cells) = cells {
         anyhow::ensure!((1..=64).contains(&cells), "--cells must be in [1, 64]");
         let report = scoopnet_lab::bench::cells(&config, sim.seed, cells, 3);
