@@ -512,10 +512,7 @@ fn a_full_budget_stops_recording_and_acting_but_never_the_stream() {
         CellStatus::Idle,
         "the live run was aborted"
     );
-    assert!(matches!(
-        rig.runs.get(id).unwrap().state,
-        RunState::Aborted { .. }
-    ));
+    assert!(matches!(rig.runs.get(id).unwrap().state, RunState::Aborted));
     let before = rig.live.borrow().as_ref().unwrap().seq;
     step(&mut worker, &clock);
     assert_eq!(

@@ -299,3 +299,71 @@ fn requests_of_different_states_batched_together_match_one_at_a_time() {
         }
     }
 }
+
+/// The CPU backends agree: the same weights on ndarray and on flex predict the same heights.
+/// Measured: the largest difference over every output cell is printed (a few µm at most;
+/// float sums in another order), and must stay under 0.01 mm.
+#[test]
+fn every_net_predicts_the_same_on_flex_as_on_ndarray() {
+    let reference = device();
+    let flex = Device::flex();
+    let config = NetConfig::cpu();
+    let [h, w] = [24, 32];
+    let state = |d: &Device| random([1, 1, h, w], 1, 40.0, d);
+    let goal = |d: &Device| random([1, 1, h, w], 2, 40.0, d);
+    let actions = |d: &Device| random([8, 6, h, w], 3, 1.0, d);
+    let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+    let largest = |a: Vec<f32>, b: Vec<f32>| {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    let single = seeded(&reference, 5, || SingleNet::new(&config, &reference));
+    let single_gap = largest(
+        values(single.forward(state(&reference), actions(&reference))),
+        values(
+            single
+                .to_device(&flex)
+                .forward(state(&flex), actions(&flex)),
+        ),
+    );
+    let sd = seeded(&reference, 6, || ScoopDumpNet::new(&config, &reference));
+    let (ours, theirs) = (
+        sd.forward(state(&reference), actions(&reference)),
+        sd.to_device(&flex).forward(state(&flex), actions(&flex)),
+    );
+    let sd_gap = largest(values(ours.next), values(theirs.next)).max(largest(
+        values(ours.after_scoop),
+        values(theirs.after_scoop),
+    ));
+    let value_config = ValueNetConfig::new(config.clone())
+        .with_height(h)
+        .with_width(w);
+    let value = seeded(&reference, 7, || value_config.init(&reference));
+    let as_4d = |t: Tensor<2>| t.unsqueeze::<4>();
+    let value_gap = largest(
+        values(as_4d(value.forward(
+            state(&reference),
+            goal(&reference),
+            actions(&reference),
+        ))),
+        values(as_4d(value.to_device(&flex).forward(
+            state(&flex),
+            goal(&flex),
+            actions(&flex),
+        ))),
+    );
+    println!(
+        "largest |flex - ndarray|: single {single_gap:.2e} mm, scoop & dump {sd_gap:.2e} mm, \
+         value {value_gap:.2e} mm"
+    );
+    for (net, gap) in [
+        ("single", single_gap),
+        ("scoop & dump", sd_gap),
+        ("value", value_gap),
+    ] {
+        assert!(gap < 0.01, "{net}: flex and ndarray differ by {gap} mm");
+    }
+}
