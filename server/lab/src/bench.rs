@@ -233,21 +233,30 @@ pub struct ComparisonRow {
 /// The batch sizes inference is compared at.
 pub const COMPARE_BATCHES: [usize; 2] = [64, 256];
 
-/// The CPU backends this build of burn has, by name.
-#[allow(deprecated)]
-pub fn cpu_backends() -> Vec<(&'static str, scoopnet_models::nets::Device)> {
-    use scoopnet_models::nets::Device;
-    vec![("flex", Device::flex()), ("ndarray", Device::ndarray())]
-}
-
 /// Runs the comparison; `python` is the interpreter of a venv with PyTorch (see
 /// `make torch-venv`). `progress` hears each step's name.
 pub fn compare_torch(
     config: &SimConfig,
     python: &std::path::Path,
+    backends: &[String],
+    sizes: &[String],
     seed: u64,
     mut progress: impl FnMut(&str),
 ) -> anyhow::Result<TorchComparison> {
+    let chosen: Vec<_> = scoopnet_models::nets::cpu_backends()
+        .into_iter()
+        .filter(|(name, _)| backends.is_empty() || backends.iter().any(|b| b == name))
+        .collect();
+    anyhow::ensure!(
+        !chosen.is_empty(),
+        "--backends {}: none of them is in this build (it has {})",
+        backends.join(","),
+        scoopnet_models::nets::cpu_backends()
+            .iter()
+            .map(|(n, _)| *n)
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     use scoopnet_models::nets::NetKind;
     use scoopnet_models::nets::bench::net_only;
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -256,7 +265,11 @@ pub fn compare_torch(
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/bench/torch_reference.py");
     let mut rows = Vec::new();
     let mut torch_version = String::new();
-    for (size, net_config) in [("cpu", NetConfig::cpu()), ("paper", NetConfig::paper())] {
+    let all_sizes = [("cpu", NetConfig::cpu()), ("paper", NetConfig::paper())];
+    for (size, net_config) in all_sizes
+        .into_iter()
+        .filter(|(size, _)| sizes.is_empty() || sizes.iter().any(|s| s == size))
+    {
         let pool = net_config.pool.max(1);
         let grid = [state.height().div_ceil(pool), state.width().div_ceil(pool)];
         for net in [NetKind::Single, NetKind::ScoopDump, NetKind::Value] {
@@ -269,9 +282,9 @@ pub fn compare_torch(
                     .unwrap_or(f64::NAN)
             };
             let torch_train = torch["train_step_s"].as_f64().unwrap_or(f64::NAN);
-            for (backend, device) in cpu_backends() {
+            for (backend, device) in &chosen {
                 progress(&format!("{size} {net:?}: burn {backend}"));
-                let burn = net_only(net, &net_config, grid, &COMPARE_BATCHES, &device, seed);
+                let burn = net_only(net, &net_config, grid, &COMPARE_BATCHES, device, seed);
                 rows.push(ComparisonRow {
                     size,
                     net,
@@ -289,6 +302,16 @@ pub fn compare_torch(
                     torch_train_step_s: torch_train,
                     train_ratio: torch_train / burn.train_step_s,
                 });
+                let row = rows.last().expect("just pushed");
+                tracing::info!(
+                    size,
+                    net = ?net,
+                    backend,
+                    infer = ?row.infer,
+                    train_step_s = row.train_step_s,
+                    torch_train_step_s = row.torch_train_step_s,
+                    "measured"
+                );
             }
         }
     }

@@ -13,7 +13,6 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 use scoopnet_models::nets::{
     Checkpoint, DynamicsTrainer, NetConfig, NetKind, Transition, ValueSample, ValueTrainer,
-    cpu_device,
 };
 use scoopnet_models::{Dynamics, Heuristic};
 use scoopnet_recording::Dataset;
@@ -178,7 +177,8 @@ pub fn train(
     let states: Vec<_> = train_set.iter().map(|t| &t.before).collect();
     let pretrain = heuristic_transitions(sim, &states, config.pretrain_actions_per_state, &mut rng);
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let device = cpu_device();
+    let (device, device_name) = scoopnet_models::nets::training_device();
+    tracing::info!(device = device_name, "training {kind:?}");
     let latest = out.join("checkpoint");
     let done: Option<Progress> = std::fs::read_to_string(latest.join("progress.json"))
         .ok()

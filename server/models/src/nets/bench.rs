@@ -234,3 +234,31 @@ pub fn net_only(
         train_step_s,
     }
 }
+
+/// `steps` Adam steps of the scoop & dump-net at batch [`NET_ONLY_TRAIN_BATCH`] on random
+/// tensors of `grid`, on `device` (made autodiff here): seconds in all, after one untimed
+/// step. What the GPU check times (2,000 paper-size steps).
+pub fn train_steps_s(config: &NetConfig, grid: [usize; 2], steps: usize, device: &Device) -> f64 {
+    let [h, w] = grid;
+    let train = device.clone().autodiff();
+    let mut rng = SimRng::seed_from_u64(11);
+    let batch = NET_ONLY_TRAIN_BATCH;
+    let s = random([batch, 1, h, w], &mut rng, 40.0, &train);
+    let t = random([batch, 1, h, w], &mut rng, 40.0, &train);
+    let a = random([batch, 6, h, w], &mut rng, 1.0, &train);
+    let mut optim = AdamConfig::new().init();
+    let mut net = ScoopDumpNet::new(config, &train);
+    let mut step = || {
+        let loss = scoop_dump_loss(&net, s.clone(), a.clone(), t.clone(), s.clone());
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = optim.step(5e-4, net.clone(), grads);
+    };
+    step();
+    let started = Instant::now();
+    for _ in 0..steps {
+        step();
+    }
+    // Wait for the device: read one weight back.
+    drop(net.scoop.forward(s.clone(), a.clone()).sum().into_data());
+    started.elapsed().as_secs_f64()
+}

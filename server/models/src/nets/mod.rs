@@ -31,6 +31,30 @@ pub fn cpu_device() -> Device {
     Device::flex()
 }
 
+/// Where training runs: the first CUDA device when this build has the `gpu` feature and the
+/// machine has an NVIDIA device (`/dev/nvidiactl`), else [`cpu_device`]. `SCOOPNET_DEVICE=cpu`
+/// forces the CPU. Returns the device and its name for logs and reports.
+pub fn training_device() -> (Device, &'static str) {
+    let forced_cpu = std::env::var("SCOOPNET_DEVICE").is_ok_and(|d| d == "cpu");
+    #[cfg(feature = "gpu")]
+    if !forced_cpu && std::path::Path::new("/dev/nvidiactl").exists() {
+        return (Device::cuda(0), "cuda:0");
+    }
+    let _ = forced_cpu;
+    (cpu_device(), "cpu (flex)")
+}
+
+/// The CPU backends this build has, by name, for the backend comparison (`scoopnet bench
+/// --compare-torch`): flex and ndarray always, LibTorch with the `libtorch` feature.
+#[allow(deprecated)]
+pub fn cpu_backends() -> Vec<(&'static str, Device)> {
+    #[allow(unused_mut)]
+    let mut backends = vec![("flex", Device::flex()), ("ndarray", Device::ndarray())];
+    #[cfg(feature = "libtorch")]
+    backends.push(("libtorch", Device::libtorch()));
+    backends
+}
+
 /// Runs `init` right after seeding `device`, with no other seeded initialisation in
 /// between: the backend's generator is shared, so two trainers built at once on different
 /// threads would otherwise interleave their draws and lose their seeds' determinism.

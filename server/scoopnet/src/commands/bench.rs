@@ -29,6 +29,19 @@ pub struct BenchArgs {
     /// minutes). `make bench-torch` installs PyTorch and runs this.
     #[arg(long, conflicts_with_all = ["tradeoff", "cells"])]
     compare_torch: bool,
+    /// The backends `--compare-torch` measures (default: every CPU backend of this build:
+    /// flex, ndarray, and libtorch when built with `--features libtorch`).
+    #[arg(long, value_delimiter = ',', requires = "compare_torch")]
+    backends: Vec<String>,
+    /// The net sizes `--compare-torch` measures: `cpu` (the CPU default), `paper` (default:
+    /// both).
+    #[arg(long, value_delimiter = ',', requires = "compare_torch")]
+    sizes: Vec<String>,
+    /// Instead: this many Adam steps of the paper-size scoop & dump-net (batch 16, 48 × 64)
+    /// on the training device (CUDA when built with `--features gpu` and a device is
+    /// present), and the samples per second.
+    #[arg(long, conflicts_with_all = ["tradeoff", "cells", "compare_torch"])]
+    train_steps: Option<usize>,
     /// The Python with PyTorch for `--compare-torch`.
     #[arg(
         long,
@@ -46,23 +59,65 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         steps,
         cells,
         compare_torch,
+        backends,
+        sizes,
+        train_steps,
         python,
     } = args;
     let config = sim.load()?;
+    if let Some(steps) = train_steps {
+        anyhow::ensure!(
+            (1..=1_000_000).contains(&steps),
+            "--train-steps must be in [1, 1000000]"
+        );
+        let (device, name) = scoopnet_models::nets::training_device();
+        let seconds = scoopnet_models::nets::bench::train_steps_s(
+            &scoopnet_models::nets::NetConfig::paper(),
+            [48, 64],
+            steps,
+            &device,
+        );
+        let per_step = seconds / steps as f64;
+        let report = serde_json::json!({
+            "device": name,
+            "net": "scoop-dump, paper size (32 channels, 3 + 10 convs, 48 x 64)",
+            "batch": scoopnet_models::nets::bench::NET_ONLY_TRAIN_BATCH,
+            "steps": steps,
+            "seconds": seconds,
+            "step_s": per_step,
+            "samples_per_s": scoopnet_models::nets::bench::NET_ONLY_TRAIN_BATCH as f64 / per_step,
+            "paper_130k_steps_estimate_min": per_step * 130_000.0 / 60.0,
+        });
+        return print_report(&report, json);
+    }
     if compare_torch {
         let python = match python.strip_prefix("~/") {
             Some(rest) => std::path::PathBuf::from(std::env::var("HOME")?).join(rest),
             None => std::path::PathBuf::from(python),
         };
-        let bar = indicatif::ProgressBar::new(2 * 3 * 3);
+        let measured = if backends.is_empty() {
+            scoopnet_models::nets::cpu_backends().len()
+        } else {
+            backends.len()
+        };
+        let bar = indicatif::ProgressBar::new(
+            (if sizes.is_empty() { 2 } else { sizes.len() } * 3 * (1 + measured)) as u64,
+        );
         bar.set_style(
             indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} ({elapsed})")
                 .expect("a valid template"),
         );
-        let report = scoopnet_lab::bench::compare_torch(&config, &python, sim.seed, |step| {
-            bar.inc(1);
-            bar.set_message(step.to_owned());
-        })?;
+        let report = scoopnet_lab::bench::compare_torch(
+            &config,
+            &python,
+            &backends,
+            &sizes,
+            sim.seed,
+            |step| {
+                bar.inc(1);
+                bar.set_message(step.to_owned());
+            },
+        )?;
         bar.finish_and_clear();
         if json {
             println!("{}", serde_json::to_string_pretty(&report)?);
