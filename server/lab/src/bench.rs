@@ -39,9 +39,11 @@ pub struct BenchReport {
 pub struct CemTimes {
     pub heuristic: f64,
     pub oracle: f64,
-    /// The scoop & dump-net at the CPU preset (untrained weights: the time does not depend on
-    /// them).
+    /// The scoop & dump-net at the CPU preset on the planning backend (untrained weights: the
+    /// time does not depend on them).
     pub scoop_dump_cpu: f64,
+    /// The same on flex, the training backend.
+    pub scoop_dump_cpu_flex: f64,
 }
 
 fn predictions_per_s(
@@ -79,15 +81,19 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
         started.elapsed().as_secs_f64() / f64::from(rounds)
     };
     let device = cpu_device();
-    let sd_cpu = NetDynamics::scoop_dump(
-        ScoopDumpNet::new(&NetConfig::cpu(), &device),
-        &NetConfig::cpu(),
-        device.clone(),
-    );
+    let planning = scoopnet_models::nets::planning_device();
+    let scoop_dump_on = |device: &scoopnet_models::nets::Device| {
+        NetDynamics::scoop_dump(
+            ScoopDumpNet::new(&NetConfig::cpu(), device),
+            &NetConfig::cpu(),
+            device.clone(),
+        )
+    };
     let cem_s_per_action_by_model = CemTimes {
         heuristic: time_cem(&heuristic, &mut rng),
         oracle: time_cem(&oracle, &mut rng),
-        scoop_dump_cpu: time_cem(&sd_cpu, &mut rng),
+        scoop_dump_cpu: time_cem(&scoop_dump_on(&planning), &mut rng),
+        scoop_dump_cpu_flex: time_cem(&scoop_dump_on(&device), &mut rng),
     };
     let nets_cpu_preset =
         scoopnet_models::nets::bench::measure(&NetConfig::cpu(), &device, &state, &actions, seed);
@@ -177,7 +183,7 @@ fn cells_throughput(
 }
 
 pub fn cells(config: &SimConfig, seed: u64, cells: usize, rounds: usize) -> CellsBench {
-    let device = cpu_device();
+    let device = scoopnet_models::nets::planning_device();
     let net = || {
         let c = NetConfig::cpu();
         let net = scoopnet_models::nets::seeded(&device, seed, || ScoopDumpNet::new(&c, &device));

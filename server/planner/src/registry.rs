@@ -174,7 +174,7 @@ impl ModelChoice {
         };
         let shipped = self.shipped_weights().expect("a net");
         let weights = weights.unwrap_or(&shipped);
-        let device = scoopnet_models::nets::cpu_device();
+        let device = scoopnet_models::nets::planning_device();
         let checkpoint = Checkpoint::load(weights, &device, Some(net_kind)).with_context(|| {
             format!(
                 "--model {}: loading weights from {} (pass --weights DIR, a checkpoint folder with config.json and weights.bpk)",

@@ -31,6 +31,16 @@ pub fn cpu_device() -> Device {
     Device::flex()
 }
 
+/// The backend planning (inference) runs on, chosen by measurement (`scoopnet bench
+/// --compare-torch`, release, this 2-core machine): burn-ndarray runs the CPU-default scoop &
+/// dump-net's forward pass at 1.14–1.21× flex (443 against 366 samples/s at batch 64), and
+/// its predictions agree with flex's to 1e-5 mm (test). Training stays on flex
+/// ([`training_device`]), where ndarray's backward pass is 13× slower.
+#[allow(deprecated)]
+pub fn planning_device() -> Device {
+    Device::ndarray()
+}
+
 /// Where training runs: the first CUDA device when this build has the `gpu` feature and the
 /// machine has an NVIDIA device (`/dev/nvidiactl`), else [`cpu_device`]. `SCOOPNET_DEVICE=cpu`
 /// forces the CPU. Returns the device and its name for logs and reports.
@@ -45,14 +55,10 @@ pub fn training_device() -> (Device, &'static str) {
 }
 
 /// The CPU backends this build has, by name, for the backend comparison (`scoopnet bench
-/// --compare-torch`): flex and ndarray always, LibTorch with the `libtorch` feature.
+/// --compare-torch`).
 #[allow(deprecated)]
 pub fn cpu_backends() -> Vec<(&'static str, Device)> {
-    #[allow(unused_mut)]
-    let mut backends = vec![("flex", Device::flex()), ("ndarray", Device::ndarray())];
-    #[cfg(feature = "libtorch")]
-    backends.push(("libtorch", Device::libtorch()));
-    backends
+    vec![("flex", Device::flex()), ("ndarray", Device::ndarray())]
 }
 
 /// Runs `init` right after seeding `device`, with no other seeded initialisation in
