@@ -4,7 +4,9 @@
 use std::time::Instant;
 
 use scoopnet_models::nets::bench::NetThroughput;
-use scoopnet_models::nets::{NetConfig, NetDynamics, ScoopDumpNet, cpu_device};
+use scoopnet_models::nets::{
+    Engine, NetConfig, NetDynamics, ScoopDumpNet, cpu_device, planning_engine,
+};
 use scoopnet_models::{Dynamics, Heuristic, Oracle};
 use scoopnet_planner::{CemConfig, Scorer, plan};
 use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
@@ -39,10 +41,11 @@ pub struct BenchReport {
 pub struct CemTimes {
     pub heuristic: f64,
     pub oracle: f64,
-    /// The scoop & dump-net at the CPU preset on the planning backend (untrained weights: the
-    /// time does not depend on them).
+    /// The scoop & dump-net at the CPU preset on the planning engine (fused; untrained
+    /// weights: the time does not depend on them).
     pub scoop_dump_cpu: f64,
-    /// The same on flex, the training backend.
+    /// The same on burn-ndarray and on flex (the training backend).
+    pub scoop_dump_cpu_ndarray: f64,
     pub scoop_dump_cpu_flex: f64,
 }
 
@@ -82,18 +85,19 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
     };
     let device = cpu_device();
     let planning = scoopnet_models::nets::planning_device();
-    let scoop_dump_on = |device: &scoopnet_models::nets::Device| {
+    let scoop_dump_on = |engine: Engine| {
         NetDynamics::scoop_dump(
-            ScoopDumpNet::new(&NetConfig::cpu(), device),
+            ScoopDumpNet::new(&NetConfig::cpu(), &planning),
             &NetConfig::cpu(),
-            device.clone(),
+            engine,
         )
     };
     let cem_s_per_action_by_model = CemTimes {
         heuristic: time_cem(&heuristic, &mut rng),
         oracle: time_cem(&oracle, &mut rng),
-        scoop_dump_cpu: time_cem(&scoop_dump_on(&planning), &mut rng),
-        scoop_dump_cpu_flex: time_cem(&scoop_dump_on(&device), &mut rng),
+        scoop_dump_cpu: time_cem(&scoop_dump_on(planning_engine()), &mut rng),
+        scoop_dump_cpu_ndarray: time_cem(&scoop_dump_on(planning.clone().into()), &mut rng),
+        scoop_dump_cpu_flex: time_cem(&scoop_dump_on(device.clone().into()), &mut rng),
     };
     let nets_cpu_preset =
         scoopnet_models::nets::bench::measure(&NetConfig::cpu(), &device, &state, &actions, seed);
@@ -187,7 +191,7 @@ pub fn cells(config: &SimConfig, seed: u64, cells: usize, rounds: usize) -> Cell
     let net = || {
         let c = NetConfig::cpu();
         let net = scoopnet_models::nets::seeded(&device, seed, || ScoopDumpNet::new(&c, &device));
-        NetDynamics::scoop_dump(net, &c, device.clone())
+        NetDynamics::scoop_dump(net, &c, planning_engine())
     };
     let cem = CemConfig::default();
     let shared = net();
@@ -230,10 +234,11 @@ pub struct ComparisonRow {
     pub grid: [usize; 2],
     /// `(batch, burn samples/s, torch samples/s, burn / torch)`.
     pub infer: Vec<(usize, f64, f64, f64)>,
-    pub train_step_s: f64,
+    /// `None` for an inference-only engine (fused).
+    pub train_step_s: Option<f64>,
     pub torch_train_step_s: f64,
     /// PyTorch's step time over burn's: above 1 means burn is faster.
-    pub train_ratio: f64,
+    pub train_ratio: Option<f64>,
 }
 
 /// The batch sizes inference is compared at.
@@ -253,9 +258,11 @@ pub fn compare_torch(
         .into_iter()
         .filter(|(name, _)| backends.is_empty() || backends.iter().any(|b| b == name))
         .collect();
+    // The fused engine is inference only: it gets rows for the dynamics nets.
+    let fused = backends.is_empty() || backends.iter().any(|b| b == "fused");
     anyhow::ensure!(
-        !chosen.is_empty(),
-        "--backends {}: none of them is in this build (it has {})",
+        !chosen.is_empty() || fused,
+        "--backends {}: none of them is in this build (it has {}, fused)",
         backends.join(","),
         scoopnet_models::nets::cpu_backends()
             .iter()
@@ -264,7 +271,18 @@ pub fn compare_torch(
             .join(", ")
     );
     use scoopnet_models::nets::NetKind;
-    use scoopnet_models::nets::bench::net_only;
+    use scoopnet_models::nets::bench::{fused_infer, net_only};
+    let log_row = |row: &ComparisonRow| {
+        tracing::info!(
+            size = row.size,
+            net = ?row.net,
+            backend = row.backend,
+            infer = ?row.infer,
+            train_step_s = ?row.train_step_s,
+            torch_train_step_s = row.torch_train_step_s,
+            "measured"
+        );
+    };
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let state = Simulator::new(config.clone(), seed).height_map();
     let script =
@@ -304,20 +322,34 @@ pub fn compare_torch(
                             (batch, ours, theirs, ours / theirs)
                         })
                         .collect(),
-                    train_step_s: burn.train_step_s,
+                    train_step_s: Some(burn.train_step_s),
                     torch_train_step_s: torch_train,
-                    train_ratio: torch_train / burn.train_step_s,
+                    train_ratio: Some(torch_train / burn.train_step_s),
                 });
-                let row = rows.last().expect("just pushed");
-                tracing::info!(
-                    size,
-                    net = ?net,
-                    backend,
-                    infer = ?row.infer,
-                    train_step_s = row.train_step_s,
-                    torch_train_step_s = row.torch_train_step_s,
-                    "measured"
-                );
+                log_row(rows.last().expect("just pushed"));
+            }
+            if fused {
+                progress(&format!("{size} {net:?}: fused"));
+                {
+                    let infer = fused_infer(net, &net_config, grid, &COMPARE_BATCHES, seed);
+                    rows.push(ComparisonRow {
+                        size,
+                        net,
+                        backend: "fused",
+                        grid,
+                        infer: infer
+                            .into_iter()
+                            .map(|(batch, ours)| {
+                                let theirs = torch_infer(batch);
+                                (batch, ours, theirs, ours / theirs)
+                            })
+                            .collect(),
+                        train_step_s: None,
+                        torch_train_step_s: torch_train,
+                        train_ratio: None,
+                    });
+                    log_row(rows.last().expect("just pushed"));
+                }
             }
         }
     }
@@ -390,15 +422,18 @@ impl TorchComparison {
                 .iter()
                 .map(|(_, ours, theirs, ratio)| format!("{ours:.0} / {theirs:.0} ({ratio:.2}×)"))
                 .collect();
+            let train = match (row.train_step_s, row.train_ratio) {
+                (Some(ours), Some(ratio)) => {
+                    format!("{ours:.4} / {:.4} ({ratio:.2}×)", row.torch_train_step_s)
+                }
+                _ => "– (inference only)".to_owned(),
+            };
             out.push_str(&format!(
-                "| {} | {:?} | {} | {} | {:.4} / {:.4} ({:.2}×) |\n",
+                "| {} | {:?} | {} | {} | {train} |\n",
                 row.size,
                 row.net,
                 row.backend,
                 infer.join(" | "),
-                row.train_step_s,
-                row.torch_train_step_s,
-                row.train_ratio
             ));
         }
         out

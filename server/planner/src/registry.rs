@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::Context as _;
-use scoopnet_models::nets::{Checkpoint, NetDynamics, NetKind, NetValue};
+use scoopnet_models::nets::{Checkpoint, NetDynamics, NetKind, NetValue, planning_engine};
 use scoopnet_models::{BatchedDynamics, Dynamics, Heuristic, Oracle, Value};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng};
 use serde::Serialize;
@@ -183,14 +183,14 @@ impl ModelChoice {
             )
         })?;
         Ok(match checkpoint {
-            Checkpoint::Single { net, config } => {
-                LoadedModel::Dynamics(Arc::new(NetDynamics::single(net, &config, device)))
-            }
-            Checkpoint::ScoopDump { net, config } => {
-                LoadedModel::Dynamics(Arc::new(NetDynamics::scoop_dump(net, &config, device)))
-            }
+            Checkpoint::Single { net, config } => LoadedModel::Dynamics(Arc::new(
+                NetDynamics::single(net, &config, planning_engine()),
+            )),
+            Checkpoint::ScoopDump { net, config } => LoadedModel::Dynamics(Arc::new(
+                NetDynamics::scoop_dump(net, &config, planning_engine()),
+            )),
             Checkpoint::Value { net, config } => {
-                LoadedModel::Value(Arc::new(NetValue::new(net, &config, device)))
+                LoadedModel::Value(Arc::new(NetValue::new(net, &config, planning_engine())))
             }
         })
     }

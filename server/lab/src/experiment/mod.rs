@@ -8,7 +8,10 @@
 //! 4. train the final single-, scoop & dump- and value-nets on both phases, in parallel
 //!    (`nets/{single,scoop-dump,value}`);
 //! 5. evaluate (`eval/`: CSV, JSON, SVG plots like the paper's Figure 5, `report.md`).
+//!
+//! `estimate` (`--dry-run`) predicts each stage's time on this machine before a run.
 
+pub mod estimate;
 pub mod eval;
 pub mod plot;
 pub mod profile;

@@ -235,30 +235,110 @@ pub fn net_only(
     }
 }
 
-/// `steps` Adam steps of the scoop & dump-net at batch [`NET_ONLY_TRAIN_BATCH`] on random
-/// tensors of `grid`, on `device` (made autodiff here): seconds in all, after one untimed
-/// step. What the GPU check times (2,000 paper-size steps).
-pub fn train_steps_s(config: &NetConfig, grid: [usize; 2], steps: usize, device: &Device) -> f64 {
+/// `steps` Adam steps of net `kind` at `batch` on random tensors of `grid`, on `device`
+/// (made autodiff here): seconds in all, after one untimed step. What the GPU check times
+/// (2,000 paper-size scoop & dump steps) and what `experiment --dry-run` extrapolates from.
+pub fn train_steps_s(
+    kind: NetKind,
+    config: &NetConfig,
+    grid: [usize; 2],
+    batch: usize,
+    steps: usize,
+    device: &Device,
+) -> f64 {
     let [h, w] = grid;
     let train = device.clone().autodiff();
     let mut rng = SimRng::seed_from_u64(11);
-    let batch = NET_ONLY_TRAIN_BATCH;
     let s = random([batch, 1, h, w], &mut rng, 40.0, &train);
     let t = random([batch, 1, h, w], &mut rng, 40.0, &train);
     let a = random([batch, 6, h, w], &mut rng, 1.0, &train);
+    let change: Tensor<2> = Tensor::zeros([batch, 1], &train);
+    let value_config = ValueNetConfig::new(config.clone())
+        .with_height(h)
+        .with_width(w);
     let mut optim = AdamConfig::new().init();
-    let mut net = ScoopDumpNet::new(config, &train);
-    let mut step = || {
-        let loss = scoop_dump_loss(&net, s.clone(), a.clone(), t.clone(), s.clone());
-        let grads = GradientsParams::from_grads(loss.backward(), &net);
-        net = optim.step(5e-4, net.clone(), grads);
+    let mut step: Box<dyn FnMut()> = match kind {
+        NetKind::Single => {
+            let mut net = SingleNet::new(config, &train);
+            Box::new(move || {
+                let loss = single_loss(&net, s.clone(), a.clone(), t.clone());
+                let grads = GradientsParams::from_grads(loss.backward(), &net);
+                net = optim.step(5e-4, net.clone(), grads);
+            })
+        }
+        NetKind::ScoopDump => {
+            let mut net = ScoopDumpNet::new(config, &train);
+            Box::new(move || {
+                let loss = scoop_dump_loss(&net, s.clone(), a.clone(), t.clone(), s.clone());
+                let grads = GradientsParams::from_grads(loss.backward(), &net);
+                net = optim.step(5e-4, net.clone(), grads);
+            })
+        }
+        NetKind::Value => {
+            let mut net = value_config.init(&train);
+            Box::new(move || {
+                let loss = value_loss(&net, s.clone(), t.clone(), a.clone(), change.clone());
+                let grads = GradientsParams::from_grads(loss.backward(), &net);
+                net = optim.step(5e-4, net.clone(), grads);
+            })
+        }
     };
     step();
     let started = Instant::now();
     for _ in 0..steps {
         step();
     }
-    // Wait for the device: read one weight back.
-    drop(net.scoop.forward(s.clone(), a.clone()).sum().into_data());
+    // A GPU queues work: wait for it.
+    train.sync().expect("the training device finished its work");
     started.elapsed().as_secs_f64()
+}
+
+/// Inference samples per second of the fused CPU engine (`nets::fused`, what planning runs
+/// on), timed as [`net_only`] times burn: one shared state (and goal), a batch of action
+/// maps already drawn, [`NET_ONLY_ROUNDS`] rounds after a warm-up.
+pub fn fused_infer(
+    kind: NetKind,
+    config: &NetConfig,
+    grid: [usize; 2],
+    batches: &[usize],
+    seed: u64,
+) -> Vec<(usize, f64)> {
+    #[allow(deprecated)]
+    let device = Device::ndarray();
+    let [h, w] = grid;
+    let per = crate::ACTION_CHANNELS * h * w;
+    let mut rng = SimRng::seed_from_u64(seed);
+    let state: Vec<f32> = (0..h * w).map(|_| rng.uniform() as f32 * 40.0).collect();
+    let goal: Vec<f32> = (0..h * w).map(|_| rng.uniform() as f32 * 40.0).collect();
+    type Run = Box<dyn FnMut(&[f32])>;
+    let mut run: Run = match kind {
+        NetKind::Single => {
+            let net = super::fused::FusedNet::single(&SingleNet::new(config, &device));
+            Box::new(move |maps| drop(net.predict_maps(&state, h, w, maps)))
+        }
+        NetKind::ScoopDump => {
+            let net = super::fused::FusedNet::scoop_dump(&ScoopDumpNet::new(config, &device));
+            Box::new(move |maps| drop(net.predict_maps(&state, h, w, maps)))
+        }
+        NetKind::Value => {
+            let value_config = ValueNetConfig::new(config.clone())
+                .with_height(h)
+                .with_width(w);
+            let net = super::fused::FusedValue::new(&value_config.init(&device));
+            Box::new(move |maps| {
+                let draw = |k: usize, planar: &mut [f32]| {
+                    planar.copy_from_slice(&maps[k * per..(k + 1) * per]);
+                };
+                drop(net.score(&state, &goal, h, w, maps.len() / per, &draw));
+            })
+        }
+    };
+    batches
+        .iter()
+        .map(|&batch| {
+            let maps: Vec<f32> = (0..batch * per).map(|_| rng.uniform() as f32).collect();
+            let s = time_per_call(NET_ONLY_ROUNDS, || run(&maps));
+            (batch, batch as f64 / s)
+        })
+        .collect()
 }

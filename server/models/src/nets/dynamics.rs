@@ -7,6 +7,7 @@ use burn::prelude::*;
 use scoopnet_world::{HeightMap, ScoopDump};
 
 use super::HEIGHT_SCALE_MM;
+use super::fused::FusedNet;
 use super::layers::{DynamicsHalf, NetConfig};
 use crate::{ACTION_CHANNELS, ActionMap, Dynamics, Prediction, grid};
 
@@ -19,7 +20,7 @@ fn mse(prediction: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
 /// The single-net: one [`DynamicsHalf`] predicting the whole change.
 #[derive(Module, Debug)]
 pub struct SingleNet {
-    half: DynamicsHalf,
+    pub(crate) half: DynamicsHalf,
 }
 
 impl SingleNet {
@@ -112,15 +113,39 @@ pub fn scoop_dump_loss(
     mse(out.next, next_mm) + mse(out.after_scoop, after_scoop_mm)
 }
 
+/// Where a [`NetDynamics`] runs its forward passes.
+#[derive(Debug, Clone)]
+pub enum Engine {
+    /// The fused CPU inference engine (`nets::fused`): what planning uses.
+    Fused,
+    /// A burn backend: tests, the backend comparison, and GPUs.
+    Burn(Device),
+}
+
+impl From<Device> for Engine {
+    fn from(device: Device) -> Self {
+        Self::Burn(device)
+    }
+}
+
 /// A trained dynamics net behind [`Dynamics`].
 pub struct NetDynamics {
-    net: Mutex<DynamicsNet>,
-    device: Device,
+    engine: Running,
     name: &'static str,
     /// The net's planning grid ([`NetConfig::pool`]).
     pool: usize,
-    /// Candidates per forward pass.
+    /// Candidates per forward pass on a burn backend.
     pub chunk: usize,
+}
+
+// Built once per model load: the variants' size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
+enum Running {
+    Fused(FusedNet),
+    Burn {
+        net: Mutex<DynamicsNet>,
+        device: Device,
+    },
 }
 
 // Built once per checkpoint load: the variants' size difference costs nothing.
@@ -132,26 +157,92 @@ pub(crate) enum DynamicsNet {
 }
 
 impl NetDynamics {
-    /// `config` is the one `net` was built with (its planning grid matters here).
-    pub fn single(net: SingleNet, config: &NetConfig, device: Device) -> Self {
+    fn new(net: DynamicsNet, config: &NetConfig, engine: Engine, name: &'static str) -> Self {
+        let engine = match engine {
+            Engine::Fused => Running::Fused(match &net {
+                DynamicsNet::Single(net) => FusedNet::single(net),
+                DynamicsNet::ScoopDump(net) => FusedNet::scoop_dump(net),
+            }),
+            // On the engine's device, wherever the net was loaded.
+            Engine::Burn(device) => Running::Burn {
+                net: Mutex::new(match net {
+                    DynamicsNet::Single(n) => DynamicsNet::Single(n.to_device(&device)),
+                    DynamicsNet::ScoopDump(n) => DynamicsNet::ScoopDump(n.to_device(&device)),
+                }),
+                device,
+            },
+        };
         Self {
-            net: Mutex::new(DynamicsNet::Single(net.valid())),
-            device,
-            name: "single",
+            engine,
+            name,
             pool: config.pool.max(1),
             chunk: 64,
         }
     }
 
     /// `config` is the one `net` was built with (its planning grid matters here).
-    pub fn scoop_dump(net: ScoopDumpNet, config: &NetConfig, device: Device) -> Self {
-        Self {
-            net: Mutex::new(DynamicsNet::ScoopDump(net.valid())),
-            device,
-            name: "scoop-dump",
-            pool: config.pool.max(1),
-            chunk: 64,
+    pub fn single(net: SingleNet, config: &NetConfig, engine: impl Into<Engine>) -> Self {
+        Self::new(
+            DynamicsNet::Single(net.valid()),
+            config,
+            engine.into(),
+            "single",
+        )
+    }
+
+    /// `config` is the one `net` was built with (its planning grid matters here).
+    pub fn scoop_dump(net: ScoopDumpNet, config: &NetConfig, engine: impl Into<Engine>) -> Self {
+        Self::new(
+            DynamicsNet::ScoopDump(net.valid()),
+            config,
+            engine.into(),
+            "scoop-dump",
+        )
+    }
+
+    /// Predictions on the fused engine: `requests` pooled to the planning grid, run, and
+    /// refined back to each state's grid.
+    fn predict_fused(
+        &self,
+        net: &FusedNet,
+        requests: &[(&HeightMap, &[ScoopDump])],
+    ) -> Vec<Vec<Prediction>> {
+        let coarse: Vec<HeightMap> = requests
+            .iter()
+            .map(|(state, _)| grid::pool_mean(state, self.pool))
+            .collect();
+        let Some(first) = coarse.first() else {
+            return Vec::new();
+        };
+        let (w, h, c) = (first.width(), first.height(), first.cell_cm());
+        let states: Vec<&[f32]> = coarse.iter().map(HeightMap::heights_mm).collect();
+        let samples: Vec<(usize, ScoopDump)> = requests
+            .iter()
+            .enumerate()
+            .flat_map(|(r, (_, actions))| actions.iter().map(move |a| (r, *a)))
+            .collect();
+        let map = |r: usize, values: Vec<f32>| -> HeightMap {
+            let coarse_map =
+                HeightMap::from_vec(w, h, c, values.into_iter().map(|v| v.max(0.0)).collect())
+                    .expect("shape");
+            if self.pool == 1 {
+                coarse_map
+            } else {
+                grid::apply_coarse_change(requests[r].0, &coarse[r], &coarse_map, self.pool)
+            }
+        };
+        let mut out: Vec<Vec<Prediction>> = requests
+            .iter()
+            .map(|(_, a)| Vec::with_capacity(a.len()))
+            .collect();
+        let predictions = net.predict(&states, h, w, f64::from(c), &samples);
+        for (&(r, _), p) in samples.iter().zip(predictions) {
+            out[r].push(Prediction {
+                next: map(r, p.next),
+                after_scoop: p.after_scoop.map(|s| map(r, s)),
+            });
         }
+        out
     }
 }
 
@@ -202,10 +293,13 @@ impl Dynamics for NetDynamics {
     /// Runs the net on the planning grid; predictions come back at `state`'s resolution (the
     /// coarse change added to the fine state, see [`crate::grid`]).
     fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
-        let net = self.net.lock().expect("net lock");
+        let (net, device) = match &self.engine {
+            Running::Fused(net) => return self.predict_fused(net, &[(state, actions)]).remove(0),
+            Running::Burn { net, device } => (net.lock().expect("net lock"), device),
+        };
         let coarse = grid::pool_mean(state, self.pool);
         let (w, h, c) = (coarse.width(), coarse.height(), coarse.cell_cm());
-        let state_tensor = height_map_tensor(&coarse, &self.device);
+        let state_tensor = height_map_tensor(&coarse, device);
         let refine = |maps: Vec<HeightMap>| -> Vec<HeightMap> {
             if self.pool == 1 {
                 return maps;
@@ -216,7 +310,7 @@ impl Dynamics for NetDynamics {
         };
         let mut out = Vec::with_capacity(actions.len());
         for chunk in actions.chunks(self.chunk.max(1)) {
-            let action_maps = action_tensor(chunk, w, h, f64::from(c), &self.device);
+            let action_maps = action_tensor(chunk, w, h, f64::from(c), device);
             match &*net {
                 DynamicsNet::Single(net) => {
                     let next = net.forward(state_tensor.clone(), action_maps);
@@ -241,13 +335,17 @@ impl Dynamics for NetDynamics {
         out
     }
 
-    /// Candidates of different states share batches: each sample carries its own state
-    /// (the state branch then runs per sample rather than once per state).
+    /// On a burn backend, candidates of different states share batches: each sample carries
+    /// its own state (the state branch then runs per sample rather than once per state). The
+    /// fused engine runs each state's branch once.
     fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
-        if requests.len() == 1 {
-            return vec![self.predict(requests[0].0, requests[0].1)];
-        }
-        let net = self.net.lock().expect("net lock");
+        let (net, device) = match &self.engine {
+            Running::Fused(net) => return self.predict_fused(net, requests),
+            Running::Burn { .. } if requests.len() == 1 => {
+                return vec![self.predict(requests[0].0, requests[0].1)];
+            }
+            Running::Burn { net, device } => (net.lock().expect("net lock"), device),
+        };
         let coarse: Vec<HeightMap> = requests
             .iter()
             .map(|(state, _)| grid::pool_mean(state, self.pool))
@@ -278,12 +376,10 @@ impl Dynamics for NetDynamics {
                 .iter()
                 .flat_map(|(r, _)| coarse[*r].heights_mm().iter().copied())
                 .collect();
-            let state_tensor = Tensor::from_data(
-                TensorData::new(states, [chunk.len(), 1, h, w]),
-                &self.device,
-            );
+            let state_tensor =
+                Tensor::from_data(TensorData::new(states, [chunk.len(), 1, h, w]), device);
             let actions: Vec<ScoopDump> = chunk.iter().map(|(_, a)| *a).collect();
-            let action_maps = action_tensor(&actions, w, h, f64::from(c), &self.device);
+            let action_maps = action_tensor(&actions, w, h, f64::from(c), device);
             let (nexts, scoops) = match &*net {
                 DynamicsNet::Single(net) => (
                     height_maps_from(net.forward(state_tensor, action_maps), c),

@@ -49,7 +49,7 @@ impl NetConfig {
 /// `depth` convs 3×3 ("same" padding), each followed by ReLU.
 #[derive(Module, Debug)]
 pub struct ConvStack {
-    convs: Vec<Conv2d>,
+    pub(crate) convs: Vec<Conv2d>,
 }
 
 impl ConvStack {
@@ -80,10 +80,10 @@ impl ConvStack {
 /// per-cell height change.
 #[derive(Module, Debug)]
 pub struct DynamicsHalf {
-    state_branch: ConvStack,
-    action_branch: ConvStack,
-    trunk: ConvStack,
-    head: Conv2d,
+    pub(crate) state_branch: ConvStack,
+    pub(crate) action_branch: ConvStack,
+    pub(crate) trunk: ConvStack,
+    pub(crate) head: Conv2d,
 }
 
 impl DynamicsHalf {

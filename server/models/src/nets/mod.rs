@@ -11,13 +11,14 @@
 pub mod bench;
 mod checkpoint;
 mod dynamics;
+mod fused;
 mod layers;
 mod train;
 mod value;
 
 pub use checkpoint::{Checkpoint, CheckpointError, NetKind};
 pub use dynamics::{
-    NetDynamics, ScoopDumpNet, ScoopDumpOutput, SingleNet, scoop_dump_loss, single_loss,
+    Engine, NetDynamics, ScoopDumpNet, ScoopDumpOutput, SingleNet, scoop_dump_loss, single_loss,
 };
 pub use layers::{DynamicsHalf, NetConfig};
 pub use train::{DynamicsTrainer, Transition, ValueSample, ValueTrainer};
@@ -31,27 +32,63 @@ pub fn cpu_device() -> Device {
     Device::flex()
 }
 
-/// The backend planning (inference) runs on, chosen by measurement (`scoopnet bench
-/// --compare-torch`, release, this 2-core machine): burn-ndarray runs the CPU-default scoop &
-/// dump-net's forward pass at 1.14–1.21× flex (443 against 366 samples/s at batch 64), and
-/// its predictions agree with flex's to 1e-5 mm (test). Training stays on flex
-/// ([`training_device`]), where ndarray's backward pass is 13× slower.
+/// The burn backend checkpoints are loaded on for planning (the weights then move into the
+/// fused engine, [`planning_engine`]); burn-ndarray, the simplest CPU backend.
 #[allow(deprecated)]
 pub fn planning_device() -> Device {
     Device::ndarray()
 }
 
-/// Where training runs: the first CUDA device when this build has the `gpu` feature and the
-/// machine has an NVIDIA device (`/dev/nvidiactl`), else [`cpu_device`]. `SCOOPNET_DEVICE=cpu`
-/// forces the CPU. Returns the device and its name for logs and reports.
+/// The engine the nets plan on: the fused CPU engine (`nets::fused`), chosen by measurement
+/// (the crate README's backend table). Training stays on burn ([`training_device`]).
+pub fn planning_engine() -> Engine {
+    Engine::Fused
+}
+
+/// Where training runs, and its name for logs and reports:
+/// - with the `cuda` feature and an NVIDIA device (`/dev/nvidiactl`): CUDA device 0;
+/// - with the `gpu` feature and a GPU that Vulkan finds (checked by running one small op):
+///   burn's wgpu backend on Vulkan;
+/// - else [`cpu_device`] (flex).
+///
+/// `SCOOPNET_DEVICE=cpu` forces the CPU.
 pub fn training_device() -> (Device, &'static str) {
-    let forced_cpu = std::env::var("SCOOPNET_DEVICE").is_ok_and(|d| d == "cpu");
-    #[cfg(feature = "gpu")]
-    if !forced_cpu && std::path::Path::new("/dev/nvidiactl").exists() {
+    if std::env::var("SCOOPNET_DEVICE").is_ok_and(|d| d == "cpu") {
+        return (cpu_device(), "cpu (flex)");
+    }
+    #[cfg(feature = "cuda")]
+    if std::path::Path::new("/dev/nvidiactl").exists() {
         return (Device::cuda(0), "cuda:0");
     }
-    let _ = forced_cpu;
+    #[cfg(feature = "gpu")]
+    if let Some(device) = vulkan_device() {
+        return (device, "vulkan (wgpu)");
+    }
     (cpu_device(), "cpu (flex)")
+}
+
+/// The first GPU Vulkan offers, if one works: wgpu panics when it finds no adapter, so the
+/// probe runs one small op and catches that.
+#[cfg(feature = "gpu")]
+fn vulkan_device() -> Option<Device> {
+    use burn::tensor::DeviceKind;
+    static FOUND: std::sync::OnceLock<Option<Device>> = std::sync::OnceLock::new();
+    FOUND
+        .get_or_init(|| {
+            [DeviceKind::DiscreteGpu(0), DeviceKind::IntegratedGpu(0)]
+                .into_iter()
+                .find_map(|kind| {
+                    std::panic::catch_unwind(|| {
+                        let device = Device::vulkan(kind);
+                        let probe: Tensor<1> = Tensor::ones([4], &device);
+                        let sum = probe.sum().into_scalar::<f32>();
+                        (sum == 4.0).then_some(device)
+                    })
+                    .ok()
+                    .flatten()
+                })
+        })
+        .clone()
 }
 
 /// The CPU backends this build has, by name, for the backend comparison (`scoopnet bench

@@ -367,3 +367,175 @@ fn every_net_predicts_the_same_on_flex_as_on_ndarray() {
         assert!(gap < 0.01, "{net}: flex and ndarray differ by {gap} mm");
     }
 }
+
+/// The fused CPU engine that planning runs on computes what burn computes. Three sizes (the
+/// CPU default; 32 channels, two register blocks; a 4-channel net with one-conv branches
+/// and trunk, whose channels are padded to a block), on a grid whose width is no multiple
+/// of the kernel's 8-pixel tile. Measured: the largest difference over every output cell is
+/// printed and must stay under 0.01 mm.
+#[test]
+fn fused_inference_predicts_what_burn_predicts() {
+    let d = device();
+    let [h, w] = [7, 21];
+    let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+    let largest = |a: &[f32], b: &[f32]| {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    let wide = NetConfig {
+        channels: 32,
+        branch_depth: 2,
+        trunk_depth: 3,
+        pool: 1,
+    };
+    let mut gaps = Vec::new();
+    for (k, config) in [NetConfig::cpu(), wide, tiny()].iter().enumerate() {
+        let state = random([1, 1, h, w], 10 + k as u64, 40.0, &d);
+        let actions = random([5, 6, h, w], 20 + k as u64, 1.0, &d);
+        let state_values = values(state.clone());
+        let maps = values(actions.clone());
+
+        let single = seeded(&d, 30 + k as u64, || SingleNet::new(config, &d));
+        let fused = fused::FusedNet::single(&single).predict_maps(&state_values, h, w, &maps);
+        let burn = values(single.forward(state.clone(), actions.clone()));
+        let ours: Vec<f32> = fused.iter().flat_map(|p| p.next.clone()).collect();
+        assert!(fused.iter().all(|p| p.after_scoop.is_none()));
+        let single_gap = largest(&ours, &burn);
+
+        let sd = seeded(&d, 40 + k as u64, || ScoopDumpNet::new(config, &d));
+        let fused = fused::FusedNet::scoop_dump(&sd).predict_maps(&state_values, h, w, &maps);
+        let burn = sd.forward(state, actions);
+        let next: Vec<f32> = fused.iter().flat_map(|p| p.next.clone()).collect();
+        let scoop: Vec<f32> = fused
+            .iter()
+            .flat_map(|p| p.after_scoop.clone().expect("a scoop & dump prediction"))
+            .collect();
+        let sd_gap =
+            largest(&next, &values(burn.next)).max(largest(&scoop, &values(burn.after_scoop)));
+        // The nets do change the state (so the comparison is not of zeros).
+        assert!(largest(&next, &state_values.repeat(5)) > 0.1);
+        println!(
+            "channels {}: largest |fused - burn|: single {single_gap:.2e} mm, scoop & dump {sd_gap:.2e} mm",
+            config.channels
+        );
+        gaps.push((config.channels, single_gap, sd_gap));
+    }
+    for (channels, single, sd) in gaps {
+        assert!(
+            single < 0.01,
+            "{channels} channels: single differs by {single} mm"
+        );
+        assert!(
+            sd < 0.01,
+            "{channels} channels: scoop & dump differs by {sd} mm"
+        );
+    }
+}
+
+/// Behind `Dynamics`, the fused engine returns what the burn engine returns: the same
+/// candidates from several states, on the CPU preset's 2 cm planning grid, refined back to
+/// the 1 cm state grid.
+#[test]
+fn fused_and_burn_engines_agree_behind_dynamics() {
+    let d = device();
+    let sim = SimConfig::default();
+    let bounds = ActionBounds::for_tray(&sim.tray);
+    let mut rng = SimRng::seed_from_u64(3);
+    let states: Vec<_> = (0..3)
+        .map(|k| Simulator::new(sim.clone(), k).height_map())
+        .collect();
+    let actions: Vec<ScoopDump> = (0..6).map(|_| bounds.sample(&mut rng)).collect();
+    let requests: Vec<_> = states.iter().map(|s| (s, &actions[..])).collect();
+    let config = NetConfig::cpu();
+    let net = seeded(&d, 9, || ScoopDumpNet::new(&config, &d));
+    let fused = NetDynamics::scoop_dump(net.clone(), &config, Engine::Fused);
+    let burn = NetDynamics::scoop_dump(net, &config, d.clone());
+    let (ours, theirs) = (fused.predict_many(&requests), burn.predict_many(&requests));
+    assert_eq!(ours.len(), 3);
+    let max_diff = |a: &scoopnet_world::HeightMap, b: &scoopnet_world::HeightMap| {
+        a.heights_mm()
+            .iter()
+            .zip(b.heights_mm())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    let mut gap = 0.0f32;
+    for (a, b) in ours.iter().flatten().zip(theirs.iter().flatten()) {
+        gap = gap.max(max_diff(&a.next, &b.next));
+        let (sa, sb) = (
+            a.after_scoop.as_ref().unwrap(),
+            b.after_scoop.as_ref().unwrap(),
+        );
+        gap = gap.max(max_diff(sa, sb));
+    }
+    assert_eq!(ours.iter().flatten().count(), 18);
+    assert!(gap < 0.01, "the engines differ by {gap} mm");
+    // One state through `predict` is the same as through `predict_many`.
+    let one = fused.predict(&states[1], &actions);
+    assert_eq!(one[2].next, ours[1][2].next);
+}
+
+/// The fused value-net scores what burn's scores, on a grid whose sides are no multiple of
+/// the pools' 16 (the remainders are dropped the same way), at two widths.
+#[test]
+fn fused_value_net_scores_what_burn_scores() {
+    let d = device();
+    let [h, w] = [26, 37];
+    let values = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+    for (k, channels) in [16, 32].into_iter().enumerate() {
+        let config = ValueNetConfig::new(NetConfig {
+            channels,
+            ..NetConfig::cpu()
+        })
+        .with_height(h)
+        .with_width(w);
+        let net = seeded(&d, 50 + k as u64, || config.init(&d));
+        let state = random([1, 1, h, w], 60 + k as u64, 40.0, &d);
+        let goal = random([1, 1, h, w], 70 + k as u64, 40.0, &d);
+        // Candidate j's map scaled by (j + 1)²: an untrained value-net's outputs hardly vary
+        // with maps of one scale.
+        let per = 6 * h * w;
+        let maps: Vec<f32> = values(random([6, 6, h, w], 80 + k as u64, 1.0, &d))
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v * ((i / per + 1) * (i / per + 1)) as f32)
+            .collect();
+        let actions = Tensor::from_data(TensorData::new(maps.clone(), [6, 6, h, w]), &d);
+        let ours = fused::FusedValue::new(&net).score(
+            &values(state.clone()),
+            &values(goal.clone()),
+            h,
+            w,
+            6,
+            &|k, planar: &mut [f32]| planar.copy_from_slice(&maps[k * per..(k + 1) * per]),
+        );
+        let theirs = net
+            .forward(state, goal, actions)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let gap = ours
+            .iter()
+            .zip(&theirs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        println!("channels {channels}: largest |fused - burn| value {gap:.2e} mm ({theirs:?})");
+        assert_eq!(ours.len(), 6);
+        assert!(
+            gap < 1e-3,
+            "{channels} channels: the value-nets differ by {gap} mm"
+        );
+        // The scores differ between candidates well beyond the gap (a constant output would
+        // pass trivially).
+        let spread = theirs
+            .iter()
+            .fold(0.0f32, |m, v| m.max((v - theirs[0]).abs()));
+        assert!(
+            spread > 1e-6 && spread > 100.0 * gap,
+            "spread {spread}, gap {gap}"
+        );
+    }
+}

@@ -10,7 +10,8 @@ use burn::tensor::activation::relu;
 use scoopnet_world::{HeightMap, ScoopDump};
 
 use super::HEIGHT_SCALE_MM;
-use super::dynamics::{action_tensor, height_map_tensor};
+use super::dynamics::{Engine, action_tensor, height_map_tensor};
+use super::fused::FusedValue;
 use super::layers::{ConvStack, NetConfig};
 use crate::{Value, grid};
 
@@ -30,15 +31,15 @@ pub struct ValueNetConfig {
 /// conv 16 3×3, avgpool 4×4, and a fully connected layer to one scalar.
 #[derive(Module, Debug)]
 pub struct ValueNet {
-    state_branch: ConvStack,
-    goal_branch: ConvStack,
-    action_branch: ConvStack,
-    trunk: ConvStack,
-    conv_a: Conv2d,
-    pool_a: AvgPool2d,
-    conv_b: Conv2d,
-    pool_b: AvgPool2d,
-    fc: Linear,
+    pub(crate) state_branch: ConvStack,
+    pub(crate) goal_branch: ConvStack,
+    pub(crate) action_branch: ConvStack,
+    pub(crate) trunk: ConvStack,
+    pub(crate) conv_a: Conv2d,
+    pub(crate) pool_a: AvgPool2d,
+    pub(crate) conv_b: Conv2d,
+    pub(crate) pool_b: AvgPool2d,
+    pub(crate) fc: Linear,
 }
 
 impl ValueNetConfig {
@@ -117,18 +118,35 @@ pub fn value_loss(
 
 /// A trained value-net behind [`Value`].
 pub struct NetValue {
-    net: Mutex<ValueNet>,
-    device: Device,
+    engine: Running,
     pool: usize,
+    /// Candidates per forward pass on a burn backend.
     pub chunk: usize,
+}
+
+// Built once per model load: the variants' size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
+enum Running {
+    Fused(FusedValue),
+    Burn {
+        net: Mutex<ValueNet>,
+        device: Device,
+    },
 }
 
 impl NetValue {
     /// `config` is the one `net` was built with: its map size is that of the planning grid.
-    pub fn new(net: ValueNet, config: &ValueNetConfig, device: Device) -> Self {
+    pub fn new(net: ValueNet, config: &ValueNetConfig, engine: impl Into<Engine>) -> Self {
+        let net = net.valid();
+        let engine = match engine.into() {
+            Engine::Fused => Running::Fused(FusedValue::new(&net)),
+            Engine::Burn(device) => Running::Burn {
+                net: Mutex::new(net.to_device(&device)),
+                device,
+            },
+        };
         Self {
-            net: Mutex::new(net.valid()),
-            device,
+            engine,
             pool: config.net.pool.max(1),
             chunk: 64,
         }
@@ -141,19 +159,30 @@ impl Value for NetValue {
     }
 
     fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f32> {
-        let net = self.net.lock().expect("net lock");
         let state = grid::pool_mean(state, self.pool);
         let goal = grid::pool_mean(goal, self.pool);
         let (w, h, c) = (state.width(), state.height(), f64::from(state.cell_cm()));
-        let s = height_map_tensor(&state, &self.device);
-        let g = height_map_tensor(&goal, &self.device);
+        let (net, device) = match &self.engine {
+            Running::Fused(net) => {
+                let per = crate::ACTION_CHANNELS * w * h;
+                return net.score(
+                    state.heights_mm(),
+                    goal.heights_mm(),
+                    h,
+                    w,
+                    actions.len(),
+                    &|k, planar: &mut [f32]| {
+                        crate::ActionMap::write(&actions[k], w, h, c, &mut planar[..per]);
+                    },
+                );
+            }
+            Running::Burn { net, device } => (net.lock().expect("net lock"), device),
+        };
+        let s = height_map_tensor(&state, device);
+        let g = height_map_tensor(&goal, device);
         let mut out = Vec::with_capacity(actions.len());
         for chunk in actions.chunks(self.chunk.max(1)) {
-            let scores = net.forward(
-                s.clone(),
-                g.clone(),
-                action_tensor(chunk, w, h, c, &self.device),
-            );
+            let scores = net.forward(s.clone(), g.clone(), action_tensor(chunk, w, h, c, device));
             out.extend(scores.into_data().try_to_vec::<f32>().expect("f32 tensor"));
         }
         out

@@ -72,8 +72,10 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
         );
         let (device, name) = scoopnet_models::nets::training_device();
         let seconds = scoopnet_models::nets::bench::train_steps_s(
+            scoopnet_models::nets::NetKind::ScoopDump,
             &scoopnet_models::nets::NetConfig::paper(),
             [48, 64],
+            scoopnet_models::nets::bench::NET_ONLY_TRAIN_BATCH,
             steps,
             &device,
         );

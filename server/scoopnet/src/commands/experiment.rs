@@ -19,14 +19,21 @@ pub struct ExperimentArgs {
     #[arg(long, value_enum, default_value = "default")]
     profile: scoopnet_lab::experiment::ProfileName,
     /// Output folder: data/, nets/, eval/, profile.toml, experiment.json.
-    #[arg(long, value_name = "DIR")]
-    out: PathBuf,
+    #[arg(long, value_name = "DIR", required_unless_present_any = ["print_profile", "dry_run"])]
+    out: Option<PathBuf>,
     /// Also copy the final weights, with provenance.json, here (e.g. assets/models).
     #[arg(long, value_name = "DIR")]
     ship: Option<PathBuf>,
     /// Print the profile as TOML and exit.
     #[arg(long)]
     print_profile: bool,
+    /// Run nothing: measure a little of each stage's work on this machine and its training
+    /// device (about a minute), and print each stage's estimated time.
+    #[arg(long)]
+    dry_run: bool,
+    /// With --dry-run: print the estimate as JSON.
+    #[arg(long, requires = "dry_run")]
+    json: bool,
     /// A profile as TOML (start from `--print-profile`) in place of --profile.
     #[arg(long, value_name = "FILE")]
     profile_file: Option<PathBuf>,
@@ -112,17 +119,28 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     let config = args.sim.load()?;
+    if args.dry_run {
+        let estimate = experiment::estimate::estimate(&config, &profile, args.sim.seed, |what| {
+            tracing::info!("measuring {what}")
+        })?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&estimate)?);
+        } else {
+            println!("{}", estimate.table());
+        }
+        return Ok(());
+    }
+    let out = args
+        .out
+        .context("--out DIR is needed to run the experiment")?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let progress = stage_bars();
-    let (results, log) = experiment::run(&config, &profile, args.sim.seed, &args.out, &progress)?;
+    let (results, log) = experiment::run(&config, &profile, args.sim.seed, &out, &progress)?;
     if let Some(ship) = &args.ship {
-        experiment::ship(&args.out, ship, &command, &log, &results)?;
+        experiment::ship(&out, ship, &command, &log, &results)?;
         tracing::info!(to = %ship.display(), "weights shipped with provenance.json");
     }
-    println!(
-        "{}",
-        std::fs::read_to_string(args.out.join("eval/report.md"))?
-    );
+    println!("{}", std::fs::read_to_string(out.join("eval/report.md"))?);
     Ok(())
 }
 
