@@ -170,7 +170,7 @@ fn collect_cell(
         actions: 0,
         files: Vec::new(),
     };
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(config);
     let per_episode = u64::from(spec.actions_per_episode);
     for group in 0..spec.groups_per_cell {
         let episodes = [2 * group, 2 * group + 1];

@@ -64,7 +64,7 @@ fn predictions_per_s(
 
 pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
     let mut rng = SimRng::seed_from_u64(seed);
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(config);
     let state = Simulator::new(config.clone(), rng.next_u64()).height_map();
     let actions: Vec<_> = (0..256).map(|_| bounds.sample(&mut rng)).collect();
     let heuristic = Heuristic::new(config);
@@ -167,7 +167,7 @@ fn cells_throughput(
     cem: &CemConfig,
     seed: u64,
 ) -> f64 {
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(config);
     let goal = default_pile(config);
     let started = Instant::now();
     std::thread::scope(|scope| {

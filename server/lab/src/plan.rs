@@ -3,19 +3,29 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use scoopnet_planner::metrics::error_with_spill_mm;
 use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice};
 use scoopnet_world::{ActionBounds, HeightMap, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
-/// What `plan --json` prints.
+/// What `plan --json` prints. Every series has one entry before the first action, then one
+/// after each action, all from the simulator's true state.
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanReport {
     pub model: ModelChoice,
-    pub goal: String,
+    pub goal_name: String,
     pub seed: u64,
     pub cem: CemConfig,
-    /// L1 error to the goal in mm: before the first action, then after each action.
+    /// The error with spill to the goal, mm (`scoopnet_planner::metrics::error_with_spill_mm`:
+    /// the tray's L1 plus the spilled volume spread over the tray's cells).
     pub errors_mm: Vec<f64>,
+    /// The paper's plain L1 over the tray, mm.
+    pub tray_l1_mm: Vec<f64>,
+    /// Media in the catch tray (left the tray since the start), cm³.
+    pub spilled_cm3: Vec<f64>,
+    /// The goal the planner used, and the final true state.
+    pub goal: HeightMap,
+    pub final_state: HeightMap,
     /// Seconds spent planning each action.
     pub planning_s: Vec<f64>,
     pub mean_planning_s_per_action: f64,
@@ -35,7 +45,7 @@ pub struct PlanRequest {
 }
 
 /// Runs the planned actions on a fresh simulated cell. `on_action(step, state, error_mm)` is
-/// called after each with the state it left.
+/// called after each with the state it left and its error with spill.
 pub fn run(
     config: &SimConfig,
     request: &PlanRequest,
@@ -68,27 +78,42 @@ pub fn run_with(
     cem.validate()?;
     let mut rng = SimRng::seed_from_u64(seed);
     let mut sim = Simulator::new(config.clone(), rng.next_u64());
-    let bounds = ActionBounds::for_tray(&config.tray);
-    let mut errors_mm = vec![sim.height_map().mean_abs_diff_mm(goal)];
+    let bounds = ActionBounds::for_config(config);
+    let measure = |sim: &Simulator| {
+        let (state, spilled) = (sim.height_map(), sim.tray().spilled_cm3);
+        (
+            error_with_spill_mm(&state, goal, spilled),
+            state.mean_abs_diff_mm(goal),
+            spilled,
+            state,
+        )
+    };
+    let (error, l1, spilled, _) = measure(&sim);
+    let (mut errors_mm, mut tray_l1_mm, mut spilled_cm3) = (vec![error], vec![l1], vec![spilled]);
     let mut planning_s = Vec::with_capacity(actions);
     for step in 0..actions {
         let started = Instant::now();
         let action = scorer_model.next_action(&sim.height_map(), goal, &bounds, cem, &mut rng)?;
         planning_s.push(started.elapsed().as_secs_f64());
         sim.step(&action)?;
-        let state = sim.height_map();
-        let error = state.mean_abs_diff_mm(goal);
+        let (error, l1, spilled, state) = measure(&sim);
         errors_mm.push(error);
+        tray_l1_mm.push(l1);
+        spilled_cm3.push(spilled);
         on_action(step, &state, error);
     }
     let mean_planning_s_per_action =
         planning_s.iter().sum::<f64>() / planning_s.len().max(1) as f64;
     Ok(PlanReport {
         model,
-        goal: goal_name.clone(),
+        goal_name: goal_name.clone(),
         seed,
         cem: cem.clone(),
         errors_mm,
+        tray_l1_mm,
+        spilled_cm3,
+        goal: goal.clone(),
+        final_state: sim.height_map(),
         planning_s,
         mean_planning_s_per_action,
     })

@@ -46,7 +46,7 @@ pub fn record_sim(
     let recorder = Recorder::create(&spec.out, CellId(1), &config.tray, spec.recorder.clone())?;
     let mut cell = RecordedCell::new(simulator, recorder, spec.session.clone())?;
     let heuristic = Heuristic::new(config);
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(config);
     let goal = default_pile(config);
     let mut rng = SimRng::seed_from_u64(spec.seed ^ 0xC0FFEE);
     let mut episode = 0;

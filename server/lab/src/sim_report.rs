@@ -76,7 +76,7 @@ fn half_crossing_scoop(
 
 pub fn run(config: &SimConfig, seed: u64, mut progress: impl FnMut(&str)) -> SimReport {
     let mut rng = SimRng::seed_from_u64(seed);
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(config);
 
     progress("mass conservation over 1000 random actions");
     let mass_error_actions = 1000;
@@ -252,7 +252,7 @@ fn divider_leak(config: &SimConfig, rng: &mut SimRng) -> f64 {
 
 /// Mean per-cell L1 between two runs of the same action from the same state, seeds differing.
 pub fn noise_floor(config: &SimConfig, rng: &mut SimRng, samples: usize) -> f64 {
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(config);
     let mut sim = Simulator::new(config.clone(), rng.next_u64());
     let mut total = 0.0;
     for _ in 0..samples {

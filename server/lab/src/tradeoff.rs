@@ -76,7 +76,7 @@ pub fn simulated_transitions(
     episode: usize,
     rng: &mut SimRng,
 ) -> Vec<Transition> {
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(config);
     let mut sim = Simulator::new(config.clone(), rng.next_u64());
     (0..n)
         .map(|k| {
@@ -137,7 +137,7 @@ pub fn run(config: &SimConfig, spec: &TradeoffSpec, seed: u64) -> TradeoffReport
     let heuristic_test_l1_mm = one_step_l1_mm(&Heuristic::new(config), &test);
     let identity_test_l1_mm = one_step_l1_mm(&Identity, &test);
     let goal = default_pile(config);
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(config);
     let state = Simulator::new(config.clone(), rng.next_u64()).height_map();
     let device = cpu_device();
     let cem_defaults = CemConfig::default();

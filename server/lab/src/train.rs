@@ -96,7 +96,7 @@ fn heuristic_transitions(
     rng: &mut SimRng,
 ) -> Vec<Transition> {
     let heuristic = Heuristic::new(sim);
-    let bounds = ActionBounds::for_tray(&sim.tray);
+    let bounds = ActionBounds::for_config(sim);
     let mut out = Vec::new();
     for state in states {
         let actions: Vec<_> = (0..per_state).map(|_| bounds.sample(rng)).collect();

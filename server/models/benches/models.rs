@@ -7,7 +7,7 @@ use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
 
 fn models(c: &mut Criterion) {
     let config = SimConfig::default();
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(&config);
     let state = Simulator::new(config.clone(), 1).height_map();
     let mut rng = SimRng::seed_from_u64(2);
     let actions: Vec<_> = (0..256).map(|_| bounds.sample(&mut rng)).collect();

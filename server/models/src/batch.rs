@@ -170,7 +170,7 @@ mod tests {
     #[test]
     fn concurrent_requests_share_batches_and_each_gets_its_own_answer() {
         let config = SimConfig::default();
-        let bounds = ActionBounds::for_tray(&config.tray);
+        let bounds = ActionBounds::for_config(&config);
         let heuristic = Heuristic::new(&config);
         let threads = 7;
         let mut batched = BatchedDynamics::new(

@@ -59,7 +59,7 @@ mod tests {
     #[test]
     fn the_oracle_predicts_the_simulator_up_to_its_noise() {
         let config = SimConfig::default();
-        let bounds = ActionBounds::for_tray(&config.tray);
+        let bounds = ActionBounds::for_config(&config);
         let mut rng = SimRng::seed_from_u64(3);
         let mut sim = Simulator::new(config.clone(), 4);
         let oracle = Oracle::new(config, 5);

@@ -7,7 +7,7 @@ use scoopnet_world::{ActionBounds, Cell, SimConfig, SimRng, Simulator};
 
 fn perceive(c: &mut Criterion) {
     let config = SimConfig::default();
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(&config);
     let mut sim = Simulator::new(config, 1);
     let mut rng = SimRng::seed_from_u64(2);
     for _ in 0..20 {

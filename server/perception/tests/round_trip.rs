@@ -5,7 +5,7 @@ use scoopnet_world::{ActionBounds, Cell, DepthFrame, SimConfig, SimRng, Simulato
 
 fn shuffled_tray(seed: u64, actions: usize) -> Simulator {
     let config = SimConfig::default();
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(&config);
     let mut sim = Simulator::new(config, seed);
     let mut rng = SimRng::seed_from_u64(seed + 100);
     for _ in 0..actions {

@@ -1,6 +1,7 @@
 //! Greedy CEM: sample N actions uniformly within bounds, score them, keep the best K, fit a
 //! diagonal Gaussian, resample N (clamped to bounds), for I iterations; return the best seen.
 
+use crate::metrics::{error_with_spill_mm, predicted_spill_cm3};
 use scoopnet_models::{Dynamics, Value};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
 use serde::{Deserialize, Serialize};
@@ -85,7 +86,8 @@ impl CemConfig {
 /// What scores a candidate: lower is better.
 #[derive(Clone, Copy)]
 pub enum Scorer<'a> {
-    /// Mean |predicted next state − goal|, mm.
+    /// The predicted error with spill, mm ([`error_with_spill_mm`]): mean |predicted next
+    /// state − goal| plus the predicted spill ([`predicted_spill_cm3`]) over the tray.
     Dynamics(&'a dyn Dynamics),
     /// The value model's output (predicted change in error to the goal).
     Value(&'a dyn Value),
@@ -97,7 +99,7 @@ impl Scorer<'_> {
             Scorer::Dynamics(model) => model
                 .predict(state, actions)
                 .iter()
-                .map(|p| p.next.mean_abs_diff_mm(goal))
+                .map(|p| error_with_spill_mm(&p.next, goal, predicted_spill_cm3(state, &p.next)))
                 .collect(),
             Scorer::Value(model) => model
                 .score(state, goal, actions)
@@ -112,7 +114,9 @@ impl Scorer<'_> {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Plan {
     pub action: ScoopDump,
-    /// Its score: predicted L1 to the goal in mm for dynamics models, the value for value models.
+    /// Its score: for dynamics models the predicted error with spill in mm (the action's own
+    /// predicted spill; what has already spilled is the same for every candidate), the value
+    /// for value models.
     pub score_mm: f64,
     /// Best score after each iteration (non-increasing).
     pub iteration_best: Vec<f64>,
@@ -266,7 +270,7 @@ mod tests {
     /// A fresh levelled tray, its action bounds and the pile goal.
     fn levelled_tray_and_pile_goal() -> (SimConfig, ActionBounds, HeightMap, HeightMap) {
         let config = SimConfig::default();
-        let bounds = ActionBounds::for_tray(&config.tray);
+        let bounds = ActionBounds::for_config(&config);
         let state = Simulator::new(config.clone(), 1).height_map();
         let goal = scoopnet_goals::paper_pile(&config);
         (config, bounds, state, goal)
@@ -367,7 +371,7 @@ mod tests {
     #[test]
     fn on_the_oracle_cem_reduces_the_error_within_a_few_actions() {
         let config = SimConfig::default();
-        let bounds = ActionBounds::for_tray(&config.tray);
+        let bounds = ActionBounds::for_config(&config);
         let goal = scoopnet_goals::paper_pile(&config);
         let mut sim = Simulator::new(config.clone(), 2);
         let oracle = Oracle::new(config.clone(), 3);

@@ -18,7 +18,7 @@
 //! let goal = pile_goal(&config, &PileSpec::paper_default(&config));
 //! let oracle = Oracle::new(config.clone(), 2);
 //! let cem = CemConfig { candidates: 32, elites: 4, iterations: 2, ..CemConfig::default() };
-//! let bounds = ActionBounds::for_tray(&config.tray);
+//! let bounds = ActionBounds::for_config(&config);
 //! let best = plan(&sim.height_map(), &goal, Scorer::Dynamics(&oracle), &bounds, &cem, &mut SimRng::seed_from_u64(3)).unwrap();
 //! assert!(best.score_mm < sim.height_map().mean_abs_diff_mm(&goal));
 //! ```

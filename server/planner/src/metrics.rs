@@ -1,5 +1,10 @@
 //! How close a tray is to its goal, beyond the paper's L1.
 //!
+//! - [`error_with_spill_mm`]: **the error** this system scores everywhere (CEM, `plan`, the
+//!   evaluation): the tray's mean |h − g| (the paper's L1) plus the spilled volume spread over
+//!   the tray's cells ([`spill_mm`]). Beans that leave the tray are error, never progress: the
+//!   plain L1 can be lowered by pouring media over the rim when the goal holds less than the
+//!   tray (Σ|h − g| ≥ |Σh − Σg|), this one cannot.
 //! - [`in_goal_error_mm`]: mean |h − g| over the cells where the goal has media, so a goal
 //!   that covers a small part of the tray is not drowned out by the empty cells around it.
 //! - [`sinkhorn_emd_cm`]: a 2-D earth mover's distance with height as mass, both maps
@@ -10,6 +15,27 @@
 use scoopnet_models::grid::pool_mean;
 use scoopnet_world::HeightMap;
 use serde::{Deserialize, Serialize};
+
+/// The error with spill, mm: `state`'s L1 to `goal` plus `spilled_cm3` (what has left the
+/// tray) spread evenly over the tray's cells.
+pub fn error_with_spill_mm(state: &HeightMap, goal: &HeightMap, spilled_cm3: f64) -> f64 {
+    state.mean_abs_diff_mm(goal) + spill_mm(state, spilled_cm3)
+}
+
+/// `spilled_cm3` as a height spread over `tray`'s cells, mm (negative volumes count 0).
+pub fn spill_mm(tray: &HeightMap, spilled_cm3: f64) -> f64 {
+    let c = f64::from(tray.cell_cm());
+    let cells = (tray.width() * tray.height()).max(1) as f64;
+    spilled_cm3.max(0.0) / (cells * c * c * 0.1)
+}
+
+/// What a prediction says leaves the tray: the drop in the tray's volume from `before` to
+/// `after`, cm³ (0 when it rises). For a net this is its predicted change in total volume;
+/// the heuristic, which conserves volume inside the tray, predicts none; the oracle's
+/// prediction carries the simulator's spill.
+pub fn predicted_spill_cm3(before: &HeightMap, after: &HeightMap) -> f64 {
+    (before.volume_cm3() - after.volume_cm3()).max(0.0)
+}
 
 /// Goal cells count as "having media" above this height, mm.
 pub const GOAL_MEDIA_MM: f32 = 0.5;

@@ -23,7 +23,7 @@ struct Written {
 fn write_sample(path: &Path, actions: usize) -> Written {
     let config = SimConfig::default();
     let mut sim = Simulator::new(config.clone(), 7);
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(&config);
     let mut rng = SimRng::seed_from_u64(3);
     let mut recorder =
         Recorder::create(path, CellId(2), &config.tray, RecorderOptions::default()).unwrap();

@@ -6,7 +6,7 @@ use scoopnet_world::{ActionBounds, DepthRenderer, SimConfig, SimRng, Simulator};
 
 fn scoop_dump(c: &mut Criterion) {
     let config = SimConfig::default();
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(&config);
     let mut group = c.benchmark_group("world");
     group.throughput(Throughput::Elements(1));
     // A tray 20 random actions into an episode, then one more random action per iteration.

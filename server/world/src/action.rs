@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::TrayConfig;
+use crate::config::{SimConfig, TrayConfig};
 use crate::rng::SimRng;
 
 /// One scoop & dump. Locations are in the tray frame (cm, origin at the interior floor corner),
@@ -62,6 +62,34 @@ pub struct ActionBounds {
 }
 
 impl ActionBounds {
+    /// The bounds planners, cells and the simulator use: the scoop anywhere in the tray; the
+    /// dump point [`ActionBounds::dump_margin_cm`] in from the walls, so that its pour cone
+    /// stays inside the rim, unless `tray.allow_rim_dumps`.
+    pub fn for_config(config: &SimConfig) -> Self {
+        let mut bounds = Self::for_tray(&config.tray);
+        if !config.tray.allow_rim_dumps {
+            let (x, y) = (config.tray.length_x_cm, config.tray.width_y_cm);
+            // Never past the middle (a tiny tray keeps a one-point dump range).
+            let margin = Self::dump_margin_cm(config).min(x / 2.0).min(y / 2.0);
+            bounds.lo[7] = margin;
+            bounds.lo[8] = margin;
+            bounds.hi[7] = x - margin;
+            bounds.hi[8] = y - margin;
+        }
+        bounds
+    }
+
+    /// How far a dump point keeps from the walls: the radius of the cone a full heaped spoon
+    /// pours at the angle of repose, plus two standard deviations of where a pour lands
+    /// (6.1 cm for the default media and spoon: 4.5 + 2 × 0.8).
+    pub fn dump_margin_cm(config: &SimConfig) -> f64 {
+        let volume = config.spoon.capacity_cm3 * (1.0 + config.spoon.heap_fraction);
+        let slope = config.media.repose_deg.to_radians().tan();
+        (3.0 * volume / (std::f64::consts::PI * slope)).cbrt() + 2.0 * config.media.pour_spread_cm
+    }
+
+    /// Every parameter over its whole range: the tray's extent and the angle ranges (a dump
+    /// may then pour over the rim; see [`ActionBounds::for_config`]).
     pub fn for_tray(tray: &TrayConfig) -> Self {
         let (x, y) = (tray.length_x_cm, tray.width_y_cm);
         let (a0, a1) = ANGLE_RANGE_DEG;

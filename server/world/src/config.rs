@@ -122,6 +122,10 @@ pub struct TrayConfig {
     pub divider_thickness_cm: f64,
     /// Default 6 cm.
     pub divider_height_cm: f64,
+    /// Whether a dump may pour over the rim. Default false: the dump point keeps
+    /// `ActionBounds::dump_margin_cm` from the walls, so that a full spoon's pour cone lands
+    /// inside the tray (beans that leave the tray are error, never progress).
+    pub allow_rim_dumps: bool,
 }
 
 impl Default for TrayConfig {
@@ -135,6 +139,7 @@ impl Default for TrayConfig {
             divider_x_cm: 32.0,
             divider_thickness_cm: 1.0,
             divider_height_cm: 6.0,
+            allow_rim_dumps: false,
         }
     }
 }

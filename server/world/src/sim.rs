@@ -62,6 +62,8 @@ impl Simulator {
         &self.tray
     }
 
+    /// What the simulated arm can do: every parameter over its whole range (`for_tray`), a
+    /// dump over the rim included. The policy's narrower bounds are `ActionBounds::for_config`.
     pub fn bounds(&self) -> &ActionBounds {
         &self.bounds
     }

@@ -250,3 +250,55 @@ fn seeded_rollout_snapshot() {
         "the seeded rollout changed; see the test's doc comment"
     );
 }
+
+/// The policy's bounds keep a dump's pour cone inside the rim: a dump by the wall is refused
+/// by name, the configuration can allow it, and random actions within the policy's bounds
+/// spill far less than random actions over the whole tray (same seeds). What still spills
+/// under the policy's bounds is media a scoop pushes into a wall until it heaps over it
+/// (measured: 60.7 against 195.9 cm³ over 150 actions).
+#[test]
+fn the_policy_bounds_keep_dumps_inside_the_rim_unless_the_config_allows_it() {
+    let config = SimConfig::default();
+    let margin = ActionBounds::dump_margin_cm(&config);
+    assert!((5.5..7.0).contains(&margin), "{margin} cm");
+    let policy = ActionBounds::for_config(&config);
+    let whole = bounds();
+    assert_eq!(
+        policy.lo[..7],
+        whole.lo[..7],
+        "the scoop keeps the whole tray"
+    );
+    assert_eq!([policy.lo[7], policy.hi[8]], [margin, 48.0 - margin]);
+    let mut by_the_wall = action([10.0, 10.0, 0.0, 20.0, 10.0, 0.0, 0.0, 1.0, 24.0]);
+    let err = by_the_wall.validate(&policy).unwrap_err();
+    assert_eq!(err.field, "dump_x_cm");
+    assert!(err.to_string().contains("dump_x_cm = 1"), "{err}");
+    let allowed = SimConfig {
+        tray: scoopnet_world::TrayConfig {
+            allow_rim_dumps: true,
+            ..config.tray.clone()
+        },
+        ..config.clone()
+    };
+    assert!(
+        by_the_wall
+            .validate(&ActionBounds::for_config(&allowed))
+            .is_ok()
+    );
+    by_the_wall.dump_x_cm = margin;
+    assert!(by_the_wall.validate(&policy).is_ok());
+
+    let spill = |b: &ActionBounds| {
+        let mut rng = SimRng::seed_from_u64(4);
+        let mut sim = Simulator::new(config.clone(), 4);
+        for _ in 0..150 {
+            sim.step(&b.sample(&mut rng)).unwrap();
+        }
+        sim.tray().spilled_cm3
+    };
+    let (inside, anywhere) = (spill(&policy), spill(&whole));
+    println!(
+        "spilled over 150 random actions: policy bounds {inside:.1} cm³, whole tray {anywhere:.1} cm³"
+    );
+    assert!(inside < 0.5 * anywhere, "{inside} against {anywhere} cm³");
+}

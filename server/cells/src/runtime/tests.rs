@@ -428,7 +428,7 @@ fn a_dropped_preview_stops_planning_and_a_shutdown_never_waits_for_a_search() {
 }
 
 fn operator_action(config: &SimConfig) -> ScoopDump {
-    let bounds = scoopnet_world::ActionBounds::for_tray(&config.tray);
+    let bounds = scoopnet_world::ActionBounds::for_config(config);
     bounds.sample(&mut scoopnet_world::SimRng::seed_from_u64(3))
 }
 

@@ -94,7 +94,7 @@ impl<'s> Worker<'s> {
             realtime_fps: None,
         };
         let recorded = RecordedCell::without_recording(cell, session);
-        let bounds = ActionBounds::for_tray(&config.tray);
+        let bounds = ActionBounds::for_config(&config);
         let (jobs, job_rx) = mpsc::channel();
         let (result_tx, results) = mpsc::channel();
         let models = ctx.shared.models.clone();

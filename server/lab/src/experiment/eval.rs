@@ -178,7 +178,10 @@ pub struct TaskRun {
     pub model: String,
     pub run: usize,
     pub seed: u64,
-    /// L1 to the goal, mm: before the first action, then after each.
+    /// The error with spill to the goal, mm (`metrics::error_with_spill_mm`): before the
+    /// first action, then after each.
+    pub error_mm: Vec<f64>,
+    /// The paper's plain L1 over the tray, mm, at the same points.
     pub l1_mm: Vec<f64>,
     /// Mean |h − g| over the goal's cells, mm, at the same points.
     pub in_goal_mm: Vec<f64>,
@@ -186,7 +189,7 @@ pub struct TaskRun {
     pub emd_cm: Vec<(usize, f64)>,
     /// Volume the actions displaced, cumulative, cm³ (after each action).
     pub moved_cm3: Vec<f64>,
-    /// Media lost from the tray so far, cm³ (after each action).
+    /// Media in the catch tray so far, cm³ (after each action; the simulator's count).
     pub spilled_cm3: Vec<f64>,
     pub planning_s_per_action: f64,
     /// The tray after the last action (for pictures; not serialised).
@@ -316,19 +319,17 @@ fn run_one(
         scoopnet_world::SimRng::seed_from_u64(seed).next_u64(),
     )
     .height_map();
-    let start_volume = initial.volume_cm3();
     let emd = |state: &HeightMap| sinkhorn_emd_cm(state, goal, &sinkhorn).unwrap_or(f64::NAN);
     let in_goal = |state: &HeightMap| in_goal_error_mm(state, goal).unwrap_or(f64::NAN);
     let mut in_goal_mm = vec![in_goal(&initial)];
     let mut emd_cm = vec![(0, emd(&initial))];
-    let (mut moved_cm3, mut spilled_cm3) = (Vec::new(), Vec::new());
+    let mut moved_cm3 = Vec::new();
     let mut previous = initial;
     let mut last = None;
     let mut moved = 0.0;
     let report = run_with(config, &request, &loaded, |step, state, _| {
         moved += volume_moved_cm3(&previous, state);
         moved_cm3.push(moved);
-        spilled_cm3.push((start_volume - state.volume_cm3()).max(0.0));
         in_goal_mm.push(in_goal(state));
         let n = step + 1;
         if n % spec.emd_every.max(1) == 0 || n == spec.actions {
@@ -343,11 +344,12 @@ fn run_one(
         model: model.name().to_string(),
         run,
         seed,
-        l1_mm: report.errors_mm,
+        error_mm: report.errors_mm,
+        l1_mm: report.tray_l1_mm,
         in_goal_mm,
         emd_cm,
         moved_cm3,
-        spilled_cm3,
+        spilled_cm3: report.spilled_cm3[1..].to_vec(),
         planning_s_per_action: report.mean_planning_s_per_action,
         final_state: last,
     })
@@ -384,7 +386,18 @@ mod tests {
         assert_eq!(order[0], ("heuristic", 0));
         assert_eq!(order[5], ("random", 1));
         for r in &runs {
-            assert_eq!(r.l1_mm.len(), 4);
+            assert_eq!(
+                (r.l1_mm.len(), r.error_mm.len(), r.spilled_cm3.len()),
+                (4, 4, 3)
+            );
+            for (k, (e, l1)) in r.error_mm.iter().zip(&r.l1_mm).enumerate() {
+                let spilled = if k == 0 { 0.0 } else { r.spilled_cm3[k - 1] };
+                // 3,072 cells of 1 cm²: 0.1 cm³ per mm each.
+                assert!(
+                    (e - l1 - spilled / 307.2).abs() < 1e-9,
+                    "{e} = {l1} + {spilled} / 307.2"
+                );
+            }
             assert_eq!(r.in_goal_mm.len(), 4);
             assert_eq!(r.moved_cm3.len(), 3);
             assert_eq!(r.emd_cm.iter().map(|e| e.0).collect::<Vec<_>>(), [0, 2, 3]);

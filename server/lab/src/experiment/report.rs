@@ -17,15 +17,19 @@ pub struct TaskSummary {
     pub task: String,
     pub model: String,
     pub runs: usize,
-    pub start_l1_mm: f64,
+    /// The error with spill (the tray's L1 plus the spilled volume spread over the tray's
+    /// cells, mm): at the start, and mean and standard deviation after the last action.
+    pub start_error_mm: f64,
+    pub final_error_mm: f64,
+    pub final_error_std_mm: f64,
+    /// The paper's plain tray L1 after the last action, mm.
     pub final_l1_mm: f64,
-    pub final_l1_std_mm: f64,
     pub final_in_goal_mm: f64,
     pub final_emd_cm: f64,
     pub moved_cm3: f64,
     pub spilled_cm3: f64,
-    /// Actions until the mean error first reached the heuristic's final mean error (`None`:
-    /// never within the run).
+    /// Actions until the mean error with spill first reached the heuristic's final mean
+    /// (`None`: never within the run).
     pub actions_to_heuristic_final: Option<usize>,
     /// The share of the oracle's error reduction this model achieved: (start − final) /
     /// (start − oracle's final). 1 is as good as the simulator itself.
@@ -66,7 +70,7 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
         };
         let final_mean = |model: &str| {
             let r = of(model);
-            (!r.is_empty()).then(|| mean(r.iter().map(|r| *r.l1_mm.last().expect("l1"))))
+            (!r.is_empty()).then(|| mean(r.iter().map(|r| *r.error_mm.last().expect("error"))))
         };
         let heuristic_final = final_mean("heuristic");
         let oracle_final = final_mean("oracle");
@@ -76,17 +80,21 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
             if r.is_empty() {
                 continue;
             }
-            let curve = mean_curve(&r, |r| &r.l1_mm);
-            let finals: Vec<f64> = r.iter().map(|r| *r.l1_mm.last().expect("l1")).collect();
+            let curve = mean_curve(&r, |r| &r.error_mm);
+            let finals: Vec<f64> = r
+                .iter()
+                .map(|r| *r.error_mm.last().expect("error"))
+                .collect();
             let start = curve.first().map_or(f64::NAN, |c| c.0);
-            let final_l1 = mean(finals.iter().copied());
+            let final_error = mean(finals.iter().copied());
             out.push(TaskSummary {
                 task: task.name.clone(),
                 model: name.to_string(),
                 runs: r.len(),
-                start_l1_mm: start,
-                final_l1_mm: final_l1,
-                final_l1_std_mm: std(&finals),
+                start_error_mm: start,
+                final_error_mm: final_error,
+                final_error_std_mm: std(&finals),
+                final_l1_mm: mean(r.iter().map(|r| *r.l1_mm.last().expect("l1"))),
                 final_in_goal_mm: mean(r.iter().map(|r| *r.in_goal_mm.last().expect("in goal"))),
                 final_emd_cm: mean(r.iter().filter_map(|r| r.emd_cm.last().map(|e| e.1))),
                 moved_cm3: mean(r.iter().map(|r| r.moved_cm3.last().copied().unwrap_or(0.0))),
@@ -98,7 +106,7 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
                     .and_then(|h| curve.iter().position(|c| c.0 <= h + 1e-9)),
                 fraction_of_oracle: oracle_final
                     .filter(|o| start - o > 1e-9)
-                    .map(|o| (start - final_l1) / (start - o)),
+                    .map(|o| (start - final_error) / (start - o)),
                 planning_s_per_action: mean(r.iter().map(|r| r.planning_s_per_action)),
             });
         }
@@ -138,7 +146,7 @@ fn task_chart(task: &Task, runs: &[TaskRun], panel: &str) -> Chart {
     Chart {
         title: format!("({panel}) {} task: error to the goal", task.name),
         x_label: "scoop & dump actions".into(),
-        y_label: "L1 error to goal (mm)".into(),
+        y_label: "error with spill to goal (mm)".into(),
         series: task
             .models
             .iter()
@@ -151,7 +159,7 @@ fn task_chart(task: &Task, runs: &[TaskRun], panel: &str) -> Chart {
                     name: m.name().to_string(),
                     colour: model_colour(m.name()),
                     dashed: matches!(m.name(), "oracle" | "random"),
-                    points: mean_curve(&r, |r| &r.l1_mm)
+                    points: mean_curve(&r, |r| &r.error_mm)
                         .into_iter()
                         .enumerate()
                         .map(|(k, (m, s))| (k as f64, m, s))
@@ -178,10 +186,11 @@ pub fn write_all(
         );
     }
     write(&out.join("multistep.csv"), &csv)?;
-    let mut csv =
-        String::from("task,model,run,actions,l1_mm,in_goal_mm,moved_cm3,spilled_cm3,emd_cm\n");
+    let mut csv = String::from(
+        "task,model,run,actions,error_mm,l1_mm,in_goal_mm,moved_cm3,spilled_cm3,emd_cm\n",
+    );
     for r in &results.runs {
-        for (k, l1) in r.l1_mm.iter().enumerate() {
+        for (k, (error, l1)) in r.error_mm.iter().zip(&r.l1_mm).enumerate() {
             let emd = r
                 .emd_cm
                 .iter()
@@ -191,7 +200,7 @@ pub fn write_all(
             let spilled = if k == 0 { 0.0 } else { r.spilled_cm3[k - 1] };
             let _ = writeln!(
                 csv,
-                "{},{},{},{k},{l1},{},{moved},{spilled},{emd}",
+                "{},{},{},{k},{error},{l1},{},{moved},{spilled},{emd}",
                 r.task, r.model, r.run, r.in_goal_mm[k]
             );
         }
@@ -255,7 +264,9 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         md,
         "{} runs × {} actions per model and task; CEM N = {}, K = {}, I = {}; seed {}. \
          Every run r of every model starts from the same simulated tray (3.75 kg levelled in one half). \
-         Errors are L1 (mean absolute height error over the tray, mm), the paper's metric.\n",
+         The error is the error with spill: the tray's L1 (mean absolute height error over the tray, mm, \
+         the paper's metric) plus the volume spilled into the catch tray spread over the tray's cells, so that \
+         beans poured over the rim count against a model, never for it. The plain tray L1 is listed beside it.\n",
         spec.runs,
         spec.actions,
         spec.cem.candidates,
@@ -313,8 +324,8 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
             "## ({panel}) The {} task\n\n![{}](fig5-{slug}.svg) ![goal](goal-{slug}.png)\n",
             task.name, task.name
         );
-        md.push_str("| model | final L1 (mm) | in-goal error (mm) | EMD (cm) | moved (cm³) | spilled (cm³) | actions to heuristic's final | share of oracle's gain | planning (s/action) |\n");
-        md.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        md.push_str("| model | final error with spill (mm) | plain tray L1 (mm) | in-goal error (mm) | EMD (cm) | moved (cm³) | spilled (cm³) | actions to heuristic's final | share of oracle's gain | planning (s/action) |\n");
+        md.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         let summaries: Vec<&TaskSummary> = results
             .summaries
             .iter()
@@ -323,10 +334,11 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         for s in &summaries {
             let _ = writeln!(
                 md,
-                "| {} | {:.2} ± {:.2} | {:.2} | {} | {:.0} | {:.0} | {} | {} | {:.3} |",
+                "| {} | {:.2} ± {:.2} | {:.2} | {:.2} | {} | {:.0} | {:.0} | {} | {} | {:.3} |",
                 s.model,
+                s.final_error_mm,
+                s.final_error_std_mm,
                 s.final_l1_mm,
-                s.final_l1_std_mm,
                 s.final_in_goal_mm,
                 fmt_opt(Some(s.final_emd_cm), 2),
                 s.moved_cm3,
@@ -344,20 +356,20 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
             let _ = writeln!(
                 md,
                 "Start {:.2} mm. The heuristic ends at {:.2} mm, the oracle (the simulator as the model) at {:.2} mm.",
-                h.start_l1_mm, h.final_l1_mm, o.final_l1_mm
+                h.start_error_mm, h.final_error_mm, o.final_error_mm
             );
             let mut ranked: Vec<&&TaskSummary> = summaries.iter().collect();
-            ranked.sort_by(|a, b| a.final_l1_mm.total_cmp(&b.final_l1_mm));
+            ranked.sort_by(|a, b| a.final_error_mm.total_cmp(&b.final_error_mm));
             let order: Vec<String> = ranked
                 .iter()
-                .map(|s| format!("{} {:.2}", s.model, s.final_l1_mm))
+                .map(|s| format!("{} {:.2}", s.model, s.final_error_mm))
                 .collect();
             let _ = writeln!(md, "Final error, best first: {}.", order.join(", "));
             for s in &summaries {
                 if matches!(s.model.as_str(), "oracle" | "heuristic") {
                     continue;
                 }
-                let verdict = if s.final_l1_mm < h.final_l1_mm {
+                let verdict = if s.final_error_mm < h.final_error_mm {
                     "beats"
                 } else {
                     "does not beat"
@@ -366,8 +378,8 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
                     md,
                     "- {} {verdict} the heuristic ({:+.2} mm) and is {:.2} mm from the oracle{}.",
                     s.model,
-                    s.final_l1_mm - h.final_l1_mm,
-                    s.final_l1_mm - o.final_l1_mm,
+                    s.final_error_mm - h.final_error_mm,
+                    s.final_error_mm - o.final_error_mm,
                     s.actions_to_heuristic_final
                         .map_or(String::new(), |a| format!(
                             "; it reached the heuristic's final error after {a} actions"

@@ -42,7 +42,7 @@ fn the_shipped_weights_load_by_default_and_say_where_they_came_from() {
         .iter()
         .find(|s| s["task"] == "pile" && s["model"] == "scoop-dump")
         .expect("the pile task's scoop & dump-net result");
-    assert!(pile["final_l1_mm"].as_f64().unwrap() > 0.0);
+    assert!(pile["final_error_mm"].as_f64().unwrap() > 0.0);
 }
 
 /// Run 0 of the pile task as `scoopnet eval` runs it (seed 1, default CEM, 100 actions).

@@ -67,12 +67,23 @@ pub fn training_device() -> (Device, &'static str) {
     (cpu_device(), "cpu (flex)")
 }
 
-/// The first GPU Vulkan offers, if one works: wgpu panics when it finds no adapter, so the
-/// probe runs one small op and catches that.
+/// The first GPU Vulkan offers, if one works. Without a Vulkan driver installed (no ICD
+/// manifest) there is none to try; otherwise the probe runs one small op on each kind of
+/// GPU, catching the panic wgpu raises when it finds no adapter.
 #[cfg(feature = "gpu")]
 fn vulkan_device() -> Option<Device> {
-    use burn::tensor::DeviceKind;
+    use burn::tensor::{DeviceKind, Tensor};
     static FOUND: std::sync::OnceLock<Option<Device>> = std::sync::OnceLock::new();
+    let drivers = [
+        "/usr/share/vulkan/icd.d",
+        "/etc/vulkan/icd.d",
+        "/usr/local/share/vulkan/icd.d",
+    ]
+    .iter()
+    .any(|dir| std::fs::read_dir(dir).is_ok_and(|mut files| files.next().is_some()));
+    if !drivers {
+        return None;
+    }
     FOUND
         .get_or_init(|| {
             [DeviceKind::DiscreteGpu(0), DeviceKind::IntegratedGpu(0)]

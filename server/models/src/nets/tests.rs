@@ -113,7 +113,7 @@ fn a_saved_checkpoint_loads_and_predicts_identically() {
     let d = device();
     let config = SimConfig::default();
     let state = Simulator::new(config.clone(), 1).height_map();
-    let bounds = ActionBounds::for_tray(&config.tray);
+    let bounds = ActionBounds::for_config(&config);
     let mut rng = SimRng::seed_from_u64(5);
     let actions: Vec<ScoopDump> = (0..5).map(|_| bounds.sample(&mut rng)).collect();
 
@@ -538,4 +538,18 @@ fn fused_value_net_scores_what_burn_scores() {
             "spread {spread}, gap {gap}"
         );
     }
+}
+
+/// `training_device` hands out a device that works, whatever this build and machine have
+/// (a GPU build on a machine without one falls back to the CPU instead of panicking).
+#[test]
+fn the_training_device_works_on_whatever_this_machine_has() {
+    let (device, name) = training_device();
+    assert!(
+        ["cpu (flex)", "cuda:0", "vulkan (wgpu)"].contains(&name),
+        "{name}"
+    );
+    let x: Tensor<1> = Tensor::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0], [3]), &device);
+    assert_eq!((x * 2.0).sum().into_scalar::<f32>(), 12.0);
+    println!("training device: {name}");
 }

@@ -34,7 +34,11 @@ pub struct PlanArgs {
     /// CEM: iterations (I).
     #[arg(long, default_value_t = CemConfig::default().iterations)]
     iterations: usize,
-    /// Print one JSON object (errors_mm, planning times) instead of a table.
+    /// Print one JSON object instead of a table: per action (and before the first) the
+    /// error with spill (`errors_mm`: the tray's L1 to the goal plus the spilled volume
+    /// spread over the tray's cells, mm), the plain tray L1 (`tray_l1_mm`), the cumulative
+    /// spill (`spilled_cm3`); the planning times; and the goal used and the final true state
+    /// as grids (`goal`, `final_state`: width, height, cell_cm, heights_mm).
     #[arg(long)]
     json: bool,
 }
@@ -63,15 +67,19 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         seed: args.sim.seed,
     };
     let report = plan::run(&config, &request, |_, _, error| {
-        bar.set_message(format!("error {error:.2} mm"));
+        bar.set_message(format!("error with spill {error:.2} mm"));
         bar.inc(1);
     })?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
+        println!("actions | error with spill (mm) | tray L1 (mm) | spilled (cm³)");
         for (step, error) in report.errors_mm.iter().enumerate() {
-            println!("after {step:>3} actions: {error:7.3} mm");
+            println!(
+                "{step:>7} | {error:21.3} | {:12.3} | {:13.1}",
+                report.tray_l1_mm[step], report.spilled_cm3[step]
+            );
         }
         println!(
             "planning: {:.3} s per action",

@@ -56,7 +56,7 @@ pub fn run(command: SimCommand) -> anyhow::Result<()> {
             let config = sim.load()?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let mut simulator = Simulator::new(config.clone(), sim.seed);
-            let bounds = ActionBounds::for_tray(&config.tray);
+            let bounds = ActionBounds::for_config(&config);
             let mut rng = SimRng::seed_from_u64(sim.seed ^ 0x5eed);
             let max_mm = (config.tray.divider_height_cm * 10.0) as f32;
             for step in 0..=actions {

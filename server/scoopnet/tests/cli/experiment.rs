@@ -85,7 +85,7 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
         "the G task leaves out the value-net, as the paper does"
     );
     for s in summaries {
-        let final_l1 = s["final_l1_mm"].as_f64().unwrap();
+        let final_l1 = s["final_error_mm"].as_f64().unwrap();
         assert!(final_l1.is_finite() && final_l1 > 0.0, "{s}");
         assert!(s["final_emd_cm"].as_f64().unwrap() > 0.0, "{s}");
     }
@@ -94,7 +94,7 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
         .iter()
         .find(|s| s["task"] == "pile" && s["model"] == "oracle")
         .unwrap();
-    assert!(oracle["final_l1_mm"].as_f64() < oracle["start_l1_mm"].as_f64());
+    assert!(oracle["final_error_mm"].as_f64() < oracle["start_error_mm"].as_f64());
     let multistep = results["multistep"].as_array().unwrap();
     for model in ["no-change", "heuristic", "single", "scoop-dump", "oracle"] {
         assert!(
