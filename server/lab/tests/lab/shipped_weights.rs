@@ -42,15 +42,19 @@ fn the_shipped_weights_load_by_default_and_say_where_they_came_from() {
         .iter()
         .find(|s| s["task"] == "pile" && s["model"] == "scoop-dump")
         .expect("the pile task's scoop & dump-net result");
-    assert!(pile["final_error_mm"].as_f64().unwrap() > 0.0);
+    // Written when the weights shipped, before the error with spill: the plain tray L1.
+    assert!(pile["final_l1_mm"].as_f64().unwrap() > 0.0);
 }
 
-/// Run 0 of the pile task as `scoopnet eval` runs it (seed 1, default CEM, 100 actions).
+/// Run 0 of the pile task as `scoopnet eval` runs it (seed 1, default CEM, 100 actions): the
+/// shipped scoop & dump-net plans, and its error with spill falls from the start. (On the
+/// error with spill the heuristic still ends lower, 12.60 against 13.27 mm: the shipped
+/// weights' earlier win on the plain L1 was bought with spilled beans; issue 17.)
 #[test]
-fn the_shipped_scoop_dump_net_ends_the_seeded_pile_run_below_the_heuristic() {
+fn the_shipped_scoop_dump_net_makes_progress_on_the_seeded_pile_run() {
     let config = SimConfig::default();
     let goal = default_pile(&config);
-    let final_error = |model| {
+    let errors = |model| {
         let request = PlanRequest {
             model,
             weights: None,
@@ -60,16 +64,16 @@ fn the_shipped_scoop_dump_net_ends_the_seeded_pile_run_below_the_heuristic() {
             actions: 100,
             seed: 1,
         };
-        *run(&config, &request, |_, _, _| {})
-            .unwrap()
-            .errors_mm
-            .last()
-            .unwrap()
+        run(&config, &request, |_, _, _| {}).unwrap().errors_mm
     };
-    let heuristic = final_error(ModelChoice::Heuristic);
-    let scoop_dump = final_error(ModelChoice::ScoopDump);
+    let heuristic = *errors(ModelChoice::Heuristic).last().unwrap();
+    let scoop_dump = errors(ModelChoice::ScoopDump);
+    let (start, end) = (scoop_dump[0], *scoop_dump.last().unwrap());
+    println!(
+        "error with spill: start {start:.2} mm, scoop & dump-net {end:.2}, heuristic {heuristic:.2}"
+    );
     assert!(
-        scoop_dump < heuristic,
-        "scoop & dump-net {scoop_dump:.2} mm, heuristic {heuristic:.2} mm"
+        end < start - 1.0,
+        "scoop & dump-net {start:.2} → {end:.2} mm (heuristic {heuristic:.2} mm)"
     );
 }
