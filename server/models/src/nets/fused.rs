@@ -600,26 +600,39 @@ impl FusedNet {
             .map(|state| self.context(state, h, w))
             .collect();
         let hidden = self.first().hidden();
-        // A few candidates per task: enough to spread over the threads, few enough that a
-        // task's scratch maps are reused.
-        let per_task = n.div_ceil(4 * rayon::current_num_threads()).clamp(1, 16);
-        let tasks: Vec<usize> = (0..n).step_by(per_task).collect();
-        tasks
-            .par_iter()
-            .flat_map_iter(|&from| {
-                let mut scratch = Scratch::new(h, w, hidden);
-                (from..(from + per_task).min(n))
-                    .map(|k| {
-                        let state = draw(k, &mut scratch.planar);
-                        let planar = std::mem::take(&mut scratch.planar);
-                        let out = self.run(&contexts[state], &planar, &mut scratch);
-                        scratch.planar = planar;
-                        out
-                    })
-                    .collect::<Vec<_>>()
-            })
-            .collect()
+        in_parallel(
+            n,
+            || Scratch::new(h, w, hidden),
+            |k, scratch| {
+                let state = draw(k, &mut scratch.planar);
+                let planar = std::mem::take(&mut scratch.planar);
+                let out = self.run(&contexts[state], &planar, scratch);
+                scratch.planar = planar;
+                out
+            },
+        )
     }
+}
+
+/// `run(k, scratch)` for every candidate `k` in `0..n`, on rayon, in order. A few candidates
+/// per task: enough to spread over the threads, few enough that a task's scratch (made by
+/// `scratch`) is reused.
+fn in_parallel<S, T: Send>(
+    n: usize,
+    scratch: impl Fn() -> S + Sync,
+    run: impl Fn(usize, &mut S) -> T + Sync,
+) -> Vec<T> {
+    let per_task = n.div_ceil(4 * rayon::current_num_threads()).clamp(1, 16);
+    let tasks: Vec<usize> = (0..n).step_by(per_task).collect();
+    tasks
+        .par_iter()
+        .flat_map_iter(|&from| {
+            let mut s = scratch();
+            (from..(from + per_task).min(n))
+                .map(|k| run(k, &mut s))
+                .collect::<Vec<_>>()
+        })
+        .collect()
 }
 
 /// `out(y, x) = mean of input's 4 × 4 block (y, x)` (stride 4, the remainder dropped: burn's
@@ -728,58 +741,52 @@ impl FusedValue {
         self.join_goal
             .forward(&g, Some(&partial_s), false, &mut partial);
 
-        let per_task = n.div_ceil(4 * rayon::current_num_threads()).clamp(1, 16);
-        let tasks: Vec<usize> = (0..n).step_by(per_task).collect();
-        tasks
-            .par_iter()
-            .flat_map_iter(|&from| {
-                let mut s = Scratch::new(h, w, hidden);
-                let mut a = Map::new(h, w, self.conv_a.stride_out);
-                let mut pooled_a = Map::new(h / 4, w / 4, self.conv_a.stride_out);
-                let mut b = Map::new(h / 4, w / 4, self.conv_b.stride_out);
-                let mut pooled_b = Map::new(h / 16, w / 16, self.conv_b.stride_out);
-                (from..(from + per_task).min(n))
-                    .map(|k| {
-                        draw(k, &mut s.planar);
-                        s.action.fill_planar(&s.planar, ACTION_CHANNELS);
-                        let Scratch {
-                            action,
-                            ping,
-                            joined,
-                            ..
-                        } = &mut s;
-                        match chain(&self.action_branch, action, ping) {
-                            Some(k) => {
-                                self.join_action
-                                    .forward(&ping[k], Some(&partial), true, joined)
-                            }
-                            None => self
-                                .join_action
-                                .forward(action, Some(&partial), true, joined),
-                        }
-                        let features = match chain(&self.trunk, joined, ping) {
-                            Some(k) => &ping[k],
-                            None => &*joined,
-                        };
-                        self.conv_a.forward(features, None, true, &mut a);
-                        avg_pool4(&a, &mut pooled_a);
-                        self.conv_b.forward(&pooled_a, None, true, &mut b);
-                        avg_pool4(&b, &mut pooled_b);
-                        // Flattened as burn flattens `[16, H/16, W/16]`: channel-major.
-                        let (ph, pw) = (pooled_b.h, pooled_b.w);
-                        let mut sum = self.fc_bias;
-                        for c in 0..16 {
-                            for y in 0..ph {
-                                for x in 0..pw {
-                                    sum += self.fc[(c * ph + y) * pw + x]
-                                        * pooled_b.data[pooled_b.at(y, x) + c];
-                                }
-                            }
-                        }
-                        sum
-                    })
-                    .collect::<Vec<_>>()
-            })
-            .collect()
+        let scratch = || {
+            (
+                Scratch::new(h, w, hidden),
+                Map::new(h, w, self.conv_a.stride_out),
+                Map::new(h / 4, w / 4, self.conv_a.stride_out),
+                Map::new(h / 4, w / 4, self.conv_b.stride_out),
+                Map::new(h / 16, w / 16, self.conv_b.stride_out),
+            )
+        };
+        in_parallel(n, scratch, |k, (s, a, pooled_a, b, pooled_b)| {
+            draw(k, &mut s.planar);
+            s.action.fill_planar(&s.planar, ACTION_CHANNELS);
+            let Scratch {
+                action,
+                ping,
+                joined,
+                ..
+            } = s;
+            match chain(&self.action_branch, action, ping) {
+                Some(k) => self
+                    .join_action
+                    .forward(&ping[k], Some(&partial), true, joined),
+                None => self
+                    .join_action
+                    .forward(action, Some(&partial), true, joined),
+            }
+            let features = match chain(&self.trunk, joined, ping) {
+                Some(k) => &ping[k],
+                None => &*joined,
+            };
+            self.conv_a.forward(features, None, true, a);
+            avg_pool4(a, pooled_a);
+            self.conv_b.forward(pooled_a, None, true, b);
+            avg_pool4(b, pooled_b);
+            // Flattened as burn flattens `[16, H/16, W/16]`: channel-major.
+            let (ph, pw) = (pooled_b.h, pooled_b.w);
+            let mut sum = self.fc_bias;
+            for c in 0..16 {
+                for y in 0..ph {
+                    for x in 0..pw {
+                        sum +=
+                            self.fc[(c * ph + y) * pw + x] * pooled_b.data[pooled_b.at(y, x) + c];
+                    }
+                }
+            }
+            sum
+        })
     }
 }
