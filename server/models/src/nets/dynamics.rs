@@ -216,11 +216,7 @@ impl NetDynamics {
         };
         let (w, h, c) = (first.width(), first.height(), first.cell_cm());
         let states: Vec<&[f32]> = coarse.iter().map(HeightMap::heights_mm).collect();
-        let samples: Vec<(usize, ScoopDump)> = requests
-            .iter()
-            .enumerate()
-            .flat_map(|(r, (_, actions))| actions.iter().map(move |a| (r, *a)))
-            .collect();
+        let samples = tagged(requests);
         let map = |r: usize, values: Vec<f32>| -> HeightMap {
             let coarse_map =
                 HeightMap::from_vec(w, h, c, values.into_iter().map(|v| v.max(0.0)).collect())
@@ -244,6 +240,15 @@ impl NetDynamics {
         }
         out
     }
+}
+
+/// Every candidate of `requests`, tagged with its request's index.
+fn tagged(requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<(usize, ScoopDump)> {
+    requests
+        .iter()
+        .enumerate()
+        .flat_map(|(r, (_, actions))| actions.iter().map(move |a| (r, *a)))
+        .collect()
 }
 
 /// A height-map as a `[1, 1, H, W]` tensor.
@@ -354,12 +359,7 @@ impl Dynamics for NetDynamics {
             return Vec::new();
         };
         let (w, h, c) = (first.width(), first.height(), first.cell_cm());
-        // Every candidate, tagged with its request.
-        let samples: Vec<(usize, ScoopDump)> = requests
-            .iter()
-            .enumerate()
-            .flat_map(|(r, (_, actions))| actions.iter().map(move |a| (r, *a)))
-            .collect();
+        let samples = tagged(requests);
         let refine = |r: usize, map: HeightMap| -> HeightMap {
             if self.pool == 1 {
                 map
