@@ -10,7 +10,7 @@ use crate::draw::{ErrorChart, draw_grid};
 use crate::live::LiveLink;
 use crate::pages::ReplayViewer;
 use crate::pages::runs::{RunsPanel, models_resource};
-use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, mm};
+use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, ERROR_WITH_SPILL, mm};
 use crate::wire::{
     Action, ActionInfo, CellState, CemSettings, ExecuteRequest, GridKind, GridValues,
     PreviewRequest, PreviewResponse, RecordingInfo, RecordingsInfo,
@@ -63,7 +63,7 @@ fn CellView(cell: u8) -> impl IntoView {
                 <StateBadge state />
                 <span class="muted">{move || info.get().map(|i| i.source).unwrap_or_default()}</span>
                 <span class="muted">{move || info.get().and_then(|i| i.recording).map(|r| format!("recording {r}")).unwrap_or_default()}</span>
-                <strong class="error-mm">{move || mm(info.get().and_then(|i| i.error_mm))}</strong>
+                <strong class="error-mm" title=ERROR_WITH_SPILL>{move || mm(info.get().and_then(|i| i.error_mm))}</strong>
                 <Show when=move || link.is_operator() && matches!(state.get(), Some(CellState::Error { .. }))>
                     <button class="danger" on:click=restart>"Restart cell"</button>
                 </Show>

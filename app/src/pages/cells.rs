@@ -4,7 +4,7 @@ use leptos::prelude::*;
 
 use crate::draw::Sparkline;
 use crate::live::LiveLink;
-use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, goal_grid, mm};
+use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, goal_grid, ERROR_WITH_SPILL, mm};
 use crate::wire::ConnectionState;
 
 #[component]
@@ -86,7 +86,7 @@ fn CellTile(cell: u8) -> AnyView {
                 </div>
                 <div class="tile-error">
                     <span class="muted">"error"</span>
-                    <strong class="error-mm" data-testid="error-mm">{move || mm(info.get().and_then(|i| i.error_mm))}</strong>
+                    <strong class="error-mm" title=ERROR_WITH_SPILL data-testid="error-mm">{move || mm(info.get().and_then(|i| i.error_mm))}</strong>
                     <Sparkline values=errors />
                 </div>
             </div>

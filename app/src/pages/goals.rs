@@ -8,7 +8,7 @@ use crate::colormap::{Scale, stable_max_mm};
 use crate::draw::{Legend, draw_grid};
 use crate::goal_edit::Brush;
 use crate::live::LiveLink;
-use crate::wire::{GlyphGoal, GoalRequest, Grid, SavedGoal, TrayInfo};
+use crate::wire::{GlyphGoal, GoalRequest, Grid, Remainder, SavedGoal, SetGoal, TrayInfo};
 
 /// The designer's tools.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -78,6 +78,7 @@ pub fn GoalsPage() -> impl IntoView {
     });
     let tool = RwSignal::new(Tool::Pile);
     let volume = RwSignal::new(1000.0f64);
+    let remainder = RwSignal::new(Remainder::default());
     let radius = RwSignal::new(3.0f64);
     let strength = RwSignal::new(2.0f32);
     let text = RwSignal::new("G".to_owned());
@@ -274,6 +275,7 @@ pub fn GoalsPage() -> impl IntoView {
             (g / m * 100.0).min(200.0)
         }
     };
+    let rest = move || (media.get() - goal_volume.get()).max(0.0);
     let save = move |_| {
         let (Some(grid), label) = (goal.get_untracked(), name.get_untracked()) else {
             return;
@@ -306,7 +308,10 @@ pub fn GoalsPage() -> impl IntoView {
         leptos::task::spawn_local(async move {
             let mut done = Vec::new();
             for cell in cells {
-                let request = GoalRequest::Grid(grid.clone());
+                let request = SetGoal {
+                    goal: GoalRequest::Grid(grid.clone()),
+                    remainder: remainder.get_untracked(),
+                };
                 match crate::api::call_unit("PUT", &format!("/api/cells/{cell}/goal"), &request)
                     .await
                 {
@@ -374,6 +379,22 @@ pub fn GoalsPage() -> impl IntoView {
                         <meter id="volume-meter" min="0" max="200" low="80" high="120" optimum="100" value=meter></meter>
                         <p class="num" id="goal-volume-text">
                             {move || format!("goal {:.0} cm³ of {:.0} cm³ in the tray ({:.0} %)", goal_volume.get(), media.get(), meter())}
+                        </p>
+                        <label>"The rest of the media, when assigned"
+                            <select id="goal-remainder" on:change=move |ev| {
+                                let key = event_target_value(&ev);
+                                if let Some(r) = Remainder::ALL.into_iter().find(|r| r.key() == key) { remainder.set(r) }
+                            }>
+                                {Remainder::ALL.into_iter().map(|r| view! {
+                                    <option value=r.key() selected=move || remainder.get() == r>{r.label()}</option>
+                                }).collect_view()}
+                            </select>
+                        </label>
+                        <p class="muted num" id="goal-remainder-text">
+                            {move || match remainder.get() {
+                                Remainder::None => format!("{:.0} cm³ of media are not in the goal", rest()),
+                                r => format!("{:.0} cm³ {}", rest(), r.label()),
+                            }}
                         </p>
                     </div>
                     <div class="panel">

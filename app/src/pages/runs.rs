@@ -4,9 +4,9 @@ use leptos::prelude::*;
 
 use crate::draw::{ErrorChart, Sparkline};
 use crate::live::LiveLink;
-use crate::pages::widgets::mm;
+use crate::pages::widgets::{ERROR_WITH_SPILL, mm};
 use crate::wire::{
-    CemSettings, GoalRequest, Grid, ModelsInfo, RunInfo, RunProposal, RunState, SavedGoal,
+    CemSettings, GoalRequest, Grid, ModelsInfo, Remainder, RunInfo, RunProposal, RunState, SavedGoal,
 };
 
 /// The loaded models (for the pickers), fetched once per page.
@@ -169,7 +169,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
             <thead>
                 <tr>
                     <th>"run"</th><th>"cell"</th><th>"model"</th><th>"goal"</th><th>"state"</th><th>"actions"</th>
-                    <th>"start"</th><th>"final L1"</th><th>"in-goal"</th><th>"approved by"</th><th>"error"</th>
+                    <th title=ERROR_WITH_SPILL>"start"</th><th title=ERROR_WITH_SPILL>"final"</th><th title="the paper's plain tray L1 to the goal">"L1 (paper)"</th><th>"in-goal"</th><th>"approved by"</th><th>"error"</th>
                 </tr>
             </thead>
             <tbody>
@@ -186,6 +186,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
                         <td title=run.message.clone().unwrap_or_default()>{state_label(run.state)}</td>
                         <td class="num">{format!("{}/{}", run.done, run.actions)}</td>
                         <td class="num">{mm(run.start_error_mm)}</td>
+                        <td class="num">{mm(run.final_metrics.as_ref().and_then(|m| m.error_mm))}</td>
                         <td class="num">{mm(run.final_metrics.as_ref().map(|m| m.l1_mm))}</td>
                         <td class="num">{mm(run.final_metrics.as_ref().and_then(|m| m.in_goal_mm))}</td>
                         <td>{run.approved_by.clone().unwrap_or_default()}</td>
@@ -247,6 +248,7 @@ fn ProposeForm(
             },
             seed: 1,
             goal: None,
+            remainder: Remainder::default(),
         };
         error.set(None);
         leptos::task::spawn_local(async move {

@@ -20,6 +20,9 @@ pub enum MapMode {
     Difference,
 }
 
+/// What every error on these pages is (a tooltip beside each).
+pub const ERROR_WITH_SPILL: &str = "error with spill: the tray's mean |height − goal| plus the media that left the tray, spread over the tray (mm)";
+
 /// Millimetres with two decimals, or a dash.
 pub fn mm(value: Option<f64>) -> String {
     value

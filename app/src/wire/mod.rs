@@ -187,6 +187,8 @@ pub struct ActionInfo {
     pub index: u64,
     pub action: Action,
     pub model: String,
+    /// The error with spill before and after, mm: the tray's L1 to the goal plus the media
+    /// the cell no longer sees, spread over the tray.
     pub error_before_mm: Option<f64>,
     pub error_after_mm: Option<f64>,
     pub predicted_error_mm: Option<f64>,
@@ -204,7 +206,7 @@ pub struct CellInfo {
     pub status: CellState,
     /// Bumped on every new goal (its grid follows as a binary goal frame).
     pub goal_seq: u64,
-    /// L1 of the live height-map to the goal, mm.
+    /// The error with spill of the live height-map to the goal, mm.
     pub error_mm: Option<f64>,
     pub actions: u64,
     pub last_action: Option<ActionInfo>,
@@ -283,9 +285,9 @@ pub struct RunInfo {
     pub started_unix_ms: Option<u64>,
     pub ended_unix_ms: Option<u64>,
     pub done: u32,
-    /// L1 to the goal before the first action, mm.
+    /// The error with spill before the first action, mm.
     pub start_error_mm: Option<f64>,
-    /// L1 to the goal after each action, mm.
+    /// The error with spill after each action, mm.
     pub errors_mm: Vec<f64>,
     /// Why it stopped, for aborted and failed runs.
     pub message: Option<String>,
@@ -295,6 +297,9 @@ pub struct RunInfo {
 /// How a finished (or aborted) run left the tray.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinalMetrics {
+    /// The error with spill, mm (none for runs saved before it was recorded).
+    pub error_mm: Option<f64>,
+    /// The paper's plain tray L1, mm.
     pub l1_mm: f64,
     /// Mean height error where the goal has media, mm.
     pub in_goal_mm: Option<f64>,
@@ -311,13 +316,59 @@ pub struct Grid {
     pub heights_mm: Vec<f32>,
 }
 
-/// A new goal for a cell: a grid, a Gaussian pile or a glyph (`"kind"` says which).
+/// Where the media a goal's shape does not hold goes when the goal is set on a cell (the
+/// `remainder` key beside a goal request), so that every cell goal holds the tray's media.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Remainder {
+    /// Levelled over the half the media starts in.
+    #[default]
+    SourceHalf,
+    /// Levelled over both halves.
+    WholeTray,
+    /// The shape alone, as in the paper (its error cannot reach 0).
+    None,
+}
+
+/// A new goal for a cell: a grid, a Gaussian pile or a glyph (`"kind"` says which). Bodies
+/// that set a cell's goal may add `"remainder"` ([`Remainder`], default `source_half`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum GoalRequest {
     Grid(Grid),
     Pile(PileGoal),
     Glyph(GlyphGoal),
+}
+
+/// The body that sets a cell's goal (`PUT /api/cells/N/goal`): a goal request and where the
+/// media its shape does not hold goes.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SetGoal {
+    #[serde(flatten)]
+    pub goal: GoalRequest,
+    pub remainder: Remainder,
+}
+
+impl Remainder {
+    pub const ALL: [Remainder; 3] = [Remainder::SourceHalf, Remainder::WholeTray, Remainder::None];
+
+    /// The wire name (`source_half`, ...).
+    pub fn key(self) -> &'static str {
+        match self {
+            Remainder::SourceHalf => "source_half",
+            Remainder::WholeTray => "whole_tray",
+            Remainder::None => "none",
+        }
+    }
+
+    /// In words, for the designer.
+    pub fn label(self) -> &'static str {
+        match self {
+            Remainder::SourceHalf => "levelled over the source half",
+            Remainder::WholeTray => "levelled over both halves",
+            Remainder::None => "left out (the paper's goal; its error cannot reach 0)",
+        }
+    }
 }
 
 /// A Gaussian pile of `volume_cm3` centred at (x, y), tray frame.
@@ -419,6 +470,9 @@ pub struct RunProposal {
     /// run goes toward whatever goal the cell has then.
     #[serde(default)]
     pub goal: Option<GoalRequest>,
+    /// Where the media `goal`'s shape does not hold goes.
+    #[serde(default)]
+    pub remainder: Remainder,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -80,6 +80,11 @@ impl RunState {
 /// How a finished (or aborted) run left the tray.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinalMetrics {
+    /// The error with spill of the state the run left, mm
+    /// ([`scoopnet_planner::metrics::cell_error_mm`]; none in runs saved before it existed).
+    #[serde(default)]
+    pub error_mm: Option<f64>,
+    /// The paper's plain tray L1, mm.
     pub l1_mm: f64,
     /// Mean height error where the goal has media, mm (none for an empty goal).
     pub in_goal_mm: Option<f64>,
@@ -338,7 +343,7 @@ impl RunBook {
         })
     }
 
-    /// One action of a running run is done; `error_mm` is the L1 to the goal after it.
+    /// One action of a running run is done; `error_mm` is the error with spill after it.
     pub fn progress(&self, id: u64, error_mm: f64) -> Result<RunRecord, RunError> {
         self.transition(id, &[RunState::Running], "record an action", |run| {
             run.done += 1;

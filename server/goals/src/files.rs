@@ -6,11 +6,15 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 use scoopnet_world::{HeightMap, SimConfig};
 
+use crate::remainder::{Remainder, complete_goal};
 use crate::shapes::{
-    GlyphSpec, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal, validate_goal,
+    GlyphSpec, GoalError, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal,
+    validate_goal,
 };
 
 /// Where a goal comes from (what `plan --goal/--glyph/--pile` and `eval` choose between).
+/// Each is a *shape*; [`GoalSource::resolve`] completes it with a [`Remainder`] rule so that
+/// the goal holds the tray's media.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub enum GoalSource {
     /// A goal file: `.png` (16-bit grey, mm) or `.json` (a [`GoalGrid`]).
@@ -26,9 +30,9 @@ pub enum GoalSource {
 }
 
 impl GoalSource {
-    /// The goal's short name (for reports and file names) and its height-map, checked
-    /// against the tray.
-    pub fn resolve(&self, config: &SimConfig) -> anyhow::Result<(String, HeightMap)> {
+    /// The goal's short name (for reports and file names) and its shape, checked against the
+    /// tray.
+    pub fn shape(&self, config: &SimConfig) -> anyhow::Result<(String, HeightMap)> {
         match self {
             GoalSource::File(path) => {
                 let name = path
@@ -53,14 +57,40 @@ impl GoalSource {
                 spec.validate(config).context("--pile")?;
                 Ok(("pile".into(), pile_goal(config, spec)))
             }
-            GoalSource::PaperPile => Ok(("pile".into(), paper_pile(config))),
+            GoalSource::PaperPile => Ok((
+                "pile".into(),
+                pile_goal(config, &PileSpec::paper_default(config)),
+            )),
         }
+    }
+
+    /// The goal's short name and the goal: its shape completed by `remainder`
+    /// ([`complete_goal`]).
+    pub fn resolve(
+        &self,
+        config: &SimConfig,
+        remainder: Remainder,
+    ) -> anyhow::Result<(String, HeightMap)> {
+        let (name, shape) = self.shape(config)?;
+        let goal = complete_goal(config, &shape, remainder)
+            .with_context(|| format!("goal {name:?} with {}", remainder.describe()))?;
+        Ok((name, goal))
     }
 }
 
-/// The paper's pile goal for this tray.
-pub fn paper_pile(config: &SimConfig) -> HeightMap {
-    pile_goal(config, &PileSpec::paper_default(config))
+/// The pile task's goal: the paper's Gaussian pile (1,000 cm³, σ = 6 cm) centred on the
+/// empty half, and the rest of the tray's media levelled over the source half.
+pub fn pile_task_goal(config: &SimConfig) -> HeightMap {
+    let pile = pile_goal(config, &PileSpec::paper_default(config));
+    complete_goal(config, &pile, Remainder::SourceHalf)
+        .expect("the paper's pile fits any valid tray with room for its media")
+}
+
+/// The letter-G task's goal: the paper's G in Libre Baskerville Bold, upright on the empty
+/// half (1,000 cm³), and the rest of the media levelled over the source half.
+pub fn g_task_goal(config: &SimConfig) -> Result<HeightMap, GoalError> {
+    let g = glyph_goal(config, &GlyphSpec::paper_g(config), LIBRE_BASKERVILLE_BOLD)?;
+    complete_goal(config, &g, Remainder::SourceHalf)
 }
 
 /// A goal file, by extension: `.png` or `.json`.
@@ -186,7 +216,7 @@ mod tests {
         let config = SimConfig::default();
         let dir = std::env::temp_dir().join(format!("scoopnet-goals-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let (_, pile) = GoalSource::PaperPile.resolve(&config).unwrap();
+        let pile = pile_task_goal(&config);
         let png = dir.join("pile.png");
         save_height_map_mm(&pile, &png).unwrap();
         let loaded = load_goal_file(&png, &config).unwrap();
@@ -230,12 +260,21 @@ mod tests {
             text: "G".into(),
             font: None,
         };
-        let (name, g) = args.resolve(&config).unwrap();
+        let (name, g) = args.shape(&config).unwrap();
         assert_eq!(name, "glyph-G");
         assert!((g.volume_cm3() - 1000.0).abs() < 1.0);
+        let (_, completed) = args.resolve(&config, Remainder::SourceHalf).unwrap();
+        let media = config.media.initial_volume_cm3();
+        assert!((completed.volume_cm3() - media).abs() < 1.0);
+        assert!((completed.volume_cm3() - g_task_goal(&config).unwrap().volume_cm3()).abs() < 1e-3);
         let args = GoalSource::Pile("20,10,4,300".parse().unwrap());
-        let (_, p) = args.resolve(&config).unwrap();
+        let (_, p) = args.resolve(&config, Remainder::None).unwrap();
         assert!((p.volume_cm3() - 300.0).abs() < 0.5);
         assert!(p.get(20, 10) > p.get(28, 10));
+        // A pile on the source half sits on the levelled remainder.
+        let (_, on_source) = args.resolve(&config, Remainder::SourceHalf).unwrap();
+        assert!((on_source.volume_cm3() - media).abs() < 1.0);
+        assert!(on_source.get(20, 10) > on_source.get(28, 10));
+        assert!(on_source.get(28, 40) > 20.0);
     }
 }

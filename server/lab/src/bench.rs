@@ -13,7 +13,7 @@ use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
 use crate::sim_report::noise_floor;
-use scoopnet_goals::paper_pile as default_pile;
+use scoopnet_goals::pile_task_goal as default_pile;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {

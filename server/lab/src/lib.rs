@@ -14,10 +14,11 @@
 //!     model: ModelChoice::Heuristic,
 //!     weights: None,
 //!     goal_name: "pile".into(),
-//!     goal: scoopnet_goals::paper_pile(&config),
+//!     goal: scoopnet_goals::pile_task_goal(&config),
 //!     cem: CemConfig::default(),
 //!     actions: 10,
 //!     seed: 1,
+//!     perceived: true,
 //! };
 //! let report = run(&config, &request, |_, _, _| {}).unwrap();
 //! assert_eq!(report.errors_mm.len(), 11);

@@ -3,13 +3,15 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
+use scoopnet_cells::SessionOptions;
+use scoopnet_perception::Perceiver;
 use scoopnet_planner::metrics::error_with_spill_mm;
 use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice};
-use scoopnet_world::{ActionBounds, HeightMap, SimConfig, SimRng, Simulator};
+use scoopnet_world::{ActionBounds, Cell as _, HeightMap, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
 /// What `plan --json` prints. Every series has one entry before the first action, then one
-/// after each action, all from the simulator's true state.
+/// after each action, all from the simulator's true state (whatever the planner saw).
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanReport {
     pub model: ModelChoice,
@@ -42,6 +44,11 @@ pub struct PlanRequest {
     pub cem: CemConfig,
     pub actions: usize,
     pub seed: u64,
+    /// What the planner plans from: `true` (the default of `plan` and the evaluation) the
+    /// height-map a cell perceives (its depth camera's frames fused by perception, as a
+    /// cell's state estimate is); `false` the simulator's true height-map. The metrics always
+    /// use the true state.
+    pub perceived: bool,
 }
 
 /// Runs the planned actions on a fresh simulated cell. `on_action(step, state, error_mm)` is
@@ -73,6 +80,7 @@ pub fn run_with(
         cem,
         actions,
         seed,
+        perceived,
     } = request;
     let (model, actions, seed) = (*model, *actions, *seed);
     cem.validate()?;
@@ -91,9 +99,17 @@ pub fn run_with(
     let (error, l1, spilled, _) = measure(&sim);
     let (mut errors_mm, mut tray_l1_mm, mut spilled_cm3) = (vec![error], vec![l1], vec![spilled]);
     let mut planning_s = Vec::with_capacity(actions);
+    let mut perceiver = Perceiver::new(&sim.calibration(), &config.tray);
+    let frames_per_estimate = SessionOptions::default().frames_per_estimate;
     for step in 0..actions {
+        let state = if *perceived {
+            let frames: Vec<_> = (0..frames_per_estimate).map(|_| sim.render()).collect();
+            perceiver.perceive(&frames)?.height_map
+        } else {
+            sim.height_map()
+        };
         let started = Instant::now();
-        let action = scorer_model.next_action(&sim.height_map(), goal, &bounds, cem, &mut rng)?;
+        let action = scorer_model.next_action(&state, goal, &bounds, cem, &mut rng)?;
         planning_s.push(started.elapsed().as_secs_f64());
         sim.step(&action)?;
         let (error, l1, spilled, state) = measure(&sim);
@@ -126,7 +142,7 @@ mod tests {
     #[test]
     fn the_oracle_ends_at_least_as_close_to_the_pile_as_the_heuristic() {
         let config = SimConfig::default();
-        let goal = scoopnet_goals::paper_pile(&config);
+        let goal = scoopnet_goals::pile_task_goal(&config);
         let cem = CemConfig {
             candidates: 64,
             elites: 8,
@@ -142,6 +158,7 @@ mod tests {
                 cem: cem.clone(),
                 actions: 6,
                 seed: 11,
+                perceived: true,
             };
             run(&config, &request, |_, _, _| {}).unwrap()
         };

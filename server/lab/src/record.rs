@@ -11,7 +11,7 @@ use scoopnet_recording::{CellMessage, Recorder, RecorderOptions, RecordingReader
 use scoopnet_world::{ActionBounds, CellId, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
-use scoopnet_goals::paper_pile as default_pile;
+use scoopnet_goals::pile_task_goal as default_pile;
 
 /// What `record sim` does.
 #[derive(Debug, Clone)]

@@ -14,7 +14,7 @@ use scoopnet_planner::{CemConfig, Scorer, plan};
 use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
-use scoopnet_goals::paper_pile as default_pile;
+use scoopnet_goals::pile_task_goal as default_pile;
 
 /// What the sweep covers.
 #[derive(Debug, Clone, Serialize)]

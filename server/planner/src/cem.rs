@@ -272,7 +272,7 @@ mod tests {
         let config = SimConfig::default();
         let bounds = ActionBounds::for_config(&config);
         let state = Simulator::new(config.clone(), 1).height_map();
-        let goal = scoopnet_goals::paper_pile(&config);
+        let goal = scoopnet_goals::pile_task_goal(&config);
         (config, bounds, state, goal)
     }
 
@@ -372,7 +372,7 @@ mod tests {
     fn on_the_oracle_cem_reduces_the_error_within_a_few_actions() {
         let config = SimConfig::default();
         let bounds = ActionBounds::for_config(&config);
-        let goal = scoopnet_goals::paper_pile(&config);
+        let goal = scoopnet_goals::pile_task_goal(&config);
         let mut sim = Simulator::new(config.clone(), 2);
         let oracle = Oracle::new(config.clone(), 3);
         let cem = CemConfig {

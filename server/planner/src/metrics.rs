@@ -5,6 +5,8 @@
 //!   the tray's cells ([`spill_mm`]). Beans that leave the tray are error, never progress: the
 //!   plain L1 can be lowered by pouring media over the rim when the goal holds less than the
 //!   tray (Σ|h − g| ≥ |Σh − Σg|), this one cannot.
+//!   A cell without a catch-tray scale estimates the spill from what it sees
+//!   ([`cell_error_mm`]).
 //! - [`in_goal_error_mm`]: mean |h − g| over the cells where the goal has media, so a goal
 //!   that covers a small part of the tray is not drowned out by the empty cells around it.
 //! - [`sinkhorn_emd_cm`]: a 2-D earth mover's distance with height as mass, both maps
@@ -35,6 +37,21 @@ pub fn spill_mm(tray: &HeightMap, spilled_cm3: f64) -> f64 {
 /// prediction carries the simulator's spill.
 pub fn predicted_spill_cm3(before: &HeightMap, after: &HeightMap) -> f64 {
     (before.volume_cm3() - after.volume_cm3()).max(0.0)
+}
+
+/// What a cell that sees only its tray can tell has left it: the media it was given
+/// (`media_cm3`, the configured initial media) minus the media it sees, cm³ (0 when it sees
+/// as much or more). A running cell has no catch-tray scale, so this is its spill estimate;
+/// perception's volume error goes into it (a few cm³ on a levelled tray).
+pub fn missing_media_cm3(state: &HeightMap, media_cm3: f64) -> f64 {
+    (media_cm3 - state.volume_cm3()).max(0.0)
+}
+
+/// The error with spill of what a cell sees ([`error_with_spill_mm`] with
+/// [`missing_media_cm3`] as the spill): the live error, run history and previews of the
+/// server.
+pub fn cell_error_mm(state: &HeightMap, goal: &HeightMap, media_cm3: f64) -> f64 {
+    error_with_spill_mm(state, goal, missing_media_cm3(state, media_cm3))
 }
 
 /// Goal cells count as "having media" above this height, mm.

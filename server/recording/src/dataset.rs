@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use scoopnet_world::{CellId, HeightMap, ScoopDump, SimRng};
+use scoopnet_world::{CellId, HeightMap, ScoopDump};
 
 use crate::RecordingError;
 use crate::messages::{CellMessage, Topic};
@@ -36,6 +36,34 @@ pub struct Episode {
     /// The first state estimate of the episode (for pre-training on the heuristic).
     pub initial: Option<HeightMap>,
     pub transitions: Vec<DatasetTransition>,
+}
+
+impl Episode {
+    /// What identifies an episode across datasets: its recording's file name and folder
+    /// name (collection writes `phase1/cellN-...mcap`), its cell and its episode number.
+    pub fn key(&self) -> String {
+        let name = |p: Option<&std::ffi::OsStr>| p.map_or(String::new(), |s| s.to_string_lossy().into_owned());
+        format!(
+            "{}/{}#{}.{}",
+            name(self.source.parent().and_then(Path::file_name)),
+            name(self.source.file_name()),
+            self.cell.0,
+            self.episode
+        )
+    }
+
+    /// A uniform draw in [0, 1) from `seed` and [`Episode::key`] (FNV-1a, then SplitMix64).
+    fn draw(&self, seed: u64) -> f64 {
+        let mut h = 0xcbf2_9ce4_8422_2325u64 ^ seed;
+        for byte in self.key().bytes() {
+            h = (h ^ u64::from(byte)).wrapping_mul(0x0100_0000_01b3);
+        }
+        let mut z = h.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+        (z >> 11) as f64 / (1u64 << 53) as f64
+    }
 }
 
 /// Every episode of a set of recordings, in file order.
@@ -156,29 +184,110 @@ impl Dataset {
         self.len() == 0
     }
 
-    /// Shuffles the episodes with `seed` and cuts them into test, validation and train sets
-    /// (at least one episode in each of test and validation when there are three or more).
+    /// Cuts the episodes into test, validation and train sets, each episode by itself: a hash
+    /// of `seed` and the episode's identity ([`Episode::key`]) places it, so an episode lands
+    /// in the same set whatever other episodes are in the dataset. That makes one split
+    /// shared by every phase: the test episodes of the final nets (trained on phases 1 and 2)
+    /// are test episodes of the phase-1 net too, never its training data.
+    ///
+    /// At least one episode goes to test when there are two or more, and one to validation
+    /// when there are three or more (the lowest draws). That agrees between a dataset of two
+    /// or more episodes and any superset: when the superset needs the test fallback, so does
+    /// the subset, and the lowest draw of the superset, if it is in the subset, is the
+    /// subset's lowest too.
     pub fn split(&self, validation_fraction: f64, test_fraction: f64, seed: u64) -> Split {
         let n = self.episodes.len();
-        let mut order: Vec<usize> = (0..n).collect();
-        let mut rng = SimRng::seed_from_u64(seed);
-        for i in (1..n).rev() {
-            order.swap(i, rng.below(i + 1));
-        }
-        let at_least = |fraction: f64| {
-            let k = (fraction * n as f64).round() as usize;
-            if n >= 3 && fraction > 0.0 {
-                k.max(1)
-            } else {
-                k
-            }
+        let draws: Vec<f64> = self.episodes.iter().map(|e| e.draw(seed)).collect();
+        let (test_fraction, validation_fraction) = (
+            test_fraction.clamp(0.0, 1.0),
+            validation_fraction.clamp(0.0, 1.0),
+        );
+        let mut split = Split {
+            train: Vec::new(),
+            validation: Vec::new(),
+            test: Vec::new(),
         };
-        let test = at_least(test_fraction).min(n);
-        let validation = at_least(validation_fraction).min(n - test);
-        Split {
-            test: order[..test].to_vec(),
-            validation: order[test..test + validation].to_vec(),
-            train: order[test + validation..].to_vec(),
+        for (k, &u) in draws.iter().enumerate() {
+            if u < test_fraction {
+                split.test.push(k);
+            } else if u < test_fraction + validation_fraction {
+                split.validation.push(k);
+            } else {
+                split.train.push(k);
+            }
         }
+        let lowest = |from: &[usize]| {
+            from.iter()
+                .copied()
+                .min_by(|&a, &b| draws[a].total_cmp(&draws[b]))
+        };
+        if n >= 2 && test_fraction > 0.0 && split.test.is_empty() {
+            // The lowest draw of all is in validation or train.
+            let k = lowest(&(0..n).collect::<Vec<_>>()).expect("n >= 2");
+            split.validation.retain(|&e| e != k);
+            split.train.retain(|&e| e != k);
+            split.test.push(k);
+        }
+        if n >= 3
+            && validation_fraction > 0.0
+            && split.validation.is_empty()
+            && split.train.len() >= 2
+            && let Some(k) = lowest(&split.train)
+        {
+            split.train.retain(|&e| e != k);
+            split.validation.push(k);
+        }
+        split
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episodes(folder: &str, cells: u8, per_cell: u32) -> Vec<Episode> {
+        (1..=cells)
+            .flat_map(|cell| {
+                (0..per_cell).map(move |episode| Episode {
+                    source: PathBuf::from(format!("/data/{folder}/cell{cell}-group{}.mcap", episode / 2)),
+                    cell: CellId(cell),
+                    episode,
+                    initial: None,
+                    transitions: Vec::new(),
+                })
+            })
+            .collect()
+    }
+
+    #[test]
+    fn no_final_test_episode_is_ever_trained_on_by_the_phase_1_net() {
+        for seed in 0..40 {
+            for (cells, phase1_per_cell, phase2_per_cell) in [(7, 2, 2), (7, 10, 2), (1, 2, 3), (7, 20, 10)] {
+                let phase1 = Dataset { episodes: episodes("phase1", cells, phase1_per_cell) };
+                let mut all = phase1.clone();
+                all.episodes.extend(episodes("phase2", cells, phase2_per_cell));
+                let (first, last) = (phase1.split(0.1, 0.1, seed), all.split(0.1, 0.1, seed));
+                let phase1_trained: Vec<String> = first
+                    .train
+                    .iter()
+                    .chain(&first.validation)
+                    .map(|&k| phase1.episodes[k].key())
+                    .collect();
+                for &k in &last.test {
+                    let key = all.episodes[k].key();
+                    assert!(!phase1_trained.contains(&key), "seed {seed}: {key} is a phase-1 training episode");
+                }
+                assert!(!last.test.is_empty() && !last.validation.is_empty());
+                let mut every: Vec<usize> = last.train.iter().chain(&last.validation).chain(&last.test).copied().collect();
+                every.sort_unstable();
+                assert_eq!(every, (0..all.episodes.len()).collect::<Vec<_>>(), "each episode once");
+                assert_eq!(all.split(0.1, 0.1, seed), last, "the same seed, the same split");
+            }
+        }
+        // The fractions hold on a large set.
+        let big = Dataset { episodes: episodes("phase1", 7, 200) };
+        let split = big.split(0.1, 0.2, 3);
+        let share = |v: &[usize]| v.len() as f64 / big.episodes.len() as f64;
+        assert!((share(&split.test) - 0.2).abs() < 0.03 && (share(&split.validation) - 0.1).abs() < 0.03);
     }
 }

@@ -1,10 +1,10 @@
 //! The goal options of `plan` and `eval`: `--goal FILE` (a 16-bit grey PNG in mm, or a JSON
 //! grid), `--glyph TEXT [--font FILE]`, or `--pile x,y,sigma,volume`; none of them means the
-//! pile task's pile. What they mean is [`scoopnet_goals::GoalSource`]'s to say.
+//! pile task's pile; `--remainder` says where the media the shape leaves over goes. What they mean is [`scoopnet_goals::GoalSource`]'s to say.
 
 use std::path::PathBuf;
 
-use scoopnet_goals::{GoalSource, PileSpec};
+use scoopnet_goals::{GoalSource, PileSpec, Remainder};
 use scoopnet_world::{HeightMap, SimConfig};
 
 /// The goal options shared by `plan` and `eval`.
@@ -25,6 +25,12 @@ pub struct GoalArgs {
     /// e.g. 48,24,6,1000.
     #[arg(long, value_name = "X,Y,SIGMA,VOLUME", group = "goal_source")]
     pub pile: Option<PileSpec>,
+    /// Where the media the goal's shape does not hold goes, so that the goal holds the
+    /// tray's media and its error can reach 0: source-half (levelled over the half the media
+    /// starts in), whole-tray (levelled over both halves) or none (the shape alone, as in the
+    /// paper: the error then has a floor, the remainder spread over the tray).
+    #[arg(long, value_name = "RULE", default_value_t = Remainder::SourceHalf)]
+    pub remainder: Remainder,
 }
 
 impl GoalArgs {
@@ -49,9 +55,9 @@ impl GoalArgs {
         }
     }
 
-    /// The goal's short name (for reports and file names) and its height-map, checked
-    /// against the tray.
+    /// The goal's short name (for reports and file names) and its height-map: the shape,
+    /// checked against the tray and completed by `--remainder`.
     pub fn resolve(&self, config: &SimConfig) -> anyhow::Result<(String, HeightMap)> {
-        self.source().resolve(config)
+        self.source().resolve(config, self.remainder)
     }
 }

@@ -7,8 +7,8 @@ use app::wire;
 use scoopnet_cells::runtime::{ActionSummary, CellSnapshot};
 use scoopnet_cells::{CellStatus, RunRecord, RunState};
 use scoopnet_goals::{
-    GlyphSpec, GoalError, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, SavedGoal, glyph_goal,
-    pile_goal,
+    GlyphSpec, GoalError, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, Remainder, SavedGoal,
+    complete_goal, glyph_goal, pile_goal,
 };
 use scoopnet_planner::CemConfig;
 use scoopnet_world::{CellId, HeightMap, ScoopDump, SimConfig};
@@ -156,6 +156,7 @@ pub fn run_info(run: &RunRecord) -> wire::RunInfo {
         errors_mm: run.errors_mm.clone(),
         message: run.message.clone(),
         final_metrics: run.final_metrics.as_ref().map(|m| wire::FinalMetrics {
+            error_mm: m.error_mm,
             l1_mm: m.l1_mm,
             in_goal_mm: m.in_goal_mm,
             volume_moved_cm3: m.volume_moved_cm3,
@@ -209,7 +210,26 @@ pub fn saved_goal(goal: SavedGoal) -> wire::SavedGoal {
     }
 }
 
-/// The goal height-map a request describes, checked against the tray.
+pub fn remainder(rule: wire::Remainder) -> Remainder {
+    match rule {
+        wire::Remainder::SourceHalf => Remainder::SourceHalf,
+        wire::Remainder::WholeTray => Remainder::WholeTray,
+        wire::Remainder::None => Remainder::None,
+    }
+}
+
+/// The goal a cell is given for a request: its shape ([`goal_map`]) completed by `rule`, so
+/// that it holds the tray's media.
+pub fn cell_goal(
+    request: wire::GoalRequest,
+    rule: wire::Remainder,
+    config: &SimConfig,
+) -> Result<HeightMap, GoalError> {
+    complete_goal(config, &goal_map(request, config)?, remainder(rule))
+}
+
+/// The goal shape a request describes, checked against the tray (what the designer adds to
+/// its canvas; [`cell_goal`] completes it for a cell).
 pub fn goal_map(request: wire::GoalRequest, config: &SimConfig) -> Result<HeightMap, GoalError> {
     match request {
         wire::GoalRequest::Grid(grid) => goal_grid(grid).into_map(config),
@@ -248,9 +268,9 @@ pub fn goal_map(request: wire::GoalRequest, config: &SimConfig) -> Result<Height
 }
 
 /// How a goal request reads in the run history.
-pub fn describe_goal(goal: Option<&wire::GoalRequest>) -> String {
-    match goal {
-        None => "the cell's goal".to_owned(),
+pub fn describe_goal(goal: Option<&wire::GoalRequest>, rule: wire::Remainder) -> String {
+    let shape = match goal {
+        None => return "the cell's goal".to_owned(),
         Some(wire::GoalRequest::Pile(p)) => format!(
             "pile at ({:.0}, {:.0}) cm, σ {:.1} cm, {:.0} cm³",
             p.x_cm, p.y_cm, p.sigma_cm, p.volume_cm3
@@ -260,6 +280,10 @@ pub fn describe_goal(goal: Option<&wire::GoalRequest>) -> String {
             g.text, g.x_cm, g.y_cm, g.size_cm, g.volume_cm3
         ),
         Some(wire::GoalRequest::Grid(g)) => format!("a drawn goal of {:.0} cm³", g.volume_cm3()),
+    };
+    match remainder(rule) {
+        Remainder::None => shape,
+        rule => format!("{shape}, {}", rule.describe().trim_start_matches("the ")),
     }
 }
 
@@ -303,7 +327,7 @@ mod tests {
     #[test]
     fn grids_round_trip_and_goal_requests_become_validated_maps() {
         let config = SimConfig::default();
-        let pile = scoopnet_goals::paper_pile(&config);
+        let pile = scoopnet_goals::pile_task_goal(&config);
         let wire = grid(&pile);
         assert_eq!(goal_grid(wire.clone()), GoalGrid::from_map(&pile));
         assert_eq!(wire_grid(goal_grid(wire.clone())), wire);
@@ -346,6 +370,7 @@ mod tests {
             errors_mm: vec![9.0],
             message: Some("withdrawn before approval (ada)".into()),
             final_metrics: Some(FinalMetrics {
+                error_mm: Some(1.5),
                 l1_mm: 1.0,
                 in_goal_mm: Some(2.0),
                 volume_moved_cm3: 3.0,

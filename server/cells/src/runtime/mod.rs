@@ -213,9 +213,11 @@ pub struct ActionSummary {
     pub action: ScoopDump,
     /// The model that chose it (or `operator` for a hand-picked action).
     pub model: String,
+    /// The error with spill before and after the action, mm (with a goal).
     pub error_before_mm: Option<f64>,
     pub error_after_mm: Option<f64>,
-    /// What the choosing model predicted the error would be (dynamics models only).
+    /// What the choosing model predicted the error with spill would be (dynamics models
+    /// only).
     pub predicted_error_mm: Option<f64>,
     pub by: Option<String>,
 }
@@ -231,7 +233,8 @@ pub struct CellSnapshot {
     pub goal_seq: u64,
     #[serde(skip)]
     pub goal: Option<Arc<HeightMap>>,
-    /// L1 of the live height-map to the goal, mm (refreshed every half second).
+    /// The error with spill of the live height-map to the goal, mm (refreshed every half
+    /// second; [`scoopnet_planner::metrics::cell_error_mm`]).
     pub error_mm: Option<f64>,
     /// Actions executed since the server started.
     pub actions: u64,

@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
+use scoopnet_planner::metrics::cell_error_mm;
 use scoopnet_planner::{CemConfig, ModelRegistry, RANDOM, plan_cancellable};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
 
@@ -39,12 +40,13 @@ pub(super) struct JobResult {
 pub(super) fn run_planner(
     models: Arc<ModelRegistry>,
     bounds: ActionBounds,
+    media_cm3: f64,
     jobs: Receiver<Job>,
     results: Sender<JobResult>,
 ) {
     for job in jobs {
         let id = job.id;
-        let outcome = catch_unwind(AssertUnwindSafe(|| plan_job(&models, &bounds, job)))
+        let outcome = catch_unwind(AssertUnwindSafe(|| plan_job(&models, &bounds, media_cm3, job)))
             .unwrap_or_else(|payload| {
                 Err(CommandError::Failed(format!(
                     "planning panicked: {}",
@@ -60,6 +62,7 @@ pub(super) fn run_planner(
 fn plan_job(
     models: &ModelRegistry,
     bounds: &ActionBounds,
+    media_cm3: f64,
     job: Job,
 ) -> Result<PreviewResult, CommandError> {
     let started = Instant::now();
@@ -96,7 +99,7 @@ fn plan_job(
             continue;
         }
         for (candidate, prediction) in candidates.iter_mut().zip(model.predict(state, &actions)) {
-            let error = prediction.next.mean_abs_diff_mm(goal);
+            let error = cell_error_mm(&prediction.next, goal, media_cm3);
             candidate
                 .predictions
                 .push((model.name().to_owned(), prediction.next, error));
@@ -115,7 +118,7 @@ fn plan_job(
     Ok(PreviewResult {
         state: state.clone(),
         goal: goal.clone(),
-        error_mm: state.mean_abs_diff_mm(goal),
+        error_mm: cell_error_mm(state, goal, media_cm3),
         candidates,
         elapsed_ms: started.elapsed().as_secs_f64() * 1e3,
     })

@@ -132,7 +132,7 @@ fn ask<T>(
 }
 
 fn set_pile_goal(worker: &mut Worker<'_>, config: &SimConfig) {
-    let goal = scoopnet_goals::paper_pile(config);
+    let goal = scoopnet_goals::pile_task_goal(config);
     ask(worker, |reply| Command::SetGoal {
         goal,
         by: "ada".into(),
@@ -199,12 +199,21 @@ fn frames_carry_the_manual_clocks_time_and_the_live_error_refreshes_on_its_sched
     assert_eq!(second.captured_unix_us - first.captured_unix_us, 1_000_000);
 
     set_pile_goal(&mut worker, &config);
-    let goal = scoopnet_goals::paper_pile(&config);
+    let goal = scoopnet_goals::pile_task_goal(&config);
     let live = rig.live.clone();
+    let media = config.media.initial_volume_cm3();
     let live_error = || {
         let frame = live.borrow().clone().unwrap();
-        frame.height_map.mean_abs_diff_mm(&goal)
+        scoopnet_planner::metrics::cell_error_mm(&frame.height_map, &goal, media)
     };
+    // Nothing has left the untouched tray, and perception sees (almost) all of its media: the
+    // spill estimate of the live error is within 1 % of the media.
+    let seen = live.borrow().clone().unwrap().height_map.volume_cm3();
+    let missing = scoopnet_planner::metrics::missing_media_cm3(
+        &live.borrow().clone().unwrap().height_map,
+        media,
+    );
+    assert!(missing < 0.01 * media, "sees {seen:.0} of {media:.0} cm³");
     // More than the refresh period since the worker started: this frame refreshes the error.
     assert!(worker.frame().is_ok());
     let refreshed = rig.snapshot.borrow().error_mm;

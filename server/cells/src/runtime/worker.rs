@@ -9,7 +9,7 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use scoopnet_goals::validate_goal;
-use scoopnet_planner::metrics::{in_goal_error_mm, volume_moved_cm3};
+use scoopnet_planner::metrics::{cell_error_mm, in_goal_error_mm, volume_moved_cm3};
 use scoopnet_recording::{EventKind, Recorder};
 use scoopnet_world::clock::Clock;
 use scoopnet_world::{ActionBounds, Cell, CellError, HeightMap, ScoopDump, SimConfig, SimRng};
@@ -98,9 +98,10 @@ impl<'s> Worker<'s> {
         let (jobs, job_rx) = mpsc::channel();
         let (result_tx, results) = mpsc::channel();
         let models = ctx.shared.models.clone();
+        let media_cm3 = config.media.initial_volume_cm3();
         let planner = std::thread::Builder::new()
             .name(format!("cell{}-planner", ctx.cell))
-            .spawn(move || run_planner(models, bounds, job_rx, result_tx))
+            .spawn(move || run_planner(models, bounds, media_cm3, job_rx, result_tx))
             .map_err(|e| format!("starting the planner thread: {e}"))?;
         tracing::info!(cell = %ctx.cell, source = ctx.source.label(), "cell started");
         let now = clock.now();
@@ -313,7 +314,7 @@ impl<'s> Worker<'s> {
             && let Some(goal) = &self.ctx.snapshot.goal
         {
             self.last_error_refresh = now;
-            self.ctx.snapshot.error_mm = Some(map.mean_abs_diff_mm(goal));
+            self.ctx.snapshot.error_mm = Some(self.error_mm(&map, goal));
             self.ctx.publish();
         }
         let live = LiveFrame {
@@ -446,7 +447,7 @@ impl<'s> Worker<'s> {
             .map_err(|e| CommandError::Failed(e.to_string()))?;
         tracing::info!(target: "audit", cell = %self.ctx.cell, by, volume_cm3 = goal.volume_cm3(), "goal set");
         let goal = Arc::new(goal);
-        self.ctx.snapshot.error_mm = self.last_state.as_ref().map(|s| s.mean_abs_diff_mm(&goal));
+        self.ctx.snapshot.error_mm = self.last_state.as_ref().map(|s| self.error_mm(s, &goal));
         self.ctx.snapshot.goal = Some(goal);
         self.ctx.snapshot.goal_seq += 1;
         self.ctx.publish();
@@ -498,6 +499,12 @@ impl<'s> Worker<'s> {
         Ok(summary)
     }
 
+    /// The cell's error with spill for what it sees ([`cell_error_mm`]): the live error,
+    /// each action's errors and the run history's.
+    fn error_mm(&self, state: &HeightMap, goal: &HeightMap) -> f64 {
+        cell_error_mm(state, goal, self.config.media.initial_volume_cm3())
+    }
+
     /// Observes, acts, observes: the one place actions happen.
     fn act(
         &mut self,
@@ -509,7 +516,7 @@ impl<'s> Worker<'s> {
     ) -> Result<ActionSummary, String> {
         let goal = self.ctx.snapshot.goal.clone();
         let before = self.observe()?;
-        let error_before_mm = goal.as_ref().map(|g| before.mean_abs_diff_mm(g));
+        let error_before_mm = goal.as_ref().map(|g| self.error_mm(&before, g));
         let named: Vec<(&str, &HeightMap)> = predictions
             .iter()
             .map(|(n, m, _)| (n.as_str(), m))
@@ -518,7 +525,7 @@ impl<'s> Worker<'s> {
             .recorded()
             .act(action, model, error_before_mm, predicted_error_mm, &named)
             .map_err(|e| e.to_string())?;
-        let error_after_mm = goal.as_ref().map(|g| after.mean_abs_diff_mm(g));
+        let error_after_mm = goal.as_ref().map(|g| self.error_mm(&after, g));
         self.last_state = Some(Arc::new(after));
         let summary = ActionSummary {
             index: self.ctx.snapshot.actions,
@@ -554,7 +561,7 @@ impl<'s> Worker<'s> {
         // The cell's state must allow a run before anything is observed or recorded.
         self.status().next(&start_run)?;
         let start = self.observe().map_err(CommandError::Failed)?;
-        let record = runs.start(id, start.mean_abs_diff_mm(&goal))?;
+        let record = runs.start(id, self.error_mm(&start, &goal))?;
         self.transition(start_run)?;
         let message = format!(
             "run {}: {} actions with {}, proposed by {}",
@@ -582,6 +589,7 @@ impl<'s> Worker<'s> {
             return;
         };
         let metrics = self.last_state.as_ref().map(|state| FinalMetrics {
+            error_mm: Some(self.error_mm(state, &run.goal)),
             l1_mm: state.mean_abs_diff_mm(&run.goal),
             in_goal_mm: in_goal_error_mm(state, &run.goal),
             volume_moved_cm3: volume_moved_cm3(&run.start_state, state),

@@ -156,7 +156,7 @@ pub fn estimate(
     // Evaluation: one CEM search per model at the evaluation's settings.
     let spec = &profile.eval;
     let bounds = ActionBounds::for_config(config);
-    let goal = scoopnet_goals::paper_pile(config);
+    let goal = scoopnet_goals::pile_task_goal(config);
     let models = EvalModels::new(config, &f.net, &state, seed);
     let mut rng = SimRng::seed_from_u64(seed);
     let mut cem_s = |choice: ModelChoice| -> anyhow::Result<f64> {

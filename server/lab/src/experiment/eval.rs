@@ -22,7 +22,8 @@ use scoopnet_planner::{LoadedModel, ModelChoice};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EvalSpec {
-    /// Runs per model per task (paper: 3).
+    /// Runs per model per task (paper: 3; 5 here, so that each comparison has a standard
+    /// error worth the name).
     pub runs: usize,
     /// Actions per run (paper: 100).
     pub actions: usize,
@@ -36,12 +37,15 @@ pub struct EvalSpec {
     /// Runs in parallel.
     pub workers: usize,
     pub seed: u64,
+    /// The planner acts on the perceived height-map, as a cell does (the metrics use the true
+    /// state); `false` gives it the simulator's true height-map.
+    pub perceived: bool,
 }
 
 impl Default for EvalSpec {
     fn default() -> Self {
         Self {
-            runs: 3,
+            runs: 5,
             actions: 100,
             cem: CemConfig::default(),
             multistep_steps: 10,
@@ -49,6 +53,7 @@ impl Default for EvalSpec {
             emd_every: 10,
             workers: scoopnet_planner::cores(),
             seed: 1,
+            perceived: true,
         }
     }
 }
@@ -311,6 +316,7 @@ fn run_one(
         cem: spec.cem.clone(),
         actions: spec.actions,
         seed,
+        perceived: spec.perceived,
     };
     let sinkhorn = SinkhornConfig::default();
     let goal = &task.goal;
@@ -362,7 +368,7 @@ mod tests {
     #[test]
     fn every_model_of_a_task_starts_from_the_same_tray_and_metrics_line_up() {
         let config = SimConfig::default();
-        let goal = scoopnet_goals::paper_pile(&config);
+        let goal = scoopnet_goals::pile_task_goal(&config);
         let spec = EvalSpec {
             runs: 2,
             actions: 3,

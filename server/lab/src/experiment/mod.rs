@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context as _;
-use scoopnet_goals::{GlyphSpec, LIBRE_BASKERVILLE_BOLD, glyph_goal};
+use scoopnet_goals::g_task_goal;
 use scoopnet_models::nets::NetKind;
 use scoopnet_recording::Dataset;
 use scoopnet_world::SimConfig;
@@ -33,7 +33,7 @@ pub use profile::{Profile, ProfileName};
 pub use report::EvalResults;
 
 use crate::train::TrainConfig;
-use scoopnet_goals::paper_pile as default_pile;
+use scoopnet_goals::pile_task_goal as default_pile;
 use scoopnet_planner::ModelChoice;
 
 /// Progress reporting for the long stages: `(stage, done, total)`.
@@ -52,9 +52,10 @@ pub fn g_models() -> Vec<ModelChoice> {
         .collect()
 }
 
-/// The two tasks of the paper on this tray.
+/// The two tasks of the paper on this tray, each goal holding the tray's media (the paper's
+/// pile and G on the empty half, the rest levelled over the source half).
 pub fn paper_tasks(config: &SimConfig) -> anyhow::Result<Vec<Task>> {
-    let g = glyph_goal(config, &GlyphSpec::paper_g(config), LIBRE_BASKERVILLE_BOLD)?;
+    let g = g_task_goal(config)?;
     Ok(vec![
         Task {
             name: "pile".into(),
@@ -121,6 +122,9 @@ pub struct ExperimentLog {
     pub phase2_actions: u64,
     pub stage_seconds: Vec<(String, f64)>,
     pub final_validation_loss: Vec<(String, Option<f32>)>,
+    /// Training steps each final net got in all ([`Profile::step_budgets`]).
+    #[serde(default)]
+    pub train_steps: Vec<(String, usize)>,
 }
 
 /// MCAP files under each path (a file is taken as it is), sorted.
@@ -201,6 +205,11 @@ pub fn run(
     let mut log = ExperimentLog {
         profile: Some(profile.name),
         seed,
+        train_steps: profile
+            .step_budgets()
+            .iter()
+            .map(|&(net, steps)| (net.to_owned(), steps))
+            .collect(),
         ..ExperimentLog::default()
     };
     let timed = |name: &str, started: Instant, log: &mut ExperimentLog| {
@@ -393,6 +402,7 @@ pub fn ship(
         "stage_seconds": log.stage_seconds,
         "total_seconds": log.stage_seconds.iter().map(|s| s.1).sum::<f64>(),
         "final_validation_loss": log.final_validation_loss,
+        "train_steps": log.train_steps,
         "final_metrics": results.summaries,
         "multistep": results.multistep,
     });

@@ -66,6 +66,11 @@ impl Profile {
             checkpoint_every: 30,
             ..TrainConfig::default()
         };
+        // The final single- and value-nets get the scoop & dump-net's whole budget.
+        let final_train = TrainConfig {
+            train_steps: 90,
+            ..train.clone()
+        };
         Self {
             name: ProfileName::Quick,
             cells: 7,
@@ -79,9 +84,9 @@ impl Profile {
             phase1_explore: 0.25,
             phase2_explore: 0.1,
             live_frames: 0,
-            phase1_train: train.clone(),
+            phase1_train: train,
             final_scoop_dump_steps: 30,
-            final_train: train,
+            final_train,
             eval: EvalSpec {
                 runs: 1,
                 actions: 5,
@@ -110,14 +115,16 @@ impl Profile {
             live_frames: 0,
             phase1_train: TrainConfig {
                 pretrain_steps: 1_000,
-                train_steps: 6_000,
+                train_steps: 5_000,
                 checkpoint_every: 500,
                 ..TrainConfig::default()
             },
-            final_scoop_dump_steps: 5_000,
+            // 1,000 + 5,000 + 3,000 steps for the scoop & dump-net, 1,000 + 8,000 for the
+            // others: the same budget.
+            final_scoop_dump_steps: 3_000,
             final_train: TrainConfig {
                 pretrain_steps: 1_000,
-                train_steps: 6_000,
+                train_steps: 8_000,
                 checkpoint_every: 500,
                 ..TrainConfig::default()
             },
@@ -126,12 +133,18 @@ impl Profile {
     }
 
     fn paper() -> Self {
+        // The paper's 130k iterations for every net: the scoop & dump-net's split over its
+        // phase-1 training and its fine-tuning on both phases.
         let train = TrainConfig {
             net: NetConfig::paper(),
             pretrain_steps: 30_000,
             train_steps: 100_000,
             checkpoint_every: 2_000,
             ..TrainConfig::default()
+        };
+        let phase1_train = TrainConfig {
+            train_steps: 70_000,
+            ..train.clone()
         };
         Self {
             name: ProfileName::Paper,
@@ -144,14 +157,27 @@ impl Profile {
             phase1_explore: 0.0,
             phase2_explore: 0.0,
             live_frames: 30,
-            phase1_train: train.clone(),
-            final_scoop_dump_steps: 100_000,
+            phase1_train,
+            final_scoop_dump_steps: 30_000,
             final_train: train,
             eval: EvalSpec {
                 multistep_starts: 1_000,
                 ..EvalSpec::default()
             },
         }
+    }
+
+    /// Training steps each final net gets in all, pre-training included: the scoop & dump-net
+    /// (its phase-1 training and its fine-tuning), the single-net and the value-net. Equal
+    /// in every shipped profile, so that no net wins by training longer.
+    pub fn step_budgets(&self) -> [(&'static str, usize); 3] {
+        let phase1 = self.phase1_train.pretrain_steps + self.phase1_train.train_steps;
+        let others = self.final_train.pretrain_steps + self.final_train.train_steps;
+        [
+            ("scoop-dump", phase1 + self.final_scoop_dump_steps),
+            ("single", others),
+            ("value", others),
+        ]
     }
 
     /// Actions collected in phase 1 and phase 2.
@@ -175,14 +201,21 @@ mod tests {
         assert!(q.actions().0 < d.actions().0 && d.actions().0 < p.actions().0);
         assert_eq!(p.actions(), (10_500, 5_250));
         assert_eq!(p.phase1_train.pretrain_steps, 30_000);
-        assert_eq!(p.phase1_train.train_steps, 100_000);
+        assert_eq!(p.step_budgets()[0].1, 130_000, "the paper's 130k iterations");
         assert_eq!(p.phase1_train.net, NetConfig::paper());
         assert_eq!(
             (d.eval.runs, d.eval.actions),
-            (3, 100),
-            "the paper's task protocol"
+            (5, 100),
+            "the paper's 100 actions, 5 runs for a standard error"
         );
+        assert!(d.eval.perceived, "the planner sees what a cell sees");
         for profile in [q, d, p] {
+            let budgets = profile.step_budgets();
+            assert!(
+                budgets.iter().all(|b| b.1 == budgets[0].1),
+                "{:?}: unequal training budgets {budgets:?}",
+                profile.name
+            );
             profile.collect_cem.validate().unwrap();
             profile.eval.cem.validate().unwrap();
         }

@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use super::eval::{EvalSpec, MultiStepRow, Task, TaskRun};
 use super::plot::{Chart, Series, model_colour};
-use super::stats::{mean, std};
+use super::stats::{PairedTest, mean, paired_t_test, standard_error, std};
 
 /// One model's result on one task, over its runs.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -22,10 +22,18 @@ pub struct TaskSummary {
     pub start_error_mm: f64,
     pub final_error_mm: f64,
     pub final_error_std_mm: f64,
+    /// The standard error of `final_error_mm` over the runs.
+    pub final_error_se_mm: f64,
     /// The paper's plain tray L1 after the last action, mm.
     pub final_l1_mm: f64,
     pub final_in_goal_mm: f64,
     pub final_emd_cm: f64,
+    pub final_emd_se_cm: f64,
+    /// This model against the heuristic on the final error with spill and the final EMD,
+    /// paired by run (the same seeds, so the same start trays): negative `mean_diff` is
+    /// better than the heuristic (`None` for the heuristic itself and below two runs).
+    pub vs_heuristic_error: Option<PairedTest>,
+    pub vs_heuristic_emd: Option<PairedTest>,
     pub moved_cm3: f64,
     pub spilled_cm3: f64,
     /// Actions until the mean error with spill first reached the heuristic's final mean
@@ -74,6 +82,29 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
         };
         let heuristic_final = final_mean("heuristic");
         let oracle_final = final_mean("oracle");
+        // Per-run finals in seed order, for the paired tests.
+        let finals_by_seed = |model: &str, metric: &dyn Fn(&TaskRun) -> f64| {
+            let mut r = of(model);
+            r.sort_by_key(|r| r.seed);
+            r.iter().map(|r| (r.seed, metric(r))).collect::<Vec<_>>()
+        };
+        let final_error = |r: &TaskRun| *r.error_mm.last().expect("error");
+        let final_emd = |r: &TaskRun| r.emd_cm.last().map_or(f64::NAN, |e| e.1);
+        let versus = |model: &str, metric: &dyn Fn(&TaskRun) -> f64| {
+            if model == "heuristic" {
+                return None;
+            }
+            let (ours, theirs) = (
+                finals_by_seed(model, metric),
+                finals_by_seed("heuristic", metric),
+            );
+            let seeds_match = ours.len() == theirs.len()
+                && ours.iter().zip(&theirs).all(|(a, b)| a.0 == b.0);
+            seeds_match.then(|| {
+                let values = |v: &[(u64, f64)]| v.iter().map(|p| p.1).collect::<Vec<_>>();
+                paired_t_test(&values(&ours), &values(&theirs))
+            })?
+        };
         for model in &task.models {
             let name = model.name();
             let r = of(name);
@@ -86,17 +117,22 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
                 .map(|r| *r.error_mm.last().expect("error"))
                 .collect();
             let start = curve.first().map_or(f64::NAN, |c| c.0);
-            let final_error = mean(finals.iter().copied());
+            let mean_final = mean(finals.iter().copied());
+            let emds: Vec<f64> = r.iter().map(|r| final_emd(r)).collect();
             out.push(TaskSummary {
                 task: task.name.clone(),
                 model: name.to_string(),
                 runs: r.len(),
                 start_error_mm: start,
-                final_error_mm: final_error,
+                final_error_mm: mean_final,
                 final_error_std_mm: std(&finals),
+                final_error_se_mm: standard_error(&finals),
                 final_l1_mm: mean(r.iter().map(|r| *r.l1_mm.last().expect("l1"))),
                 final_in_goal_mm: mean(r.iter().map(|r| *r.in_goal_mm.last().expect("in goal"))),
-                final_emd_cm: mean(r.iter().filter_map(|r| r.emd_cm.last().map(|e| e.1))),
+                final_emd_cm: mean(emds.iter().copied()),
+                final_emd_se_cm: standard_error(&emds),
+                vs_heuristic_error: versus(name, &final_error),
+                vs_heuristic_emd: versus(name, &final_emd),
                 moved_cm3: mean(r.iter().map(|r| r.moved_cm3.last().copied().unwrap_or(0.0))),
                 spilled_cm3: mean(
                     r.iter()
@@ -106,7 +142,7 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
                     .and_then(|h| curve.iter().position(|c| c.0 <= h + 1e-9)),
                 fraction_of_oracle: oracle_final
                     .filter(|o| start - o > 1e-9)
-                    .map(|o| (start - final_error) / (start - o)),
+                    .map(|o| (start - mean_final) / (start - o)),
                 planning_s_per_action: mean(r.iter().map(|r| r.planning_s_per_action)),
             });
         }
@@ -334,13 +370,14 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         for s in &summaries {
             let _ = writeln!(
                 md,
-                "| {} | {:.2} ± {:.2} | {:.2} | {:.2} | {} | {:.0} | {:.0} | {} | {} | {:.3} |",
+                "| {} | {:.2} ± {} | {:.2} | {:.2} | {} ± {} | {:.0} | {:.0} | {} | {} | {:.3} |",
                 s.model,
                 s.final_error_mm,
-                s.final_error_std_mm,
+                fmt_opt(Some(s.final_error_se_mm), 2),
                 s.final_l1_mm,
                 s.final_in_goal_mm,
                 fmt_opt(Some(s.final_emd_cm), 2),
+                fmt_opt(Some(s.final_emd_se_cm), 2),
                 s.moved_cm3,
                 s.spilled_cm3,
                 s.actions_to_heuristic_final
@@ -369,16 +406,12 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
                 if matches!(s.model.as_str(), "oracle" | "heuristic") {
                     continue;
                 }
-                let verdict = if s.final_error_mm < h.final_error_mm {
-                    "beats"
-                } else {
-                    "does not beat"
-                };
+                let verdict = verdict(s.vs_heuristic_error.as_ref(), "mm");
+                let emd = verdict_short(s.vs_heuristic_emd.as_ref(), "cm");
                 let _ = writeln!(
                     md,
-                    "- {} {verdict} the heuristic ({:+.2} mm) and is {:.2} mm from the oracle{}.",
+                    "- {} {verdict} on the error with spill, {emd} on the EMD, and is {:.2} mm from the oracle{}.",
                     s.model,
-                    s.final_error_mm - h.final_error_mm,
                     s.final_error_mm - o.final_error_mm,
                     s.actions_to_heuristic_final
                         .map_or(String::new(), |a| format!(
@@ -389,6 +422,37 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
             md.push('\n');
         }
     }
+    let _ = writeln!(
+        md,
+        "Errors and EMDs are mean ± standard error over the runs; comparisons with the heuristic \
+         are paired by run (the same start trays) with Student's t-test, and \"beats\" means by \
+         more than two standard errors of the paired difference.\n"
+    );
     let _ = writeln!(md, "Evaluation took {:.0} s.", results.seconds);
     md
+}
+
+/// How a paired comparison with the heuristic reads: "beats the heuristic (−0.52 ± 0.10 mm,
+/// p = 0.003)".
+fn verdict(test: Option<&PairedTest>, unit: &str) -> String {
+    let Some(t) = test else {
+        return "cannot be compared with the heuristic (fewer than two paired runs)".into();
+    };
+    let word = if t.mean_diff < -2.0 * t.se {
+        "beats"
+    } else if t.mean_diff > 2.0 * t.se {
+        "loses to"
+    } else {
+        "does not differ clearly from"
+    };
+    format!(
+        "{word} the heuristic ({:+.2} ± {:.2} {unit}, p = {:.3})",
+        t.mean_diff, t.se, t.p
+    )
+}
+
+fn verdict_short(test: Option<&PairedTest>, unit: &str) -> String {
+    test.map_or("–".into(), |t| {
+        format!("{:+.2} ± {:.2} {unit} (p = {:.3})", t.mean_diff, t.se, t.p)
+    })
 }

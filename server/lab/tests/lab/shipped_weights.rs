@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use scoopnet_goals::paper_pile as default_pile;
+use scoopnet_goals::pile_task_goal as default_pile;
 use scoopnet_lab::plan::{PlanRequest, run};
 use scoopnet_planner::{CemConfig, ModelChoice, ModelRegistry};
 use scoopnet_world::SimConfig;

@@ -41,6 +41,11 @@ pub struct PlanArgs {
     /// as grids (`goal`, `final_state`: width, height, cell_cm, heights_mm).
     #[arg(long)]
     json: bool,
+    /// Plan from the simulator's true height-map instead of what the cell perceives (three
+    /// depth frames fused by perception, as a cell's state estimate); the reported errors
+    /// always use the true state.
+    #[arg(long)]
+    true_state: bool,
 }
 
 pub fn run(args: PlanArgs) -> anyhow::Result<()> {
@@ -65,6 +70,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         cem,
         actions: args.actions,
         seed: args.sim.seed,
+        perceived: !args.true_state,
     };
     let report = plan::run(&config, &request, |_, _, error| {
         bar.set_message(format!("error with spill {error:.2} mm"));

@@ -9,11 +9,11 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use scoopnet_cells::runtime::{Control, PreviewRequest};
 
-use super::goals::parse_goal;
+use super::goals::parse_cell_goal;
 use super::{ApiResult, cell_config, invalid_goal, served};
 use crate::WebState;
 use crate::auth::{Operator, Viewer};
-use crate::convert::{action_info, cem_config, engine_action, goal_map, grid, wire_action};
+use crate::convert::{action_info, cell_goal, cem_config, engine_action, grid, wire_action};
 use crate::error::{ApiFailure, ApiPath, Body};
 
 pub async fn models(_: Viewer, State(state): State<WebState>) -> Json<ModelsInfo> {
@@ -66,10 +66,10 @@ pub async fn set_goal(
     ApiPath(cell): ApiPath<u8>,
     Body(body): Body<serde_json::Map<String, serde_json::Value>>,
 ) -> ApiResult<CellInfo> {
-    let request = parse_goal(body)?;
+    let (request, rule) = parse_cell_goal(body)?;
     let served = served(&state, cell)?;
     let config = cell_config(served, &state.sim_config);
-    let goal = goal_map(request, &config).map_err(invalid_goal)?;
+    let goal = cell_goal(request, rule, &config).map_err(invalid_goal)?;
     served.handle.set_goal(goal, &operator.user).await?;
     Ok(Json(served.info.borrow().info.clone()))
 }

@@ -1,7 +1,7 @@
 //! Goals: the tray they are drawn on, the saved-goal store, rendering a goal request to a
 //! grid, and the font glyph goals are set in.
 
-use app::wire::{GoalRequest, Grid, SavedGoal, TrayInfo};
+use app::wire::{GoalRequest, Grid, Remainder, SavedGoal, TrayInfo};
 use axum::Json;
 use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
@@ -31,6 +31,23 @@ impl WebState {
     fn goal_store(&self) -> GoalStore {
         GoalStore::new(self.config.data_dir.join("goals"))
     }
+}
+
+/// A goal request for a cell and the `remainder` key beside it (where the media its shape
+/// does not hold goes; default: levelled over the source half).
+pub(super) fn parse_cell_goal(
+    mut body: serde_json::Map<String, serde_json::Value>,
+) -> Result<(GoalRequest, Remainder), ApiFailure> {
+    let rule = match body.remove("remainder") {
+        None => Remainder::default(),
+        Some(value) => serde_json::from_value(value).map_err(|e| {
+            ApiFailure::invalid(
+                "remainder",
+                format!("remainder: {e} (source_half, whole_tray or none)"),
+            )
+        })?,
+    };
+    Ok((parse_goal(body)?, rule))
 }
 
 /// Parses a goal request naming the bad field: serde loses the path inside an internally

@@ -12,7 +12,7 @@ use scoopnet_cells::{RunError, RunPlan, RunState};
 use super::{ApiResult, cell_config, invalid_goal, served};
 use crate::WebState;
 use crate::auth::{Operator, Viewer};
-use crate::convert::{cell_id, cem_config, describe_goal, goal_map, run_info, wire_cell};
+use crate::convert::{cell_goal, cell_id, cem_config, describe_goal, run_info, wire_cell};
 use crate::error::{ApiFailure, ApiPath, Body};
 
 /// The largest run an operator may propose.
@@ -77,14 +77,15 @@ pub async fn propose(
     let goal = match &proposal.goal {
         Some(request) => {
             let config = cell_config(served, &state.sim_config);
-            let map = goal_map(request.clone(), &config).map_err(invalid_goal)?;
+            let map = cell_goal(request.clone(), proposal.remainder, &config)
+                .map_err(invalid_goal)?;
             Some(scoopnet_goals::GoalGrid::from_map(&map))
         }
         None => None,
     };
     let plan = RunPlan {
         cell: cell_id(proposal.cell),
-        goal_label: describe_goal(proposal.goal.as_ref()),
+        goal_label: describe_goal(proposal.goal.as_ref(), proposal.remainder),
         goal,
         model: proposal.model,
         actions: proposal.actions,
