@@ -73,6 +73,31 @@ async fn the_designer_api_saves_renders_and_replays() {
         404
     );
 
+    // A cell's goal holds the tray's media: the pile's 400 cm³, the rest levelled over the
+    // source half unless the request says otherwise; a rule that does not exist is refused.
+    let media = tray["media_volume_cm3"].as_f64().unwrap();
+    let pile = json!({"kind": "pile", "x_cm": 48, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
+    server.set_goal(1, &op, &pile).await;
+    let goal_volume = |answer: scoopnet_tests::HttpResponse| {
+        assert_eq!(answer.status, 200, "{}", answer.text());
+        scoopnet_tests::grid_volume_cm3(&answer.json())
+    };
+    let completed = goal_volume(server.get("/api/cells/1/goal", &viewer).await);
+    assert!(
+        (completed - media).abs() < 2.0,
+        "{completed} of {media} cm³"
+    );
+    let mut alone = pile.clone();
+    alone["remainder"] = json!("none");
+    server.set_goal(1, &op, &alone).await;
+    let shape = goal_volume(server.get("/api/cells/1/goal", &viewer).await);
+    assert!((shape - 400.0).abs() < 1.0, "{shape}");
+    let mut bad = pile.clone();
+    bad["remainder"] = json!("levelled");
+    let refused = server.send("PUT", "/api/cells/1/goal", &op, &bad).await;
+    assert_eq!(refused.status, 422);
+    assert_eq!(refused.json()["field"], "remainder", "{}", refused.text());
+
     // The replay endpoint gives the recording's state estimates as height-map frames.
     let pile = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
     server.set_goal(1, &op, &pile).await;

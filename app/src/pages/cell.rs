@@ -10,7 +10,7 @@ use crate::draw::{ErrorChart, draw_grid};
 use crate::live::LiveLink;
 use crate::pages::ReplayViewer;
 use crate::pages::runs::{RunsPanel, models_resource};
-use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, ERROR_WITH_SPILL, mm};
+use crate::pages::widgets::{ERROR_WITH_SPILL, GridView, LiveMap, MapMode, StateBadge, mm};
 use crate::wire::{
     Action, ActionInfo, CellState, CemSettings, ExecuteRequest, GridKind, GridValues,
     PreviewRequest, PreviewResponse, RecordingInfo, RecordingsInfo,

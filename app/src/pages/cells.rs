@@ -4,7 +4,9 @@ use leptos::prelude::*;
 
 use crate::draw::Sparkline;
 use crate::live::LiveLink;
-use crate::pages::widgets::{GridView, LiveMap, MapMode, StateBadge, goal_grid, ERROR_WITH_SPILL, mm};
+use crate::pages::widgets::{
+    ERROR_WITH_SPILL, GridView, LiveMap, MapMode, StateBadge, goal_grid, mm,
+};
 use crate::wire::ConnectionState;
 
 #[component]

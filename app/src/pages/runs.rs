@@ -6,7 +6,8 @@ use crate::draw::{ErrorChart, Sparkline};
 use crate::live::LiveLink;
 use crate::pages::widgets::{ERROR_WITH_SPILL, mm};
 use crate::wire::{
-    CemSettings, GoalRequest, Grid, ModelsInfo, Remainder, RunInfo, RunProposal, RunState, SavedGoal,
+    CemSettings, GoalRequest, Grid, ModelsInfo, Remainder, RunInfo, RunProposal, RunState,
+    SavedGoal,
 };
 
 /// The loaded models (for the pickers), fetched once per page.

@@ -145,8 +145,7 @@ mod tests {
     use scoopnet_world::Half;
 
     #[test]
-    fn a_completed_pile_goal_holds_the_tray_s_media_with_the_rest_levelled_on_the_source_half()
-    {
+    fn a_completed_pile_goal_holds_the_tray_s_media_with_the_rest_levelled_on_the_source_half() {
         let config = SimConfig::default();
         let media = config.media.initial_volume_cm3();
         let pile = pile_goal(&config, &PileSpec::paper_default(&config));
@@ -184,8 +183,14 @@ mod tests {
         for rule in Remainder::ALL {
             assert_eq!(rule.name().parse::<Remainder>().unwrap(), rule);
         }
-        assert_eq!("source_half".parse::<Remainder>(), Ok(Remainder::SourceHalf));
-        assert_eq!("levelled".parse::<Remainder>().unwrap_err().field, "remainder");
+        assert_eq!(
+            "source_half".parse::<Remainder>(),
+            Ok(Remainder::SourceHalf)
+        );
+        assert_eq!(
+            "levelled".parse::<Remainder>().unwrap_err().field,
+            "remainder"
+        );
     }
 
     #[test]
@@ -193,8 +198,8 @@ mod tests {
         let config = SimConfig::default();
         let media = config.media.initial_volume_cm3();
         let grid = TrayGrid::new(&config.tray);
-        // 5 % more media than the tray, spread evenly (validate_goal lets it through).
-        let mm = (media * 1.05 / (grid.len() as f64 * grid.cm3_per_mm())) as f32;
+        // 3 % more media than the tray, spread evenly (validate_goal lets it through).
+        let mm = (media * 1.03 / (grid.len() as f64 * grid.cm3_per_mm())) as f32;
         let full = HeightMap::from_vec(grid.nx, grid.ny, 1.0, vec![mm; grid.len()]).unwrap();
         let e = complete_goal(&config, &full, Remainder::SourceHalf).unwrap_err();
         assert_eq!(e.field, "volume_cm3");

@@ -74,7 +74,11 @@ impl Perceived {
 }
 
 /// Points whose position inside a cell is further than this from the centre (as a fraction of
-/// the cell size, per axis) are ignored: they are where steps between cells stand.
+/// the cell size, per axis) are ignored: they are where steps between cells stand. In the
+/// cells beside a wall or the divider only the half away from it counts: depth noise moves
+/// points along their rays, and the points of a wall's face seen at a slant land a few
+/// millimetres inside the tray, at wall heights (without this the far row read 27 to 67 mm
+/// over an empty floor).
 const INNER_WINDOW: f32 = 0.25;
 
 /// Estimates height-maps from depth frames. Keeps per-pixel ray tables and per-cell
@@ -90,6 +94,11 @@ pub struct Perceiver {
     origin_cm: [f32; 3],
     sum_z_cm: Vec<f64>,
     count: Vec<u32>,
+    /// Per column and per row: the part of the cell (fractions of its size) whose points
+    /// count ([`INNER_WINDOW`] about the centre, and only the half away from a wall or the
+    /// divider in the cells beside them).
+    window_x: Vec<[f32; 2]>,
+    window_y: Vec<[f32; 2]>,
 }
 
 impl Perceiver {
@@ -119,6 +128,25 @@ impl Perceiver {
             .collect();
         let t = calibration.tray_from_camera.translation_cm;
         let cells = grid.len();
+        let (lo, hi) = (0.5 - INNER_WINDOW, 0.5 + INNER_WINDOW);
+        let window_x = (0..grid.nx)
+            .map(|i| {
+                let wall_below = i == 0 || i == grid.divider_hi;
+                let wall_above = i + 1 == grid.nx || i + 1 == grid.divider_lo;
+                [
+                    if wall_below { 0.5 } else { lo },
+                    if wall_above { 0.5 } else { hi },
+                ]
+            })
+            .collect();
+        let window_y = (0..grid.ny)
+            .map(|j| {
+                [
+                    if j == 0 { 0.5 } else { lo },
+                    if j + 1 == grid.ny { 0.5 } else { hi },
+                ]
+            })
+            .collect();
         Self {
             calibration: calibration.clone(),
             grid,
@@ -127,6 +155,8 @@ impl Perceiver {
             origin_cm: [t.x as f32, t.y as f32, t.z as f32],
             sum_z_cm: vec![0.0; cells],
             count: vec![0; cells],
+            window_x,
+            window_y,
         }
     }
 
@@ -180,9 +210,10 @@ impl Perceiver {
                 if i >= nx || j >= ny {
                     continue;
                 }
-                if (gx - i as f32 - 0.5).abs() > INNER_WINDOW
-                    || (gy - j as f32 - 0.5).abs() > INNER_WINDOW
-                {
+                let (fx, fy) = (gx - i as f32, gy - j as f32);
+                let [x_lo, x_hi] = self.window_x[i];
+                let [y_lo, y_hi] = self.window_y[j];
+                if fx < x_lo || fx > x_hi || fy < y_lo || fy > y_hi {
                     continue;
                 }
                 let height_cm = z * (ct[2] + rt[2]) + oz;

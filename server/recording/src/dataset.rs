@@ -42,7 +42,9 @@ impl Episode {
     /// What identifies an episode across datasets: its recording's file name and folder
     /// name (collection writes `phase1/cellN-...mcap`), its cell and its episode number.
     pub fn key(&self) -> String {
-        let name = |p: Option<&std::ffi::OsStr>| p.map_or(String::new(), |s| s.to_string_lossy().into_owned());
+        let name = |p: Option<&std::ffi::OsStr>| {
+            p.map_or(String::new(), |s| s.to_string_lossy().into_owned())
+        };
         format!(
             "{}/{}#{}.{}",
             name(self.source.parent().and_then(Path::file_name)),
@@ -249,7 +251,10 @@ mod tests {
         (1..=cells)
             .flat_map(|cell| {
                 (0..per_cell).map(move |episode| Episode {
-                    source: PathBuf::from(format!("/data/{folder}/cell{cell}-group{}.mcap", episode / 2)),
+                    source: PathBuf::from(format!(
+                        "/data/{folder}/cell{cell}-group{}.mcap",
+                        episode / 2
+                    )),
                     cell: CellId(cell),
                     episode,
                     initial: None,
@@ -262,10 +267,15 @@ mod tests {
     #[test]
     fn no_final_test_episode_is_ever_trained_on_by_the_phase_1_net() {
         for seed in 0..40 {
-            for (cells, phase1_per_cell, phase2_per_cell) in [(7, 2, 2), (7, 10, 2), (1, 2, 3), (7, 20, 10)] {
-                let phase1 = Dataset { episodes: episodes("phase1", cells, phase1_per_cell) };
+            for (cells, phase1_per_cell, phase2_per_cell) in
+                [(7, 2, 2), (7, 10, 2), (1, 2, 3), (7, 20, 10)]
+            {
+                let phase1 = Dataset {
+                    episodes: episodes("phase1", cells, phase1_per_cell),
+                };
                 let mut all = phase1.clone();
-                all.episodes.extend(episodes("phase2", cells, phase2_per_cell));
+                all.episodes
+                    .extend(episodes("phase2", cells, phase2_per_cell));
                 let (first, last) = (phase1.split(0.1, 0.1, seed), all.split(0.1, 0.1, seed));
                 let phase1_trained: Vec<String> = first
                     .train
@@ -275,19 +285,41 @@ mod tests {
                     .collect();
                 for &k in &last.test {
                     let key = all.episodes[k].key();
-                    assert!(!phase1_trained.contains(&key), "seed {seed}: {key} is a phase-1 training episode");
+                    assert!(
+                        !phase1_trained.contains(&key),
+                        "seed {seed}: {key} is a phase-1 training episode"
+                    );
                 }
                 assert!(!last.test.is_empty() && !last.validation.is_empty());
-                let mut every: Vec<usize> = last.train.iter().chain(&last.validation).chain(&last.test).copied().collect();
+                let mut every: Vec<usize> = last
+                    .train
+                    .iter()
+                    .chain(&last.validation)
+                    .chain(&last.test)
+                    .copied()
+                    .collect();
                 every.sort_unstable();
-                assert_eq!(every, (0..all.episodes.len()).collect::<Vec<_>>(), "each episode once");
-                assert_eq!(all.split(0.1, 0.1, seed), last, "the same seed, the same split");
+                assert_eq!(
+                    every,
+                    (0..all.episodes.len()).collect::<Vec<_>>(),
+                    "each episode once"
+                );
+                assert_eq!(
+                    all.split(0.1, 0.1, seed),
+                    last,
+                    "the same seed, the same split"
+                );
             }
         }
         // The fractions hold on a large set.
-        let big = Dataset { episodes: episodes("phase1", 7, 200) };
+        let big = Dataset {
+            episodes: episodes("phase1", 7, 200),
+        };
         let split = big.split(0.1, 0.2, 3);
         let share = |v: &[usize]| v.len() as f64 / big.episodes.len() as f64;
-        assert!((share(&split.test) - 0.2).abs() < 0.03 && (share(&split.validation) - 0.1).abs() < 0.03);
+        assert!(
+            (share(&split.test) - 0.2).abs() < 0.03
+                && (share(&split.validation) - 0.1).abs() < 0.03
+        );
     }
 }

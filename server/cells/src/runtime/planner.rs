@@ -46,13 +46,15 @@ pub(super) fn run_planner(
 ) {
     for job in jobs {
         let id = job.id;
-        let outcome = catch_unwind(AssertUnwindSafe(|| plan_job(&models, &bounds, media_cm3, job)))
-            .unwrap_or_else(|payload| {
-                Err(CommandError::Failed(format!(
-                    "planning panicked: {}",
-                    panic_message(payload.as_ref())
-                )))
-            });
+        let outcome = catch_unwind(AssertUnwindSafe(|| {
+            plan_job(&models, &bounds, media_cm3, job)
+        }))
+        .unwrap_or_else(|payload| {
+            Err(CommandError::Failed(format!(
+                "planning panicked: {}",
+                panic_message(payload.as_ref())
+            )))
+        });
         if results.send(JobResult { id, outcome }).is_err() {
             return;
         }

@@ -201,7 +201,11 @@ mod tests {
         assert!(q.actions().0 < d.actions().0 && d.actions().0 < p.actions().0);
         assert_eq!(p.actions(), (10_500, 5_250));
         assert_eq!(p.phase1_train.pretrain_steps, 30_000);
-        assert_eq!(p.step_budgets()[0].1, 130_000, "the paper's 130k iterations");
+        assert_eq!(
+            p.step_budgets()[0].1,
+            130_000,
+            "the paper's 130k iterations"
+        );
         assert_eq!(p.phase1_train.net, NetConfig::paper());
         assert_eq!(
             (d.eval.runs, d.eval.actions),

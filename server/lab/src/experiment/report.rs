@@ -98,8 +98,8 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
                 finals_by_seed(model, metric),
                 finals_by_seed("heuristic", metric),
             );
-            let seeds_match = ours.len() == theirs.len()
-                && ours.iter().zip(&theirs).all(|(a, b)| a.0 == b.0);
+            let seeds_match =
+                ours.len() == theirs.len() && ours.iter().zip(&theirs).all(|(a, b)| a.0 == b.0);
             seeds_match.then(|| {
                 let values = |v: &[(u64, f64)]| v.iter().map(|p| p.1).collect::<Vec<_>>();
                 paired_t_test(&values(&ours), &values(&theirs))

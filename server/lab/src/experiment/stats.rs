@@ -168,7 +168,11 @@ mod tests {
     fn paired_tests_see_a_consistent_difference_that_unpaired_spreads_hide() {
         // Runs differ a lot from each other, but a is always 0.3 below b.
         let b = [10.0, 14.0, 9.0, 12.5, 11.0];
-        let a: Vec<f64> = b.iter().zip([0.29, 0.31, 0.30, 0.28, 0.32]).map(|(x, d)| x - d).collect();
+        let a: Vec<f64> = b
+            .iter()
+            .zip([0.29, 0.31, 0.30, 0.28, 0.32])
+            .map(|(x, d)| x - d)
+            .collect();
         let test = paired_t_test(&a, &b).unwrap();
         assert!((test.mean_diff + 0.3).abs() < 1e-12);
         assert_eq!(test.df, 4);
@@ -177,6 +181,8 @@ mod tests {
         let shuffled = [a[2], a[4], a[0], a[3], a[1]];
         assert!(paired_t_test(&shuffled, &b).unwrap().p > 0.2);
         assert!(paired_t_test(&[1.0], &[2.0]).is_none());
-        assert!((standard_error(&[1.0, 2.0, 3.0, 4.0]) - (5.0f64 / 3.0 / 4.0).sqrt()).abs() < 1e-12);
+        assert!(
+            (standard_error(&[1.0, 2.0, 3.0, 4.0]) - (5.0f64 / 3.0 / 4.0).sqrt()).abs() < 1e-12
+        );
     }
 }

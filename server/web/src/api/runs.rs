@@ -77,8 +77,8 @@ pub async fn propose(
     let goal = match &proposal.goal {
         Some(request) => {
             let config = cell_config(served, &state.sim_config);
-            let map = cell_goal(request.clone(), proposal.remainder, &config)
-                .map_err(invalid_goal)?;
+            let map =
+                cell_goal(request.clone(), proposal.remainder, &config).map_err(invalid_goal)?;
             Some(scoopnet_goals::GoalGrid::from_map(&map))
         }
         None => None,
