@@ -94,21 +94,12 @@ pub fn legend_ticks(max: f32) -> [f32; 5] {
     std::array::from_fn(|k| max * k as f32 / 4.0)
 }
 
-/// A colour-scale maximum that does not flicker and gives round ticks: `max` rounded up to
-/// the next 20 mm (ticks every 5 mm).
-pub fn stable_max_mm(max: f32) -> f32 {
-    ((max.max(1.0) / 20.0).ceil() * 20.0).max(20.0)
-}
-
-/// The `q` quantile of the finite values (robust against a few outliers at the walls).
-pub fn quantile(values: &[f32], q: f32) -> f32 {
-    let mut v: Vec<f32> = values.iter().copied().filter(|x| x.is_finite()).collect();
-    if v.is_empty() {
-        return 0.0;
-    }
-    let k = ((v.len() - 1) as f32 * q.clamp(0.0, 1.0)).round() as usize;
-    *v.select_nth_unstable_by(k, f32::total_cmp).1
-}
+/// The one height scale of the app: every height-map on every page (live tiles, the cell
+/// view, goal thumbnails, the designer, previews, replays) is drawn on 0 to this many mm, so
+/// a colour means the same height everywhere. 80 mm holds the levelled bed (32 mm), the
+/// pile task's pile (44 mm) and most drawn goals below saturation; taller cells (up to the
+/// 100 mm walls) read as the top colour.
+pub const HEIGHT_SCALE_MM: f32 = 80.0;
 
 /// `#rrggbb`.
 pub fn hex([r, g, b]: [u8; 3]) -> String {
@@ -165,19 +156,9 @@ mod tests {
     }
 
     #[test]
-    fn legend_maxima_are_stable() {
-        assert_eq!(stable_max_mm(0.2), 20.0);
-        assert_eq!(stable_max_mm(41.0), 60.0);
-        assert_eq!(stable_max_mm(40.0), 40.0);
-        let mut values = vec![10.0; 99];
-        values.push(500.0);
-        assert_eq!(
-            quantile(&values, 0.98),
-            10.0,
-            "one outlier does not move it"
-        );
-        assert_eq!(quantile(&[], 0.5), 0.0);
+    fn the_legend_ticks_divide_the_one_scale_evenly() {
         assert_eq!(legend_ticks(40.0), [0.0, 10.0, 20.0, 30.0, 40.0]);
+        assert_eq!(legend_ticks(HEIGHT_SCALE_MM), [0.0, 20.0, 40.0, 60.0, 80.0]);
         assert_eq!(hex([255, 0, 16]), "#ff0010");
     }
 }

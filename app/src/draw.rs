@@ -247,7 +247,7 @@ pub fn ErrorChart(
                             let last = values.last().copied().unwrap_or(f64::NAN);
                             view! {
                                 <span class="series" style=format!("color: {}", colours[k % colours.len()])>
-                                    {format!("{name}: {} actions, last {last:.2} mm", values.len())}
+                                    {format!("{name}: {}, last {last:.2} mm", crate::pages::widgets::count(values.len() as u64, "action"))}
                                 </span>
                             }
                         })

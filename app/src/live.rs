@@ -47,6 +47,9 @@ pub struct LiveLink {
     pub state: RwSignal<ConnectionState>,
     /// The most recent heartbeat, if any has arrived.
     pub heartbeat: RwSignal<Option<Heartbeat>>,
+    /// Set when a heartbeat comes from another server process than the one before (the
+    /// server restarted while this page was open); the shell says so until dismissed.
+    pub restarted: RwSignal<bool>,
     /// The logged-in account (None until `/api/me` answers, or when logged out).
     pub me: RwSignal<Option<Me>>,
     /// Whether `/api/me` has answered at all.
@@ -68,6 +71,7 @@ impl LiveLink {
         Self {
             state: RwSignal::new(ConnectionState::Connecting),
             heartbeat: RwSignal::new(None),
+            restarted: RwSignal::new(false),
             me: RwSignal::new(None),
             checked: RwSignal::new(false),
             cells: RwSignal::new(Vec::new()),
@@ -216,7 +220,13 @@ pub(crate) mod browser {
 
     fn handle_text(link: LiveLink, text: &str) {
         match ServerMessage::from_json(text) {
-            Ok(ServerMessage::Heartbeat(beat)) => link.heartbeat.set(Some(beat)),
+            Ok(ServerMessage::Heartbeat(beat)) => {
+                let previous = link.heartbeat.get_untracked().map(|b| b.boot_id);
+                if previous.is_some_and(|boot| boot != beat.boot_id) {
+                    link.restarted.set(true);
+                }
+                link.heartbeat.set(Some(beat));
+            }
             Ok(ServerMessage::Hello(hello)) => {
                 link.cells.set(hello.cells);
                 link.me.set(Some(Me {

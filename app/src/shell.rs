@@ -68,6 +68,12 @@ pub fn App() -> impl IntoView {
                         </button>
                     </div>
                 </header>
+                <Show when=move || link.restarted.get()>
+                    <p class="warning restart-notice" role="alert" id="server-restarted">
+                        "The server restarted while this page was open: the cells kept their goals; a run that was running has ended (see Runs). "
+                        <button type="button" on:click=move |_| link.restarted.set(false)>"Dismiss"</button>
+                    </p>
+                </Show>
                 <main>
                     <Routes fallback=NotFound>
                         <Route path=StaticSegment("") view=CellsPage />
@@ -113,7 +119,11 @@ fn UserMenu(link: LiveLink) -> impl IntoView {
 #[component]
 fn ConnectionIndicator(link: LiveLink) -> impl IntoView {
     let state = move || link.state.get().label();
+    // While disconnected the last uptime would be a frozen lie: none is shown.
     let uptime = move || {
+        if link.state.get() != crate::wire::ConnectionState::Connected {
+            return String::new();
+        }
         link.heartbeat
             .get()
             .map(|beat| format!("up {:.0} s", beat.uptime_s))

@@ -78,11 +78,18 @@ test('the client reconnects by itself after the server restarts', async ({ page 
   await server.stop();
   await expect(indicator).toHaveAttribute('data-state', 'reconnecting');
   await expect(indicator).toContainText('reconnecting');
+  // While disconnected the tiles are dimmed and no frozen uptime is shown.
+  await expect(page.locator('article.tile[data-cell="1"]')).not.toHaveAttribute('data-stream', 'live');
+  await expect(page.locator('.conn-uptime')).toHaveText('');
   await page.screenshot({ path: test.info().outputPath('reconnecting.png') });
 
   await server.spawn();
   await expect(indicator).toHaveAttribute('data-state', 'connected', { timeout: 15_000 });
-  // The heartbeats now come from the new server process.
+  // The heartbeats now come from the new server process, and the page says the server
+  // restarted.
   await expect(page.locator('#last-heartbeat')).not.toContainText(bootBefore!, { timeout: 5_000 });
   await expect(page.locator('#last-heartbeat')).toContainText(/server [0-9a-f]{16}/);
+  await expect(page.locator('#server-restarted')).toContainText('The server restarted');
+  await page.locator('#server-restarted button').click();
+  await expect(page.locator('#server-restarted')).toHaveCount(0);
 });

@@ -68,8 +68,18 @@ test('the dashboard shows seven live tiles that keep updating', async ({ page })
   await expect
     .poll(async () => (await canvas.evaluate((c: HTMLCanvasElement) => c.toDataURL())) !== before, { timeout: 5_000 })
     .toBe(true);
-  // Cell 2 has a goal: its error shows in mm.
+  // Cell 2 has a goal: its error shows in mm; cell 7 has none, and says so.
   await expect(page.locator('article.tile[data-cell="2"] .error-mm')).toHaveText(/\d+\.\d\d mm/);
+  await expect(page.locator('article.tile[data-cell="7"] .error-mm')).toHaveText('no goal set');
+  // One colour scale: the same levelled bed reads the same colour in a tile with a tall goal
+  // and in one without a goal.
+  const pixel = (cell: number) =>
+    page.locator(`article.tile[data-cell="${cell}"] canvas.map-grid`).evaluate((c: HTMLCanvasElement) => {
+      const d = c.getContext('2d')!.getImageData(Math.floor(c.width * 0.25), Math.floor(c.height * 0.5), 1, 1).data;
+      return [d[0], d[1], d[2]];
+    });
+  const [withGoal, without] = [await pixel(2), await pixel(7)];
+  for (let k = 0; k < 3; k++) expect(Math.abs(withGoal[k] - without[k]), `${withGoal} vs ${without}`).toBeLessThanOrEqual(16);
   // Live updates do not move the layout.
   const box = await page.locator('article.tile[data-cell="7"]').boundingBox();
   await page.waitForTimeout(1_000);
@@ -183,8 +193,19 @@ test('a preview shows every model’s prediction; executing shows predicted agai
   await shot(page, 'preview');
   await page.locator('#execute').click();
   await expect(page.locator('[data-testid="executed"]')).toContainText(/predicted \d+\.\d\d mm, actual \d+\.\d\d mm/);
+  // The candidates were for the state before the action: they are gone, and the last
+  // action carries the preview's prediction.
+  await expect(page.locator('#execute')).toHaveCount(0);
+  await expect(page.locator('[data-testid="last-predicted"]')).toHaveText(/\d+\.\d\d mm/);
   await page.locator('#mode-difference').check();
   await shot(page, 'executed-difference');
+  // A preview goes stale when the goal changes under it: said, and Execute is refused.
+  await page.locator('#run-preview').click();
+  await expect(page.locator('#execute')).toBeEnabled({ timeout: 30_000 });
+  await setPile(page, 1);
+  await expect(page.locator('#preview-stale')).toBeVisible();
+  await expect(page.locator('#execute')).toBeDisabled();
+  await shot(page, 'preview-stale');
 });
 
 test('an operator proposes, approves and aborts a run', async ({ page }) => {
@@ -217,7 +238,12 @@ test('a viewer sees the pages but no control that would be refused', async ({ pa
   const operator = await browser.newPage();
   await server.login(operator);
   const proposed = await operator.request.post(`${server.url}/api/runs`, {
-    data: { cell: 5, model: 'heuristic', actions: 10 },
+    data: {
+      cell: 5,
+      model: 'heuristic',
+      actions: 10,
+      goal: { kind: 'pile', x_cm: 48, y_cm: 24, sigma_cm: 5, volume_cm3: 800 },
+    },
     headers: { origin: server.url },
   });
   expect(proposed.ok()).toBeTruthy();

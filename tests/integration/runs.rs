@@ -243,9 +243,13 @@ async fn a_run_proposed_with_a_goal_sets_that_goal_when_approved() {
     .await;
     assert_eq!(done["errors_mm"].as_array().unwrap().len(), 3);
     assert_eq!(server.get("/api/cells/1", &op).await.json()["goal_seq"], 1);
+    // The pile's 400 cm³ and the rest of the tray's media levelled over the source half.
     let goal = server.get("/api/cells/1/goal", &op).await.json();
     let volume = scoopnet_tests::grid_volume_cm3(&goal);
-    assert!((volume - 400.0).abs() < 1.0, "{volume}");
+    let media = server.get("/api/tray", &op).await.json()["media_volume_cm3"]
+        .as_f64()
+        .unwrap();
+    assert!((volume - media).abs() < 2.0, "{volume} of {media} cm³");
     server.stop().await;
 }
 

@@ -149,9 +149,26 @@ async fn logins_roles_and_origins_are_enforced() {
     let response = server.send("POST", "/api/runs", &viewer, &proposal).await;
     assert_eq!(response.status, 403);
     assert_eq!(response.json()["field"], "role");
+    // A run for a cell without a goal is refused at once, with the reason.
+    let response = server.send("POST", "/api/runs", &operator, &proposal).await;
+    assert_eq!(response.status, 409, "{}", response.text());
+    assert_eq!(response.json()["field"], "goal");
+    assert!(
+        response.text().contains("cell 1 has no goal"),
+        "{}",
+        response.text()
+    );
+    let pile = json!({"kind": "pile", "x_cm": 48, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
+    let proposal =
+        json!({"cell": 1, "model": "heuristic", "actions": 3, "goal": pile, "goal_name": "a pile"});
     let run = server.send("POST", "/api/runs", &operator, &proposal).await;
     assert_eq!(run.status, 200, "{}", run.text());
     let id = run.json()["id"].as_u64().unwrap();
+    let goal = run.json()["goal"].as_str().unwrap().to_owned();
+    assert!(
+        goal.starts_with("saved goal \u{201c}a pile\u{201d} (pile at (48, 20) cm"),
+        "{goal}"
+    );
     let response = server
         .send(
             "POST",

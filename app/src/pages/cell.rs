@@ -5,7 +5,7 @@ use leptos::html::Canvas;
 use leptos::prelude::*;
 use leptos_router::hooks::{use_params_map, use_query_map};
 
-use crate::colormap::{Scale, stable_max_mm};
+use crate::colormap::{HEIGHT_SCALE_MM, Scale};
 use crate::draw::{ErrorChart, draw_grid};
 use crate::live::LiveLink;
 use crate::pages::ReplayViewer;
@@ -162,7 +162,7 @@ fn LastAction(#[prop(into)] action: Signal<Option<ActionInfo>>) -> impl IntoView
                     <dt>"scoop"</dt><dd class="num">{format!("({:.1}, {:.1}) → ({:.1}, {:.1}) cm", a.action.start_x_cm, a.action.start_y_cm, a.action.end_x_cm, a.action.end_y_cm)}</dd>
                     <dt>"dump"</dt><dd class="num">{format!("({:.1}, {:.1}) cm", a.action.dump_x_cm, a.action.dump_y_cm)}</dd>
                     <dt>"error"</dt><dd class="num">{format!("{} → {}", mm(a.error_before_mm), mm(a.error_after_mm))}</dd>
-                    <dt>"predicted"</dt><dd class="num">{mm(a.predicted_error_mm)}</dd>
+                    <dt>"predicted"</dt><dd class="num" data-testid="last-predicted">{mm(a.predicted_error_mm)}</dd>
                 </dl>
             }.into_any(),
         }}
@@ -230,6 +230,7 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
         leptos::task::spawn_local(async move {
             let request = ExecuteRequest {
                 action: pick.action,
+                planned_for: Some(answer.state_version),
             };
             match crate::api::call::<ActionInfo>(
                 "POST",
@@ -238,23 +239,25 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
             )
             .await
             {
-                Ok(info) => executed.set(Some((info, predicted))),
+                Ok(info) => {
+                    // The candidates were for the state before this action: they expire.
+                    preview.set(None);
+                    candidate.set(None);
+                    executed.set(Some((info, predicted)));
+                }
                 Err(failure) => error.set(Some(failure.message())),
             }
             busy.set(false);
         });
     };
-    let max_mm = Signal::derive(move || {
-        preview.get().map_or(40.0, |p| {
-            let top = p
-                .candidates
-                .iter()
-                .flat_map(|c| c.predictions.iter())
-                .map(|m| m.grid.max_mm())
-                .fold(p.goal.max_mm(), f32::max);
-            stable_max_mm(top)
+    // The cell acted or got a new goal since the preview: its candidates are stale.
+    let stale = Signal::derive(move || {
+        preview.get().is_some_and(|p| {
+            link.info(cell)
+                .is_some_and(|i| i.state_version != p.state_version)
         })
     });
+    let max_mm = Signal::derive(|| HEIGHT_SCALE_MM);
     view! {
         <div class="panel preview" aria-labelledby="preview-title">
             <h2 id="preview-title">"Preview"</h2>
@@ -319,8 +322,11 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                     </div>
                 }
             })}
+            <Show when=move || stale.get()>
+                <p class="warning" role="alert" id="preview-stale">"The cell has acted or its goal changed since this preview: these candidates are for an earlier state. Preview again to execute."</p>
+            </Show>
             <Show when=move || link.is_operator() && preview.get().is_some() && link.info(cell).is_none_or(|i| i.can_act)>
-                <button id="execute" class="primary" on:click=execute disabled=busy>"Execute the chosen candidate"</button>
+                <button id="execute" class="primary" on:click=execute disabled=move || busy.get() || stale.get()>"Execute the chosen candidate"</button>
             </Show>
             {move || executed.get().map(|(info, predicted)| view! {
                 <p class="executed" data-testid="executed">

@@ -28,7 +28,7 @@ pub fn CellsPage() -> impl IntoView {
                     <CellTile cell />
                 </For>
             </div>
-            <p class="muted" id="last-heartbeat">{last_beat}</p>
+            <p id="last-heartbeat" hidden=true>{last_beat}</p>
         </section>
     }
 }
@@ -69,7 +69,7 @@ fn CellTile(cell: u8) -> AnyView {
     let goal = goal_grid(link, cell);
     let stream = stream_state(link, cell);
     view! {
-        <article class="tile panel" data-cell=cell aria-labelledby=format!("tile-{cell}")>
+        <article class="tile panel" data-cell=cell data-stream=stream aria-labelledby=format!("tile-{cell}")>
             <header class="tile-head">
                 <h2 id=format!("tile-{cell}")>
                     <a href=format!("/cells/{cell}")>{format!("Cell {cell}")}</a>
@@ -88,7 +88,10 @@ fn CellTile(cell: u8) -> AnyView {
                 </div>
                 <div class="tile-error">
                     <span class="muted">"error"</span>
-                    <strong class="error-mm" title=ERROR_WITH_SPILL data-testid="error-mm">{move || mm(info.get().and_then(|i| i.error_mm))}</strong>
+                    <strong class="error-mm" title=ERROR_WITH_SPILL data-testid="error-mm">{move || match info.get() {
+                        Some(i) if i.goal_seq == 0 => "no goal set".to_owned(),
+                        i => mm(i.and_then(|i| i.error_mm)),
+                    }}</strong>
                     <Sparkline values=errors />
                 </div>
             </div>

@@ -4,7 +4,7 @@
 use leptos::html::Canvas;
 use leptos::prelude::*;
 
-use crate::colormap::{Scale, stable_max_mm};
+use crate::colormap::{HEIGHT_SCALE_MM, Scale};
 use crate::draw::{Legend, draw_grid};
 use crate::goal_edit::Brush;
 use crate::live::LiveLink;
@@ -87,9 +87,7 @@ pub fn GoalsPage() -> impl IntoView {
     let assign_to = RwSignal::new(Vec::<u8>::new());
 
     let canvas = NodeRef::<Canvas>::new();
-    let max_mm = Signal::derive(move || {
-        goal.with(|g| g.as_ref().map_or(20.0, |g| stable_max_mm(g.max_mm())))
-    });
+    let max_mm = Signal::derive(|| HEIGHT_SCALE_MM);
     Effect::new(move |_| {
         let Some(node) = canvas.get() else { return };
         goal.with(|g| {

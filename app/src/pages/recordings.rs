@@ -5,8 +5,9 @@ use leptos::html::Canvas;
 use leptos::prelude::*;
 use leptos_router::hooks::use_params_map;
 
-use crate::colormap::{Scale, stable_max_mm};
+use crate::colormap::{HEIGHT_SCALE_MM, Scale};
 use crate::draw::{Legend, draw_grid};
+use crate::pages::widgets::count;
 use crate::wire::{GridFrame, GridValues, RecordingInfo, RecordingsInfo, RecordingsUsage};
 
 fn megabytes(bytes: u64) -> String {
@@ -38,8 +39,8 @@ fn DiskBudget(usage: RecordingsUsage) -> impl IntoView {
             <p>
                 <strong>{format!("{} of {} used", gigabytes(usage.used_bytes), gigabytes(usage.budget_bytes))}</strong>
                 {format!(
-                    " · {} files with actions or events are kept; idle recordings go after {} h, oldest first when over budget · {} deleted so far ({})",
-                    usage.work_files,
+                    " · {} with actions or events are kept; idle recordings go after {} h, oldest first when over budget · {} deleted so far ({})",
+                    count(usage.work_files as u64, "file"),
                     usage.idle_keep_hours,
                     usage.deleted_files,
                     megabytes(usage.deleted_bytes),
@@ -149,16 +150,7 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
         });
     });
     let canvas = NodeRef::<Canvas>::new();
-    let max_mm = Signal::derive(move || {
-        frames.with(|f| {
-            // Robust to the few bright cells at the walls, like the live maps.
-            let top = f.iter().filter_map(|fr| match &fr.values {
-                GridValues::F32(v) => Some(crate::colormap::quantile(v, 0.98)),
-                GridValues::U16(_) => None,
-            });
-            stable_max_mm(top.fold(0.0, f32::max))
-        })
-    });
+    let max_mm = Signal::derive(|| HEIGHT_SCALE_MM);
     Effect::new(move |_| {
         let k = at.get();
         let Some(node) = canvas.get() else { return };

@@ -250,6 +250,7 @@ fn ProposeForm(
             seed: 1,
             goal: None,
             remainder: Remainder::default(),
+            goal_name: (!goal_name.is_empty()).then(|| goal_name.clone()),
         };
         error.set(None);
         leptos::task::spawn_local(async move {

@@ -6,7 +6,7 @@ use std::rc::Rc;
 use leptos::html::Canvas;
 use leptos::prelude::*;
 
-use crate::colormap::{Scale, stable_max_mm};
+use crate::colormap::{HEIGHT_SCALE_MM, Scale};
 use crate::draw::{Legend, clear_overlay, draw_action, draw_contours, draw_grid};
 use crate::live::LiveLink;
 use crate::wire::{Action, CellState, GridFrame, GridKind, GridValues};
@@ -22,6 +22,16 @@ pub enum MapMode {
 
 /// What every error on these pages is (a tooltip beside each).
 pub const ERROR_WITH_SPILL: &str = "error with spill: the tray's mean |height − goal| plus the media that left the tray, spread over the tray (mm)";
+
+/// `n` and the noun, singular for one: "1 action", "3 actions".
+pub fn count(n: impl Into<u64>, noun: &str) -> String {
+    let n = n.into();
+    if n == 1 {
+        format!("1 {noun}")
+    } else {
+        format!("{n} {noun}s")
+    }
+}
 
 /// Millimetres with two decimals, or a dash.
 pub fn mm(value: Option<f64>) -> String {
@@ -72,7 +82,6 @@ pub fn LiveMap(
     let link = expect_context::<LiveLink>();
     let grid = NodeRef::<Canvas>::new();
     let overlay = NodeRef::<Canvas>::new();
-    let max_mm = RwSignal::new(40.0f32);
     let drawn = Rc::new(Cell::new((u64::MAX, u64::MAX, false)));
     Effect::new(move |_| {
         link.tick.track();
@@ -105,21 +114,13 @@ pub fn LiveMap(
                     draw_grid(&canvas, &diff, w, h, Scale::Diverging { span: 20.0 }, true);
                 }
                 _ => {
-                    // Robust to the few bright cells perception leaves at the walls.
-                    let top = crate::colormap::quantile(values, 0.98);
-                    let goal_top =
-                        goal_values.map_or(0.0, |g| g.iter().copied().fold(0.0, f32::max));
-                    let max = stable_max_mm(top.max(goal_top));
-                    if (max - max_mm.get_untracked()).abs() > 0.1 {
-                        max_mm.set(max);
-                    }
                     draw_grid(
                         &canvas,
                         values,
                         w,
                         h,
                         Scale::Sequential {
-                            max: max_mm.get_untracked(),
+                            max: HEIGHT_SCALE_MM,
                         },
                         true,
                     );
@@ -174,7 +175,7 @@ pub fn LiveMap(
         if mode.get() == MapMode::Difference {
             20.0
         } else {
-            max_mm.get()
+            HEIGHT_SCALE_MM
         }
     });
     view! {
@@ -187,7 +188,7 @@ pub fn LiveMap(
                 when=move || mode.get() == MapMode::Height
                 fallback=move || view! { <p class="legend diff-legend">"blue: under the goal · red: over it · ±" {move || format!("{:.0}", legend.get())} " mm"</p> }
             >
-                <Legend max_mm=Signal::derive(move || max_mm.get()) />
+                <Legend max_mm=Signal::derive(|| HEIGHT_SCALE_MM) />
             </Show>
         </div>
     }
@@ -205,7 +206,7 @@ pub fn GridView(
         let grid = grid.get();
         let Some(node) = canvas.get() else { return };
         if let Some(grid) = grid {
-            let max = max_mm.map_or_else(|| stable_max_mm(grid.max_mm()), |m| m.get());
+            let max = max_mm.map_or(HEIGHT_SCALE_MM, |m| m.get());
             draw_grid(
                 &node,
                 &grid.heights_mm,

@@ -206,6 +206,8 @@ pub struct CellInfo {
     pub status: CellState,
     /// Bumped on every new goal (its grid follows as a binary goal frame).
     pub goal_seq: u64,
+    /// Bumped on every action and new goal: previews made at an earlier version are stale.
+    pub state_version: u64,
     /// The error with spill of the live height-map to the goal, mm.
     pub error_mm: Option<f64>,
     pub actions: u64,
@@ -418,7 +420,7 @@ pub struct PreviewRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelPrediction {
     pub model: String,
-    /// Predicted L1 to the goal, mm.
+    /// Predicted error with spill, mm.
     pub error_mm: f64,
     pub grid: Grid,
 }
@@ -439,7 +441,9 @@ pub struct PreviewResponse {
     pub cell: u8,
     pub model: String,
     pub elapsed_ms: f64,
-    /// L1 of the state planned from to the goal, mm.
+    /// The cell's state version the plan was made at (see [`CellInfo::state_version`]).
+    pub state_version: u64,
+    /// The error with spill of the state planned from, mm.
     pub error_mm: f64,
     pub state: Grid,
     pub goal: Grid,
@@ -453,6 +457,10 @@ pub struct PreviewResponse {
 #[serde(deny_unknown_fields)]
 pub struct ExecuteRequest {
     pub action: Action,
+    /// The preview's `state_version` when the action is one of its candidates: refused (409,
+    /// field `planned_for`) if the cell has acted or changed its goal since.
+    #[serde(default)]
+    pub planned_for: Option<u64>,
 }
 
 /// Propose an autonomous run; it starts when an operator approves it.
@@ -473,6 +481,9 @@ pub struct RunProposal {
     /// Where the media `goal`'s shape does not hold goes.
     #[serde(default)]
     pub remainder: Remainder,
+    /// The saved goal's name, when `goal` is one (for the run history).
+    #[serde(default)]
+    pub goal_name: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

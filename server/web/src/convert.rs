@@ -187,6 +187,7 @@ pub fn cell_info(snapshot: &CellSnapshot) -> wire::CellInfo {
         can_act: snapshot.can_act,
         status: cell_state(&snapshot.status),
         goal_seq: snapshot.goal_seq,
+        state_version: snapshot.state_version,
         error_mm: snapshot.error_mm,
         actions: snapshot.actions,
         last_action: snapshot.last_action.as_ref().map(action_info),

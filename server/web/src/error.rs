@@ -65,6 +65,7 @@ impl From<CommandError> for ApiFailure {
             CommandError::Cem(e) => Self::invalid(&format!("cem.{}", e.field), message),
             CommandError::Invalid { field, .. } => Self::invalid(&field, message),
             CommandError::NoGoal => Self::conflict("goal", message),
+            CommandError::Stale { .. } => Self::conflict("planned_for", message),
             CommandError::CannotAct(_) => Self::conflict("cell", message),
             CommandError::UnknownModel(_) => Self::invalid("model", message),
             CommandError::Run(e) => e.into(),

@@ -431,6 +431,7 @@ pub fn start(
         models: Arc::new(models),
         runs: runs.clone(),
         disk,
+        goals_dir: Some(config.data_dir.join("cells")),
     };
     let fleet = Arc::new(Fleet::start(cell_sources(config, &sim), shared, &options));
     Ok(WebState::new(config, sim, fleet, runs))

@@ -425,6 +425,7 @@ mod tests {
                     dir.join("recordings"),
                     Default::default(),
                 ),
+                goals_dir: None,
             },
         })
     }

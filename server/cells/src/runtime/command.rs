@@ -23,6 +23,8 @@ pub(super) enum Command {
     Execute {
         action: ScoopDump,
         by: String,
+        /// The preview's state version, when the action is one of its candidates.
+        planned_for: Option<u64>,
         reply: Reply<ActionSummary>,
     },
     /// Start approved run `id` of the run book.

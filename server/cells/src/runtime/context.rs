@@ -46,6 +46,7 @@ impl CellContext {
             goal_seq: 0,
             goal: None,
             error_mm: None,
+            state_version: 0,
             actions: 0,
             last_action: None,
             run: None,

@@ -91,15 +91,23 @@ impl CellHandle {
         self.ask(|reply| Command::Preview { request, reply }).await
     }
 
-    /// Executes one action (validated against the tray's bounds).
+    /// Executes one action (validated against the tray's bounds). With `planned_for` (a
+    /// preview's [`PreviewResult::state_version`]) it is refused as
+    /// [`CommandError::Stale`] when the cell has acted or changed its goal since.
     pub async fn execute(
         &self,
         action: ScoopDump,
         by: &str,
+        planned_for: Option<u64>,
     ) -> Result<ActionSummary, CommandError> {
         let by = by.to_owned();
-        self.ask(|reply| Command::Execute { action, by, reply })
-            .await
+        self.ask(|reply| Command::Execute {
+            action,
+            by,
+            planned_for,
+            reply,
+        })
+        .await
     }
 
     /// Starts run `id`, which must be approved in the run book; refused (and never started)

@@ -168,6 +168,9 @@ pub struct Shared {
     pub runs: Arc<RunBook>,
     /// Where each cell's MCAP files go (`cellN-<unix s>-<restart>.mcap`), and their budget.
     pub disk: Arc<RecordingsDisk>,
+    /// Where each cell keeps its goal across server restarts (`cellN-goal.json`, a JSON
+    /// goal grid written atomically on every new goal); `None`: goals live in memory only.
+    pub goals_dir: Option<std::path::PathBuf>,
 }
 
 /// One camera frame as the live stream carries it.
@@ -231,6 +234,9 @@ pub struct CellSnapshot {
     pub status: CellStatus,
     /// Bumped on every new goal.
     pub goal_seq: u64,
+    /// Bumped on every action and every new goal: a preview made at one version is stale at
+    /// the next, and executing its candidate is refused ([`CommandError::Stale`]).
+    pub state_version: u64,
     #[serde(skip)]
     pub goal: Option<Arc<HeightMap>>,
     /// The error with spill of the live height-map to the goal, mm (refreshed every half
@@ -274,6 +280,11 @@ pub enum CommandError {
     Gone,
     #[error("cancelled: nobody waits for the answer any more")]
     Cancelled,
+    #[error(
+        "the plan is stale: it was made at state {planned_for}, and the cell has acted or \
+         changed its goal since (state {now}); preview again"
+    )]
+    Stale { planned_for: u64, now: u64 },
 }
 
 /// What an operator can do to a run or a failed cell.
@@ -310,6 +321,10 @@ pub struct PreviewCandidate {
 /// A preview: the state it planned from and the best candidates.
 #[derive(Debug, Clone)]
 pub struct PreviewResult {
+    /// The cell's [`CellSnapshot::state_version`] the plan was made at.
+    pub state_version: u64,
+    /// The model that planned.
+    pub model: String,
     pub state: HeightMap,
     pub goal: HeightMap,
     pub error_mm: f64,

@@ -18,6 +18,8 @@ use super::{CommandError, PreviewCandidate, PreviewResult};
 /// A job for the planner thread.
 pub(super) struct Job {
     pub(super) id: u64,
+    /// The cell's state version when the job was made.
+    pub(super) state_version: u64,
     pub(super) state: Arc<HeightMap>,
     pub(super) goal: Arc<HeightMap>,
     pub(super) model: String,
@@ -118,6 +120,8 @@ fn plan_job(
         }
     }
     Ok(PreviewResult {
+        state_version: job.state_version,
+        model: job.model.clone(),
         state: state.clone(),
         goal: goal.clone(),
         error_mm: cell_error_mm(state, goal, media_cm3),

@@ -95,6 +95,7 @@ fn rig_with(name: &str, policy: RetentionPolicy, recordings: Option<PathBuf>) ->
         models: Arc::new(ModelRegistry::without_nets(&config, 1)),
         runs: runs.clone(),
         disk: disk.clone(),
+        goals_dir: Some(dir.join("cells")),
     };
     let clock = ManualClock::at(1_765_584_000_000_000);
     let options = RuntimeOptions {
@@ -442,12 +443,49 @@ fn operator_action(config: &SimConfig) -> ScoopDump {
 }
 
 fn execute(worker: &mut Worker<'_>, config: &SimConfig) -> Result<ActionSummary, CommandError> {
+    execute_planned(worker, config, None)
+}
+
+fn execute_planned(
+    worker: &mut Worker<'_>,
+    config: &SimConfig,
+    planned_for: Option<u64>,
+) -> Result<ActionSummary, CommandError> {
     let action = operator_action(config);
     ask(worker, |reply| Command::Execute {
         action,
         by: "ada".into(),
+        planned_for,
         reply,
     })
+}
+
+#[test]
+fn a_candidate_planned_for_an_earlier_state_is_refused() {
+    let mut rig = rig("stale");
+    let config = rig.config.clone();
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    assert!(worker.frame().is_ok());
+    let planned_at = rig.snapshot.borrow().state_version;
+    assert_eq!(planned_at, 1, "the goal bumped it");
+    let summary = execute_planned(&mut worker, &config, Some(planned_at)).unwrap();
+    assert!(summary.error_after_mm.is_some());
+    assert_eq!(rig.snapshot.borrow().state_version, 2);
+    // The second click on the same plan: refused, nothing executed.
+    let actions = rig.snapshot.borrow().actions;
+    match execute_planned(&mut worker, &config, Some(planned_at)) {
+        Err(CommandError::Stale {
+            planned_for: 1,
+            now: 2,
+        }) => {}
+        other => panic!("expected a stale refusal, got {other:?}"),
+    }
+    assert_eq!(rig.snapshot.borrow().actions, actions);
+    // An action of the operator's own (no plan) still runs.
+    assert!(execute(&mut worker, &config).is_ok());
+    worker.finish(None);
+    std::fs::remove_dir_all(&rig.dir).unwrap();
 }
 
 fn topics(path: &std::path::Path) -> Vec<String> {
@@ -584,5 +622,37 @@ fn a_cell_that_cannot_create_its_recording_streams_and_tries_again() {
     let recording = rig.snapshot.borrow().recording.clone().unwrap();
     assert!(topics(&recording).contains(&"/cell1/goal".to_owned()));
     std::fs::remove_dir_all(&blocked).unwrap();
+    std::fs::remove_dir_all(&rig.dir).unwrap();
+}
+
+#[test]
+fn a_cell_keeps_its_goal_across_a_server_restart_and_ignores_a_damaged_one() {
+    let mut rig = rig("keep-goal");
+    let config = rig.config.clone();
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    set_pile_goal(&mut worker, &config);
+    worker.finish(None);
+    let kept = rig.dir.join("cells/cell1-goal.json");
+    assert!(kept.exists(), "the goal is kept in {}", kept.display());
+    // A new process: the cell's context starts without a goal and finds the kept one.
+    rig.context.snapshot.goal = None;
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    let restored = rig
+        .snapshot
+        .borrow()
+        .goal
+        .clone()
+        .expect("the goal is back");
+    let goal = scoopnet_goals::pile_task_goal(&config);
+    assert!(restored.mean_abs_diff_mm(&goal) < 1e-6);
+    assert_eq!(rig.snapshot.borrow().goal_seq, 2);
+    worker.finish(None);
+    // A damaged file: the cell starts without a goal, and runs.
+    std::fs::write(&kept, b"{\"width\": 3").unwrap();
+    rig.context.snapshot.goal = None;
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    assert!(rig.snapshot.borrow().goal.is_none());
+    assert!(worker.frame().is_ok());
+    worker.finish(None);
     std::fs::remove_dir_all(&rig.dir).unwrap();
 }

@@ -8,10 +8,11 @@ use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use scoopnet_goals::validate_goal;
+use scoopnet_goals::{GoalGrid, validate_goal};
 use scoopnet_planner::metrics::{cell_error_mm, in_goal_error_mm, volume_moved_cm3};
 use scoopnet_recording::{EventKind, Recorder};
 use scoopnet_world::clock::Clock;
+use scoopnet_world::files::{Access, write_atomic};
 use scoopnet_world::{ActionBounds, Cell, CellError, HeightMap, ScoopDump, SimConfig, SimRng};
 
 use super::command::{Command, Reply};
@@ -66,6 +67,8 @@ pub(super) struct Worker<'s> {
     frame_seq: u64,
     next_frame: Instant,
     last_state: Option<Arc<HeightMap>>,
+    /// The last preview answered (its candidates, for the prediction of an executed one).
+    last_preview: Option<PreviewResult>,
     last_error_refresh: Instant,
     run: Option<ActiveRun>,
     /// Which (re)start of the cell this is, for recording names.
@@ -120,15 +123,71 @@ impl<'s> Worker<'s> {
             frame_seq: 0,
             next_frame: now,
             last_state: None,
+            last_preview: None,
             last_error_refresh: now,
             run: None,
             restart,
             recording_since: now,
             next_recording_try: now,
         };
+        if worker.ctx.snapshot.goal.is_none() {
+            worker.restore_goal();
+        }
         // A cell that cannot record still streams, and says why it does not act.
         worker.maintain_recording();
         Ok(worker)
+    }
+
+    /// Where this cell keeps its goal across restarts.
+    fn goal_file(&self) -> Option<std::path::PathBuf> {
+        let dir = self.ctx.shared.goals_dir.as_ref()?;
+        Some(dir.join(format!("cell{}-goal.json", self.ctx.cell.0)))
+    }
+
+    /// The goal the cell had when the server last stopped, if it kept one that still fits the
+    /// tray (one that does not is left in place and logged).
+    fn restore_goal(&mut self) {
+        let Some(path) = self.goal_file() else {
+            return;
+        };
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return,
+            Err(e) => {
+                tracing::warn!(cell = %self.ctx.cell, "reading the kept goal {}: {e}", path.display());
+                return;
+            }
+        };
+        match GoalGrid::parse(&text, &self.config) {
+            Ok(goal) => {
+                tracing::info!(cell = %self.ctx.cell, volume_cm3 = goal.volume_cm3(), "goal restored from {}", path.display());
+                self.ctx.snapshot.goal = Some(Arc::new(goal));
+                self.ctx.snapshot.goal_seq += 1;
+                self.ctx.snapshot.state_version += 1;
+                self.ctx.publish();
+            }
+            Err(e) => {
+                tracing::warn!(cell = %self.ctx.cell, "the kept goal {} does not fit this tray ({e}); the cell starts without one", path.display());
+            }
+        }
+    }
+
+    /// Keeps `goal` for the next start (logged, not refused, when it cannot be written).
+    fn keep_goal(&self, goal: &HeightMap) {
+        let Some(path) = self.goal_file() else {
+            return;
+        };
+        let written = serde_json::to_vec(&GoalGrid::from_map(goal))
+            .map_err(std::io::Error::other)
+            .and_then(|bytes| {
+                if let Some(dir) = path.parent() {
+                    std::fs::create_dir_all(dir)?;
+                }
+                write_atomic(&path, &bytes, Access::Default)
+            });
+        if let Err(e) = written {
+            tracing::error!(cell = %self.ctx.cell, "keeping the goal in {}: {e} (it is lost on a restart)", path.display());
+        }
     }
 
     /// Starts a new recording (finishing the open one, if any): on a start, on rotation, and
@@ -399,8 +458,13 @@ impl<'s> Worker<'s> {
                     let _ = reply.send(Err(e));
                 }
             },
-            Command::Execute { action, by, reply } => {
-                let result = self.execute(action, &by);
+            Command::Execute {
+                action,
+                by,
+                planned_for,
+                reply,
+            } => {
+                let result = self.execute(action, &by, planned_for);
                 answer_or_fail(reply, result)?;
             }
             Command::StartRun { id, reply } => {
@@ -446,10 +510,12 @@ impl<'s> Worker<'s> {
             .set_goal(&goal, Some(by.to_owned()))
             .map_err(|e| CommandError::Failed(e.to_string()))?;
         tracing::info!(target: "audit", cell = %self.ctx.cell, by, volume_cm3 = goal.volume_cm3(), "goal set");
+        self.keep_goal(&goal);
         let goal = Arc::new(goal);
         self.ctx.snapshot.error_mm = self.last_state.as_ref().map(|s| self.error_mm(s, &goal));
         self.ctx.snapshot.goal = Some(goal);
         self.ctx.snapshot.goal_seq += 1;
+        self.ctx.snapshot.state_version += 1;
         self.ctx.publish();
         Ok(())
     }
@@ -471,6 +537,7 @@ impl<'s> Worker<'s> {
         self.next_job += 1;
         Ok(Job {
             id: self.next_job,
+            state_version: self.ctx.snapshot.state_version,
             state,
             goal,
             model: request.model,
@@ -482,7 +549,16 @@ impl<'s> Worker<'s> {
         })
     }
 
-    fn execute(&mut self, action: ScoopDump, by: &str) -> Result<ActionSummary, CommandError> {
+    fn execute(
+        &mut self,
+        action: ScoopDump,
+        by: &str,
+        planned_for: Option<u64>,
+    ) -> Result<ActionSummary, CommandError> {
+        let now = self.ctx.snapshot.state_version;
+        if let Some(planned_for) = planned_for.filter(|v| *v != now) {
+            return Err(CommandError::Stale { planned_for, now });
+        }
         self.cannot_act()?;
         self.ensure_recording()?;
         action
@@ -491,9 +567,27 @@ impl<'s> Worker<'s> {
                 field: format!("action.{}", e.field),
                 reason: e.to_string(),
             })?;
+        // A candidate of the current preview: its planning model's prediction goes with it
+        // (into the summary and the recording), as for a run's actions.
+        let candidate = self
+            .last_preview
+            .as_ref()
+            .filter(|p| planned_for == Some(p.state_version))
+            .and_then(|p| {
+                let c = p.candidates.iter().find(|c| c.action == action)?;
+                let predicted = c.predictions.iter().find(|m| m.0 == p.model).map(|m| m.2);
+                Some((predicted, c.predictions.clone()))
+            });
+        let (predicted, predictions) = candidate.unwrap_or_default();
         self.transition(CellEventKind::Execute)?;
         let summary = self
-            .act(&action, "operator", None, &[], Some(by.to_owned()))
+            .act(
+                &action,
+                "operator",
+                predicted,
+                &predictions,
+                Some(by.to_owned()),
+            )
             .map_err(CommandError::Failed)?;
         self.transition(CellEventKind::Finished)?;
         Ok(summary)
@@ -537,6 +631,7 @@ impl<'s> Worker<'s> {
             by,
         };
         self.ctx.snapshot.actions += 1;
+        self.ctx.snapshot.state_version += 1;
         self.ctx.snapshot.error_mm = error_after_mm;
         self.ctx.snapshot.last_action = Some(summary.clone());
         self.ctx.publish();
@@ -636,6 +731,7 @@ impl<'s> Worker<'s> {
         self.next_job += 1;
         let job = Job {
             id: self.next_job,
+            state_version: self.ctx.snapshot.state_version,
             state,
             goal: run.goal.clone(),
             model: run.model.clone(),
@@ -684,6 +780,9 @@ impl<'s> Worker<'s> {
                     let message = message.clone();
                     let _ = reply.send(result.outcome);
                     return Err(Exit::Failed(message));
+                }
+                if let Ok(preview) = &result.outcome {
+                    self.last_preview = Some(preview.clone());
                 }
                 let _ = reply.send(result.outcome);
                 Ok(())

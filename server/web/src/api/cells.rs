@@ -154,6 +154,7 @@ pub async fn preview(
         cell,
         model: request.model,
         elapsed_ms: result.elapsed_ms,
+        state_version: result.state_version,
         error_mm: result.error_mm,
         state: grid(&result.state),
         goal: grid(&result.goal),
@@ -178,7 +179,11 @@ pub async fn execute(
     let served = served(&state, cell)?;
     let summary = served
         .handle
-        .execute(engine_action(&request.action), &operator.user)
+        .execute(
+            engine_action(&request.action),
+            &operator.user,
+            request.planned_for,
+        )
         .await?;
     tracing::info!(target: "audit", cell, user = operator.user, "action executed");
     Ok(Json(action_info(&summary)))

@@ -73,6 +73,23 @@ pub async fn propose(
             format!("cell {} replays a recording: it cannot run", proposal.cell),
         ));
     }
+    if proposal.goal.is_none() && served.info.borrow().goal_map.is_none() {
+        return Err(ApiFailure::conflict(
+            "goal",
+            format!(
+                "cell {} has no goal: set one on the cell, or give the run a goal",
+                proposal.cell
+            ),
+        ));
+    }
+    if let Some(name) = &proposal.goal_name
+        && (name.is_empty() || name.chars().count() > 64 || name.chars().any(char::is_control))
+    {
+        return Err(ApiFailure::invalid(
+            "goal_name",
+            "goal_name: 1 to 64 printable characters",
+        ));
+    }
     // A goal given with the proposal is checked now and set on the cell at approval.
     let goal = match &proposal.goal {
         Some(request) => {
@@ -85,7 +102,13 @@ pub async fn propose(
     };
     let plan = RunPlan {
         cell: cell_id(proposal.cell),
-        goal_label: describe_goal(proposal.goal.as_ref(), proposal.remainder),
+        goal_label: match &proposal.goal_name {
+            Some(name) => format!(
+                "saved goal \u{201c}{name}\u{201d} ({})",
+                describe_goal(proposal.goal.as_ref(), proposal.remainder)
+            ),
+            None => describe_goal(proposal.goal.as_ref(), proposal.remainder),
+        },
         goal,
         model: proposal.model,
         actions: proposal.actions,
