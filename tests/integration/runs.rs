@@ -268,12 +268,10 @@ async fn racing_approve_and_withdraw_have_one_winner_and_a_withdrawn_run_never_a
     let (mut approvals, mut withdrawals) = (0, 0);
     for round in 0..16 {
         let before = actions(&server.get("/api/cells/1", &op).await.json());
-        let id = server
-            .send("POST", "/api/runs", &op, &proposal)
-            .await
-            .json()["id"]
+        let proposed = server.send("POST", "/api/runs", &op, &proposal).await;
+        let id = proposed.json()["id"]
             .as_u64()
-            .unwrap();
+            .unwrap_or_else(|| panic!("round {round}: {}", proposed.text()));
         let approve_path = format!("/api/runs/{id}/approve");
         let withdraw_path = format!("/api/runs/{id}/withdraw");
         // Both requests in flight at once; which goes first varies by round.

@@ -55,8 +55,14 @@ pub async fn goal(
     State(state): State<WebState>,
     ApiPath(cell): ApiPath<u8>,
 ) -> ApiResult<Grid> {
-    let info = served(&state, cell)?.info.borrow().goal_map.clone();
-    info.map(|g| Json(grid(&g)))
+    // The cell's own snapshot: a goal just set is there as soon as the PUT answered.
+    let goal = served(&state, cell)?
+        .handle
+        .snapshot()
+        .borrow()
+        .goal
+        .clone();
+    goal.map(|g| Json(grid(&g)))
         .ok_or_else(|| ApiFailure::not_found("goal", format!("cell {cell} has no goal yet")))
 }
 

@@ -73,7 +73,8 @@ pub async fn propose(
             format!("cell {} replays a recording: it cannot run", proposal.cell),
         ));
     }
-    if proposal.goal.is_none() && served.info.borrow().goal_map.is_none() {
+    // The cell's own snapshot, not the fleet's copy of it (which follows a moment later).
+    if proposal.goal.is_none() && served.handle.snapshot().borrow().goal.is_none() {
         return Err(ApiFailure::conflict(
             "goal",
             format!(
