@@ -100,6 +100,10 @@ site: ## the browser bundle in $(SITE)/pkg (release wasm, wasm-opt'ed); SITE_LIN
 		mv -f $(SITE)/pkg.tmp/* $(SITE)/pkg/ && rmdir $(SITE)/pkg.tmp; \
 	fi
 	@cp style/main.css $(SITE)/pkg/scoopnet.css
+	@# Served gzipped to browsers that accept it (leptos_axum serves FILE.gz beside FILE).
+	@for f in scoopnet_bg.wasm scoopnet.js scoopnet.css; do \
+		{ [ -f $(SITE)/pkg/$$f.gz ] && [ ! $(SITE)/pkg/$$f -nt $(SITE)/pkg/$$f.gz ]; } || gzip -9 -n -k -f $(SITE)/pkg/$$f; \
+	done
 
 server: ## the server binary, release
 	cargo build --release -p scoopnet

@@ -12,6 +12,72 @@ pub enum Brush {
     Erase,
 }
 
+/// The designer's undo and redo: the grids before each edit, at most `limit` of them (the
+/// oldest go first). An edit records the grid it starts from; undo swaps back.
+#[derive(Debug, Clone, Default)]
+pub struct History {
+    undo: Vec<Grid>,
+    redo: Vec<Grid>,
+    limit: usize,
+}
+
+impl History {
+    pub fn new(limit: usize) -> Self {
+        Self {
+            undo: Vec::new(),
+            redo: Vec::new(),
+            limit: limit.max(1),
+        }
+    }
+
+    /// An edit is about to change `before`: it can be undone, and what was undone can no
+    /// longer be redone.
+    pub fn record(&mut self, before: &Grid) {
+        if self.undo.len() == self.limit {
+            self.undo.remove(0);
+        }
+        self.undo.push(before.clone());
+        self.redo.clear();
+    }
+
+    /// The grid before the last edit (`current` becomes redoable), if any.
+    pub fn undo(&mut self, current: &Grid) -> Option<Grid> {
+        let previous = self.undo.pop()?;
+        self.redo.push(current.clone());
+        Some(previous)
+    }
+
+    /// The grid the last undo left (`current` becomes undoable again), if any.
+    pub fn redo(&mut self, current: &Grid) -> Option<Grid> {
+        let next = self.redo.pop()?;
+        self.undo.push(current.clone());
+        Some(next)
+    }
+
+    pub fn can_undo(&self) -> bool {
+        !self.undo.is_empty()
+    }
+
+    pub fn can_redo(&self) -> bool {
+        !self.redo.is_empty()
+    }
+}
+
+/// `text` as one URL path segment: every byte but the unreserved ones (letters, digits,
+/// `-._~`) percent-encoded, so "my goal/../x" stays one name (which the server may refuse)
+/// instead of becoming another path.
+pub fn path_segment(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    for byte in text.bytes() {
+        if byte.is_ascii_alphanumeric() || b"-._~".contains(&byte) {
+            out.push(char::from(byte));
+        } else {
+            out.push_str(&format!("%{byte:02X}"));
+        }
+    }
+    out
+}
+
 impl Grid {
     /// An empty (flat zero) goal.
     pub fn zeros(width: usize, height: usize, cell_cm: f32) -> Self {
@@ -169,5 +235,38 @@ mod tests {
         assert!(grid.max_mm() <= 30.0);
         grid.clear();
         assert_eq!(grid.volume_cm3(), 0.0);
+    }
+
+    #[test]
+    fn undo_and_redo_walk_the_edits_and_a_new_edit_drops_the_redos() {
+        let mut history = History::new(3);
+        let mut grid = Grid::zeros(4, 4, 1.0);
+        let states: Vec<Grid> = (1..=4)
+            .map(|k| {
+                history.record(&grid);
+                grid.heights_mm[0] = k as f32;
+                grid.clone()
+            })
+            .collect();
+        // Only the last three edits can be undone.
+        let back = history.undo(&grid).unwrap();
+        assert_eq!(back, states[2]);
+        let back = history.undo(&back).unwrap();
+        assert_eq!(back, states[1]);
+        let back = history.undo(&back).unwrap();
+        assert_eq!(back, states[0]);
+        assert!(history.undo(&back).is_none() && !history.can_undo());
+        let forward = history.redo(&back).unwrap();
+        assert_eq!(forward, states[1]);
+        assert!(history.can_redo());
+        history.record(&forward);
+        assert!(!history.can_redo(), "a new edit forgets the undone ones");
+    }
+
+    #[test]
+    fn names_become_one_path_segment() {
+        assert_eq!(path_segment("pile-2_b"), "pile-2_b");
+        assert_eq!(path_segment("my goal/../x"), "my%20goal%2F..%2Fx");
+        assert_eq!(path_segment("é"), "%C3%A9");
     }
 }

@@ -30,6 +30,9 @@ pub fn shell(options: LeptosOptions) -> impl IntoView {
     }
 }
 
+/// The tab's icon: a pile of beans on a tray, inline (no extra request).
+const FAVICON: &str = "data:image/svg+xml,%3Csvg xmlns='http://www.w3.org/2000/svg' viewBox='0 0 32 32'%3E%3Crect x='2' y='24' width='28' height='5' rx='1' fill='%23556070'/%3E%3Cpath d='M5 24 Q16 4 27 24 Z' fill='%23a4643a'/%3E%3C/svg%3E";
+
 /// The application: shell plus the routed page.
 #[component]
 pub fn App() -> impl IntoView {
@@ -43,6 +46,7 @@ pub fn App() -> impl IntoView {
     view! {
         <Stylesheet id="scoopnet" href="/pkg/scoopnet.css" />
         <Title text="scoopnet" />
+        <leptos_meta::Link rel="icon" type_="image/svg+xml" href=FAVICON />
         <Router>
             <div class="shell" data-theme=move || if dark.get() { "dark" } else { "light" }>
                 <header class="app-header">

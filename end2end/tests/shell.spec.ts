@@ -27,6 +27,21 @@ test('the shell is rendered on the server, before any script runs', async ({ bro
   await context.close();
 });
 
+test('the bundle is served gzipped, with revalidation', async ({ request }) => {
+  for (const [file, type] of [
+    ['scoopnet_bg.wasm', 'application/wasm'],
+    ['scoopnet.js', 'javascript'],
+    ['scoopnet.css', 'text/css'],
+  ]) {
+    const answer = await request.get(`${server.url}/pkg/${file}`, { headers: { 'accept-encoding': 'gzip' } });
+    expect(answer.status(), file).toBe(200);
+    expect(answer.headers()['content-encoding'], file).toBe('gzip');
+    expect(answer.headers()['content-type'], file).toContain(type);
+    expect(answer.headers()['cache-control'], file).toBe('no-cache');
+    console.log(`${file}: ${answer.headers()['content-length']} bytes gzipped, ${(await answer.body()).length} raw`);
+  }
+});
+
 test('the page hydrates: client-side interactions work', async ({ page }) => {
   const errors: string[] = [];
   page.on('pageerror', (error) => errors.push(String(error)));

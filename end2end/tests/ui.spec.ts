@@ -119,6 +119,18 @@ test('the dashboard shows seven live tiles that keep updating', async ({ page })
   await expect(page).toHaveURL(/\/cells\/1$/);
 });
 
+test('each page names itself in the tab; an unknown cell says so', async ({ page }) => {
+  await server.login(page);
+  await page.goto(`${server.url}/cells/2`);
+  await expect(page).toHaveTitle('Cell 2 · scoopnet');
+  await page.goto(`${server.url}/goals`);
+  await expect(page).toHaveTitle('Goals · scoopnet');
+  await page.goto(`${server.url}/cells/99`);
+  await expect(page.locator('#no-such-cell')).toContainText('There is no cell "99": this server has cells 1 to 7');
+  await expect(page).toHaveTitle('No such cell · scoopnet');
+  await shot(page, 'no-such-cell');
+});
+
 test('drawing a goal with each tool changes its volume; it saves and assigns', async ({ page }) => {
   await server.login(page);
   await page.goto(`${server.url}/goals`);
@@ -165,16 +177,48 @@ test('drawing a goal with each tool changes its volume; it saves and assigns', a
   await expect.poll(read).toBeLessThan(text);
   await shot(page, 'designer');
 
+  // Undo and redo: the erase stroke comes back and goes again, by button and by keyboard.
+  const erased = await read();
+  await page.locator('#undo').click();
+  await expect.poll(read).toBeGreaterThan(erased);
+  await page.keyboard.press('Control+Shift+Z');
+  await expect.poll(read).toBe(erased);
+  await page.locator('#designer-canvas').focus();
+  await page.keyboard.press('Control+z');
+  await expect.poll(read).toBeGreaterThan(erased);
+  await page.locator('#redo').click();
+  await expect.poll(read).toBe(erased);
+  // A letter picks a tool.
+  await page.keyboard.press('r');
+  await expect(page.locator('#tool-raise')).toBeChecked();
+
+  // Saving without a name and assigning without a cell say what is missing.
+  await page.locator('#goal-save').click();
+  await expect(page.locator('#goal-message')).toContainText('Give the goal a name');
+  await page.locator('#goal-assign').click();
+  await expect(page.locator('#goal-message')).toContainText('Tick the cells');
+  // A name with a slash stays one name, and the server says why it is refused.
+  await page.locator('#goal-name').fill('my goal/../x');
+  await page.locator('#goal-save').click();
+  await expect(page.locator('#goal-message')).not.toContainText('no such API route');
+  await expect(page.locator('#goal-message')).toContainText('name');
+
   await page.locator('#goal-name').fill('e2e-goal');
   await page.locator('#goal-save').click();
   await expect(page.locator('#goal-message')).toContainText('saved e2e-goal');
   await expect(page.locator('.saved-goals')).toContainText('e2e-goal');
+  // Saving over it asks first; declining keeps the old one.
+  page.once('dialog', (dialog) => dialog.dismiss());
+  await page.locator('#goal-save').click();
+  await expect(page.locator('#goal-message')).toContainText('saved e2e-goal');
   await page.locator('#assign-3').check();
   await page.locator('#goal-assign').click();
   await expect(page.locator('#goal-message')).toContainText('assigned to cell 3');
 
   await page.locator('#tool-clear').click();
   await expect(volume).toContainText('goal 0 cm³');
+  await page.locator('#undo').click();
+  await expect.poll(read).toBe(erased);
 });
 
 test('a preview shows every model’s prediction; executing shows predicted against actual', async ({ page }) => {

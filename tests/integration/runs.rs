@@ -63,12 +63,34 @@ async fn preview_execute_and_a_run_through_approval_pause_and_abort() {
             "POST",
             "/api/cells/1/execute",
             &op,
-            &json!({"action": candidates[0]["action"]}),
+            &json!({"action": candidates[0]["action"], "planned_for": preview["state_version"]}),
         )
         .await;
     assert_eq!(executed.status, 200, "{}", executed.text());
     let executed = executed.json();
     assert_eq!(executed["by"], OPERATOR.0);
+    // The preview's prediction came with it.
+    assert_eq!(
+        executed["predicted_error_mm"].as_f64(),
+        candidates[0]["predictions"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["model"] == "heuristic")
+            .and_then(|p| p["error_mm"].as_f64()),
+        "{executed}"
+    );
+    // The same plan again: stale, refused, nothing moves.
+    let again = server
+        .send(
+            "POST",
+            "/api/cells/1/execute",
+            &op,
+            &json!({"action": candidates[1]["action"], "planned_for": preview["state_version"]}),
+        )
+        .await;
+    assert_eq!(again.status, 409, "{}", again.text());
+    assert_eq!(again.json()["field"], "planned_for");
     assert!(
         executed["error_after_mm"].as_f64().unwrap()
             < executed["error_before_mm"].as_f64().unwrap()

@@ -560,6 +560,31 @@ async fn recordings_are_listed_and_downloaded_byte_for_byte() {
         "the download differs from the file"
     );
     assert!(inspect(&on_disk_path).unwrap().complete);
+    // A finished file is listed with what its summary says: when it started, for how long,
+    // and that a replayed cell made no actions.
+    let finished = |r: &serde_json::Value| {
+        r["files"].as_array().and_then(|files| {
+            files
+                .iter()
+                .find(|f| f["name"] == name.as_str() && f["active"] == false)
+                .cloned()
+        })
+    };
+    let listed = wait_for(
+        &server,
+        &viewer,
+        "/api/recordings",
+        "the finished file",
+        |r| finished(r).is_some(),
+    )
+    .await;
+    let file = finished(&listed).unwrap();
+    assert_eq!(file["actions"], 0, "{file}");
+    assert!(
+        file["start_unix_ms"].as_u64().unwrap() > 1_700_000_000_000,
+        "{file}"
+    );
+    assert!(file["duration_s"].as_f64().unwrap() >= 0.0, "{file}");
 
     for bad in ["..%2Fusers.toml", "users.toml", "nope.mcap"] {
         let response = server.get(&format!("/api/recordings/{bad}"), &viewer).await;

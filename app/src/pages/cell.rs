@@ -19,14 +19,35 @@ use crate::wire::{
 #[component]
 pub fn CellPage() -> impl IntoView {
     let params = use_params_map();
-    let cell = move || {
-        params.with(|p| {
-            p.get("cell")
-                .and_then(|c| c.parse::<u8>().ok())
-                .unwrap_or(1)
-        })
-    };
-    view! { {move || view! { <CellView cell=cell() /> }} }
+    let link = expect_context::<LiveLink>();
+    let raw = move || params.with(|p| p.get("cell").unwrap_or_default());
+    view! {
+        {move || {
+            let raw = raw();
+            match raw.parse::<u8>() {
+                // Until the socket's greeting lists the cells, any number may be one.
+                Ok(n) if link.cells.with(|c| c.is_empty() || c.contains(&n)) => {
+                    view! { <CellView cell=n /> }.into_any()
+                }
+                _ => {
+                    let cells = link.cells.get();
+                    let list = match (cells.first(), cells.last()) {
+                        (Some(a), Some(b)) => format!("cells {a} to {b}"),
+                        _ => "no cells".to_owned(),
+                    };
+                    view! {
+                        <leptos_meta::Title text="No such cell · scoopnet" />
+                        <section class="page" aria-labelledby="page-title">
+                            <h1 id="page-title">"No such cell"</h1>
+                            <p id="no-such-cell">{format!("There is no cell {raw:?}: this server has {list}.")}</p>
+                            <p><a href="/cells">"All cells"</a></p>
+                        </section>
+                    }
+                    .into_any()
+                }
+            }
+        }}
+    }
 }
 
 #[component]
@@ -57,6 +78,7 @@ fn CellView(cell: u8) -> impl IntoView {
             .unwrap_or_default()
     });
     view! {
+        <leptos_meta::Title text=format!("Cell {cell} · scoopnet") />
         <section class="page cell-page" aria-labelledby="page-title">
             <header class="cell-head">
                 <h1 id="page-title">{format!("Cell {cell}")}</h1>
@@ -158,7 +180,7 @@ fn LastAction(#[prop(into)] action: Signal<Option<ActionInfo>>) -> impl IntoView
             None => view! { <p class="muted">"No action yet."</p> }.into_any(),
             Some(a) => view! {
                 <dl class="facts">
-                    <dt>"action"</dt><dd class="num">{format!("#{} by {}", a.index, a.by.clone().unwrap_or_else(|| a.model.clone()))}</dd>
+                    <dt>"action"</dt><dd class="num">{format!("#{} by {}", a.index + 1, a.by.clone().unwrap_or_else(|| a.model.clone()))}</dd>
                     <dt>"scoop"</dt><dd class="num">{format!("({:.1}, {:.1}) → ({:.1}, {:.1}) cm", a.action.start_x_cm, a.action.start_y_cm, a.action.end_x_cm, a.action.end_y_cm)}</dd>
                     <dt>"dump"</dt><dd class="num">{format!("({:.1}, {:.1}) cm", a.action.dump_x_cm, a.action.dump_y_cm)}</dd>
                     <dt>"error"</dt><dd class="num">{format!("{} → {}", mm(a.error_before_mm), mm(a.error_after_mm))}</dd>

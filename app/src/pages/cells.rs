@@ -20,6 +20,7 @@ pub fn CellsPage() -> impl IntoView {
     };
     Effect::new(move |_| link.depth_cell.set(None));
     view! {
+        <leptos_meta::Title text="Cells · scoopnet" />
         <section class="page" aria-labelledby="page-title">
             <h1 id="page-title">"Cells"</h1>
             <p class="lede">"Live height-maps, goals and errors of the seven cells."</p>

@@ -6,7 +6,7 @@ use leptos::prelude::*;
 
 use crate::colormap::{HEIGHT_SCALE_MM, Scale};
 use crate::draw::{Legend, draw_grid};
-use crate::goal_edit::Brush;
+use crate::goal_edit::{Brush, History, path_segment};
 use crate::live::LiveLink;
 use crate::wire::{GlyphGoal, GoalRequest, Grid, Remainder, SavedGoal, SetGoal, TrayInfo};
 
@@ -39,6 +39,18 @@ impl Tool {
             Tool::Lower => "lower",
             Tool::Smooth => "smooth",
             Tool::Erase => "erase",
+        }
+    }
+
+    /// The key that picks the tool (outside text fields).
+    fn key(self) -> char {
+        match self {
+            Tool::Pile => 'p',
+            Tool::Text => 't',
+            Tool::Raise => 'r',
+            Tool::Lower => 'l',
+            Tool::Smooth => 's',
+            Tool::Erase => 'e',
         }
     }
 
@@ -85,6 +97,65 @@ pub fn GoalsPage() -> impl IntoView {
     let size = RwSignal::new(20.0f64);
     let name = RwSignal::new(String::new());
     let assign_to = RwSignal::new(Vec::<u8>::new());
+
+    // Undo and redo (50 edits back); `edits` moves on every change so the buttons follow.
+    let history = StoredValue::new(History::new(50));
+    let edits = RwSignal::new(0u64);
+    let record = move || {
+        if let Some(g) = goal.get_untracked() {
+            history.update_value(|h| h.record(&g));
+            edits.update(|e| *e += 1);
+        }
+    };
+    let undo = move || {
+        let Some(current) = goal.get_untracked() else {
+            return;
+        };
+        if let Some(previous) = history.try_update_value(|h| h.undo(&current)).flatten() {
+            goal.set(Some(previous));
+            edits.update(|e| *e += 1);
+        }
+    };
+    let redo = move || {
+        let Some(current) = goal.get_untracked() else {
+            return;
+        };
+        if let Some(next) = history.try_update_value(|h| h.redo(&current)).flatten() {
+            goal.set(Some(next));
+            edits.update(|e| *e += 1);
+        }
+    };
+    let can_undo = move || {
+        edits.track();
+        history.with_value(History::can_undo)
+    };
+    let can_redo = move || {
+        edits.track();
+        history.with_value(History::can_redo)
+    };
+    // Ctrl+Z undoes, Ctrl+Shift+Z (or Ctrl+Y) redoes; a letter picks a tool. Not while typing
+    // in a field.
+    let shortcuts = window_event_listener(leptos::ev::keydown, move |ev| {
+        let typing = web_sys::window()
+            .and_then(|w| w.document())
+            .and_then(|d| d.active_element())
+            .is_some_and(|el| matches!(el.tag_name().as_str(), "INPUT" | "SELECT" | "TEXTAREA"));
+        if typing {
+            return;
+        }
+        let key = ev.key().to_lowercase();
+        if ev.ctrl_key() || ev.meta_key() {
+            match (key.as_str(), ev.shift_key()) {
+                ("z", false) => undo(),
+                ("z", true) | ("y", _) => redo(),
+                _ => return,
+            }
+            ev.prevent_default();
+        } else if let Some(t) = Tool::ALL.into_iter().find(|t| key.chars().eq([t.key()])) {
+            tool.set(t);
+        }
+    });
+    on_cleanup(move || shortcuts.remove());
 
     let canvas = NodeRef::<Canvas>::new();
     let max_mm = Signal::derive(|| HEIGHT_SCALE_MM);
@@ -148,12 +219,15 @@ pub fn GoalsPage() -> impl IntoView {
         });
         leptos::task::spawn_local(async move {
             match crate::api::call::<Grid>("POST", "/api/goals/render", &request).await {
-                Ok(glyph) => goal.update(|g| {
-                    if let Some(g) = g {
-                        g.add(&glyph);
-                        g.clamp(wall());
-                    }
-                }),
+                Ok(glyph) => {
+                    record();
+                    goal.update(|g| {
+                        if let Some(g) = g {
+                            g.add(&glyph);
+                            g.clamp(wall());
+                        }
+                    });
+                }
                 Err(failure) => message.set(Some(failure.message())),
             }
         });
@@ -164,7 +238,11 @@ pub fn GoalsPage() -> impl IntoView {
         match tool.get_untracked() {
             Tool::Text => place_text(x, y),
             Tool::Pile => {}
-            _ => dab(x, y),
+            // A whole stroke undoes at once.
+            _ => {
+                record();
+                dab(x, y);
+            }
         }
     };
     let on_move = move |ev: leptos::ev::PointerEvent| {
@@ -188,6 +266,7 @@ pub fn GoalsPage() -> impl IntoView {
             // The drag's length sets the pile's width (a click gives 4 cm).
             let (x1, y1) = position(&ev).unwrap_or((x0, y0));
             let sigma = ((x1 - x0).hypot(y1 - y0) / 2.0).max(4.0);
+            record();
             goal.update(|g| {
                 if let Some(g) = g {
                     g.add_pile(x0, y0, sigma, volume.get_untracked());
@@ -209,14 +288,20 @@ pub fn GoalsPage() -> impl IntoView {
             "Enter" | " " => {
                 ev.prevent_default();
                 match tool.get_untracked() {
-                    Tool::Pile => goal.update(|g| {
-                        if let Some(g) = g {
-                            g.add_pile(x, y, 4.0, volume.get_untracked());
-                            g.clamp(wall());
-                        }
-                    }),
+                    Tool::Pile => {
+                        record();
+                        goal.update(|g| {
+                            if let Some(g) = g {
+                                g.add_pile(x, y, 4.0, volume.get_untracked());
+                                g.clamp(wall());
+                            }
+                        });
+                    }
                     Tool::Text => place_text(x, y),
-                    _ => dab(x, y),
+                    _ => {
+                        record();
+                        dab(x, y);
+                    }
                 }
                 return;
             }
@@ -275,12 +360,21 @@ pub fn GoalsPage() -> impl IntoView {
     };
     let rest = move || (media.get() - goal_volume.get()).max(0.0);
     let save = move |_| {
-        let (Some(grid), label) = (goal.get_untracked(), name.get_untracked()) else {
+        let (Some(grid), label) = (goal.get_untracked(), name.get_untracked().trim().to_owned())
+        else {
             return;
         };
+        if label.is_empty() {
+            message.set(Some("Give the goal a name before saving it.".into()));
+            return;
+        }
+        let exists = saved.with_untracked(|s| s.iter().any(|g| g.name == label));
+        if exists && !confirm(&format!("Replace the saved goal \u{201c}{label}\u{201d}?")) {
+            return;
+        }
         leptos::task::spawn_local(async move {
-            match crate::api::call::<SavedGoal>("PUT", &format!("/api/goals/{label}"), &grid).await
-            {
+            let path = format!("/api/goals/{}", path_segment(&label));
+            match crate::api::call::<SavedGoal>("PUT", &path, &grid).await {
                 Ok(s) => message.set(Some(format!("saved {} ({:.0} cm³)", s.name, s.volume_cm3))),
                 Err(failure) => message.set(Some(failure.message())),
             }
@@ -289,9 +383,11 @@ pub fn GoalsPage() -> impl IntoView {
     };
     let load = move |label: String| {
         leptos::task::spawn_local(async move {
-            match crate::api::get::<Grid>(&format!("/api/goals/{label}")).await {
+            match crate::api::get::<Grid>(&format!("/api/goals/{}", path_segment(&label))).await {
                 Ok(grid) => {
+                    record();
                     goal.set(Some(grid));
+                    message.set(None);
                     name.set(label);
                 }
                 Err(failure) => message.set(Some(failure.message())),
@@ -303,6 +399,10 @@ pub fn GoalsPage() -> impl IntoView {
             return;
         };
         let cells = assign_to.get_untracked();
+        if cells.is_empty() {
+            message.set(Some("Tick the cells to assign the goal to first.".into()));
+            return;
+        }
         leptos::task::spawn_local(async move {
             let mut done = Vec::new();
             for cell in cells {
@@ -325,6 +425,7 @@ pub fn GoalsPage() -> impl IntoView {
     };
 
     view! {
+        <leptos_meta::Title text="Goals · scoopnet" />
         <section class="page goals" aria-labelledby="page-title">
             <h1 id="page-title">"Goals"</h1>
             <p class="lede">"Goal height-maps: piles, glyphs and free brush strokes."</p>
@@ -333,12 +434,14 @@ pub fn GoalsPage() -> impl IntoView {
                     <div class="tools" role="radiogroup" aria-label="tool">
                         {Tool::ALL.into_iter().map(|t| view! {
                             <label class="tool">
-                                <input type="radio" name="tool" id=format!("tool-{}", t.label())
+                                <input type="radio" name="tool" id=format!("tool-{}", t.label()) title=format!("{} (key {})", t.label(), t.key())
                                     checked=move || tool.get() == t on:change=move |_| tool.set(t) />
                                 {t.label()}
                             </label>
                         }).collect_view()}
-                        <button id="tool-clear" on:click=move |_| goal.update(|g| if let Some(g) = g { g.clear() })>"clear"</button>
+                        <button id="tool-clear" title="clear the canvas (undoable)" on:click=move |_| { record(); goal.update(|g| if let Some(g) = g { g.clear() }) }>"clear"</button>
+                        <button id="undo" title="undo (Ctrl+Z)" disabled=move || !can_undo() on:click=move |_| undo()>"undo"</button>
+                        <button id="redo" title="redo (Ctrl+Shift+Z)" disabled=move || !can_redo() on:click=move |_| redo()>"redo"</button>
                     </div>
                     <div class="map map-large">
                         <div class="map-stack">
@@ -434,4 +537,9 @@ pub fn GoalsPage() -> impl IntoView {
             </div>
         </section>
     }
+}
+
+/// Asks the operator (the browser's confirm dialog); `true` when there is no window.
+fn confirm(question: &str) -> bool {
+    web_sys::window().is_none_or(|w| w.confirm_with_message(question).unwrap_or(false))
 }

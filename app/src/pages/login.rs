@@ -40,6 +40,7 @@ pub fn LoginPage() -> impl IntoView {
         });
     };
     view! {
+        <leptos_meta::Title text="Log in · scoopnet" />
         <section class="page login" aria-labelledby="page-title">
             <h1 id="page-title">"Log in"</h1>
             // Before the app's script runs, the browser posts the form itself (to the server's

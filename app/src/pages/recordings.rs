@@ -7,7 +7,7 @@ use leptos_router::hooks::use_params_map;
 
 use crate::colormap::{HEIGHT_SCALE_MM, Scale};
 use crate::draw::{Legend, draw_grid};
-use crate::pages::widgets::count;
+use crate::pages::widgets::{count, span, utc_minute};
 use crate::wire::{GridFrame, GridValues, RecordingInfo, RecordingsInfo, RecordingsUsage};
 
 fn megabytes(bytes: u64) -> String {
@@ -70,18 +70,22 @@ pub fn RecordingsPage() -> impl IntoView {
         });
     });
     view! {
+        <leptos_meta::Title text="Recordings · scoopnet" />
         <section class="page" aria-labelledby="page-title">
             <h1 id="page-title">"Recordings"</h1>
             <p class="lede">"Every cell's sensor stream, recorded to MCAP (opens in Foxglove)."</p>
             {move || usage.get().map(|usage| view! { <DiskBudget usage=usage /> })}
             <table class="recordings">
-                <thead><tr><th>"file"</th><th>"cell"</th><th>"size"</th><th>"state"</th><th></th><th></th></tr></thead>
+                <thead><tr><th>"file"</th><th>"cell"</th><th>"started"</th><th>"duration"</th><th>"size"</th><th>"actions"</th><th>"state"</th><th></th><th></th></tr></thead>
                 <tbody>
                     <For each=move || files.get() key=|f| (f.name.clone(), f.bytes) let:file>
                         <tr data-name=file.name.clone()>
                             <td class="num">{file.name.clone()}</td>
                             <td>{file.cell.map(|c| c.to_string()).unwrap_or_default()}</td>
+                            <td class="num">{file.start_unix_ms.map(utc_minute).unwrap_or_else(|| "–".into())}</td>
+                            <td class="num">{file.duration_s.map(span).unwrap_or_else(|| "–".into())}</td>
                             <td class="num">{megabytes(file.bytes)}</td>
+                            <td class="num">{match file.actions { Some(0) => "none (idle)".to_owned(), Some(n) => n.to_string(), None => "–".to_owned() }}</td>
                             <td>{if file.active { "recording" } else { "finished" }}</td>
                             <td><a href=format!("/api/recordings/{}", file.name) download=file.name.clone()>"download"</a></td>
                             <td>
@@ -104,6 +108,7 @@ pub fn ReplayPage() -> impl IntoView {
     let params = use_params_map();
     let name = Signal::derive(move || params.with(|p| p.get("name").unwrap_or_default()));
     view! {
+        <leptos_meta::Title text="Replay · scoopnet" />
         <section class="page" aria-labelledby="page-title">
             <h1 id="page-title">{move || format!("Replay of {}", name.get())}</h1>
             <ReplayViewer name />

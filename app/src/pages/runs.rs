@@ -59,6 +59,7 @@ fn state_label(state: RunState) -> &'static str {
 #[component]
 pub fn RunsPage() -> impl IntoView {
     view! {
+        <leptos_meta::Title text="Runs · scoopnet" />
         <section class="page" aria-labelledby="page-title">
             <h1 id="page-title">"Runs"</h1>
             <p class="lede">"Autonomous runs awaiting approval, running, and finished."</p>

@@ -23,6 +23,38 @@ pub enum MapMode {
 /// What every error on these pages is (a tooltip beside each).
 pub const ERROR_WITH_SPILL: &str = "error with spill: the tray's mean |height − goal| plus the media that left the tray, spread over the tray (mm)";
 
+/// A Unix time in ms as `YYYY-MM-DD HH:MM UTC` (the same on every operator's screen).
+pub fn utc_minute(unix_ms: u64) -> String {
+    let minutes = unix_ms / 60_000;
+    let (days, minute_of_day) = (minutes / 1440, minutes % 1440);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02} {:02}:{:02} UTC",
+        minute_of_day / 60,
+        minute_of_day % 60
+    )
+}
+
+/// A span for people: "4.7 s", "12 min", "3.2 h".
+pub fn span(seconds: f64) -> String {
+    if seconds < 60.0 {
+        format!("{seconds:.1} s")
+    } else if seconds < 3600.0 {
+        format!("{:.0} min", seconds / 60.0)
+    } else {
+        format!("{:.1} h", seconds / 3600.0)
+    }
+}
+
 /// `n` and the noun, singular for one: "1 action", "3 actions".
 pub fn count(n: impl Into<u64>, noun: &str) -> String {
     let n = n.into();
@@ -251,4 +283,22 @@ pub fn goal_grid(link: LiveLink, cell: u8) -> Signal<Option<crate::wire::Grid>> 
         }
     });
     Signal::derive(move || seen.get().map(|(_, g)| g))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn times_spans_and_counts_read_as_people_write_them() {
+        assert_eq!(utc_minute(0), "1970-01-01 00:00 UTC");
+        // 2026-12-15 10:43:58 UTC.
+        assert_eq!(utc_minute(1_797_331_438_000), "2026-12-15 10:43 UTC");
+        assert_eq!(utc_minute(951_782_400_000), "2000-02-29 00:00 UTC");
+        assert_eq!(span(4.71), "4.7 s");
+        assert_eq!(span(720.0), "12 min");
+        assert_eq!(span(11_520.0), "3.2 h");
+        assert_eq!(count(1u64, "action"), "1 action");
+        assert_eq!(count(3u64, "file"), "3 files");
+    }
 }

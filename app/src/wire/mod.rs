@@ -542,6 +542,14 @@ pub struct RecordingInfo {
     pub modified_unix_ms: u64,
     /// Still being written (download gives what is closed so far).
     pub active: bool,
+    /// From a finished file's summary (none while it is written, or for a damaged one): its
+    /// first message's time, its span and how many actions it holds.
+    #[serde(default)]
+    pub start_unix_ms: Option<u64>,
+    #[serde(default)]
+    pub duration_s: Option<f64>,
+    #[serde(default)]
+    pub actions: Option<u64>,
 }
 
 /// The models this server hosts.

@@ -125,11 +125,30 @@ const FOOTER_BYTES: u64 = 1 + 8 + 8 + 8 + 4 + 8;
 /// Whether finished recording `path` holds actions or events, from its summary section alone.
 /// A file without a summary (still being written, or crashed) is [`Contents::Unknown`].
 pub fn contents(path: &Path) -> Result<Contents, RecordingError> {
+    Ok(summary(path)?.map_or(Contents::Unknown, |s| s.contents))
+}
+
+/// What a finished recording's summary says: its contents, the span of its messages and its
+/// action count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct FileSummary {
+    pub contents: Contents,
+    /// First and last message times, ns since the Unix epoch (the recorder's clock).
+    pub start_ns: u64,
+    pub end_ns: u64,
+    /// Messages on the action topics.
+    pub actions: u64,
+}
+
+/// [`FileSummary`] of finished recording `path`, from its summary section alone (at most
+/// 64 MB of it read); `None` for a file without a readable summary (still being written,
+/// crashed or damaged).
+pub fn summary(path: &Path) -> Result<Option<FileSummary>, RecordingError> {
     let io = |e| RecordingError::io(path, e);
     let mut file = std::fs::File::open(path).map_err(io)?;
     let length = file.metadata().map_err(io)?.len();
     if length < FOOTER_BYTES + 8 {
-        return Ok(Contents::Unknown);
+        return Ok(None);
     }
     let mut footer = [0u8; FOOTER_BYTES as usize];
     file.seek(SeekFrom::Start(length - FOOTER_BYTES))
@@ -137,7 +156,7 @@ pub fn contents(path: &Path) -> Result<Contents, RecordingError> {
     file.read_exact(&mut footer).map_err(io)?;
     if footer[0] != mcap::records::op::FOOTER || &footer[FOOTER_BYTES as usize - 8..] != mcap::MAGIC
     {
-        return Ok(Contents::Unknown);
+        return Ok(None);
     }
     let summary_start = u64::from_le_bytes(footer[9..17].try_into().expect("8 bytes"));
     let summary_end = length - FOOTER_BYTES;
@@ -145,14 +164,14 @@ pub fn contents(path: &Path) -> Result<Contents, RecordingError> {
         || summary_start >= summary_end
         || summary_end - summary_start > MAX_SUMMARY_BYTES
     {
-        return Ok(Contents::Unknown);
+        return Ok(None);
     }
     let mut summary = vec![0u8; (summary_end - summary_start) as usize];
     file.seek(SeekFrom::Start(summary_start)).map_err(io)?;
     file.read_exact(&mut summary).map_err(io)?;
 
     let mut topics: BTreeMap<u16, String> = BTreeMap::new();
-    let mut counts: Option<BTreeMap<u16, u64>> = None;
+    let mut stats: Option<mcap::records::Statistics> = None;
     let mut at = 0usize;
     while at + 9 <= summary.len() {
         let op = summary[at];
@@ -163,33 +182,44 @@ pub fn contents(path: &Path) -> Result<Contents, RecordingError> {
             .and_then(|l| body_start.checked_add(l))
             .filter(|&end| end <= summary.len())
         else {
-            return Ok(Contents::Unknown);
+            return Ok(None);
         };
         match mcap::parse_record(op, &summary[body_start..body_end]) {
             Ok(mcap::records::Record::Channel(channel)) => {
                 topics.insert(channel.id, channel.topic);
             }
-            Ok(mcap::records::Record::Statistics(stats)) => {
-                counts = Some(stats.channel_message_counts);
+            Ok(mcap::records::Record::Statistics(found)) => {
+                stats = Some(found);
             }
             Ok(_) => {}
-            Err(_) => return Ok(Contents::Unknown),
+            Err(_) => return Ok(None),
         }
         at = body_end;
     }
-    let Some(counts) = counts else {
-        return Ok(Contents::Unknown);
+    let Some(stats) = stats else {
+        return Ok(None);
     };
-    let work = counts.iter().any(|(channel, &n)| {
-        n > 0
-            && topics.get(channel).is_some_and(|topic| {
-                matches!(
-                    Topic::parse(topic),
-                    Some((_, Topic::Action | Topic::Events))
-                )
+    let count = |wanted: &dyn Fn(Topic) -> bool| {
+        stats
+            .channel_message_counts
+            .iter()
+            .filter(|(channel, _)| {
+                topics
+                    .get(channel)
+                    .and_then(|topic| Topic::parse(topic))
+                    .is_some_and(|(_, topic)| wanted(topic))
             })
-    });
-    Ok(if work { Contents::Work } else { Contents::Idle })
+            .map(|(_, &n)| n)
+            .sum::<u64>()
+    };
+    let actions = count(&|t| t == Topic::Action);
+    let work = actions + count(&|t| t == Topic::Events) > 0;
+    Ok(Some(FileSummary {
+        contents: if work { Contents::Work } else { Contents::Idle },
+        start_ns: stats.message_start_time,
+        end_ns: stats.message_end_time,
+        actions,
+    }))
 }
 
 /// One recording file as retention sees it.

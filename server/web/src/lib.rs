@@ -281,12 +281,20 @@ async fn security_headers(
     mut request: axum::extract::Request,
     next: axum::middleware::Next,
 ) -> Response {
-    use axum::http::{HeaderValue, header};
+    use axum::http::{HeaderValue, StatusCode, header};
     let nonce = CspNonce::new();
     let policy = HeaderValue::from_str(&nonce.policy()).expect("a policy of ascii");
     request.extensions_mut().insert(nonce);
+    let bundle = request.uri().path().starts_with("/pkg/");
     let mut response = next.run(request).await;
+    let status = response.status();
     let headers = response.headers_mut();
+    // The bundle's names do not change between builds: browsers keep it and revalidate
+    // (Last-Modified, 304) instead of downloading 1.5 MB again. It is served gzipped when
+    // the browser accepts it (`make site` writes the .gz files beside it).
+    if bundle && (status.is_success() || status == StatusCode::NOT_MODIFIED) {
+        headers.insert(header::CACHE_CONTROL, HeaderValue::from_static("no-cache"));
+    }
     headers.insert(header::CONTENT_SECURITY_POLICY, policy);
     headers.insert(header::X_FRAME_OPTIONS, HeaderValue::from_static("DENY"));
     headers.insert(

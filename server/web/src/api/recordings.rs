@@ -34,27 +34,42 @@ pub async fn recordings(_: Viewer, State(state): State<WebState>) -> ApiResult<R
         .iter()
         .filter_map(|c| c.info.borrow().info.recording.clone())
         .collect();
-    let files = recordings_in(&dir)
-        .map_err(|e| ApiFailure::internal(format!("listing {}: {e}", dir.display())))?;
-    let mut out: Vec<RecordingInfo> = files
-        .iter()
-        .filter_map(|path| {
-            let meta = std::fs::metadata(path).ok()?;
-            let name = path.file_name()?.to_string_lossy().into_owned();
-            Some(RecordingInfo {
-                cell: recording_cell(&name),
-                bytes: meta.len(),
-                modified_unix_ms: meta.modified().map_or(0, unix_ms_of),
-                active: active.contains(&name),
-                name,
-            })
-        })
-        .collect();
-    out.sort_by(|a, b| {
-        b.modified_unix_ms
-            .cmp(&a.modified_unix_ms)
-            .then(a.name.cmp(&b.name))
-    });
+    // Reading each finished file's summary is file work: off the async threads.
+    let mut out: Vec<RecordingInfo> = tokio::task::spawn_blocking(move || {
+        let files = recordings_in(&dir)
+            .map_err(|e| ApiFailure::internal(format!("listing {}: {e}", dir.display())))?;
+        Ok::<_, ApiFailure>(
+            files
+                .iter()
+                .filter_map(|path| {
+                    let meta = std::fs::metadata(path).ok()?;
+                    let name = path.file_name()?.to_string_lossy().into_owned();
+                    let active = active.contains(&name);
+                    let summary = if active {
+                        None
+                    } else {
+                        scoopnet_recording::retention::summary(path).ok().flatten()
+                    };
+                    Some(RecordingInfo {
+                        cell: recording_cell(&name),
+                        bytes: meta.len(),
+                        modified_unix_ms: meta.modified().map_or(0, unix_ms_of),
+                        active,
+                        start_unix_ms: summary.map(|s| s.start_ns / 1_000_000),
+                        duration_s: summary
+                            .map(|s| s.end_ns.saturating_sub(s.start_ns) as f64 / 1e9),
+                        actions: summary.map(|s| s.actions),
+                        name,
+                    })
+                })
+                .collect(),
+        )
+    })
+    .await
+    .map_err(|e| ApiFailure::internal(e.to_string()))??;
+    // Newest first, by when the recording started (a file being written: by now).
+    let started = |r: &RecordingInfo| r.start_unix_ms.unwrap_or(r.modified_unix_ms);
+    out.sort_by(|a, b| started(b).cmp(&started(a)).then(a.name.cmp(&b.name)));
     let disk = &state.fleet.shared.disk;
     Ok(Json(RecordingsInfo {
         usage: crate::convert::recordings_usage(&disk.usage(), disk.policy()),
