@@ -574,7 +574,14 @@ impl<'s> Worker<'s> {
             .as_ref()
             .filter(|p| planned_for == Some(p.state_version))
             .and_then(|p| {
-                let c = p.candidates.iter().find(|c| c.action == action)?;
+                // Equal up to float parsing: a browser's JSON parser may round the last bit.
+                let close = |a: &ScoopDump| {
+                    a.to_array()
+                        .iter()
+                        .zip(action.to_array())
+                        .all(|(x, y)| (x - y).abs() <= 1e-9 * (1.0 + x.abs()))
+                };
+                let c = p.candidates.iter().find(|c| close(&c.action))?;
                 let predicted = c.predictions.iter().find(|m| m.0 == p.model).map(|m| m.2);
                 Some((predicted, c.predictions.clone()))
             });
