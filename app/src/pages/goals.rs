@@ -107,24 +107,27 @@ pub fn GoalsPage() -> impl IntoView {
             edits.update(|e| *e += 1);
         }
     };
-    let undo = move || {
+    // Undo (back) or redo (forward) one edit.
+    let travel = move |forward: bool| {
         let Some(current) = goal.get_untracked() else {
             return;
         };
-        if let Some(previous) = history.try_update_value(|h| h.undo(&current)).flatten() {
-            goal.set(Some(previous));
+        let moved = history
+            .try_update_value(|h| {
+                if forward {
+                    h.redo(&current)
+                } else {
+                    h.undo(&current)
+                }
+            })
+            .flatten();
+        if let Some(grid) = moved {
+            goal.set(Some(grid));
             edits.update(|e| *e += 1);
         }
     };
-    let redo = move || {
-        let Some(current) = goal.get_untracked() else {
-            return;
-        };
-        if let Some(next) = history.try_update_value(|h| h.redo(&current)).flatten() {
-            goal.set(Some(next));
-            edits.update(|e| *e += 1);
-        }
-    };
+    let undo = move || travel(false);
+    let redo = move || travel(true);
     let can_undo = move || {
         edits.track();
         history.with_value(History::can_undo)

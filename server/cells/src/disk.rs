@@ -144,6 +144,16 @@ impl RecordingsDisk {
         self.open.lock().expect("open set").insert(path.to_owned());
     }
 
+    /// Whether a cell is writing the recording named like `path` (its file name).
+    pub fn is_open(&self, path: &Path) -> bool {
+        let name = path.file_name();
+        self.open
+            .lock()
+            .expect("open set")
+            .iter()
+            .any(|open| open.file_name() == name)
+    }
+
     /// A cell finished (or gave up on) `path`.
     pub fn closed(&self, path: &Path) {
         self.open.lock().expect("open set").remove(path);

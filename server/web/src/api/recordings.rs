@@ -28,12 +28,8 @@ fn recording_cell(name: &str) -> Option<u8> {
 
 pub async fn recordings(_: Viewer, State(state): State<WebState>) -> ApiResult<RecordingsInfo> {
     let dir = state.recordings_dir();
-    let active: Vec<String> = state
-        .fleet
-        .cells
-        .iter()
-        .filter_map(|c| c.info.borrow().info.recording.clone())
-        .collect();
+    // The disk's own list of open files (the fleet's copy of each cell follows a moment later).
+    let disk = state.fleet.shared.disk.clone();
     // Reading each finished file's summary is file work: off the async threads.
     let mut out: Vec<RecordingInfo> = tokio::task::spawn_blocking(move || {
         let files = recordings_in(&dir)
@@ -44,7 +40,7 @@ pub async fn recordings(_: Viewer, State(state): State<WebState>) -> ApiResult<R
                 .filter_map(|path| {
                     let meta = std::fs::metadata(path).ok()?;
                     let name = path.file_name()?.to_string_lossy().into_owned();
-                    let active = active.contains(&name);
+                    let active = disk.is_open(path);
                     let summary = if active {
                         None
                     } else {
