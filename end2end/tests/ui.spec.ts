@@ -211,7 +211,13 @@ test('drawing a goal with each tool changes its volume; it saves and assigns', a
   page.once('dialog', (dialog) => dialog.dismiss());
   await page.locator('#goal-save').click();
   await expect(page.locator('#goal-message')).toContainText('saved e2e-goal');
+  // The pile drawn on the source half is tall: with the rest of the media levelled there too
+  // it would rise above the walls, which the server refuses, naming the way out.
   await page.locator('#assign-3').check();
+  await page.locator('#goal-assign').click();
+  await expect(page.locator('#goal-message')).toContainText('above the 100 mm walls; choose another rule');
+  await page.locator('#goal-remainder').selectOption('whole_tray');
+  await expect(page.locator('#goal-remainder-text')).toContainText('levelled over both halves');
   await page.locator('#goal-assign').click();
   await expect(page.locator('#goal-message')).toContainText('assigned to cell 3');
 

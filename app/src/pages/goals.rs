@@ -438,7 +438,7 @@ pub fn GoalsPage() -> impl IntoView {
                         {Tool::ALL.into_iter().map(|t| view! {
                             <label class="tool">
                                 <input type="radio" name="tool" id=format!("tool-{}", t.label()) title=format!("{} (key {})", t.label(), t.key())
-                                    checked=move || tool.get() == t on:change=move |_| tool.set(t) />
+                                    prop:checked=move || tool.get() == t on:change=move |_| tool.set(t) />
                                 {t.label()}
                             </label>
                         }).collect_view()}

@@ -128,10 +128,13 @@ pub fn complete_goal(
         return Err(GoalError {
             field: "remainder",
             reason: format!(
-                "the remainder ({remainder_cm3:.0} cm³, {layer_mm:.1} mm over {}) on top of \
-                 the shape rises to {top:.0} mm, above the {wall:.0} mm walls; choose another \
-                 rule or a lower shape",
-                rule.describe()
+                "the rest of the media ({remainder_cm3:.0} cm³, {layer_mm:.1} mm {}) on top \
+                 of the shape rises to {top:.0} mm, above the {wall:.0} mm walls; choose \
+                 another rule or a lower shape",
+                match rule {
+                    Remainder::SourceHalf => "levelled over the source half",
+                    _ => "levelled over both halves",
+                }
             ),
         });
     }
