@@ -27,6 +27,11 @@ impl Failure {
         }
     }
 
+    /// The call was abandoned on purpose ([`call_until`]'s signal fired).
+    pub fn is_cancelled(&self) -> bool {
+        self.status == 0 && self.error.error.contains("AbortError")
+    }
+
     /// What to show: the server's message (it names the field).
     pub fn message(&self) -> String {
         self.error.error.clone()
@@ -34,16 +39,27 @@ impl Failure {
 }
 
 fn js_error(value: wasm_bindgen::JsValue) -> Failure {
-    Failure::network(
-        value
-            .as_string()
-            .or_else(|| {
-                js_sys::JSON::stringify(&value)
-                    .ok()
-                    .and_then(|s| s.as_string())
-            })
-            .unwrap_or_else(|| "network error".to_owned()),
-    )
+    // A DOMException (an aborted fetch is an `AbortError`) stringifies to "{}": read its name
+    // and message instead.
+    let field = |name: &str| {
+        js_sys::Reflect::get(&value, &wasm_bindgen::JsValue::from_str(name))
+            .ok()
+            .and_then(|v| v.as_string())
+            .filter(|v| !v.is_empty())
+    };
+    let message = value
+        .as_string()
+        .or_else(|| match (field("name"), field("message")) {
+            (Some(name), Some(message)) => Some(format!("{name}: {message}")),
+            (name, message) => name.or(message),
+        })
+        .or_else(|| {
+            js_sys::JSON::stringify(&value)
+                .ok()
+                .and_then(|s| s.as_string())
+        })
+        .unwrap_or_else(|| "network error".to_owned());
+    Failure::network(message)
 }
 
 async fn send(
@@ -51,8 +67,22 @@ async fn send(
     path: &str,
     body: Option<String>,
 ) -> Result<web_sys::Response, Failure> {
+    send_until(method, path, body, None).await
+}
+
+/// As [`send`], abandoned when `signal` fires (the browser then closes the request, and the
+/// server stops the work it was doing for it).
+async fn send_until(
+    method: &str,
+    path: &str,
+    body: Option<String>,
+    signal: Option<&web_sys::AbortSignal>,
+) -> Result<web_sys::Response, Failure> {
     let init = web_sys::RequestInit::new();
     init.set_method(method);
+    if let Some(signal) = signal {
+        init.set_signal(Some(signal));
+    }
     if let Some(body) = &body {
         init.set_body(&wasm_bindgen::JsValue::from_str(body));
     }
@@ -119,6 +149,18 @@ pub async fn call<T: DeserializeOwned>(
 ) -> Result<T, Failure> {
     let body = serde_json::to_string(body).map_err(|e| Failure::network(e.to_string()))?;
     json(send(method, path, Some(body)).await?).await
+}
+
+/// As [`call`], abandoned when `signal` fires (an operator cancelling a long preview): the
+/// failure then has status 0 and [`Failure::is_cancelled`].
+pub async fn call_until<T: DeserializeOwned>(
+    method: &str,
+    path: &str,
+    body: &impl Serialize,
+    signal: &web_sys::AbortSignal,
+) -> Result<T, Failure> {
+    let body = serde_json::to_string(body).map_err(|e| Failure::network(e.to_string()))?;
+    json(send_until(method, path, Some(body), Some(signal)).await?).await
 }
 
 /// `method path` with a JSON body, ignoring the answer's body.

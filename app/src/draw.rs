@@ -147,6 +147,16 @@ pub fn Legend(#[prop(into)] max_mm: Signal<f32>) -> impl IntoView {
 
 /// Points of a polyline through `values` in a `w` × `h` box (lowest value at the bottom).
 pub fn polyline(values: &[f64], w: f64, h: f64, lo: f64, hi: f64) -> String {
+    chart_points(values, w, h, lo, hi)
+        .iter()
+        .map(|(x, y)| format!("{x:.1},{y:.1}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// Where each finite value of `values` falls in a `w` × `h` box spanning `lo`..`hi` (a
+/// single value sits at the left edge).
+pub fn chart_points(values: &[f64], w: f64, h: f64, lo: f64, hi: f64) -> Vec<(f64, f64)> {
     let span = (hi - lo).max(1e-9);
     let n = values.len().max(2) - 1;
     values
@@ -156,11 +166,13 @@ pub fn polyline(values: &[f64], w: f64, h: f64, lo: f64, hi: f64) -> String {
         .map(|(k, v)| {
             let x = w * k as f64 / n as f64;
             let y = h - h * ((v - lo) / span).clamp(0.0, 1.0);
-            format!("{x:.1},{y:.1}")
+            (x, y)
         })
-        .collect::<Vec<_>>()
-        .join(" ")
+        .collect()
 }
+
+/// Series this short get a dot on every value (a one-action run is one dot, not nothing).
+const DOTS_UP_TO: usize = 40;
 
 /// A sparkline of errors (mm), fixed size.
 #[component]
@@ -185,7 +197,9 @@ pub fn Sparkline(#[prop(into)] values: Signal<Vec<f64>>) -> impl IntoView {
     }
 }
 
-/// Error over actions: a labelled line chart.
+/// Error over actions: a labelled line chart. Each series starts with the error before the
+/// first action, then one value after each action (so a one-action run is a line from its
+/// start, and every value also gets a dot while a series is short).
 #[component]
 pub fn ErrorChart(
     #[prop(into)] series: Signal<Vec<(String, Vec<f64>)>>,
@@ -223,19 +237,34 @@ pub fn ErrorChart(
                         .into_iter()
                         .enumerate()
                         .map(|(k, (_, values))| {
+                            let colour = colours[k % colours.len()];
+                            let dots = (values.len() <= DOTS_UP_TO).then(|| {
+                                chart_points(&values, w, h, lo, hi)
+                                    .into_iter()
+                                    .map(|(x, y)| view! { <circle cx=format!("{x:.1}") cy=format!("{y:.1}") r="3" fill=colour class="dot" /> })
+                                    .collect_view()
+                            });
                             view! {
                                 <polyline
                                     points=polyline(&values, w, h, lo, hi)
                                     fill="none"
-                                    stroke=colours[k % colours.len()]
+                                    stroke=colour
                                     stroke-width="2"
                                 />
+                                {dots}
                             }
                         })
                         .collect_view()
                 }}
                 <text x="0" y=h + 16.0 class="tick">{move || format!("{:.1} mm", bounds().0)}</text>
                 <text x=w y="12" text-anchor="end" class="tick">{move || format!("{:.1} mm", bounds().1)}</text>
+                <text x=w y=h + 16.0 text-anchor="end" class="tick">{move || {
+                    let n = series.with(|s| s.iter().map(|(_, v)| v.len()).max().unwrap_or(0));
+                    match n.saturating_sub(1) {
+                        0 => "before the first action".to_owned(),
+                        actions => format!("start … after action {actions}"),
+                    }
+                }}</text>
             </svg>
             <figcaption>
                 {move || {
@@ -247,7 +276,7 @@ pub fn ErrorChart(
                             let last = values.last().copied().unwrap_or(f64::NAN);
                             view! {
                                 <span class="series" style=format!("color: {}", colours[k % colours.len()])>
-                                    {format!("{name}: {}, last {last:.2} mm", crate::pages::widgets::count(values.len() as u64, "action"))}
+                                    {format!("{name}: {}, last {last:.2} mm", crate::pages::widgets::count(values.len().saturating_sub(1) as u64, "action"))}
                                 </span>
                             }
                         })
@@ -273,5 +302,7 @@ mod tests {
             polyline(&[1.0, f64::NAN, 1.0], 10.0, 10.0, 0.0, 2.0),
             "0.0,5.0 10.0,5.0"
         );
+        // One value is one point (drawn as a dot), at the left edge.
+        assert_eq!(chart_points(&[3.0], 10.0, 10.0, 0.0, 6.0), [(0.0, 5.0)]);
     }
 }

@@ -21,4 +21,4 @@ mod shell;
 pub mod wire;
 
 pub use live::LiveLink;
-pub use shell::{App, shell};
+pub use shell::{App, RequestCookies, shell};

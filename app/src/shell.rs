@@ -41,7 +41,11 @@ pub fn App() -> impl IntoView {
     provide_context(link);
     live::start(link);
 
-    let (dark, set_dark) = signal(false);
+    let (dark, set_dark) = signal(saved_theme_is_dark());
+    let toggle_theme = move |_| {
+        set_dark.update(|d| *d = !*d);
+        save_theme(dark.get_untracked());
+    };
 
     view! {
         <Stylesheet id="scoopnet" href="/pkg/scoopnet.css" />
@@ -66,7 +70,7 @@ pub fn App() -> impl IntoView {
                             id="theme-toggle"
                             type="button"
                             aria-pressed=move || dark.get().to_string()
-                            on:click=move |_| set_dark.update(|d| *d = !*d)
+                            on:click=toggle_theme
                         >
                             {move || if dark.get() { "Light theme" } else { "Dark theme" }}
                         </button>
@@ -93,6 +97,57 @@ pub fn App() -> impl IntoView {
             </div>
         </Router>
     }
+}
+
+/// The cookie that keeps the operator's theme: read by the server as it renders a page and by
+/// the browser as it hydrates it, so both agree and a dark page never flashes light.
+pub const THEME_COOKIE: &str = "scoopnet_theme";
+
+/// Whether a `Cookie` header (or `document.cookie`) chooses the dark theme.
+pub fn cookie_chooses_dark(cookies: &str) -> bool {
+    cookies
+        .split(';')
+        .filter_map(|pair| pair.trim().split_once('='))
+        .any(|(name, value)| name == THEME_COOKIE && value == "dark")
+}
+
+/// The theme chosen last: on the server from the request's cookies (the web layer provides
+/// them as [`RequestCookies`]), in the browser from `document.cookie`.
+fn saved_theme_is_dark() -> bool {
+    #[cfg(feature = "hydrate")]
+    {
+        use wasm_bindgen::JsCast;
+        web_sys::window()
+            .and_then(|w| w.document())
+            .and_then(|d| d.dyn_into::<web_sys::HtmlDocument>().ok())
+            .and_then(|d| d.cookie().ok())
+            .is_some_and(|c| cookie_chooses_dark(&c))
+    }
+    #[cfg(not(feature = "hydrate"))]
+    {
+        use_context::<RequestCookies>().is_some_and(|c| cookie_chooses_dark(&c.0))
+    }
+}
+
+/// The page request's `Cookie` header, as the server hands it to the app when it renders.
+#[derive(Debug, Clone, Default)]
+pub struct RequestCookies(pub String);
+
+fn save_theme(dark: bool) {
+    #[cfg(feature = "hydrate")]
+    {
+        use wasm_bindgen::JsCast;
+        let value = if dark { "dark" } else { "light" };
+        if let Some(document) = web_sys::window()
+            .and_then(|w| w.document())
+            .and_then(|d| d.dyn_into::<web_sys::HtmlDocument>().ok())
+        {
+            let cookie = format!("{THEME_COOKIE}={value}; path=/; max-age=31536000; SameSite=Lax");
+            let _ = document.set_cookie(&cookie);
+        }
+    }
+    #[cfg(not(feature = "hydrate"))]
+    let _ = dark;
 }
 
 /// Who is logged in, as what, and the way out.

@@ -16,6 +16,7 @@ test('the shell is rendered on the server, before any script runs', async ({ bro
   // With JavaScript off, only server-rendered HTML can show up.
   const context = await browser.newContext({ javaScriptEnabled: false });
   const page = await context.newPage();
+  await server.login(page);
   await page.goto(`${server.url}/goals`);
   await expect(page.locator('header .brand')).toHaveText('scoopnet');
   for (const name of ['Cells', 'Goals', 'Runs', 'Recordings']) {
@@ -58,6 +59,11 @@ test('the page hydrates: client-side interactions work', async ({ page }) => {
   const toggle = page.locator('#theme-toggle');
   await toggle.click();
   await expect(shell).toHaveAttribute('data-theme', 'dark');
+  await expect(toggle).toHaveAttribute('aria-pressed', 'true');
+  // The choice persists: a new page load is dark from its first server-rendered byte.
+  await page.reload();
+  await expect(shell).toHaveAttribute('data-theme', 'dark');
+  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
   await expect(toggle).toHaveAttribute('aria-pressed', 'true');
   // Client-side navigation: the router swaps the page without a reload.
   await page.evaluate(() => ((window as unknown as { marker: number }).marker = 42));

@@ -58,8 +58,29 @@ test('the dashboard shows seven live tiles that keep updating', async ({ page })
   await server.login(page);
   await setPile(page, 2);
   await page.goto(`${server.url}/cells`);
+  // Time to the first drawn map: from the start of navigation to the first tile whose
+  // canvas holds a frame (a measurement, printed; asserted only to be under 30 s).
+  const firstMapMs = await page.evaluate(
+    () =>
+      new Promise<number>((resolve) => {
+        const check = () => {
+          const live = document.querySelector('article.tile[data-stream="live"] canvas.map-grid') as HTMLCanvasElement | null;
+          if (live && live.width > 0) resolve(performance.now());
+          else requestAnimationFrame(check);
+        };
+        check();
+      }),
+  );
+  console.log(`dashboard: first height-map drawn ${firstMapMs.toFixed(0)} ms after navigation started`);
+  expect(firstMapMs).toBeLessThan(30_000);
   const tiles = page.locator('article.tile');
   await expect(tiles).toHaveCount(7);
+  // All seven tiles fit on a 1280 × 800 screen, without scrolling.
+  for (let cell = 1; cell <= 7; cell++) {
+    const tile = await page.locator(`article.tile[data-cell="${cell}"]`).boundingBox();
+    expect(tile!.y + tile!.height, `tile ${cell} ends below the screen`).toBeLessThanOrEqual(800);
+    expect(tile!.x + tile!.width).toBeLessThanOrEqual(1280);
+  }
   for (let cell = 1; cell <= 7; cell++) {
     await expect(page.locator(`article.tile[data-cell="${cell}"] .stream`)).toHaveText('live');
   }
@@ -258,6 +279,35 @@ test('a preview shows every model’s prediction; executing shows predicted agai
   await shot(page, 'preview-stale');
 });
 
+test('a long preview shows its progress and can be cancelled, and the server stops its search', async ({ page }) => {
+  await server.login(page);
+  await setPile(page, 6);
+  await page.goto(`${server.url}/cells/6`);
+  await expect(page.locator('canvas.depth')).toBeVisible();
+  // 4,096 candidates × 16 iterations of the scoop & dump-net: tens of seconds on two cores.
+  await page.locator('#preview-model').selectOption('scoop-dump');
+  await page.locator('#preview-candidates').fill('4096');
+  await page.locator('#preview-iterations').fill('16');
+  await page.locator('#run-preview').click();
+  const progress = page.locator('#preview-progress');
+  await expect(progress).toContainText(/\d+\.\d s: [1-9]\d* of 65536 candidates scored with scoop-dump/, { timeout: 20_000 });
+  await expect(page.locator('#run-preview')).toBeDisabled();
+  await shot(page, 'preview-progress');
+  await page.locator('#cancel-preview').click();
+  await expect(page.locator('.preview [role="alert"].error')).toContainText(/Preview cancelled after \d+\.\d s/);
+  await expect(progress).toHaveCount(0);
+  await expect(page.locator('#run-preview')).toBeEnabled();
+  // The server stopped searching (the cell reports no search within a few frames), and the
+  // cell takes the next preview at once.
+  await expect
+    .poll(async () => (await (await page.request.get(`${server.url}/api/cells/6`)).json()).planning, { timeout: 5_000 })
+    .toBeNull();
+  await page.locator('#preview-candidates').fill('16');
+  await page.locator('#preview-iterations').fill('2');
+  await page.locator('#run-preview').click();
+  await expect(page.locator('#execute')).toBeEnabled({ timeout: 20_000 });
+});
+
 test('an operator proposes, approves and aborts a run', async ({ page }) => {
   await server.login(page);
   await setPile(page, 4);
@@ -342,4 +392,37 @@ test('a recording replays in the cell view with a timeline scrubber', async ({ p
   expect(last).not.toBe(first);
   await replay.scrollIntoViewIfNeeded();
   await shot(page, 'replay');
+});
+
+test('no page overflows sideways on a laptop or a tablet, with runs and recordings present', async ({ page }) => {
+  await server.login(page);
+  // A finished one-action run, so the history table and the runs chart hold something.
+  const proposed = await page.request.post(`${server.url}/api/runs`, {
+    data: { cell: 3, model: 'heuristic', actions: 1, cem: { candidates: 8, elites: 2, iterations: 1 },
+      goal: { kind: 'pile', x_cm: 48, y_cm: 24, sigma_cm: 5, volume_cm3: 600 } },
+    headers: { origin: server.url },
+  });
+  expect(proposed.ok(), await proposed.text()).toBeTruthy();
+  const { id } = await proposed.json();
+  const approved = await page.request.post(`${server.url}/api/runs/${id}/approve`, { headers: { origin: server.url } });
+  expect(approved.ok(), await approved.text()).toBeTruthy();
+  await expect
+    .poll(async () => (await (await page.request.get(`${server.url}/api/runs/${id}`)).json()).state, { timeout: 30_000 })
+    .toBe('finished');
+  for (const [width, height] of [[1280, 800], [820, 1180]]) {
+    await page.setViewportSize({ width, height });
+    for (const path of ['/cells', '/cells/3', '/goals', '/runs', '/recordings', '/login']) {
+      await page.goto(`${server.url}${path}`);
+      await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
+      if (path === '/runs') await expect(page.locator('table.history tbody tr').first()).toBeVisible();
+      if (path === '/recordings') await expect(page.locator('tr[data-name]').first()).toBeVisible();
+      const overflow = await page.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
+      expect(overflow, `${path} at ${width} × ${height} overflows by ${overflow} px`).toBeLessThanOrEqual(0);
+      await shot(page, `fit-${width}x${height}${path.replaceAll('/', '-')}`);
+    }
+  }
+  // The one-action run is drawn as a point, not an empty chart.
+  await page.setViewportSize({ width: 1280, height: 800 });
+  await page.goto(`${server.url}/runs`);
+  await expect(page.locator('figure.chart circle.dot').first()).toBeVisible();
 });

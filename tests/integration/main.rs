@@ -1,6 +1,7 @@
 //! Headless tests of the whole server: one binary, one module per area.
 
 mod abuse;
+mod foxglove;
 mod goals;
 mod replay;
 mod retention;

@@ -129,3 +129,72 @@ fn real_time_replay_keeps_the_recorded_pace() {
         "waited {waited_s} s for {recorded_s} s of frames"
     );
 }
+
+/// Regression: a recording of a cell that never acted or previewed holds no state estimates,
+/// and the replay scrubber said "loading" for ever. The server perceives its depth frames.
+#[tokio::test]
+async fn a_recording_without_state_estimates_replays_its_depth_frames_perceived() {
+    use app::wire::{GRID_HEADER_BYTES, GridFrame, GridKind};
+    use scoopnet_recording::{Recorder, RecorderOptions};
+    use scoopnet_tests::{TestServer, VIEWER};
+    use scoopnet_world::{SimConfig, Simulator};
+
+    let config = SimConfig::default();
+    let mut seeded = None;
+    let server = TestServer::start("idle-replay", |serve| {
+        serve.cells = 1;
+        let dir = serve.data_dir.join("recordings");
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("cell1-1000-0.mcap");
+        let mut sim = Simulator::new(config.clone(), 3);
+        let options = RecorderOptions::default();
+        let mut recorder = Recorder::create_new(&path, CellId(1), &config.tray, options).unwrap();
+        recorder.calibration(&sim.calibration(), 0).unwrap();
+        for k in 0..3u64 {
+            let frame = sim.depth_frame().unwrap();
+            recorder.depth(&frame, k * 500_000_000).unwrap();
+        }
+        recorder.finish().unwrap();
+        seeded = Some(sim.height_map());
+    })
+    .await;
+    let truth = seeded.unwrap();
+    let viewer = server.login(VIEWER).await;
+    let name = "cell1-1000-0.mcap";
+    let estimates = server
+        .get(&format!("/api/recordings/{name}/heightmaps"), &viewer)
+        .await;
+    assert_eq!(estimates.status, 200);
+    assert!(estimates.body.is_empty(), "no state estimates in it");
+
+    let perceived = server
+        .get(&format!("/api/recordings/{name}/perceived"), &viewer)
+        .await;
+    assert_eq!(perceived.status, 200);
+    let size = GRID_HEADER_BYTES + truth.width() * truth.height() * 4;
+    assert_eq!(
+        perceived.body.len(),
+        3 * size,
+        "one height-map per depth frame"
+    );
+    for (k, chunk) in perceived.body.chunks(size).enumerate() {
+        let frame = GridFrame::decode(chunk).unwrap();
+        assert_eq!((frame.kind, frame.seq), (GridKind::HeightMap, k as u64));
+        let app::wire::GridValues::F32(values) = frame.values else {
+            panic!("heights are f32")
+        };
+        let mae = values
+            .iter()
+            .zip(truth.heights_mm())
+            .map(|(a, b)| f64::from((a - b).abs()))
+            .sum::<f64>()
+            / values.len() as f64;
+        assert!(mae < 1.0, "frame {k}: perceived to {mae:.2} mm of the bed");
+    }
+    // A file that is no recording is refused by name.
+    let bogus = server
+        .get("/api/recordings/nothing-here.mcap/perceived", &viewer)
+        .await;
+    assert_eq!(bogus.status, 404, "{}", bogus.text());
+    server.stop().await;
+}

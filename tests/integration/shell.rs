@@ -2,7 +2,7 @@
 
 use std::sync::OnceLock;
 
-use scoopnet_tests::TestServer;
+use scoopnet_tests::{TestServer, VIEWER};
 
 /// Pages need no cells; one replaying server serves every page test of this module.
 async fn get(path: &str) -> (u16, String) {
@@ -10,7 +10,14 @@ async fn get(path: &str) -> (u16, String) {
     (response.status, response.text())
 }
 
+/// A page as a logged-in viewer gets it.
 async fn get_response(path: &str) -> scoopnet_tests::HttpResponse {
+    let (addr, cookie) = shared_server().await;
+    scoopnet_tests::http(addr, "GET", path, &[("cookie", &cookie)], None).await
+}
+
+/// The module's server, and a viewer's session cookie on it.
+async fn shared_server() -> (std::net::SocketAddr, String) {
     static SERVER: OnceLock<std::net::SocketAddr> = OnceLock::new();
     // Its own runtime on its own thread, so it outlives each test's runtime; the first
     // caller starts it and the others wait.
@@ -26,7 +33,61 @@ async fn get_response(path: &str) -> scoopnet_tests::HttpResponse {
         });
         rx.recv().unwrap()
     });
-    scoopnet_tests::http(addr, "GET", path, &[], None).await
+    let cookie = scoopnet_web::client::login(addr, VIEWER.0, VIEWER.1)
+        .await
+        .expect("login");
+    (addr, cookie)
+}
+
+/// Regression: a page opened without a session rendered, hydrated and only then went to the
+/// login page. The server now redirects at once; the login page, the bundle and the API's own
+/// 401 need no redirect.
+#[tokio::test]
+async fn pages_without_a_session_are_redirected_to_the_login_page_by_the_server() {
+    let (addr, _) = shared_server().await;
+    for path in [
+        "/",
+        "/cells",
+        "/cells/1",
+        "/goals",
+        "/runs",
+        "/recordings",
+        "/no-such-page",
+    ] {
+        let response = scoopnet_tests::http(addr, "GET", path, &[], None).await;
+        assert_eq!(response.status, 303, "{path}");
+        assert_eq!(response.header("location"), Some("/login"), "{path}");
+        assert!(
+            !response.text().contains("<script"),
+            "{path}: no page before the login"
+        );
+    }
+    let stale = [("cookie", "scoopnet_session=not-a-session")];
+    let response = scoopnet_tests::http(addr, "GET", "/runs", &stale, None).await;
+    assert_eq!(response.status, 303, "an unknown session is no session");
+    let login = scoopnet_tests::http(addr, "GET", "/login", &[], None).await;
+    assert_eq!(login.status, 200);
+    assert!(login.text().contains("<form"), "the login page renders");
+    let api = scoopnet_tests::http(addr, "GET", "/api/cells", &[], None).await;
+    assert_eq!(api.status, 401, "the API says why itself");
+    let health = scoopnet_tests::http(addr, "GET", "/healthz", &[], None).await;
+    assert_eq!(health.status, 200);
+}
+
+/// The theme an operator chose is a cookie the server renders with, so a dark page never
+/// flashes light before the script runs.
+#[tokio::test]
+async fn the_chosen_theme_is_rendered_by_the_server() {
+    let (addr, cookie) = shared_server().await;
+    let dark = format!("{cookie}; scoopnet_theme=dark");
+    let page = scoopnet_tests::http(addr, "GET", "/cells", &[("cookie", &dark)], None).await;
+    assert!(
+        page.text().contains("data-theme=\"dark\""),
+        "{}",
+        page.text()
+    );
+    let page = scoopnet_tests::http(addr, "GET", "/cells", &[("cookie", &cookie)], None).await;
+    assert!(page.text().contains("data-theme=\"light\""));
 }
 
 #[tokio::test]

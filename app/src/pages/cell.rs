@@ -74,7 +74,7 @@ fn CellView(cell: u8) -> impl IntoView {
     let chart = Signal::derive(move || {
         info.get()
             .and_then(|i| i.run)
-            .map(|r| vec![(format!("run {} ({})", r.id, r.model), r.errors_mm)])
+            .map(|r| vec![(format!("run {} ({})", r.id, r.model), r.error_series())])
             .unwrap_or_default()
     });
     view! {
@@ -203,39 +203,76 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
     let busy = RwSignal::new(false);
     let error = RwSignal::new(None::<String>);
     let executed = RwSignal::new(None::<(ActionInfo, Option<f64>)>);
+    let iterations = RwSignal::new(CemSettings::default().iterations);
+    // The preview's request can be abandoned (Cancel): the server then stops its search.
+    let abort = StoredValue::new_local(None::<web_sys::AbortController>);
+    let started_ms = RwSignal::new(0.0f64);
     let run_preview = move |_| {
         busy.set(true);
         error.set(None);
         executed.set(None);
+        started_ms.set(LiveLink::now_ms());
         let n = candidates.get_untracked();
         let request = PreviewRequest {
             model: model.get_untracked(),
             cem: CemSettings {
                 candidates: n,
                 elites: (n / 8).max(2),
+                iterations: iterations.get_untracked(),
                 ..CemSettings::default()
             },
             top: 3,
             seed: 1,
         };
+        let controller = web_sys::AbortController::new().ok();
+        abort.set_value(controller.clone());
         leptos::task::spawn_local(async move {
-            match crate::api::call::<PreviewResponse>(
-                "POST",
-                &format!("/api/cells/{cell}/preview"),
-                &request,
-            )
-            .await
-            {
+            let path = format!("/api/cells/{cell}/preview");
+            let answer = match &controller {
+                Some(c) => {
+                    crate::api::call_until::<PreviewResponse>("POST", &path, &request, &c.signal())
+                        .await
+                }
+                None => crate::api::call::<PreviewResponse>("POST", &path, &request).await,
+            };
+            match answer {
                 Ok(answer) => {
                     candidate.set(answer.candidates.first().map(|c| c.action));
                     chosen.set(0);
                     preview.set(Some(answer));
                 }
+                Err(failure) if failure.is_cancelled() => error.set(Some(format!(
+                    "Preview cancelled after {:.1} s: the server stopped its search.",
+                    (LiveLink::now_ms() - started_ms.get_untracked()) / 1e3
+                ))),
                 Err(failure) => error.set(Some(failure.message())),
             }
+            abort.set_value(None);
             busy.set(false);
         });
     };
+    let cancel_preview = move |_| {
+        abort.with_value(|c| {
+            if let Some(c) = c {
+                c.abort();
+            }
+        })
+    };
+    // What the cell's planner reports of this preview's search, and how long it has run.
+    let searching = Signal::derive(move || {
+        busy.get()
+            .then(|| {
+                link.info(cell)
+                    .and_then(|i| i.planning)
+                    .filter(|p| p.preview)
+            })
+            .flatten()
+    });
+    let waiting = Signal::derive(move || busy.get() && abort.with_value(|c| c.is_some()));
+    let elapsed_s = Signal::derive(move || {
+        link.tick.track();
+        (LiveLink::now_ms() - started_ms.get()) / 1e3
+    });
     let execute = move |_| {
         let Some(answer) = preview.get_untracked() else {
             return;
@@ -294,12 +331,29 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                 </label>
                 <label>
                     "CEM candidates"
-                    <input id="preview-candidates" type="number" min="8" max="1024" prop:value=move || candidates.get().to_string()
+                    <input id="preview-candidates" type="number" min="8" max="4096" prop:value=move || candidates.get().to_string()
                         on:input=move |ev| candidates.set(event_target_value(&ev).parse().unwrap_or(0)) />
+                </label>
+                <label>
+                    "iterations"
+                    <input id="preview-iterations" type="number" min="1" max="64" prop:value=move || iterations.get().to_string()
+                        on:input=move |ev| iterations.set(event_target_value(&ev).parse().unwrap_or(0)) />
                 </label>
                 <button id="run-preview" class="primary" on:click=run_preview disabled=busy>"Preview"</button>
                 <span class="muted">{move || preview.get().map(|p| format!("planned in {:.0} ms from {}", p.elapsed_ms, mm(Some(p.error_mm)))).unwrap_or_default()}</span>
             </div>
+            <Show when=move || waiting.get()>
+                <div class="preview-progress row" id="preview-progress" role="status">
+                    <progress max=move || searching.get().map(|p| p.total.max(1)).unwrap_or(1)
+                        value=move || searching.get().map(|p| p.evaluated).unwrap_or(0)></progress>
+                    <span class="num">{move || match searching.get() {
+                        Some(p) => format!("{:.1} s: {} of {} candidates scored with {}", elapsed_s.get(),
+                            p.evaluated, p.total, p.model),
+                        None => format!("{:.1} s: waiting for the planner", elapsed_s.get()),
+                    }}</span>
+                    <button id="cancel-preview" on:click=cancel_preview>"Cancel"</button>
+                </div>
+            </Show>
             <p class="error" role="alert">{move || error.get().unwrap_or_default()}</p>
             <Show when=move || preview.get().is_some_and(|p| !p.missing_models.is_empty())>
                 <p class="muted">{move || format!("not loaded on this server: {}", preview.get().map(|p| p.missing_models.join(", ")).unwrap_or_default())}</p>

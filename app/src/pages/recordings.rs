@@ -75,6 +75,7 @@ pub fn RecordingsPage() -> impl IntoView {
             <h1 id="page-title">"Recordings"</h1>
             <p class="lede">"Every cell's sensor stream, recorded to MCAP (opens in Foxglove)."</p>
             {move || usage.get().map(|usage| view! { <DiskBudget usage=usage /> })}
+            <div class="table-scroll">
             <table class="recordings">
                 <thead><tr><th>"file"</th><th>"cell"</th><th>"started"</th><th>"duration"</th><th>"size"</th><th>"actions"</th><th>"state"</th><th></th><th></th></tr></thead>
                 <tbody>
@@ -98,6 +99,7 @@ pub fn RecordingsPage() -> impl IntoView {
                     </For>
                 </tbody>
             </table>
+            </div>
         </section>
     }
 }
@@ -123,35 +125,44 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
     let frames = RwSignal::new(Vec::<GridFrame>::new());
     let error = RwSignal::new(None::<String>);
     let at = RwSignal::new(0usize);
+    // Whether the frames are perceived depth frames rather than recorded state estimates.
+    let perceived = RwSignal::new(false);
+    let done = RwSignal::new(false);
     Effect::new(move |_| {
         let name = name();
         frames.set(Vec::new());
         at.set(0);
+        perceived.set(false);
+        done.set(false);
+        error.set(None);
         if name.is_empty() {
             return;
         }
         leptos::task::spawn_local(async move {
-            match crate::api::get_bytes(&format!("/api/recordings/{name}/heightmaps")).await {
-                Ok(bytes) => {
-                    let mut out = Vec::new();
-                    let mut rest = &bytes[..];
-                    while rest.len() >= crate::wire::GRID_HEADER_BYTES {
-                        let w = usize::from(u16::from_le_bytes([rest[12], rest[13]]));
-                        let h = usize::from(u16::from_le_bytes([rest[14], rest[15]]));
-                        let len = crate::wire::GRID_HEADER_BYTES + w * h * 4;
-                        match GridFrame::decode(&rest[..len.min(rest.len())]) {
-                            Ok(frame) => out.push(frame),
-                            Err(e) => {
-                                error.set(Some(e.to_string()));
-                                break;
-                            }
-                        }
-                        rest = &rest[len.min(rest.len())..];
-                    }
-                    frames.set(out);
+            let fetch = |what: &'static str| {
+                let path = format!("/api/recordings/{name}/{what}");
+                async move {
+                    let bytes = crate::api::get_bytes(&path)
+                        .await
+                        .map_err(|f| f.message())?;
+                    decode_frames(&bytes)
                 }
-                Err(failure) => error.set(Some(failure.message())),
+            };
+            // A recording without state estimates (its cell never acted or previewed)
+            // replays its depth frames, perceived as a live tile perceives them.
+            let mut loaded = fetch("heightmaps").await;
+            if matches!(&loaded, Ok(f) if f.is_empty()) {
+                loaded = fetch("perceived").await;
+                perceived.set(true);
             }
+            match loaded {
+                Ok(out) if out.is_empty() => error.set(Some(
+                    "This recording holds no height-maps and no depth frames.".to_owned(),
+                )),
+                Ok(out) => frames.set(out),
+                Err(message) => error.set(Some(message)),
+            }
+            done.set(true);
         });
     });
     let canvas = NodeRef::<Canvas>::new();
@@ -204,8 +215,25 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
                         prop:value=move || at.get().to_string()
                         on:input=move |ev| at.set(event_target_value(&ev).parse().unwrap_or(0)) />
                 </label>
-                <p class="num" id="replay-position">{move || time().unwrap_or_else(|| "loading".to_owned())}</p>
+                <p class="num" id="replay-position">{move || time().unwrap_or_else(|| if done.get() { "no frames".to_owned() } else { "loading".to_owned() })}</p>
+                <Show when=move || perceived.get()>
+                    <p class="muted" id="replay-perceived">"No state estimates in this recording (its cell never acted or previewed): these are its depth frames, perceived into height-maps."</p>
+                </Show>
             </div>
         </div>
     }
+}
+
+/// The replay stream's grid frames, one after another.
+fn decode_frames(bytes: &[u8]) -> Result<Vec<GridFrame>, String> {
+    let mut out = Vec::new();
+    let mut rest = bytes;
+    while rest.len() >= crate::wire::GRID_HEADER_BYTES {
+        let w = usize::from(u16::from_le_bytes([rest[12], rest[13]]));
+        let h = usize::from(u16::from_le_bytes([rest[14], rest[15]]));
+        let len = (crate::wire::GRID_HEADER_BYTES + w * h * 4).min(rest.len());
+        out.push(GridFrame::decode(&rest[..len]).map_err(|e| e.to_string())?);
+        rest = &rest[len..];
+    }
+    Ok(out)
 }

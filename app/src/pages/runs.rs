@@ -167,6 +167,8 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
             </For>
         </ul>
         <h2>"History"</h2>
+        // A table wider than its panel (a tablet) scrolls inside it, never the page.
+        <div class="table-scroll">
         <table class="history">
             <thead>
                 <tr>
@@ -197,13 +199,14 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
                 </For>
             </tbody>
         </table>
+        </div>
         <Show when=move || cell.is_none()>
             <ErrorChart series=Signal::derive(move || {
                 runs.get()
                     .into_iter()
                     .filter(|r| r.state.is_over() && !r.errors_mm.is_empty())
                     .take(4)
-                    .map(|r| (format!("run {} ({})", r.id, r.model), r.errors_mm))
+                    .map(|r| (format!("run {} ({})", r.id, r.model), r.error_series()))
                     .collect()
             }) empty="No finished runs yet: the error curves of the last four appear here." />
         </Show>

@@ -218,6 +218,21 @@ pub struct CellInfo {
     /// Why the cell does not record (and so does not act): a full budget, a failed write.
     pub recording_stopped: Option<String>,
     pub restarts: u32,
+    /// The search the cell's planner runs now (a preview or a run's next action).
+    #[serde(default)]
+    pub planning: Option<PlanningInfo>,
+}
+
+/// A search in progress on a cell's planner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanningInfo {
+    pub model: String,
+    /// A preview (someone waits for it), or a run's next action.
+    pub preview: bool,
+    /// Candidates scored so far, of `total` (candidates × iterations).
+    pub evaluated: usize,
+    pub total: usize,
+    pub started_unix_ms: u64,
 }
 
 /// CEM settings (the planner's defaults when left out).
@@ -294,6 +309,16 @@ pub struct RunInfo {
     /// Why it stopped, for aborted and failed runs.
     pub message: Option<String>,
     pub final_metrics: Option<FinalMetrics>,
+}
+
+impl RunInfo {
+    /// The error before the first action (NaN when unknown), then after each action, mm:
+    /// what the error charts draw.
+    pub fn error_series(&self) -> Vec<f64> {
+        std::iter::once(self.start_error_mm.unwrap_or(f64::NAN))
+            .chain(self.errors_mm.iter().copied())
+            .collect()
+    }
 }
 
 /// How a finished (or aborted) run left the tray.

@@ -14,7 +14,9 @@ mod status;
 pub use collect::{CollectReport, CollectSpec, collect};
 pub use disk::{DiskUsage, RecordingsDisk};
 pub use runs::{RunBook, RunError, RunPlan, RunRecord, RunState};
-pub use runtime::{CellHandle, CellSnapshot, CellSource, LiveFrame, RuntimeOptions, Shared};
+pub use runtime::{
+    CellHandle, CellSnapshot, CellSource, LiveFrame, Planning, RuntimeOptions, Shared,
+};
 pub use session::{CellSessionError, RecordedCell, SessionOptions};
 pub use status::{CellEventKind, CellStatus, TransitionError};
 

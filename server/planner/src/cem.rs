@@ -151,7 +151,7 @@ pub fn plan_top(
     rng: &mut SimRng,
     top: usize,
 ) -> Result<Plan, CemError> {
-    let never = || false;
+    let never = |_: usize| false;
     let plan = plan_cancellable(state, goal, scorer, bounds, config, rng, top, &never)?;
     Ok(plan.expect("never cancelled"))
 }
@@ -161,9 +161,10 @@ pub fn plan_top(
 /// a second for the nets on two cores). The default N = 128 is one batch, as in [`plan`].
 pub const CANCEL_CHECK_CANDIDATES: usize = 256;
 
-/// As [`plan_top`], checking `cancelled` between batches of [`CANCEL_CHECK_CANDIDATES`]:
-/// `Ok(None)` once it says so. The same seed gives the same plan as [`plan_top`] when it
-/// runs to the end.
+/// As [`plan_top`], calling `watch` before each batch of [`CANCEL_CHECK_CANDIDATES`] with the
+/// number of candidates scored so far (of `config.candidates * config.iterations`, so a caller
+/// can show progress): `Ok(None)` once it answers `true` (cancelled). The same seed gives the
+/// same plan as [`plan_top`] when it runs to the end.
 #[allow(clippy::too_many_arguments)]
 pub fn plan_cancellable(
     state: &HeightMap,
@@ -173,7 +174,7 @@ pub fn plan_cancellable(
     config: &CemConfig,
     rng: &mut SimRng,
     top: usize,
-    cancelled: &dyn Fn() -> bool,
+    watch: &dyn Fn(usize) -> bool,
 ) -> Result<Option<Plan>, CemError> {
     config.validate()?;
     let keep = top.max(1);
@@ -182,13 +183,15 @@ pub fn plan_cancellable(
         (0..config.candidates).map(|_| bounds.sample(rng)).collect();
     let mut best: Option<(f64, ScoopDump)> = None;
     let mut iteration_best = Vec::with_capacity(config.iterations);
+    let mut evaluated = 0;
     for iteration in 0..config.iterations {
         let mut scores = Vec::with_capacity(candidates.len());
         for batch in candidates.chunks(CANCEL_CHECK_CANDIDATES) {
-            if cancelled() {
+            if watch(evaluated) {
                 return Ok(None);
             }
             scores.extend(scorer.score(state, goal, batch));
+            evaluated += batch.len();
         }
         let mut order: Vec<usize> = (0..candidates.len()).collect();
         order.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
@@ -424,7 +427,9 @@ mod tests {
         };
         let scorer = Scorer::Dynamics(&heuristic);
         let calls = std::cell::Cell::new(0);
-        let after_two = || {
+        let seen = std::cell::RefCell::new(Vec::new());
+        let after_two = |evaluated: usize| {
+            seen.borrow_mut().push(evaluated);
             calls.set(calls.get() + 1);
             calls.get() > 2
         };
@@ -435,7 +440,13 @@ mod tests {
         .unwrap();
         assert!(cancelled.is_none());
         assert_eq!(calls.get(), 3, "stopped at the third batch's check");
-        let never = || false;
+        let batch = CANCEL_CHECK_CANDIDATES;
+        assert_eq!(
+            *seen.borrow(),
+            [0, batch, 2 * batch],
+            "progress counts what was scored"
+        );
+        let never = |_: usize| false;
         let full = plan_cancellable(
             &state,
             &goal,

@@ -268,24 +268,83 @@ impl FromRequestParts<WebState> for Viewer {
         parts: &mut Parts,
         state: &WebState,
     ) -> Result<Self, Self::Rejection> {
-        let session = session_token(&parts.headers)
-            .and_then(|token| state.sessions.get(&token))
-            .ok_or_else(|| {
-                ApiFailure::new(StatusCode::UNAUTHORIZED, Some("session"), "log in first")
-            })?;
-        // The account as it is now: a demotion or a removal counts at once.
-        let role = state.accounts.role_of(&session.user).ok_or_else(|| {
-            ApiFailure::new(
-                StatusCode::UNAUTHORIZED,
-                Some("session"),
-                "this account no longer exists: log in again",
-            )
-        })?;
-        Ok(Viewer {
-            user: session.user,
-            role: Role::from(role),
-        })
+        viewer_of(state, &parts.headers, None)
     }
+}
+
+/// Who a request is from: the session named by `token` when one is given (a Foxglove client's
+/// `?token=`; the cookie is then not looked at), else by the session cookie. The account's
+/// role is read as it is now, so a demotion or a removal counts at once.
+pub fn viewer_of(
+    state: &WebState,
+    headers: &HeaderMap,
+    token: Option<&str>,
+) -> Result<Viewer, ApiFailure> {
+    let token = match token {
+        Some(token) => Some(token.to_owned()),
+        None => session_token(headers),
+    };
+    let session = token
+        .and_then(|token| state.sessions.get(&token))
+        .ok_or_else(|| {
+            ApiFailure::new(StatusCode::UNAUTHORIZED, Some("session"), "log in first")
+        })?;
+    let role = state.accounts.role_of(&session.user).ok_or_else(|| {
+        ApiFailure::new(
+            StatusCode::UNAUTHORIZED,
+            Some("session"),
+            "this account no longer exists: log in again",
+        )
+    })?;
+    Ok(Viewer {
+        user: session.user,
+        role: Role::from(role),
+    })
+}
+
+/// What `POST /api/foxglove/token` answers.
+#[derive(Debug, Serialize)]
+pub struct FoxgloveLink {
+    /// A session of its own for the caller (same account and role, same lifetime as a login;
+    /// logging out of the browser does not end it, removing the account does).
+    pub token: String,
+    /// The address to open in Foxglove ("Open connection" → Foxglove WebSocket).
+    pub url: String,
+}
+
+/// `POST /api/foxglove/token`: a session token for a Foxglove client, which cannot carry this
+/// site's cookie. 404 while Foxglove live is off.
+pub async fn foxglove_token(
+    viewer: Viewer,
+    State(state): State<WebState>,
+    headers: HeaderMap,
+) -> Result<axum::Json<FoxgloveLink>, ApiFailure> {
+    if state.foxglove.is_none() {
+        return Err(ApiFailure::not_found(
+            "path",
+            "Foxglove live is off: set [server.foxglove] enabled = true",
+        ));
+    }
+    let role = state.accounts.role_of(&viewer.user).ok_or_else(|| {
+        ApiFailure::new(StatusCode::UNAUTHORIZED, Some("session"), "log in first")
+    })?;
+    let token = state
+        .sessions
+        .create(viewer.user.clone(), Role::from(role))
+        .map_err(|e| ApiFailure::internal(e.to_string()))?;
+    let host = headers
+        .get(header::HOST)
+        .and_then(|h| h.to_str().ok())
+        .filter(|h| host_allowed(h, &state.config.allowed_origins))
+        .map_or_else(|| state.config.addr.to_string(), str::to_owned);
+    tracing::info!(target: "audit", user = viewer.user, "foxglove token issued");
+    Ok(axum::Json(FoxgloveLink {
+        url: format!(
+            "ws://{host}{}?token={token}",
+            crate::foxglove::FOXGLOVE_PATH
+        ),
+        token,
+    }))
 }
 
 impl FromRequestParts<WebState> for Operator {
@@ -522,6 +581,16 @@ pub async fn check_origin(State(state): State<WebState>, request: Request, next:
     if safe && !upgrade {
         return next.run(request).await;
     }
+    // A Foxglove client (the Foxglove app runs on its own origin) is let in by the token in
+    // its URL, which no other site can know; its cookie is not used (see `viewer_of`).
+    let foxglove_token = request.uri().path() == crate::foxglove::FOXGLOVE_PATH
+        && request
+            .uri()
+            .query()
+            .is_some_and(|q| q.split('&').any(|pair| pair.starts_with("token=")));
+    if safe && foxglove_token {
+        return next.run(request).await;
+    }
     let host = request
         .headers()
         .get(header::HOST)
@@ -561,6 +630,36 @@ pub async fn check_origin(State(state): State<WebState>, request: Request, next:
         }
     }
     next.run(request).await
+}
+
+/// Pages need a session: a page requested without a live one is redirected to the login page
+/// by the server (303), before any HTML or script reaches the browser. The login page, the
+/// bundle and assets, `/healthz` and `/ws` need none, and the API answers 401 by itself.
+pub async fn require_session(
+    State(state): State<WebState>,
+    request: Request,
+    next: Next,
+) -> Response {
+    let path = request.uri().path();
+    let open = path == "/login"
+        || ["/api/", "/pkg/", "/assets/"]
+            .iter()
+            .any(|prefix| path.starts_with(prefix))
+        || path == app::wire::WS_PATH
+        || path == crate::foxglove::FOXGLOVE_PATH
+        || path == "/healthz"
+        || path == "/favicon.ico";
+    if open || !matches!(*request.method(), Method::GET | Method::HEAD) {
+        return next.run(request).await;
+    }
+    let signed_in = session_token(request.headers())
+        .and_then(|token| state.sessions.get(&token))
+        .is_some_and(|session| state.accounts.role_of(&session.user).is_some());
+    if signed_in {
+        next.run(request).await
+    } else {
+        axum::response::Redirect::to("/login").into_response()
+    }
 }
 
 #[cfg(test)]

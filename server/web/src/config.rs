@@ -43,6 +43,10 @@ pub enum ConfigError {
 /// idle_keep_hours = 24.0
 /// rotate_minutes = 60.0
 /// rotate_mb = 1024.0
+///
+/// [server.foxglove]          # live cells for Foxglove at /foxglove: see scoopnet_web::foxglove
+/// enabled = false
+/// max_clients = 8
 /// ```
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -85,6 +89,8 @@ pub struct ServeConfig {
     pub operator_cem_evaluations: usize,
     /// How long recordings are kept and how much disk they may use.
     pub recordings: RetentionPolicy,
+    /// The live cells for Foxglove at `/foxglove` (off by default; see [`crate::foxglove`]).
+    pub foxglove: crate::foxglove::FoxgloveConfig,
 }
 
 impl ServeConfig {
@@ -161,6 +167,7 @@ impl Default for ServeConfig {
             replay: Vec::new(),
             operator_cem_evaluations: 65_536,
             recordings: RetentionPolicy::default(),
+            foxglove: crate::foxglove::FoxgloveConfig::default(),
         }
     }
 }

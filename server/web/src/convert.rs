@@ -199,6 +199,13 @@ pub fn cell_info(snapshot: &CellSnapshot) -> wire::CellInfo {
             .map(|n| n.to_string_lossy().into_owned()),
         recording_stopped: snapshot.recording_stopped.clone(),
         restarts: snapshot.restarts,
+        planning: snapshot.planning.as_ref().map(|p| wire::PlanningInfo {
+            model: p.model.clone(),
+            preview: p.preview,
+            evaluated: p.evaluated,
+            total: p.total,
+            started_unix_ms: p.started_unix_ms,
+        }),
     }
 }
 

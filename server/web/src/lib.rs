@@ -37,6 +37,7 @@ pub mod config;
 pub mod convert;
 pub mod error;
 pub mod fleet;
+pub mod foxglove;
 pub mod load;
 pub mod users;
 pub mod ws;
@@ -89,6 +90,8 @@ pub struct WebState {
     /// Replay streams being read (bounded: [`api::recordings::REPLAY_STREAMS`]).
     pub replay_streams: Arc<tokio::sync::Semaphore>,
     pub login_limiter: Arc<LoginLimiter>,
+    /// The Foxglove live server, when `[server.foxglove] enabled`.
+    pub foxglove: Option<Arc<foxglove::FoxgloveLive>>,
 }
 
 impl FromRef<WebState> for LeptosOptions {
@@ -125,6 +128,7 @@ impl WebState {
             login_limiter: Arc::new(LoginLimiter::default()),
             config: Arc::new(config.clone()),
             sim_config: Arc::new(sim_config),
+            foxglove: None,
             fleet,
             runs,
         }
@@ -179,6 +183,7 @@ pub fn router(state: WebState) -> Router {
         .route("/login", post(auth::login))
         .route("/login/form", post(auth::login_form))
         .route("/logout", post(auth::logout))
+        .route("/foxglove/token", post(auth::foxglove_token))
         .route("/me", get(auth::me))
         .route("/models", get(cells::models))
         .route("/cells", get(cells::cells))
@@ -201,6 +206,10 @@ pub fn router(state: WebState) -> Router {
             "/recordings/{name}/heightmaps",
             get(recordings::recording_heightmaps),
         )
+        .route(
+            "/recordings/{name}/perceived",
+            get(recordings::recording_perceived),
+        )
         .route("/tray", get(goals::tray))
         .route("/goals", get(goals::goals))
         .route("/goals/render", post(goals::render_goal))
@@ -213,18 +222,23 @@ pub fn router(state: WebState) -> Router {
     Router::new()
         .nest("/api", api)
         .route(WS_PATH, get(ws_upgrade))
+        .route(foxglove::FOXGLOVE_PATH, get(foxglove::upgrade))
         .route("/healthz", get(|| async { "ok" }))
         .route(
             "/assets/fonts/LibreBaskerville-Bold.ttf",
             get(api::goals::font),
         )
-        .leptos_routes_with_context(&state, routes, provide_csp_nonce, move || {
+        .leptos_routes_with_context(&state, routes, provide_request_context, move || {
             app::shell(options.clone())
         })
         .fallback(leptos_axum::file_and_error_handler_with_context::<
             WebState,
             _,
-        >(provide_csp_nonce, app::shell))
+        >(provide_request_context, app::shell))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_session,
+        ))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             auth::check_origin,
@@ -266,13 +280,22 @@ impl CspNonce {
 }
 
 /// Hands the request's [`CspNonce`] to Leptos, so the scripts it renders carry the nonce the
-/// `Content-Security-Policy` header names.
-fn provide_csp_nonce() {
-    let nonce = leptos::prelude::use_context::<axum::http::request::Parts>()
-        .and_then(|parts| parts.extensions.get::<CspNonce>().cloned());
-    if let Some(CspNonce(value)) = nonce {
+/// `Content-Security-Policy` header names, and its cookies to the app (the saved theme).
+fn provide_request_context() {
+    let Some(parts) = leptos::prelude::use_context::<axum::http::request::Parts>() else {
+        return;
+    };
+    if let Some(CspNonce(value)) = parts.extensions.get::<CspNonce>().cloned() {
         leptos::prelude::provide_context(leptos::nonce::Nonce::from_value(value));
     }
+    let cookies = parts
+        .headers
+        .get_all(axum::http::header::COOKIE)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .collect::<Vec<_>>()
+        .join("; ");
+    leptos::prelude::provide_context(app::RequestCookies(cookies));
 }
 
 /// Headers on every answer: a Content-Security-Policy with a fresh nonce, no framing by other
@@ -442,5 +465,11 @@ pub fn start(
         goals_dir: Some(config.data_dir.join("cells")),
     };
     let fleet = Arc::new(Fleet::start(cell_sources(config, &sim), shared, &options));
-    Ok(WebState::new(config, sim, fleet, runs))
+    let foxglove = config
+        .foxglove
+        .enabled
+        .then(|| foxglove::FoxgloveLive::start(&fleet, &config.foxglove));
+    let mut state = WebState::new(config, sim, fleet, runs);
+    state.foxglove = foxglove;
+    Ok(state)
 }

@@ -53,6 +53,7 @@ impl CellContext {
             recording: None,
             recording_stopped: None,
             restarts: 0,
+            planning: None,
         };
         let (snapshot_tx, snapshot_rx) = watch::channel(Arc::new(snapshot.clone()));
         let context = Self {

@@ -253,6 +253,21 @@ pub struct CellSnapshot {
     pub recording_stopped: Option<String>,
     /// Restarts after an error.
     pub restarts: u32,
+    /// The search the cell's planner is running now (a preview, or a run's next action), with
+    /// its progress; `None` while it plans nothing.
+    pub planning: Option<Planning>,
+}
+
+/// A search in progress on a cell's planner, as operators watch it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Planning {
+    pub model: String,
+    /// A preview (an operator waits for it), or a run's next action.
+    pub preview: bool,
+    /// Candidates scored so far, of `total` (candidates × iterations).
+    pub evaluated: usize,
+    pub total: usize,
+    pub started_unix_ms: u64,
 }
 
 /// Why a command was refused or failed. The server maps each to a 4xx or 5xx answer.

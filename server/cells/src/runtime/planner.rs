@@ -4,7 +4,7 @@
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
@@ -31,6 +31,19 @@ pub(super) struct Job {
     /// Set by the worker when nobody waits for the answer any more (the HTTP request went
     /// away, the run was aborted, the server is stopping): the search stops within one batch.
     pub(super) cancel: Arc<AtomicBool>,
+    /// Candidates scored so far, set by the planner between batches (the worker publishes it).
+    pub(super) progress: Arc<AtomicUsize>,
+}
+
+impl Job {
+    /// The candidates the search scores in all.
+    pub(super) fn total(&self) -> usize {
+        if self.model == RANDOM {
+            0
+        } else {
+            self.cem.candidates * self.cem.iterations
+        }
+    }
 }
 
 pub(super) struct JobResult {
@@ -80,9 +93,12 @@ fn plan_job(
         let scorer = models
             .scorer(&job.model)
             .ok_or_else(|| CommandError::UnknownModel(job.model.clone()))?;
-        let cancelled = || job.cancel.load(Ordering::Relaxed);
+        let watch = |evaluated| {
+            job.progress.store(evaluated, Ordering::Relaxed);
+            job.cancel.load(Ordering::Relaxed)
+        };
         plan_cancellable(
-            state, goal, scorer, bounds, &job.cem, &mut rng, job.top, &cancelled,
+            state, goal, scorer, bounds, &job.cem, &mut rng, job.top, &watch,
         )?
         .ok_or(CommandError::Cancelled)?
         .top

@@ -412,6 +412,31 @@ fn a_dropped_preview_stops_planning_and_a_shutdown_never_waits_for_a_search() {
     set_pile_goal(&mut worker, &config);
     let answer = begin_preview(&mut worker, huge_preview());
     assert_eq!(rig.snapshot.borrow().status, CellStatus::Previewing);
+    // The search's progress is published while it runs.
+    let planning = rig
+        .snapshot
+        .borrow()
+        .planning
+        .clone()
+        .expect("a search is reported");
+    assert_eq!(
+        (planning.model.as_str(), planning.preview, planning.total),
+        ("heuristic", true, 65_536 * 100)
+    );
+    let mut evaluated = 0;
+    for _ in 0..200 {
+        std::thread::sleep(Duration::from_millis(20));
+        clock.advance(Duration::from_millis(250));
+        assert!(worker.frame().is_ok());
+        evaluated = rig.snapshot.borrow().planning.as_ref().unwrap().evaluated;
+        if evaluated > 0 {
+            break;
+        }
+    }
+    assert!(
+        evaluated > 0 && evaluated % scoopnet_planner::CANCEL_CHECK_CANDIDATES == 0,
+        "progress in whole batches, got {evaluated}"
+    );
     drop(answer);
     let started = std::time::Instant::now();
     step(&mut worker, &clock);
@@ -421,6 +446,11 @@ fn a_dropped_preview_stops_planning_and_a_shutdown_never_waits_for_a_search() {
         started.elapsed()
     );
     assert_eq!(rig.snapshot.borrow().status, CellStatus::Idle);
+    assert_eq!(
+        rig.snapshot.borrow().planning,
+        None,
+        "no search is reported"
+    );
 
     // A search still wanted when the server stops: the shutdown cancels it.
     let _answer = begin_preview(&mut worker, huge_preview());

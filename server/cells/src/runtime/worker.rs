@@ -3,7 +3,7 @@
 //! run. The one place a cell acts ([`Worker::act`]).
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -19,8 +19,8 @@ use super::command::{Command, Reply};
 use super::context::CellContext;
 use super::planner::{Job, JobResult, run_planner};
 use super::{
-    ActionSummary, CellSource, CommandError, Control, DepthPreview, LiveFrame, PreviewRequest,
-    PreviewResult,
+    ActionSummary, CellSource, CommandError, Control, DepthPreview, LiveFrame, Planning,
+    PreviewRequest, PreviewResult,
 };
 use crate::runs::{FinalMetrics, RunOutcome, RunRecord};
 use crate::session::{CellSessionError, RecordedCell, SessionOptions};
@@ -61,9 +61,9 @@ pub(super) struct Worker<'s> {
     next_job: u64,
     /// The job in flight and who waits for it.
     pending: Option<(u64, Pending)>,
-    /// The cancellation flag of the job the planner works on (which may be one whose answer
-    /// nobody waits for any more).
-    in_flight: Option<Arc<AtomicBool>>,
+    /// The job the planner works on (which may be one whose answer nobody waits for any
+    /// more): its cancellation flag and progress.
+    in_flight: Option<InFlight>,
     frame_seq: u64,
     next_frame: Instant,
     last_state: Option<Arc<HeightMap>>,
@@ -78,6 +78,17 @@ pub(super) struct Worker<'s> {
     /// While not recording: when to try to record again.
     next_recording_try: Instant,
 }
+
+/// What the worker holds of the job on the planner thread.
+struct InFlight {
+    cancel: Arc<AtomicBool>,
+    progress: Arc<AtomicUsize>,
+    /// When its progress was last published.
+    published: Instant,
+}
+
+/// How often a search's progress is republished while it runs.
+const PROGRESS_PERIOD: Duration = Duration::from_millis(200);
 
 /// How often a cell that cannot record tries again.
 const RECORDING_RETRY: Duration = Duration::from_secs(10);
@@ -334,6 +345,7 @@ impl<'s> Worker<'s> {
         if matches!(&self.pending, Some((_, Pending::Preview(reply))) if reply.is_closed()) {
             self.cancel_in_flight();
         }
+        self.publish_progress();
         self.poll_planner(None)?;
         self.camera_tick().map_err(Exit::Failed)?;
         self.maintain_recording();
@@ -419,14 +431,49 @@ impl<'s> Worker<'s> {
 
     /// Stops the planner's current search (within one batch of candidates).
     fn cancel_in_flight(&mut self) {
-        if let Some(cancel) = self.in_flight.take() {
-            cancel.store(true, Ordering::Relaxed);
+        if let Some(job) = self.in_flight.take() {
+            job.cancel.store(true, Ordering::Relaxed);
+        }
+        self.planning_done();
+    }
+
+    /// The search in flight has ended (answered or cancelled): the snapshot says so.
+    fn planning_done(&mut self) {
+        if self.ctx.snapshot.planning.take().is_some() {
+            self.ctx.publish();
+        }
+    }
+
+    /// Republishes the search's progress while it runs, a few times a second.
+    fn publish_progress(&mut self) {
+        let (Some(job), Some(planning)) = (&mut self.in_flight, &mut self.ctx.snapshot.planning)
+        else {
+            return;
+        };
+        let now = self.clock.now();
+        let evaluated = job.progress.load(Ordering::Relaxed);
+        if evaluated != planning.evaluated && now.duration_since(job.published) >= PROGRESS_PERIOD {
+            planning.evaluated = evaluated;
+            job.published = now;
+            self.ctx.publish();
         }
     }
 
     fn send_job(&mut self, job: Job, pending: Pending) -> Result<(), String> {
         let id = job.id;
-        self.in_flight = Some(job.cancel.clone());
+        self.in_flight = Some(InFlight {
+            cancel: job.cancel.clone(),
+            progress: job.progress.clone(),
+            published: self.clock.now(),
+        });
+        self.ctx.snapshot.planning = Some(Planning {
+            model: job.model.clone(),
+            preview: job.preview,
+            evaluated: 0,
+            total: job.total(),
+            started_unix_ms: self.clock.unix_us() / 1000,
+        });
+        self.ctx.publish();
         self.jobs
             .as_ref()
             .expect("the planner runs while the worker runs")
@@ -546,6 +593,7 @@ impl<'s> Worker<'s> {
             seed: request.seed,
             preview: true,
             cancel: Arc::default(),
+            progress: Arc::default(),
         })
     }
 
@@ -747,6 +795,7 @@ impl<'s> Worker<'s> {
             seed: run.rng.next_u64(),
             preview: false,
             cancel: Arc::default(),
+            progress: Arc::default(),
         };
         self.send_job(job, Pending::RunStep)
     }
@@ -774,6 +823,7 @@ impl<'s> Worker<'s> {
         };
         if id == result.id {
             self.in_flight = None;
+            self.planning_done();
         }
         if id != result.id {
             // An aborted run's plan: drop it, keep waiting for ours.

@@ -10,8 +10,10 @@ use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use scoopnet_cells::runtime::recordings_in;
-use scoopnet_recording::RecordingReader;
+use scoopnet_perception::Perceiver;
+use scoopnet_recording::{Pacing, RecordingError, RecordingReader, ReplayCell};
 use scoopnet_world::clock::unix_ms_of;
+use scoopnet_world::{CellId, HeightMap};
 
 use super::ApiResult;
 use crate::WebState;
@@ -130,9 +132,38 @@ pub async fn download(
 /// replay scrubber. Streamed as they are read (a few frames in memory, not the whole
 /// recording), at most [`REPLAY_STREAMS`] at once (503 beyond).
 pub async fn recording_heightmaps(
+    viewer: Viewer,
+    state: State<WebState>,
+    name: ApiPath<String>,
+) -> Result<Response, ApiFailure> {
+    replay_stream(viewer, state, name, Replayed::Estimates).await
+}
+
+/// `GET /api/recordings/NAME/perceived`: as `heightmaps`, for a recording that holds no state
+/// estimates (its cell never acted or previewed): each recorded depth frame perceived into a
+/// height-map, as a live tile shows it.
+pub async fn recording_perceived(
+    viewer: Viewer,
+    state: State<WebState>,
+    name: ApiPath<String>,
+) -> Result<Response, ApiFailure> {
+    replay_stream(viewer, state, name, Replayed::PerceivedDepth).await
+}
+
+/// What a replay stream sends.
+#[derive(Debug, Clone, Copy)]
+enum Replayed {
+    /// The recorded state estimates (`/cellN/heightmap`).
+    Estimates,
+    /// The recorded depth frames, each perceived into a height-map here.
+    PerceivedDepth,
+}
+
+async fn replay_stream(
     _: Viewer,
     State(state): State<WebState>,
     ApiPath(name): ApiPath<String>,
+    replayed: Replayed,
 ) -> Result<Response, ApiFailure> {
     let path = recording_path(&state, &name)?;
     let permit = state
@@ -146,22 +177,40 @@ pub async fn recording_heightmaps(
                 format!("{REPLAY_STREAMS} replays are being read already; try again shortly"),
             )
         })?;
-    // Open it first, so that a file that is no recording is a 422, not a broken stream.
-    let reader = tokio::task::spawn_blocking(move || RecordingReader::open(&path))
-        .await
-        .map_err(|e| ApiFailure::internal(e.to_string()))?
-        .map_err(|e| {
-            ApiFailure::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                Some("name"),
-                e.to_string(),
-            )
-        })?;
+    let unreadable = |e: RecordingError| {
+        ApiFailure::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            Some("name"),
+            e.to_string(),
+        )
+    };
     let (frames, receiver) = tokio::sync::mpsc::channel::<Bytes>(REPLAY_FRAMES_IN_FLIGHT);
-    tokio::task::spawn_blocking(move || {
-        let _permit = permit;
-        heightmap_frames(reader, |frame| frames.blocking_send(frame).is_ok());
-    });
+    let send = move |frame| frames.blocking_send(frame).is_ok();
+    // Open it first, so that a file that is no recording is a 422, not a broken stream.
+    match replayed {
+        Replayed::Estimates => {
+            let reader = tokio::task::spawn_blocking(move || RecordingReader::open(&path))
+                .await
+                .map_err(|e| ApiFailure::internal(e.to_string()))?
+                .map_err(unreadable)?;
+            tokio::task::spawn_blocking(move || {
+                let _permit = permit;
+                heightmap_frames(reader, send);
+            });
+        }
+        Replayed::PerceivedDepth => {
+            let replay = tokio::task::spawn_blocking(move || {
+                ReplayCell::open(&path, None, Pacing::AsFastAsPossible)
+            })
+            .await
+            .map_err(|e| ApiFailure::internal(e.to_string()))?
+            .map_err(unreadable)?;
+            tokio::task::spawn_blocking(move || {
+                let _permit = permit;
+                perceived_frames(replay, send);
+            });
+        }
+    }
     let stream = futures_util::stream::unfold(receiver, |mut receiver| async move {
         let frame = receiver.recv().await?;
         Some((Ok::<Bytes, std::io::Error>(frame), receiver))
@@ -194,17 +243,7 @@ fn heightmap_frames(mut reader: RecordingReader, mut send: impl FnMut(Bytes) -> 
         let Ok((cell, CellMessage::HeightMap(map))) = raw.decode(reader.path()) else {
             continue;
         };
-        let frame = app::wire::GridFrame {
-            kind: app::wire::GridKind::HeightMap,
-            cell: crate::convert::wire_cell(cell),
-            seq,
-            width: map.width() as u16,
-            height: map.height() as u16,
-            cell_cm: map.cell_cm(),
-            captured_us: raw.log_time_ns / 1000,
-            values: app::wire::GridValues::F32(map.into_vec()),
-        };
-        if !send(Bytes::from(frame.encode())) {
+        if !send(replay_frame(cell, seq, map, raw.log_time_ns / 1000)) {
             return;
         }
         seq += 1;
@@ -212,6 +251,45 @@ fn heightmap_frames(mut reader: RecordingReader, mut send: impl FnMut(Bytes) -> 
             return;
         }
     }
+}
+
+/// Perceives each depth frame of `replay` into a height-map and sends it to `send`, until it
+/// says stop, the frames end (or an unfinished chunk), or [`MAX_REPLAY_FRAMES`] went out.
+fn perceived_frames(mut replay: ReplayCell, mut send: impl FnMut(Bytes) -> bool) {
+    use scoopnet_world::Cell;
+    let mut perceiver = Perceiver::new(&replay.calibration(), &replay.tray_config());
+    for seq in 0..MAX_REPLAY_FRAMES as u64 {
+        let Ok(frame) = replay.depth_frame() else {
+            return;
+        };
+        let Ok(perceived) = perceiver.perceive(std::slice::from_ref(&frame)) else {
+            continue;
+        };
+        let at_us = frame.timestamp_ns / 1000;
+        if !send(replay_frame(
+            replay.cell(),
+            seq,
+            perceived.height_map,
+            at_us,
+        )) {
+            return;
+        }
+    }
+}
+
+/// One height-map of a replay as the scrubber reads it.
+fn replay_frame(cell: CellId, seq: u64, map: HeightMap, captured_us: u64) -> Bytes {
+    let frame = app::wire::GridFrame {
+        kind: app::wire::GridKind::HeightMap,
+        cell: crate::convert::wire_cell(cell),
+        seq,
+        width: map.width() as u16,
+        height: map.height() as u16,
+        cell_cm: map.cell_cm(),
+        captured_us,
+        values: app::wire::GridValues::F32(map.into_vec()),
+    };
+    Bytes::from(frame.encode())
 }
 
 impl WebState {
