@@ -42,8 +42,9 @@ async fn a_foxglove_client_subscribes_to_a_cells_height_map_and_receives_frames(
         config.foxglove.enabled = true;
     })
     .await;
-    // No login, or a made-up token: refused before any frame.
-    assert_eq!(refused_with(connect(&server, "").await), 401);
+    // From the Foxglove app's origin without a token: a foreign origin, refused; a made-up
+    // token: no session. Both before any frame.
+    assert_eq!(refused_with(connect(&server, "").await), 403);
     assert_eq!(refused_with(connect(&server, "?token=0123abcd").await), 401);
 
     let viewer = server.login(VIEWER).await;
@@ -81,7 +82,6 @@ async fn a_foxglove_client_subscribes_to_a_cells_height_map_and_receives_frames(
         }
     }
     let mut socket = socket.expect("the SDK server started");
-
     // serverInfo, then the advertised channels: the recordings' topics and schemas.
     let mut channel = None;
     let deadline = tokio::time::Instant::now() + Duration::from_secs(10);

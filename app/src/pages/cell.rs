@@ -211,7 +211,7 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
         busy.set(true);
         error.set(None);
         executed.set(None);
-        started_ms.set(LiveLink::now_ms());
+        started_ms.set(crate::live::browser::now_ms());
         let n = candidates.get_untracked();
         let request = PreviewRequest {
             model: model.get_untracked(),
@@ -243,7 +243,7 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                 }
                 Err(failure) if failure.is_cancelled() => error.set(Some(format!(
                     "Preview cancelled after {:.1} s: the server stopped its search.",
-                    (LiveLink::now_ms() - started_ms.get_untracked()) / 1e3
+                    (crate::live::browser::now_ms() - started_ms.get_untracked()) / 1e3
                 ))),
                 Err(failure) => error.set(Some(failure.message())),
             }
@@ -271,7 +271,7 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
     let waiting = Signal::derive(move || busy.get() && abort.with_value(|c| c.is_some()));
     let elapsed_s = Signal::derive(move || {
         link.tick.track();
-        (LiveLink::now_ms() - started_ms.get()) / 1e3
+        (crate::live::browser::now_ms() - started_ms.get()) / 1e3
     });
     let execute = move |_| {
         let Some(answer) = preview.get_untracked() else {

@@ -2,7 +2,8 @@
 
 use leptos::prelude::*;
 
-use crate::draw::Sparkline;
+use crate::colormap::HEIGHT_SCALE_MM;
+use crate::draw::{Legend, Sparkline};
 use crate::live::LiveLink;
 use crate::pages::widgets::{
     ERROR_WITH_SPILL, GridView, LiveMap, MapMode, StateBadge, goal_grid, mm,
@@ -23,7 +24,10 @@ pub fn CellsPage() -> impl IntoView {
         <leptos_meta::Title text="Cells · scoopnet" />
         <section class="page" aria-labelledby="page-title">
             <h1 id="page-title">"Cells"</h1>
-            <p class="lede">"Live height-maps, goals and errors of the seven cells."</p>
+            <div class="lede-row">
+                <p class="lede">"Live height-maps, goals and errors of the seven cells, on one colour scale:"</p>
+                <Legend max_mm=Signal::derive(|| HEIGHT_SCALE_MM) />
+            </div>
             <div class="tiles">
                 <For each=move || link.cells.get() key=|n| *n let:cell>
                     <CellTile cell />
@@ -81,7 +85,7 @@ fn CellTile(cell: u8) -> AnyView {
                     <span class="badge not-recording" title=reason>"not recording"</span>
                 })}
             </header>
-            <LiveMap cell mode=MapMode::Height />
+            <LiveMap cell mode=MapMode::Height no_legend=true />
             <div class="tile-foot">
                 <div class="goal-thumb">
                     <span class="muted">"goal"</span>

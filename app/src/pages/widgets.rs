@@ -110,6 +110,9 @@ pub fn LiveMap(
     #[prop(optional, into)]
     action: Option<Signal<Option<Action>>>,
     #[prop(optional)] large: bool,
+    /// Leave the colour legend out (the dashboard shows one for all its tiles).
+    #[prop(optional)]
+    no_legend: bool,
 ) -> impl IntoView {
     let link = expect_context::<LiveLink>();
     let grid = NodeRef::<Canvas>::new();
@@ -216,12 +219,14 @@ pub fn LiveMap(
                 <canvas node_ref=grid class="map-grid" aria-label=format!("cell {cell} live height-map")></canvas>
                 <canvas node_ref=overlay class="map-overlay" aria-hidden="true"></canvas>
             </div>
-            <Show
-                when=move || mode.get() == MapMode::Height
-                fallback=move || view! { <p class="legend diff-legend">"blue: under the goal · red: over it · ±" {move || format!("{:.0}", legend.get())} " mm"</p> }
-            >
-                <Legend max_mm=Signal::derive(|| HEIGHT_SCALE_MM) />
-            </Show>
+            {(!no_legend).then(move || view! {
+                <Show
+                    when=move || mode.get() == MapMode::Height
+                    fallback=move || view! { <p class="legend diff-legend">"blue: under the goal · red: over it · ±" {move || format!("{:.0}", legend.get())} " mm"</p> }
+                >
+                    <Legend max_mm=Signal::derive(|| HEIGHT_SCALE_MM) />
+                </Show>
+            }.into_any())}
         </div>
     }
 }

@@ -72,10 +72,11 @@ impl Default for FoxgloveConfig {
     }
 }
 
-/// The running Foxglove live server: the SDK's loopback port (known once it listens) and the
-/// client slots.
+/// The running Foxglove live server: the SDK's context (its channels live as long as it does)
+/// and server (known once it listens), and the client slots.
 pub struct FoxgloveLive {
-    port: OnceLock<u16>,
+    _context: Arc<Context>,
+    server: OnceLock<foxglove::WebSocketServerHandle>,
     clients: Arc<Semaphore>,
 }
 
@@ -83,11 +84,12 @@ impl FoxgloveLive {
     /// Starts the SDK's server on a loopback port and one publisher per cell. Call inside the
     /// tokio runtime; the port is known a moment later ([`FoxgloveLive::port`]).
     pub fn start(fleet: &Fleet, config: &FoxgloveConfig) -> Arc<Self> {
+        let context = Context::new();
         let live = Arc::new(Self {
-            port: OnceLock::new(),
+            _context: context.clone(),
+            server: OnceLock::new(),
             clients: Arc::new(Semaphore::new(config.max_clients)),
         });
-        let context = Context::new();
         for cell in &fleet.cells {
             match CellChannels::new(&context, cell.handle.cell()) {
                 Ok(channels) => {
@@ -112,13 +114,11 @@ impl FoxgloveLive {
             match server {
                 Ok(handle) => {
                     let port = handle.port();
-                    let _ = starting.port.set(port);
+                    let _ = starting.server.set(handle);
                     tracing::info!(
                         port,
                         "foxglove live: the SDK server listens on loopback; clients connect to {FOXGLOVE_PATH}"
                     );
-                    // The handle goes out of scope here: the server runs on for the process's
-                    // life (the SDK's documented behaviour).
                 }
                 Err(e) => tracing::error!("foxglove live could not start: {e}"),
             }
@@ -128,7 +128,7 @@ impl FoxgloveLive {
 
     /// The SDK server's loopback port, once it listens.
     pub fn port(&self) -> Option<u16> {
-        self.port.get().copied()
+        self.server.get().map(foxglove::WebSocketServerHandle::port)
     }
 }
 

@@ -341,9 +341,13 @@ impl<'s> Worker<'s> {
 
     /// One frame period's work: a finished plan, a camera frame, the run's next job.
     pub(super) fn frame(&mut self) -> Result<(), Exit> {
-        // A preview whose asker went away (the HTTP request was dropped) stops planning.
+        // A preview whose asker went away (the HTTP request was dropped, an operator pressed
+        // Cancel) stops planning, and the cell takes the next preview at once: the planner's
+        // answer to the cancelled job, a batch later, is dropped as no one's.
         if matches!(&self.pending, Some((_, Pending::Preview(reply))) if reply.is_closed()) {
             self.cancel_in_flight();
+            self.pending = None;
+            let _ = self.transition(CellEventKind::Finished);
         }
         self.publish_progress();
         self.poll_planner(None)?;
