@@ -95,6 +95,14 @@ test('the client reconnects by itself after the server restarts', async ({ page 
   const before = await page.locator('#last-heartbeat').textContent();
   const bootBefore = before?.match(/server ([0-9a-f]{16})/)?.[1];
   expect(bootBefore).toBeTruthy();
+  // A goal set now outlives the restart.
+  const goal = await page.request.put(`${server.url}/api/cells/3/goal`, {
+    data: { kind: 'pile', x_cm: 48, y_cm: 24, sigma_cm: 5, volume_cm3: 700 },
+    headers: { origin: server.url },
+  });
+  expect(goal.ok(), await goal.text()).toBeTruthy();
+  const tileError = page.locator('article.tile[data-cell="3"] .error-mm');
+  await expect(tileError).toHaveText(/\d+\.\d\d mm/);
 
   await server.stop();
   await expect(indicator).toHaveAttribute('data-state', 'reconnecting');
@@ -111,6 +119,9 @@ test('the client reconnects by itself after the server restarts', async ({ page 
   await expect(page.locator('#last-heartbeat')).not.toContainText(bootBefore!, { timeout: 5_000 });
   await expect(page.locator('#last-heartbeat')).toContainText(/server [0-9a-f]{16}/);
   await expect(page.locator('#server-restarted')).toContainText('The server restarted');
+  await expect(tileError).toHaveText(/\d+\.\d\d mm/);
+  const kept = await page.request.get(`${server.url}/api/cells/3`);
+  expect((await kept.json()).goal_seq).toBeGreaterThan(0);
   await page.locator('#server-restarted button').click();
   await expect(page.locator('#server-restarted')).toHaveCount(0);
 });

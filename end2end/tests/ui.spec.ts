@@ -260,6 +260,8 @@ test('a preview shows every model’s prediction; executing shows predicted agai
     await expect(predictions.locator(`[data-model="${model}"]`)).toContainText(/\d+\.\d\d mm/, { timeout: 30_000 });
   }
   await expect(predictions.locator('.value-score')).toContainText('value-net');
+  // The candidates show their age.
+  await expect(page.locator('#preview-age')).toContainText(/planned in \d+ ms from \d+\.\d\d mm, \d+ s ago/);
   await page.locator('.candidate input').nth(1).check();
   await shot(page, 'preview');
   await page.locator('#execute').click();

@@ -118,17 +118,39 @@ async fn the_designer_api_saves_renders_and_replays() {
         .get(&format!("/api/recordings/{name}/heightmaps"), &viewer)
         .await;
     assert_eq!(frames.status, 200);
-    let first =
-        GridFrame::decode(&frames.body[..app::wire::GRID_HEADER_BYTES + width * height * 4])
-            .unwrap();
-    assert_eq!(
-        (usize::from(first.width), usize::from(first.height)),
-        (width, height)
+    // Every frame is a full grid: the state estimates, and the goals set during the
+    // recording (for the scrubber's contours), each in log order.
+    let size = app::wire::GRID_HEADER_BYTES + width * height * 4;
+    assert_eq!(frames.body.len() % size, 0);
+    let decoded: Vec<GridFrame> = frames
+        .body
+        .chunks(size)
+        .map(|chunk| GridFrame::decode(chunk).unwrap())
+        .collect();
+    assert!(
+        decoded
+            .iter()
+            .all(|f| (usize::from(f.width), usize::from(f.height)) == (width, height))
     );
-    assert_eq!(first.kind, GridKind::HeightMap);
-    assert_eq!(
-        frames.body.len() % (app::wire::GRID_HEADER_BYTES + width * height * 4),
-        0
+    let estimates = decoded
+        .iter()
+        .filter(|f| f.kind == GridKind::HeightMap)
+        .count();
+    let goals: Vec<&GridFrame> = decoded
+        .iter()
+        .filter(|f| f.kind == GridKind::Goal)
+        .collect();
+    assert!(estimates >= 1, "a state estimate for the preview");
+    assert!(!goals.is_empty(), "the goal set before it");
+    let first_estimate = decoded
+        .iter()
+        .find(|f| f.kind == GridKind::HeightMap)
+        .unwrap();
+    assert!(
+        goals
+            .iter()
+            .any(|g| g.captured_us <= first_estimate.captured_us),
+        "the goal was set before the preview's state estimate"
     );
     // The font glyphs are set in is served.
     let font = scoopnet_tests::http(

@@ -207,6 +207,8 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
     // The preview's request can be abandoned (Cancel): the server then stops its search.
     let abort = StoredValue::new_local(None::<web_sys::AbortController>);
     let started_ms = RwSignal::new(0.0f64);
+    // When the current preview's answer came (its candidates' age).
+    let answered_ms = RwSignal::new(0.0f64);
     let run_preview = move |_| {
         busy.set(true);
         error.set(None);
@@ -239,6 +241,7 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                 Ok(answer) => {
                     candidate.set(answer.candidates.first().map(|c| c.action));
                     chosen.set(0);
+                    answered_ms.set(crate::live::browser::now_ms());
                     preview.set(Some(answer));
                 }
                 Err(failure) if failure.is_cancelled() => error.set(Some(format!(
@@ -340,7 +343,11 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                         on:input=move |ev| iterations.set(event_target_value(&ev).parse().unwrap_or(0)) />
                 </label>
                 <button id="run-preview" class="primary" on:click=run_preview disabled=busy>"Preview"</button>
-                <span class="muted">{move || preview.get().map(|p| format!("planned in {:.0} ms from {}", p.elapsed_ms, mm(Some(p.error_mm)))).unwrap_or_default()}</span>
+                <span class="muted" id="preview-age">{move || preview.get().map(|p| {
+                    link.tick.track();
+                    let age_s = (crate::live::browser::now_ms() - answered_ms.get()) / 1e3;
+                    format!("planned in {:.0} ms from {}, {:.0} s ago", p.elapsed_ms, mm(Some(p.error_mm)), age_s.max(0.0))
+                }).unwrap_or_default()}</span>
             </div>
             <Show when=move || waiting.get()>
                 <div class="preview-progress row" id="preview-progress" role="status">

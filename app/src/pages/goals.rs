@@ -326,6 +326,23 @@ pub fn GoalsPage() -> impl IntoView {
         };
         let px = crate::draw::OVERLAY_PX / f64::from(info.cell_cm);
         let h = info.height as f64 * crate::draw::OVERLAY_PX;
+        // The divider, and which half the media starts in (where the remainder goes).
+        let divider = info.divider_x_cm * px;
+        ctx.begin_path();
+        ctx.move_to(divider, 0.0);
+        ctx.line_to(divider, h);
+        ctx.set_stroke_style_str("rgba(255,255,255,0.55)");
+        ctx.set_line_width(2.0);
+        ctx.stroke();
+        ctx.set_font("13px sans-serif");
+        ctx.set_fill_style_str("rgba(255,255,255,0.75)");
+        let (left, right) = if info.source_is_left {
+            ("source half", "empty half")
+        } else {
+            ("empty half", "source half")
+        };
+        let _ = ctx.fill_text(left, 8.0, 18.0);
+        let _ = ctx.fill_text(right, divider + 8.0, 18.0);
         if let (Some((x0, y0)), Some((x1, y1)), Tool::Pile) = (from, to, tool.get()) {
             let sigma = ((x1 - x0).hypot(y1 - y0) / 2.0).max(4.0);
             ctx.begin_path();

@@ -6,9 +6,11 @@ use leptos::prelude::*;
 use leptos_router::hooks::use_params_map;
 
 use crate::colormap::{HEIGHT_SCALE_MM, Scale};
-use crate::draw::{Legend, draw_grid};
+use crate::draw::{Legend, clear_overlay, draw_contours, draw_grid};
 use crate::pages::widgets::{count, span, utc_minute};
-use crate::wire::{GridFrame, GridValues, RecordingInfo, RecordingsInfo, RecordingsUsage};
+use crate::wire::{
+    GridFrame, GridKind, GridValues, RecordingInfo, RecordingsInfo, RecordingsUsage,
+};
 
 fn megabytes(bytes: u64) -> String {
     format!("{:.1} MB", bytes as f64 / 1e6)
@@ -128,9 +130,12 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
     // Whether the frames are perceived depth frames rather than recorded state estimates.
     let perceived = RwSignal::new(false);
     let done = RwSignal::new(false);
+    // The goals set during the recording, in order (each frame shows the one in force).
+    let goals = RwSignal::new(Vec::<GridFrame>::new());
     Effect::new(move |_| {
         let name = name();
         frames.set(Vec::new());
+        goals.set(Vec::new());
         at.set(0);
         perceived.set(false);
         done.set(false);
@@ -159,7 +164,12 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
                 Ok(out) if out.is_empty() => error.set(Some(
                     "This recording holds no height-maps and no depth frames.".to_owned(),
                 )),
-                Ok(out) => frames.set(out),
+                Ok(out) => {
+                    let (maps, set): (Vec<GridFrame>, Vec<GridFrame>) =
+                        out.into_iter().partition(|f| f.kind != GridKind::Goal);
+                    goals.set(set);
+                    frames.set(maps);
+                }
                 Err(message) => error.set(Some(message)),
             }
             done.set(true);
@@ -187,6 +197,28 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
             }
         });
     });
+    // The goal in force at the frame shown, as contours (the live views draw the same).
+    let overlay = NodeRef::<Canvas>::new();
+    Effect::new(move |_| {
+        let k = at.get();
+        let Some(node) = overlay.get() else { return };
+        frames.with(|f| {
+            let Some(frame) = f.get(k) else { return };
+            let Some(ctx) =
+                clear_overlay(&node, usize::from(frame.width), usize::from(frame.height))
+            else {
+                return;
+            };
+            goals.with(|g| {
+                let goal = g.iter().rev().find(|g| g.captured_us <= frame.captured_us);
+                if let Some(goal) = goal
+                    && let GridValues::F32(v) = &goal.values
+                {
+                    draw_contours(&ctx, v, usize::from(goal.width), usize::from(goal.height));
+                }
+            });
+        });
+    });
     let time = move || {
         frames.with(|f| {
             let (first, current) = (f.first()?.captured_us, f.get(at.get())?.captured_us);
@@ -205,6 +237,7 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
                 <div class="map map-large">
                     <div class="map-stack">
                         <canvas node_ref=canvas class="map-grid" aria-label="recorded height-map"></canvas>
+                        <canvas node_ref=overlay class="map-overlay" aria-hidden="true"></canvas>
                     </div>
                     <Legend max_mm />
                 </div>

@@ -694,6 +694,9 @@ pub struct TrayInfo {
     pub divider_x_cm: f64,
     /// The media in a tray, cm³ (a goal should hold about as much).
     pub media_volume_cm3: f64,
+    /// Whether the media starts on the left of the divider (the source half), as the
+    /// simulator's `media.initial_half` says.
+    pub source_is_left: bool,
 }
 
 /// A goal saved on the server by name.

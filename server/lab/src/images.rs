@@ -13,11 +13,40 @@ use scoopnet_world::{DepthFrame, HeightMap};
 #[path = "../../../app/src/colormap.rs"]
 #[allow(dead_code)]
 mod colormap;
-pub use colormap::viridis;
+pub use colormap::{HEIGHT_SCALE_MM, viridis};
 
-/// 3 × 5 pixel glyphs for the legend's labels.
+/// 3 × 5 pixel glyphs for the legend's and the strips' labels (capitals for words; `m` is
+/// the lowercase of "mm").
 fn glyph(ch: char) -> [u8; 5] {
     match ch {
+        'A' => [2, 5, 7, 5, 5],
+        'B' => [6, 5, 6, 5, 6],
+        'C' => [3, 4, 4, 4, 3],
+        'D' => [6, 5, 5, 5, 6],
+        'E' => [7, 4, 6, 4, 7],
+        'F' => [7, 4, 6, 4, 4],
+        'G' => [3, 4, 5, 5, 3],
+        'H' => [5, 5, 7, 5, 5],
+        'I' => [7, 2, 2, 2, 7],
+        'J' => [1, 1, 1, 5, 2],
+        'K' => [5, 5, 6, 5, 5],
+        'L' => [4, 4, 4, 4, 7],
+        'M' => [5, 7, 7, 5, 5],
+        'N' => [6, 5, 5, 5, 5],
+        'O' => [2, 5, 5, 5, 2],
+        'P' => [6, 5, 6, 4, 4],
+        'Q' => [2, 5, 5, 6, 3],
+        'R' => [6, 5, 6, 5, 5],
+        'S' => [3, 4, 2, 1, 6],
+        'T' => [7, 2, 2, 2, 2],
+        'U' => [5, 5, 5, 5, 7],
+        'V' => [5, 5, 5, 5, 2],
+        'W' => [5, 5, 7, 7, 5],
+        'X' => [5, 5, 2, 5, 5],
+        'Y' => [5, 5, 2, 2, 2],
+        'Z' => [7, 1, 2, 4, 7],
+        '-' => [0, 0, 7, 0, 0],
+        '&' => [2, 5, 2, 5, 3],
         '0' => [7, 5, 5, 5, 7],
         '1' => [2, 6, 2, 2, 7],
         '2' => [7, 1, 7, 4, 7],
@@ -114,37 +143,71 @@ pub fn save_height_map(
     path: &Path,
 ) -> anyhow::Result<()> {
     let (w, h) = (map.width() * scale, map.height() * scale);
-    let legend_w = 90;
-    let mut canvas = Canvas::new(w + legend_w, h.max(120));
-    for j in 0..map.height() {
-        for i in 0..map.width() {
-            let colour = viridis(map.get(i, j) / max_mm);
-            canvas.fill(
-                i * scale,
-                (map.height() - 1 - j) * scale,
-                scale,
-                scale,
-                colour,
+    let mut canvas = Canvas::new(w + LEGEND_W, h.max(120));
+    canvas.height_map(map, 0, 0, scale, max_mm);
+    canvas.colour_bar(w + 12, 10, h.saturating_sub(20).max(100), max_mm);
+    canvas.save(path)
+}
+
+/// The width a colour bar and its labels take.
+const LEGEND_W: usize = 90;
+
+/// Height-maps side by side on one colour scale, each under its label (e.g. a task's goal,
+/// then each model's final state), with one colour bar.
+pub fn save_strip(
+    panels: &[(String, &HeightMap)],
+    max_mm: f32,
+    scale: usize,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let (w, h) = panels
+        .first()
+        .map_or((0, 0), |(_, m)| (m.width() * scale, m.height() * scale));
+    let (gap, label_h) = (12, 24);
+    let width = panels.len() * (w + gap) + LEGEND_W;
+    let mut canvas = Canvas::new(width, label_h + h.max(120));
+    for (k, (label, map)) in panels.iter().enumerate() {
+        let x = k * (w + gap);
+        canvas.text(x, 4, 3, &label.to_uppercase());
+        canvas.height_map(map, x, label_h, scale, max_mm);
+    }
+    let bar_x = panels.len() * (w + gap) + 4;
+    canvas.colour_bar(bar_x, label_h + 10, h.saturating_sub(20).max(100), max_mm);
+    canvas.save(path)
+}
+
+impl Canvas {
+    /// `map` in viridis from 0 to `max_mm`, `scale` pixels per cell, its top-left at (x0, y0)
+    /// (y up in the tray, so its last row is drawn first).
+    fn height_map(&mut self, map: &HeightMap, x0: usize, y0: usize, scale: usize, max_mm: f32) {
+        for j in 0..map.height() {
+            for i in 0..map.width() {
+                let colour = viridis(map.get(i, j) / max_mm);
+                let y = y0 + (map.height() - 1 - j) * scale;
+                self.fill(x0 + i * scale, y, scale, scale, colour);
+            }
+        }
+    }
+
+    /// A vertical viridis bar, 0 mm at the bottom, with five labelled ticks.
+    fn colour_bar(&mut self, x: usize, top: usize, height: usize, max_mm: f32) {
+        let width = 18;
+        for y in 0..height {
+            let t = 1.0 - y as f32 / (height - 1) as f32;
+            self.fill(x, top + y, width, 1, viridis(t));
+        }
+        for tick in 0..=4 {
+            let value = max_mm * tick as f32 / 4.0;
+            let y = top + ((1.0 - tick as f32 / 4.0) * (height - 1) as f32) as usize;
+            self.fill(x + width, y, 4, 1, [20, 20, 20]);
+            self.text(
+                x + width + 6,
+                y.saturating_sub(5),
+                2,
+                &format!("{value:.0}mm"),
             );
         }
     }
-    let (bar_x, bar_w, bar_top, bar_h) = (w + 12, 18, 10, h.saturating_sub(20).max(100));
-    for y in 0..bar_h {
-        let t = 1.0 - y as f32 / (bar_h - 1) as f32;
-        canvas.fill(bar_x, bar_top + y, bar_w, 1, viridis(t));
-    }
-    for tick in 0..=4 {
-        let value = max_mm * tick as f32 / 4.0;
-        let y = bar_top + ((1.0 - tick as f32 / 4.0) * (bar_h - 1) as f32) as usize;
-        canvas.fill(bar_x + bar_w, y, 4, 1, [20, 20, 20]);
-        canvas.text(
-            bar_x + bar_w + 6,
-            y.saturating_sub(5),
-            2,
-            &format!("{value:.0}mm"),
-        );
-    }
-    canvas.save(path)
 }
 
 /// A depth image as 8-bit grey (near bright, far dark, no return black).

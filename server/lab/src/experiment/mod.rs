@@ -109,7 +109,7 @@ pub fn evaluate(
         summaries,
         seconds: started.elapsed().as_secs_f64(),
     };
-    report::write_all(config, tasks, &results, out)?;
+    report::write_all(tasks, &results, out)?;
     Ok(results)
 }
 

@@ -4,7 +4,6 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Context as _;
-use scoopnet_world::SimConfig;
 use serde::{Deserialize, Serialize};
 
 use super::eval::{EvalSpec, MultiStepRow, Task, TaskRun};
@@ -207,12 +206,7 @@ fn task_chart(task: &Task, runs: &[TaskRun], panel: &str) -> Chart {
 }
 
 /// Writes every output file of an evaluation into `out`.
-pub fn write_all(
-    config: &SimConfig,
-    tasks: &[Task],
-    results: &EvalResults,
-    out: &Path,
-) -> anyhow::Result<()> {
+pub fn write_all(tasks: &[Task], results: &EvalResults, out: &Path) -> anyhow::Result<()> {
     let mut csv = String::from("model,steps,mean_mm,std_mm,chains\n");
     for r in &results.multistep {
         let _ = writeln!(
@@ -253,7 +247,8 @@ pub fn write_all(
         )?;
     }
     let panels = ["b", "c", "d", "e"];
-    let max_mm = (config.tray.wall_height_cm * 10.0) as f32 * 0.6;
+    // The browser's scale (the wall height): the same colour is the same height everywhere.
+    let max_mm = crate::images::HEIGHT_SCALE_MM;
     for (k, task) in tasks.iter().enumerate() {
         let slug = task.name.to_lowercase();
         write(
@@ -266,6 +261,7 @@ pub fn write_all(
             6,
             &out.join(format!("goal-{slug}.png")),
         )?;
+        let mut strip = vec![("goal".to_owned(), &task.goal)];
         for r in results
             .runs
             .iter()
@@ -278,8 +274,11 @@ pub fn write_all(
                     6,
                     &out.join(format!("final-{slug}-{}.png", r.model)),
                 )?;
+                strip.push((r.model.clone(), state));
             }
         }
+        // Goal, then each model's final state of run 1, on one colour scale.
+        crate::images::save_strip(&strip, max_mm, 4, &out.join(format!("strip-{slug}.png")))?;
     }
     write(&out.join("report.md"), &report_md(tasks, results))?;
     Ok(())
@@ -357,8 +356,12 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         let panel = ["b", "c", "d", "e"][k.min(3)];
         let _ = writeln!(
             md,
-            "## ({panel}) The {} task\n\n![{}](fig5-{slug}.svg) ![goal](goal-{slug}.png)\n",
-            task.name, task.name
+            "## ({panel}) The {} task\n\n![{}](fig5-{slug}.svg)\n\n![goal, then each model's final state]\
+             (strip-{slug}.png)\n\nThe goal, then each model's final state after run 1, on one colour scale \
+             (0–{:.0} mm).\n",
+            task.name,
+            task.name,
+            crate::images::HEIGHT_SCALE_MM
         );
         md.push_str("| model | final error with spill (mm) | plain tray L1 (mm) | in-goal error (mm) | EMD (cm) | moved (cm³) | spilled (cm³) | actions to heuristic's final | share of oracle's gain | planning (s/action) |\n");
         md.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");

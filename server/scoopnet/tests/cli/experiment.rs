@@ -54,11 +54,21 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
         "fig5-g.svg",
         "goal-pile.png",
         "goal-g.png",
+        "strip-pile.png",
+        "strip-g.png",
         "multistep.csv",
         "tasks.csv",
     ] {
         assert!(eval.join(file).exists(), "{file}");
     }
+    // The strip: the goal, then each of the six models' final state, side by side.
+    // (The PNG's IHDR: width and height, big-endian, at bytes 16 and 20.)
+    let strip = std::fs::read(eval.join("strip-pile.png")).unwrap();
+    let size = |at: usize| u32::from_be_bytes(strip[at..at + 4].try_into().unwrap());
+    let (w, h) = (size(16), size(20));
+    assert_eq!(w, 7 * (64 * 4 + 12) + 90, "{w} × {h}");
+    let report = std::fs::read_to_string(eval.join("report.md")).unwrap();
+    assert!(report.contains("(strip-pile.png)"), "{report}");
     let results = json(&eval.join("eval.json"));
     let summaries = results["summaries"].as_array().unwrap();
     let models = |task: &str| -> Vec<String> {

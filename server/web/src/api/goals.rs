@@ -102,6 +102,7 @@ pub async fn tray(_: Viewer, State(state): State<WebState>) -> Json<TrayInfo> {
         wall_mm: (sim.tray.wall_height_cm * 10.0) as f32,
         divider_x_cm: sim.tray.divider_x_cm,
         media_volume_cm3: sim.media.initial_mass_g / sim.media.bulk_density_g_cm3,
+        source_is_left: sim.media.initial_half == scoopnet_world::Half::Left,
     })
 }
 

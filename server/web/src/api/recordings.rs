@@ -2,7 +2,7 @@
 
 use std::path::Path as FsPath;
 
-use app::wire::{RecordingInfo, RecordingsInfo};
+use app::wire::{GridKind, RecordingInfo, RecordingsInfo};
 use axum::Json;
 use axum::body::Body as HttpBody;
 use axum::body::Bytes;
@@ -129,7 +129,7 @@ pub async fn download(
 
 /// `GET /api/recordings/NAME/heightmaps`: the recording's state estimates, as binary
 /// height-map grid frames one after another (seq = index, capture time = log time), for the
-/// replay scrubber. Streamed as they are read (a few frames in memory, not the whole
+/// replay scrubber, with its goals as goal frames where they were set. Streamed as they are read (a few frames in memory, not the whole
 /// recording), at most [`REPLAY_STREAMS`] at once (503 beyond).
 pub async fn recording_heightmaps(
     viewer: Viewer,
@@ -234,20 +234,36 @@ const REPLAY_FRAMES_IN_FLIGHT: usize = 8;
 /// stop (the client went away) or [`MAX_REPLAY_FRAMES`] went out.
 fn heightmap_frames(mut reader: RecordingReader, mut send: impl FnMut(Bytes) -> bool) {
     use scoopnet_recording::{CellMessage, Topic};
-    let mut seq = 0u64;
+    let (mut seq, mut goals) = (0u64, 0u64);
     // A recording still being written ends in an unfinished chunk: stop there.
     while let Some(Ok(raw)) = reader.next() {
-        if raw.topic().is_none_or(|(_, t)| t != Topic::HeightMap) {
-            continue;
-        }
-        let Ok((cell, CellMessage::HeightMap(map))) = raw.decode(reader.path()) else {
-            continue;
+        let frame = match raw.topic() {
+            Some((_, Topic::HeightMap)) => match raw.decode(reader.path()) {
+                Ok((cell, CellMessage::HeightMap(map))) => {
+                    seq += 1;
+                    replay_frame(
+                        GridKind::HeightMap,
+                        cell,
+                        seq - 1,
+                        map,
+                        raw.log_time_ns / 1000,
+                    )
+                }
+                _ => continue,
+            },
+            // Goals go along (as few as were set), for the scrubber's contours.
+            Some((_, Topic::Goal)) if goals < MAX_REPLAY_FRAMES as u64 => {
+                match raw.decode(reader.path()) {
+                    Ok((cell, CellMessage::Goal(map))) => {
+                        goals += 1;
+                        replay_frame(GridKind::Goal, cell, goals - 1, map, raw.log_time_ns / 1000)
+                    }
+                    _ => continue,
+                }
+            }
+            _ => continue,
         };
-        if !send(replay_frame(cell, seq, map, raw.log_time_ns / 1000)) {
-            return;
-        }
-        seq += 1;
-        if seq as usize >= MAX_REPLAY_FRAMES {
+        if !send(frame) || seq as usize >= MAX_REPLAY_FRAMES {
             return;
         }
     }
@@ -277,10 +293,10 @@ fn perceived_frames(mut replay: ReplayCell, mut send: impl FnMut(Bytes) -> bool)
     }
 }
 
-/// One height-map of a replay as the scrubber reads it.
-fn replay_frame(cell: CellId, seq: u64, map: HeightMap, captured_us: u64) -> Bytes {
+/// One height-map (or goal) of a replay as the scrubber reads it.
+fn replay_frame(kind: GridKind, cell: CellId, seq: u64, map: HeightMap, captured_us: u64) -> Bytes {
     let frame = app::wire::GridFrame {
-        kind: app::wire::GridKind::HeightMap,
+        kind,
         cell: crate::convert::wire_cell(cell),
         seq,
         width: map.width() as u16,
