@@ -67,8 +67,8 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
     let size = |at: usize| u32::from_be_bytes(strip[at..at + 4].try_into().unwrap());
     let (w, h) = (size(16), size(20));
     assert_eq!(w, 7 * (64 * 4 + 12) + 90, "{w} × {h}");
-    let report = std::fs::read_to_string(eval.join("report.md")).unwrap();
-    assert!(report.contains("(strip-pile.png)"), "{report}");
+    let report_md = std::fs::read_to_string(eval.join("report.md")).unwrap();
+    assert!(report_md.contains("(strip-pile.png)"), "{report_md}");
     let results = json(&eval.join("eval.json"));
     let summaries = results["summaries"].as_array().unwrap();
     let models = |task: &str| -> Vec<String> {

@@ -282,10 +282,12 @@ fn perceived_frames(mut replay: ReplayCell, mut send: impl FnMut(Bytes) -> bool)
             continue;
         };
         let at_us = frame.timestamp_ns / 1000;
+        let map = perceived.height_map;
         if !send(replay_frame(
+            GridKind::HeightMap,
             replay.cell(),
             seq,
-            perceived.height_map,
+            map,
             at_us,
         )) {
             return;
