@@ -132,14 +132,24 @@ pub fn Legend(#[prop(into)] max_mm: Signal<f32>) -> impl IntoView {
     view! {
         <div class="legend" aria-label="colour scale in millimetres">
             <div class="legend-bar" style=style></div>
+            // The ticks sit under their colours: the first at the bar's left end, the last
+            // (with the unit) at its right end.
             <div class="legend-ticks">
                 {move || {
-                    legend_ticks(max_mm.get())
+                    let ticks = legend_ticks(max_mm.get());
+                    let last = ticks.len().saturating_sub(1);
+                    ticks
                         .into_iter()
-                        .map(|t| view! { <span>{format!("{t:.0}")}</span> })
+                        .enumerate()
+                        .map(|(k, t)| {
+                            let text = if k == last { format!("{t:.0} mm") } else { format!("{t:.0}") };
+                            let at = if last == 0 { 0.0 } else { 100.0 * k as f64 / last as f64 };
+                            let shift = match k { 0 => 0, k if k == last => -100, _ => -50 };
+                            let style = format!("left: {at:.1}%; transform: translateX({shift}%)");
+                            view! { <span style=style>{text}</span> }
+                        })
                         .collect_view()
                 }}
-                <span class="legend-unit">"mm"</span>
             </div>
         </div>
     }
