@@ -27,6 +27,18 @@ async fn connect(
         .map(|(socket, _)| socket)
 }
 
+/// `POST /api/foxglove/token` with a session.
+async fn ask_for_token(server: &TestServer, cookie: &str) -> scoopnet_tests::HttpResponse {
+    server
+        .send(
+            "POST",
+            "/api/foxglove/token",
+            cookie,
+            &serde_json::json!({}),
+        )
+        .await
+}
+
 fn refused_with(result: Result<impl Sized, tungstenite::Error>) -> u16 {
     match result {
         Err(tungstenite::Error::Http(response)) => response.status().as_u16(),
@@ -48,14 +60,7 @@ async fn a_foxglove_client_subscribes_to_a_cells_height_map_and_receives_frames(
     assert_eq!(refused_with(connect(&server, "?token=0123abcd").await), 401);
 
     let viewer = server.login(VIEWER).await;
-    let link = server
-        .send(
-            "POST",
-            "/api/foxglove/token",
-            &viewer,
-            &serde_json::json!({}),
-        )
-        .await;
+    let link = ask_for_token(&server, &viewer).await;
     assert_eq!(link.status, 200, "{}", link.text());
     let link = link.json();
     let token = link["token"].as_str().unwrap().to_owned();
@@ -145,13 +150,26 @@ async fn a_foxglove_client_subscribes_to_a_cells_height_map_and_receives_frames(
     }
     assert!(log_times.windows(2).all(|w| w[1] > w[0]), "{log_times:?}");
 
-    // An operator's token works as well; Foxglove live counts its clients.
+    // An operator's token works as well.
     let op = server.login(OPERATOR).await;
-    let link = server
-        .send("POST", "/api/foxglove/token", &op, &serde_json::json!({}))
-        .await;
-    assert_eq!(link.status, 200);
-    socket.close(None).await.unwrap();
+    assert_eq!(ask_for_token(&server, &op).await.status, 200);
+
+    // The viewer's account is removed: the relay closes within seconds, as /ws does.
+    use scoopnet_web::users::Users;
+    let users_file = server.dir.join("users.toml");
+    let mut users = Users::load(&users_file).unwrap().unwrap();
+    users.users.retain(|u| u.name != VIEWER.0);
+    users.save(&users_file).unwrap();
+    let closed = tokio::time::timeout(Duration::from_secs(5), async {
+        while let Some(Ok(message)) = socket.next().await {
+            if matches!(message, Message::Close(_)) {
+                return true;
+            }
+        }
+        true
+    })
+    .await;
+    assert_eq!(closed, Ok(true), "the relay outlived the account");
     server.stop().await;
 }
 
@@ -159,14 +177,7 @@ async fn a_foxglove_client_subscribes_to_a_cells_height_map_and_receives_frames(
 async fn foxglove_live_is_off_unless_configured() {
     let server = TestServer::start("foxglove-off", |config| config.cells = 1).await;
     let viewer = server.login(VIEWER).await;
-    let link = server
-        .send(
-            "POST",
-            "/api/foxglove/token",
-            &viewer,
-            &serde_json::json!({}),
-        )
-        .await;
+    let link = ask_for_token(&server, &viewer).await;
     assert_eq!(link.status, 404);
     assert!(link.text().contains("server.foxglove"), "{}", link.text());
     server.stop().await;

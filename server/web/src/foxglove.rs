@@ -276,13 +276,16 @@ pub async fn upgrade(
         .into_response();
     };
     let shutdown = state.shutdown.clone();
+    // Checked every second: removing the account (or, for a cookie, logging out) closes the
+    // relay, as it closes `/ws`.
+    let still_valid = move || crate::auth::viewer_of(&state, &headers, token.as_deref()).is_ok();
     tracing::info!(user = viewer.user, "foxglove client connected");
     upgrade
         .protocols([*protocol])
         .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
         .on_upgrade(move |socket| async move {
             let _slot = slot;
-            if let Err(e) = relay(socket, port, protocol, shutdown).await {
+            if let Err(e) = relay(socket, port, protocol, shutdown, still_valid).await {
                 tracing::debug!("foxglove relay ended: {e}");
             }
             tracing::info!(user = viewer.user, "foxglove client disconnected");
@@ -290,12 +293,14 @@ pub async fn upgrade(
 }
 
 /// Relays one client's WebSocket to the SDK's server and back, until either side closes, the
-/// server shuts down, or the client stalls for [`STALLED_AFTER`].
+/// server shuts down, the client's session ends (`still_valid`), or the client stalls for
+/// [`STALLED_AFTER`].
 async fn relay(
     client: WebSocket,
     port: u16,
     protocol: &str,
     mut shutdown: watch::Receiver<bool>,
+    still_valid: impl Fn() -> bool + Send,
 ) -> anyhow::Result<()> {
     use tokio_tungstenite::tungstenite::client::IntoClientRequest;
     let mut request = format!("ws://127.0.0.1:{port}/").into_client_request()?;
@@ -336,9 +341,19 @@ async fn relay(
         }
         anyhow::Ok(())
     };
+    let session_ended = async {
+        let mut every = tokio::time::interval(Duration::from_secs(1));
+        loop {
+            every.tick().await;
+            if !still_valid() {
+                return;
+            }
+        }
+    };
     tokio::select! {
         result = to_client => result,
         result = to_server => result,
         _ = shutdown.wait_for(|stopping| *stopping) => Ok(()),
+        () = session_ended => anyhow::bail!("the session ended"),
     }
 }
