@@ -584,10 +584,7 @@ pub async fn check_origin(State(state): State<WebState>, request: Request, next:
     // A Foxglove client (the Foxglove app runs on its own origin) is let in by the token in
     // its URL, which no other site can know; its cookie is not used (see `viewer_of`).
     let foxglove_token = request.uri().path() == crate::foxglove::FOXGLOVE_PATH
-        && request
-            .uri()
-            .query()
-            .is_some_and(|q| q.split('&').any(|pair| pair.starts_with("token=")));
+        && crate::foxglove::query_token(request.uri()).is_some();
     if safe && foxglove_token {
         return next.run(request).await;
     }

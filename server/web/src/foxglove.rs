@@ -209,7 +209,7 @@ fn publish_goal(channels: &CellChannels, snapshot: &watch::Receiver<Arc<CellSnap
 }
 
 /// The `token` query parameter, if any.
-fn query_token(uri: &Uri) -> Option<String> {
+pub(crate) fn query_token(uri: &Uri) -> Option<String> {
     uri.query()?
         .split('&')
         .filter_map(|pair| pair.split_once('='))
