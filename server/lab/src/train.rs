@@ -4,8 +4,10 @@
 //! states (the paper: 30k iterations), then training on the recorded transitions (100k), with
 //! Adam at lr 5e-4. Episodes are split into train, validation and test sets; the validation
 //! loss is logged beside the training loss in `losses.csv`. Checkpoints go to
-//! `OUT/checkpoint` (the latest, with `progress.json`) and `OUT/final`; rerunning the same
-//! command resumes from the latest checkpoint (with fresh Adam moments).
+//! `OUT/checkpoint` (the latest, with `progress.json`), `OUT/best` (the lowest validation
+//! loss so far) and `OUT/final` (the best weights, or the last step's without `keep_best`);
+//! with `patience`, training stops once the validation loss stops improving. Rerunning the
+//! same command resumes from the latest checkpoint (with fresh Adam moments).
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -30,13 +32,31 @@ pub struct TrainConfig {
     pub train_steps: usize,
     pub batch: usize,
     pub learning_rate: f64,
+    /// Where a cosine schedule takes the learning rate by the last training step (pre-training
+    /// stays at `learning_rate`); none keeps it constant, as the paper does.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub final_learning_rate: Option<f64>,
     pub validation_fraction: f64,
     pub test_fraction: f64,
-    /// Random actions the heuristic predicts per recorded state, for pre-training.
+    /// Random actions the heuristic predicts per recorded state, for pre-training (at most
+    /// as many as pre-training draws, `pretrain_steps × batch`, are made).
     pub pretrain_actions_per_state: usize,
     /// Steps between checkpoints and validation losses.
     pub checkpoint_every: usize,
+    /// Validation samples scored at each checkpoint (a fixed, evenly spaced subset of the
+    /// validation episodes' transitions; all of them when there are fewer).
+    pub validation_samples: usize,
+    /// Stop training after this many validations in a row without a new lowest validation
+    /// loss (0: run every step). Pre-training never stops early.
+    pub patience: usize,
+    /// `final` holds the weights of the lowest validation loss seen while training on the
+    /// recorded transitions (kept in `best/`), not the last step's.
+    pub keep_best: bool,
     pub seed: u64,
+    /// The seed of the train / validation / test split of episodes (default: `seed`), so that
+    /// nets trained with different seeds share one split.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub split_seed: Option<u64>,
     /// Start from this checkpoint folder instead of freshly initialised weights (set
     /// `pretrain_steps = 0` to skip pre-training too).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -51,20 +71,55 @@ impl Default for TrainConfig {
             train_steps: 4_000,
             batch: 16,
             learning_rate: 5e-4,
+            final_learning_rate: None,
             validation_fraction: 0.1,
             test_fraction: 0.1,
             pretrain_actions_per_state: 8,
             checkpoint_every: 250,
+            validation_samples: 256,
+            patience: 0,
+            keep_best: true,
             seed: 1,
+            split_seed: None,
             init_from: None,
         }
     }
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+impl TrainConfig {
+    /// The learning rate of step `step` (0-based, pre-training first).
+    pub fn learning_rate_at(&self, step: usize) -> f64 {
+        let Some(end) = self.final_learning_rate else {
+            return self.learning_rate;
+        };
+        if step < self.pretrain_steps || self.train_steps <= 1 {
+            return self.learning_rate;
+        }
+        let t = (step - self.pretrain_steps) as f64 / (self.train_steps - 1) as f64;
+        end + 0.5 * (self.learning_rate - end) * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
+    }
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
 struct Progress {
     /// Adam steps done, both phases counted (pre-training first).
     step: usize,
+    /// The lowest validation loss while training on recorded transitions, and its step
+    /// (its weights are in `best/`).
+    #[serde(default)]
+    best: Option<Best>,
+    /// Validations since the best one.
+    #[serde(default)]
+    since_best: usize,
+    /// Training stopped here because the validation loss stopped improving.
+    #[serde(default)]
+    stopped_early: bool,
+}
+
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq)]
+pub struct Best {
+    pub step: usize,
+    pub validation_loss: f32,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -73,9 +128,16 @@ pub struct TrainReport {
     pub kind: NetKind,
     pub transitions: usize,
     pub episodes: (usize, usize, usize),
+    /// Steps asked for (both phases).
     pub steps: usize,
+    /// Steps run (fewer than `steps` when training stopped early).
+    pub steps_run: usize,
     pub resumed_from: usize,
+    /// The validation loss of the weights in `final` (the best one's when `keep_best`).
     pub final_validation_loss: Option<f32>,
+    /// Where the lowest validation loss was, when `final` holds it.
+    pub best: Option<Best>,
+    pub stopped_early: bool,
     pub seconds: f64,
 }
 
@@ -88,26 +150,33 @@ fn owned(t: &scoopnet_recording::DatasetTransition) -> Option<Transition> {
     })
 }
 
-/// The heuristic's transitions from every recorded state, for pre-training.
+/// `count` of the heuristic's transitions, each from a random recorded state, for
+/// pre-training.
 fn heuristic_transitions(
     sim: &SimConfig,
     states: &[&scoopnet_world::HeightMap],
-    per_state: usize,
+    count: usize,
     rng: &mut SimRng,
 ) -> Vec<Transition> {
     let heuristic = Heuristic::new(sim);
     let bounds = ActionBounds::for_config(sim);
-    let mut out = Vec::new();
-    for state in states {
-        let actions: Vec<_> = (0..per_state).map(|_| bounds.sample(rng)).collect();
-        for (action, p) in actions.iter().zip(heuristic.predict(state, &actions)) {
-            out.push(Transition {
-                before: (*state).clone(),
-                action: *action,
-                after_scoop: p.after_scoop.unwrap_or_else(|| p.next.clone()),
-                after: p.next,
-            });
-        }
+    let mut out = Vec::with_capacity(count);
+    if states.is_empty() {
+        return out;
+    }
+    for _ in 0..count {
+        let state = states[rng.below(states.len())];
+        let action = bounds.sample(rng);
+        let p = heuristic
+            .predict(state, std::slice::from_ref(&action))
+            .pop()
+            .expect("one prediction per action");
+        out.push(Transition {
+            before: state.clone(),
+            action,
+            after_scoop: p.after_scoop.unwrap_or_else(|| p.next.clone()),
+            after: p.next,
+        });
     }
     out
 }
@@ -115,6 +184,7 @@ fn heuristic_transitions(
 /// What the step loop needs of a trainer.
 trait Learner {
     type Sample;
+    fn set_learning_rate(&mut self, rate: f64);
     fn step(&mut self, batch: &[&Self::Sample]) -> f32;
     fn eval(&self, batch: &[&Self::Sample]) -> f32;
     fn checkpoint(&self) -> Checkpoint;
@@ -122,6 +192,9 @@ trait Learner {
 
 impl Learner for DynamicsTrainer {
     type Sample = Transition;
+    fn set_learning_rate(&mut self, rate: f64) {
+        self.learning_rate = rate;
+    }
     fn step(&mut self, batch: &[&Transition]) -> f32 {
         DynamicsTrainer::step(self, batch)
     }
@@ -135,6 +208,9 @@ impl Learner for DynamicsTrainer {
 
 impl Learner for ValueTrainer {
     type Sample = ValueSample;
+    fn set_learning_rate(&mut self, rate: f64) {
+        self.learning_rate = rate;
+    }
     fn step(&mut self, batch: &[&ValueSample]) -> f32 {
         ValueTrainer::step(self, batch)
     }
@@ -160,7 +236,7 @@ pub fn train(
     let split = dataset.split(
         config.validation_fraction,
         config.test_fraction,
-        config.seed,
+        config.split_seed.unwrap_or(config.seed),
     );
     let transitions = |set: &[usize]| -> Vec<&scoopnet_recording::DatasetTransition> {
         set.iter()
@@ -175,7 +251,9 @@ pub fn train(
     );
     let mut rng = SimRng::seed_from_u64(config.seed ^ 0x7EA1);
     let states: Vec<_> = train_set.iter().map(|t| &t.before).collect();
-    let pretrain = heuristic_transitions(sim, &states, config.pretrain_actions_per_state, &mut rng);
+    let pretrain_count = (states.len() * config.pretrain_actions_per_state)
+        .min(config.pretrain_steps * config.batch);
+    let pretrain = heuristic_transitions(sim, &states, pretrain_count, &mut rng);
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let (device, device_name) = scoopnet_models::nets::training_device();
     tracing::info!(device = device_name, "training {kind:?}");
@@ -193,7 +271,8 @@ pub fn train(
         )?)
     };
     let resumed_from = done.as_ref().map_or(0, |p| p.step);
-    let (n_train, validation_loss) = match kind {
+    let state = done.clone().unwrap_or_default();
+    let (n_train, outcome) = match kind {
         NetKind::Single | NetKind::ScoopDump => {
             let owned_set = |set: &[&scoopnet_recording::DatasetTransition]| -> Vec<Transition> {
                 set.iter().filter_map(|t| owned(t)).collect()
@@ -223,7 +302,7 @@ pub fn train(
                 &train_set,
                 &validation,
                 config,
-                resumed_from,
+                state.clone(),
                 out,
                 progress,
             )?;
@@ -271,7 +350,7 @@ pub fn train(
                 &train_samples,
                 &validation,
                 config,
-                resumed_from,
+                state.clone(),
                 out,
                 progress,
             )?;
@@ -284,13 +363,44 @@ pub fn train(
         transitions: n_train,
         episodes: (split.train.len(), split.validation.len(), split.test.len()),
         steps: config.pretrain_steps + config.train_steps,
+        steps_run: outcome.steps_run,
         resumed_from,
-        final_validation_loss: validation_loss,
+        final_validation_loss: outcome.validation_loss,
+        best: outcome.best,
+        stopped_early: outcome.stopped_early,
         seconds: started.elapsed().as_secs_f64(),
     })
 }
 
-/// The step loop: pre-training, then training, checkpointing and validating as it goes.
+/// What the step loop ends with.
+struct Outcome {
+    validation_loss: Option<f32>,
+    best: Option<Best>,
+    stopped_early: bool,
+    steps_run: usize,
+}
+
+/// Up to `n` evenly spaced samples: the same ones at every validation.
+fn fixed_subset<T>(all: &[T], n: usize) -> Vec<&T> {
+    if all.len() <= n {
+        return all.iter().collect();
+    }
+    (0..n).map(|k| &all[k * all.len() / n]).collect()
+}
+
+/// The mean loss over `samples`, in chunks of 64 (one forward pass each).
+fn validate<L: Learner>(learner: &L, samples: &[&L::Sample]) -> f32 {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for chunk in samples.chunks(64) {
+        sum += f64::from(learner.eval(chunk)) * chunk.len() as f64;
+        n += chunk.len();
+    }
+    (sum / n.max(1) as f64) as f32
+}
+
+/// The step loop: pre-training, then training, checkpointing and validating as it goes; the
+/// best weights are kept in `best/` and training stops once `patience` validations in a row
+/// bring no new best.
 #[allow(clippy::too_many_arguments)]
 fn run<L: Learner>(
     learner: &mut L,
@@ -298,12 +408,14 @@ fn run<L: Learner>(
     train: &[L::Sample],
     validation: &[L::Sample],
     config: &TrainConfig,
-    resumed_from: usize,
+    mut state: Progress,
     out: &Path,
     mut progress: impl FnMut(usize, usize, f32),
-) -> anyhow::Result<Option<f32>> {
+) -> anyhow::Result<Outcome> {
     let latest = out.join("checkpoint");
+    let best_dir = out.join("best");
     let csv_path = out.join("losses.csv");
+    let resumed_from = state.step;
     let fresh = resumed_from == 0 || !csv_path.exists();
     let mut csv = std::fs::OpenOptions::new()
         .create(true)
@@ -316,8 +428,14 @@ fn run<L: Learner>(
         writeln!(csv, "phase,step,train_loss,validation_loss")?;
     }
     let total = config.pretrain_steps + config.train_steps;
+    let validation = fixed_subset(validation, config.validation_samples.max(1));
     let mut validation_loss = None;
-    for step in resumed_from..total {
+    let start = if state.stopped_early {
+        total
+    } else {
+        resumed_from
+    };
+    for step in start..total {
         let (phase, pool) = if step < config.pretrain_steps && !pretrain.is_empty() {
             ("pretrain", pretrain)
         } else {
@@ -329,26 +447,209 @@ fn run<L: Learner>(
         let batch: Vec<&L::Sample> = (0..config.batch)
             .map(|_| &pool[batch_rng.below(pool.len())])
             .collect();
+        learner.set_learning_rate(config.learning_rate_at(step));
         let loss = learner.step(&batch);
-        let last = step + 1 == total;
+        state.step = step + 1;
+        let mut last = state.step == total;
         let mut val = String::new();
-        if (step + 1) % config.checkpoint_every.max(1) == 0 || last {
+        if state.step % config.checkpoint_every.max(1) == 0 || last {
             if !validation.is_empty() {
-                let v: Vec<&L::Sample> = validation.iter().take(64).collect();
-                let l = learner.eval(&v);
+                let l = validate(learner, &validation);
                 validation_loss = Some(l);
                 val = format!("{l}");
+                if phase == "train" {
+                    if state.best.is_none_or(|b| l < b.validation_loss) {
+                        state.best = Some(Best {
+                            step: state.step,
+                            validation_loss: l,
+                        });
+                        state.since_best = 0;
+                        if config.keep_best {
+                            learner.checkpoint().save(&best_dir)?;
+                        }
+                    } else {
+                        state.since_best += 1;
+                        if config.patience > 0 && state.since_best >= config.patience {
+                            state.stopped_early = true;
+                            last = true;
+                        }
+                    }
+                }
             }
             learner.checkpoint().save(&latest)?;
-            std::fs::write(
-                latest.join("progress.json"),
-                serde_json::to_string(&Progress { step: step + 1 })?,
-            )?;
+            std::fs::write(latest.join("progress.json"), serde_json::to_string(&state)?)?;
         }
         writeln!(csv, "{phase},{},{loss},{val}", step + 1)?;
-        progress(step + 1, total, loss);
+        progress(state.step, total, loss);
+        if last {
+            break;
+        }
     }
     csv.flush()?;
-    learner.checkpoint().save(&out.join("final"))?;
-    Ok(validation_loss)
+    let final_dir = out.join("final");
+    match state.best {
+        Some(best) if config.keep_best => {
+            // The best weights, not the last step's.
+            Checkpoint::copy_dir(&best_dir, &final_dir)?;
+            tracing::info!(
+                step = best.step,
+                validation_loss = best.validation_loss,
+                stopped_early = state.stopped_early,
+                "kept the best weights"
+            );
+            validation_loss = Some(best.validation_loss);
+        }
+        _ => learner.checkpoint().save(&final_dir)?,
+    }
+    Ok(Outcome {
+        validation_loss,
+        best: state.best.filter(|_| config.keep_best),
+        stopped_early: state.stopped_early,
+        steps_run: state.step,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use scoopnet_models::nets::cpu_device;
+
+    /// A learner whose validation losses are scripted; its checkpoints are a real (tiny) net
+    /// whose weights change at every step, so `final` can be told from `best`.
+    struct Scripted {
+        trainer: DynamicsTrainer,
+        validation: Vec<f32>,
+        validations: std::cell::Cell<usize>,
+        steps: usize,
+    }
+
+    impl Learner for Scripted {
+        type Sample = u32;
+        fn set_learning_rate(&mut self, _: f64) {}
+        fn step(&mut self, _: &[&u32]) -> f32 {
+            self.steps += 1;
+            self.trainer =
+                DynamicsTrainer::new(NetKind::Single, &tiny(), &cpu_device(), self.steps as u64);
+            0.0
+        }
+        fn eval(&self, _: &[&u32]) -> f32 {
+            let k = self.validations.get();
+            self.validations.set(k + 1);
+            self.validation[k.min(self.validation.len() - 1)]
+        }
+        fn checkpoint(&self) -> Checkpoint {
+            self.trainer.checkpoint()
+        }
+    }
+
+    fn tiny() -> NetConfig {
+        NetConfig {
+            channels: 2,
+            branch_depth: 1,
+            trunk_depth: 1,
+            pool: 2,
+        }
+    }
+
+    fn weights(dir: &Path) -> Vec<u8> {
+        std::fs::read(dir.join("weights.bpk")).unwrap()
+    }
+
+    #[test]
+    fn training_keeps_its_best_weights_and_stops_when_validation_stops_improving() {
+        let out = std::env::temp_dir().join(format!("scoopnet-best-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let config = TrainConfig {
+            pretrain_steps: 2,
+            train_steps: 20,
+            checkpoint_every: 2,
+            patience: 3,
+            batch: 1,
+            ..TrainConfig::default()
+        };
+        // Validations at steps 2 (pre-training), 4, 6, 8, 10, 12, 14, …: the best is at 6.
+        let mut learner = Scripted {
+            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), &cpu_device(), 0),
+            validation: vec![0.1, 0.5, 0.3, 0.4, 0.35, 0.31, 0.2],
+            validations: 0.into(),
+            steps: 0,
+        };
+        let samples = [1u32, 2, 3];
+        let outcome = run(
+            &mut learner,
+            &samples,
+            &samples,
+            &samples,
+            &config,
+            Progress::default(),
+            &out,
+            |_, _, _| {},
+        )
+        .unwrap();
+        assert_eq!(
+            outcome.best,
+            Some(Best {
+                step: 6,
+                validation_loss: 0.3
+            }),
+            "pre-training's lower loss does not count"
+        );
+        assert!(outcome.stopped_early);
+        assert_eq!(
+            outcome.steps_run, 12,
+            "three validations without a new best"
+        );
+        assert_eq!(outcome.validation_loss, Some(0.3));
+        assert_eq!(weights(&out.join("final")), weights(&out.join("best")));
+        assert_ne!(
+            weights(&out.join("final")),
+            weights(&out.join("checkpoint"))
+        );
+        let rows = std::fs::read_to_string(out.join("losses.csv")).unwrap();
+        assert_eq!(rows.lines().count(), 1 + 12);
+
+        // Rerun, it resumes as stopped: no more steps.
+        let saved: Progress = serde_json::from_str(
+            &std::fs::read_to_string(out.join("checkpoint/progress.json")).unwrap(),
+        )
+        .unwrap();
+        let again = run(
+            &mut learner,
+            &samples,
+            &samples,
+            &samples,
+            &config,
+            saved,
+            &out,
+            |_, _, _| {},
+        )
+        .unwrap();
+        assert_eq!((again.steps_run, learner.steps), (12, 12));
+        assert_eq!(again.best, outcome.best);
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    #[test]
+    fn the_learning_rate_anneals_over_training_only() {
+        let config = TrainConfig {
+            pretrain_steps: 10,
+            train_steps: 101,
+            learning_rate: 1e-3,
+            final_learning_rate: Some(1e-4),
+            ..TrainConfig::default()
+        };
+        assert_eq!(config.learning_rate_at(0), 1e-3);
+        assert_eq!(config.learning_rate_at(9), 1e-3);
+        assert!((config.learning_rate_at(10) - 1e-3).abs() < 1e-12);
+        assert!(
+            (config.learning_rate_at(60) - 5.5e-4).abs() < 1e-9,
+            "half-way"
+        );
+        assert!((config.learning_rate_at(110) - 1e-4).abs() < 1e-12);
+        let constant = TrainConfig {
+            final_learning_rate: None,
+            ..config
+        };
+        assert_eq!(constant.learning_rate_at(60), 1e-3);
+    }
 }

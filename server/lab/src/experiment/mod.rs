@@ -125,6 +125,36 @@ pub struct ExperimentLog {
     /// Training steps each final net got in all ([`Profile::step_budgets`]).
     #[serde(default)]
     pub train_steps: Vec<(String, usize)>,
+    /// Each training run: the steps it ran, where its best validation loss was (the weights
+    /// it kept), and whether it stopped early.
+    #[serde(default)]
+    pub training: Vec<TrainedNet>,
+}
+
+/// One training run of an experiment, for provenance.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainedNet {
+    pub net: String,
+    pub steps: usize,
+    pub steps_run: usize,
+    pub best_step: Option<usize>,
+    pub validation_loss: Option<f32>,
+    pub stopped_early: bool,
+    pub seconds: f64,
+}
+
+impl TrainedNet {
+    fn new(net: &str, r: &crate::train::TrainReport) -> Self {
+        Self {
+            net: net.to_owned(),
+            steps: r.steps,
+            steps_run: r.steps_run,
+            best_step: r.best.map(|b| b.step),
+            validation_loss: r.final_validation_loss,
+            stopped_early: r.stopped_early,
+            seconds: r.seconds,
+        }
+    }
 }
 
 /// MCAP files under each path (a file is taken as it is), sorted.
@@ -243,6 +273,7 @@ pub fn run(
     let phase1 = mcap_files(std::slice::from_ref(&phase1_dir))?;
     let phase1_train = TrainConfig {
         seed,
+        split_seed: Some(seed),
         ..profile.phase1_train.clone()
     };
     let phase1_net = nets.join("phase1-scoop-dump");
@@ -257,6 +288,7 @@ pub fn run(
     )?;
     log.final_validation_loss
         .push(("phase1-scoop-dump".into(), r.final_validation_loss));
+    log.training.push(TrainedNet::new("phase1-scoop-dump", &r));
     timed("train phase-1 scoop & dump-net", t, &mut log);
 
     let t = Instant::now();
@@ -290,6 +322,7 @@ pub fn run(
     all.extend(mcap_files(std::slice::from_ref(&phase2_dir))?);
     let final_train = TrainConfig {
         seed,
+        split_seed: Some(seed),
         ..profile.final_train.clone()
     };
     let sd_train = TrainConfig {
@@ -330,6 +363,7 @@ pub fn run(
         let r = r.with_context(|| format!("training the {name}-net"))?;
         log.final_validation_loss
             .push((name.to_string(), r.final_validation_loss));
+        log.training.push(TrainedNet::new(name, &r));
     }
     timed("train final nets (in parallel)", t, &mut log);
 
@@ -379,14 +413,10 @@ pub fn ship(
     results: &EvalResults,
 ) -> anyhow::Result<()> {
     for name in ["single", "scoop-dump", "value"] {
-        let from = out.join("nets").join(name).join("final");
-        let to = ship.join(name);
-        std::fs::create_dir_all(&to).with_context(|| format!("creating {}", to.display()))?;
-        for file in ["config.json", "weights.bpk"] {
-            std::fs::copy(from.join(file), to.join(file)).with_context(|| {
-                format!("copying {} to {}", from.join(file).display(), to.display())
-            })?;
-        }
+        scoopnet_models::nets::Checkpoint::copy_dir(
+            &out.join("nets").join(name).join("final"),
+            &ship.join(name),
+        )?;
     }
     // The revision this binary was built from (see build.rs).
     let git_revision = env!("SCOOPNET_GIT_REVISION");
@@ -403,6 +433,7 @@ pub fn ship(
         "total_seconds": log.stage_seconds.iter().map(|s| s.1).sum::<f64>(),
         "final_validation_loss": log.final_validation_loss,
         "train_steps": log.train_steps,
+        "training": log.training,
         "final_metrics": results.summaries,
         "multistep": results.multistep,
     });

@@ -14,7 +14,7 @@ use crate::train::TrainConfig;
 pub enum ProfileName {
     /// The whole loop in a few minutes (tiny data, short training): proves the plumbing.
     Quick,
-    /// The CPU run whose weights ship: about 6,300 actions, under 3 hours on 2 cores.
+    /// The CPU run whose weights ship: about 16,800 actions, under 3 hours on 2 cores.
     Default,
     /// The paper's sizes: 10,000 + 5,000 actions, 30k + 100k iterations, full-size nets.
     Paper,
@@ -103,10 +103,22 @@ impl Profile {
     }
 
     fn default_cpu() -> Self {
+        // Collection over the heuristic is cheap (about 70 actions a second on 7 cells), so
+        // phase 1 collects 15,750 actions; training on them is what costs. Every net keeps
+        // its lowest validation loss, stops after 3,000 steps without a new one, and anneals
+        // its learning rate (cosine, 5e-4 to 5e-5) over its training steps.
+        let train = TrainConfig {
+            pretrain_steps: 1_000,
+            train_steps: 8_000,
+            checkpoint_every: 500,
+            patience: 6,
+            final_learning_rate: Some(5e-5),
+            ..TrainConfig::default()
+        };
         Self {
             name: ProfileName::Default,
             cells: 7,
-            phase1_groups: 5,
+            phase1_groups: 15,
             phase2_groups: 1,
             actions_per_episode: 75,
             collect_cem: CemConfig::default(),
@@ -114,20 +126,13 @@ impl Profile {
             phase2_explore: 0.1,
             live_frames: 0,
             phase1_train: TrainConfig {
-                pretrain_steps: 1_000,
                 train_steps: 5_000,
-                checkpoint_every: 500,
-                ..TrainConfig::default()
+                ..train.clone()
             },
             // 1,000 + 5,000 + 3,000 steps for the scoop & dump-net, 1,000 + 8,000 for the
             // others: the same budget.
             final_scoop_dump_steps: 3_000,
-            final_train: TrainConfig {
-                pretrain_steps: 1_000,
-                train_steps: 8_000,
-                checkpoint_every: 500,
-                ..TrainConfig::default()
-            },
+            final_train: train,
             eval: EvalSpec::default(),
         }
     }
@@ -198,7 +203,11 @@ mod tests {
     fn profiles_grow_from_quick_to_paper_and_the_paper_matches_its_sizes() {
         let [q, d, p] =
             [ProfileName::Quick, ProfileName::Default, ProfileName::Paper].map(Profile::get);
-        assert!(q.actions().0 < d.actions().0 && d.actions().0 < p.actions().0);
+        assert!(q.actions().0 < d.actions().0);
+        assert!(
+            d.step_budgets()[0].1 < p.step_budgets()[0].1,
+            "the paper trains longest"
+        );
         assert_eq!(p.actions(), (10_500, 5_250));
         assert_eq!(p.phase1_train.pretrain_steps, 30_000);
         assert_eq!(

@@ -113,6 +113,23 @@ impl Checkpoint {
         })
     }
 
+    /// Copies the checkpoint folder `from` (its config and weights) into `to`, creating it.
+    pub fn copy_dir(from: &Path, to: &Path) -> Result<(), CheckpointError> {
+        std::fs::create_dir_all(to).map_err(|source| CheckpointError::Io {
+            path: to.to_owned(),
+            source,
+        })?;
+        for file in [CONFIG_FILE, WEIGHTS_FILE] {
+            std::fs::copy(from.join(file), to.join(file)).map_err(|source| {
+                CheckpointError::Io {
+                    path: from.join(file),
+                    source,
+                }
+            })?;
+        }
+        Ok(())
+    }
+
     /// Loads a checkpoint folder onto `device`; with `expected`, refuses another kind of net.
     pub fn load(
         dir: &Path,
