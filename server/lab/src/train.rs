@@ -452,7 +452,7 @@ fn run<L: Learner>(
         state.step = step + 1;
         let mut last = state.step == total;
         let mut val = String::new();
-        if state.step % config.checkpoint_every.max(1) == 0 || last {
+        if state.step.is_multiple_of(config.checkpoint_every.max(1)) || last {
             if !validation.is_empty() {
                 let l = validate(learner, &validation);
                 validation_loss = Some(l);
@@ -559,6 +559,7 @@ mod tests {
     fn training_keeps_its_best_weights_and_stops_when_validation_stops_improving() {
         let out = std::env::temp_dir().join(format!("scoopnet-best-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).unwrap();
         let config = TrainConfig {
             pretrain_steps: 2,
             train_steps: 20,
