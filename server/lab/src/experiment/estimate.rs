@@ -226,6 +226,21 @@ pub fn estimate(
         ),
         seconds: predictions * one,
     });
+    let extra_seeds = profile.train_seeds.saturating_sub(1);
+    if extra_seeds > 0 {
+        let per_seed = p1_steps as f64 * sd1 + sd_steps as f64 * sd + f_steps as f64 * single;
+        stages.push(StageEstimate {
+            stage: "seed study".into(),
+            work: format!(
+                "{} more: scoop & dump {} + {} steps, single {} steps, and their multi-step test",
+                plural(extra_seeds as usize, "seed"),
+                thousands(p1_steps as u64),
+                thousands(sd_steps as u64),
+                thousands(f_steps as u64)
+            ),
+            seconds: f64::from(extra_seeds) * (per_seed + predictions * one / 2.0),
+        });
+    }
     let total_seconds = stages.iter().map(|s| s.seconds).sum();
     Ok(Estimate {
         profile: profile.name,

@@ -16,6 +16,7 @@ pub mod eval;
 pub mod plot;
 pub mod profile;
 pub mod report;
+pub mod seeds;
 mod stats;
 
 use std::path::{Path, PathBuf};
@@ -442,4 +443,38 @@ pub fn ship(
         serde_json::to_string_pretty(&provenance)?,
     )?;
     Ok(())
+}
+
+/// Adds the seed study to a shipped `provenance.json` (`"train_seeds"`).
+pub fn ship_seed_study(ship: &Path, study: &seeds::SeedStudy) -> anyhow::Result<()> {
+    let path = ship.join("provenance.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mut provenance: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    provenance["train_seeds"] = serde_json::to_value(study)?;
+    std::fs::write(&path, serde_json::to_string_pretty(&provenance)?)?;
+    Ok(())
+}
+
+/// Runs the seed study of an experiment that has run into `out` (see [`seeds`]), and adds
+/// its section to `out/eval/report.md`.
+pub fn seed_study(
+    config: &SimConfig,
+    profile: &Profile,
+    seed: u64,
+    out: &Path,
+    results: &EvalResults,
+    progress: Progress<'_>,
+) -> anyhow::Result<seeds::SeedStudy> {
+    let study = seeds::run(config, profile, seed, out, results, progress)?;
+    let report = out.join("eval/report.md");
+    let mut md = std::fs::read_to_string(&report)
+        .with_context(|| format!("reading {}", report.display()))?;
+    if let Some(at) = md.find("\n## Training seeds\n") {
+        md.truncate(at);
+    }
+    md.push_str(&seeds::report_md(&study));
+    std::fs::write(&report, md)?;
+    Ok(study)
 }

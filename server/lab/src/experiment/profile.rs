@@ -48,6 +48,14 @@ pub struct Profile {
     pub final_scoop_dump_steps: usize,
     pub final_train: TrainConfig,
     pub eval: EvalSpec,
+    /// Training seeds of the dynamics nets (the first is the experiment's; the others are the
+    /// seed study, `experiment::seeds`, run after the evaluation and the shipping).
+    #[serde(default = "one_seed")]
+    pub train_seeds: u32,
+}
+
+fn one_seed() -> u32 {
+    1
 }
 
 impl Profile {
@@ -87,6 +95,7 @@ impl Profile {
             phase1_train: train,
             final_scoop_dump_steps: 30,
             final_train,
+            train_seeds: 2,
             eval: EvalSpec {
                 runs: 1,
                 actions: 5,
@@ -134,6 +143,7 @@ impl Profile {
             final_scoop_dump_steps: 3_000,
             final_train: train,
             eval: EvalSpec::default(),
+            train_seeds: 3,
         }
     }
 
@@ -165,6 +175,7 @@ impl Profile {
             phase1_train,
             final_scoop_dump_steps: 30_000,
             final_train: train,
+            train_seeds: 3,
             eval: EvalSpec {
                 multistep_starts: 1_000,
                 ..EvalSpec::default()
@@ -222,6 +233,10 @@ mod tests {
             "the paper's 100 actions, 5 runs for a standard error"
         );
         assert!(d.eval.perceived, "the planner sees what a cell sees");
+        assert!(
+            d.train_seeds >= 3 && p.train_seeds >= 3,
+            "three training seeds"
+        );
         for profile in [q, d, p] {
             let budgets = profile.step_budgets();
             assert!(

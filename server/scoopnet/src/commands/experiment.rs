@@ -37,6 +37,12 @@ pub struct ExperimentArgs {
     /// A profile as TOML (start from `--print-profile`) in place of --profile.
     #[arg(long, value_name = "FILE")]
     profile_file: Option<PathBuf>,
+    /// Training seeds of the dynamics nets (overrides the profile's `train_seeds`). After the
+    /// evaluation and the shipping, seeds 2.. retrain the single- and scoop & dump-nets on the
+    /// same data and score them by the multi-step test (`eval/seeds.csv`, a section of
+    /// report.md, `train_seeds` in provenance.json); 1 skips that study.
+    #[arg(long, value_name = "N")]
+    train_seeds: Option<u32>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -114,6 +120,10 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
         }
         None => Profile::get(args.profile),
     };
+    let profile = Profile {
+        train_seeds: args.train_seeds.unwrap_or(profile.train_seeds),
+        ..profile
+    };
     if args.print_profile {
         print!("{}", toml::to_string(&profile)?);
         return Ok(());
@@ -139,6 +149,13 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     if let Some(ship) = &args.ship {
         experiment::ship(&out, ship, &command, &log, &results)?;
         tracing::info!(to = %ship.display(), "weights shipped with provenance.json");
+    }
+    if profile.train_seeds > 1 {
+        let study =
+            experiment::seed_study(&config, &profile, args.sim.seed, &out, &results, &progress)?;
+        if let Some(ship) = &args.ship {
+            experiment::ship_seed_study(ship, &study)?;
+        }
     }
     println!("{}", std::fs::read_to_string(out.join("eval/report.md"))?);
     Ok(())

@@ -131,6 +131,36 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
     for net in ["single", "scoop-dump", "value"] {
         assert!(ship.join(net).join("weights.bpk").exists(), "{net}");
     }
+    // Every training kept its best validation weights, and the quick profile's second seed
+    // retrained the dynamics nets: both seeds are scored and summarised.
+    for trained in provenance["training"].as_array().unwrap() {
+        assert!(trained["best_step"].as_u64().is_some(), "{trained}");
+    }
+    let seeds = &provenance["train_seeds"];
+    assert_eq!(seeds["runs"].as_array().unwrap().len(), 2, "{seeds}");
+    for run in seeds["runs"].as_array().unwrap() {
+        let models: Vec<&str> = run["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r["model"].as_str().unwrap())
+            .collect();
+        assert!(
+            models.contains(&"single") && models.contains(&"scoop-dump"),
+            "{run}"
+        );
+    }
+    assert!(
+        out.join("nets/seed-2/scoop-dump/final/weights.bpk")
+            .exists()
+    );
+    let seeds_csv = std::fs::read_to_string(eval.join("seeds.csv")).unwrap();
+    assert!(
+        seeds_csv.lines().any(|l| l.starts_with("2,scoop-dump,1,")),
+        "{seeds_csv}"
+    );
+    let report_md = std::fs::read_to_string(eval.join("report.md")).unwrap();
+    assert!(report_md.contains("## Training seeds"), "{report_md}");
     // ...which plan loads (SCOOPNET_MODELS points the default at them) and eval takes.
     let planned = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
         .env("SCOOPNET_MODELS", &ship)

@@ -1,0 +1,319 @@
+//! The training-seed study: the experiment's dynamics nets trained again from other seeds on
+//! the same data and the same episode split, each scored by the multi-step test, so that a
+//! reader can tell a difference between nets from the spread between two trainings of one.
+//!
+//! Each further seed trains its own phase-1 scoop & dump-net on the phase-1 data and fine-tunes
+//! it on both phases, and its own single-net, with the profile's step budgets (the phase-2 data
+//! stay those the first seed's phase-1 net collected: data, not training). The value-net is not
+//! in the multi-step test and is not retrained.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Context as _;
+use scoopnet_models::nets::NetKind;
+use scoopnet_planner::ModelChoice;
+use scoopnet_recording::Dataset;
+use scoopnet_world::SimConfig;
+use serde::{Deserialize, Serialize};
+
+use super::eval::{MultiStepRow, Weights};
+use super::stats::{mean, standard_error};
+use super::{EvalResults, Profile, Progress, mcap_files, train_net};
+use crate::train::TrainConfig;
+
+/// One seed's multi-step errors.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SeedRun {
+    pub seed: u64,
+    /// Seconds its training took (0 for the experiment's own nets).
+    pub train_seconds: f64,
+    pub rows: Vec<MultiStepRow>,
+}
+
+/// A model's error `steps` ahead over the seeds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SeedSummary {
+    pub model: String,
+    pub steps: usize,
+    pub seeds: usize,
+    pub mean_mm: f64,
+    /// Standard error of the mean over seeds.
+    pub se_mm: f64,
+    pub min_mm: f64,
+    pub max_mm: f64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SeedStudy {
+    pub runs: Vec<SeedRun>,
+    pub summaries: Vec<SeedSummary>,
+    pub seconds: f64,
+}
+
+/// The models the study retrains.
+const MODELS: [ModelChoice; 2] = [ModelChoice::Single, ModelChoice::ScoopDump];
+
+/// Trains seeds `seed + 1 ..` up to `profile.train_seeds` in `out/nets/seed-N/` (resumable),
+/// scores every seed's nets (the experiment's own as the first) on the experiment's test
+/// episodes, and writes `out/eval/seeds.json` and `seeds.csv`.
+pub fn run(
+    config: &SimConfig,
+    profile: &Profile,
+    seed: u64,
+    out: &Path,
+    results: &EvalResults,
+    progress: Progress<'_>,
+) -> anyhow::Result<SeedStudy> {
+    let started = Instant::now();
+    let nets = out.join("nets");
+    let phase1 = mcap_files(&[out.join("data/phase1")])?;
+    let mut all = phase1.clone();
+    all.extend(mcap_files(&[out.join("data/phase2")])?);
+    let dataset = Dataset::load(&all)?;
+    let base = TrainConfig {
+        seed,
+        split_seed: Some(seed),
+        ..profile.final_train.clone()
+    };
+    let split = dataset.split(base.validation_fraction, base.test_fraction, seed);
+    let test: Vec<_> = split.test.iter().map(|&e| &dataset.episodes[e]).collect();
+    let spec = super::EvalSpec {
+        seed,
+        ..profile.eval.clone()
+    };
+
+    // The experiment's own nets were scored by its evaluation.
+    let mut runs = vec![SeedRun {
+        seed,
+        train_seconds: 0.0,
+        rows: results
+            .multistep
+            .iter()
+            .filter(|r| MODELS.iter().any(|m| m.name() == r.model))
+            .cloned()
+            .collect(),
+    }];
+    for k in 1..u64::from(profile.train_seeds.max(1)) {
+        let s = seed + k;
+        let dir = nets.join(format!("seed-{s}"));
+        let t = Instant::now();
+        let phase1_train = TrainConfig {
+            seed: s,
+            split_seed: Some(seed),
+            ..profile.phase1_train.clone()
+        };
+        let single_train = TrainConfig {
+            seed: s,
+            ..base.clone()
+        };
+        // The scoop & dump-net's two trainings run one after the other, beside the single-net.
+        let (sd, single) = std::thread::scope(|scope| {
+            let sd = scope.spawn(|| -> anyhow::Result<()> {
+                let stage = format!("seed {s}: train phase-1 scoop & dump-net");
+                train_net(
+                    config,
+                    NetKind::ScoopDump,
+                    &phase1_train,
+                    &phase1,
+                    &dir.join("phase1-scoop-dump"),
+                    &stage,
+                    progress,
+                )?;
+                let fine_tune = TrainConfig {
+                    pretrain_steps: 0,
+                    train_steps: profile.final_scoop_dump_steps,
+                    init_from: Some(dir.join("phase1-scoop-dump/final")),
+                    ..single_train.clone()
+                };
+                let stage = format!("seed {s}: train scoop-dump");
+                train_net(
+                    config,
+                    NetKind::ScoopDump,
+                    &fine_tune,
+                    &all,
+                    &dir.join("scoop-dump"),
+                    &stage,
+                    progress,
+                )?;
+                Ok(())
+            });
+            let single = scope.spawn(|| {
+                let stage = format!("seed {s}: train single");
+                train_net(
+                    config,
+                    NetKind::Single,
+                    &single_train,
+                    &all,
+                    &dir.join("single"),
+                    &stage,
+                    progress,
+                )
+            });
+            (
+                sd.join().expect("a training thread panicked"),
+                single.join().expect("a training thread panicked"),
+            )
+        });
+        sd.with_context(|| format!("training seed {s}'s scoop & dump-net"))?;
+        single.with_context(|| format!("training seed {s}'s single-net"))?;
+        let train_seconds = t.elapsed().as_secs_f64();
+        let weights = Weights {
+            single: Some(dir.join("single/final")),
+            scoop_dump: Some(dir.join("scoop-dump/final")),
+            value: None,
+        };
+        let stage = format!("seed {s}: multi-step test");
+        progress(&stage, 0, 1);
+        let rows = super::eval::multistep(config, &test, &MODELS, &weights, &spec)?
+            .into_iter()
+            .filter(|r| MODELS.iter().any(|m| m.name() == r.model))
+            .collect();
+        progress(&stage, 1, 1);
+        runs.push(SeedRun {
+            seed: s,
+            train_seconds,
+            rows,
+        });
+    }
+    let study = SeedStudy {
+        summaries: summarise(&runs),
+        runs,
+        seconds: started.elapsed().as_secs_f64(),
+    };
+    write(&study, &out.join("eval"))?;
+    Ok(study)
+}
+
+/// Mean, standard error and range over seeds of each model's error at each chain length.
+pub fn summarise(runs: &[SeedRun]) -> Vec<SeedSummary> {
+    let mut keys: Vec<(String, usize)> = runs
+        .iter()
+        .flat_map(|r| r.rows.iter().map(|row| (row.model.clone(), row.steps)))
+        .collect();
+    keys.sort();
+    keys.dedup();
+    keys.into_iter()
+        .map(|(model, steps)| {
+            let values: Vec<f64> = runs
+                .iter()
+                .filter_map(|r| {
+                    r.rows
+                        .iter()
+                        .find(|row| row.model == model && row.steps == steps)
+                        .map(|row| row.mean_mm)
+                })
+                .collect();
+            SeedSummary {
+                seeds: values.len(),
+                mean_mm: mean(values.iter().copied()),
+                se_mm: standard_error(&values),
+                min_mm: values.iter().copied().fold(f64::INFINITY, f64::min),
+                max_mm: values.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                model,
+                steps,
+            }
+        })
+        .collect()
+}
+
+fn write(study: &SeedStudy, dir: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::write(dir.join("seeds.json"), serde_json::to_string_pretty(study)?)?;
+    let mut csv = String::from("seed,model,steps,mean_mm,std_mm,chains\n");
+    for run in &study.runs {
+        for r in &run.rows {
+            csv.push_str(&format!(
+                "{},{},{},{:.4},{:.4},{}\n",
+                run.seed, r.model, r.steps, r.mean_mm, r.std_mm, r.chains
+            ));
+        }
+    }
+    std::fs::write(dir.join("seeds.csv"), csv)?;
+    Ok(())
+}
+
+/// The study as a report section: 1-step and longest-chain errors per seed, and their mean ±
+/// standard error.
+pub fn report_md(study: &SeedStudy) -> String {
+    let longest = study.summaries.iter().map(|s| s.steps).max().unwrap_or(1);
+    let mut md = format!(
+        "\n## Training seeds\n\nThe single- and scoop & dump-nets trained from {} seeds on the \
+         same data and episode split (each seed its own phase-1 net and fine-tuning), scored by \
+         the multi-step test ({:.0} s):\n\n| model | steps ahead | mean over seeds ± SE, mm | \
+         range | per seed |\n| --- | ---: | ---: | ---: | --- |\n",
+        study.runs.len(),
+        study.seconds
+    );
+    for s in study
+        .summaries
+        .iter()
+        .filter(|s| s.steps == 1 || s.steps == longest)
+    {
+        let per_seed: Vec<String> = study
+            .runs
+            .iter()
+            .filter_map(|r| {
+                r.rows
+                    .iter()
+                    .find(|row| row.model == s.model && row.steps == s.steps)
+                    .map(|row| format!("{}: {:.3}", r.seed, row.mean_mm))
+            })
+            .collect();
+        md.push_str(&format!(
+            "| {} | {} | {:.3} ± {:.3} | {:.3}–{:.3} | {} |\n",
+            s.model,
+            s.steps,
+            s.mean_mm,
+            s.se_mm,
+            s.min_mm,
+            s.max_mm,
+            per_seed.join(", ")
+        ));
+    }
+    md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(model: &str, steps: usize, mean_mm: f64) -> MultiStepRow {
+        MultiStepRow {
+            model: model.into(),
+            steps,
+            mean_mm,
+            std_mm: 0.1,
+            chains: 10,
+        }
+    }
+
+    #[test]
+    fn seeds_summarise_to_a_mean_with_its_standard_error_and_range() {
+        let runs: Vec<SeedRun> = [(1, 1.0, 3.0), (2, 1.2, 2.0), (3, 0.8, 4.0)]
+            .into_iter()
+            .map(|(seed, one, ten)| SeedRun {
+                seed,
+                train_seconds: 1.0,
+                rows: vec![row("single", 1, one), row("single", 10, ten)],
+            })
+            .collect();
+        let s = summarise(&runs);
+        assert_eq!(s.len(), 2);
+        assert_eq!((s[0].steps, s[0].seeds), (1, 3));
+        assert!((s[0].mean_mm - 1.0).abs() < 1e-12);
+        assert!((s[0].se_mm - 0.2 / 3f64.sqrt()).abs() < 1e-12);
+        assert_eq!((s[1].min_mm, s[1].max_mm), (2.0, 4.0));
+        let md = report_md(&SeedStudy {
+            summaries: s,
+            runs,
+            seconds: 5.0,
+        });
+        assert!(
+            md.contains(
+                "| single | 10 | 3.000 ± 0.577 | 2.000–4.000 | 1: 3.000, 2: 2.000, 3: 4.000 |"
+            ),
+            "{md}"
+        );
+    }
+}
