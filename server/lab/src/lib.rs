@@ -25,6 +25,7 @@
 //! ```
 
 pub mod bench;
+pub mod diagnose;
 pub mod experiment;
 pub mod images;
 pub mod plan;

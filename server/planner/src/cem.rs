@@ -94,7 +94,8 @@ pub enum Scorer<'a> {
 }
 
 impl Scorer<'_> {
-    fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f64> {
+    /// Each candidate's score (lower is better), as CEM ranks them.
+    pub fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f64> {
         match self {
             Scorer::Dynamics(model) => model
                 .predict(state, actions)

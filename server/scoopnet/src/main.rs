@@ -60,6 +60,11 @@ enum Command {
     /// the pile and letter-G tasks (or the goal given) on fresh simulated trays. Writes CSV,
     /// JSON, SVG plots like the paper's Figure 5 and report.md.
     Eval(commands::experiment::EvalArgs),
+    /// Why a model plans as it does: along trajectories toward a goal, score the same random
+    /// candidate actions with each model and with the truth (the simulator, stepped), and
+    /// report how each model ranks the actions that truly help, and what its best candidate
+    /// and its own CEM pick truly do.
+    Diagnose(commands::diagnose::DiagnoseArgs),
     /// Operator accounts in the users file (Argon2id hashes).
     Users {
         /// The users file (default: `serve`'s, users.toml in its data dir `data`).
@@ -98,6 +103,7 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => commands::train::run(args),
         Command::Experiment(args) => commands::experiment::run(args),
         Command::Eval(args) => commands::experiment::eval(args),
+        Command::Diagnose(args) => commands::diagnose::run(args),
         Command::Users { file, command } => commands::users::run(&file, command),
         Command::Record { command } => commands::record::run(command),
     }

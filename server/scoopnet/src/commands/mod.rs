@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod collect;
+pub mod diagnose;
 pub mod experiment;
 pub mod load;
 pub mod plan;

@@ -1,0 +1,82 @@
+//! `scoopnet diagnose`: how each model ranks the actions that truly help.
+
+use std::path::PathBuf;
+
+use scoopnet_lab::diagnose::{DiagnoseSpec, diagnose};
+use scoopnet_lab::progress_bar;
+use scoopnet_planner::{CemConfig, ModelChoice};
+
+use super::SimArgs;
+use crate::goal_args::GoalArgs;
+
+#[derive(Debug, clap::Args)]
+pub struct DiagnoseArgs {
+    #[command(flatten)]
+    sim: SimArgs,
+    /// A folder with single/, scoop-dump/ and value/ checkpoints (default: the shipped
+    /// weights in assets/models).
+    #[arg(long, value_name = "DIR")]
+    weights: Option<PathBuf>,
+    /// The models to diagnose.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "oracle,heuristic,single,scoop-dump,value"
+    )]
+    models: Vec<ModelChoice>,
+    /// The goal (default: the pile task's goal, holding the tray's media).
+    #[command(flatten)]
+    goal: GoalArgs,
+    /// Trajectories from fresh trays (CEM over the heuristic toward the goal).
+    #[arg(long, default_value_t = DiagnoseSpec::default().trajectories)]
+    trajectories: usize,
+    /// States taken along each trajectory, the fresh tray first.
+    #[arg(long, default_value_t = DiagnoseSpec::default().states_per_trajectory)]
+    states: usize,
+    /// Actions between two states.
+    #[arg(long, default_value_t = DiagnoseSpec::default().stride)]
+    stride: usize,
+    /// Random candidate actions scored at each state.
+    #[arg(long, default_value_t = DiagnoseSpec::default().candidates)]
+    candidates: usize,
+    /// The size of a model's top (default: CEM's elites).
+    #[arg(long, default_value_t = DiagnoseSpec::default().top)]
+    top: usize,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: DiagnoseArgs) -> anyhow::Result<()> {
+    let config = args.sim.load()?;
+    let (_, goal) = args.goal.resolve(&config)?;
+    let spec = DiagnoseSpec {
+        trajectories: args.trajectories,
+        states_per_trajectory: args.states,
+        stride: args.stride,
+        candidates: args.candidates,
+        top: args.top,
+        cem: CemConfig::default(),
+        seed: args.sim.seed,
+    };
+    let bar = progress_bar(
+        (spec.trajectories * spec.states_per_trajectory) as u64,
+        "states",
+    );
+    let d = diagnose(
+        &config,
+        &goal,
+        &args.models,
+        args.weights.as_deref(),
+        &spec,
+        &|done, _| bar.set_position(done as u64),
+    )?;
+    bar.finish_and_clear();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&d)?);
+    } else {
+        print!("{}", d.table());
+    }
+    Ok(())
+}
