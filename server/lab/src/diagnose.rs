@@ -31,7 +31,8 @@ pub struct DiagnoseSpec {
     pub trajectories: usize,
     /// States taken along each trajectory (the first is the fresh tray).
     pub states_per_trajectory: usize,
-    /// Actions of CEM over the heuristic between two states.
+    /// Actions of CEM over the heuristic (at the default settings, whatever `cem` is) between
+    /// two states.
     pub stride: usize,
     /// Random candidate actions scored at each state.
     pub candidates: usize,
@@ -207,7 +208,12 @@ pub fn diagnose(
         .iter()
         .filter(|(_, l)| l.scorer().is_some())
         .collect();
+    // The trajectories are the same whatever CEM settings are diagnosed.
     let heuristic = ModelChoice::Heuristic.load(config, spec.seed, None)?;
+    let (drive, mut drive_rng) = (
+        CemConfig::default(),
+        SimRng::seed_from_u64(spec.seed ^ 0xD1A6),
+    );
     let bounds = ActionBounds::for_config(config);
     let total = spec.trajectories * spec.states_per_trajectory;
     let mut tallies: Vec<Tally> = scored.iter().map(|_| Tally::default()).collect();
@@ -222,7 +228,7 @@ pub fn diagnose(
                 for _ in 0..spec.stride {
                     let state = sim.height_map();
                     let action =
-                        heuristic.next_action(&state, goal, &bounds, &spec.cem, &mut rng)?;
+                        heuristic.next_action(&state, goal, &bounds, &drive, &mut drive_rng)?;
                     sim.step(&action)?;
                 }
             }

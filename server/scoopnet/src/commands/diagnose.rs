@@ -43,6 +43,12 @@ pub struct DiagnoseArgs {
     /// The size of a model's top (default: CEM's elites).
     #[arg(long, default_value_t = DiagnoseSpec::default().top)]
     top: usize,
+    /// Each model's own CEM search: candidates per iteration (N).
+    #[arg(long, default_value_t = CemConfig::default().candidates)]
+    cem_candidates: usize,
+    /// Each model's own CEM search: iterations (I).
+    #[arg(long, default_value_t = CemConfig::default().iterations)]
+    cem_iterations: usize,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -57,7 +63,11 @@ pub fn run(args: DiagnoseArgs) -> anyhow::Result<()> {
         stride: args.stride,
         candidates: args.candidates,
         top: args.top,
-        cem: CemConfig::default(),
+        cem: CemConfig {
+            candidates: args.cem_candidates,
+            iterations: args.cem_iterations,
+            ..CemConfig::default()
+        },
         seed: args.sim.seed,
     };
     let bar = progress_bar(
