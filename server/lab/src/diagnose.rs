@@ -19,8 +19,9 @@
 use std::path::Path;
 
 use anyhow::Context as _;
+use scoopnet_models::{Dynamics, Prediction};
 use scoopnet_planner::metrics::error_with_spill_mm;
-use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice, plan};
+use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice, Scorer, plan};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng, Simulator};
 use serde::{Deserialize, Serialize};
 
@@ -41,6 +42,36 @@ pub struct DiagnoseSpec {
     /// Each model's own CEM search at each state.
     pub cem: CemConfig,
     pub seed: u64,
+    /// When above 0, the nets' predicted changes smaller than this (mm) are taken as no
+    /// change, to measure how much their diffuse small changes confuse the ranking.
+    #[serde(default)]
+    pub deadband_mm: f32,
+}
+
+/// A dynamics model whose predicted changes below `mm` are dropped.
+struct Deadband<'a> {
+    inner: &'a dyn Dynamics,
+    mm: f32,
+}
+
+impl Dynamics for Deadband<'_> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
+        let mut out = self.inner.predict(state, actions);
+        for p in &mut out {
+            for map in std::iter::once(&mut p.next).chain(p.after_scoop.as_mut()) {
+                for (h, s) in map.heights_mm_mut().iter_mut().zip(state.heights_mm()) {
+                    if (*h - s).abs() < self.mm {
+                        *h = *s;
+                    }
+                }
+            }
+        }
+        out
+    }
 }
 
 impl Default for DiagnoseSpec {
@@ -54,6 +85,7 @@ impl Default for DiagnoseSpec {
             top: cem.elites,
             cem,
             seed: 1,
+            deadband_mm: 0.0,
         }
     }
 }
@@ -247,6 +279,17 @@ pub fn diagnose(
             best_change += change[best_true[0]];
             for ((model, loaded), tally) in scored.iter().zip(&mut tallies) {
                 let scorer = loaded.scorer().expect("filtered to scored models");
+                let banded;
+                let scorer = match (scorer, model.is_net() && spec.deadband_mm > 0.0) {
+                    (Scorer::Dynamics(inner), true) => {
+                        banded = Deadband {
+                            inner,
+                            mm: spec.deadband_mm,
+                        };
+                        Scorer::Dynamics(&banded)
+                    }
+                    (scorer, _) => scorer,
+                };
                 let scores = scorer.score(&state, goal, &candidates);
                 tally.correlation += spearman(&scores, &truth.after_mm);
                 let top = lowest(&scores, spec.top);
@@ -359,6 +402,7 @@ mod tests {
                 ..CemConfig::with_candidates(32)
             },
             seed: 3,
+            deadband_mm: 0.0,
         };
         let d = diagnose(
             &config,

@@ -49,6 +49,9 @@ pub struct DiagnoseArgs {
     /// Each model's own CEM search: iterations (I).
     #[arg(long, default_value_t = CemConfig::default().iterations)]
     cem_iterations: usize,
+    /// Take the nets' predicted changes below this many mm as no change (0: off).
+    #[arg(long, default_value_t = 0.0)]
+    deadband_mm: f32,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -69,6 +72,7 @@ pub fn run(args: DiagnoseArgs) -> anyhow::Result<()> {
             ..CemConfig::default()
         },
         seed: args.sim.seed,
+        deadband_mm: args.deadband_mm,
     };
     let bar = progress_bar(
         (spec.trajectories * spec.states_per_trajectory) as u64,
