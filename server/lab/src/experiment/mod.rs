@@ -456,25 +456,3 @@ pub fn ship_seed_study(ship: &Path, study: &seeds::SeedStudy) -> anyhow::Result<
     std::fs::write(&path, serde_json::to_string_pretty(&provenance)?)?;
     Ok(())
 }
-
-/// Runs the seed study of an experiment that has run into `out` (see [`seeds`]), and adds
-/// its section to `out/eval/report.md`.
-pub fn seed_study(
-    config: &SimConfig,
-    profile: &Profile,
-    seed: u64,
-    out: &Path,
-    results: &EvalResults,
-    progress: Progress<'_>,
-) -> anyhow::Result<seeds::SeedStudy> {
-    let study = seeds::run(config, profile, seed, out, results, progress)?;
-    let report = out.join("eval/report.md");
-    let mut md = std::fs::read_to_string(&report)
-        .with_context(|| format!("reading {}", report.display()))?;
-    if let Some(at) = md.find("\n## Training seeds\n") {
-        md.truncate(at);
-    }
-    md.push_str(&seeds::report_md(&study));
-    std::fs::write(&report, md)?;
-    Ok(study)
-}

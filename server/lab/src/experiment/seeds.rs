@@ -56,7 +56,8 @@ const MODELS: [ModelChoice; 2] = [ModelChoice::Single, ModelChoice::ScoopDump];
 
 /// Trains seeds `seed + 1 ..` up to `profile.train_seeds` in `out/nets/seed-N/` (resumable),
 /// scores every seed's nets (the experiment's own as the first) on the experiment's test
-/// episodes, and writes `out/eval/seeds.json` and `seeds.csv`.
+/// episodes, writes `out/eval/seeds.json` and `seeds.csv`, and adds its section to
+/// `out/eval/report.md`.
 pub fn run(
     config: &SimConfig,
     profile: &Profile,
@@ -182,6 +183,14 @@ pub fn run(
         seconds: started.elapsed().as_secs_f64(),
     };
     write(&study, &out.join("eval"))?;
+    let report = out.join("eval/report.md");
+    let mut md = std::fs::read_to_string(&report)
+        .with_context(|| format!("reading {}", report.display()))?;
+    if let Some(at) = md.find("\n## Training seeds\n") {
+        md.truncate(at);
+    }
+    md.push_str(&report_md(&study));
+    std::fs::write(&report, md)?;
     Ok(study)
 }
 

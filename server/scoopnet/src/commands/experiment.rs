@@ -152,7 +152,7 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     }
     if profile.train_seeds > 1 {
         let study =
-            experiment::seed_study(&config, &profile, args.sim.seed, &out, &results, &progress)?;
+            experiment::seeds::run(&config, &profile, args.sim.seed, &out, &results, &progress)?;
         if let Some(ship) = &args.ship {
             experiment::ship_seed_study(ship, &study)?;
         }
