@@ -87,6 +87,11 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The seed of the episode split: `split_seed`, else `seed`.
+    pub fn split_seed(&self) -> u64 {
+        self.split_seed.unwrap_or(self.seed)
+    }
+
     /// The learning rate of step `step` (0-based, pre-training first).
     pub fn learning_rate_at(&self, step: usize) -> f64 {
         let Some(end) = self.final_learning_rate else {
@@ -236,7 +241,7 @@ pub fn train(
     let split = dataset.split(
         config.validation_fraction,
         config.test_fraction,
-        config.split_seed.unwrap_or(config.seed),
+        config.split_seed(),
     );
     let transitions = |set: &[usize]| -> Vec<&scoopnet_recording::DatasetTransition> {
         set.iter()

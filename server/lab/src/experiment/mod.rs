@@ -378,7 +378,7 @@ pub fn run(
     let split = dataset.split(
         final_train.validation_fraction,
         final_train.test_fraction,
-        final_train.seed,
+        final_train.split_seed(),
     );
     let test: Vec<_> = split.test.iter().map(|&e| &dataset.episodes[e]).collect();
     let tasks = paper_tasks(config)?;

@@ -77,7 +77,11 @@ pub fn run(
         split_seed: Some(seed),
         ..profile.final_train.clone()
     };
-    let split = dataset.split(base.validation_fraction, base.test_fraction, seed);
+    let split = dataset.split(
+        base.validation_fraction,
+        base.test_fraction,
+        base.split_seed(),
+    );
     let test: Vec<_> = split.test.iter().map(|&e| &dataset.episodes[e]).collect();
     let spec = super::EvalSpec {
         seed,
