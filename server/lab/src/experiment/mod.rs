@@ -9,6 +9,11 @@
 //!    (`nets/{single,scoop-dump,value}`);
 //! 5. evaluate (`eval/`: CSV, JSON, SVG plots like the paper's Figure 5, `report.md`).
 //!
+//! A resumed run skips the work that is done (recordings, trained nets, an `eval/eval.json`
+//! made with the same evaluation settings) and adds its time to the stage times that
+//! `experiment.json` kept from the earlier runs, so that the log says what the work took, not
+//! what the last invocation took.
+//!
 //! `estimate` (`--dry-run`) predicts each stage's time on this machine before a run.
 
 pub mod estimate;
@@ -132,6 +137,41 @@ pub struct ExperimentLog {
     pub training: Vec<TrainedNet>,
 }
 
+impl ExperimentLog {
+    /// The log an earlier run of the same profile and seed left in `path`, if any.
+    fn earlier(path: &Path, profile: ProfileName, seed: u64) -> Option<Self> {
+        let text = std::fs::read_to_string(path).ok()?;
+        match serde_json::from_str::<Self>(&text) {
+            Ok(log) if log.profile == Some(profile) && log.seed == seed => Some(log),
+            Ok(_) => None,
+            Err(e) => {
+                tracing::warn!(path = %path.display(), "ignoring an unreadable earlier log: {e}");
+                None
+            }
+        }
+    }
+
+    /// This log with the earlier runs' time added to each stage and each training (a
+    /// resumed stage's time is the sum over the runs that worked on it).
+    fn with_time_of(&self, earlier: Option<&Self>) -> Self {
+        let mut merged = self.clone();
+        let Some(earlier) = earlier else {
+            return merged;
+        };
+        for (name, seconds) in &mut merged.stage_seconds {
+            if let Some((_, before)) = earlier.stage_seconds.iter().find(|s| &s.0 == name) {
+                *seconds += before;
+            }
+        }
+        for net in &mut merged.training {
+            if let Some(before) = earlier.training.iter().find(|n| n.net == net.net) {
+                net.seconds += before.seconds;
+            }
+        }
+        merged
+    }
+}
+
 /// One training run of an experiment, for provenance.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct TrainedNet {
@@ -233,6 +273,8 @@ pub fn run(
 ) -> anyhow::Result<(EvalResults, ExperimentLog)> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     std::fs::write(out.join("profile.toml"), toml::to_string(profile)?)?;
+    let log_path = out.join("experiment.json");
+    let earlier = ExperimentLog::earlier(&log_path, profile.name, seed);
     let mut log = ExperimentLog {
         profile: Some(profile.name),
         seed,
@@ -243,7 +285,8 @@ pub fn run(
             .collect(),
         ..ExperimentLog::default()
     };
-    let timed = |name: &str, started: Instant, log: &mut ExperimentLog| {
+    // Each finished stage is logged at once, so that an interrupted run keeps its times.
+    let timed = |name: &str, started: Instant, log: &mut ExperimentLog| -> anyhow::Result<()> {
         log.stage_seconds
             .push((name.to_string(), started.elapsed().as_secs_f64()));
         tracing::info!(
@@ -251,6 +294,9 @@ pub fn run(
             seconds = started.elapsed().as_secs_f64(),
             "stage done"
         );
+        let merged = log.with_time_of(earlier.as_ref());
+        std::fs::write(&log_path, serde_json::to_string_pretty(&merged)?)
+            .with_context(|| format!("writing {}", log_path.display()))
     };
     let (phase1_dir, phase2_dir) = (out.join("data/phase1"), out.join("data/phase2"));
     let nets = out.join("nets");
@@ -268,7 +314,7 @@ pub fn run(
         "collect phase 1",
         progress,
     )?;
-    timed("collect phase 1 (heuristic)", t, &mut log);
+    timed("collect phase 1 (heuristic)", t, &mut log)?;
 
     let t = Instant::now();
     let phase1 = mcap_files(std::slice::from_ref(&phase1_dir))?;
@@ -290,7 +336,7 @@ pub fn run(
     log.final_validation_loss
         .push(("phase1-scoop-dump".into(), r.final_validation_loss));
     log.training.push(TrainedNet::new("phase1-scoop-dump", &r));
-    timed("train phase-1 scoop & dump-net", t, &mut log);
+    timed("train phase-1 scoop & dump-net", t, &mut log)?;
 
     let t = Instant::now();
     // One copy of the net per core: a net serves one batch at a time.
@@ -315,7 +361,7 @@ pub fn run(
     )?;
     drop(models);
     drop(phase1_models);
-    timed("collect phase 2 (scoop & dump-net)", t, &mut log);
+    timed("collect phase 2 (scoop & dump-net)", t, &mut log)?;
 
     // The final nets train on both phases at once, one thread each.
     let t = Instant::now();
@@ -366,7 +412,7 @@ pub fn run(
             .push((name.to_string(), r.final_validation_loss));
         log.training.push(TrainedNet::new(name, &r));
     }
-    timed("train final nets (in parallel)", t, &mut log);
+    timed("train final nets (in parallel)", t, &mut log)?;
 
     let t = Instant::now();
     let weights = Weights {
@@ -386,21 +432,26 @@ pub fn run(
         seed,
         ..profile.eval.clone()
     };
-    let results = evaluate(
-        config,
-        &tasks,
-        &test,
-        &weights,
-        &spec,
-        &out.join("eval"),
-        progress,
-    )?;
-    timed("evaluate", t, &mut log);
-    std::fs::write(
-        out.join("experiment.json"),
-        serde_json::to_string_pretty(&log)?,
-    )?;
-    Ok((results, log))
+    let results = match EvalResults::earlier(&out.join("eval"), &spec) {
+        Some(results) => {
+            tracing::info!(
+                "the evaluation is already in eval/eval.json with these settings (delete it to \
+                 evaluate again)"
+            );
+            results
+        }
+        None => evaluate(
+            config,
+            &tasks,
+            &test,
+            &weights,
+            &spec,
+            &out.join("eval"),
+            progress,
+        )?,
+    };
+    timed("evaluate", t, &mut log)?;
+    Ok((results, log.with_time_of(earlier.as_ref())))
 }
 
 /// Copies the final weights into `ship` (`single/`, `scoop-dump/`, `value/`) with a

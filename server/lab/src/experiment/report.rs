@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use super::eval::{EvalSpec, MultiStepRow, Task, TaskRun};
 use super::plot::{Chart, Series, model_colour};
-use super::stats::{PairedTest, mean, paired_t_test, standard_error, std};
+use super::stats::{PairedTest, mean, nan_from_null, paired_t_test, standard_error, std};
 
 /// One model's result on one task, over its runs.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -22,11 +22,13 @@ pub struct TaskSummary {
     pub final_error_mm: f64,
     pub final_error_std_mm: f64,
     /// The standard error of `final_error_mm` over the runs.
+    #[serde(deserialize_with = "nan_from_null")]
     pub final_error_se_mm: f64,
     /// The paper's plain tray L1 after the last action, mm.
     pub final_l1_mm: f64,
     pub final_in_goal_mm: f64,
     pub final_emd_cm: f64,
+    #[serde(deserialize_with = "nan_from_null")]
     pub final_emd_se_cm: f64,
     /// This model against the heuristic on the final error with spill and the final EMD,
     /// paired by run (the same seeds, so the same start trays): negative `mean_diff` is
@@ -52,6 +54,23 @@ pub struct EvalResults {
     pub runs: Vec<TaskRun>,
     pub summaries: Vec<TaskSummary>,
     pub seconds: f64,
+}
+
+impl EvalResults {
+    /// The results an earlier evaluation left in `dir/eval.json`, if they were made with
+    /// `spec` (the number of workers aside, which does not change them).
+    pub fn earlier(dir: &Path, spec: &EvalSpec) -> Option<Self> {
+        let path = dir.join("eval.json");
+        let text = std::fs::read_to_string(&path).ok()?;
+        let results: Self = serde_json::from_str(&text)
+            .map_err(|e| tracing::warn!(path = %path.display(), "evaluating again: {e}"))
+            .ok()?;
+        let same = EvalSpec {
+            workers: spec.workers,
+            ..results.spec.clone()
+        } == *spec;
+        same.then_some(results)
+    }
 }
 
 /// The mean curve of a metric over runs (`curve(run)` gives one run's values).

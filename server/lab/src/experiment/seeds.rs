@@ -26,7 +26,8 @@ use crate::train::TrainConfig;
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct SeedRun {
     pub seed: u64,
-    /// Seconds its training took (0 for the experiment's own nets).
+    /// Seconds its training took in the run that finished it (0 for the experiment's own
+    /// nets, whose time is in the experiment's log).
     pub train_seconds: f64,
     pub rows: Vec<MultiStepRow>,
 }
@@ -39,6 +40,7 @@ pub struct SeedSummary {
     pub seeds: usize,
     pub mean_mm: f64,
     /// Standard error of the mean over seeds.
+    #[serde(deserialize_with = "super::stats::nan_from_null")]
     pub se_mm: f64,
     pub min_mm: f64,
     pub max_mm: f64,
@@ -54,8 +56,8 @@ pub struct SeedStudy {
 /// The models the study retrains.
 const MODELS: [ModelChoice; 2] = [ModelChoice::Single, ModelChoice::ScoopDump];
 
-/// Trains seeds `seed + 1 ..` up to `profile.train_seeds` in `out/nets/seed-N/` (resumable),
-/// scores every seed's nets (the experiment's own as the first) on the experiment's test
+/// Trains seeds `seed + 1 ..` up to `profile.train_seeds` in `out/nets/seed-N/` (resumable:
+/// a seed's score is kept in `seed-N/multistep.json`), scores every seed's nets (the experiment's own as the first) on the experiment's test
 /// episodes, writes `out/eval/seeds.json` and `seeds.csv`, and adds its section to
 /// `out/eval/report.md`.
 pub fn run(
@@ -102,6 +104,15 @@ pub fn run(
     for k in 1..u64::from(profile.train_seeds.max(1)) {
         let s = seed + k;
         let dir = nets.join(format!("seed-{s}"));
+        // A seed scored by an earlier run of the study is not trained or scored again.
+        let scored = dir.join("multistep.json");
+        if let Some(run) = std::fs::read_to_string(&scored)
+            .ok()
+            .and_then(|text| serde_json::from_str::<SeedRun>(&text).ok())
+        {
+            runs.push(run);
+            continue;
+        }
         let t = Instant::now();
         let phase1_train = TrainConfig {
             seed: s,
@@ -175,11 +186,14 @@ pub fn run(
             .filter(|r| MODELS.iter().any(|m| m.name() == r.model))
             .collect();
         progress(&stage, 1, 1);
-        runs.push(SeedRun {
+        let run = SeedRun {
             seed: s,
             train_seconds,
             rows,
-        });
+        };
+        std::fs::write(&scored, serde_json::to_string_pretty(&run)?)
+            .with_context(|| format!("writing {}", scored.display()))?;
+        runs.push(run);
     }
     let study = SeedStudy {
         summaries: summarise(&runs),

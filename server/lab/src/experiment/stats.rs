@@ -26,6 +26,12 @@ pub fn standard_error(values: &[f64]) -> f64 {
     (variance / n as f64).sqrt()
 }
 
+/// Reads a number that JSON wrote as `null` because it was NaN (a standard error below two
+/// runs): `#[serde(deserialize_with = "nan_from_null")]`.
+pub fn nan_from_null<'de, D: serde::Deserializer<'de>>(deserializer: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(deserializer)?.unwrap_or(f64::NAN))
+}
+
 /// A paired comparison of two models over the same runs (the same seeds, so the same start
 /// trays): `a − b` per run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -205,5 +205,41 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
         .map(|s| s["task"].as_str().unwrap())
         .collect();
     assert_eq!(names, ["pile", "pile"]);
+
+    // Rerunning the command resumes: nothing is collected, trained or evaluated again (the
+    // evaluation and the seed study are kept byte for byte), and the log adds the rerun's
+    // time to the stage times instead of replacing them.
+    let stage_seconds = |log: &serde_json::Value| -> Vec<(String, f64)> {
+        serde_json::from_value(log["stage_seconds"].clone()).unwrap()
+    };
+    let before = stage_seconds(&json(&out.join("experiment.json")));
+    let (eval_before, seeds_before) = (
+        std::fs::read(eval.join("eval.json")).unwrap(),
+        std::fs::read(eval.join("seeds.json")).unwrap(),
+    );
+    scoopnet(&[
+        "experiment",
+        "--profile",
+        "quick",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        std::fs::read(eval.join("eval.json")).unwrap() == eval_before,
+        "the rerun evaluated again"
+    );
+    let seeds_after: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(eval.join("seeds.json")).unwrap()).unwrap();
+    let seeds_before: serde_json::Value = serde_json::from_slice(&seeds_before).unwrap();
+    assert_eq!(seeds_after["runs"], seeds_before["runs"]);
+    let after = stage_seconds(&json(&out.join("experiment.json")));
+    assert_eq!(after.len(), before.len());
+    for ((stage, was), (same, now)) in before.iter().zip(&after) {
+        assert_eq!(stage, same);
+        assert!(
+            now >= was,
+            "{stage}: {now} s after resuming, {was} s before"
+        );
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
