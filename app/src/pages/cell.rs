@@ -90,9 +90,13 @@ fn CellView(cell: u8) -> impl IntoView {
                     <button class="danger" on:click=restart>"Restart cell"</button>
                 </Show>
             </header>
-            <Show when=move || matches!(state.get(), Some(CellState::Error { .. }))>
+            <Show when=move || matches!(state.get(), Some(CellState::Error { .. } | CellState::Disconnected { .. }))>
                 <p class="error" role="alert">
-                    {move || match state.get() { Some(CellState::Error { message }) => message, _ => String::new() }}
+                    {move || match state.get() {
+                        Some(CellState::Error { message }) => message,
+                        Some(CellState::Disconnected { message }) => format!("Disconnected: {message}. It comes back on its own when the cell's agent answers again; a run stays paused until you resume it."),
+                        _ => String::new(),
+                    }}
                 </p>
             </Show>
             {move || info.get().and_then(|i| i.recording_stopped).map(|reason| view! {

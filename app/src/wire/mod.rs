@@ -105,9 +105,19 @@ pub enum CellState {
     Idle,
     Previewing,
     Executing,
-    Autonomous { done: u32, total: u32, paused: bool },
+    Autonomous {
+        done: u32,
+        total: u32,
+        paused: bool,
+    },
     Collecting,
-    Error { message: String },
+    Error {
+        message: String,
+    },
+    /// The link to the cell's agent is down; it takes no work until it is back.
+    Disconnected {
+        message: String,
+    },
 }
 
 impl CellState {
@@ -120,6 +130,7 @@ impl CellState {
             CellState::Autonomous { .. } => "autonomous",
             CellState::Collecting => "collecting",
             CellState::Error { .. } => "error",
+            CellState::Disconnected { .. } => "disconnected",
         }
     }
 }

@@ -6,6 +6,7 @@
 
 pub mod collect;
 pub mod disk;
+pub mod link;
 pub mod runs;
 pub mod runtime;
 mod session;
@@ -13,6 +14,7 @@ mod status;
 
 pub use collect::{CollectReport, CollectSpec, collect};
 pub use disk::{DiskUsage, RecordingsDisk};
+pub use link::{CellLink, LocalLink, RecordingState};
 pub use runs::{RunBook, RunError, RunPlan, RunRecord, RunState};
 pub use runtime::{
     CellHandle, CellSnapshot, CellSource, LiveFrame, Planning, RuntimeOptions, Shared,

@@ -19,6 +19,12 @@ pub enum CellSessionError {
     /// The cell acts only while it records (see [`RecordedCell::stop_recording`]).
     #[error("the cell is not recording, so it does not act")]
     NotRecording,
+    /// The link to a cell on another machine is down (see [`crate::CellLink`]).
+    #[error("the cell is disconnected: {0}")]
+    Disconnected(String),
+    /// A cell on another machine refused or failed a request; its message.
+    #[error("{0}")]
+    Remote(String),
 }
 
 /// How a recorded cell observes.

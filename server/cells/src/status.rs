@@ -8,6 +8,9 @@
 //!   Idle ── collect ──► Collecting ─────► Idle
 //!   any ─── failure ──► Error ── restart ──► Idle
 //! ```
+//!
+//! A cell whose link drops is `Disconnected` (set by the runtime, not by an event here): it
+//! takes no work until the link is back, when it returns to where it was, a run paused.
 
 use serde::{Deserialize, Serialize};
 
@@ -29,6 +32,11 @@ pub enum CellStatus {
     Collecting,
     /// Failed; the recording up to the failure is kept. An operator may restart the cell.
     Error {
+        message: String,
+    },
+    /// The link to the cell (an agent on another machine) is down: it takes no work until it
+    /// is back. `message` says what was lost (an action in flight is reported here).
+    Disconnected {
         message: String,
     },
 }
@@ -72,6 +80,7 @@ impl CellStatus {
             CellStatus::Autonomous { .. } => "autonomous",
             CellStatus::Collecting => "collecting",
             CellStatus::Error { .. } => "error",
+            CellStatus::Disconnected { .. } => "disconnected",
         }
     }
 
@@ -86,7 +95,7 @@ impl CellStatus {
         Ok(match (self, event) {
             // A failure ends anything; a restart only leaves the error state.
             (S::Error { .. }, E::Restart) => S::Idle,
-            (S::Error { .. }, _) => return Err(refuse()),
+            (S::Error { .. } | S::Disconnected { .. }, _) => return Err(refuse()),
             (_, E::Failed(message)) => S::Error {
                 message: message.clone(),
             },

@@ -108,6 +108,9 @@ pub fn cell_state(status: &CellStatus) -> wire::CellState {
         CellStatus::Error { message } => wire::CellState::Error {
             message: message.clone(),
         },
+        CellStatus::Disconnected { message } => wire::CellState::Disconnected {
+            message: message.clone(),
+        },
     }
 }
 

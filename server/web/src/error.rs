@@ -73,7 +73,7 @@ impl From<CommandError> for ApiFailure {
             CommandError::NotRecording(_) => {
                 Self::new(StatusCode::SERVICE_UNAVAILABLE, Some("recording"), message)
             }
-            CommandError::Gone | CommandError::Cancelled => {
+            CommandError::Gone | CommandError::Cancelled | CommandError::Disconnected(_) => {
                 Self::new(StatusCode::SERVICE_UNAVAILABLE, Some("cell"), message)
             }
         }

@@ -45,11 +45,17 @@ use scoopnet_world::{Cell, CellId, DepthFrame, HeightMap, ScoopDump, SimConfig, 
 use serde::Serialize;
 
 use crate::disk::RecordingsDisk;
+use crate::link::{CellLink, LocalLink};
 use crate::runs::{RunBook, RunError, RunRecord};
+use crate::session::{RecordedCell, SessionOptions};
 use crate::status::{CellStatus, TransitionError};
 
 /// Opens a cell driver: what [`CellSource::Driver`] calls on every (re)start.
 pub type OpenCell = Arc<dyn Fn() -> Result<Box<dyn Cell>, String> + Send + Sync>;
+
+/// Opens the link to a cell that perceives and records elsewhere: what
+/// [`CellSource::Remote`] calls on every (re)start.
+pub type OpenLink = Arc<dyn Fn() -> Result<Box<dyn CellLink>, String> + Send + Sync>;
 
 /// Where a cell's frames and actions come from.
 #[derive(Clone)]
@@ -65,6 +71,14 @@ pub enum CellSource {
         label: String,
         config: Box<SimConfig>,
         open: OpenCell,
+    },
+    /// A cell agent on another machine (`scoopnet cell`): it perceives and records where its
+    /// camera is, and the link carries state estimates, events and actions. `config`
+    /// describes its tray.
+    Remote {
+        label: String,
+        config: Box<SimConfig>,
+        open: OpenLink,
     },
 }
 
@@ -91,7 +105,46 @@ impl CellSource {
                 Ok((Box::new(replay), config))
             }
             CellSource::Driver { config, open, .. } => Ok((open()?, (**config).clone())),
+            CellSource::Remote { label, .. } => {
+                Err(format!("{label} is a link, not a cell in this process"))
+            }
         }
+    }
+
+    /// The link the cell runtime drives: a remote cell's, or a cell in this process with
+    /// perception and a recorder on the shared disk.
+    fn open_link(
+        &self,
+        ctx: &context::CellContext,
+        restart: u32,
+    ) -> Result<(Box<dyn CellLink>, SimConfig), String> {
+        if let CellSource::Remote { config, open, .. } = self {
+            return Ok((open()?, (**config).clone()));
+        }
+        let (cell, config) = self.open()?;
+        let clock = ctx.options.clock.clone();
+        let session = SessionOptions {
+            frames_per_estimate: ctx.options.frames_per_estimate,
+            live_frames_per_action: 0,
+            epoch_ns: clock.unix_us() * 1000,
+            realtime_fps: None,
+        };
+        let link = LocalLink::new(
+            RecordedCell::without_recording(cell, session),
+            ctx.cell,
+            ctx.shared.disk.clone(),
+            ctx.options.recorder.clone(),
+            restart,
+            clock,
+        );
+        let link = match self {
+            CellSource::Replay { .. } => {
+                let source = self.clone();
+                link.looping(Box::new(move || source.open().map(|(cell, _)| cell)))
+            }
+            _ => link,
+        };
+        Ok((Box::new(link), config))
     }
 
     /// Whether actions can be executed (a replay can only show what was recorded).
@@ -103,9 +156,9 @@ impl CellSource {
     /// tray comes from its file).
     pub fn sim_config(&self) -> Option<&SimConfig> {
         match self {
-            CellSource::Simulated { config, .. } | CellSource::Driver { config, .. } => {
-                Some(config)
-            }
+            CellSource::Simulated { config, .. }
+            | CellSource::Driver { config, .. }
+            | CellSource::Remote { config, .. } => Some(config),
             CellSource::Replay { .. } => None,
         }
     }
@@ -115,7 +168,7 @@ impl CellSource {
         match self {
             CellSource::Simulated { seed, .. } => format!("simulator (seed {seed})"),
             CellSource::Replay { path, .. } => format!("replay of {}", path.display()),
-            CellSource::Driver { label, .. } => label.clone(),
+            CellSource::Driver { label, .. } | CellSource::Remote { label, .. } => label.clone(),
         }
     }
 }
@@ -293,6 +346,9 @@ pub enum CommandError {
     Failed(String),
     #[error("the cell stopped before it answered")]
     Gone,
+    /// The link to the cell dropped: the cell is `disconnected` until it is back.
+    #[error("the cell is disconnected: {0}")]
+    Disconnected(String),
     #[error("cancelled: nobody waits for the answer any more")]
     Cancelled,
     #[error(

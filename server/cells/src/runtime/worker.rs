@@ -10,20 +10,20 @@ use std::time::{Duration, Instant};
 
 use scoopnet_goals::{GoalGrid, validate_goal};
 use scoopnet_planner::metrics::{cell_error_mm, in_goal_error_mm, volume_moved_cm3};
-use scoopnet_recording::{EventKind, Recorder};
+use scoopnet_recording::EventKind;
 use scoopnet_world::clock::Clock;
 use scoopnet_world::files::{Access, write_atomic};
-use scoopnet_world::{ActionBounds, Cell, CellError, HeightMap, ScoopDump, SimConfig, SimRng};
+use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng};
 
 use super::command::{Command, Reply};
 use super::context::CellContext;
 use super::planner::{Job, JobResult, run_planner};
 use super::{
-    ActionSummary, CellSource, CommandError, Control, DepthPreview, LiveFrame, Planning,
-    PreviewRequest, PreviewResult,
+    ActionSummary, CommandError, Control, LiveFrame, Planning, PreviewRequest, PreviewResult,
 };
+use crate::link::{CellLink, RecordingState};
 use crate::runs::{FinalMetrics, RunOutcome, RunRecord};
-use crate::session::{CellSessionError, RecordedCell, SessionOptions};
+use crate::session::CellSessionError;
 use crate::status::{CellEventKind, CellStatus, TransitionError};
 
 /// Why the worker stopped.
@@ -52,7 +52,7 @@ struct ActiveRun {
 pub(super) struct Worker<'s> {
     ctx: &'s mut CellContext,
     clock: Arc<dyn Clock>,
-    recorded: Option<RecordedCell<Box<dyn Cell>>>,
+    link: Option<Box<dyn CellLink>>,
     config: SimConfig,
     bounds: ActionBounds,
     jobs: Option<Sender<Job>>,
@@ -71,12 +71,9 @@ pub(super) struct Worker<'s> {
     last_preview: Option<PreviewResult>,
     last_error_refresh: Instant,
     run: Option<ActiveRun>,
-    /// Which (re)start of the cell this is, for recording names.
-    restart: u32,
-    /// When the open recording was started (it rotates after the policy's time).
-    recording_since: Instant,
-    /// While not recording: when to try to record again.
-    next_recording_try: Instant,
+    /// While the link is down: the state the cell returns to when it is back (a run comes
+    /// back paused).
+    disconnected_from: Option<CellStatus>,
 }
 
 /// What the worker holds of the job on the planner thread.
@@ -90,24 +87,11 @@ struct InFlight {
 /// How often a search's progress is republished while it runs.
 const PROGRESS_PERIOD: Duration = Duration::from_millis(200);
 
-/// How often a cell that cannot record tries again.
-const RECORDING_RETRY: Duration = Duration::from_secs(10);
-
-/// How many frames pass between checks of the open recording's size.
-const SIZE_CHECK_FRAMES: u64 = 30;
-
 impl<'s> Worker<'s> {
     /// Opens the source into a new recording and starts the planner thread.
     pub(super) fn start(ctx: &'s mut CellContext, restart: u32) -> Result<Self, String> {
         let clock = ctx.options.clock.clone();
-        let (cell, config) = ctx.source.open()?;
-        let session = SessionOptions {
-            frames_per_estimate: ctx.options.frames_per_estimate,
-            live_frames_per_action: 0,
-            epoch_ns: clock.unix_us() * 1000,
-            realtime_fps: None,
-        };
-        let recorded = RecordedCell::without_recording(cell, session);
+        let (link, config) = ctx.source.open_link(ctx, restart)?;
         let bounds = ActionBounds::for_config(&config);
         let (jobs, job_rx) = mpsc::channel();
         let (result_tx, results) = mpsc::channel();
@@ -122,7 +106,7 @@ impl<'s> Worker<'s> {
         let mut worker = Self {
             ctx,
             clock,
-            recorded: Some(recorded),
+            link: Some(link),
             config,
             bounds,
             jobs: Some(jobs),
@@ -137,9 +121,7 @@ impl<'s> Worker<'s> {
             last_preview: None,
             last_error_refresh: now,
             run: None,
-            restart,
-            recording_since: now,
-            next_recording_try: now,
+            disconnected_from: None,
         };
         if worker.ctx.snapshot.goal.is_none() {
             worker.restore_goal();
@@ -201,95 +183,24 @@ impl<'s> Worker<'s> {
         }
     }
 
-    /// Starts a new recording (finishing the open one, if any): on a start, on rotation, and
-    /// when recording becomes possible again.
-    fn open_recording(&mut self) -> Result<(), String> {
-        let tray = self.recorded().cell().tray_config();
-        let (path, recorder) = new_recording(self.ctx, &tray, self.clock.unix_us(), self.restart)?;
-        let disk = self.ctx.shared.disk.clone();
-        disk.opened(&path);
+    /// Once a frame: the link keeps its recording going (where the cell records), and the
+    /// snapshot says where it stands. A run is aborted when recording stops.
+    fn maintain_recording(&mut self) {
         let goal = self.ctx.snapshot.goal.clone();
-        let previous = self.recorded().start_recording(recorder, goal.as_deref());
-        let previous = match previous {
-            Ok(previous) => previous,
-            Err(e) => {
-                disk.closed(&path);
-                return Err(format!("starting the recording {}: {e}", path.display()));
-            }
-        };
-        if let Some(previous) = previous {
-            disk.closed(&previous);
-            tracing::info!(cell = %self.ctx.cell, recording = %previous.display(), "recording finished");
+        let state = self.link().maintain_recording(goal.as_deref());
+        let RecordingState { file, stopped } = state;
+        if file == self.ctx.snapshot.recording && stopped == self.ctx.snapshot.recording_stopped {
+            return;
         }
-        tracing::info!(cell = %self.ctx.cell, recording = %path.display(), "recording started");
-        self.recording_since = self.clock.now();
-        self.ctx.snapshot.recording = Some(path);
-        self.ctx.snapshot.recording_stopped = None;
-        self.ctx.publish();
-        Ok(())
-    }
-
-    /// Stops recording (and so acting): a live run is aborted, the open file finished as far
-    /// as it can be. The camera keeps streaming; [`Worker::maintain_recording`] tries again.
-    fn stop_recording(&mut self, reason: String) {
-        if self.run.is_some() && matches!(self.status(), CellStatus::Autonomous { .. }) {
+        if let Some(reason) = &stopped
+            && self.run.is_some()
+            && matches!(self.status(), CellStatus::Autonomous { .. })
+        {
             let _ = self.abort("server", &format!("recording stopped: {reason}"));
         }
-        if let Some(finished) = self.recorded().stop_recording() {
-            let path = self.ctx.snapshot.recording.clone();
-            if let Some(path) = &path {
-                self.ctx.shared.disk.closed(path);
-            }
-            if let Err(e) = finished {
-                tracing::error!(cell = %self.ctx.cell, "finishing the recording: {e} (the file is readable up to its last closed chunk)");
-            }
-        }
-        tracing::error!(cell = %self.ctx.cell, "recording stopped: {reason}");
-        self.ctx.snapshot.recording = None;
-        self.ctx.snapshot.recording_stopped = Some(reason);
-        self.next_recording_try = self.clock.now() + RECORDING_RETRY;
+        self.ctx.snapshot.recording = file;
+        self.ctx.snapshot.recording_stopped = stopped;
         self.ctx.publish();
-    }
-
-    /// Once a frame: stops recording when the recordings are full, rotates the open file by
-    /// the retention policy (so old idle hours can be deleted while the cell runs), and starts
-    /// recording again when it can.
-    fn maintain_recording(&mut self) {
-        let disk = self.ctx.shared.disk.clone();
-        let now = self.clock.now();
-        if self.recorded().is_recording() {
-            if disk.is_full() {
-                self.stop_recording(disk.full_reason());
-                return;
-            }
-            let policy = disk.policy();
-            let too_old = now.duration_since(self.recording_since) >= policy.rotate_every();
-            let too_big = self.frame_seq.is_multiple_of(SIZE_CHECK_FRAMES)
-                && self
-                    .recorded()
-                    .recording_path()
-                    .and_then(|p| std::fs::metadata(p).ok())
-                    .is_some_and(|m| m.len() >= policy.rotate_bytes());
-            if (too_old || too_big)
-                && let Err(e) = self.open_recording()
-            {
-                self.stop_recording(e);
-            }
-        } else if now >= self.next_recording_try {
-            let attempt = if disk.is_full() {
-                Err(disk.full_reason())
-            } else {
-                self.open_recording()
-            };
-            if let Err(reason) = attempt {
-                self.next_recording_try = now + RECORDING_RETRY;
-                if self.ctx.snapshot.recording_stopped.as_ref() != Some(&reason) {
-                    tracing::error!(cell = %self.ctx.cell, "not recording: {reason}");
-                    self.ctx.snapshot.recording_stopped = Some(reason);
-                    self.ctx.publish();
-                }
-            }
-        }
     }
 
     /// Refuses to act while the cell does not record.
@@ -300,10 +211,10 @@ impl<'s> Worker<'s> {
         }
     }
 
-    fn recorded(&mut self) -> &mut RecordedCell<Box<dyn Cell>> {
-        self.recorded
-            .as_mut()
-            .expect("the recording is open while the worker runs")
+    fn link(&mut self) -> &mut dyn CellLink {
+        self.link
+            .as_deref_mut()
+            .expect("the link is open while the worker runs")
     }
 
     fn status(&self) -> &CellStatus {
@@ -365,24 +276,18 @@ impl<'s> Worker<'s> {
     }
 
     fn camera_tick(&mut self) -> Result<(), String> {
-        let (frame, map) = match self.recorded().live_frame() {
+        let width = self.ctx.options.depth_preview_width;
+        let (depth, map) = match self.link().live_frame(width) {
             Ok(ok) => ok,
-            Err(CellSessionError::Cell(CellError::Exhausted))
-                if matches!(self.ctx.source, CellSource::Replay { .. }) =>
-            {
-                // A replay plays in a loop: open the file again from its start.
-                let (cell, _) = self.ctx.source.open()?;
-                *self.recorded().cell_mut() = cell;
-                tracing::debug!(cell = %self.ctx.cell, "replay: starting again from the top");
-                return Ok(());
-            }
-            Err(CellSessionError::Recording(e)) => {
-                // A full disk or a failed write stops recording, not the cell.
-                self.stop_recording(format!("writing the recording failed: {e}"));
+            Err(CellSessionError::Disconnected(reason)) => {
+                self.link_lost(&reason);
                 return Ok(());
             }
             Err(e) => return Err(e.to_string()),
         };
+        if self.disconnected_from.is_some() {
+            self.link_back();
+        }
         self.frame_seq += 1;
         let now = self.clock.now();
         if now.duration_since(self.last_error_refresh) >= self.ctx.options.error_refresh
@@ -395,7 +300,7 @@ impl<'s> Worker<'s> {
         let live = LiveFrame {
             seq: self.frame_seq,
             captured_unix_us: self.clock.unix_us(),
-            depth: DepthPreview::of(&frame, self.ctx.options.depth_preview_width),
+            depth,
             height_map: map,
         };
         self.ctx.live.send_replace(Some(Arc::new(live)));
@@ -403,18 +308,74 @@ impl<'s> Worker<'s> {
     }
 
     /// A fused state estimate (recorded), kept as the cell's latest state.
-    fn observe(&mut self) -> Result<Arc<HeightMap>, String> {
-        let state = match self.recorded().observe() {
-            Ok(state) => state,
-            Err(CellSessionError::Recording(e)) => {
-                self.stop_recording(format!("writing the recording failed: {e}"));
-                self.recorded().observe().map_err(|e| e.to_string())?
-            }
-            Err(e) => return Err(e.to_string()),
-        };
-        let state = Arc::new(state);
+    fn observe(&mut self) -> Result<Arc<HeightMap>, CommandError> {
+        let observed = self.link().observe();
+        let state = Arc::new(self.linked(observed)?);
         self.last_state = Some(state.clone());
         Ok(state)
+    }
+
+    /// A link call's result as a command's: a dropped link marks the cell disconnected and
+    /// is [`CommandError::Disconnected`] (the cell stays up); anything else is the cell's
+    /// failure.
+    fn linked<T>(&mut self, result: Result<T, CellSessionError>) -> Result<T, CommandError> {
+        match result {
+            Ok(value) => Ok(value),
+            Err(CellSessionError::Disconnected(reason)) => {
+                self.link_lost(&reason);
+                Err(CommandError::Disconnected(reason))
+            }
+            Err(CellSessionError::Remote(message)) => Err(CommandError::Failed(message)),
+            Err(e) => Err(CommandError::Failed(e.to_string())),
+        }
+    }
+
+    /// The link went down: the cell is `disconnected` until it is back; a live run is paused
+    /// (an operator resumes it), a preview in flight is dropped.
+    fn link_lost(&mut self, reason: &str) {
+        if self.disconnected_from.is_some() {
+            return;
+        }
+        let from = match self.status().clone() {
+            CellStatus::Autonomous { done, total, .. } => {
+                if let Some(id) = self.run.as_ref().map(|r| r.id) {
+                    match self.ctx.shared.runs.set_paused(id, true) {
+                        Ok(record) => self.ctx.snapshot.run = Some(record),
+                        Err(e) => tracing::error!(cell = %self.ctx.cell, "pausing run {id}: {e}"),
+                    }
+                }
+                if matches!(self.pending, Some((_, Pending::RunStep))) {
+                    self.pending = None;
+                    self.cancel_in_flight();
+                }
+                CellStatus::Autonomous {
+                    done,
+                    total,
+                    paused: true,
+                }
+            }
+            CellStatus::Disconnected { .. } | CellStatus::Error { .. } => return,
+            _ => CellStatus::Idle,
+        };
+        tracing::warn!(target: "audit", cell = %self.ctx.cell, reason, "cell disconnected");
+        self.disconnected_from = Some(from);
+        self.ctx.snapshot.status = CellStatus::Disconnected {
+            message: reason.to_owned(),
+        };
+        self.ctx.publish();
+    }
+
+    /// The link is back: the cell is where it was (a run stays paused until an operator
+    /// resumes it). What the cell did while away is unknown, so every plan made before is
+    /// stale.
+    fn link_back(&mut self) {
+        let Some(status) = self.disconnected_from.take() else {
+            return;
+        };
+        tracing::info!(target: "audit", cell = %self.ctx.cell, "cell connected again");
+        self.ctx.snapshot.status = status;
+        self.ctx.snapshot.state_version += 1;
+        self.ctx.publish();
     }
 
     fn goal(&self) -> Result<Arc<HeightMap>, CommandError> {
@@ -557,9 +518,8 @@ impl<'s> Worker<'s> {
             field: format!("goal.{}", e.field),
             reason: e.reason,
         })?;
-        self.recorded()
-            .set_goal(&goal, Some(by.to_owned()))
-            .map_err(|e| CommandError::Failed(e.to_string()))?;
+        let recorded = self.link().set_goal(&goal, Some(by.to_owned()));
+        self.linked(recorded)?;
         tracing::info!(target: "audit", cell = %self.ctx.cell, by, volume_cm3 = goal.volume_cm3(), "goal set");
         self.keep_goal(&goal);
         let goal = Arc::new(goal);
@@ -584,7 +544,16 @@ impl<'s> Worker<'s> {
         }
         let goal = self.goal()?;
         self.transition(CellEventKind::Preview)?;
-        let state = self.observe().map_err(CommandError::Failed)?;
+        let state = match self.observe() {
+            Ok(state) => state,
+            Err(e) => {
+                // Refused, not stuck: a cell that could not observe is not previewing.
+                if !matches!(e, CommandError::Disconnected(_)) {
+                    let _ = self.transition(CellEventKind::Finished);
+                }
+                return Err(e);
+            }
+        };
         self.next_job += 1;
         Ok(Job {
             id: self.next_job,
@@ -639,15 +608,13 @@ impl<'s> Worker<'s> {
             });
         let (predicted, predictions) = candidate.unwrap_or_default();
         self.transition(CellEventKind::Execute)?;
-        let summary = self
-            .act(
-                &action,
-                "operator",
-                predicted,
-                &predictions,
-                Some(by.to_owned()),
-            )
-            .map_err(CommandError::Failed)?;
+        let summary = self.act(
+            &action,
+            "operator",
+            predicted,
+            &predictions,
+            Some(by.to_owned()),
+        )?;
         self.transition(CellEventKind::Finished)?;
         Ok(summary)
     }
@@ -658,7 +625,9 @@ impl<'s> Worker<'s> {
         cell_error_mm(state, goal, self.config.media.initial_volume_cm3())
     }
 
-    /// Observes, acts, observes: the one place actions happen.
+    /// Observes, acts, observes: the one place actions happen. An action whose link drops
+    /// before the answer is [`CommandError::Disconnected`], with what is known of it; it is
+    /// never sent again.
     fn act(
         &mut self,
         action: &ScoopDump,
@@ -666,7 +635,7 @@ impl<'s> Worker<'s> {
         predicted_error_mm: Option<f64>,
         predictions: &[(String, HeightMap, f64)],
         by: Option<String>,
-    ) -> Result<ActionSummary, String> {
+    ) -> Result<ActionSummary, CommandError> {
         let goal = self.ctx.snapshot.goal.clone();
         let before = self.observe()?;
         let error_before_mm = goal.as_ref().map(|g| self.error_mm(&before, g));
@@ -674,10 +643,10 @@ impl<'s> Worker<'s> {
             .iter()
             .map(|(n, m, _)| (n.as_str(), m))
             .collect();
-        let (_, after) = self
-            .recorded()
-            .act(action, model, error_before_mm, predicted_error_mm, &named)
-            .map_err(|e| e.to_string())?;
+        let acted = self
+            .link()
+            .act(action, model, error_before_mm, predicted_error_mm, &named);
+        let after = self.linked(acted)?;
         let error_after_mm = goal.as_ref().map(|g| self.error_mm(&after, g));
         self.last_state = Some(Arc::new(after));
         let summary = ActionSummary {
@@ -714,16 +683,17 @@ impl<'s> Worker<'s> {
         };
         // The cell's state must allow a run before anything is observed or recorded.
         self.status().next(&start_run)?;
-        let start = self.observe().map_err(CommandError::Failed)?;
+        let start = self.observe()?;
         let record = runs.start(id, self.error_mm(&start, &goal))?;
         self.transition(start_run)?;
         let message = format!(
             "run {}: {} actions with {}, proposed by {}",
             record.id, record.actions, record.model, record.proposed_by
         );
-        self.recorded()
-            .event(EventKind::RunApproved, record.approved_by.clone(), message)
-            .map_err(|e| CommandError::Failed(e.to_string()))?;
+        let recorded =
+            self.link()
+                .event(EventKind::RunApproved, record.approved_by.clone(), message);
+        self.linked(recorded)?;
         self.run = Some(ActiveRun {
             id,
             model: record.model.clone(),
@@ -756,7 +726,14 @@ impl<'s> Worker<'s> {
     }
 
     fn abort(&mut self, by: &str, reason: &str) -> Result<(), CommandError> {
-        self.transition(CellEventKind::Abort)?;
+        // A disconnected cell's paused run can be aborted: it comes back idle.
+        match &self.disconnected_from {
+            Some(from) => {
+                let next = from.next(&CellEventKind::Abort)?;
+                self.disconnected_from = Some(next);
+            }
+            None => self.transition(CellEventKind::Abort)?,
+        }
         // A plan in flight is cancelled, and dropped when it arrives.
         if matches!(self.pending, Some((_, Pending::RunStep))) {
             self.pending = None;
@@ -764,7 +741,7 @@ impl<'s> Worker<'s> {
         }
         let id = self.run.as_ref().map_or(0, |r| r.id);
         tracing::info!(target: "audit", cell = %self.ctx.cell, by, run = id, reason, "run aborted");
-        let recorded = self.recorded().event(
+        let recorded = self.link().event(
             EventKind::RunAborted,
             Some(by.to_owned()),
             format!("run {id}: {reason}"),
@@ -773,7 +750,11 @@ impl<'s> Worker<'s> {
             by: by.to_owned(),
             reason: reason.to_owned(),
         });
-        recorded.map_err(|e| CommandError::Failed(e.to_string()))
+        match self.linked(recorded) {
+            // The run ends here; the cell's recording misses the event.
+            Err(CommandError::Disconnected(_)) => Ok(()),
+            other => other,
+        }
     }
 
     /// Sends the next planning job of a running, unpaused run.
@@ -783,7 +764,11 @@ impl<'s> Worker<'s> {
         {
             return Ok(());
         }
-        let state = self.observe()?;
+        let state = match self.observe() {
+            Ok(state) => state,
+            Err(CommandError::Disconnected(_)) => return Ok(()),
+            Err(e) => return Err(e.to_string()),
+        };
         let Some(run) = self.run.as_mut() else {
             return Ok(());
         };
@@ -873,15 +858,21 @@ impl<'s> Worker<'s> {
         };
         let candidate = &plan.candidates[0];
         let predicted = candidate.predictions.first().map(|p| p.2);
-        let summary = self
-            .act(
-                &candidate.action,
-                &model,
-                predicted,
-                &candidate.predictions,
-                None,
-            )
-            .map_err(Exit::Failed)?;
+        let summary = match self.act(
+            &candidate.action,
+            &model,
+            predicted,
+            &candidate.predictions,
+            None,
+        ) {
+            Ok(summary) => summary,
+            // The run is paused (see `link_lost`); the action is not sent again.
+            Err(CommandError::Disconnected(reason)) => {
+                tracing::error!(cell = %self.ctx.cell, run = id, "the run's action failed: {reason}");
+                return Ok(());
+            }
+            Err(e) => return Err(Exit::Failed(e.to_string())),
+        };
         let record: Result<RunRecord, _> = self
             .ctx
             .shared
@@ -894,10 +885,14 @@ impl<'s> Worker<'s> {
         self.transition(CellEventKind::ActionDone)
             .map_err(|e| Exit::Failed(e.to_string()))?;
         if matches!(self.status(), CellStatus::Idle) {
-            self.recorded()
-                .end_episode(format!("run {id} finished"))
-                .map_err(|e| Exit::Failed(e.to_string()))?;
+            let recorded =
+                self.link()
+                    .event(EventKind::EpisodeEnd, None, format!("run {id} finished"));
             self.end_run(RunOutcome::Finished);
+            match self.linked(recorded) {
+                Ok(()) | Err(CommandError::Disconnected(_)) => {}
+                Err(e) => return Err(Exit::Failed(e.to_string())),
+            }
         } else {
             self.ctx.publish();
         }
@@ -915,57 +910,10 @@ impl<'s> Worker<'s> {
             // The planner stops its current search within one batch and exits.
             let _ = planner.join();
         }
-        let Some(mut recorded) = self.recorded.take() else {
-            return;
-        };
-        if let Some(message) = failure {
-            let _ = recorded.event(EventKind::Error, None, message.to_owned());
-        }
-        if let Some(path) = self.ctx.snapshot.recording.clone() {
-            self.ctx.shared.disk.closed(&path);
-        }
-        match recorded.stop_recording() {
-            None => {}
-            Some(Ok(path)) => {
-                tracing::info!(cell = %self.ctx.cell, recording = %path.display(), "recording finished")
-            }
-            Some(Err(e)) => tracing::error!(
-                cell = %self.ctx.cell,
-                "finishing the recording: {e} (the file is readable up to its last closed chunk)"
-            ),
+        if let Some(mut link) = self.link.take() {
+            link.finish(failure);
         }
     }
-}
-
-/// The most names [`new_recording`] tries before it gives up.
-const RECORDING_NAME_TRIES: u32 = 100;
-
-/// A new recording `cellN-<unix s>-<restart>.mcap` (`-2`, `-3`, ... appended while the name is
-/// taken): never over another recording, even for two starts in one second or two servers on
-/// one data dir.
-fn new_recording(
-    ctx: &CellContext,
-    tray: &scoopnet_world::TrayConfig,
-    unix_us: u64,
-    restart: u32,
-) -> Result<(std::path::PathBuf, Recorder), String> {
-    let stem = format!("cell{}-{}-{restart}", ctx.cell, unix_us / 1_000_000);
-    for k in 1..=RECORDING_NAME_TRIES {
-        let name = if k == 1 {
-            format!("{stem}.mcap")
-        } else {
-            format!("{stem}-{k}.mcap")
-        };
-        let path = ctx.shared.disk.dir().join(name);
-        match Recorder::create_new(&path, ctx.cell, tray, ctx.options.recorder.clone()) {
-            Ok(recorder) => return Ok((path, recorder)),
-            Err(e) if e.already_exists() => continue,
-            Err(e) => return Err(format!("starting the recording: {e}")),
-        }
-    }
-    Err(format!(
-        "starting the recording: {RECORDING_NAME_TRIES} names taken for {stem}"
-    ))
 }
 
 /// Sends a command's answer; a `Failed` answer also ends the worker (the cell goes to error).
