@@ -43,6 +43,9 @@ help: ## list the targets
 run: toolchain wasm-bindgen wasm-opt server site ## build in release mode and serve http://$(ADDR)
 	exec $(TARGET)/release/scoopnet serve --addr $(ADDR) --site-root $(SITE)
 
+run-remote: toolchain wasm-bindgen wasm-opt server site ## as run, but the seven cells are agents: seven `scoopnet cell` processes joined over Zenoh (loopback)
+	ADDR=$(ADDR) SITE=$(SITE) BIN=$(TARGET)/release/scoopnet server/link/run-remote.sh
+
 test: toolchain wasm-bindgen wasm-opt chromium e2e-deps mcap-venv ## every check: fmt, clippy (host + wasm), cargo tests, MCAP files through Python's reader, browser tests
 	$(MAKE) --no-print-directory fmt-check cargo-test mcap-python SITE_LINT=1 site e2e
 

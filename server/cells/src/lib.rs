@@ -14,7 +14,7 @@ mod status;
 
 pub use collect::{CollectReport, CollectSpec, collect};
 pub use disk::{DiskUsage, RecordingsDisk};
-pub use link::{CellLink, LocalLink, RecordingState};
+pub use link::{CellLink, LiveCapture, LocalLink, RecordingState};
 pub use runs::{RunBook, RunError, RunPlan, RunRecord, RunState};
 pub use runtime::{
     CellHandle, CellSnapshot, CellSource, LiveFrame, Planning, RuntimeOptions, Shared,

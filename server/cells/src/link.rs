@@ -27,6 +27,18 @@ pub struct RecordingState {
     pub stopped: Option<String>,
 }
 
+/// One live camera frame as a link delivers it.
+#[derive(Debug, Clone)]
+pub struct LiveCapture {
+    /// The depth image, subsampled.
+    pub depth: DepthPreview,
+    /// What perception makes of this one frame.
+    pub height_map: HeightMap,
+    /// When the cell captured it, µs since the Unix epoch, where the cell says (a remote
+    /// agent's clock); `None`: now.
+    pub captured_unix_us: Option<u64>,
+}
+
 /// A cell as the runtime drives it: live frames, fused state estimates, goals, events and
 /// actions, each recorded by the cell where the data is born.
 ///
@@ -36,12 +48,10 @@ pub trait CellLink: Send {
     /// The tray the cell's height-maps describe.
     fn tray_config(&self) -> TrayConfig;
 
-    /// The next live frame: its depth image subsampled to at most `preview_width` and what
-    /// perception makes of it alone.
-    fn live_frame(
-        &mut self,
-        preview_width: usize,
-    ) -> Result<(DepthPreview, HeightMap), CellSessionError>;
+    /// The next live frame, its depth image subsampled to at most `preview_width`; `None`
+    /// when none has arrived yet (a remote cell's frames come at its own pace).
+    fn live_frame(&mut self, preview_width: usize)
+    -> Result<Option<LiveCapture>, CellSessionError>;
 
     /// A fused state estimate (recorded).
     fn observe(&mut self) -> Result<HeightMap, CellSessionError>;
@@ -145,6 +155,16 @@ impl LocalLink {
         self
     }
 
+    /// The cell itself (an agent resets its simulator through it).
+    pub fn cell_mut(&mut self) -> &mut Box<dyn Cell> {
+        self.recorded.cell_mut()
+    }
+
+    /// The cell's camera calibration.
+    pub fn calibration(&self) -> scoopnet_world::CameraCalibration {
+        self.recorded.cell().calibration()
+    }
+
     /// Starts a new recording (finishing the open one, if any).
     fn open_recording(&mut self, goal: Option<&HeightMap>) -> Result<(), String> {
         let (path, recorder) = self.new_recording()?;
@@ -222,7 +242,7 @@ impl CellLink for LocalLink {
     fn live_frame(
         &mut self,
         preview_width: usize,
-    ) -> Result<(DepthPreview, HeightMap), CellSessionError> {
+    ) -> Result<Option<LiveCapture>, CellSessionError> {
         loop {
             let frame = match self.recorded.live_frame() {
                 Err(CellSessionError::Cell(CellError::Exhausted)) if self.reopen.is_some() => {
@@ -237,7 +257,11 @@ impl CellLink for LocalLink {
             };
             if let Some((frame, map)) = self.recorded_or_stop(frame)? {
                 self.frames += 1;
-                return Ok((DepthPreview::of(&frame, preview_width), map));
+                return Ok(Some(LiveCapture {
+                    depth: DepthPreview::of(&frame, preview_width),
+                    height_map: map,
+                    captured_unix_us: None,
+                }));
             }
         }
     }

@@ -155,7 +155,7 @@ pub const EVENT_JSON_SCHEMA: &str = r#"{
   "description": "Something that happened to a cell: an episode starting or ending, a goal being set, an autonomous run approved or aborted (and by whom), an error.",
   "type": "object",
   "properties": {
-    "kind": {"type": "string", "enum": ["episode_start", "episode_end", "goal_set", "run_approved", "run_aborted", "error"]},
+    "kind": {"type": "string", "enum": ["episode_start", "episode_end", "goal_set", "run_approved", "run_aborted", "error", "server_lost", "server_back"]},
     "episode": {"type": "integer"},
     "by": {"type": ["string", "null"], "description": "The operator, for approvals and aborts"},
     "message": {"type": "string"}
@@ -183,6 +183,10 @@ pub enum EventKind {
     RunApproved,
     RunAborted,
     Error,
+    /// A cell agent lost the server (it keeps streaming and recording, and acts on nothing).
+    ServerLost,
+    /// A cell agent reached the server again.
+    ServerBack,
 }
 
 /// The `/cellN/events` message.

@@ -28,6 +28,11 @@ struct Cli {
 enum Command {
     /// Serve the web app and its websocket API.
     Serve(commands::serve::ServeArgs),
+    /// Run one cell as its own process, as on a robot's controller PC: the cell (a simulator
+    /// here), its perception and its recordings, joined to `scoopnet serve --remote-cells`
+    /// over Zenoh (authenticated by user name and password). Stops cleanly on Ctrl-C or
+    /// SIGTERM.
+    Cell(commands::cell::CellArgs),
     /// Run a fresh simulated cell toward a goal with the CEM policy and report the error
     /// after each action.
     Plan(commands::plan::PlanArgs),
@@ -95,6 +100,7 @@ fn main() -> anyhow::Result<()> {
         .init();
     match Cli::parse().command {
         Command::Serve(args) => commands::serve::run(args),
+        Command::Cell(args) => commands::cell::run(args),
         Command::Plan(args) => commands::plan::run(args),
         Command::Bench(args) => commands::bench::run(args),
         Command::Load(args) => commands::load::run(args),

@@ -91,6 +91,12 @@ pub struct ServeConfig {
     pub recordings: RetentionPolicy,
     /// The live cells for Foxglove at `/foxglove` (off by default; see [`crate::foxglove`]).
     pub foxglove: crate::foxglove::FoxgloveConfig,
+    /// Cell numbers served by cell agents on their own machines (`scoopnet cell`) instead of
+    /// simulators in this process; `--remote-cells 1,2`. Each must be in `1..=cells`.
+    pub remote_cells: Vec<u8>,
+    /// How the agents reach this server (`[server.link]`): where it listens, the dictionary of
+    /// agents' user names and passwords, the lease. Used only with `remote_cells`.
+    pub link: scoopnet_link::ZenohOptions,
 }
 
 impl ServeConfig {
@@ -109,6 +115,27 @@ impl ServeConfig {
                 "server.cells: must be in [1, 16], got {}",
                 self.cells
             ));
+        }
+        for &cell in &self.remote_cells {
+            if !(1..=self.cells).contains(&cell) {
+                return Err(format!(
+                    "server.remote_cells: cell {cell} is not one of this server's cells 1..={}",
+                    self.cells
+                ));
+            }
+        }
+        if !self.remote_cells.is_empty() && !self.replay.is_empty() {
+            return Err("server.remote_cells: not with --replay".into());
+        }
+        if !self.remote_cells.is_empty() && self.link.listen.is_empty() {
+            return Err("server.link.listen: the agents need an endpoint to connect to".into());
+        }
+        if !self.remote_cells.is_empty() && self.link.dictionary_file.is_none() {
+            return Err(
+                "server.link.dictionary_file: remote cells need one (`user:password` lines), \
+                 so that no unauthenticated peer can publish as a cell or send actions"
+                    .into(),
+            );
         }
         if self.replay.len() > 16 {
             return Err(format!(
@@ -168,6 +195,11 @@ impl Default for ServeConfig {
             operator_cem_evaluations: 65_536,
             recordings: RetentionPolicy::default(),
             foxglove: crate::foxglove::FoxgloveConfig::default(),
+            remote_cells: Vec::new(),
+            link: scoopnet_link::ZenohOptions {
+                listen: vec!["tcp/127.0.0.1:7447".into()],
+                ..Default::default()
+            },
         }
     }
 }

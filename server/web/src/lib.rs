@@ -398,14 +398,24 @@ async fn ws_upgrade(
         .on_upgrade(move |socket| ws::run(socket, viewer, fleet, clock, shutdown, still_valid))
 }
 
-/// What a server runs: its cells' sources, from the config.
-pub fn cell_sources(config: &ServeConfig, sim: &SimConfig) -> Vec<scoopnet_cells::CellSource> {
+/// What a server runs: its cells' sources, from the config (`remote`: the session the cell
+/// agents of `remote_cells` join).
+pub fn cell_sources(
+    config: &ServeConfig,
+    sim: &SimConfig,
+    remote: Option<&Arc<scoopnet_link::remote::RemoteCells>>,
+) -> Vec<scoopnet_cells::CellSource> {
     use scoopnet_cells::CellSource;
     if config.replay.is_empty() {
-        (1..=u64::from(config.cells))
-            .map(|n| CellSource::Simulated {
-                config: Box::new(sim.clone()),
-                seed: config.seed + n,
+        (1..=config.cells)
+            .map(|n| match remote {
+                Some(remote) if config.remote_cells.contains(&n) => {
+                    remote.source(scoopnet_world::CellId(n), sim.clone())
+                }
+                _ => CellSource::Simulated {
+                    config: Box::new(sim.clone()),
+                    seed: config.seed + u64::from(n),
+                },
             })
             .collect()
     } else {
@@ -464,7 +474,19 @@ pub fn start(
         disk,
         goals_dir: Some(config.data_dir.join("cells")),
     };
-    let fleet = Arc::new(Fleet::start(cell_sources(config, &sim), shared, &options));
+    let remote = if config.remote_cells.is_empty() {
+        None
+    } else {
+        let remote = scoopnet_link::remote::RemoteCells::open(&config.link)
+            .context("opening the link for the remote cells (server.link)")?;
+        tracing::info!(cells = ?config.remote_cells, listen = ?config.link.listen, "cells served by agents");
+        Some(remote)
+    };
+    let fleet = Arc::new(Fleet::start(
+        cell_sources(config, &sim, remote.as_ref()),
+        shared,
+        &options,
+    ));
     let foxglove = config
         .foxglove
         .enabled

@@ -21,7 +21,7 @@ use super::planner::{Job, JobResult, run_planner};
 use super::{
     ActionSummary, CommandError, Control, LiveFrame, Planning, PreviewRequest, PreviewResult,
 };
-use crate::link::{CellLink, RecordingState};
+use crate::link::{CellLink, LiveCapture, RecordingState};
 use crate::runs::{FinalMetrics, RunOutcome, RunRecord};
 use crate::session::CellSessionError;
 use crate::status::{CellEventKind, CellStatus, TransitionError};
@@ -277,8 +277,9 @@ impl<'s> Worker<'s> {
 
     fn camera_tick(&mut self) -> Result<(), String> {
         let width = self.ctx.options.depth_preview_width;
-        let (depth, map) = match self.link().live_frame(width) {
-            Ok(ok) => ok,
+        let capture = match self.link().live_frame(width) {
+            Ok(Some(capture)) => capture,
+            Ok(None) => return Ok(()),
             Err(CellSessionError::Disconnected(reason)) => {
                 self.link_lost(&reason);
                 return Ok(());
@@ -288,6 +289,11 @@ impl<'s> Worker<'s> {
         if self.disconnected_from.is_some() {
             self.link_back();
         }
+        let LiveCapture {
+            depth,
+            height_map: map,
+            captured_unix_us,
+        } = capture;
         self.frame_seq += 1;
         let now = self.clock.now();
         if now.duration_since(self.last_error_refresh) >= self.ctx.options.error_refresh
@@ -299,7 +305,7 @@ impl<'s> Worker<'s> {
         }
         let live = LiveFrame {
             seq: self.frame_seq,
-            captured_unix_us: self.clock.unix_us(),
+            captured_unix_us: captured_unix_us.unwrap_or_else(|| self.clock.unix_us()),
             depth,
             height_map: map,
         };

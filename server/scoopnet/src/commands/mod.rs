@@ -1,6 +1,7 @@
 //! One module per subcommand: its clap arguments beside the code that runs it.
 
 pub mod bench;
+pub mod cell;
 pub mod collect;
 pub mod diagnose;
 pub mod experiment;

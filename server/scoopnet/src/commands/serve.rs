@@ -33,6 +33,17 @@ pub struct ServeArgs {
     /// The accounts file (default: users.toml in the data dir).
     #[arg(long, value_name = "FILE")]
     users: Option<PathBuf>,
+    /// These cells are served by cell agents (`scoopnet cell --cell N`) that connect to
+    /// `--link-listen`, instead of simulators in this process.
+    #[arg(long, value_name = "N,N,...", value_delimiter = ',')]
+    remote_cells: Vec<u8>,
+    /// Where the agents connect (default: the config's server.link.listen,
+    /// tcp/127.0.0.1:7447).
+    #[arg(long, value_name = "ENDPOINT")]
+    link_listen: Vec<String>,
+    /// The agents' `user:password` lines (server.link.dictionary_file).
+    #[arg(long, value_name = "FILE")]
+    link_dictionary: Option<PathBuf>,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -55,6 +66,15 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     if !args.replay.is_empty() {
         config.replay = args.replay;
+    }
+    if !args.remote_cells.is_empty() {
+        config.remote_cells = args.remote_cells;
+    }
+    if !args.link_listen.is_empty() {
+        config.link.listen = args.link_listen;
+    }
+    if let Some(file) = args.link_dictionary {
+        config.link.dictionary_file = Some(file);
     }
     config.validate().map_err(anyhow::Error::msg)?;
     if !config
@@ -129,7 +149,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     })
 }
 
-async fn shutdown_signal() {
+pub(crate) async fn shutdown_signal() {
     let ctrl_c = async {
         let _ = tokio::signal::ctrl_c().await;
     };

@@ -2,4 +2,5 @@
 
 mod experiment;
 mod record;
+mod remote;
 mod serve;

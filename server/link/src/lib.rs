@@ -1,0 +1,137 @@
+//! `scoopnet-link`: cells on their own machines, over [Zenoh](https://zenoh.io).
+//!
+//! A cell agent ([`agent::run`], `scoopnet cell`) runs one cell where its camera is: the cell
+//! (a simulator today, a driver later), perception, and the recordings on its own disk, so a
+//! network outage loses nothing. It publishes live height-maps and depth previews, state
+//! estimates, events and its status, and answers the server's requests on a queryable. The
+//! server drives it through [`remote::RemoteLink`], a [`scoopnet_cells::CellLink`] like a cell
+//! in its own process, so the cell runtime, planner, runs and UI do not change.
+//!
+//! ```text
+//!   scoopnet cell (agent)                          scoopnet serve
+//!   Cell ─► LocalLink (perception, MCAP) ──zenoh──► RemoteLink ─► cell runtime ─► web
+//!            ▲   publishes live/ state/ status/ events/, token alive
+//!            └── answers rpc (observe, act, goal, event, reset, stop recording)
+//! ```
+//!
+//! The server listens; agents connect and authenticate with a user name and password checked
+//! against the server's dictionary file (Zenoh's `usrpwd`), so a peer without credentials
+//! cannot publish as a cell or send actions. The key expressions and payloads are in
+//! [`protocol`] and ARCHITECTURE.md.
+
+pub mod agent;
+pub mod protocol;
+pub mod remote;
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+/// Why a link could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("{0}")]
+    Config(String),
+}
+
+impl From<zenoh::Error> for LinkError {
+    fn from(e: zenoh::Error) -> Self {
+        LinkError::Zenoh(e.to_string())
+    }
+}
+
+/// How a process joins the cells' Zenoh network (the `[link]` table of a config file).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ZenohOptions {
+    /// Endpoints to listen on (the server: `tcp/0.0.0.0:7447`); none for an agent.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to (an agent: the server's); retried until they answer.
+    pub connect: Vec<String>,
+    /// This process's user name and password (an agent's, checked by the server).
+    pub user: Option<String>,
+    pub password: Option<String>,
+    /// `user:password` lines of the peers allowed to connect (the server's). With it, a peer
+    /// without matching credentials is refused.
+    pub dictionary_file: Option<PathBuf>,
+    /// A link that stays silent this long is dropped (ms): a cable pulled or a host gone is
+    /// seen within it; a killed process at once (its socket closes).
+    pub lease_ms: u64,
+}
+
+impl Default for ZenohOptions {
+    fn default() -> Self {
+        Self {
+            listen: Vec::new(),
+            connect: Vec::new(),
+            user: None,
+            password: None,
+            dictionary_file: None,
+            lease_ms: 1000,
+        }
+    }
+}
+
+impl ZenohOptions {
+    /// The Zenoh configuration: a peer on exactly these endpoints, no multicast or gossip
+    /// scouting (cells are found by their endpoints, not by broadcast), a short lease.
+    pub fn config(&self) -> Result<zenoh::Config, LinkError> {
+        fn json<T: Serialize + ?Sized>(value: &T) -> String {
+            serde_json::to_string(value).expect("plain values serialise")
+        }
+        let mut config = zenoh::Config::default();
+        let mut set = |key: &str, value: String| {
+            config
+                .insert_json5(key, &value)
+                .map_err(|e| LinkError::Config(format!("zenoh setting {key} = {value}: {e}")))
+        };
+        set("mode", json(&"peer"))?;
+        set("listen/endpoints", json(&self.listen))?;
+        set("connect/endpoints", json(&self.connect))?;
+        set("scouting/multicast/enabled", "false".into())?;
+        set("scouting/gossip/enabled", "false".into())?;
+        if self.lease_ms < 100 {
+            return Err(LinkError::Config(format!(
+                "lease_ms = {}: at least 100 ms",
+                self.lease_ms
+            )));
+        }
+        set("transport/link/tx/lease", self.lease_ms.to_string())?;
+        match (&self.user, &self.password) {
+            (Some(user), Some(password)) => {
+                set("transport/auth/usrpwd/user", json(user))?;
+                set("transport/auth/usrpwd/password", json(password))?;
+            }
+            (None, None) => {}
+            _ => {
+                return Err(LinkError::Config(
+                    "a user needs a password and a password a user".into(),
+                ));
+            }
+        }
+        if let Some(file) = &self.dictionary_file {
+            let text = std::fs::read_to_string(file).map_err(|e| {
+                LinkError::Config(format!("reading the dictionary {}: {e}", file.display()))
+            })?;
+            if !text.lines().any(|l| l.contains(':')) {
+                return Err(LinkError::Config(format!(
+                    "the dictionary {} has no `user:password` line",
+                    file.display()
+                )));
+            }
+            set(
+                "transport/auth/usrpwd/dictionary_file",
+                json(&file.display().to_string()),
+            )?;
+        }
+        Ok(config)
+    }
+
+    /// Opens a Zenoh session with [`ZenohOptions::config`].
+    pub fn open(&self) -> Result<zenoh::Session, LinkError> {
+        use zenoh::Wait as _;
+        Ok(zenoh::open(self.config()?).wait()?)
+    }
+}

@@ -1,0 +1,130 @@
+//! What travels between a cell agent and the server: the key expressions, and the requests and
+//! replies of a cell's `rpc` queryable (JSON). Live height-maps, state estimates and depth
+//! previews are Foxglove protobuf messages (`foxglove.Grid`, `foxglove.RawImage`), as in the
+//! recordings, so any Zenoh or Foxglove tool can read them.
+
+use scoopnet_cells::RecordingState;
+use scoopnet_recording::EventKind;
+use scoopnet_world::{CameraCalibration, CellId, HeightMap, ScoopDump, TrayConfig};
+use serde::{Deserialize, Serialize};
+
+/// The key expressions of cell `N`: `scoopnet/cell/N/...`.
+#[derive(Debug, Clone)]
+pub struct Keys {
+    prefix: String,
+}
+
+impl Keys {
+    pub fn new(cell: CellId) -> Self {
+        Self {
+            prefix: format!("scoopnet/cell/{}", cell.0),
+        }
+    }
+
+    /// Liveliness token: declared while the agent runs.
+    pub fn alive(&self) -> String {
+        format!("{}/alive", self.prefix)
+    }
+
+    /// `foxglove.Grid`: the live height-map (perception of one frame), at the camera's rate.
+    pub fn live_heightmap(&self) -> String {
+        format!("{}/live/heightmap", self.prefix)
+    }
+
+    /// `foxglove.RawImage` (`16UC1`, mm): the live depth image, subsampled.
+    pub fn live_depth(&self) -> String {
+        format!("{}/live/depth", self.prefix)
+    }
+
+    /// `foxglove.Grid`: every fused state estimate.
+    pub fn state(&self) -> String {
+        format!("{}/state", self.prefix)
+    }
+
+    /// JSON [`AgentStatus`]: once a second and on every change.
+    pub fn status(&self) -> String {
+        format!("{}/status", self.prefix)
+    }
+
+    /// JSON `scoopnet.CellEvent`, as recorded.
+    pub fn events(&self) -> String {
+        format!("{}/events", self.prefix)
+    }
+
+    /// Queryable: a JSON [`Request`] in, a JSON [`Reply`] out.
+    pub fn rpc(&self) -> String {
+        format!("{}/rpc", self.prefix)
+    }
+}
+
+/// What the server asks a cell agent.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "op", rename_all = "snake_case")]
+pub enum Request {
+    /// The agent's tray, calibration and status.
+    Info,
+    /// A fused state estimate (recorded).
+    Observe,
+    SetGoal {
+        goal: HeightMap,
+        by: Option<String>,
+    },
+    Event {
+        kind: EventKind,
+        by: Option<String>,
+        message: String,
+    },
+    /// Record and execute action `id` (ids only grow: the agent refuses one it has already
+    /// seen, so an action is never carried out twice).
+    Act {
+        id: u64,
+        action: ScoopDump,
+        model: String,
+        error_before_mm: Option<f64>,
+        predicted_error_mm: Option<f64>,
+        predictions: Vec<(String, HeightMap)>,
+    },
+    /// Reset the tray (a simulator only) and observe it.
+    Reset,
+    StopRecording {
+        reason: String,
+    },
+}
+
+/// How an agent answers.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "reply", rename_all = "snake_case")]
+pub enum Reply {
+    Info(AgentInfo),
+    State {
+        height_map: HeightMap,
+    },
+    Done,
+    /// The request was refused or failed at the cell; the message says why.
+    Failed {
+        message: String,
+    },
+}
+
+/// Who an agent is.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct AgentInfo {
+    pub cell: CellId,
+    /// What the cell runs: `simulator (seed 7)`, a driver's name.
+    pub source: String,
+    pub tray: TrayConfig,
+    pub calibration: CameraCalibration,
+    pub status: AgentStatus,
+}
+
+/// What an agent publishes about itself.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct AgentStatus {
+    pub recording: RecordingState,
+    /// Live frames published since the agent started.
+    pub frames: u64,
+    /// Actions carried out since the agent started.
+    pub actions: u64,
+    /// The id of the last action carried out (see [`Request::Act`]).
+    pub last_action_id: Option<u64>,
+}

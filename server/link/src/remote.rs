@@ -1,0 +1,418 @@
+//! The server's side: [`RemoteCells`], the server's one Zenoh session, and [`RemoteLink`], a
+//! cell agent behind [`CellLink`].
+//!
+//! Faults are states, not hangs: the agent's liveliness token (gone at once when its process
+//! dies, within the lease when its link goes silent) and the age of its last live frame say
+//! whether it is there; every request has a deadline and gives up as soon as the token goes.
+//! An action whose answer never came is reported as failed with what is known and is never
+//! sent again (the agent also refuses an action id it has seen).
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use scoopnet_cells::runtime::{CellSource, DepthPreview};
+use scoopnet_cells::{CellLink, CellSessionError, LiveCapture, RecordingState};
+use scoopnet_recording::EventKind;
+use scoopnet_recording::messages::{decode_depth, decode_grid};
+use scoopnet_world::{CellId, HeightMap, ScoopDump, SimConfig, TrayConfig};
+use zenoh::Wait as _;
+use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::Subscriber;
+use zenoh::query::{ConsolidationMode, QueryTarget};
+use zenoh::sample::{Sample, SampleKind};
+
+use crate::agent::SERVER_ALIVE;
+use crate::protocol::{AgentInfo, AgentStatus, Keys, Reply, Request};
+use crate::{LinkError, ZenohOptions};
+
+/// No live frame for this long: the agent is `disconnected` even if its token stays.
+const FRAME_SILENCE: Duration = Duration::from_secs(1);
+
+/// How long a request other than an action may take.
+const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// How long an action may take (a real arm's scoop & dump takes tens of seconds).
+const ACTION_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// How long [`CellLink::live_frame`] waits for a frame before it says there is none yet.
+const FRAME_WAIT: Duration = Duration::from_millis(20);
+
+/// The server's Zenoh session, shared by its remote cells.
+pub struct RemoteCells {
+    session: zenoh::Session,
+    _alive: LivelinessToken,
+}
+
+impl std::fmt::Debug for RemoteCells {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RemoteCells")
+            .field("zid", &self.session.zid())
+            .finish()
+    }
+}
+
+impl RemoteCells {
+    /// Opens the session (listening where `options` says) and declares the server's token.
+    pub fn open(options: &ZenohOptions) -> Result<Arc<Self>, LinkError> {
+        let session = options.open()?;
+        let alive = session.liveliness().declare_token(SERVER_ALIVE).wait()?;
+        tracing::info!(zenoh = %session.zid(), listen = ?options.listen, "waiting for cell agents");
+        Ok(Arc::new(Self {
+            session,
+            _alive: alive,
+        }))
+    }
+
+    /// Cell `cell` as the runtime's source: an agent expected with this tray.
+    pub fn source(self: &Arc<Self>, cell: CellId, config: SimConfig) -> CellSource {
+        let cells = self.clone();
+        let tray = config.tray.clone();
+        CellSource::Remote {
+            label: format!("cell agent over zenoh ({})", Keys::new(cell).rpc()),
+            config: Box::new(config),
+            open: Arc::new(move || {
+                RemoteLink::open(&cells.session, cell, tray.clone())
+                    .map(|link| Box::new(link) as Box<dyn CellLink>)
+                    .map_err(|e| e.to_string())
+            }),
+        }
+    }
+}
+
+/// A cell agent, as the cell runtime drives it.
+pub struct RemoteLink {
+    session: zenoh::Session,
+    cell: CellId,
+    keys: Keys,
+    tray: TrayConfig,
+    heightmaps: Subscriber<RingChannelHandler<Sample>>,
+    depth: Subscriber<RingChannelHandler<Sample>>,
+    status: Subscriber<RingChannelHandler<Sample>>,
+    alive: Subscriber<FifoChannelHandler<Sample>>,
+    /// The token is there and the agent answered `info` with the expected tray.
+    connected: bool,
+    /// Whether the token is there.
+    token: bool,
+    /// Why the link is not usable, while it is not.
+    down_reason: String,
+    last_frame: Instant,
+    last_depth: Option<DepthPreview>,
+    last_status: AgentStatus,
+    next_action: u64,
+}
+
+impl RemoteLink {
+    /// Subscribes to cell `cell`'s agent. The agent need not be up: the link starts
+    /// disconnected and connects when the agent appears.
+    pub fn open(
+        session: &zenoh::Session,
+        cell: CellId,
+        tray: TrayConfig,
+    ) -> Result<Self, LinkError> {
+        let keys = Keys::new(cell);
+        let ring = |key: String, n: usize| {
+            session
+                .declare_subscriber(key)
+                .with(RingChannel::new(n))
+                .wait()
+        };
+        Ok(Self {
+            heightmaps: ring(keys.live_heightmap(), 2)?,
+            depth: ring(keys.live_depth(), 2)?,
+            status: ring(keys.status(), 4)?,
+            alive: session
+                .liveliness()
+                .declare_subscriber(keys.alive())
+                .history(true)
+                .with(FifoChannel::new(64))
+                .wait()?,
+            session: session.clone(),
+            cell,
+            keys,
+            tray,
+            connected: false,
+            token: false,
+            down_reason: "the cell's agent has not connected yet".into(),
+            last_frame: Instant::now(),
+            last_depth: None,
+            last_status: AgentStatus::default(),
+            next_action: 1,
+        })
+    }
+
+    /// Takes the liveliness changes; a token that came back is checked with `info` before
+    /// the link is used again.
+    fn poll_alive(&mut self) {
+        while let Ok(Some(sample)) = self.alive.try_recv() {
+            self.token = sample.kind() == SampleKind::Put;
+            if !self.token {
+                self.down("the cell's agent went away (its process stopped or its link dropped)");
+            }
+        }
+        if self.token && !self.connected {
+            match self.info() {
+                Ok(info) if info.tray != self.tray => {
+                    self.down(
+                        "the agent's tray differs from this server's configuration for the cell",
+                    );
+                }
+                Ok(info) if info.cell != self.cell => {
+                    self.down(&format!("the agent says it is cell {}", info.cell));
+                }
+                Ok(info) => {
+                    tracing::info!(cell = %self.cell, source = info.source, "cell agent connected");
+                    self.next_action = info.status.last_action_id.map_or(1, |id| id + 1);
+                    self.last_status = info.status;
+                    self.connected = true;
+                    self.last_frame = Instant::now();
+                }
+                Err(e) => self.down(&format!("the agent does not answer: {e}")),
+            }
+        }
+    }
+
+    fn down(&mut self, reason: &str) {
+        if self.connected {
+            tracing::warn!(cell = %self.cell, reason, "cell agent lost");
+        }
+        self.connected = false;
+        reason.clone_into(&mut self.down_reason);
+    }
+
+    fn disconnected(&self) -> CellSessionError {
+        CellSessionError::Disconnected(self.down_reason.clone())
+    }
+
+    fn info(&mut self) -> Result<AgentInfo, String> {
+        match self.ask(&Request::Info, REQUEST_TIMEOUT, false) {
+            Ok(Reply::Info(info)) => Ok(info),
+            Ok(other) => Err(format!("unexpected answer {other:?}")),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Sends `request` and waits for its answer until `timeout`, giving up as soon as the
+    /// agent's token goes (when `watch`).
+    fn ask(&mut self, request: &Request, timeout: Duration, watch: bool) -> Result<Reply, String> {
+        let payload = serde_json::to_vec(request).map_err(|e| e.to_string())?;
+        let replies = self
+            .session
+            .get(self.keys.rpc())
+            .payload(payload)
+            .target(QueryTarget::BestMatching)
+            .consolidation(ConsolidationMode::None)
+            .timeout(timeout)
+            .wait()
+            .map_err(|e| e.to_string())?;
+        let deadline = Instant::now() + timeout + Duration::from_secs(1);
+        loop {
+            match replies.recv_timeout(Duration::from_millis(50)) {
+                Ok(Some(reply)) => {
+                    return match reply.result() {
+                        Ok(sample) => serde_json::from_slice(&sample.payload().to_bytes())
+                            .map_err(|e| format!("a malformed answer: {e}")),
+                        Err(e) => Err(format!(
+                            "the agent failed: {}",
+                            String::from_utf8_lossy(&e.payload().to_bytes())
+                        )),
+                    };
+                }
+                Ok(None) => {
+                    if watch {
+                        self.poll_alive();
+                        if !self.token {
+                            return Err(self.down_reason.clone());
+                        }
+                    }
+                    if Instant::now() >= deadline {
+                        return Err(format!("no answer within {} s", timeout.as_secs()));
+                    }
+                }
+                // The query ended without an answer: nobody serves the cell.
+                Err(_) => {
+                    return Err("no answer: the agent went away, or none serves this cell".into());
+                }
+            }
+        }
+    }
+
+    /// A request on a connected link; a lost link is [`CellSessionError::Disconnected`].
+    fn call(&mut self, request: &Request, timeout: Duration) -> Result<Reply, CellSessionError> {
+        self.poll_alive();
+        if !self.connected {
+            return Err(self.disconnected());
+        }
+        match self.ask(request, timeout, true) {
+            Ok(Reply::Failed { message }) => Err(CellSessionError::Remote(message)),
+            Ok(reply) => Ok(reply),
+            Err(reason) => {
+                self.down(&reason);
+                Err(self.disconnected())
+            }
+        }
+    }
+
+    fn state(reply: Reply) -> Result<HeightMap, CellSessionError> {
+        match reply {
+            Reply::State { height_map } => Ok(height_map),
+            other => Err(CellSessionError::Remote(format!(
+                "expected a state estimate, got {other:?}"
+            ))),
+        }
+    }
+}
+
+/// The capture time an agent attaches to its live messages (µs since the Unix epoch).
+fn captured_us(sample: &Sample) -> Option<u64> {
+    let bytes = sample.attachment()?.to_bytes();
+    Some(u64::from_le_bytes(bytes.as_ref().try_into().ok()?))
+}
+
+impl CellLink for RemoteLink {
+    fn tray_config(&self) -> TrayConfig {
+        self.tray.clone()
+    }
+
+    fn live_frame(
+        &mut self,
+        _preview_width: usize,
+    ) -> Result<Option<LiveCapture>, CellSessionError> {
+        self.poll_alive();
+        if !self.connected {
+            // Frames that arrived while the link was down are old.
+            while let Ok(Some(_)) = self.heightmaps.try_recv() {}
+            return Err(self.disconnected());
+        }
+        while let Ok(Some(sample)) = self.depth.try_recv() {
+            match decode_depth(&sample.payload().to_bytes(), 0) {
+                Ok(frame) => {
+                    self.last_depth = Some(DepthPreview {
+                        width: frame.width_px as usize,
+                        height: frame.height_px as usize,
+                        mm: frame.depth_mm,
+                    });
+                }
+                Err(e) => tracing::warn!(cell = %self.cell, "a bad live depth image: {e}"),
+            }
+        }
+        let sample = match self.heightmaps.recv_timeout(FRAME_WAIT) {
+            Ok(Some(sample)) => sample,
+            Ok(None) | Err(_) => {
+                if self.last_frame.elapsed() >= FRAME_SILENCE {
+                    self.down(&format!(
+                        "no live frame for {:.1} s",
+                        self.last_frame.elapsed().as_secs_f64()
+                    ));
+                    return Err(self.disconnected());
+                }
+                return Ok(None);
+            }
+        };
+        let height_map = match decode_grid(&sample.payload().to_bytes()) {
+            Ok(map) => map,
+            Err(e) => {
+                tracing::warn!(cell = %self.cell, "a bad live height-map: {e}");
+                return Ok(None);
+            }
+        };
+        self.last_frame = Instant::now();
+        let depth = self.last_depth.clone().unwrap_or(DepthPreview {
+            width: 0,
+            height: 0,
+            mm: Vec::new(),
+        });
+        Ok(Some(LiveCapture {
+            depth,
+            height_map,
+            captured_unix_us: captured_us(&sample),
+        }))
+    }
+
+    fn observe(&mut self) -> Result<HeightMap, CellSessionError> {
+        let reply = self.call(&Request::Observe, REQUEST_TIMEOUT)?;
+        Self::state(reply)
+    }
+
+    fn set_goal(&mut self, goal: &HeightMap, by: Option<String>) -> Result<(), CellSessionError> {
+        let request = Request::SetGoal {
+            goal: goal.clone(),
+            by,
+        };
+        self.call(&request, REQUEST_TIMEOUT).map(|_| ())
+    }
+
+    fn event(
+        &mut self,
+        kind: EventKind,
+        by: Option<String>,
+        message: String,
+    ) -> Result<(), CellSessionError> {
+        let request = Request::Event { kind, by, message };
+        self.call(&request, REQUEST_TIMEOUT).map(|_| ())
+    }
+
+    fn act(
+        &mut self,
+        action: &ScoopDump,
+        model: &str,
+        error_before_mm: Option<f64>,
+        predicted_error_mm: Option<f64>,
+        predictions: &[(&str, &HeightMap)],
+    ) -> Result<HeightMap, CellSessionError> {
+        let id = self.next_action;
+        // Never sent twice: the id is used up whatever the answer.
+        self.next_action += 1;
+        let request = Request::Act {
+            id,
+            action: *action,
+            model: model.to_owned(),
+            error_before_mm,
+            predicted_error_mm,
+            predictions: predictions
+                .iter()
+                .map(|(name, map)| ((*name).to_owned(), (*map).clone()))
+                .collect(),
+        };
+        match self.call(&request, ACTION_TIMEOUT) {
+            Ok(reply) => Self::state(reply),
+            Err(CellSessionError::Disconnected(reason)) => {
+                let message = format!(
+                    "action {id} ({model}) was sent and the link dropped before its answer \
+                     ({reason}): the cell may or may not have carried it out, and it is not \
+                     sent again"
+                );
+                self.down_reason.clone_from(&message);
+                Err(CellSessionError::Disconnected(message))
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    fn maintain_recording(&mut self, _goal: Option<&HeightMap>) -> RecordingState {
+        while let Ok(Some(sample)) = self.status.try_recv() {
+            match serde_json::from_slice::<AgentStatus>(&sample.payload().to_bytes()) {
+                Ok(status) => self.last_status = status,
+                Err(e) => tracing::warn!(cell = %self.cell, "a bad agent status: {e}"),
+            }
+        }
+        self.last_status.recording.clone()
+    }
+
+    fn stop_recording(&mut self, reason: String) {
+        if let Err(e) = self.call(&Request::StopRecording { reason }, REQUEST_TIMEOUT) {
+            tracing::warn!(cell = %self.cell, "asking the agent to stop recording: {e}");
+        }
+    }
+
+    fn finish(&mut self, failure: Option<&str>) {
+        if let Some(message) = failure {
+            let request = Request::Event {
+                kind: EventKind::Error,
+                by: None,
+                message: format!("the server's runtime for this cell failed: {message}"),
+            };
+            let _ = self.call(&request, Duration::from_secs(2));
+        }
+    }
+}
