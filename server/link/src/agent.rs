@@ -339,3 +339,90 @@ fn unix_ns() -> u64 {
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64)
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+
+    use scoopnet_cells::{RecordedCell, RecordingsDisk, SessionOptions};
+    use scoopnet_recording::RecorderOptions;
+    use scoopnet_recording::retention::RetentionPolicy;
+    use scoopnet_world::clock::SystemClock;
+    use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
+
+    use super::*;
+
+    #[test]
+    fn an_action_id_is_carried_out_once_and_only_while_recording() {
+        let dir = std::env::temp_dir().join(format!("scoopnet-agent-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let config = SimConfig::default();
+        let bounds = ActionBounds::for_config(&config);
+        let recorded = RecordedCell::without_recording(
+            Box::new(Simulator::new(config, 1)) as Box<dyn scoopnet_cells::Cell>,
+            SessionOptions::default(),
+        );
+        let disk = RecordingsDisk::new(dir.clone(), RetentionPolicy::default());
+        let mut link = LocalLink::new(
+            recorded,
+            CellId(1),
+            disk,
+            RecorderOptions::default(),
+            0,
+            Arc::new(SystemClock),
+        );
+        // A session of its own, on no endpoint: nothing leaves this process.
+        let session = ZenohOptions::default().open().unwrap();
+        let state = session.declare_publisher("test/state").wait().unwrap();
+        let events = session.declare_publisher("test/events").wait().unwrap();
+        let mut agent = Agent {
+            cell: CellId(1),
+            source: "test".into(),
+            goal: None,
+            status: AgentStatus::default(),
+            server_seen: true,
+        };
+        let mut rng = SimRng::seed_from_u64(3);
+        let act = |id: u64, rng: &mut SimRng| Request::Act {
+            id,
+            action: bounds.sample(rng),
+            model: "heuristic".into(),
+            error_before_mm: None,
+            predicted_error_mm: None,
+            predictions: Vec::new(),
+        };
+        let refused = |reply: Reply| match reply {
+            Reply::Failed { message } => message,
+            other => panic!("expected a refusal, got {other:?}"),
+        };
+        // Not recording yet: refused, and the id is not used up.
+        agent.status.recording.stopped = Some("the disk is full".into());
+        let message = refused(agent.handle(&mut link, act(1, &mut rng), &state, &events));
+        assert!(message.contains("not recording"), "{message}");
+        agent.status.recording = link.maintain_recording(None);
+        assert!(agent.status.recording.file.is_some());
+        assert!(matches!(
+            agent.handle(&mut link, act(1, &mut rng), &state, &events),
+            Reply::State { .. }
+        ));
+        for id in [1, 0] {
+            let message = refused(agent.handle(&mut link, act(id, &mut rng), &state, &events));
+            assert!(message.contains("refused"), "{message}");
+        }
+        assert!(matches!(
+            agent.handle(&mut link, act(5, &mut rng), &state, &events),
+            Reply::State { .. }
+        ));
+        assert_eq!(
+            (agent.status.actions, agent.status.last_action_id),
+            (2, Some(5))
+        );
+        link.finish(None);
+        let recording = agent.status.recording.file.clone().unwrap();
+        let summary = scoopnet_recording::inspect(&recording).unwrap();
+        assert!(summary.complete);
+        assert_eq!(summary.episodes.iter().map(|e| e.actions).sum::<u32>(), 2);
+        drop(session);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -135,3 +135,57 @@ impl ZenohOptions {
         Ok(zenoh::open(self.config()?).wait()?)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bad_link_settings_are_refused_naming_the_problem() {
+        let short = ZenohOptions {
+            lease_ms: 10,
+            ..Default::default()
+        };
+        assert!(short.config().unwrap_err().to_string().contains("lease_ms"));
+        let half = ZenohOptions {
+            user: Some("cell1".into()),
+            ..Default::default()
+        };
+        assert!(half.config().unwrap_err().to_string().contains("password"));
+        let dir = std::env::temp_dir().join(format!("scoopnet-link-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let empty = dir.join("empty.txt");
+        std::fs::write(&empty, "\n").unwrap();
+        let no_lines = ZenohOptions {
+            dictionary_file: Some(empty),
+            ..Default::default()
+        };
+        assert!(
+            no_lines
+                .config()
+                .unwrap_err()
+                .to_string()
+                .contains("no `user:password` line")
+        );
+        let missing = ZenohOptions {
+            dictionary_file: Some(dir.join("absent.txt")),
+            ..Default::default()
+        };
+        assert!(
+            missing
+                .config()
+                .unwrap_err()
+                .to_string()
+                .contains("absent.txt")
+        );
+        let good = dir.join("agents.txt");
+        std::fs::write(&good, "cell1:secret\n").unwrap();
+        let server = ZenohOptions {
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            dictionary_file: Some(good),
+            ..Default::default()
+        };
+        assert!(server.config().is_ok());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -118,8 +118,9 @@ impl RemoteLink {
                 .wait()
         };
         Ok(Self {
-            heightmaps: ring(keys.live_heightmap(), 2)?,
-            depth: ring(keys.live_depth(), 2)?,
+            // Only the newest live frame is worth anything: one slot, the older dropped.
+            heightmaps: ring(keys.live_heightmap(), 1)?,
+            depth: ring(keys.live_depth(), 1)?,
             status: ring(keys.status(), 4)?,
             alive: session
                 .liveliness()

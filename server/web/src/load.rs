@@ -33,6 +33,9 @@ pub struct LoadSpec {
     pub fps: f64,
     /// Also run the hostile mix during the measured window (see [`Hostile`]).
     pub hostile: bool,
+    /// The cells are agents: one `scoopnet cell` process per cell, joined to the server over
+    /// Zenoh on loopback, instead of simulators in the server's process.
+    pub remote: bool,
 }
 
 /// The hostile mix `--hostile` adds beside the normal viewers: sockets that subscribe to
@@ -79,6 +82,7 @@ impl Default for LoadSpec {
             warmup_seconds: 5.0,
             fps: 30.0,
             hostile: false,
+            remote: false,
         }
     }
 }
@@ -119,6 +123,9 @@ pub struct LoadReport {
     pub cells: Vec<CellLoad>,
     /// Server CPU over the measured window, in cores (this machine has `cores`).
     pub server_cpu_cores: f64,
+    /// With remote cells: each agent's CPU over the window, in cores (each runs its cell's
+    /// simulator, camera, perception and recorder).
+    pub agent_cpu_cores: Option<Vec<f64>>,
     /// The benchmark's own CPU (the viewers), in cores: it shares the machine.
     pub client_cpu_cores: f64,
     pub cores: usize,
@@ -383,19 +390,76 @@ fn prepare(dir: &Path, spec: &LoadSpec) -> anyhow::Result<(PathBuf, String)> {
     users.add("bench", crate::users::Role::Viewer, &password, true)?;
     users.save(&users_file)?;
     let config = dir.join("serve.toml");
-    let text = format!(
+    let mut text = format!(
         "[server]\naddr = \"127.0.0.1:0\"\nusers_file = {:?}\ndata_dir = {:?}\ncells = {}\nfps = {}\n",
         users_file.display().to_string(),
         dir.join("data").display().to_string(),
         spec.cells,
         spec.fps
     );
+    if spec.remote {
+        let mut dictionary = String::new();
+        for cell in 1..=spec.cells {
+            let secret = crate::users::random_password()?;
+            dictionary.push_str(&format!("cell{cell}:{secret}\n"));
+            std::fs::write(dir.join(format!("cell{cell}.password")), secret)?;
+        }
+        let dictionary_file = dir.join("agents.txt");
+        std::fs::write(&dictionary_file, dictionary)?;
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
+        let cells: Vec<String> = (1..=spec.cells).map(|c| c.to_string()).collect();
+        text.push_str(&format!(
+            "remote_cells = [{}]\n\n[server.link]\nlisten = [\"tcp/127.0.0.1:{port}\"]\ndictionary_file = {:?}\n",
+            cells.join(", "),
+            dictionary_file.display().to_string()
+        ));
+    }
     std::fs::write(&config, text)?;
     Ok((config, password))
 }
 
-/// Runs the benchmark (inside a tokio runtime).
-/// Runs the benchmark; `progress(seconds_done, seconds_total)` is called once a second.
+/// One `scoopnet cell` per cell, connecting where `config`'s `[server.link]` listens.
+fn start_agents(
+    spec: &LoadSpec,
+    dir: &Path,
+    config: &Path,
+) -> anyhow::Result<Vec<tokio::process::Child>> {
+    let text = std::fs::read_to_string(config)?;
+    let endpoint = text
+        .split("listen = [\"")
+        .nth(1)
+        .and_then(|rest| rest.split('"').next())
+        .context("the link's endpoint in the benchmark's config")?
+        .to_owned();
+    let exe = std::env::current_exe().context("finding this executable")?;
+    (1..=spec.cells)
+        .map(|cell| {
+            tokio::process::Command::new(&exe)
+                .args([
+                    "cell",
+                    "--cell",
+                    &cell.to_string(),
+                    "--seed",
+                    &cell.to_string(),
+                ])
+                .args(["--connect", &endpoint, "--fps", &spec.fps.to_string()])
+                .arg("--password-file")
+                .arg(dir.join(format!("cell{cell}.password")))
+                .arg("--recordings")
+                .arg(dir.join("data/recordings"))
+                .env("RUST_LOG", "warn")
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .kill_on_drop(true)
+                .spawn()
+                .with_context(|| format!("starting the agent of cell {cell}"))
+        })
+        .collect()
+}
+
+/// Runs the benchmark (inside a tokio runtime); `progress(seconds_done, seconds_total)` is called once a second.
 pub async fn run(
     spec: &LoadSpec,
     dir: &Path,
@@ -439,6 +503,15 @@ pub async fn run(
     .context("the server did not start listening within 120 s")??;
     // Keep draining its log so it never blocks on a full pipe.
     let drain = tokio::spawn(async move { while let Ok(Some(_)) = lines.next_line().await {} });
+    let agents = if spec.remote {
+        start_agents(spec, dir, &config)?
+    } else {
+        Vec::new()
+    };
+    let agent_pids: Vec<String> = agents
+        .iter()
+        .filter_map(|a| a.id().map(|id| id.to_string()))
+        .collect();
 
     let served_from = Instant::now();
     let cookie = crate::client::login(addr, "bench", &password).await?;
@@ -473,6 +546,11 @@ pub async fn run(
 
     tokio::time::sleep_until(start.into()).await;
     let (cpu0, own0) = (cpu_seconds(&pid)?, cpu_seconds("self")?);
+    let agents0: Vec<f64> = agent_pids
+        .iter()
+        .map(|p| cpu_seconds(p))
+        .collect::<anyhow::Result<_>>()
+        .context("an agent stopped during the warm-up")?;
     let rss_start = rss_mb(&pid)?;
     let mut rss_peak = rss_start;
     let total_s = spec.seconds.ceil() as u64;
@@ -489,6 +567,17 @@ pub async fn run(
     let window = spec.seconds;
     let server_cpu_cores = (cpu_seconds(&pid)? - cpu0) / window;
     let client_cpu_cores = (cpu_seconds("self")? - own0) / window;
+    let agent_cpu_cores = if spec.remote {
+        let mut cores = Vec::new();
+        for (p, before) in agent_pids.iter().zip(&agents0) {
+            cores.push(
+                (cpu_seconds(p).context("an agent stopped during the window")? - before) / window,
+            );
+        }
+        Some(cores)
+    } else {
+        None
+    };
     let rss_end = rss_mb(&pid)?;
 
     let mut seen = Vec::new();
@@ -519,6 +608,14 @@ pub async fn run(
             .await
             .is_ok_and(|status| status.is_ok_and(|s| s.success()));
     drain.abort();
+    for pid in &agent_pids {
+        let _ = std::process::Command::new("kill")
+            .args(["-TERM", pid])
+            .status();
+    }
+    for mut agent in agents {
+        let _ = tokio::time::timeout(Duration::from_secs(10), agent.wait()).await;
+    }
     let recorded_mb_per_s = folder_bytes(&dir.join("data/recordings")) as f64
         / 1e6
         / served_from.elapsed().as_secs_f64();
@@ -566,6 +663,7 @@ pub async fn run(
         },
         cells,
         server_cpu_cores,
+        agent_cpu_cores,
         client_cpu_cores,
         cores: scoopnet_planner::cores(),
         server_rss_start_mb: rss_start,

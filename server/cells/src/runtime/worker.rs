@@ -262,27 +262,34 @@ impl<'s> Worker<'s> {
         }
         self.publish_progress();
         self.poll_planner(None)?;
-        self.camera_tick().map_err(Exit::Failed)?;
+        let paced_by_cell = self.camera_tick().map_err(Exit::Failed)?;
         self.maintain_recording();
         self.drive_run().map_err(Exit::Failed)?;
-        // Skip frames that were missed rather than bursting to catch up.
         let period = Duration::from_secs_f64(1.0 / self.ctx.options.fps.clamp(0.1, 240.0));
-        self.next_frame += period;
         let now = self.clock.now();
+        if paced_by_cell {
+            // A cell with its own camera clock (an agent): look again a little before its next
+            // frame is due, and take it the moment it arrives, not up to a period later.
+            self.next_frame = now + period.mul_f64(0.8);
+            return Ok(());
+        }
+        // Skip frames that were missed rather than bursting to catch up.
+        self.next_frame += period;
         if self.next_frame < now {
             self.next_frame = now + period;
         }
         Ok(())
     }
 
-    fn camera_tick(&mut self) -> Result<(), String> {
+    /// One live frame, published. `Ok(true)`: it came from a cell with its own camera clock.
+    fn camera_tick(&mut self) -> Result<bool, String> {
         let width = self.ctx.options.depth_preview_width;
         let capture = match self.link().live_frame(width) {
             Ok(Some(capture)) => capture,
-            Ok(None) => return Ok(()),
+            Ok(None) => return Ok(false),
             Err(CellSessionError::Disconnected(reason)) => {
                 self.link_lost(&reason);
-                return Ok(());
+                return Ok(false);
             }
             Err(e) => return Err(e.to_string()),
         };
@@ -309,8 +316,9 @@ impl<'s> Worker<'s> {
             depth,
             height_map: map,
         };
+        let paced_by_cell = captured_unix_us.is_some();
         self.ctx.live.send_replace(Some(Arc::new(live)));
-        Ok(())
+        Ok(paced_by_cell)
     }
 
     /// A fused state estimate (recorded), kept as the cell's latest state.

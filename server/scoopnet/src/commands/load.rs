@@ -26,6 +26,10 @@ pub struct LoadArgs {
     /// every cell 2,000 times in one subscription, 30 wrong logins a second.
     #[arg(long)]
     hostile: bool,
+    /// Run the cells as agents (`scoopnet cell` processes joined over Zenoh on loopback) and
+    /// report each agent's CPU beside the server's.
+    #[arg(long)]
+    remote: bool,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
@@ -37,6 +41,7 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
         viewers: args.viewers,
         seconds: args.seconds,
         hostile: args.hostile,
+        remote: args.remote,
         ..Default::default()
     };
     let (dir, temporary) = match args.dir {

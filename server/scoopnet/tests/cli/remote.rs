@@ -35,6 +35,52 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// Starts `scoopnet serve` with every cell remote; returns it, its address and its log (drained
+/// on a thread of its own, so that it never blocks on a pipe).
+fn serve(dir: &Path, port: u16) -> (Child, SocketAddr, Arc<Mutex<Vec<String>>>) {
+    let cells: Vec<String> = (1..=CELLS).map(|c| c.to_string()).collect();
+    let mut server = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
+        .current_dir(dir)
+        .args(["serve", "--addr", "127.0.0.1:0", "--data-dir", "data"])
+        .arg("--weights")
+        .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../assets/models"))
+        .arg("--remote-cells")
+        .arg(cells.join(","))
+        .arg("--link-listen")
+        .arg(format!("tcp/127.0.0.1:{port}"))
+        .arg("--link-dictionary")
+        .arg("agents.txt")
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("starts scoopnet serve");
+    let log: Arc<Mutex<Vec<String>>> = Arc::default();
+    let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+    {
+        let log = log.clone();
+        let stderr = server.stderr.take().unwrap();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
+                if let Some(rest) = line.split("listening on http://").nth(1) {
+                    let addr: String = rest
+                        .chars()
+                        .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':')
+                        .collect();
+                    let _ = addr_tx.send(addr);
+                }
+                log.lock().unwrap().push(line);
+            }
+        });
+    }
+    let addr = addr_rx
+        .recv_timeout(Duration::from_secs(60))
+        .expect("the server listens")
+        .parse()
+        .unwrap();
+    (server, addr, log)
+}
+
 fn agent(dir: &Path, cell: u8, port: u16, password_file: &Path) -> Child {
     let log = std::fs::File::create(dir.join(format!("agent{cell}.log"))).unwrap();
     Command::new(env!("CARGO_BIN_EXE_scoopnet"))
@@ -167,48 +213,8 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
     let wrong = dir.join("wrong.password");
     std::fs::write(&wrong, "not-the-password").unwrap();
 
-    let cells: Vec<String> = (1..=CELLS).map(|c| c.to_string()).collect();
-    let mut server = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
-        .current_dir(&dir)
-        .args(["serve", "--addr", "127.0.0.1:0", "--data-dir", "data"])
-        .arg("--weights")
-        .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../assets/models"))
-        .arg("--remote-cells")
-        .arg(cells.join(","))
-        .arg("--link-listen")
-        .arg(format!("tcp/127.0.0.1:{port}"))
-        .arg("--link-dictionary")
-        .arg("agents.txt")
-        .env("RUST_LOG", "info")
-        .env("NO_COLOR", "1")
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("starts scoopnet serve");
-    // The server's log is drained on a thread of its own, so that it never blocks on a pipe.
-    let log: Arc<Mutex<Vec<String>>> = Arc::default();
-    let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-    {
-        let log = log.clone();
-        let stderr = server.stderr.take().unwrap();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(Result::ok) {
-                if let Some(rest) = line.split("listening on http://").nth(1) {
-                    let addr: String = rest
-                        .chars()
-                        .take_while(|c| c.is_ascii_digit() || *c == '.' || *c == ':')
-                        .collect();
-                    let _ = addr_tx.send(addr);
-                }
-                log.lock().unwrap().push(line);
-            }
-        });
-    }
+    let (server, addr, log) = serve(&dir, port);
     let mut processes = Processes(vec![server]);
-    let addr: SocketAddr = addr_rx
-        .recv_timeout(Duration::from_secs(60))
-        .expect("the server listens")
-        .parse()
-        .unwrap();
     let password = log
         .lock()
         .unwrap()
@@ -343,6 +349,32 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
         |r| r["state"] == "finished",
     );
     assert_eq!(finished["done"], 40, "{finished}");
+
+    // A restarted server finds the running agents again.
+    let old = &mut processes.0[0];
+    let _ = std::process::Command::new("kill")
+        .args(["-TERM", &old.id().to_string()])
+        .status();
+    assert!(old.wait().unwrap().success(), "the server stops cleanly");
+    let (server, addr, _) = serve(&dir, port);
+    processes.0[0] = server;
+    let cookie = api
+        .runtime
+        .block_on(scoopnet_web::client::login(addr, "operator", &password))
+        .unwrap();
+    let api = Api {
+        addr,
+        cookie,
+        ..api
+    };
+    for cell in 1..=CELLS {
+        api.wait(
+            &format!("/api/cells/{cell}"),
+            Duration::from_secs(10),
+            "found again after a server restart",
+            |c| state(c) == "idle",
+        );
+    }
 
     // The killed agent's recording reads cleanly up to the kill, with the run's actions.
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir.join("agent3"))
