@@ -240,13 +240,13 @@ impl Agent {
             let _ = state_pub.put(encode_grid(self.cell, map, unix_ns())).wait();
         };
         match request {
-            Request::Info => Reply::Info(AgentInfo {
+            Request::Info => Reply::Info(Box::new(AgentInfo {
                 cell: self.cell,
                 source: self.source.clone(),
                 tray: link.tray_config(),
                 calibration: link.calibration(),
                 status: self.status.clone(),
-            }),
+            })),
             Request::Observe => match link.observe() {
                 Ok(height_map) => {
                     publish_state(&height_map);

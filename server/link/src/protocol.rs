@@ -95,7 +95,7 @@ pub enum Request {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(tag = "reply", rename_all = "snake_case")]
 pub enum Reply {
-    Info(AgentInfo),
+    Info(Box<AgentInfo>),
     State {
         height_map: HeightMap,
     },

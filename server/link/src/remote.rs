@@ -187,7 +187,7 @@ impl RemoteLink {
 
     fn info(&mut self) -> Result<AgentInfo, String> {
         match self.ask(&Request::Info, REQUEST_TIMEOUT, false) {
-            Ok(Reply::Info(info)) => Ok(info),
+            Ok(Reply::Info(info)) => Ok(*info),
             Ok(other) => Err(format!("unexpected answer {other:?}")),
             Err(e) => Err(e),
         }
