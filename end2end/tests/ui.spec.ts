@@ -24,6 +24,13 @@ async function loginThroughTheForm(page: Page, account: { username: string; pass
   await page.getByRole('button', { name: 'Log in' }).click();
 }
 
+/** Opens a page and waits until it has hydrated (its websocket is connected), so that what the
+ * test types is not reset by hydration. */
+async function openHydrated(page: Page, path: string) {
+  await page.goto(`${server.url}${path}`);
+  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected', { timeout: 15_000 });
+}
+
 /** Sets a cell's goal through the API with the page's session. */
 async function setPile(page: Page, cell: number) {
   const response = await page.request.put(`${server.url}/api/cells/${cell}/goal`, {
@@ -144,7 +151,7 @@ test('each page names itself in the tab; an unknown cell says so', async ({ page
   await server.login(page);
   await page.goto(`${server.url}/cells/2`);
   await expect(page).toHaveTitle('Cell 2 · scoopnet');
-  await page.goto(`${server.url}/goals`);
+  await openHydrated(page, '/goals');
   await expect(page).toHaveTitle('Goals · scoopnet');
   await page.goto(`${server.url}/cells/99`);
   await expect(page.locator('#no-such-cell')).toContainText('There is no cell "99": this server has cells 1 to 7');
@@ -154,7 +161,7 @@ test('each page names itself in the tab; an unknown cell says so', async ({ page
 
 test('drawing a goal with each tool changes its volume; it saves and assigns', async ({ page }) => {
   await server.login(page);
-  await page.goto(`${server.url}/goals`);
+  await openHydrated(page, '/goals');
   const canvas = page.locator('#designer-canvas');
   const volume = page.locator('#goal-volume-text');
   await expect(volume).toContainText('goal 0 cm³');
@@ -251,7 +258,7 @@ test('drawing a goal with each tool changes its volume; it saves and assigns', a
 test('a preview shows every model’s prediction; executing shows predicted against actual', async ({ page }) => {
   await server.login(page);
   await setPile(page, 1);
-  await page.goto(`${server.url}/cells/1`);
+  await openHydrated(page, '/cells/1');
   await expect(page.locator('canvas.depth')).toBeVisible();
   await page.locator('#preview-candidates').fill('16');
   await page.locator('#run-preview').click();
@@ -284,12 +291,14 @@ test('a preview shows every model’s prediction; executing shows predicted agai
 test('a long preview shows its progress and can be cancelled, and the server stops its search', async ({ page }) => {
   await server.login(page);
   await setPile(page, 6);
-  await page.goto(`${server.url}/cells/6`);
+  await openHydrated(page, '/cells/6');
   await expect(page.locator('canvas.depth')).toBeVisible();
   // 4,096 candidates × 16 iterations of the scoop & dump-net: tens of seconds on two cores.
   await page.locator('#preview-model').selectOption('scoop-dump');
   await page.locator('#preview-candidates').fill('4096');
   await page.locator('#preview-iterations').fill('16');
+  await expect(page.locator('#preview-model')).toHaveValue('scoop-dump');
+  await expect(page.locator('#preview-candidates')).toHaveValue('4096');
   await page.locator('#run-preview').click();
   const progress = page.locator('#preview-progress');
   await expect(progress).toContainText(/\d+\.\d s: [1-9]\d* of 65536 candidates scored with scoop-dump/, { timeout: 20_000 });
@@ -359,9 +368,9 @@ test('a viewer sees the pages but no control that would be refused', async ({ pa
   await expect(page.getByRole('button', { name: 'Approve' })).toHaveCount(0);
   await expect(page.locator('#propose-run')).toHaveCount(0);
   await shot(page, 'viewer-runs');
-  await page.goto(`${server.url}/goals`);
+  await openHydrated(page, '/goals');
   await expect(page.locator('#goal-save')).toHaveCount(0);
-  await page.goto(`${server.url}/cells/1`);
+  await openHydrated(page, '/cells/1');
   await expect(page.locator('#run-preview')).toBeVisible();
   await expect(page.locator('#execute')).toHaveCount(0);
   // And the server refuses what the page does not offer.
