@@ -83,9 +83,6 @@ pub trait CellLink: Send {
     /// stands.
     fn maintain_recording(&mut self, goal: Option<&HeightMap>) -> RecordingState;
 
-    /// Stops recording (and so acting) for `reason`; the cell tries again later.
-    fn stop_recording(&mut self, reason: String);
-
     /// The cell is going away (`failure`: why): the failure goes into the recording, and a
     /// local recording is finished.
     fn finish(&mut self, failure: Option<&str>);
@@ -163,6 +160,24 @@ impl LocalLink {
     /// The cell's camera calibration.
     pub fn calibration(&self) -> scoopnet_world::CameraCalibration {
         self.recorded.cell().calibration()
+    }
+
+    /// Stops recording (and so acting) for `reason`; it tries again after a while.
+    pub fn stop_recording(&mut self, reason: String) {
+        if let Some(finished) = self.recorded.stop_recording() {
+            if let Some(path) = &self.state.file {
+                self.disk.closed(path);
+            }
+            if let Err(e) = finished {
+                tracing::error!(cell = %self.cell, "finishing the recording: {e} (the file is readable up to its last closed chunk)");
+            }
+        }
+        tracing::error!(cell = %self.cell, "recording stopped: {reason}");
+        self.state = RecordingState {
+            file: None,
+            stopped: Some(reason),
+        };
+        self.next_try = self.clock.now() + RECORDING_RETRY;
     }
 
     /// Starts a new recording (finishing the open one, if any).
@@ -345,23 +360,6 @@ impl CellLink for LocalLink {
             }
         }
         self.state.clone()
-    }
-
-    fn stop_recording(&mut self, reason: String) {
-        if let Some(finished) = self.recorded.stop_recording() {
-            if let Some(path) = &self.state.file {
-                self.disk.closed(path);
-            }
-            if let Err(e) = finished {
-                tracing::error!(cell = %self.cell, "finishing the recording: {e} (the file is readable up to its last closed chunk)");
-            }
-        }
-        tracing::error!(cell = %self.cell, "recording stopped: {reason}");
-        self.state = RecordingState {
-            file: None,
-            stopped: Some(reason),
-        };
-        self.next_try = self.clock.now() + RECORDING_RETRY;
     }
 
     fn finish(&mut self, failure: Option<&str>) {

@@ -400,12 +400,6 @@ impl CellLink for RemoteLink {
         self.last_status.recording.clone()
     }
 
-    fn stop_recording(&mut self, reason: String) {
-        if let Err(e) = self.call(&Request::StopRecording { reason }, REQUEST_TIMEOUT) {
-            tracing::warn!(cell = %self.cell, "asking the agent to stop recording: {e}");
-        }
-    }
-
     fn finish(&mut self, failure: Option<&str>) {
         if let Some(message) = failure {
             let request = Request::Event {
