@@ -17,6 +17,16 @@ use serde::Serialize;
 /// that cells do not flap between recording and not at the edge).
 const RESUME_SHARE: f64 = 0.9;
 
+/// Whether `name` is a plain recording file name: `*.mcap`, only ASCII letters, digits, `-`,
+/// `_` and `.`, not starting with `.` (so never a path, `..` or a hidden file).
+pub fn is_recording_name(name: &str) -> bool {
+    name.ends_with(".mcap")
+        && !name.starts_with('.')
+        && name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
 /// What the recordings use, as of the last sweep.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct DiskUsage {
@@ -116,6 +126,12 @@ impl RecordingsDisk {
 
     pub fn dir(&self) -> &Path {
         &self.dir
+    }
+
+    /// The file of recording `name` in this folder, if `name` is a plain `*.mcap` file name
+    /// (no separators, no `..`, not hidden). Whether the file exists is not checked.
+    pub fn file_of(&self, name: &str) -> Option<PathBuf> {
+        is_recording_name(name).then(|| self.dir.join(name))
     }
 
     pub fn policy(&self) -> &RetentionPolicy {

@@ -152,6 +152,11 @@ impl LocalLink {
         self
     }
 
+    /// The disk this cell records on.
+    pub fn disk(&self) -> &Arc<RecordingsDisk> {
+        &self.disk
+    }
+
     /// The cell itself (an agent resets its simulator through it).
     pub fn cell_mut(&mut self) -> &mut Box<dyn Cell> {
         self.recorded.cell_mut()

@@ -18,6 +18,7 @@ use zenoh::handlers::FifoChannel;
 use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
+use crate::files::FileServer;
 use crate::protocol::{AgentInfo, AgentStatus, Keys, Reply, Request};
 use crate::{LinkError, ZenohOptions};
 
@@ -87,6 +88,8 @@ pub fn run(
         .declare_queryable(keys.rpc())
         .with(FifoChannel::new(options.request_queue.max(1)))
         .wait()?;
+    // Finished recordings, for the server to copy: on a thread of their own.
+    let _files = FileServer::start(&session, &keys, link.disk().clone())?;
     let server = session
         .liveliness()
         .declare_subscriber(SERVER_ALIVE)

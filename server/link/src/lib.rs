@@ -14,12 +14,17 @@
 //!            └── answers rpc (observe, act, goal, event, reset, stop recording)
 //! ```
 //!
+//! Recordings are written on the agent's disk, and the server copies each finished one into
+//! its own recordings folder ([`files`]), where they are listed, downloaded and replayed like
+//! its own cells' recordings.
+//!
 //! The server listens; agents connect and authenticate with a user name and password checked
 //! against the server's dictionary file (Zenoh's `usrpwd`), so a peer without credentials
 //! cannot publish as a cell or send actions. The key expressions and payloads are in
 //! [`protocol`] and ARCHITECTURE.md.
 
 pub mod agent;
+pub mod files;
 pub mod protocol;
 pub mod remote;
 

@@ -55,6 +55,43 @@ impl Keys {
     pub fn rpc(&self) -> String {
         format!("{}/rpc", self.prefix)
     }
+
+    /// Queryable: a JSON [`FileRequest`] in; a JSON [`AgentFiles`] or a file's raw bytes out.
+    /// Served on a thread of its own, so that copying files never delays a frame or an action.
+    pub fn files(&self) -> String {
+        format!("{}/files", self.prefix)
+    }
+}
+
+/// What the server asks for on an agent's `files` queryable.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(tag = "op", rename_all = "snake_case")]
+pub enum FileRequest {
+    /// The agent's recordings: answered with a JSON [`AgentFiles`].
+    List,
+    /// `len` bytes (at most [`MAX_FILE_CHUNK`]) of finished recording `name` from `offset`:
+    /// answered with the raw bytes.
+    Read { name: String, offset: u64, len: u64 },
+}
+
+/// The most bytes one [`FileRequest::Read`] answers.
+pub const MAX_FILE_CHUNK: u64 = 1 << 20;
+
+/// The most files an agent lists.
+pub const MAX_LISTED_FILES: usize = 10_000;
+
+/// An agent's recordings, oldest first.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct AgentFiles {
+    pub files: Vec<AgentFile>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AgentFile {
+    pub name: String,
+    pub bytes: u64,
+    /// Being written: not readable until it is finished.
+    pub active: bool,
 }
 
 /// What the server asks a cell agent.

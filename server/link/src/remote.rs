@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use scoopnet_cells::runtime::{CellSource, DepthPreview};
-use scoopnet_cells::{CellLink, CellSessionError, LiveCapture, RecordingState};
+use scoopnet_cells::{CellLink, CellSessionError, LiveCapture, RecordingState, RecordingsDisk};
 use scoopnet_recording::EventKind;
 use scoopnet_recording::messages::{decode_depth, decode_grid};
 use scoopnet_world::{CellId, HeightMap, ScoopDump, SimConfig, TrayConfig};
@@ -23,6 +23,7 @@ use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::sample::{Sample, SampleKind};
 
 use crate::agent::SERVER_ALIVE;
+use crate::files::RecordingsCopier;
 use crate::protocol::{AgentInfo, AgentStatus, Keys, Reply, Request};
 use crate::{LinkError, ZenohOptions};
 
@@ -42,6 +43,7 @@ const FRAME_WAIT: Duration = Duration::from_millis(20);
 pub struct RemoteCells {
     session: zenoh::Session,
     _alive: LivelinessToken,
+    copier: std::sync::Mutex<Option<RecordingsCopier>>,
 }
 
 impl std::fmt::Debug for RemoteCells {
@@ -61,7 +63,15 @@ impl RemoteCells {
         Ok(Arc::new(Self {
             session,
             _alive: alive,
+            copier: std::sync::Mutex::new(None),
         }))
+    }
+
+    /// Copies the finished recordings of `cells`' agents into `disk`'s folder every `every`
+    /// (see [`crate::files`]), until these remote cells are dropped.
+    pub fn copy_recordings(&self, cells: Vec<CellId>, disk: &Arc<RecordingsDisk>, every: Duration) {
+        let copier = RecordingsCopier::start(self.session.clone(), cells, disk, every);
+        *self.copier.lock().expect("copier") = Some(copier);
     }
 
     /// Cell `cell` as the runtime's source: an agent expected with this tray.

@@ -430,6 +430,9 @@ pub fn cell_sources(
     }
 }
 
+/// How often the agents of remote cells are asked for recordings this server has not copied.
+const COPY_RECORDINGS_EVERY: Duration = Duration::from_secs(5);
+
 /// How often the recordings folder is swept by the retention policy.
 const JANITOR_EVERY: Duration = Duration::from_secs(10);
 
@@ -471,7 +474,7 @@ pub fn start(
     let shared = scoopnet_cells::Shared {
         models: Arc::new(models),
         runs: runs.clone(),
-        disk,
+        disk: disk.clone(),
         goals_dir: Some(config.data_dir.join("cells")),
     };
     let remote = if config.remote_cells.is_empty() {
@@ -480,6 +483,12 @@ pub fn start(
         let remote = scoopnet_link::remote::RemoteCells::open(&config.link)
             .context("opening the link for the remote cells (server.link)")?;
         tracing::info!(cells = ?config.remote_cells, listen = ?config.link.listen, "cells served by agents");
+        let cells = config
+            .remote_cells
+            .iter()
+            .map(|&n| scoopnet_world::CellId(n))
+            .collect();
+        remote.copy_recordings(cells, &disk, COPY_RECORDINGS_EVERY);
         Some(remote)
     };
     let fleet = Arc::new(Fleet::start(

@@ -2,7 +2,8 @@
 //! --remote-cells` on loopback. A peer with the wrong password is refused; an agent killed
 //! with SIGKILL in the middle of a run is `disconnected` within 2 s, its run pauses and the
 //! other six keep streaming; restarted, it is live again within 5 s, the operator resumes and
-//! the run finishes; and the killed agent's recording of the run reads cleanly.
+//! the run finishes; the killed agent's recording of the run reads cleanly, and the server has
+//! copied it: listed, downloadable byte for byte and replayable.
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
@@ -391,6 +392,76 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
         "{actions} actions in {}",
         files[0].display()
     );
+
+    // The server has copied it: listed, downloadable byte for byte, and replayable.
+    let name = files[0].file_name().unwrap().to_string_lossy().into_owned();
+    let (listed, after) = api.wait(
+        "/api/recordings",
+        Duration::from_secs(30),
+        "the killed agent's recording copied to the server",
+        |r| {
+            r["files"]
+                .as_array()
+                .is_some_and(|files| files.iter().any(|f| f["name"] == name.as_str()))
+        },
+    );
+    eprintln!(
+        "copied to the server {:.1} s after its restart",
+        after.as_secs_f64()
+    );
+    let entry = listed["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|f| f["name"] == name.as_str())
+        .unwrap();
+    assert_eq!(entry["cell"], 3, "{entry}");
+    assert_eq!(entry["active"], false, "{entry}");
+    let origin = format!("http://{}", api.addr);
+    let download = |path: &str| {
+        api.runtime
+            .block_on(scoopnet_web::client::http(
+                api.addr,
+                "GET",
+                path,
+                &[("cookie", &api.cookie), ("origin", &origin)],
+                None,
+            ))
+            .unwrap()
+    };
+    let copy = download(&format!("/api/recordings/{name}"));
+    assert_eq!(copy.status, 200);
+    assert!(
+        copy.body == std::fs::read(&files[0]).unwrap(),
+        "the server's copy is the agent's file, byte for byte"
+    );
+    let replay = download(&format!("/api/recordings/{name}/heightmaps"));
+    assert_eq!(replay.status, 200);
+    let mut estimates = 0;
+    let mut rest = &replay.body[..];
+    while rest.len() >= app::wire::GRID_HEADER_BYTES {
+        // Height-maps and goals are f32 grids: a frame is its header and width × height × 4.
+        let (width, height) = (
+            u16::from_le_bytes([rest[12], rest[13]]),
+            u16::from_le_bytes([rest[14], rest[15]]),
+        );
+        let size = app::wire::GRID_HEADER_BYTES + usize::from(width) * usize::from(height) * 4;
+        let frame = app::wire::GridFrame::decode(&rest[..size.min(rest.len())]).unwrap();
+        estimates += usize::from(frame.kind == app::wire::GridKind::HeightMap);
+        rest = &rest[size..];
+    }
+    assert!(rest.is_empty(), "whole frames only");
+    assert!(
+        estimates as u64 > done_at_kill.min(2),
+        "the copy replays its state estimates: {estimates}"
+    );
+    // Copied once: the server's folder holds no partial file.
+    let leftovers: Vec<_> = std::fs::read_dir(dir.join("data/recordings"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".part"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
     drop(processes);
     std::fs::remove_dir_all(&dir).unwrap();
 }

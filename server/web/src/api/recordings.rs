@@ -75,25 +75,15 @@ pub async fn recordings(_: Viewer, State(state): State<WebState>) -> ApiResult<R
     }))
 }
 
-/// A recording's name must be a plain `*.mcap` file name: no separators, no `..`.
-fn safe_name(name: &str) -> bool {
-    name.ends_with(".mcap")
-        && !name.starts_with('.')
-        && name
-            .chars()
-            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
-}
-
 /// The file of recording `name`: a 422 for a name that is not a plain `*.mcap` file name, a
 /// 404 for one that is not there.
 fn recording_path(state: &WebState, name: &str) -> Result<std::path::PathBuf, ApiFailure> {
-    if !safe_name(name) {
+    let Some(path) = state.fleet.shared.disk.file_of(name) else {
         return Err(ApiFailure::invalid(
             "name",
             format!("{name:?} is not a recording name"),
         ));
-    }
-    let path = state.recordings_dir().join(name);
+    };
     if !path.is_file() {
         return Err(ApiFailure::not_found(
             "name",
@@ -327,11 +317,12 @@ mod tests {
 
     #[test]
     fn recording_names_are_plain_mcap_files() {
-        assert!(safe_name("cell3-1765584000-0.mcap"));
-        assert!(!safe_name("../users.toml"));
-        assert!(!safe_name("..mcap"));
-        assert!(!safe_name("a/b.mcap"));
-        assert!(!safe_name("cell1.txt"));
+        use scoopnet_cells::disk::is_recording_name;
+        assert!(is_recording_name("cell3-1765584000-0.mcap"));
+        assert!(!is_recording_name("../users.toml"));
+        assert!(!is_recording_name("..mcap"));
+        assert!(!is_recording_name("a/b.mcap"));
+        assert!(!is_recording_name("cell1.txt"));
         assert_eq!(recording_cell("cell12-1-0.mcap"), Some(12));
         assert_eq!(recording_cell("other.mcap"), None);
     }
