@@ -7,6 +7,7 @@
 //! keeps its recording going. State estimates, events and status are published reliably.
 
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use scoopnet_cells::{CellLink, LocalLink};
@@ -20,6 +21,7 @@ use zenoh::sample::SampleKind;
 
 use crate::files::FileServer;
 use crate::protocol::{AgentInfo, AgentStatus, Keys, Reply, Request};
+use crate::sign::Verifier;
 use crate::{LinkError, ZenohOptions};
 
 /// How an agent runs.
@@ -63,6 +65,14 @@ pub fn run(
     options: &AgentOptions,
     stop: &AtomicBool,
 ) -> Result<(), LinkError> {
+    let (Some(user), Some(password)) = (&options.zenoh.user, &options.zenoh.password) else {
+        return Err(LinkError::Config(
+            "a cell agent needs a user and a password: they sign in to the server, and the \
+             server's requests are checked against them"
+                .into(),
+        ));
+    };
+    let verifier = Arc::new(Mutex::new(Verifier::new(user, password)?));
     let session = options.zenoh.open()?;
     let keys = Keys::new(options.cell);
     let _alive = session.liveliness().declare_token(keys.alive()).wait()?;
@@ -89,7 +99,7 @@ pub fn run(
         .with(FifoChannel::new(options.request_queue.max(1)))
         .wait()?;
     // Finished recordings, for the server to copy: on a thread of their own.
-    let _files = FileServer::start(&session, &keys, link.disk().clone())?;
+    let _files = FileServer::start(&session, &keys, link.disk().clone(), verifier.clone())?;
     let server = session
         .liveliness()
         .declare_subscriber(SERVER_ALIVE)
@@ -134,7 +144,34 @@ pub fn run(
         while let Ok(Some(query)) = rpc.try_recv() {
             let reply = match query.payload().map(|p| p.to_bytes()) {
                 Some(bytes) => match serde_json::from_slice::<Request>(&bytes) {
-                    Ok(request) => agent.handle(&mut link, request, &state_pub, &events_pub),
+                    // `info` changes nothing: it is how the server learns what to sign with.
+                    Ok(Request::Info) => {
+                        let mut reply =
+                            agent.handle(&mut link, Request::Info, &state_pub, &events_pub);
+                        if let Reply::Info(info) = &mut reply {
+                            let verifier = verifier.lock().expect("verifier");
+                            info.user.clone_from(user);
+                            info.nonce = verifier.nonce();
+                            info.last_rpc = verifier.last(&keys.rpc());
+                            info.last_files = verifier.last(&keys.files());
+                        }
+                        reply
+                    }
+                    Ok(request) => {
+                        let attachment = query.attachment().map(|a| a.to_bytes());
+                        let checked = verifier.lock().expect("verifier").verify(
+                            &keys.rpc(),
+                            &bytes,
+                            attachment.as_deref(),
+                        );
+                        match checked {
+                            Ok(()) => agent.handle(&mut link, request, &state_pub, &events_pub),
+                            Err(message) => {
+                                tracing::warn!(cell = %options.cell, "{message}");
+                                Reply::Failed { message }
+                            }
+                        }
+                    }
                     Err(e) => Reply::Failed {
                         message: format!("a malformed request: {e}"),
                     },
@@ -245,6 +282,11 @@ impl Agent {
         match request {
             Request::Info => Reply::Info(Box::new(AgentInfo {
                 cell: self.cell,
+                // Filled in by the caller, which holds the verifier.
+                user: String::new(),
+                nonce: 0,
+                last_rpc: 0,
+                last_files: 0,
                 source: self.source.clone(),
                 tray: link.tray_config(),
                 calibration: link.calibration(),
@@ -345,7 +387,6 @@ fn unix_ns() -> u64 {
 
 #[cfg(test)]
 mod tests {
-    use std::sync::Arc;
 
     use scoopnet_cells::{RecordedCell, RecordingsDisk, SessionOptions};
     use scoopnet_recording::RecorderOptions;

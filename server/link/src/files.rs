@@ -13,7 +13,7 @@ use std::collections::BTreeMap;
 use std::io::{Read as _, Seek as _, SeekFrom, Write as _};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Weak};
+use std::sync::{Arc, Mutex, Weak};
 use std::time::Duration;
 
 use scoopnet_cells::RecordingsDisk;
@@ -24,7 +24,11 @@ use zenoh::handlers::FifoChannel;
 use zenoh::query::{ConsolidationMode, Query, QueryTarget};
 
 use crate::LinkError;
-use crate::protocol::{AgentFile, AgentFiles, FileRequest, Keys, MAX_FILE_CHUNK, MAX_LISTED_FILES};
+use crate::protocol::{
+    AgentFile, AgentFiles, FileRequest, Keys, MAX_FILE_CHUNK, MAX_LISTED_FILES, Reply, Request,
+};
+use crate::sign::Credentials;
+use crate::sign::{Signer, Verifier};
 
 /// Requests waiting on an agent's `files` queryable beyond this many are refused.
 const FILE_REQUEST_QUEUE: usize = 4;
@@ -46,12 +50,15 @@ pub struct FileServer {
 }
 
 impl FileServer {
-    /// Serves the finished recordings of `disk` as cell `keys`'s `files`.
+    /// Serves the finished recordings of `disk` as cell `keys`'s `files`, to requests that
+    /// `verifier` accepts.
     pub fn start(
         session: &zenoh::Session,
         keys: &Keys,
         disk: Arc<RecordingsDisk>,
+        verifier: Arc<Mutex<Verifier>>,
     ) -> Result<Self, LinkError> {
+        let key_expr = keys.files();
         let queryable = session
             .declare_queryable(keys.files())
             .with(FifoChannel::new(FILE_REQUEST_QUEUE))
@@ -63,7 +70,7 @@ impl FileServer {
             .spawn(move || {
                 while !stopping.load(Ordering::Relaxed) {
                     match queryable.recv_timeout(Duration::from_millis(200)) {
-                        Ok(Some(query)) => answer(&query, &disk),
+                        Ok(Some(query)) => answer(&query, &disk, &key_expr, &verifier),
                         Ok(None) => {}
                         Err(_) => return,
                     }
@@ -86,12 +93,17 @@ impl Drop for FileServer {
     }
 }
 
-fn answer(query: &Query, disk: &RecordingsDisk) {
+fn answer(query: &Query, disk: &RecordingsDisk, key_expr: &str, verifier: &Mutex<Verifier>) {
+    let attachment = query.attachment().map(|a| a.to_bytes());
     let request = query
         .payload()
         .map(|p| p.to_bytes())
         .ok_or_else(|| "a request without a payload".to_owned())
         .and_then(|bytes| {
+            verifier
+                .lock()
+                .expect("verifier")
+                .verify(key_expr, &bytes, attachment.as_deref())?;
             serde_json::from_slice::<FileRequest>(&bytes)
                 .map_err(|e| format!("a malformed request: {e}"))
         });
@@ -161,8 +173,11 @@ pub struct RecordingsCopier {
 }
 
 impl RecordingsCopier {
+    /// `credentials`: the server's dictionary, by user (each agent's password signs the
+    /// requests to it).
     pub fn start(
         session: zenoh::Session,
+        credentials: Arc<Credentials>,
         cells: Vec<CellId>,
         disk: &Arc<RecordingsDisk>,
         every: Duration,
@@ -172,7 +187,7 @@ impl RecordingsCopier {
         let spawned = std::thread::Builder::new()
             .name("agent-recordings".into())
             .spawn(move || {
-                let mut copier = Copier::new(session, disk);
+                let mut copier = Copier::new(session, credentials, disk);
                 loop {
                     for &cell in &cells {
                         if copier.copy_from(cell).is_none() {
@@ -200,6 +215,7 @@ impl Drop for RecordingsCopier {
 
 struct Copier {
     session: zenoh::Session,
+    credentials: Arc<Credentials>,
     disk: Weak<RecordingsDisk>,
     /// Name → bytes of each file copied, while its agent still lists it.
     copied: BTreeMap<String, u64>,
@@ -208,7 +224,11 @@ struct Copier {
 }
 
 impl Copier {
-    fn new(session: zenoh::Session, disk: Weak<RecordingsDisk>) -> Self {
+    fn new(
+        session: zenoh::Session,
+        credentials: Arc<Credentials>,
+        disk: Weak<RecordingsDisk>,
+    ) -> Self {
         let copied = disk
             .upgrade()
             .and_then(|disk| std::fs::read(disk.dir().join(LEDGER)).ok())
@@ -216,6 +236,7 @@ impl Copier {
             .unwrap_or_default();
         Self {
             session,
+            credentials,
             disk,
             copied,
             held_back: BTreeMap::new(),
@@ -228,10 +249,19 @@ impl Copier {
         let disk = self.disk.upgrade()?;
         let keys = Keys::new(cell);
         // An agent that is not there is asked again next round.
-        let Ok(listed) = self.ask(&keys, &FileRequest::List).and_then(|bytes| {
-            serde_json::from_slice::<AgentFiles>(&bytes).map_err(|e| e.to_string())
-        }) else {
+        let Ok(mut signer) = self.signer(&keys) else {
             return Some(());
+        };
+        let listed = match self
+            .ask(&keys, &mut signer, &FileRequest::List)
+            .and_then(|bytes| {
+                serde_json::from_slice::<AgentFiles>(&bytes).map_err(|e| e.to_string())
+            }) {
+            Ok(listed) => listed,
+            Err(e) => {
+                self.hold_back(cell, format!("listing the agent's recordings: {e}"));
+                return Some(());
+            }
         };
         // Forget what the agent no longer has (its retention deleted it): the memory stays
         // as small as the agent's folder.
@@ -262,7 +292,7 @@ impl Copier {
                 );
                 break;
             }
-            match self.copy(&keys, file, &target) {
+            match self.copy(&keys, &mut signer, file, &target) {
                 Ok(()) => {
                     tracing::info!(%cell, recording = file.name, bytes = file.bytes, "recording copied from the cell's agent");
                     self.copied.insert(file.name.clone(), file.bytes);
@@ -289,7 +319,13 @@ impl Copier {
     }
 
     /// Copies `file` into `target` through `target.part`.
-    fn copy(&self, keys: &Keys, file: &AgentFile, target: &Path) -> Result<(), String> {
+    fn copy(
+        &self,
+        keys: &Keys,
+        signer: &mut Signer,
+        file: &AgentFile,
+        target: &Path,
+    ) -> Result<(), String> {
         let part = PathBuf::from(format!("{}.part", target.display()));
         let result = (|| {
             if let Some(dir) = target.parent() {
@@ -305,7 +341,7 @@ impl Copier {
                     offset,
                     len,
                 };
-                let chunk = self.ask(keys, &request)?;
+                let chunk = self.ask(keys, signer, &request)?;
                 if chunk.len() as u64 != len {
                     return Err(format!(
                         "{} bytes at {offset} where {len} were asked for (the file changed?)",
@@ -334,17 +370,59 @@ impl Copier {
     }
 
     /// One answer from cell `keys`'s `files` queryable.
-    fn ask(&self, keys: &Keys, request: &FileRequest) -> Result<Vec<u8>, String> {
+    fn ask(
+        &self,
+        keys: &Keys,
+        signer: &mut Signer,
+        request: &FileRequest,
+    ) -> Result<Vec<u8>, String> {
         let payload = serde_json::to_vec(request).expect("requests serialise");
-        let replies = self
+        let key_expr = keys.files();
+        let attachment = signer.sign(&key_expr, &payload);
+        self.get(&key_expr, payload, Some(attachment))
+    }
+
+    /// What to sign this round's requests to cell `keys` with: the agent's `info` says its user,
+    /// nonce and last accepted counter.
+    fn signer(&self, keys: &Keys) -> Result<Signer, String> {
+        let payload = serde_json::to_vec(&Request::Info).expect("requests serialise");
+        let bytes = self.get(&keys.rpc(), payload, None)?;
+        let info = match serde_json::from_slice::<Reply>(&bytes).map_err(|e| e.to_string())? {
+            Reply::Info(info) => info,
+            other => return Err(format!("unexpected answer {other:?}")),
+        };
+        let password = self.credentials.get(&info.user).ok_or_else(|| {
+            format!(
+                "the agent's user {:?} is not in the server's dictionary",
+                info.user
+            )
+        })?;
+        Ok(Signer::new(
+            &info.user,
+            password,
+            info.nonce,
+            info.last_files,
+        ))
+    }
+
+    /// One answer to `payload` (signed with `attachment`) on `key_expr`.
+    fn get(
+        &self,
+        key_expr: &str,
+        payload: Vec<u8>,
+        attachment: Option<Vec<u8>>,
+    ) -> Result<Vec<u8>, String> {
+        let mut get = self
             .session
-            .get(keys.files())
+            .get(key_expr)
             .payload(payload)
             .target(QueryTarget::BestMatching)
             .consolidation(ConsolidationMode::None)
-            .timeout(FILE_TIMEOUT)
-            .wait()
-            .map_err(|e| e.to_string())?;
+            .timeout(FILE_TIMEOUT);
+        if let Some(attachment) = attachment {
+            get = get.attachment(attachment);
+        }
+        let replies = get.wait().map_err(|e| e.to_string())?;
         match replies.recv() {
             Ok(reply) => match reply.result() {
                 Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),

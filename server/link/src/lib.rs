@@ -20,13 +20,15 @@
 //!
 //! The server listens; agents connect and authenticate with a user name and password checked
 //! against the server's dictionary file (Zenoh's `usrpwd`), so a peer without credentials
-//! cannot publish as a cell or send actions. The key expressions and payloads are in
+//! cannot publish as a cell; and every request the server sends is signed with the agent's
+//! password ([`sign`]), so a peer posing as the server cannot make a cell act. The key expressions and payloads are in
 //! [`protocol`] and ARCHITECTURE.md.
 
 pub mod agent;
 pub mod files;
 pub mod protocol;
 pub mod remote;
+pub mod sign;
 
 use std::path::PathBuf;
 

@@ -147,6 +147,14 @@ pub enum Reply {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct AgentInfo {
     pub cell: CellId,
+    /// The user the agent authenticates as: its password, in the server's dictionary, signs
+    /// the server's requests (see [`crate::sign`]).
+    pub user: String,
+    /// Drawn when the agent starts; every signature covers it.
+    pub nonce: u64,
+    /// The last request counters the agent accepted on `rpc` and on `files`.
+    pub last_rpc: u64,
+    pub last_files: u64,
     /// What the cell runs: `simulator (seed 7)`, a driver's name.
     pub source: String,
     pub tray: TrayConfig,

@@ -25,6 +25,7 @@ use zenoh::sample::{Sample, SampleKind};
 use crate::agent::SERVER_ALIVE;
 use crate::files::RecordingsCopier;
 use crate::protocol::{AgentInfo, AgentStatus, Keys, Reply, Request};
+use crate::sign::{Credentials, Signer, read_dictionary};
 use crate::{LinkError, ZenohOptions};
 
 /// No live frame for this long: the agent is `disconnected` even if its token stays.
@@ -42,6 +43,8 @@ const FRAME_WAIT: Duration = Duration::from_millis(20);
 /// The server's Zenoh session, shared by its remote cells.
 pub struct RemoteCells {
     session: zenoh::Session,
+    /// The dictionary's passwords, which sign the requests to each agent.
+    credentials: Arc<Credentials>,
     _alive: LivelinessToken,
     copier: std::sync::Mutex<Option<RecordingsCopier>>,
 }
@@ -57,11 +60,16 @@ impl std::fmt::Debug for RemoteCells {
 impl RemoteCells {
     /// Opens the session (listening where `options` says) and declares the server's token.
     pub fn open(options: &ZenohOptions) -> Result<Arc<Self>, LinkError> {
+        let credentials = match &options.dictionary_file {
+            Some(path) => read_dictionary(path)?,
+            None => Credentials::new(),
+        };
         let session = options.open()?;
         let alive = session.liveliness().declare_token(SERVER_ALIVE).wait()?;
         tracing::info!(zenoh = %session.zid(), listen = ?options.listen, "waiting for cell agents");
         Ok(Arc::new(Self {
             session,
+            credentials: Arc::new(credentials),
             _alive: alive,
             copier: std::sync::Mutex::new(None),
         }))
@@ -70,7 +78,13 @@ impl RemoteCells {
     /// Copies the finished recordings of `cells`' agents into `disk`'s folder every `every`
     /// (see [`crate::files`]), until these remote cells are dropped.
     pub fn copy_recordings(&self, cells: Vec<CellId>, disk: &Arc<RecordingsDisk>, every: Duration) {
-        let copier = RecordingsCopier::start(self.session.clone(), cells, disk, every);
+        let copier = RecordingsCopier::start(
+            self.session.clone(),
+            self.credentials.clone(),
+            cells,
+            disk,
+            every,
+        );
         *self.copier.lock().expect("copier") = Some(copier);
     }
 
@@ -82,9 +96,14 @@ impl RemoteCells {
             label: format!("cell agent over zenoh ({})", Keys::new(cell).rpc()),
             config: Box::new(config),
             open: Arc::new(move || {
-                RemoteLink::open(&cells.session, cell, tray.clone())
-                    .map(|link| Box::new(link) as Box<dyn CellLink>)
-                    .map_err(|e| e.to_string())
+                RemoteLink::open(
+                    &cells.session,
+                    cells.credentials.clone(),
+                    cell,
+                    tray.clone(),
+                )
+                .map(|link| Box::new(link) as Box<dyn CellLink>)
+                .map_err(|e| e.to_string())
             }),
         }
     }
@@ -110,6 +129,9 @@ pub struct RemoteLink {
     last_depth: Option<DepthPreview>,
     last_status: AgentStatus,
     next_action: u64,
+    credentials: Arc<Credentials>,
+    /// Signs requests for the connected agent (from its `info`).
+    signer: Option<Signer>,
 }
 
 impl RemoteLink {
@@ -117,6 +139,7 @@ impl RemoteLink {
     /// disconnected and connects when the agent appears.
     pub fn open(
         session: &zenoh::Session,
+        credentials: Arc<Credentials>,
         cell: CellId,
         tray: TrayConfig,
     ) -> Result<Self, LinkError> {
@@ -149,6 +172,8 @@ impl RemoteLink {
             last_depth: None,
             last_status: AgentStatus::default(),
             next_action: 1,
+            credentials,
+            signer: None,
         })
     }
 
@@ -171,8 +196,21 @@ impl RemoteLink {
                 Ok(info) if info.cell != self.cell => {
                     self.down(&format!("the agent says it is cell {}", info.cell));
                 }
+                Ok(info) if !self.credentials.contains_key(&info.user) => {
+                    self.down(&format!(
+                        "the agent's user {:?} is not in the server's dictionary, so its \
+                         requests cannot be signed",
+                        info.user
+                    ));
+                }
                 Ok(info) => {
                     tracing::info!(cell = %self.cell, source = info.source, "cell agent connected");
+                    self.signer = Some(Signer::new(
+                        &info.user,
+                        &self.credentials[&info.user],
+                        info.nonce,
+                        info.last_rpc,
+                    ));
                     self.next_action = info.status.last_action_id.map_or(1, |id| id + 1);
                     self.last_status = info.status;
                     self.connected = true;
@@ -207,15 +245,28 @@ impl RemoteLink {
     /// agent's token goes (when `watch`).
     fn ask(&mut self, request: &Request, timeout: Duration, watch: bool) -> Result<Reply, String> {
         let payload = serde_json::to_vec(request).map_err(|e| e.to_string())?;
-        let replies = self
+        let key_expr = self.keys.rpc();
+        // Everything but `info` is signed (see `crate::sign`).
+        let attachment = match request {
+            Request::Info => None,
+            _ => Some(
+                self.signer
+                    .as_mut()
+                    .ok_or("the agent has not said who it is yet")?
+                    .sign(&key_expr, &payload),
+            ),
+        };
+        let mut get = self
             .session
-            .get(self.keys.rpc())
+            .get(key_expr)
             .payload(payload)
             .target(QueryTarget::BestMatching)
             .consolidation(ConsolidationMode::None)
-            .timeout(timeout)
-            .wait()
-            .map_err(|e| e.to_string())?;
+            .timeout(timeout);
+        if let Some(attachment) = attachment {
+            get = get.attachment(attachment);
+        }
+        let replies = get.wait().map_err(|e| e.to_string())?;
         let deadline = Instant::now() + timeout + Duration::from_secs(1);
         loop {
             match replies.recv_timeout(Duration::from_millis(50)) {
