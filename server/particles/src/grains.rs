@@ -1,0 +1,369 @@
+//! The tray as rigid bodies: static floor, walls and divider; the grains; the spoon as a
+//! kinematic bowl. Units are centimetres, grams and seconds (gravity 981 cm/s², down −z);
+//! the tray frame is the height-field world's (origin at the interior floor corner).
+
+use rapier3d::prelude::*;
+use scoopnet_world::{HeightMap, SimConfig, SimRng, TrayGrid};
+
+use crate::config::ParticleConfig;
+
+/// The media has settled once its surface changes by less than this (mean, mm) in 0.2 s. (A
+/// bed of capsules never quite stops: a few surface grains keep rocking by a grain's height.)
+pub const SETTLED_MM: f64 = 0.12;
+
+/// Grains below this height are off the tray: fallen over a wall into the catch tray.
+const SPILL_Z_CM: f32 = -1.0;
+
+/// The physics of one tray.
+pub struct GrainWorld {
+    pub(crate) world: PhysicsWorld,
+    pub(crate) grains: Vec<RigidBodyHandle>,
+    pub(crate) spoon: RigidBodyHandle,
+    pub(crate) sim: SimConfig,
+    pub(crate) particles: ParticleConfig,
+    /// The bulk volume each grain stands for (the initial media's volume / the grain count).
+    pub(crate) grain_bulk_cm3: f64,
+    /// Grains that fell into the catch tray (removed from the world).
+    pub(crate) spilled: usize,
+    grid: TrayGrid,
+    base_mm: Vec<f64>,
+}
+
+/// Where the spoon waits, out of the camera's way.
+pub(crate) fn parked_pose(sim: &SimConfig) -> Pose {
+    Pose::from_translation(Vector::new(
+        -20.0,
+        sim.tray.width_y_cm as f32 * 0.5,
+        sim.tray.wall_height_cm as f32 + 30.0,
+    ))
+}
+
+impl GrainWorld {
+    /// The tray with its initial media levelled in the configured half: grains dropped from a
+    /// seeded jittered lattice and settled.
+    pub fn new(sim: &SimConfig, particles: &ParticleConfig, seed: u64) -> Self {
+        let mut world = PhysicsWorld::new();
+        world.gravity = Vector::new(0.0, 0.0, -981.0);
+        world.integration_parameters.dt = particles.dt_s;
+        world.integration_parameters.num_solver_iterations = particles.solver_iterations;
+        world.integration_parameters.length_unit = 1.0;
+        let tray = &sim.tray;
+        let (lx, ly) = (tray.length_x_cm as f32, tray.width_y_cm as f32);
+        let (wall_h, wall_t) = (tray.wall_height_cm as f32, tray.wall_thickness_cm as f32);
+        let fixed = |world: &mut PhysicsWorld, centre: Vector, half: Vector| {
+            world.insert_collider(
+                ColliderBuilder::cuboid(half.x, half.y, half.z)
+                    .translation(centre)
+                    .friction(particles.friction)
+                    .restitution(particles.restitution),
+                None,
+            );
+        };
+        // The floor (only under the interior: what passes a wall falls off), walls, divider.
+        fixed(
+            &mut world,
+            Vector::new(lx / 2.0, ly / 2.0, -1.0),
+            Vector::new(lx / 2.0, ly / 2.0, 1.0),
+        );
+        for (centre, half) in [
+            (
+                Vector::new(-wall_t / 2.0, ly / 2.0, wall_h / 2.0),
+                Vector::new(wall_t / 2.0, ly / 2.0 + wall_t, wall_h / 2.0),
+            ),
+            (
+                Vector::new(lx + wall_t / 2.0, ly / 2.0, wall_h / 2.0),
+                Vector::new(wall_t / 2.0, ly / 2.0 + wall_t, wall_h / 2.0),
+            ),
+            (
+                Vector::new(lx / 2.0, -wall_t / 2.0, wall_h / 2.0),
+                Vector::new(lx / 2.0 + wall_t, wall_t / 2.0, wall_h / 2.0),
+            ),
+            (
+                Vector::new(lx / 2.0, ly + wall_t / 2.0, wall_h / 2.0),
+                Vector::new(lx / 2.0 + wall_t, wall_t / 2.0, wall_h / 2.0),
+            ),
+        ] {
+            fixed(&mut world, centre, half);
+        }
+        let (dx, dt, dh) = (
+            tray.divider_x_cm as f32,
+            tray.divider_thickness_cm as f32,
+            tray.divider_height_cm as f32,
+        );
+        fixed(
+            &mut world,
+            Vector::new(dx + dt / 2.0, ly / 2.0, dh / 2.0),
+            Vector::new(dt / 2.0, ly / 2.0, dh / 2.0),
+        );
+
+        let spoon = world.insert_body(
+            RigidBodyBuilder::kinematic_position_based().pose(parked_pose(sim)),
+        );
+        for collider in crate::spoon::bowl_colliders(&sim.spoon, particles) {
+            world.insert_collider(collider, Some(spoon));
+        }
+
+        let grid = TrayGrid::new(tray);
+        let base_mm = grid.base_mm();
+        let mut grains = Self {
+            world,
+            grains: Vec::new(),
+            spoon,
+            sim: sim.clone(),
+            particles: particles.clone(),
+            grain_bulk_cm3: 0.0,
+            spilled: 0,
+            grid,
+            base_mm,
+        };
+        grains.fill(seed);
+        grains
+    }
+
+    /// Drops the initial media into its half and lets it settle.
+    fn fill(&mut self, seed: u64) {
+        let mut rng = SimRng::seed_from_u64(seed ^ 0x9e37_79b9_7f4a_7c15);
+        let tray = &self.sim.tray;
+        let (x_lo, x_hi) = self.grid.x_range_cm(self.sim.media.initial_half);
+        let volume = self.sim.media.initial_volume_cm3();
+        // The grain count that holds the media at a random-packing solid fraction of 0.6.
+        let count = (volume * 0.6 / self.particles.grain_volume_cm3()).round().max(1.0) as usize;
+        self.grain_bulk_cm3 = volume / count as f64;
+        let r = self.particles.grain_radius_cm;
+        let h = self.particles.grain_half_length_cm;
+        // A lattice with room for a grain in any orientation, filled layer by layer.
+        let pitch = 2.0 * (r + h) + 0.05;
+        let (nx, ny) = (
+            (((x_hi - x_lo) as f32 - pitch) / pitch).floor().max(1.0) as usize,
+            ((tray.width_y_cm as f32 - pitch) / pitch).floor().max(1.0) as usize,
+        );
+        for k in 0..count {
+            let layer = k / (nx * ny);
+            let (i, j) = (k % nx, (k / nx) % ny);
+            let jitter = |rng: &mut SimRng| (rng.uniform() as f32 - 0.5) * 0.1;
+            let position = Vector::new(
+                x_lo as f32 + pitch * (i as f32 + 1.0) + jitter(&mut rng),
+                pitch * (j as f32 + 1.0) + jitter(&mut rng),
+                r + h + 0.05 + pitch * layer as f32,
+            );
+            let axis = Vector::new(
+                rng.range(-1.0, 1.0) as f32,
+                rng.range(-1.0, 1.0) as f32,
+                rng.range(-1.0, 1.0) as f32,
+            );
+            let body = RigidBodyBuilder::dynamic()
+                .pose(Pose::new(position, axis))
+                .linear_damping(0.1)
+                .angular_damping(self.particles.rolling_damping);
+            let collider = ColliderBuilder::capsule_z(h, r)
+                .density(self.particles.density_g_cm3)
+                .friction(self.particles.friction)
+                .restitution(self.particles.restitution);
+            let (handle, _) = self.world.insert(body, collider);
+            self.grains.push(handle);
+        }
+        // Fall and settle, then level the top gently: a few seconds of simulated time.
+        self.settle(4.0);
+    }
+
+    /// Steps until the surface stops changing (its mean change over 0.2 s is under
+    /// [`SETTLED_MM`], checked from 0.4 s on) or `max_s` passed; returns the simulated seconds.
+    pub fn settle(&mut self, max_s: f32) -> f32 {
+        let dt = self.particles.dt_s;
+        let steps = (max_s / dt).ceil() as usize;
+        let every = ((0.2 / dt).round() as usize).max(1);
+        let below = self.sim.tray.wall_height_cm as f32;
+        let mut last = self.height_map(below);
+        for k in 0..steps {
+            self.step();
+            if k % every == every - 1 {
+                let now = self.height_map(below);
+                let change = now.mean_abs_diff_mm(&last);
+                if (k + 1) as f32 * dt >= 0.4 && change < SETTLED_MM {
+                    return (k + 1) as f32 * dt;
+                }
+                last = now;
+            }
+        }
+        max_s
+    }
+
+    /// The speed of the fastest grain.
+    pub fn fastest_cm_s(&self) -> f32 {
+        self.grains
+            .iter()
+            .filter_map(|&g| self.world.bodies.get(g))
+            .filter(|b| !b.is_sleeping())
+            .map(|b| b.linvel().length())
+            .fold(0.0, f32::max)
+    }
+
+    /// One physics step; grains that fell off the tray go to the catch tray.
+    pub fn step(&mut self) {
+        self.world.step();
+        let fallen: Vec<RigidBodyHandle> = self
+            .grains
+            .iter()
+            .copied()
+            .filter(|&g| {
+                self.world
+                    .bodies
+                    .get(g)
+                    .is_some_and(|b| b.translation().z < SPILL_Z_CM)
+            })
+            .collect();
+        if !fallen.is_empty() {
+            for handle in &fallen {
+                self.world.remove_body(*handle);
+            }
+            self.grains.retain(|g| !fallen.contains(g));
+            self.spilled += fallen.len();
+        }
+    }
+
+    /// Freezes every grain farther than `reach_cm` (along the floor) from all of `places`:
+    /// media that far from the spoon does not move, and a frozen grain costs the solver
+    /// nothing. Returns the frozen grains, for [`GrainWorld::thaw`].
+    pub fn freeze_beyond(&mut self, places: &[(Vector, Vector)], reach_cm: f32) -> Vec<RigidBodyHandle> {
+        let near = |p: Vector| {
+            places.iter().any(|&(a, b)| {
+                let (a, b, p) = (
+                    Vector::new(a.x, a.y, 0.0),
+                    Vector::new(b.x, b.y, 0.0),
+                    Vector::new(p.x, p.y, 0.0),
+                );
+                let ab = b - a;
+                let f = if ab.length_squared() > 1e-9 {
+                    ((p - a).dot(ab) / ab.length_squared()).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
+                (a + ab * f - p).length() <= reach_cm
+            })
+        };
+        let mut frozen = Vec::new();
+        for &g in &self.grains {
+            if let Some(body) = self.world.bodies.get_mut(g)
+                && !near(body.translation())
+            {
+                body.set_body_type(RigidBodyType::Fixed, false);
+                frozen.push(g);
+            }
+        }
+        frozen
+    }
+
+    /// Makes `frozen` grains dynamic again, asleep (they were at rest when frozen).
+    pub fn thaw(&mut self, frozen: &[RigidBodyHandle]) {
+        for &g in frozen {
+            if let Some(body) = self.world.bodies.get_mut(g) {
+                body.set_body_type(RigidBodyType::Dynamic, false);
+                body.sleep();
+            }
+        }
+    }
+
+    /// The grains in the world (the tray and the spoon).
+    pub fn grain_count(&self) -> usize {
+        self.grains.len()
+    }
+
+    /// The grain centres.
+    pub fn grain_positions(&self) -> impl Iterator<Item = Vector> + '_ {
+        self.grains
+            .iter()
+            .filter_map(|&g| self.world.bodies.get(g).map(|b| b.translation()))
+    }
+
+    /// Grains whose centre is above `z_cm` (in the lifted spoon).
+    pub fn grains_above(&self, z_cm: f32) -> usize {
+        self.grain_positions().filter(|p| p.z > z_cm).count()
+    }
+
+    /// Removes the grains above `z_cm` (a spoon wiped clean); returns how many.
+    pub fn remove_above(&mut self, z_cm: f32) -> usize {
+        let above: Vec<RigidBodyHandle> = self
+            .grains
+            .iter()
+            .copied()
+            .filter(|&g| {
+                self.world
+                    .bodies
+                    .get(g)
+                    .is_some_and(|b| b.translation().z > z_cm)
+            })
+            .collect();
+        for handle in &above {
+            self.world.remove_body(*handle);
+        }
+        self.grains.retain(|g| !above.contains(g));
+        above.len()
+    }
+
+    /// The media's surface as a height-map: over each cell, the top of the highest grain
+    /// below `below_z_cm` (grains above it, in the spoon, are not the tray's), as thickness
+    /// above the floor (on the divider, above its top).
+    pub fn height_map(&self, below_z_cm: f32) -> HeightMap {
+        let grid = &self.grid;
+        let c = grid.cell_cm as f32;
+        let r = self.particles.grain_radius_cm;
+        let h = self.particles.grain_half_length_cm;
+        let mut top = vec![f32::NEG_INFINITY; grid.len()];
+        // A cell counts a grain whose outline comes within a third of a cell of its centre,
+        // so that the gaps between a surface's grains read as the surface, as a depth camera's
+        // footprint does.
+        let reach = r + 0.35 * c;
+        for &g in &self.grains {
+            let Some(body) = self.world.bodies.get(g) else {
+                continue;
+            };
+            let pose = body.position();
+            if pose.translation.z > below_z_cm {
+                continue;
+            }
+            let axis = pose.rotation * Vector::Z * h;
+            for t in [-1.0f32, -0.5, 0.0, 0.5, 1.0] {
+                let p = pose.translation + axis * t;
+                let (i_lo, i_hi) = (
+                    ((p.x - reach) / c).floor().max(0.0) as usize,
+                    (((p.x + reach) / c).ceil().max(0.0) as usize).min(grid.nx),
+                );
+                let (j_lo, j_hi) = (
+                    ((p.y - reach) / c).floor().max(0.0) as usize,
+                    (((p.y + reach) / c).ceil().max(0.0) as usize).min(grid.ny),
+                );
+                for j in j_lo..j_hi {
+                    for i in i_lo..i_hi {
+                        let (cx, cy) = ((i as f32 + 0.5) * c, (j as f32 + 0.5) * c);
+                        let d = ((cx - p.x).powi(2) + (cy - p.y).powi(2)).sqrt();
+                        if d > reach {
+                            continue;
+                        }
+                        let d = (d - 0.35 * c).max(0.0);
+                        let z = p.z + (r * r - d * d).max(0.0).sqrt();
+                        let k = j * grid.nx + i;
+                        top[k] = top[k].max(z);
+                    }
+                }
+            }
+        }
+        let heights: Vec<f32> = top
+            .iter()
+            .zip(&self.base_mm)
+            .map(|(&t, &base)| {
+                if t.is_finite() {
+                    (t * 10.0 - base as f32).max(0.0)
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        HeightMap::from_vec(grid.nx, grid.ny, grid.cell_cm as f32, heights)
+            .expect("the grid's size")
+    }
+
+    /// The bulk volume of `grains` grains.
+    pub fn volume_of(&self, grains: usize) -> f64 {
+        grains as f64 * self.grain_bulk_cm3
+    }
+}

@@ -1,0 +1,246 @@
+//! The spoon: a kinematic bowl (floor, back and two side walls, open at the tip and on top)
+//! driven along the 9-parameter scoop & dump.
+//!
+//! In the bowl's frame the tip's lower edge is the origin, +x points from the handle to the
+//! tip, +z out of the bowl. How the parameters drive it:
+//! - **descend** above `start`, the bowl pitched by the start angle, and lower the tip to the
+//!   floor;
+//! - **sweep** the tip along the floor to `end` (kept in the half it starts in, as the divider
+//!   stops an arm), the angle going linearly to the end angle. A positive angle pitches the tip
+//!   down and leads with the open face, which fills; a negative one travels back first with the
+//!   tip raised, so the bowl's back pushes. `roll` turns the bowl about the vertical against
+//!   the direction of travel: 0° leads with the tip, 90° with a side;
+//! - **lift** straight up, tilting the bowl back by 15° so that it holds its load;
+//! - **move** above the dump point, 3 cm over the walls;
+//! - **pour** by tipping the bowl 120° about an axis set by `roll` (0°: out over the tip, 90°:
+//!   over a side wall), then hold;
+//! - **leave** out of the camera's view.
+//!
+//! Nothing here decides what the media does: filling, pushing, spilling and the pour are the
+//! grains' contacts with the bowl.
+
+use rapier3d::prelude::*;
+use scoopnet_world::{Half, ScoopDump, SimConfig, SpoonConfig, TrayGrid};
+
+use crate::config::ParticleConfig;
+
+/// Thickness of the bowl's floor and walls.
+const SHELL_CM: f32 = 0.4;
+
+/// The height of the bowl's walls: a box that holds 1.5 × the spoon's level capacity (a real
+/// bowl is rounded, so a box as deep as the spoon would hold three times too much), and at
+/// least a grain's width.
+fn wall_height(spoon: &SpoonConfig) -> f32 {
+    let box_depth = 1.5 * spoon.capacity_cm3 / (spoon.bowl_length_cm * spoon.bowl_width_cm);
+    (box_depth as f32).clamp(1.2, spoon.bowl_depth_cm as f32)
+}
+
+/// The bowl's colliders, in the body's frame (see the module docs).
+pub fn bowl_colliders(spoon: &SpoonConfig, particles: &ParticleConfig) -> Vec<ColliderBuilder> {
+    let (l, w) = (spoon.bowl_length_cm as f32, spoon.bowl_width_cm as f32);
+    let d = wall_height(spoon);
+    let t = SHELL_CM;
+    let cuboid = |centre: Vector, half: Vector| {
+        ColliderBuilder::cuboid(half.x, half.y, half.z)
+            .translation(centre)
+            .friction(particles.friction)
+            .restitution(particles.restitution)
+            .density(1.0)
+    };
+    vec![
+        // Floor, back, sides.
+        cuboid(
+            Vector::new(-l / 2.0, 0.0, t / 2.0),
+            Vector::new(l / 2.0, w / 2.0, t / 2.0),
+        ),
+        cuboid(
+            Vector::new(-l - t / 2.0, 0.0, d / 2.0),
+            Vector::new(t / 2.0, w / 2.0 + t, d / 2.0),
+        ),
+        cuboid(
+            Vector::new(-l / 2.0, w / 2.0 + t / 2.0, d / 2.0),
+            Vector::new(l / 2.0, t / 2.0, d / 2.0),
+        ),
+        cuboid(
+            Vector::new(-l / 2.0, -w / 2.0 - t / 2.0, d / 2.0),
+            Vector::new(l / 2.0, t / 2.0, d / 2.0),
+        ),
+    ]
+}
+
+/// One key pose of the spoon, and when (s from the action's start) it is reached.
+#[derive(Debug, Clone, Copy)]
+pub struct Key {
+    pub at_s: f32,
+    pub pose: Pose,
+}
+
+/// The phases' ends, in seconds from the action's start.
+#[derive(Debug, Clone, Copy)]
+pub struct Phases {
+    /// The sweep is over and the bowl is out of the media: the after-scoop state.
+    pub lifted_s: f32,
+    pub poured_s: f32,
+    pub left_s: f32,
+}
+
+/// What the sweep actually did.
+#[derive(Debug, Clone, Copy)]
+pub struct Sweep {
+    pub length_cm: f32,
+    /// Where the tip went along the floor.
+    pub from: Vector,
+    pub to: Vector,
+}
+
+/// The bowl's orientation: heading `yaw` (rad, about +z), then `pitch` (rad, about the bowl's
+/// +y: positive tips the tip down).
+fn orientation(yaw: f32, pitch: f32) -> Rotation {
+    Rotation::from_rotation_z(yaw) * Rotation::from_rotation_y(pitch)
+}
+
+/// The spoon's key poses for `action` on `sim`'s tray.
+pub fn trajectory(
+    action: &ScoopDump,
+    sim: &SimConfig,
+    particles: &ParticleConfig,
+    grid: &TrayGrid,
+) -> (Vec<Key>, Phases, Sweep) {
+    let tray = &sim.tray;
+    let (lx, ly) = (tray.length_x_cm as f32, tray.width_y_cm as f32);
+    let above = tray.wall_height_cm as f32 + 3.0;
+    // The descent starts just above the media.
+    let approach = (tray.divider_height_cm as f32 + 2.0).min(above);
+    let speed = particles.spoon_speed_cm_s;
+    let l = sim.spoon.bowl_length_cm as f32;
+    // The tip stays in the half it starts in.
+    let start_x = action.start_x_cm as f32;
+    let half = grid.half_of_x(f64::from(start_x)).unwrap_or(Half::Left);
+    let (x_lo, x_hi) = grid.x_range_cm(half);
+    let margin = 0.3;
+    let clamp_x = |x: f32| x.clamp(x_lo as f32 + margin, x_hi as f32 - margin);
+    let start = Vector::new(clamp_x(start_x), (action.start_y_cm as f32).clamp(margin, ly - margin), 0.0);
+    let end = Vector::new(
+        clamp_x(action.end_x_cm as f32),
+        (action.end_y_cm as f32).clamp(margin, ly - margin),
+        0.0,
+    );
+    let travel = end - start;
+    let length = travel.length();
+    let heading = if length > 1e-4 {
+        travel.y.atan2(travel.x)
+    } else {
+        0.0
+    };
+    let roll = (action.roll_deg as f32).to_radians();
+    let pose_at = |tip: Vector, angle_deg: f32| {
+        let a = angle_deg.to_radians();
+        // Leading with the tip (a ≥ 0) or with the back (a < 0, travelling back first).
+        let (yaw, pitch) = if a >= 0.0 {
+            (heading - roll, a)
+        } else {
+            (heading - roll + std::f32::consts::PI, a)
+        };
+        let rotation = orientation(yaw, pitch);
+        // The bowl's lowest point rides 1 mm above the floor.
+        let lowest = [
+            Vector::ZERO,
+            Vector::new(-l, 0.0, 0.0),
+            Vector::new(-l, 0.0, wall_height(&sim.spoon)),
+            Vector::new(0.0, 0.0, wall_height(&sim.spoon)),
+        ]
+        .iter()
+        .map(|p| (rotation * *p).z)
+        .fold(f32::INFINITY, f32::min);
+        Pose::from_parts(tip + Vector::new(0.0, 0.0, 0.1 - lowest), rotation)
+    };
+    let (a0, a1) = (action.start_angle_deg as f32, action.end_angle_deg as f32);
+    let mut keys = Vec::new();
+    let mut t = 0.0;
+    let mut push = |keys: &mut Vec<Key>, dt: f32, pose: Pose| {
+        t += dt.max(0.05);
+        keys.push(Key { at_s: t, pose });
+        t
+    };
+    // Start above the start point, then descend.
+    let over_start = pose_at(start, a0);
+    keys.push(Key {
+        at_s: 0.0,
+        pose: Pose::from_parts(
+            over_start.translation + Vector::new(0.0, 0.0, approach),
+            over_start.rotation,
+        ),
+    });
+    push(&mut keys, approach / speed, over_start);
+    // The sweep, in small steps so the angle turns smoothly.
+    let pieces = ((length / 1.0).ceil() as usize).clamp(1, 60);
+    for k in 1..=pieces {
+        let f = k as f32 / pieces as f32;
+        let tip = start + travel * f;
+        push(&mut keys, length / pieces as f32 / speed, pose_at(tip, a0 + (a1 - a0) * f));
+    }
+    // Lift, tilting back to hold the load.
+    let last = keys.last().expect("keys").pose;
+    let yaw_last = {
+        let a = a1.to_radians();
+        if a >= 0.0 {
+            heading - roll
+        } else {
+            heading - roll + std::f32::consts::PI
+        }
+    };
+    let hold = orientation(yaw_last, (-15f32).to_radians());
+    let lifted_at = Vector::new(last.translation.x, last.translation.y, above + 2.0);
+    let lifted_s = push(&mut keys, (above / speed).max(0.6), Pose::from_parts(lifted_at, hold));
+    // Over the dump point: the bowl's middle above it.
+    let dump = Vector::new(
+        (action.dump_x_cm as f32).clamp(-5.0, lx + 5.0),
+        (action.dump_y_cm as f32).clamp(-5.0, ly + 5.0),
+        above + 2.0,
+    );
+    let middle = hold * Vector::new(-l / 2.0, 0.0, 0.0);
+    let over_dump = Pose::from_parts(dump - Vector::new(middle.x, middle.y, 0.0), hold);
+    push(
+        &mut keys,
+        ((dump - lifted_at).length() / (2.0 * speed)).max(0.3),
+        over_dump,
+    );
+    // Pour: tip 120° about the axis `roll` chooses (0°: the bowl's y, out over the tip;
+    // 90°: its x, over a side).
+    let axis_local = Vector::new(roll.sin(), roll.cos(), 0.0);
+    let axis = hold * axis_local;
+    let poured = Rotation::from_axis_angle(axis.normalize(), 120f32.to_radians()) * hold;
+    // Turn about the bowl's middle, so the pour lands around the dump point.
+    let centre = over_dump.translation + middle;
+    let poured_pose = Pose::from_parts(centre - poured * Vector::new(-l / 2.0, 0.0, 0.0), poured);
+    push(&mut keys, 0.7, poured_pose);
+    let poured_s = push(&mut keys, 0.5, poured_pose);
+    // Then it leaves (out of the media's way: not simulated).
+    let left_s = poured_s;
+    (
+        keys,
+        Phases {
+            lifted_s,
+            poured_s,
+            left_s,
+        },
+        Sweep {
+            length_cm: length,
+            from: start,
+            to: end,
+        },
+    )
+}
+
+/// The pose at `t_s` along `keys` (held at the ends).
+pub fn pose_at(keys: &[Key], t_s: f32) -> Pose {
+    match keys.iter().position(|k| k.at_s >= t_s) {
+        None => keys.last().expect("keys").pose,
+        Some(0) => keys[0].pose,
+        Some(k) => {
+            let (a, b) = (keys[k - 1], keys[k]);
+            let f = ((t_s - a.at_s) / (b.at_s - a.at_s).max(1e-6)).clamp(0.0, 1.0);
+            a.pose.lerp(&b.pose, f)
+        }
+    }
+}
