@@ -28,6 +28,7 @@ pub mod bench;
 pub mod diagnose;
 pub mod experiment;
 pub mod images;
+pub mod particle_report;
 pub mod plan;
 pub mod record;
 pub mod sim_report;

@@ -25,6 +25,12 @@ pub struct GrainWorld {
     pub(crate) grain_bulk_cm3: f64,
     /// Grains that fell into the catch tray (removed from the world).
     pub(crate) spilled: usize,
+    /// Per grain (as `grains`): whether it is on the divider's left (updated only while it
+    /// is above the divider's top, where it may cross).
+    left_of_divider: Vec<bool>,
+    /// Grains put back on their side of a wall, the divider or the floor (see
+    /// [`GrainWorld::keep_out_of_walls`]).
+    pub corrections: u64,
     grid: TrayGrid,
     base_mm: Vec<f64>,
 }
@@ -96,9 +102,8 @@ impl GrainWorld {
             Vector::new(dt / 2.0, ly / 2.0, dh / 2.0),
         );
 
-        let spoon = world.insert_body(
-            RigidBodyBuilder::kinematic_position_based().pose(parked_pose(sim)),
-        );
+        let spoon =
+            world.insert_body(RigidBodyBuilder::kinematic_position_based().pose(parked_pose(sim)));
         for collider in crate::spoon::bowl_colliders(&sim.spoon, particles) {
             world.insert_collider(collider, Some(spoon));
         }
@@ -113,6 +118,8 @@ impl GrainWorld {
             particles: particles.clone(),
             grain_bulk_cm3: 0.0,
             spilled: 0,
+            left_of_divider: Vec::new(),
+            corrections: 0,
             grid,
             base_mm,
         };
@@ -127,7 +134,9 @@ impl GrainWorld {
         let (x_lo, x_hi) = self.grid.x_range_cm(self.sim.media.initial_half);
         let volume = self.sim.media.initial_volume_cm3();
         // The grain count that holds the media at a random-packing solid fraction of 0.6.
-        let count = (volume * 0.6 / self.particles.grain_volume_cm3()).round().max(1.0) as usize;
+        let count = (volume * 0.6 / self.particles.grain_volume_cm3())
+            .round()
+            .max(1.0) as usize;
         self.grain_bulk_cm3 = volume / count as f64;
         let r = self.particles.grain_radius_cm;
         let h = self.particles.grain_half_length_cm;
@@ -161,6 +170,8 @@ impl GrainWorld {
                 .restitution(self.particles.restitution);
             let (handle, _) = self.world.insert(body, collider);
             self.grains.push(handle);
+            self.left_of_divider
+                .push(position.x < (tray.divider_x_cm + 0.5 * tray.divider_thickness_cm) as f32);
         }
         // Fall and settle, then level the top gently: a few seconds of simulated time.
         self.settle(4.0);
@@ -201,6 +212,7 @@ impl GrainWorld {
     /// One physics step; grains that fell off the tray go to the catch tray.
     pub fn step(&mut self) {
         self.world.step();
+        self.keep_out_of_walls();
         let fallen: Vec<RigidBodyHandle> = self
             .grains
             .iter()
@@ -216,15 +228,83 @@ impl GrainWorld {
             for handle in &fallen {
                 self.world.remove_body(*handle);
             }
-            self.grains.retain(|g| !fallen.contains(g));
             self.spilled += fallen.len();
+            self.forget(&fallen);
+        }
+    }
+
+    /// Drops `gone` from the grain list (and their divider sides).
+    fn forget(&mut self, gone: &[RigidBodyHandle]) {
+        let mut k = 0;
+        self.left_of_divider.retain(|_| {
+            let keep = !gone.contains(&self.grains[k]);
+            k += 1;
+            keep
+        });
+        self.grains.retain(|g| !gone.contains(g));
+    }
+
+    /// Walls, divider and floor are impenetrable. Rapier's contacts are soft, and a kinematic
+    /// spoon pushes with unbounded force, so grains squeezed between the bowl and a wall can
+    /// be pressed through it (a real arm stops, or its grains pile up). After each step, a
+    /// grain whose centre is inside a wall's slab below its top is put back on the side it
+    /// came from, with its velocity into the wall removed: a position projection, as
+    /// position-based solvers do. Counted in [`GrainWorld::corrections`].
+    fn keep_out_of_walls(&mut self) {
+        let tray = &self.sim.tray;
+        let r = self.particles.grain_radius_cm;
+        let (lx, ly) = (tray.length_x_cm as f32, tray.width_y_cm as f32);
+        let wall_h = tray.wall_height_cm as f32;
+        let (dx, dt, dh) = (
+            tray.divider_x_cm as f32,
+            tray.divider_thickness_cm as f32,
+            tray.divider_height_cm as f32,
+        );
+        for (handle, left) in self.grains.iter().zip(self.left_of_divider.iter_mut()) {
+            let Some(body) = self.world.bodies.get_mut(*handle) else {
+                continue;
+            };
+            if body.is_sleeping() {
+                continue;
+            }
+            let mut p = body.translation();
+            let mut v = body.linvel();
+            let before = p;
+            if p.z < dh {
+                if *left && p.x > dx - 0.5 * r {
+                    p.x = dx - r;
+                    v.x = v.x.min(0.0);
+                } else if !*left && p.x < dx + dt + 0.5 * r {
+                    p.x = dx + dt + r;
+                    v.x = v.x.max(0.0);
+                }
+            } else {
+                *left = p.x < dx + 0.5 * dt;
+            }
+            if p.z < wall_h {
+                let inside = |x: f32, hi: f32| x > -r && x < hi + r;
+                if inside(p.x, lx) && inside(p.y, ly) {
+                    p.x = p.x.clamp(0.5 * r, lx - 0.5 * r);
+                    p.y = p.y.clamp(0.5 * r, ly - 0.5 * r);
+                    p.z = p.z.max(0.5 * r);
+                }
+            }
+            if p != before {
+                body.set_translation(p, true);
+                body.set_linvel(v, true);
+                self.corrections += 1;
+            }
         }
     }
 
     /// Freezes every grain farther than `reach_cm` (along the floor) from all of `places`:
     /// media that far from the spoon does not move, and a frozen grain costs the solver
     /// nothing. Returns the frozen grains, for [`GrainWorld::thaw`].
-    pub fn freeze_beyond(&mut self, places: &[(Vector, Vector)], reach_cm: f32) -> Vec<RigidBodyHandle> {
+    pub fn freeze_beyond(
+        &mut self,
+        places: &[(Vector, Vector)],
+        reach_cm: f32,
+    ) -> Vec<RigidBodyHandle> {
         let near = |p: Vector| {
             places.iter().any(|&(a, b)| {
                 let (a, b, p) = (
@@ -263,6 +343,23 @@ impl GrainWorld {
         }
     }
 
+    /// Grains below the divider's top that are on the other side from where they last were
+    /// above it: grains that passed through the divider (0 unless the projection failed).
+    pub fn through_divider(&self) -> usize {
+        let tray = &self.sim.tray;
+        let (dx, dt, dh) = (
+            tray.divider_x_cm as f32,
+            tray.divider_thickness_cm as f32,
+            tray.divider_height_cm as f32,
+        );
+        self.grains
+            .iter()
+            .zip(&self.left_of_divider)
+            .filter_map(|(&g, &left)| self.world.bodies.get(g).map(|b| (b.translation(), left)))
+            .filter(|(p, left)| p.z < dh && (p.x < dx + 0.5 * dt) != *left)
+            .count()
+    }
+
     /// The grains in the world (the tray and the spoon).
     pub fn grain_count(&self) -> usize {
         self.grains.len()
@@ -296,7 +393,7 @@ impl GrainWorld {
         for handle in &above {
             self.world.remove_body(*handle);
         }
-        self.grains.retain(|g| !above.contains(g));
+        self.forget(&above);
         above.len()
     }
 

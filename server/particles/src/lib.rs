@@ -22,16 +22,11 @@ use std::collections::HashSet;
 use rapier3d::prelude::{RigidBodyHandle, Vector};
 use scoopnet_world::{
     ActionBounds, ActionError, ActionOutcome, CameraCalibration, Cell, CellError, DepthFrame,
-    DepthRenderer, Executed, HeightMap, ScoopDump, SimConfig, SimRng, Tray, TrayConfig,
-    TrayGrid,
+    DepthRenderer, Executed, HeightMap, ScoopDump, SimConfig, SimRng, Tray, TrayConfig, TrayGrid,
 };
 
 pub use config::{ParticleConfig, ParticleConfigError};
 pub use grains::GrainWorld;
-
-/// Grains farther than this from the sweep and the dump point are frozen during an action
-/// (the bowl is 8 cm long; what it pushes piles up within a few cm of it).
-const FREEZE_BEYOND_CM: f32 = 12.0;
 
 /// A grain moved this far along the floor without being scooped was pushed.
 const PUSHED_CM: f32 = 1.0;
@@ -136,9 +131,10 @@ impl ParticleSim {
         // Only the media near the sweep and the dump moves.
         let (sweep_from, sweep_to) = (sweep.from, sweep.to);
         let dump = Vector::new(action.dump_x_cm as f32, action.dump_y_cm as f32, 0.0);
-        let frozen = self
-            .grains
-            .freeze_beyond(&[(sweep_from, sweep_to), (dump, dump)], FREEZE_BEYOND_CM);
+        let frozen = self.grains.freeze_beyond(
+            &[(sweep_from, sweep_to), (dump, dump)],
+            self.particles.active_radius_cm,
+        );
         let mut after_scoop = None;
         let mut scooped: HashSet<RigidBodyHandle> = HashSet::new();
         let mut t = 0.0;
@@ -201,7 +197,13 @@ impl ParticleSim {
         self.grains
             .grains
             .iter()
-            .filter_map(|&g| self.grains.world.bodies.get(g).map(|b| (g, b.translation())))
+            .filter_map(|&g| {
+                self.grains
+                    .world
+                    .bodies
+                    .get(g)
+                    .map(|b| (g, b.translation()))
+            })
             .collect()
     }
 
@@ -209,8 +211,8 @@ impl ParticleSim {
         let period_ns = (1.0e9 / self.config.camera.fps) as u64;
         let timestamp_ns = self.frames * period_ns;
         self.frames += 1;
-        let tray = Tray::from_height_map(&self.config.tray, map)
-            .expect("the surface has the tray's grid");
+        let tray =
+            Tray::from_height_map(&self.config.tray, map).expect("the surface has the tray's grid");
         self.renderer
             .render(&tray, timestamp_ns, Some(&mut self.camera_rng))
     }
@@ -249,7 +251,9 @@ impl Cell for ParticleSim {
         self.episodes += 1;
         let seed = self.seed.wrapping_add(self.episodes.wrapping_mul(7919));
         self.grains = GrainWorld::new(&self.config, &self.particles, seed);
-        self.surface = self.grains.height_map(self.config.tray.wall_height_cm as f32);
+        self.surface = self
+            .grains
+            .height_map(self.config.tray.wall_height_cm as f32);
         self.in_spoon = 0;
         self.initial_grains = self.grains.grain_count();
         Ok(())

@@ -117,9 +117,15 @@ pub fn trajectory(
     let start_x = action.start_x_cm as f32;
     let half = grid.half_of_x(f64::from(start_x)).unwrap_or(Half::Left);
     let (x_lo, x_hi) = grid.x_range_cm(half);
-    let margin = 0.3;
+    // A grain's width from the walls and the divider: an arm stops when the media between
+    // the bowl and a wall resists, it does not squeeze grains through it.
+    let margin = 2.0 * particles.grain_radius_cm + 0.3;
     let clamp_x = |x: f32| x.clamp(x_lo as f32 + margin, x_hi as f32 - margin);
-    let start = Vector::new(clamp_x(start_x), (action.start_y_cm as f32).clamp(margin, ly - margin), 0.0);
+    let start = Vector::new(
+        clamp_x(start_x),
+        (action.start_y_cm as f32).clamp(margin, ly - margin),
+        0.0,
+    );
     let end = Vector::new(
         clamp_x(action.end_x_cm as f32),
         (action.end_y_cm as f32).clamp(margin, ly - margin),
@@ -177,7 +183,11 @@ pub fn trajectory(
     for k in 1..=pieces {
         let f = k as f32 / pieces as f32;
         let tip = start + travel * f;
-        push(&mut keys, length / pieces as f32 / speed, pose_at(tip, a0 + (a1 - a0) * f));
+        push(
+            &mut keys,
+            length / pieces as f32 / speed,
+            pose_at(tip, a0 + (a1 - a0) * f),
+        );
     }
     // Lift, tilting back to hold the load.
     let last = keys.last().expect("keys").pose;
@@ -191,7 +201,11 @@ pub fn trajectory(
     };
     let hold = orientation(yaw_last, (-15f32).to_radians());
     let lifted_at = Vector::new(last.translation.x, last.translation.y, above + 2.0);
-    let lifted_s = push(&mut keys, (above / speed).max(0.6), Pose::from_parts(lifted_at, hold));
+    let lifted_s = push(
+        &mut keys,
+        (above / speed).max(0.6),
+        Pose::from_parts(lifted_at, hold),
+    );
     // Over the dump point: the bowl's middle above it.
     let dump = Vector::new(
         (action.dump_x_cm as f32).clamp(-5.0, lx + 5.0),

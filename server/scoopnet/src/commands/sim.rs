@@ -3,10 +3,20 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use scoopnet_lab::{images, sim_report};
+use scoopnet_lab::{images, particle_report, sim_report};
+use scoopnet_particles::ParticleConfig;
 use scoopnet_world::{ActionBounds, Cell, SimConfig, SimRng, Simulator};
 
 use super::{SimArgs, print_report};
+
+/// The simulated worlds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum World {
+    /// The height-field simulator every cell runs by default.
+    HeightField,
+    /// Beans as rigid grains in rapier: the physical reference.
+    Particles,
+}
 
 #[derive(Debug, clap::Subcommand)]
 pub enum SimCommand {
@@ -14,12 +24,29 @@ pub enum SimCommand {
     Config,
     /// Measure the simulator (conservation, angle of repose, scoop volumes, divider leak,
     /// perception error, noise floor, timings) from fresh seeded runs.
+    ///
+    /// `--world particles` measures the particle world instead (beans as rigid grains in
+    /// rapier): its grains, the angle of repose measured by pouring, scoop volumes, divider
+    /// leak, mass, perception and the time per action.
     Report {
         #[command(flatten)]
         sim: SimArgs,
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
+        /// Which world to measure.
+        #[arg(long, value_enum, default_value_t = World::HeightField)]
+        world: World,
+        /// The particle world's settings (TOML, the `ParticleConfig` fields; defaults for
+        /// what it leaves out).
+        #[arg(long, value_name = "FILE")]
+        particles: Option<PathBuf>,
+        /// Particle world: fresh beds per scoop kind, and confined scoops.
+        #[arg(long, default_value_t = 4)]
+        trials: usize,
+        /// Particle world: random actions for mass, timing and perception.
+        #[arg(long, default_value_t = 10)]
+        actions: usize,
     },
     /// Write PNGs of the height-map (colour map, legend in mm), the depth image and each
     /// action's action map (line red to green, blue dump dot, angle bars) for a few seeded
@@ -42,7 +69,35 @@ pub fn run(command: SimCommand) -> anyhow::Result<()> {
             print!("{}", SimConfig::default().to_toml());
             Ok(())
         }
-        SimCommand::Report { sim, json } => {
+        SimCommand::Report {
+            sim,
+            json,
+            world: World::Particles,
+            particles,
+            trials,
+            actions,
+        } => {
+            let config = sim.load()?;
+            let particles = match particles {
+                Some(path) => {
+                    let text = std::fs::read_to_string(&path)
+                        .with_context(|| format!("reading {}", path.display()))?;
+                    toml::from_str::<ParticleConfig>(&text)
+                        .with_context(|| format!("{}", path.display()))?
+                }
+                None => ParticleConfig::default(),
+            };
+            particles.validate()?;
+            let bar = indicatif::ProgressBar::new_spinner();
+            bar.enable_steady_tick(std::time::Duration::from_millis(120));
+            let report =
+                particle_report::run(&config, &particles, sim.seed, trials, actions, |step| {
+                    bar.set_message(step.to_owned())
+                });
+            bar.finish_and_clear();
+            print_report(&report, json)
+        }
+        SimCommand::Report { sim, json, .. } => {
             let config = sim.load()?;
             let spinner = indicatif::ProgressBar::new_spinner();
             spinner.enable_steady_tick(std::time::Duration::from_millis(120));

@@ -1,0 +1,207 @@
+//! `scoopnet sim report --world particles`: the particle world measured with the height-field
+//! report's fields where they apply, plus what only a particle world has (its grains, the
+//! measured angle of repose, wall corrections).
+
+use std::time::Instant;
+
+use scoopnet_particles::{ParticleConfig, ParticleSim, repose};
+use scoopnet_perception::Perceiver;
+use scoopnet_world::{ActionBounds, Cell, Half, ScoopDump, SimConfig, SimRng};
+use serde::Serialize;
+
+use crate::sim_report::PerceptionMae;
+
+/// Everything `sim report --world particles --json` prints.
+#[derive(Debug, Clone, Serialize)]
+pub struct ParticleReport {
+    pub seed: u64,
+    pub grains: usize,
+    /// The bulk volume each grain stands for.
+    pub grain_bulk_cm3: f64,
+    /// The settled bed's surface volume / the configured media volume.
+    pub bed_volume_ratio: f64,
+    /// Grains in the tray + spilled + wiped from the spoon − the initial count, after the
+    /// random actions (must be 0).
+    pub mass_error_grains: i64,
+    pub mass_error_actions: usize,
+    /// Measured by pouring 500 grains onto a floor and fitting the heap's flanks.
+    pub repose_angle_deg: f64,
+    /// Mean volume carried out by front-leading positive-angle scoops across a fresh bed.
+    pub scoop_volume_cm3: f64,
+    pub spoon_capacity_cm3: f64,
+    /// Mean volume carried out and moved by negative-angle sweeps.
+    pub push_scooped_cm3: f64,
+    pub push_moved_cm3: f64,
+    /// Media on the empty half after scoops confined to the full half (well clear of the
+    /// divider).
+    pub divider_leak_cm3: f64,
+    /// Spilled over the rim in the random actions.
+    pub spilled_cm3: f64,
+    /// Perceived vs true surface over visible cells after the random actions.
+    pub perception_mae_mm: PerceptionMae,
+    pub observed_fraction: f64,
+    /// Grains put back out of a wall, the divider or the floor (see `GrainWorld`), per action.
+    pub wall_corrections_per_action: f64,
+    /// Medians in this build, one thread: a scoop & dump with its settling; a fresh bed.
+    pub action_ms: f64,
+    pub fill_ms: f64,
+    pub render_ms: f64,
+    pub perceive_ms: f64,
+}
+
+fn median(mut values: Vec<f64>) -> f64 {
+    values.sort_by(f64::total_cmp);
+    values[values.len() / 2]
+}
+
+fn across_the_half(rng: &mut SimRng, angle: (f64, f64), config: &SimConfig) -> ScoopDump {
+    let width = config.tray.width_y_cm;
+    let y = rng.range(10.0, width - 10.0);
+    ScoopDump {
+        start_x_cm: rng.range(3.0, 7.0),
+        start_y_cm: y,
+        start_angle_deg: rng.range(angle.0, angle.1),
+        end_x_cm: rng.range(20.0, 26.0),
+        end_y_cm: (y + rng.range(-3.0, 3.0)).clamp(0.0, width),
+        end_angle_deg: rng.range(angle.0, angle.1),
+        roll_deg: rng.range(0.0, 10.0),
+        dump_x_cm: rng.range(42.0, 54.0),
+        dump_y_cm: rng.range(12.0, width - 12.0),
+    }
+}
+
+/// Measures the particle world: `trials` fresh beds per scoop kind and `actions` random ones.
+pub fn run(
+    config: &SimConfig,
+    particles: &ParticleConfig,
+    seed: u64,
+    trials: usize,
+    actions: usize,
+    mut progress: impl FnMut(&str),
+) -> ParticleReport {
+    let mut rng = SimRng::seed_from_u64(seed);
+    let bounds = ActionBounds::for_config(config);
+
+    progress("angle of repose: pouring 500 grains");
+    let heap = repose::measure(particles, 500, rng.next_u64());
+
+    progress("scoops and sweeps on fresh beds");
+    let (mut scooped, mut push_scooped, mut push_moved) = (0.0, 0.0, 0.0);
+    let mut fill_times = Vec::new();
+    let fresh = |rng: &mut SimRng, fill_times: &mut Vec<f64>| {
+        let started = Instant::now();
+        let sim = ParticleSim::new(config.clone(), particles.clone(), rng.next_u64());
+        fill_times.push(started.elapsed().as_secs_f64() * 1e3);
+        sim
+    };
+    for _ in 0..trials {
+        let mut sim = fresh(&mut rng, &mut fill_times);
+        scooped += sim
+            .step(&across_the_half(&mut rng, (15.0, 45.0), config))
+            .expect("in bounds")
+            .scooped_cm3;
+        let mut sim = fresh(&mut rng, &mut fill_times);
+        let outcome = sim
+            .step(&across_the_half(&mut rng, (-45.0, -5.0), config))
+            .expect("in bounds");
+        push_scooped += outcome.scooped_cm3;
+        push_moved += outcome.pushed_cm3;
+    }
+
+    progress("divider leak: scoops confined to the full half");
+    let mut sim = fresh(&mut rng, &mut fill_times);
+    let full = config.media.initial_half;
+    let (x_lo, x_hi) = match full {
+        Half::Left => (1.0, config.tray.divider_x_cm - 12.0),
+        Half::Right => (
+            config.tray.divider_x_cm + config.tray.divider_thickness_cm + 12.0,
+            config.tray.length_x_cm - 1.0,
+        ),
+    };
+    for _ in 0..trials {
+        let width = config.tray.width_y_cm;
+        let action = ScoopDump {
+            start_x_cm: rng.range(x_lo, x_hi),
+            start_y_cm: rng.range(4.0, width - 4.0),
+            start_angle_deg: rng.range(-45.0, 45.0),
+            end_x_cm: rng.range(x_lo, x_hi),
+            end_y_cm: rng.range(4.0, width - 4.0),
+            end_angle_deg: rng.range(-45.0, 45.0),
+            roll_deg: rng.range(0.0, 90.0),
+            dump_x_cm: rng.range(x_lo + 3.0, x_hi - 3.0),
+            dump_y_cm: rng.range(8.0, width - 8.0),
+        };
+        sim.step(&action).expect("in bounds");
+    }
+    let map = sim.height_map();
+    let grid = scoopnet_world::TrayGrid::new(&config.tray);
+    let other = grid.columns(full.other());
+    let c = grid.cell_cm;
+    let divider_leak_cm3: f64 = (0..grid.ny)
+        .flat_map(|j| other.clone().map(move |i| (i, j)))
+        .map(|(i, j)| f64::from(map.get(i, j)) * c * c / 10.0)
+        .sum();
+
+    progress("random actions: mass, timings, perception");
+    let mut sim = fresh(&mut rng, &mut fill_times);
+    let bed_volume_ratio = sim.height_map().volume_cm3() / config.media.initial_volume_cm3();
+    let mut action_times = Vec::new();
+    for _ in 0..actions {
+        let action = bounds.sample(&mut rng);
+        let started = Instant::now();
+        sim.step(&action).expect("sampled actions are in bounds");
+        action_times.push(started.elapsed().as_secs_f64() * 1e3);
+    }
+    let (in_tray, spilled, in_spoon, initial) = sim.grain_balance();
+    let truth = sim.height_map();
+    let mut perceiver = Perceiver::new(&sim.calibration(), &sim.tray_config());
+    let noisy_frames_fused = 4;
+    let frames: Vec<_> = (0..noisy_frames_fused).map(|_| sim.render()).collect();
+    let noisy = perceiver.perceive(&frames).expect("frames perceive");
+    // Without a noise generator the renderer is exact.
+    let mut clean_renderer = scoopnet_world::DepthRenderer::new(&config.camera, &config.tray);
+    let clean_frame = clean_renderer.render(
+        &scoopnet_world::Tray::from_height_map(&config.tray, &truth).expect("the tray's grid"),
+        0,
+        None,
+    );
+    let clean = perceiver
+        .perceive(std::slice::from_ref(&clean_frame))
+        .expect("a frame perceives");
+    let (mut render_times, mut perceive_times) = (Vec::new(), Vec::new());
+    for _ in 0..30 {
+        let started = Instant::now();
+        let frame = sim.render();
+        render_times.push(started.elapsed().as_secs_f64() * 1e3);
+        let started = Instant::now();
+        std::hint::black_box(perceiver.perceive(std::slice::from_ref(&frame)).ok());
+        perceive_times.push(started.elapsed().as_secs_f64() * 1e3);
+    }
+    let trials = trials.max(1) as f64;
+    ParticleReport {
+        seed,
+        grains: initial,
+        grain_bulk_cm3: sim.grains().volume_of(1),
+        bed_volume_ratio,
+        mass_error_grains: (in_tray + spilled + in_spoon) as i64 - initial as i64,
+        mass_error_actions: actions,
+        repose_angle_deg: heap.angle_deg,
+        scoop_volume_cm3: scooped / trials,
+        spoon_capacity_cm3: config.spoon.capacity_cm3,
+        push_scooped_cm3: push_scooped / trials,
+        push_moved_cm3: push_moved / trials,
+        divider_leak_cm3,
+        spilled_cm3: sim.spilled_cm3(),
+        perception_mae_mm: PerceptionMae {
+            clean: clean.mean_abs_error_mm(&truth),
+            noisy: noisy.mean_abs_error_mm(&truth),
+            noisy_frames_fused,
+        },
+        observed_fraction: clean.observed_fraction(),
+        wall_corrections_per_action: sim.grains().corrections as f64 / actions.max(1) as f64,
+        action_ms: median(action_times),
+        fill_ms: median(fill_times),
+        render_ms: median(render_times),
+        perceive_ms: median(perceive_times),
+    }
+}
