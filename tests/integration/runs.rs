@@ -346,3 +346,52 @@ async fn racing_approve_and_withdraw_have_one_winner_and_a_withdrawn_run_never_a
     assert_eq!(withdrawn_on_record, withdrawals);
     server.stop().await;
 }
+
+/// A cell on the particle world (beans as rigid grains) runs under the same runtime, planner
+/// and API as a simulated one: a run's actions are carried out by the grains and recorded.
+#[tokio::test]
+async fn a_particle_world_cell_carries_out_a_run_like_any_other() {
+    let server = TestServer::start("run-particles", |config| {
+        config.cells = 2;
+        config.particle_cells = vec![2];
+    })
+    .await;
+    let op = server.login(OPERATOR).await;
+    let cell = server.get("/api/cells/2", &op).await.json();
+    assert!(
+        cell["source"].as_str().unwrap().contains("particle world"),
+        "{cell}"
+    );
+    assert!(
+        server.get("/api/cells/1", &op).await.json()["source"]
+            .as_str()
+            .unwrap()
+            .contains("simulator")
+    );
+    let cem = json!({"candidates": 8, "elites": 2, "iterations": 1});
+    let pile = json!({"kind": "pile", "x_cm": 48, "y_cm": 24, "sigma_cm": 5, "volume_cm3": 400});
+    let proposal = json!({"cell": 2, "model": "heuristic", "actions": 2, "cem": cem, "goal": pile});
+    let run = server
+        .send("POST", "/api/runs", &op, &proposal)
+        .await
+        .json();
+    let id = run["id"].as_u64().unwrap();
+    let approved = server
+        .send("POST", &format!("/api/runs/{id}/approve"), &op, &json!({}))
+        .await;
+    assert_eq!(approved.status, 200, "{}", approved.text());
+    let done = wait_for(
+        &server,
+        &op,
+        &format!("/api/runs/{id}"),
+        "the particle run to finish",
+        |r| r["state"] == "finished",
+    )
+    .await;
+    let errors = done["errors_mm"].as_array().unwrap();
+    assert_eq!(errors.len(), 2, "{done}");
+    assert!(errors.iter().all(|e| e.as_f64().unwrap() > 0.0), "{done}");
+    let cell = server.get("/api/cells/2", &op).await.json();
+    assert_eq!(cell["actions"], 2, "{cell}");
+    server.stop().await;
+}

@@ -97,6 +97,12 @@ pub struct ServeConfig {
     /// How the agents reach this server (`[server.link]`): where it listens, the dictionary of
     /// agents' user names and passwords, the lease. Used only with `remote_cells`.
     pub link: scoopnet_link::ZenohOptions,
+    /// Cell numbers that run the particle world (beans as rigid grains in rapier) instead of
+    /// the height-field simulator; `--particle-cells 3`, or `--world particles` for all. An
+    /// action there takes about 2 s of one core.
+    pub particle_cells: Vec<u8>,
+    /// The particle world's grains and time step (`[server.particles]`).
+    pub particles: scoopnet_particles::ParticleConfig,
 }
 
 impl ServeConfig {
@@ -124,6 +130,26 @@ impl ServeConfig {
                 ));
             }
         }
+        for &cell in &self.particle_cells {
+            if !(1..=self.cells).contains(&cell) {
+                return Err(format!(
+                    "server.particle_cells: cell {cell} is not one of this server's cells 1..={}",
+                    self.cells
+                ));
+            }
+            if self.remote_cells.contains(&cell) {
+                return Err(format!(
+                    "server.particle_cells: cell {cell} is also a remote cell (its agent decides \
+                     what it runs)"
+                ));
+            }
+        }
+        if !self.particle_cells.is_empty() && !self.replay.is_empty() {
+            return Err("server.particle_cells: not with --replay".into());
+        }
+        self.particles
+            .validate()
+            .map_err(|e| format!("server.{e}"))?;
         if !self.remote_cells.is_empty() && !self.replay.is_empty() {
             return Err("server.remote_cells: not with --replay".into());
         }
@@ -200,6 +226,8 @@ impl Default for ServeConfig {
                 listen: vec!["tcp/127.0.0.1:7447".into()],
                 ..Default::default()
             },
+            particle_cells: Vec::new(),
+            particles: scoopnet_particles::ParticleConfig::default(),
         }
     }
 }

@@ -412,6 +412,22 @@ pub fn cell_sources(
                 Some(remote) if config.remote_cells.contains(&n) => {
                     remote.source(scoopnet_world::CellId(n), sim.clone())
                 }
+                _ if config.particle_cells.contains(&n) => {
+                    let seed = config.seed + u64::from(n);
+                    let (world, particles) = (sim.clone(), config.particles.clone());
+                    CellSource::Driver {
+                        label: format!("particle world (seed {seed})"),
+                        config: Box::new(sim.clone()),
+                        open: Arc::new(move || {
+                            Ok(Box::new(scoopnet_particles::ParticleSim::new(
+                                world.clone(),
+                                particles.clone(),
+                                seed,
+                            ))
+                                as Box<dyn scoopnet_world::Cell>)
+                        }),
+                    }
+                }
                 _ => CellSource::Simulated {
                     config: Box::new(sim.clone()),
                     seed: config.seed + u64::from(n),

@@ -44,6 +44,13 @@ pub struct ServeArgs {
     /// The agents' `user:password` lines (server.link.dictionary_file).
     #[arg(long, value_name = "FILE")]
     link_dictionary: Option<PathBuf>,
+    /// These cells run the particle world (beans as rigid grains in rapier; about 2 s of a
+    /// core per action) instead of the height-field simulator.
+    #[arg(long, value_name = "N,N,...", value_delimiter = ',')]
+    particle_cells: Vec<u8>,
+    /// `particles`: every cell that is not remote runs the particle world.
+    #[arg(long, value_enum)]
+    world: Option<super::sim::World>,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -69,6 +76,14 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     if !args.remote_cells.is_empty() {
         config.remote_cells = args.remote_cells;
+    }
+    if !args.particle_cells.is_empty() {
+        config.particle_cells = args.particle_cells;
+    }
+    if args.world == Some(super::sim::World::Particles) {
+        config.particle_cells = (1..=config.cells)
+            .filter(|n| !config.remote_cells.contains(n))
+            .collect();
     }
     if !args.link_listen.is_empty() {
         config.link.listen = args.link_listen;
