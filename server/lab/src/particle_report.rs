@@ -9,7 +9,7 @@ use scoopnet_perception::Perceiver;
 use scoopnet_world::{ActionBounds, Cell, Half, ScoopDump, SimConfig, SimRng};
 use serde::Serialize;
 
-use crate::sim_report::PerceptionMae;
+use crate::sim_report::{PerceptionMae, median};
 
 /// Everything `sim report --world particles --json` prints.
 #[derive(Debug, Clone, Serialize)]
@@ -47,11 +47,6 @@ pub struct ParticleReport {
     pub fill_ms: f64,
     pub render_ms: f64,
     pub perceive_ms: f64,
-}
-
-fn median(mut values: Vec<f64>) -> f64 {
-    values.sort_by(f64::total_cmp);
-    values[values.len() / 2]
 }
 
 fn across_the_half(rng: &mut SimRng, angle: (f64, f64), config: &SimConfig) -> ScoopDump {

@@ -255,11 +255,7 @@ impl GrainWorld {
         let r = self.particles.grain_radius_cm;
         let (lx, ly) = (tray.length_x_cm as f32, tray.width_y_cm as f32);
         let wall_h = tray.wall_height_cm as f32;
-        let (dx, dt, dh) = (
-            tray.divider_x_cm as f32,
-            tray.divider_thickness_cm as f32,
-            tray.divider_height_cm as f32,
-        );
+        let (dx, dt, dh) = self.divider();
         for (handle, left) in self.grains.iter().zip(self.left_of_divider.iter_mut()) {
             let Some(body) = self.world.bodies.get_mut(*handle) else {
                 continue;
@@ -343,15 +339,20 @@ impl GrainWorld {
         }
     }
 
-    /// Grains below the divider's top that are on the other side from where they last were
-    /// above it: grains that passed through the divider (0 unless the projection failed).
-    pub fn through_divider(&self) -> usize {
+    /// The divider's left face, thickness and height.
+    fn divider(&self) -> (f32, f32, f32) {
         let tray = &self.sim.tray;
-        let (dx, dt, dh) = (
+        (
             tray.divider_x_cm as f32,
             tray.divider_thickness_cm as f32,
             tray.divider_height_cm as f32,
-        );
+        )
+    }
+
+    /// Grains below the divider's top that are on the other side from where they last were
+    /// above it: grains that passed through the divider (0 unless the projection failed).
+    pub fn through_divider(&self) -> usize {
+        let (dx, dt, dh) = self.divider();
         self.grains
             .iter()
             .zip(&self.left_of_divider)

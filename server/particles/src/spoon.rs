@@ -27,11 +27,11 @@ use crate::config::ParticleConfig;
 /// Thickness of the bowl's floor and walls.
 const SHELL_CM: f32 = 0.4;
 
-/// The height of the bowl's walls: a box that holds 1.5 × the spoon's level capacity (a real
+/// The height of the bowl's walls: a box that holds 1.3 × the spoon's level capacity (a real
 /// bowl is rounded, so a box as deep as the spoon would hold three times too much), and at
 /// least a grain's width.
 fn wall_height(spoon: &SpoonConfig) -> f32 {
-    let box_depth = 1.5 * spoon.capacity_cm3 / (spoon.bowl_length_cm * spoon.bowl_width_cm);
+    let box_depth = 1.3 * spoon.capacity_cm3 / (spoon.bowl_length_cm * spoon.bowl_width_cm);
     (box_depth as f32).clamp(1.2, spoon.bowl_depth_cm as f32)
 }
 
