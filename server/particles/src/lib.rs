@@ -137,6 +137,14 @@ impl ParticleSim {
         );
         let mut after_scoop = None;
         let mut scooped: HashSet<RigidBodyHandle> = HashSet::new();
+        let mut lifted = 0;
+        let above_walls = |sim: &Self| -> HashSet<RigidBodyHandle> {
+            sim.positions()
+                .into_iter()
+                .filter(|(_, p)| p.z > wall)
+                .map(|(h, _)| h)
+                .collect()
+        };
         let mut t = 0.0;
         let steps = (phases.left_s / dt).ceil() as usize;
         for _ in 0..steps {
@@ -148,12 +156,12 @@ impl ParticleSim {
             self.grains.step();
             if after_scoop.is_none() && t >= phases.lifted_s {
                 after_scoop = Some(self.grains.height_map(wall));
-                scooped = self
-                    .positions()
-                    .into_iter()
-                    .filter(|(_, p)| p.z > wall)
-                    .map(|(h, _)| h)
-                    .collect();
+                lifted = above_walls(self).len();
+            }
+            // What is still in the bowl over the dump point was carried out; what fell off on
+            // the way was spilled back while lifting.
+            if scooped.is_empty() && t >= phases.over_dump_s {
+                scooped = above_walls(self);
             }
         }
         let carried_to_dump = scooped.len();
@@ -186,8 +194,7 @@ impl ParticleSim {
             scooped_cm3: volume(carried_to_dump),
             pushed_cm3: volume(pushed),
             dumped_cm3: volume(carried_to_dump.saturating_sub(stuck)),
-            // Grains falling off the load on the way are among the pushed or spilled ones.
-            lift_spill_cm3: 0.0,
+            lift_spill_cm3: volume(lifted.saturating_sub(carried_to_dump)),
             spilled_cm3: volume(spilled),
             swept_length_cm: f64::from(sweep.length_cm),
         })

@@ -80,6 +80,8 @@ pub struct Key {
 pub struct Phases {
     /// The sweep is over and the bowl is out of the media: the after-scoop state.
     pub lifted_s: f32,
+    /// Over the dump point, before the pour: what is in the bowl now was carried.
+    pub over_dump_s: f32,
     pub poured_s: f32,
     pub left_s: f32,
 }
@@ -214,7 +216,7 @@ pub fn trajectory(
     );
     let middle = hold * Vector::new(-l / 2.0, 0.0, 0.0);
     let over_dump = Pose::from_parts(dump - Vector::new(middle.x, middle.y, 0.0), hold);
-    push(
+    let over_dump_s = push(
         &mut keys,
         ((dump - lifted_at).length() / (2.0 * speed)).max(0.3),
         over_dump,
@@ -235,6 +237,7 @@ pub fn trajectory(
         keys,
         Phases {
             lifted_s,
+            over_dump_s,
             poured_s,
             left_s,
         },
