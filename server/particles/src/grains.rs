@@ -199,38 +199,11 @@ impl GrainWorld {
         max_s
     }
 
-    /// The speed of the fastest grain.
-    pub fn fastest_cm_s(&self) -> f32 {
-        self.grains
-            .iter()
-            .filter_map(|&g| self.world.bodies.get(g))
-            .filter(|b| !b.is_sleeping())
-            .map(|b| b.linvel().length())
-            .fold(0.0, f32::max)
-    }
-
     /// One physics step; grains that fell off the tray go to the catch tray.
     pub fn step(&mut self) {
         self.world.step();
         self.keep_out_of_walls();
-        let fallen: Vec<RigidBodyHandle> = self
-            .grains
-            .iter()
-            .copied()
-            .filter(|&g| {
-                self.world
-                    .bodies
-                    .get(g)
-                    .is_some_and(|b| b.translation().z < SPILL_Z_CM)
-            })
-            .collect();
-        if !fallen.is_empty() {
-            for handle in &fallen {
-                self.world.remove_body(*handle);
-            }
-            self.spilled += fallen.len();
-            self.forget(&fallen);
-        }
+        self.spilled += self.remove_where(|p| p.z < SPILL_Z_CM);
     }
 
     /// Drops `gone` from the grain list (and their divider sides).
@@ -373,14 +346,10 @@ impl GrainWorld {
             .filter_map(|&g| self.world.bodies.get(g).map(|b| b.translation()))
     }
 
-    /// Grains whose centre is above `z_cm` (in the lifted spoon).
-    pub fn grains_above(&self, z_cm: f32) -> usize {
-        self.grain_positions().filter(|p| p.z > z_cm).count()
-    }
-
-    /// Removes the grains above `z_cm` (a spoon wiped clean); returns how many.
-    pub fn remove_above(&mut self, z_cm: f32) -> usize {
-        let above: Vec<RigidBodyHandle> = self
+    /// Removes the grains whose centre satisfies `gone` (fallen off the tray; left in a
+    /// spoon that is wiped); returns how many.
+    pub fn remove_where(&mut self, gone: impl Fn(Vector) -> bool) -> usize {
+        let removed: Vec<RigidBodyHandle> = self
             .grains
             .iter()
             .copied()
@@ -388,14 +357,16 @@ impl GrainWorld {
                 self.world
                     .bodies
                     .get(g)
-                    .is_some_and(|b| b.translation().z > z_cm)
+                    .is_some_and(|b| gone(b.translation()))
             })
             .collect();
-        for handle in &above {
+        for handle in &removed {
             self.world.remove_body(*handle);
         }
-        self.forget(&above);
-        above.len()
+        if !removed.is_empty() {
+            self.forget(&removed);
+        }
+        removed.len()
     }
 
     /// The media's surface as a height-map: over each cell, the top of the highest grain

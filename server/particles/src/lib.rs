@@ -167,7 +167,7 @@ impl ParticleSim {
         let carried_to_dump = scooped.len();
         // What stays in the bowl after the pour is wiped off (it is not the tray's), and the
         // spoon leaves.
-        let stuck = self.grains.remove_above(wall + 5.0);
+        let stuck = self.grains.remove_where(|p| p.z > wall + 5.0);
         if let Some(spoon) = self.grains.world.bodies.get_mut(self.grains.spoon) {
             spoon.set_position(grains::parked_pose(&self.config), true);
         }
