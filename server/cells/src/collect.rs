@@ -1,4 +1,5 @@
-//! Data collection (paper §6.3) on several simulated cells in parallel.
+//! Data collection (paper §6.3) on several simulated cells in parallel (the height-field
+//! simulator by default; any world behind [`Cell`] with [`collect_in`]).
 //!
 //! Each cell works in *groups* of two episodes: the tray starts levelled (3.75 kg in one half),
 //! the first episode's goal is a pile on the empty half, the second's on the other half, and
@@ -14,7 +15,7 @@ use scoopnet_goals::{PileSpec, pile_goal};
 use scoopnet_models::Dynamics;
 use scoopnet_planner::{CemConfig, Scorer, plan};
 use scoopnet_recording::{Recorder, RecorderOptions};
-use scoopnet_world::{ActionBounds, CellId, Half, SimConfig, SimRng, Simulator, TrayGrid};
+use scoopnet_world::{ActionBounds, Cell, CellId, Half, SimConfig, SimRng, Simulator, TrayGrid};
 
 use crate::{CellSessionError, RecordedCell, SessionOptions};
 
@@ -107,6 +108,22 @@ pub fn collect(
     models: &[&dyn Dynamics],
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<CollectReport, CellSessionError> {
+    let height_field = |seed| Box::new(Simulator::new(config.clone(), seed)) as Box<dyn Cell>;
+    collect_in(config, spec, models, &height_field, progress)
+}
+
+/// Makes a fresh tray (the media levelled in its half) from a seed.
+pub type MakeWorld<'a> = dyn Fn(u64) -> Box<dyn Cell> + Sync + 'a;
+
+/// [`collect`] in another world: each group of episodes starts on `make_world(its seed)`
+/// (the particle world, say).
+pub fn collect_in(
+    config: &SimConfig,
+    spec: &CollectSpec,
+    models: &[&dyn Dynamics],
+    make_world: &MakeWorld<'_>,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<CollectReport, CellSessionError> {
     assert!(!models.is_empty(), "collect needs at least one model");
     let done = AtomicU64::new(0);
     let results: Vec<Result<CellResult, CellSessionError>> = std::thread::scope(|scope| {
@@ -116,7 +133,7 @@ pub fn collect(
                 let done = &done;
                 let model = models[cell.index().expect("numbered from 1") % models.len()];
                 scope.spawn(move || {
-                    collect_cell(config, spec, cell, model, &|n| {
+                    collect_cell(config, spec, cell, model, make_world, &|n| {
                         progress(done.fetch_add(n, Ordering::Relaxed) + n)
                     })
                 })
@@ -156,6 +173,7 @@ fn collect_cell(
     spec: &CollectSpec,
     cell: CellId,
     model: &dyn Dynamics,
+    make_world: &MakeWorld<'_>,
     progress: &dyn Fn(u64),
 ) -> Result<CellResult, CellSessionError> {
     let io = |path: &Path, e| {
@@ -196,7 +214,7 @@ fn collect_cell(
         }
         let seed = seed_for(spec.seed, cell, group);
         let mut rng = SimRng::seed_from_u64(seed ^ 0x601);
-        let mut simulator = Some(Simulator::new(config.clone(), seed));
+        let mut simulator = Some(make_world(seed));
         let halves = [config.media.initial_half.other(), config.media.initial_half];
         for (k, (&episode, path)) in episodes.iter().zip(&paths).enumerate() {
             let goal = pile_goal(config, &random_pile(config, halves[k], &mut rng));

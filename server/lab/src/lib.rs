@@ -19,12 +19,14 @@
 //!     actions: 10,
 //!     seed: 1,
 //!     perceived: true,
+//!     world: scoopnet_lab::worlds::WorldChoice::HeightField,
 //! };
 //! let report = run(&config, &request, |_, _, _| {}).unwrap();
 //! assert_eq!(report.errors_mm.len(), 11);
 //! ```
 
 pub mod bench;
+pub mod calibrate;
 pub mod diagnose;
 pub mod experiment;
 pub mod images;
@@ -34,6 +36,7 @@ pub mod record;
 pub mod sim_report;
 pub mod tradeoff;
 pub mod train;
+pub mod worlds;
 
 /// A progress bar for long CLI work; `{msg}` may be replaced as the work goes (e.g. with the
 /// current loss).

@@ -1,4 +1,5 @@
-//! `scoopnet plan`: run a fresh simulated cell toward a goal with the CEM policy.
+//! `scoopnet plan`: run a fresh simulated cell (the height-field world or the particle world)
+//! toward a goal with the CEM policy.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -7,11 +8,13 @@ use scoopnet_cells::SessionOptions;
 use scoopnet_perception::Perceiver;
 use scoopnet_planner::metrics::error_with_spill_mm;
 use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice};
-use scoopnet_world::{ActionBounds, Cell as _, HeightMap, SimConfig, SimRng, Simulator};
+use scoopnet_world::{ActionBounds, HeightMap, SimConfig, SimRng};
 use serde::Serialize;
 
+use crate::worlds::{TrueWorld, WorldChoice};
+
 /// What `plan --json` prints. Every series has one entry before the first action, then one
-/// after each action, all from the simulator's true state (whatever the planner saw).
+/// after each action, all from the world's true state (whatever the planner saw).
 #[derive(Debug, Clone, Serialize)]
 pub struct PlanReport {
     pub model: ModelChoice,
@@ -49,6 +52,17 @@ pub struct PlanRequest {
     /// cell's state estimate is); `false` the simulator's true height-map. The metrics always
     /// use the true state.
     pub perceived: bool,
+    /// The world the actions run in.
+    pub world: WorldChoice,
+}
+
+impl PlanRequest {
+    /// The fresh world this request's run starts from (the same for every model given the
+    /// same seed).
+    pub fn fresh_world(&self, config: &SimConfig) -> Box<dyn TrueWorld> {
+        self.world
+            .fresh(config, SimRng::seed_from_u64(self.seed).next_u64())
+    }
 }
 
 /// Runs the planned actions on a fresh simulated cell. `on_action(step, state, error_mm)` is
@@ -61,15 +75,18 @@ pub fn run(
     let model = request
         .model
         .load(config, request.seed, request.weights.as_deref())?;
-    run_with(config, request, &model, on_action)
+    let mut world = request.fresh_world(config);
+    run_with(config, request, &model, world.as_mut(), on_action)
 }
 
-/// [`run`] with a model already loaded (it must be `request.model`). The simulator and the
-/// planner draw from `request.seed` alone, so every model starts from the same tray.
+/// [`run`] with a model already loaded (it must be `request.model`) and the world it acts in
+/// (`request.fresh_world`, perhaps already looked at). The world and the planner draw from
+/// `request.seed` alone, so every model starts from the same tray.
 pub fn run_with(
     config: &SimConfig,
     request: &PlanRequest,
     scorer_model: &LoadedModel,
+    sim: &mut dyn TrueWorld,
     mut on_action: impl FnMut(usize, &HeightMap, f64),
 ) -> anyhow::Result<PlanReport> {
     let PlanRequest {
@@ -81,14 +98,16 @@ pub fn run_with(
         actions,
         seed,
         perceived,
+        world: _,
     } = request;
     let (model, actions, seed) = (*model, *actions, *seed);
     cem.validate()?;
     let mut rng = SimRng::seed_from_u64(seed);
-    let mut sim = Simulator::new(config.clone(), rng.next_u64());
+    // The first draw seeded the world (`PlanRequest::fresh_world`).
+    rng.next_u64();
     let bounds = ActionBounds::for_config(config);
-    let measure = |sim: &Simulator| {
-        let (state, spilled) = (sim.height_map(), sim.tray().spilled_cm3);
+    let measure = |sim: &dyn TrueWorld| {
+        let (state, spilled) = (sim.true_state(), sim.spilled_cm3());
         (
             error_with_spill_mm(&state, goal, spilled),
             state.mean_abs_diff_mm(goal),
@@ -96,23 +115,25 @@ pub fn run_with(
             state,
         )
     };
-    let (error, l1, spilled, _) = measure(&sim);
+    let (error, l1, spilled, _) = measure(sim);
     let (mut errors_mm, mut tray_l1_mm, mut spilled_cm3) = (vec![error], vec![l1], vec![spilled]);
     let mut planning_s = Vec::with_capacity(actions);
     let mut perceiver = Perceiver::new(&sim.calibration(), &config.tray);
     let frames_per_estimate = SessionOptions::default().frames_per_estimate;
     for step in 0..actions {
         let state = if *perceived {
-            let frames: Vec<_> = (0..frames_per_estimate).map(|_| sim.render()).collect();
+            let frames = (0..frames_per_estimate)
+                .map(|_| sim.depth_frame())
+                .collect::<Result<Vec<_>, _>>()?;
             perceiver.perceive(&frames)?.height_map
         } else {
-            sim.height_map()
+            sim.true_state()
         };
         let started = Instant::now();
         let action = scorer_model.next_action(&state, goal, &bounds, cem, &mut rng)?;
         planning_s.push(started.elapsed().as_secs_f64());
-        sim.step(&action)?;
-        let (error, l1, spilled, state) = measure(&sim);
+        sim.act(&action)?;
+        let (error, l1, spilled, state) = measure(sim);
         errors_mm.push(error);
         tray_l1_mm.push(l1);
         spilled_cm3.push(spilled);
@@ -129,7 +150,7 @@ pub fn run_with(
         tray_l1_mm,
         spilled_cm3,
         goal: goal.clone(),
-        final_state: sim.height_map(),
+        final_state: sim.true_state(),
         planning_s,
         mean_planning_s_per_action,
     })
@@ -159,6 +180,7 @@ mod tests {
                 actions: 6,
                 seed: 11,
                 perceived: true,
+                world: WorldChoice::HeightField,
             };
             run(&config, &request, |_, _, _| {}).unwrap()
         };

@@ -1,5 +1,6 @@
 //! The paper's evaluation (§6): (a) multi-step prediction error on the test episodes, and
-//! the pile and letter-G tasks with every model, each run on a fresh simulated tray.
+//! the pile and letter-G tasks with every model, each run on a fresh simulated tray (of the
+//! height-field world, or of the particle world: `EvalSpec::world`).
 
 use std::path::PathBuf;
 use std::sync::Mutex;
@@ -16,7 +17,12 @@ use scoopnet_world::{HeightMap, SimConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::plan::{PlanRequest, run_with};
+use crate::worlds::WorldChoice;
 use scoopnet_planner::{LoadedModel, ModelChoice};
+
+/// The name of the height-field simulator with calibrated parameters
+/// ([`Weights::calibrated`]) when it plans as a model.
+pub const CALIBRATED: &str = "calibrated";
 
 /// How much evaluation to do.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -40,6 +46,9 @@ pub struct EvalSpec {
     /// The planner acts on the perceived height-map, as a cell does (the metrics use the true
     /// state); `false` gives it the simulator's true height-map.
     pub perceived: bool,
+    /// The world the runs act in. In the particle world, `oracle` is the height-field
+    /// simulator planning as a model (not the world itself).
+    pub world: WorldChoice,
 }
 
 impl Default for EvalSpec {
@@ -54,6 +63,7 @@ impl Default for EvalSpec {
             workers: scoopnet_planner::cores(),
             seed: 1,
             perceived: true,
+            world: WorldChoice::HeightField,
         }
     }
 }
@@ -64,6 +74,10 @@ pub struct Weights {
     pub single: Option<PathBuf>,
     pub scoop_dump: Option<PathBuf>,
     pub value: Option<PathBuf>,
+    /// A height-field configuration calibrated to another world (`scoopnet sim calibrate`):
+    /// when set, each task also runs the simulator on it as a model, named [`CALIBRATED`].
+    #[serde(skip)]
+    pub calibrated: Option<SimConfig>,
 }
 
 impl Weights {
@@ -73,6 +87,7 @@ impl Weights {
             single: Some(dir.join("single")),
             scoop_dump: Some(dir.join("scoop-dump")),
             value: Some(dir.join("value")),
+            calibrated: None,
         }
     }
 
@@ -210,9 +225,38 @@ pub struct Task {
     pub models: Vec<ModelChoice>,
 }
 
+/// What plans in a task run: one of the registry's models, or the height-field simulator on
+/// the calibrated configuration ([`CALIBRATED`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Player {
+    Model(ModelChoice),
+    Calibrated,
+}
+
+impl Player {
+    fn name(self) -> &'static str {
+        match self {
+            Player::Model(m) => m.name(),
+            Player::Calibrated => CALIBRATED,
+        }
+    }
+}
+
+/// The names of the models that ran `task` in `runs`, in report order.
+pub fn players_of(task: &Task, runs: &[TaskRun]) -> Vec<String> {
+    let mut names: Vec<String> = Vec::new();
+    for r in runs.iter().filter(|r| r.task == task.name) {
+        if !names.contains(&r.model) {
+            names.push(r.model.clone());
+        }
+    }
+    names.sort_by_key(|n| model_rank(n));
+    names
+}
+
 /// Runs every model of every task `spec.runs` times on `spec.workers` threads (each with its
-/// own copy of the model). Run `r` of every model starts from the same tray (seed
-/// `spec.seed + r`). `progress(actions done, actions in all)`.
+/// own copy of the model), in `spec.world`. Run `r` of every model starts from the same tray
+/// (seed `spec.seed + r`). `progress(actions done, actions in all)`.
 pub fn run_tasks(
     config: &SimConfig,
     tasks: &[Task],
@@ -221,22 +265,26 @@ pub fn run_tasks(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> anyhow::Result<Vec<TaskRun>> {
     spec.cem.validate()?;
-    let jobs: Vec<(usize, ModelChoice, usize)> = tasks
+    let calibrated = weights.calibrated.is_some().then_some(Player::Calibrated);
+    let jobs: Vec<(usize, Player, usize)> = tasks
         .iter()
         .enumerate()
         .flat_map(|(t, task)| {
-            task.models
+            let players = task
+                .models
                 .iter()
-                .flat_map(move |&m| (0..spec.runs).map(move |r| (t, m, r)))
+                .map(|&m| Player::Model(m))
+                .chain(calibrated);
+            players.flat_map(move |p| (0..spec.runs).map(move |r| (t, p, r)))
         })
         .collect();
     // The slow nets first, so the workers finish together.
     let mut jobs = jobs;
-    jobs.sort_by_key(|&(_, m, _)| match m {
-        ModelChoice::ScoopDump => 0,
-        ModelChoice::Value => 1,
-        ModelChoice::Single => 2,
-        ModelChoice::Oracle => 3,
+    jobs.sort_by_key(|&(_, p, _)| match p {
+        Player::Model(ModelChoice::ScoopDump) => 0,
+        Player::Model(ModelChoice::Value) => 1,
+        Player::Model(ModelChoice::Single) => 2,
+        Player::Model(ModelChoice::Oracle) | Player::Calibrated => 3,
         _ => 4,
     });
     let total = jobs.len() * spec.actions;
@@ -287,27 +335,42 @@ pub fn run_tasks(
     Ok(results)
 }
 
-/// Report order of a model name.
+/// Report order of a model name (the calibrated simulator right after the oracle).
 pub fn model_rank(name: &str) -> usize {
-    ModelChoice::ALL
-        .iter()
-        .position(|m| m.name() == name)
-        .unwrap_or(usize::MAX)
+    let of = |name: &str| {
+        ModelChoice::ALL
+            .iter()
+            .position(|m| m.name() == name)
+            .map_or(usize::MAX, |k| 2 * k)
+    };
+    match name {
+        CALIBRATED => of(ModelChoice::Oracle.name()) + 1,
+        _ => of(name),
+    }
 }
 
 fn run_one(
     config: &SimConfig,
     task: &Task,
-    model: ModelChoice,
+    player: Player,
     run: usize,
     weights: &Weights,
     spec: &EvalSpec,
     tick: &dyn Fn(),
 ) -> anyhow::Result<TaskRun> {
     let seed = spec.seed + run as u64;
-    let loaded = weights
-        .load(model, config, seed)
-        .with_context(|| format!("{} task", task.name))?;
+    let (model, loaded) = match player {
+        Player::Model(model) => (model, weights.load(model, config, seed)),
+        Player::Calibrated => {
+            let calibrated = weights
+                .calibrated
+                .as_ref()
+                .context("the calibrated model needs its configuration")?;
+            let oracle = ModelChoice::Oracle;
+            (oracle, oracle.load(calibrated, seed, None))
+        }
+    };
+    let loaded = loaded.with_context(|| format!("{} task, {}", task.name, player.name()))?;
     let request = PlanRequest {
         model,
         weights: None,
@@ -317,14 +380,12 @@ fn run_one(
         actions: spec.actions,
         seed,
         perceived: spec.perceived,
+        world: spec.world.clone(),
     };
     let sinkhorn = SinkhornConfig::default();
     let goal = &task.goal;
-    let initial = scoopnet_world::Simulator::new(
-        config.clone(),
-        scoopnet_world::SimRng::seed_from_u64(seed).next_u64(),
-    )
-    .height_map();
+    let mut world = request.fresh_world(config);
+    let initial = world.true_state();
     let emd = |state: &HeightMap| sinkhorn_emd_cm(state, goal, &sinkhorn).unwrap_or(f64::NAN);
     let in_goal = |state: &HeightMap| in_goal_error_mm(state, goal).unwrap_or(f64::NAN);
     let mut in_goal_mm = vec![in_goal(&initial)];
@@ -333,21 +394,27 @@ fn run_one(
     let mut previous = initial;
     let mut last = None;
     let mut moved = 0.0;
-    let report = run_with(config, &request, &loaded, |step, state, _| {
-        moved += volume_moved_cm3(&previous, state);
-        moved_cm3.push(moved);
-        in_goal_mm.push(in_goal(state));
-        let n = step + 1;
-        if n % spec.emd_every.max(1) == 0 || n == spec.actions {
-            emd_cm.push((n, emd(state)));
-        }
-        previous = state.clone();
-        last = Some(state.clone());
-        tick();
-    })?;
+    let report = run_with(
+        config,
+        &request,
+        &loaded,
+        world.as_mut(),
+        |step, state, _| {
+            moved += volume_moved_cm3(&previous, state);
+            moved_cm3.push(moved);
+            in_goal_mm.push(in_goal(state));
+            let n = step + 1;
+            if n % spec.emd_every.max(1) == 0 || n == spec.actions {
+                emd_cm.push((n, emd(state)));
+            }
+            previous = state.clone();
+            last = Some(state.clone());
+            tick();
+        },
+    )?;
     Ok(TaskRun {
         task: task.name.clone(),
-        model: model.name().to_string(),
+        model: player.name().to_string(),
         run,
         seed,
         error_mm: report.errors_mm,
@@ -413,5 +480,62 @@ mod tests {
             assert_eq!(r.l1_mm[0], same_start.l1_mm[0]);
         }
         assert_ne!(runs[0].l1_mm, runs[1].l1_mm, "runs differ in their seeds");
+    }
+
+    /// The same evaluation in the particle world, with a calibrated simulator beside the
+    /// oracle: every run starts from the same bed of grains, and the metrics are the
+    /// particle world's true state.
+    #[test]
+    fn the_tasks_run_in_the_particle_world_with_a_calibrated_model() {
+        let config = SimConfig::default();
+        let goal = scoopnet_goals::pile_task_goal(&config);
+        let spec = EvalSpec {
+            runs: 1,
+            actions: 2,
+            cem: CemConfig::with_candidates(16),
+            emd_every: 1,
+            workers: 2,
+            world: WorldChoice::Particles(scoopnet_particles::ParticleConfig::default()),
+            ..EvalSpec::default()
+        };
+        let mut calibrated = config.clone();
+        calibrated.spoon.capacity_cm3 = 80.0;
+        let weights = Weights {
+            calibrated: Some(calibrated),
+            ..Weights::default()
+        };
+        let task = Task {
+            name: "pile".into(),
+            goal: goal.clone(),
+            models: vec![ModelChoice::Heuristic],
+        };
+        let runs = run_tasks(
+            &config,
+            std::slice::from_ref(&task),
+            &weights,
+            &spec,
+            &|_, _| {},
+        )
+        .unwrap();
+        let names: Vec<&str> = runs.iter().map(|r| r.model.as_str()).collect();
+        assert_eq!(names, ["heuristic", CALIBRATED]);
+        assert_eq!(players_of(&task, &runs), ["heuristic", CALIBRATED]);
+        let start = scoopnet_particles::ParticleSim::new(
+            config.clone(),
+            scoopnet_particles::ParticleConfig::default(),
+            scoopnet_world::SimRng::seed_from_u64(spec.seed).next_u64(),
+        )
+        .height_map();
+        for r in &runs {
+            assert_eq!(r.error_mm.len(), 3);
+            assert_eq!(
+                r.l1_mm[0],
+                start.mean_abs_diff_mm(&goal),
+                "the grains' start"
+            );
+            assert!(r.moved_cm3[1] > 0.0, "{} moved grains", r.model);
+            let last = r.final_state.as_ref().unwrap();
+            assert!((last.mean_abs_diff_mm(&goal) - r.l1_mm[2]).abs() < 1e-9);
+        }
     }
 }

@@ -419,6 +419,7 @@ pub fn run(
         single: Some(nets.join("single/final")),
         scoop_dump: Some(nets.join("scoop-dump/final")),
         value: Some(nets.join("value/final")),
+        calibrated: None,
     };
     let dataset = Dataset::load(&all)?;
     let split = dataset.split(

@@ -30,6 +30,7 @@ pub fn model_colour(model: &str) -> &'static str {
         "scoop-dump" => "#2ca02c",
         "value" => "#d62728",
         "oracle" => "#7f7f7f",
+        "calibrated" => "#8c564b",
         "random" => "#bcbd22",
         _ => "#9467bd",
     }

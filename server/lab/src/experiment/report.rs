@@ -123,8 +123,8 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
                 paired_t_test(&values(&ours), &values(&theirs))
             })?
         };
-        for model in &task.models {
-            let name = model.name();
+        for name in &super::eval::players_of(task, runs) {
+            let name = name.as_str();
             let r = of(name);
             if r.is_empty() {
                 continue;
@@ -201,18 +201,17 @@ fn task_chart(task: &Task, runs: &[TaskRun], panel: &str) -> Chart {
         title: format!("({panel}) {} task: error to the goal", task.name),
         x_label: "scoop & dump actions".into(),
         y_label: "error with spill to goal (mm)".into(),
-        series: task
-            .models
+        series: super::eval::players_of(task, runs)
             .iter()
             .filter_map(|m| {
                 let r: Vec<&TaskRun> = runs
                     .iter()
-                    .filter(|r| r.task == task.name && r.model == m.name())
+                    .filter(|r| r.task == task.name && &r.model == m)
                     .collect();
                 (!r.is_empty()).then(|| Series {
-                    name: m.name().to_string(),
-                    colour: model_colour(m.name()),
-                    dashed: matches!(m.name(), "oracle" | "random"),
+                    name: m.clone(),
+                    colour: model_colour(m),
+                    dashed: matches!(m.as_str(), "oracle" | "random" | "calibrated"),
                     points: mean_curve(&r, |r| &r.error_mm)
                         .into_iter()
                         .enumerate()
@@ -328,6 +327,15 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         spec.cem.iterations,
         spec.seed
     );
+    if let crate::worlds::WorldChoice::Particles(_) = &spec.world {
+        md.push_str(
+            "**World: particles.** The runs act in the particle world (beans as rigid grains in rapier), \
+             which no model was trained on. Here `oracle` is the height-field simulator planning as a model \
+             (the world the nets were trained on, with its default parameters), not the world itself; \
+             `calibrated` is the same simulator with the parameters fitted to the particle world \
+             (`scoopnet sim calibrate`).\n\n",
+        );
+    }
     if !results.multistep.is_empty() {
         md.push_str(
             "## (a) Test-set multi-step prediction error\n\n![multi-step](fig5a-multistep.svg)\n\n",

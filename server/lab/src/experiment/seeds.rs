@@ -178,6 +178,7 @@ pub fn run(
             single: Some(dir.join("single/final")),
             scoop_dump: Some(dir.join("scoop-dump/final")),
             value: None,
+            calibrated: None,
         };
         let stage = format!("seed {s}: multi-step test");
         progress(&stage, 0, 1);

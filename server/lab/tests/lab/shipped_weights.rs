@@ -75,6 +75,7 @@ fn the_shipped_dynamics_nets_plan_the_seeded_pile_run_without_spilling() {
             actions: 100,
             seed: 1,
             perceived: true,
+            world: scoopnet_lab::worlds::WorldChoice::HeightField,
         };
         let report = run(&config, &request, |_, _, _| {}).unwrap();
         let (start, end) = (report.errors_mm[0], *report.errors_mm.last().unwrap());

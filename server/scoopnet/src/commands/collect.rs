@@ -38,6 +38,9 @@ pub struct CollectArgs {
     /// Live depth frames streamed per action (recorded at 2 Hz).
     #[arg(long, default_value_t = 30)]
     live_frames: usize,
+    /// The world the cells run (`particles`: beans as rigid grains; about 4 s per action).
+    #[command(flatten)]
+    world: super::sim::WorldArgs,
     #[arg(long)]
     json: bool,
 }
@@ -78,7 +81,11 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
     };
     let bar = progress_bar(spec.total_actions(), "collecting");
     let started = std::time::Instant::now();
-    let report = scoopnet_cells::collect(&config, &spec, &models, &|n| bar.set_position(n))?;
+    let world = args.world.load()?;
+    let make_world = |seed| world.fresh(&config, seed) as Box<dyn scoopnet_world::Cell>;
+    let report = scoopnet_cells::collect::collect_in(&config, &spec, &models, &make_world, &|n| {
+        bar.set_position(n)
+    })?;
     bar.finish_and_clear();
     tracing::info!(
         recorded = report.episodes_recorded,

@@ -72,6 +72,14 @@ pub struct EvalArgs {
     /// Instead of the pile and G tasks, one task with this goal.
     #[command(flatten)]
     goal: GoalArgs,
+    /// The world the task runs act in (`particles`: the particle world, which no model was
+    /// trained on; there `oracle` is the height-field simulator planning as a model).
+    #[command(flatten)]
+    world: super::sim::WorldArgs,
+    /// A height-field config calibrated to the world (`scoopnet sim calibrate`'s
+    /// calibrated.toml): each task also runs that simulator as a model, named `calibrated`.
+    #[arg(long, value_name = "FILE")]
+    calibrated: Option<PathBuf>,
     /// Output folder.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -79,7 +87,7 @@ pub struct EvalArgs {
 
 /// One progress bar per stage, in a shared MultiProgress. Without a terminal (a run in the
 /// background) each stage logs its progress every 30 s instead.
-fn stage_bars() -> impl Fn(&str, u64, u64) + Sync {
+pub(super) fn stage_bars() -> impl Fn(&str, u64, u64) + Sync {
     use std::io::IsTerminal as _;
     let terminal = std::io::stderr().is_terminal();
     let multi = indicatif::MultiProgress::new();
@@ -168,6 +176,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     spec.seed = args.sim.seed;
     spec.runs = args.runs.unwrap_or(spec.runs);
     spec.actions = args.actions.unwrap_or(spec.actions);
+    spec.world = args.world.load()?;
     let mut tasks = if args.goal.is_set() {
         let (name, goal) = args.goal.resolve(&config)?;
         vec![Task {
@@ -183,11 +192,17 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             task.models.retain(|m| args.models.contains(m));
         }
     }
-    let weights = args
+    let mut weights = args
         .weights
         .as_deref()
         .map(Weights::in_dir)
         .unwrap_or_default();
+    if let Some(path) = &args.calibrated {
+        weights.calibrated = Some(
+            scoopnet_world::SimConfig::from_toml_file(path)
+                .with_context(|| format!("the calibrated config {}", path.display()))?,
+        );
+    }
     let files = scoopnet_lab::experiment::mcap_files(&args.data)?;
     let dataset = if files.is_empty() {
         None

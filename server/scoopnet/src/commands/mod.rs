@@ -16,6 +16,7 @@ pub mod users;
 use std::path::PathBuf;
 
 use anyhow::Context;
+use scoopnet_particles::ParticleConfig;
 use scoopnet_world::SimConfig;
 
 /// The simulator options most commands share.
@@ -37,6 +38,22 @@ impl SimArgs {
             None => Ok(SimConfig::default()),
         }
     }
+}
+
+/// The particle world's settings from a TOML file (the `ParticleConfig` fields; defaults for
+/// what it leaves out), or the defaults.
+pub fn load_particles(path: Option<&std::path::Path>) -> anyhow::Result<ParticleConfig> {
+    let particles = match path {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str::<ParticleConfig>(&text)
+                .with_context(|| format!("{}", path.display()))?
+        }
+        None => ParticleConfig::default(),
+    };
+    particles.validate()?;
+    Ok(particles)
 }
 
 /// Prints a report as pretty JSON, or as an aligned key/value table.

@@ -46,6 +46,10 @@ pub struct PlanArgs {
     /// always use the true state.
     #[arg(long)]
     true_state: bool,
+    /// The world the actions run in (`particles`: beans as rigid grains in rapier, about 4 s
+    /// per action; the errors are of its true state).
+    #[command(flatten)]
+    world: super::sim::WorldArgs,
 }
 
 pub fn run(args: PlanArgs) -> anyhow::Result<()> {
@@ -71,6 +75,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         actions: args.actions,
         seed: args.sim.seed,
         perceived: !args.true_state,
+        world: args.world.load()?,
     };
     let report = plan::run(&config, &request, |_, _, error| {
         bar.set_message(format!("error with spill {error:.2} mm"));

@@ -4,3 +4,4 @@ mod experiment;
 mod record;
 mod remote;
 mod serve;
+mod sim;
