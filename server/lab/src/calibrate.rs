@@ -559,14 +559,22 @@ pub fn fit(
         .filter_map(|(kind, is)| {
             let set: Vec<&Transition> = held.iter().copied().filter(|t| is(&t.action)).collect();
             (!set.is_empty()).then(|| {
-                let carried = |c: &SimConfig| score(c, &set, spec.replicates, spec.seed).1;
+                let (default_mm, default_carried_cm3) =
+                    score(base, &set, spec.replicates, spec.seed);
+                let (calibrated_mm, calibrated_carried_cm3) =
+                    score(&calibrated, &set, spec.replicates, spec.seed);
                 KindRow {
                     kind: kind.into(),
-                    scores: scores(&set),
+                    scores: Scores {
+                        no_change_mm: no_change(&set),
+                        default_mm,
+                        calibrated_mm,
+                        transitions: set.len(),
+                    },
                     particles_carried_cm3: set.iter().map(|t| t.carried_cm3).sum::<f64>()
                         / set.len() as f64,
-                    default_carried_cm3: carried(base),
-                    calibrated_carried_cm3: carried(&calibrated),
+                    default_carried_cm3,
+                    calibrated_carried_cm3,
                 }
             })
         })
@@ -761,14 +769,17 @@ mod tests {
             seed: 3,
         };
         let progress = |_, _| {};
-        let (calibrated, report) = fit(
-            &base,
-            &ParticleConfig::default(),
-            &transitions,
-            &spec,
-            &progress,
-        )
-        .unwrap();
+        let run_fit = || {
+            fit(
+                &base,
+                &ParticleConfig::default(),
+                &transitions,
+                &spec,
+                &progress,
+            )
+            .unwrap()
+        };
+        let (calibrated, report) = run_fit();
         calibrated.validate().unwrap();
         let held = report.held_out;
         assert_eq!(held.transitions, 16);
@@ -798,14 +809,7 @@ mod tests {
             capacity.fitted
         );
         // Same inputs, same fit.
-        let (again, _) = fit(
-            &base,
-            &ParticleConfig::default(),
-            &transitions,
-            &spec,
-            &progress,
-        )
-        .unwrap();
+        let (again, _) = run_fit();
         assert_eq!(again, calibrated);
     }
 }
