@@ -42,8 +42,12 @@ pub struct ParticleReport {
     pub observed_fraction: f64,
     /// Grains put back out of a wall, the divider or the floor (see `GrainWorld`), per action.
     pub wall_corrections_per_action: f64,
-    /// Medians in this build, one thread: a scoop & dump with its settling; a fresh bed.
+    /// Medians in this build, one thread: a uniformly random scoop & dump with its settling
+    /// (many sweep empty ground); one that meets the bed (the scoops, sweeps and in-half
+    /// actions above, on a full half); a fresh bed.
     pub action_ms: f64,
+    pub bed_action_ms: f64,
+    pub bed_action_max_ms: f64,
     pub fill_ms: f64,
     pub render_ms: f64,
     pub perceive_ms: f64,
@@ -83,6 +87,13 @@ pub fn run(
     progress("scoops and sweeps on fresh beds");
     let (mut scooped, mut push_scooped, mut push_moved) = (0.0, 0.0, 0.0);
     let mut fill_times = Vec::new();
+    let mut bed_times = Vec::new();
+    let mut timed = |sim: &mut ParticleSim, action: &ScoopDump| {
+        let started = Instant::now();
+        let outcome = sim.step(action).expect("in bounds");
+        bed_times.push(started.elapsed().as_secs_f64() * 1e3);
+        outcome
+    };
     let fresh = |rng: &mut SimRng, fill_times: &mut Vec<f64>| {
         let started = Instant::now();
         let sim = ParticleSim::new(config.clone(), particles.clone(), rng.next_u64());
@@ -91,14 +102,9 @@ pub fn run(
     };
     for _ in 0..trials {
         let mut sim = fresh(&mut rng, &mut fill_times);
-        scooped += sim
-            .step(&across_the_half(&mut rng, (15.0, 45.0), config))
-            .expect("in bounds")
-            .scooped_cm3;
+        scooped += timed(&mut sim, &across_the_half(&mut rng, (15.0, 45.0), config)).scooped_cm3;
         let mut sim = fresh(&mut rng, &mut fill_times);
-        let outcome = sim
-            .step(&across_the_half(&mut rng, (-45.0, -5.0), config))
-            .expect("in bounds");
+        let outcome = timed(&mut sim, &across_the_half(&mut rng, (-45.0, -5.0), config));
         push_scooped += outcome.scooped_cm3;
         push_moved += outcome.pushed_cm3;
     }
@@ -126,7 +132,7 @@ pub fn run(
             dump_x_cm: rng.range(x_lo + 3.0, x_hi - 3.0),
             dump_y_cm: rng.range(8.0, width - 8.0),
         };
-        sim.step(&action).expect("in bounds");
+        timed(&mut sim, &action);
     }
     let map = sim.height_map();
     let grid = scoopnet_world::TrayGrid::new(&config.tray);
@@ -195,6 +201,8 @@ pub fn run(
         observed_fraction: clean.observed_fraction(),
         wall_corrections_per_action: sim.grains().corrections as f64 / actions.max(1) as f64,
         action_ms: median(action_times),
+        bed_action_max_ms: bed_times.iter().copied().fold(0.0, f64::max),
+        bed_action_ms: median(bed_times),
         fill_ms: median(fill_times),
         render_ms: median(render_times),
         perceive_ms: median(perceive_times),

@@ -42,10 +42,10 @@ pub struct ParticleConfig {
     pub spoon_speed_cm_s: f32,
     /// How long the grains may take to settle after the spoon leaves. Default 2 s.
     pub settle_max_s: f32,
-    /// During an action, grains farther than this along the floor from the sweep and from
-    /// the dump point are frozen (the bowl is 8 cm long; what it pushes piles up within a few
-    /// cm of it), so that the solver spends its time where the media moves. Default 10 cm.
-    pub active_radius_cm: f32,
+    /// During an action, grains within this of the bowl are always simulated; farther ones
+    /// only while they move or a moving grain may reach them (per-grain sleeping, see
+    /// [`crate::grains::GrainWorld::begin_activity`]). Default 4.5 cm.
+    pub awake_margin_cm: f32,
     /// Solver iterations per step. Default 4.
     pub solver_iterations: usize,
 }
@@ -62,7 +62,7 @@ impl Default for ParticleConfig {
             dt_s: 1.0 / 150.0,
             spoon_speed_cm_s: 20.0,
             settle_max_s: 2.0,
-            active_radius_cm: 10.0,
+            awake_margin_cm: 4.5,
             solver_iterations: 4,
         }
     }
@@ -89,7 +89,7 @@ impl ParticleConfig {
         within("dt_s", self.dt_s, 1.0 / 2000.0, 1.0 / 30.0)?;
         within("spoon_speed_cm_s", self.spoon_speed_cm_s, 1.0, 100.0)?;
         within("settle_max_s", self.settle_max_s, 0.0, 30.0)?;
-        within("active_radius_cm", self.active_radius_cm, 2.0, 1000.0)?;
+        within("awake_margin_cm", self.awake_margin_cm, 0.0, 1000.0)?;
         if !(1..=50).contains(&self.solver_iterations) {
             return Err(ParticleConfigError {
                 field: "solver_iterations",

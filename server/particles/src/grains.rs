@@ -31,8 +31,93 @@ pub struct GrainWorld {
     /// Grains put back on their side of a wall, the divider or the floor (see
     /// [`GrainWorld::keep_out_of_walls`]).
     pub corrections: u64,
+    /// Which grains the solver moves, while the spoon acts (see [`Activity`]).
+    activity: Option<Activity>,
     grid: TrayGrid,
     base_mm: Vec<f64>,
+}
+
+/// A grain that moved less than this in a check interval (1 cm/s on average), and is slower
+/// than [`REST_CM_S`] at the check, is at rest. A settled bed's grains rock by up to 0.2 mm
+/// per interval (99th percentile; a few rock by 2 mm). Lower thresholds let those rocking
+/// grains wake their neighbours, whose waking jolts wake theirs, until the whole bed is awake.
+const REST_CM: f32 = 0.1;
+const REST_CM_S: f32 = 3.0;
+/// Grains are sorted into awake, held and out every this long (simulated seconds).
+pub const ACTIVITY_CHECK_S: f32 = 0.1;
+
+/// Grains binned in cubes, for "which grains are within r of p" queries.
+struct SpatialHash {
+    cell: f32,
+    bins: std::collections::HashMap<(i32, i32, i32), Vec<usize>>,
+}
+
+impl SpatialHash {
+    fn new(positions: &[Vector], cell: f32) -> Self {
+        let mut hash = Self {
+            cell,
+            bins: std::collections::HashMap::new(),
+        };
+        for (k, &p) in positions.iter().enumerate() {
+            hash.bins.entry(hash.key(p)).or_default().push(k);
+        }
+        hash
+    }
+
+    fn key(&self, p: Vector) -> (i32, i32, i32) {
+        (
+            (p.x / self.cell).floor() as i32,
+            (p.y / self.cell).floor() as i32,
+            (p.z / self.cell).floor() as i32,
+        )
+    }
+
+    /// Calls `out` with the index of every position within `r` of `p`.
+    fn within(&self, positions: &[Vector], p: Vector, r: f32, out: &mut dyn FnMut(usize)) {
+        let span = (r / self.cell).ceil() as i32;
+        let (i, j, l) = self.key(p);
+        for di in -span..=span {
+            for dj in -span..=span {
+                for dl in -span..=span {
+                    for &k in self
+                        .bins
+                        .get(&(i + di, j + dj, l + dl))
+                        .into_iter()
+                        .flatten()
+                    {
+                        if (positions[k] - p).length_squared() <= r * r {
+                            out(k);
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Per-grain sleeping, which rapier cannot do here: it puts whole islands to sleep, and a bed
+/// is one island that never rests while anything in it moves. While the spoon acts, every
+/// [`ACTIVITY_CHECK_S`] each grain is put in one of three states:
+/// - **awake** (dynamic): within the focus (the bowl and a margin around where it will be
+///   before the next check), or it moved since the last check, or a moving grain may reach
+///   it before the next one (a grain's length plus the mover's speed × the interval);
+/// - **held** (fixed): at rest, and within a grain's length of an awake grain, so that awake
+///   grains lean on it as on the grains it stands for;
+/// - **out** (disabled): at rest and out of every awake grain's reach. It costs nothing.
+///
+/// This is a physics engine's sleeping, per grain and with waking by contact, so the solver
+/// spends its steps where the media moves: a sweep wakes the few hundred grains around the
+/// bowl and the avalanche behind it, a pour the grains it lands on. When the spoon is done,
+/// [`GrainWorld::release`] makes every grain dynamic again, asleep.
+struct Activity {
+    /// Spheres (centre, radius) in which every grain is awake.
+    focus: Vec<(Vector, f32)>,
+    steps: usize,
+    every: usize,
+    /// Per grain (as `grains`): where it was at the last check.
+    last: Vec<Vector>,
+    /// Grains that moved in the last interval.
+    moving: usize,
 }
 
 /// Where the spoon waits, out of the camera's way.
@@ -120,6 +205,7 @@ impl GrainWorld {
             spilled: 0,
             left_of_divider: Vec::new(),
             corrections: 0,
+            activity: None,
             grid,
             base_mm,
         };
@@ -178,7 +264,8 @@ impl GrainWorld {
     }
 
     /// Steps until the surface stops changing (its mean change over 0.2 s is under
-    /// [`SETTLED_MM`], checked from 0.4 s on) or `max_s` passed; returns the simulated seconds.
+    /// [`SETTLED_MM`], checked from 0.4 s on), or under per-grain sleeping until no grain
+    /// moves, or `max_s` passed; returns the simulated seconds.
     pub fn settle(&mut self, max_s: f32) -> f32 {
         let dt = self.particles.dt_s;
         let steps = (max_s / dt).ceil() as usize;
@@ -187,6 +274,13 @@ impl GrainWorld {
         let mut last = self.height_map(below);
         for k in 0..steps {
             self.step();
+            let at_rest = self
+                .activity
+                .as_ref()
+                .is_some_and(|a| a.steps > 0 && a.moving == 0);
+            if at_rest {
+                return (k + 1) as f32 * dt;
+            }
             if k % every == every - 1 {
                 let now = self.height_map(below);
                 let change = now.mean_abs_diff_mm(&last);
@@ -204,6 +298,116 @@ impl GrainWorld {
         self.world.step();
         self.keep_out_of_walls();
         self.spilled += self.remove_where(|p| p.z < SPILL_Z_CM);
+        if let Some(activity) = &mut self.activity {
+            activity.steps += 1;
+            if activity.steps.is_multiple_of(activity.every) {
+                self.sort_by_activity();
+            }
+        }
+    }
+
+    /// Starts per-grain sleeping (see [`Activity`]): from now until [`GrainWorld::release`],
+    /// only grains in `focus` or near moving grains are simulated. Every grain is at rest now.
+    pub fn begin_activity(&mut self, focus: Vec<(Vector, f32)>) {
+        let every = ((ACTIVITY_CHECK_S / self.particles.dt_s).round() as usize).max(1);
+        let last = self.grain_positions().collect();
+        self.activity = Some(Activity {
+            focus,
+            steps: 0,
+            every,
+            last,
+            moving: 0,
+        });
+        self.sort_by_activity();
+    }
+
+    /// Where grains must be awake from now on (the spoon's neighbourhood); none once it left.
+    pub fn set_focus(&mut self, focus: Vec<(Vector, f32)>) {
+        if let Some(activity) = &mut self.activity {
+            activity.focus = focus;
+        }
+    }
+
+    /// Ends per-grain sleeping: every grain dynamic again, asleep (they are at rest).
+    pub fn release(&mut self) {
+        self.activity = None;
+        for &g in &self.grains {
+            if let Some(body) = self.world.bodies.get_mut(g)
+                && (!body.is_enabled() || !body.is_dynamic())
+            {
+                body.set_enabled(true);
+                body.set_body_type(RigidBodyType::Dynamic, false);
+                body.sleep();
+            }
+        }
+    }
+
+    /// One check of [`Activity`]: sorts every grain into awake, held or out.
+    fn sort_by_activity(&mut self) {
+        let Some(activity) = &mut self.activity else {
+            return;
+        };
+        let interval = activity.every as f32 * self.particles.dt_s;
+        let length = 2.0 * (self.particles.grain_radius_cm + self.particles.grain_half_length_cm);
+        let reach = length + 0.2;
+        let n = self.grains.len();
+        let mut position = Vec::with_capacity(n);
+        let mut speed = Vec::with_capacity(n);
+        let mut awake = vec![false; n];
+        let mut moving = vec![false; n];
+        for (k, &g) in self.grains.iter().enumerate() {
+            let body = &self.world.bodies[g];
+            let p = body.translation();
+            let v = body.linvel().length();
+            let live = body.is_enabled() && body.is_dynamic();
+            moving[k] = live && ((p - activity.last[k]).length() > REST_CM || v > REST_CM_S);
+            awake[k] = moving[k]
+                || activity
+                    .focus
+                    .iter()
+                    .any(|&(c, r)| (p - c).length_squared() <= r * r);
+            position.push(p);
+            speed.push(v);
+        }
+        let hash = SpatialHash::new(&position, reach);
+        let around = |p: Vector, r: f32, out: &mut dyn FnMut(usize)| {
+            hash.within(&position, p, r, out);
+        };
+        // Moving grains wake what they may reach before the next check.
+        let mut woken = awake.clone();
+        for k in (0..n).filter(|&k| moving[k]) {
+            around(position[k], reach + speed[k] * interval, &mut |m| {
+                woken[m] = true
+            });
+        }
+        let awake = woken;
+        // Grains within a grain's length of an awake one are held, the rest are out.
+        let mut held = vec![false; n];
+        for k in (0..n).filter(|&k| awake[k]) {
+            around(position[k], reach, &mut |m| held[m] = !awake[m]);
+        }
+        for (k, &g) in self.grains.iter().enumerate() {
+            let body = &mut self.world.bodies[g];
+            if awake[k] {
+                if !body.is_enabled() {
+                    body.set_enabled(true);
+                }
+                if !body.is_dynamic() {
+                    body.set_body_type(RigidBodyType::Dynamic, true);
+                }
+            } else if held[k] {
+                if !body.is_enabled() {
+                    body.set_enabled(true);
+                }
+                if body.is_dynamic() {
+                    body.set_body_type(RigidBodyType::Fixed, false);
+                }
+            } else if body.is_enabled() {
+                body.set_enabled(false);
+            }
+        }
+        activity.moving = moving.iter().filter(|&&m| m).count();
+        activity.last = position;
     }
 
     /// Drops `gone` from the grain list (and their divider sides).
@@ -214,6 +418,14 @@ impl GrainWorld {
             k += 1;
             keep
         });
+        if let Some(activity) = &mut self.activity {
+            let mut k = 0;
+            activity.last.retain(|_| {
+                let keep = !gone.contains(&self.grains[k]);
+                k += 1;
+                keep
+            });
+        }
         self.grains.retain(|g| !gone.contains(g));
     }
 
@@ -233,7 +445,7 @@ impl GrainWorld {
             let Some(body) = self.world.bodies.get_mut(*handle) else {
                 continue;
             };
-            if body.is_sleeping() {
+            if body.is_sleeping() || !body.is_enabled() || !body.is_dynamic() {
                 continue;
             }
             let mut p = body.translation();
@@ -262,52 +474,6 @@ impl GrainWorld {
                 body.set_translation(p, true);
                 body.set_linvel(v, true);
                 self.corrections += 1;
-            }
-        }
-    }
-
-    /// Freezes every grain farther than `reach_cm` (along the floor) from all of `places`:
-    /// media that far from the spoon does not move, and a frozen grain costs the solver
-    /// nothing. Returns the frozen grains, for [`GrainWorld::thaw`].
-    pub fn freeze_beyond(
-        &mut self,
-        places: &[(Vector, Vector)],
-        reach_cm: f32,
-    ) -> Vec<RigidBodyHandle> {
-        let near = |p: Vector| {
-            places.iter().any(|&(a, b)| {
-                let (a, b, p) = (
-                    Vector::new(a.x, a.y, 0.0),
-                    Vector::new(b.x, b.y, 0.0),
-                    Vector::new(p.x, p.y, 0.0),
-                );
-                let ab = b - a;
-                let f = if ab.length_squared() > 1e-9 {
-                    ((p - a).dot(ab) / ab.length_squared()).clamp(0.0, 1.0)
-                } else {
-                    0.0
-                };
-                (a + ab * f - p).length() <= reach_cm
-            })
-        };
-        let mut frozen = Vec::new();
-        for &g in &self.grains {
-            if let Some(body) = self.world.bodies.get_mut(g)
-                && !near(body.translation())
-            {
-                body.set_body_type(RigidBodyType::Fixed, false);
-                frozen.push(g);
-            }
-        }
-        frozen
-    }
-
-    /// Makes `frozen` grains dynamic again, asleep (they were at rest when frozen).
-    pub fn thaw(&mut self, frozen: &[RigidBodyHandle]) {
-        for &g in frozen {
-            if let Some(body) = self.world.bodies.get_mut(g) {
-                body.set_body_type(RigidBodyType::Dynamic, false);
-                body.sleep();
             }
         }
     }

@@ -128,13 +128,15 @@ impl ParticleSim {
         let dt = self.particles.dt_s;
         let spilled_before = self.grains.spilled;
         let start: Vec<(RigidBodyHandle, Vector)> = self.positions();
-        // Only the media near the sweep and the dump moves.
-        let (sweep_from, sweep_to) = (sweep.from, sweep.to);
-        let dump = Vector::new(action.dump_x_cm as f32, action.dump_y_cm as f32, 0.0);
-        let frozen = self.grains.freeze_beyond(
-            &[(sweep_from, sweep_to), (dump, dump)],
-            self.particles.active_radius_cm,
-        );
+        // Only the media near the bowl (where it is and where it will be at the next check),
+        // or moving, is simulated: per-grain sleeping.
+        let margin = self.particles.awake_margin_cm;
+        let focus = |t: f32| {
+            [t, t + grains::ACTIVITY_CHECK_S]
+                .map(|t| spoon::bowl_focus(&self.config.spoon, &spoon::pose_at(&keys, t), margin))
+                .to_vec()
+        };
+        self.grains.begin_activity(focus(0.0));
         let mut after_scoop = None;
         let mut scooped: HashSet<RigidBodyHandle> = HashSet::new();
         let mut lifted = 0;
@@ -153,6 +155,7 @@ impl ParticleSim {
             if let Some(spoon) = self.grains.world.bodies.get_mut(self.grains.spoon) {
                 spoon.set_next_kinematic_position(pose);
             }
+            self.grains.set_focus(focus(t));
             self.grains.step();
             if after_scoop.is_none() && t >= phases.lifted_s {
                 after_scoop = Some(self.grains.height_map(wall));
@@ -172,8 +175,9 @@ impl ParticleSim {
             spoon.set_position(grains::parked_pose(&self.config), true);
         }
         self.in_spoon += stuck;
+        self.grains.set_focus(Vec::new());
         self.grains.settle(self.particles.settle_max_s);
-        self.grains.thaw(&frozen);
+        self.grains.release();
         self.surface = self.grains.height_map(wall);
         let end: std::collections::HashMap<RigidBodyHandle, Vector> =
             self.positions().into_iter().collect();

@@ -68,6 +68,19 @@ pub fn bowl_colliders(spoon: &SpoonConfig, particles: &ParticleConfig) -> Vec<Co
     ]
 }
 
+/// The sphere around the bowl at `pose` in which grains must be simulated: the bowl's
+/// half-diagonal plus `margin_cm`.
+pub fn bowl_focus(spoon: &SpoonConfig, pose: &Pose, margin_cm: f32) -> (Vector, f32) {
+    let (l, w, d) = (
+        spoon.bowl_length_cm as f32,
+        spoon.bowl_width_cm as f32,
+        wall_height(spoon),
+    );
+    let middle = *pose * Vector::new(-l / 2.0, 0.0, d / 2.0);
+    let half_diagonal = (l * l + w * w + d * d).sqrt() / 2.0;
+    (middle, half_diagonal + margin_cm)
+}
+
 /// One key pose of the spoon, and when (s from the action's start) it is reached.
 #[derive(Debug, Clone, Copy)]
 pub struct Key {
