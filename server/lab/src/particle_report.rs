@@ -51,6 +51,83 @@ pub struct ParticleReport {
     pub fill_ms: f64,
     pub render_ms: f64,
     pub perceive_ms: f64,
+    /// With `--check-sleeping`: what per-grain sleeping changes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sleeping: Option<SleepingCheck>,
+}
+
+/// Per-grain sleeping against simulating every grain throughout, on the front scoops across
+/// fresh beds. The two differ as any two numerically different runs of the grains do (the
+/// media is chaotic at the grain scale), so the floor for the difference is two runs with
+/// every grain awake whose time steps differ by 3 %.
+#[derive(Debug, Clone, Serialize)]
+pub struct SleepingCheck {
+    pub actions: usize,
+    /// Mean L1 between the after-maps: sleeping vs all awake.
+    pub sleeping_l1_mm: f64,
+    /// Mean L1 between the after-maps of the two all-awake runs (the floor).
+    pub floor_l1_mm: f64,
+    /// Sleeping / all awake, summed over the actions: volume scooped and pushed.
+    pub scooped_ratio: f64,
+    pub pushed_ratio: f64,
+    /// All-awake seconds / sleeping seconds.
+    pub speedup: f64,
+}
+
+/// Runs `action` on a fresh bed from `seed` under `particles`; returns the outcome and the
+/// seconds it took.
+fn timed_on_fresh_bed(
+    config: &SimConfig,
+    particles: &ParticleConfig,
+    seed: u64,
+    action: &ScoopDump,
+) -> (scoopnet_world::ActionOutcome, f64) {
+    let mut sim = ParticleSim::new(config.clone(), particles.clone(), seed);
+    let started = Instant::now();
+    let outcome = sim.step(action).expect("in bounds");
+    (outcome, started.elapsed().as_secs_f64())
+}
+
+/// Reruns the front scoops with every grain awake throughout (an awake margin larger than the
+/// tray), twice, the second with a 3 % shorter time step.
+fn check_sleeping(
+    config: &SimConfig,
+    particles: &ParticleConfig,
+    scoops: &[(u64, ScoopDump)],
+) -> SleepingCheck {
+    let awake = ParticleConfig {
+        awake_margin_cm: 1000.0,
+        ..particles.clone()
+    };
+    let awake_finer = ParticleConfig {
+        dt_s: awake.dt_s * 0.97,
+        ..awake.clone()
+    };
+    let (mut l1, mut floor) = (0.0, 0.0);
+    let (mut scooped, mut scooped_awake, mut pushed, mut pushed_awake) = (0.0, 0.0, 0.0, 0.0);
+    let (mut seconds, mut seconds_awake) = (0.0, 0.0);
+    for (seed, action) in scoops {
+        let (sleeping, t) = timed_on_fresh_bed(config, particles, *seed, action);
+        let (reference, t_awake) = timed_on_fresh_bed(config, &awake, *seed, action);
+        let (finer, _) = timed_on_fresh_bed(config, &awake_finer, *seed, action);
+        l1 += sleeping.after.mean_abs_diff_mm(&reference.after);
+        floor += finer.after.mean_abs_diff_mm(&reference.after);
+        scooped += sleeping.scooped_cm3;
+        scooped_awake += reference.scooped_cm3;
+        pushed += sleeping.pushed_cm3;
+        pushed_awake += reference.pushed_cm3;
+        seconds += t;
+        seconds_awake += t_awake;
+    }
+    let n = scoops.len().max(1) as f64;
+    SleepingCheck {
+        actions: scoops.len(),
+        sleeping_l1_mm: l1 / n,
+        floor_l1_mm: floor / n,
+        scooped_ratio: scooped / scooped_awake.max(1e-9),
+        pushed_ratio: pushed / pushed_awake.max(1e-9),
+        speedup: seconds_awake / seconds.max(1e-9),
+    }
 }
 
 fn across_the_half(rng: &mut SimRng, angle: (f64, f64), config: &SimConfig) -> ScoopDump {
@@ -69,13 +146,16 @@ fn across_the_half(rng: &mut SimRng, angle: (f64, f64), config: &SimConfig) -> S
     }
 }
 
-/// Measures the particle world: `trials` fresh beds per scoop kind and `actions` random ones.
+/// Measures the particle world: `trials` fresh beds per scoop kind and `actions` random ones;
+/// with `sleeping_check`, also the front scoops with every grain awake ([`SleepingCheck`]:
+/// three more runs of each, the slowest part).
 pub fn run(
     config: &SimConfig,
     particles: &ParticleConfig,
     seed: u64,
     trials: usize,
     actions: usize,
+    sleeping_check: bool,
     mut progress: impl FnMut(&str),
 ) -> ParticleReport {
     let mut rng = SimRng::seed_from_u64(seed);
@@ -94,15 +174,21 @@ pub fn run(
         bed_times.push(started.elapsed().as_secs_f64() * 1e3);
         outcome
     };
-    let fresh = |rng: &mut SimRng, fill_times: &mut Vec<f64>| {
+    let fresh_from = |bed: u64, fill_times: &mut Vec<f64>| {
         let started = Instant::now();
-        let sim = ParticleSim::new(config.clone(), particles.clone(), rng.next_u64());
+        let sim = ParticleSim::new(config.clone(), particles.clone(), bed);
         fill_times.push(started.elapsed().as_secs_f64() * 1e3);
         sim
     };
+    let fresh =
+        |rng: &mut SimRng, fill_times: &mut Vec<f64>| fresh_from(rng.next_u64(), fill_times);
+    let mut front_scoops = Vec::new();
     for _ in 0..trials {
-        let mut sim = fresh(&mut rng, &mut fill_times);
-        scooped += timed(&mut sim, &across_the_half(&mut rng, (15.0, 45.0), config)).scooped_cm3;
+        let bed = rng.next_u64();
+        let mut sim = fresh_from(bed, &mut fill_times);
+        let action = across_the_half(&mut rng, (15.0, 45.0), config);
+        scooped += timed(&mut sim, &action).scooped_cm3;
+        front_scoops.push((bed, action));
         let mut sim = fresh(&mut rng, &mut fill_times);
         let outcome = timed(&mut sim, &across_the_half(&mut rng, (-45.0, -5.0), config));
         push_scooped += outcome.scooped_cm3;
@@ -178,6 +264,10 @@ pub fn run(
         std::hint::black_box(perceiver.perceive(std::slice::from_ref(&frame)).ok());
         perceive_times.push(started.elapsed().as_secs_f64() * 1e3);
     }
+    let sleeping = sleeping_check.then(|| {
+        progress("sleeping check: the front scoops again with every grain awake");
+        check_sleeping(config, particles, &front_scoops)
+    });
     let trials = trials.max(1) as f64;
     ParticleReport {
         seed,
@@ -206,5 +296,6 @@ pub fn run(
         fill_ms: median(fill_times),
         render_ms: median(render_times),
         perceive_ms: median(perceive_times),
+        sleeping,
     }
 }

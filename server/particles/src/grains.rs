@@ -500,6 +500,22 @@ impl GrainWorld {
             .count()
     }
 
+    /// Grains the solver moves, holds fixed, and has left out (see [`Activity`]); between
+    /// actions every grain is dynamic.
+    pub fn solver_states(&self) -> (usize, usize, usize) {
+        let (mut dynamic, mut fixed, mut out) = (0, 0, 0);
+        for body in self.grains.iter().filter_map(|&g| self.world.bodies.get(g)) {
+            if !body.is_enabled() {
+                out += 1;
+            } else if body.is_dynamic() {
+                dynamic += 1;
+            } else {
+                fixed += 1;
+            }
+        }
+        (dynamic, fixed, out)
+    }
+
     /// The grains in the world (the tray and the spoon).
     pub fn grain_count(&self) -> usize {
         self.grains.len()

@@ -51,8 +51,31 @@ fn a_scoop_and_dump_moves_grains_keeps_every_one_and_never_through_a_wall() {
         v
     };
     assert!(right_half_cm3(&before) < 1.0);
-    // Into the empty half: the first scoop of a full bed.
+    // Into the empty half: the first scoop of a full bed. Grains far from the bowl's path and
+    // the dump point sleep through it (out of the solver): most end exactly where they were,
+    // where with every grain awake none would (a resting bed's grains rock by about 0.02 mm
+    // per 0.1 s), and the media the bowl disturbs may wake and move some.
+    let far = |p: &rapier3d::prelude::Vector| p.y > 40.0 && p.x < 20.0;
+    let far_before: Vec<_> = sim.grains().grain_positions().filter(far).collect();
     let first = sim.step(&scoop(8.0, 24.0, 48.0)).unwrap();
+    let after: Vec<_> = sim.grains().grain_positions().collect();
+    let unmoved = far_before.iter().filter(|p| after.contains(p)).count();
+    eprintln!("{unmoved} of {} grains far away unmoved", far_before.len());
+    assert!(
+        far_before.len() > 100,
+        "{} grains far away",
+        far_before.len()
+    );
+    assert!(
+        unmoved * 2 >= far_before.len(),
+        "resting grains far from the spoon slept through it: {unmoved} of {} unmoved",
+        far_before.len()
+    );
+    assert_eq!(
+        sim.grains().solver_states(),
+        (initial, 0, 0),
+        "between actions every grain is dynamic again"
+    );
     eprintln!(
         "first scoop {:.1} cm³, spilled {:.1}, in the right half {:.1}",
         first.scooped_cm3,

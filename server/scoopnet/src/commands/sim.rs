@@ -70,6 +70,11 @@ pub enum SimCommand {
         /// Particle world: random actions for mass, timing and perception.
         #[arg(long, default_value_t = 10)]
         actions: usize,
+        /// Particle world: rerun the front scoops with every grain awake throughout, and
+        /// report what per-grain sleeping changes (the after-maps' L1 against that of two
+        /// all-awake runs, volumes scooped and pushed, the speed-up). Minutes more.
+        #[arg(long)]
+        check_sleeping: bool,
     },
     /// Write PNGs of the height-map (colour map, legend in mm), the depth image and each
     /// action's action map (line red to green, blue dump dot, angle bars) for a few seeded
@@ -138,15 +143,21 @@ pub fn run(command: SimCommand) -> anyhow::Result<()> {
             particles,
             trials,
             actions,
+            check_sleeping,
         } => {
             let config = sim.load()?;
             let particles = load_particles(particles.as_deref())?;
             let bar = indicatif::ProgressBar::new_spinner();
             bar.enable_steady_tick(std::time::Duration::from_millis(120));
-            let report =
-                particle_report::run(&config, &particles, sim.seed, trials, actions, |step| {
-                    bar.set_message(step.to_owned())
-                });
+            let report = particle_report::run(
+                &config,
+                &particles,
+                sim.seed,
+                trials,
+                actions,
+                check_sleeping,
+                |step| bar.set_message(step.to_owned()),
+            );
             bar.finish_and_clear();
             print_report(&report, json)
         }
