@@ -410,23 +410,18 @@ impl GrainWorld {
         activity.last = position;
     }
 
-    /// Drops `gone` from the grain list (and their divider sides).
+    /// Drops `gone` from the grain list and the lists aligned with it (divider sides, last
+    /// positions), with one mask.
     fn forget(&mut self, gone: &[RigidBodyHandle]) {
-        let mut k = 0;
-        self.left_of_divider.retain(|_| {
-            let keep = !gone.contains(&self.grains[k]);
-            k += 1;
-            keep
-        });
+        let keep: Vec<bool> = self.grains.iter().map(|g| !gone.contains(g)).collect();
+        let mut kept = keep.iter().copied();
+        self.left_of_divider.retain(|_| kept.next().unwrap_or(true));
         if let Some(activity) = &mut self.activity {
-            let mut k = 0;
-            activity.last.retain(|_| {
-                let keep = !gone.contains(&self.grains[k]);
-                k += 1;
-                keep
-            });
+            let mut kept = keep.iter().copied();
+            activity.last.retain(|_| kept.next().unwrap_or(true));
         }
-        self.grains.retain(|g| !gone.contains(g));
+        let mut kept = keep.iter().copied();
+        self.grains.retain(|_| kept.next().unwrap_or(true));
     }
 
     /// Walls, divider and floor are impenetrable. Rapier's contacts are soft, and a kinematic
