@@ -17,6 +17,10 @@ use serde_json::{Value, json};
 const CELLS: u8 = 7;
 /// A quarter of the agents' 30 Hz over 2 s: every cell's stream flows through the server.
 const MIN_FRAMES_IN_2_S: u32 = 15;
+/// Actions in the run that is interrupted: enough that it is still going when its agent is
+/// killed after two, few enough to finish on a loaded CI machine (CI's run of 40 did 36 in
+/// 120 s beside the particle tests, about 3.3 s an action).
+const RUN_ACTIONS: u64 = 12;
 
 /// Kills its processes when dropped, so that a failed assertion leaves nothing running.
 struct Processes(Vec<Child>);
@@ -295,7 +299,7 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
     // A run on cell 3, killed in its middle.
     let cem = json!({"candidates": 32, "elites": 4, "iterations": 2});
     let pile = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
-    let proposal = json!({"cell": 3, "model": "heuristic", "actions": 40, "cem": cem, "goal": pile, "seed": 3});
+    let proposal = json!({"cell": 3, "model": "heuristic", "actions": RUN_ACTIONS, "cem": cem, "goal": pile, "seed": 3});
     let (status, run) = api.send("POST", "/api/runs", Some(&proposal));
     assert_eq!(status, 200, "{run}");
     let id = run["id"].as_u64().unwrap();
@@ -322,7 +326,7 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
         r["state"] == "paused"
     });
     let done_at_kill = paused["done"].as_u64().unwrap();
-    assert!(done_at_kill < 40, "{paused}");
+    assert!(done_at_kill < RUN_ACTIONS, "{paused}");
     let frames = api.frames_per_cell(2.0);
     for (k, &n) in frames.iter().enumerate() {
         if k == 2 {
@@ -353,11 +357,11 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
     assert_eq!(status, 200, "{resumed}");
     let (finished, _) = api.wait(
         &run_path,
-        Duration::from_secs(120),
+        Duration::from_secs(180),
         "the run finishes",
         |r| r["state"] == "finished",
     );
-    assert_eq!(finished["done"], 40, "{finished}");
+    assert_eq!(finished["done"], RUN_ACTIONS, "{finished}");
 
     // A restarted server finds the running agents again.
     let old = &mut processes.0[0];
