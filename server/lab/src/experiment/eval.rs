@@ -140,9 +140,11 @@ fn chains(episodes: &[&Episode], steps: usize, wanted: usize) -> Vec<(usize, usi
 }
 
 /// (a) For each model, start from recorded states of the test episodes and predict 1..=K
-/// steps ahead (fewer near an episode's end: each row counts its chains) with the recorded actions, each step from the model's own last prediction;
-/// the error is the mean |prediction − recorded state| in mm. "no-change" (the state before
-/// the chain) is the reference every model must beat.
+/// steps ahead (fewer near an episode's end: each row counts its chains) with the recorded
+/// actions, each step from the model's own last prediction; the error is the mean
+/// |prediction − recorded state| in mm. "no-change" (the state before the chain) is the
+/// reference every model must beat; "calibrated" (the height field on `weights.calibrated`)
+/// joins them when it is set.
 pub fn multistep(
     config: &SimConfig,
     episodes: &[&Episode],
@@ -185,6 +187,17 @@ pub fn multistep(
         };
         let dynamics: &dyn Dynamics = dynamics.as_ref();
         evaluate(model.name(), &|state, action| {
+            dynamics.predict(state, &[*action]).remove(0).next
+        });
+    }
+    // The height field on parameters fitted to another world, beside the oracle on its own.
+    if let Some(calibrated) = &weights.calibrated {
+        let LoadedModel::Dynamics(dynamics) =
+            ModelChoice::Oracle.load(calibrated, spec.seed, None)?
+        else {
+            anyhow::bail!("the calibrated height field did not load as a dynamics model");
+        };
+        evaluate("calibrated", &|state, action| {
             dynamics.predict(state, &[*action]).remove(0).next
         });
     }
@@ -485,6 +498,58 @@ mod tests {
     /// The same evaluation in the particle world, with a calibrated simulator beside the
     /// oracle: every run starts from the same bed of grains, and the metrics are the
     /// particle world's true state.
+    #[test]
+    fn the_multistep_test_scores_a_calibrated_height_field_beside_the_oracle() {
+        let config = SimConfig::default();
+        let mut simulator = scoopnet_world::Simulator::new(config.clone(), 5);
+        let mut rng = scoopnet_world::SimRng::seed_from_u64(5);
+        let transitions = (0..4)
+            .map(|index| {
+                let before = simulator.height_map();
+                let action = simulator.bounds().sample(&mut rng);
+                simulator.step(&action).unwrap();
+                scoopnet_recording::DatasetTransition {
+                    before,
+                    action,
+                    after_scoop: None,
+                    after: simulator.height_map(),
+                    goal: None,
+                    index,
+                }
+            })
+            .collect();
+        let episode = Episode {
+            source: "memory".into(),
+            cell: scoopnet_world::CellId(1),
+            episode: 0,
+            initial: None,
+            transitions,
+        };
+        let spec = EvalSpec {
+            multistep_steps: 3,
+            ..EvalSpec::default()
+        };
+        let rows_of = |weights: &Weights| {
+            multistep(&config, &[&episode], &[ModelChoice::Oracle], weights, &spec).unwrap()
+        };
+        let plain = rows_of(&Weights::default());
+        assert!(plain.iter().all(|r| r.model != "calibrated"), "{plain:?}");
+        let weights = Weights {
+            calibrated: Some(config.clone()),
+            ..Weights::default()
+        };
+        let rows = rows_of(&weights);
+        let of = |name: &str| -> Vec<(usize, f64)> {
+            rows.iter()
+                .filter(|r| r.model == name)
+                .map(|r| (r.steps, r.mean_mm))
+                .collect()
+        };
+        // The same simulator on the same parameters predicts what the oracle predicts.
+        assert_eq!(of("calibrated").len(), 3, "{rows:?}");
+        assert_eq!(of("calibrated"), of("oracle"));
+    }
+
     #[test]
     fn the_tasks_run_in_the_particle_world_with_a_calibrated_model() {
         let config = SimConfig::default();
