@@ -96,3 +96,56 @@ fn the_shipped_dynamics_nets_plan_the_seeded_pile_run_without_spilling() {
         "scoop & dump-net: {spilled:.0} cm³ over the rim"
     );
 }
+
+/// The shipped nets fine-tuned on particle-world recordings (`assets/particles/fine-tuned`,
+/// see its `provenance.json`) still load as the nets the code builds, and fine-tuning changed
+/// what they predict without making them predict nonsense: on a height-field tray their
+/// predictions stay within a few mm of the height-field nets'.
+#[test]
+fn the_particle_fine_tuned_nets_load_and_predict_beside_the_height_field_ones() {
+    use scoopnet_planner::LoadedModel;
+    let config = SimConfig::default();
+    let tuned = models_dir().join("../particles/fine-tuned");
+    let simulator = scoopnet_world::Simulator::new(config.clone(), 3);
+    let mut rng = scoopnet_world::SimRng::seed_from_u64(3);
+    let state = simulator.height_map();
+    let actions: Vec<_> = (0..8)
+        .map(|_| simulator.bounds().sample(&mut rng))
+        .collect();
+    let dynamics = |model: ModelChoice, dir: Option<PathBuf>| match model
+        .load(&config, 1, dir.as_deref())
+        .unwrap_or_else(|e| panic!("{model:?} from {dir:?}: {e:#}"))
+    {
+        LoadedModel::Dynamics(d) => d,
+        _ => panic!("{model:?} is a dynamics model"),
+    };
+    for (model, name) in [
+        (ModelChoice::Single, "single"),
+        (ModelChoice::ScoopDump, "scoop-dump"),
+    ] {
+        let shipped = dynamics(model, None).predict(&state, &actions);
+        let fine_tuned = dynamics(model, Some(tuned.join(name))).predict(&state, &actions);
+        let differences: Vec<f64> = shipped
+            .iter()
+            .zip(&fine_tuned)
+            .map(|(a, b)| a.next.mean_abs_diff_mm(&b.next))
+            .collect();
+        let mean = differences.iter().sum::<f64>() / differences.len() as f64;
+        println!("{name}: fine-tuned vs shipped prediction {mean:.3} mm");
+        assert!(
+            mean > 0.01 && mean < 3.0,
+            "{name}: fine-tuned vs shipped {differences:?} mm"
+        );
+    }
+    let provenance: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tuned.join("provenance.json")).unwrap())
+            .unwrap();
+    assert_eq!(provenance["data"]["actions"], 720);
+    assert_eq!(
+        provenance["git_revision"]["collect_and_train"]
+            .as_str()
+            .unwrap()
+            .len(),
+        40
+    );
+}
