@@ -180,24 +180,22 @@ pub fn multistep(
             }
         };
     evaluate("no-change", &|state, _| state.clone());
+    let mut loaded = Vec::with_capacity(models.len() + 1);
     for &model in models {
-        let loaded = weights.load(model, config, spec.seed)?;
-        let LoadedModel::Dynamics(dynamics) = loaded else {
-            continue;
-        };
-        let dynamics: &dyn Dynamics = dynamics.as_ref();
-        evaluate(model.name(), &|state, action| {
-            dynamics.predict(state, &[*action]).remove(0).next
-        });
+        loaded.push((model.name(), weights.load(model, config, spec.seed)?));
     }
     // The height field on parameters fitted to another world, beside the oracle on its own.
     if let Some(calibrated) = &weights.calibrated {
-        let LoadedModel::Dynamics(dynamics) =
-            ModelChoice::Oracle.load(calibrated, spec.seed, None)?
-        else {
-            anyhow::bail!("the calibrated height field did not load as a dynamics model");
+        loaded.push((
+            "calibrated",
+            ModelChoice::Oracle.load(calibrated, spec.seed, None)?,
+        ));
+    }
+    for (name, model) in loaded {
+        let LoadedModel::Dynamics(dynamics) = model else {
+            continue;
         };
-        evaluate("calibrated", &|state, action| {
+        evaluate(name, &|state, action| {
             dynamics.predict(state, &[*action]).remove(0).next
         });
     }
@@ -495,9 +493,7 @@ mod tests {
         assert_ne!(runs[0].l1_mm, runs[1].l1_mm, "runs differ in their seeds");
     }
 
-    /// The same evaluation in the particle world, with a calibrated simulator beside the
-    /// oracle: every run starts from the same bed of grains, and the metrics are the
-    /// particle world's true state.
+    /// `--calibrated` adds the height field on those parameters to the multi-step test.
     #[test]
     fn the_multistep_test_scores_a_calibrated_height_field_beside_the_oracle() {
         let config = SimConfig::default();
@@ -550,6 +546,9 @@ mod tests {
         assert_eq!(of("calibrated"), of("oracle"));
     }
 
+    /// The same evaluation in the particle world, with a calibrated simulator beside the
+    /// oracle: every run starts from the same bed of grains, and the metrics are the
+    /// particle world's true state.
     #[test]
     fn the_tasks_run_in_the_particle_world_with_a_calibrated_model() {
         let config = SimConfig::default();
