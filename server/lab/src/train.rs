@@ -553,6 +553,7 @@ mod tests {
             branch_depth: 1,
             trunk_depth: 1,
             pool: 2,
+            subcells: false,
         }
     }
 

@@ -1,7 +1,10 @@
 //! Model benchmarks: `cargo bench -p scoopnet-models`. Target: the heuristic makes ≥ 20,000
-//! predictions per second.
+//! predictions per second. The CPU-default scoop & dump-net on the fused engine, 128
+//! candidates (one CEM iteration), pooled and with sub-cells (`NetConfig::subcells`), so
+//! their ratio is measured in one run.
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use scoopnet_models::nets::{Engine, NetConfig, NetDynamics, ScoopDumpNet, cpu_device};
 use scoopnet_models::{ActionMap, Dynamics, Heuristic, Oracle};
 use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
 
@@ -29,6 +32,26 @@ fn models(c: &mut Criterion) {
                 .collect::<Vec<_>>()
         })
     });
+    group.finish();
+
+    let mut group = c.benchmark_group("nets");
+    group.throughput(Throughput::Elements(128));
+    let device = cpu_device();
+    for (name, subcells) in [
+        ("scoop_dump_fused_b128", false),
+        ("scoop_dump_fused_subcells_b128", true),
+    ] {
+        let net_config = NetConfig {
+            subcells,
+            ..NetConfig::cpu()
+        };
+        let net = NetDynamics::scoop_dump(
+            ScoopDumpNet::new(&net_config, &device),
+            &net_config,
+            Engine::Fused,
+        );
+        group.bench_function(name, |b| b.iter(|| net.predict(&state, &actions[..128])));
+    }
     group.finish();
 }
 

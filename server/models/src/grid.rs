@@ -56,6 +56,105 @@ pub fn apply_coarse_change(
     out
 }
 
+/// How a fine height-map enters a dynamics net on its planning grid, and how the net's output
+/// comes back to the fine grid.
+///
+/// - **Pooled** (`subcells: false`): each `pool × pool` block enters as its mean height (one
+///   plane), and the predicted coarse change is spread evenly over the block
+///   ([`apply_coarse_change`]). Cheap, but a change finer than a block is lost: in the
+///   multi-step test the simulator itself, seen through the 2 cm grid, scores 0.68 mm one step
+///   ahead instead of 0.39 (`oracle-2cm` in `scoopnet eval`).
+/// - **Sub-cells** (`subcells: true`): each block enters as its `pool²` fine heights, one
+///   plane per position in the block ("space to depth"), and the net predicts a change for
+///   each fine cell the same way. The convolutions still run on the coarse grid (only the
+///   first conv's input and the 1×1 head widen), and nothing is lost to the grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PlanningGrid {
+    pub pool: usize,
+    pub subcells: bool,
+}
+
+impl PlanningGrid {
+    pub fn new(pool: usize, subcells: bool) -> Self {
+        let pool = pool.max(1);
+        Self {
+            pool,
+            subcells: subcells && pool > 1,
+        }
+    }
+
+    /// Planes per coarse cell: `pool²` with sub-cells, else 1.
+    pub fn planes(&self) -> usize {
+        if self.subcells {
+            self.pool * self.pool
+        } else {
+            1
+        }
+    }
+
+    /// The planning grid of `fine`: `(width, height, cell_cm)` (a partial block at the far
+    /// edge counts as a cell).
+    pub fn dims(&self, fine: &HeightMap) -> (usize, usize, f32) {
+        (
+            fine.width().div_ceil(self.pool),
+            fine.height().div_ceil(self.pool),
+            fine.cell_cm() * self.pool as f32,
+        )
+    }
+
+    /// `fine` as the net's state input, mm: `[planes, height, width]` planar. With sub-cells,
+    /// plane `dy * pool + dx` holds fine cell `(pool·x + dx, pool·y + dy)` of coarse cell
+    /// `(x, y)`; a partial block repeats the last fine row or column it has.
+    pub fn encode(&self, fine: &HeightMap) -> Vec<f32> {
+        if !self.subcells {
+            return pool_mean(fine, self.pool).into_vec();
+        }
+        let (cw, ch, _) = self.dims(fine);
+        let (w, h, p) = (fine.width(), fine.height(), self.pool);
+        let mut out = vec![0.0; self.planes() * cw * ch];
+        for dy in 0..p {
+            for dx in 0..p {
+                let plane = &mut out[(dy * p + dx) * cw * ch..][..cw * ch];
+                for y in 0..ch {
+                    for x in 0..cw {
+                        let (i, j) = ((p * x + dx).min(w - 1), (p * y + dy).min(h - 1));
+                        plane[y * cw + x] = fine.get(i, j);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// A prediction back on `fine`'s grid: `predicted` is the net's state after the action
+    /// (`[planes, height, width]`, mm) and `encoded` what [`encode`](Self::encode) gave for
+    /// `fine`. Heights are clamped at zero.
+    pub fn decode(&self, fine: &HeightMap, encoded: &[f32], predicted: &[f32]) -> HeightMap {
+        let (cw, ch, cell) = self.dims(fine);
+        if !self.subcells {
+            let coarse = |values: &[f32]| {
+                HeightMap::from_vec(cw, ch, cell, values.iter().map(|v| v.max(0.0)).collect())
+                    .expect("planning-grid shape")
+            };
+            let after = coarse(predicted);
+            if self.pool == 1 {
+                return after;
+            }
+            return apply_coarse_change(fine, &coarse(encoded), &after, self.pool);
+        }
+        let mut out = fine.clone();
+        let (w, p) = (fine.width(), self.pool);
+        let heights = out.heights_mm_mut();
+        for (j, row) in heights.chunks_exact_mut(w).enumerate() {
+            for (i, v) in row.iter_mut().enumerate() {
+                let plane = (j % p) * p + i % p;
+                *v = predicted[(plane * ch + j / p) * cw + i / p].max(0.0);
+            }
+        }
+        out
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -100,5 +199,48 @@ mod tests {
         assert_eq!(out.get(22, 20), fine.get(22, 20));
         assert!((out.volume_cm3() - fine.volume_cm3() - 4.0 * 4.0 * 0.1).abs() < 1e-3);
         assert_eq!(apply_coarse_change(&fine, &before, &before, 2), fine);
+    }
+
+    #[test]
+    fn sub_cells_carry_every_fine_cell_through_the_planning_grid() {
+        let fine = ramp(64, 48);
+        let grid = PlanningGrid::new(2, true);
+        let encoded = grid.encode(&fine);
+        assert_eq!(encoded.len(), 4 * 32 * 24);
+        // Plane dy * 2 + dx holds fine cell (2x + dx, 2y + dy).
+        assert_eq!(encoded[(3 * 24 + 5) * 32 + 7], fine.get(15, 11));
+        assert_eq!(grid.decode(&fine, &encoded, &encoded), fine);
+        // A change to one fine cell lands on that cell alone.
+        let mut predicted = encoded.clone();
+        predicted[(2 * 24 + 5) * 32 + 7] += 4.0;
+        let out = grid.decode(&fine, &encoded, &predicted);
+        assert_eq!(out.get(14, 11), fine.get(14, 11) + 4.0);
+        assert_eq!(out.get(15, 11), fine.get(15, 11));
+        assert_eq!(out.get(14, 10), fine.get(14, 10));
+        // A partial block repeats its edge and decodes to the fine shape.
+        let odd = ramp(5, 3);
+        let encoded = grid.encode(&odd);
+        assert_eq!(encoded.len(), 4 * 3 * 2);
+        assert_eq!(grid.decode(&odd, &encoded, &encoded), odd);
+    }
+
+    #[test]
+    fn the_pooled_grid_decodes_as_a_coarse_change() {
+        let fine = ramp(64, 48);
+        let grid = PlanningGrid::new(2, false);
+        assert_eq!(grid.planes(), 1);
+        let encoded = grid.encode(&fine);
+        let mut predicted = encoded.clone();
+        predicted[10 * 32 + 10] += 4.0;
+        let coarse = |v: &[f32]| HeightMap::from_vec(32, 24, 2.0, v.to_vec()).unwrap();
+        assert_eq!(
+            grid.decode(&fine, &encoded, &predicted),
+            apply_coarse_change(&fine, &coarse(&encoded), &coarse(&predicted), 2)
+        );
+        assert_eq!(
+            PlanningGrid::new(1, true).planes(),
+            1,
+            "no sub-cells at pool 1"
+        );
     }
 }

@@ -24,6 +24,12 @@ use scoopnet_planner::{LoadedModel, ModelChoice};
 /// ([`Weights::calibrated`]) when it plans as a model.
 pub const CALIBRATED: &str = "calibrated";
 
+/// The oracle's prediction seen through the CPU nets' planning grid
+/// ([`NetConfig::cpu`](scoopnet_models::nets::NetConfig::cpu)`.pool`): pooled, and brought back
+/// to the 1 cm grid as a coarse change, as a net's prediction is. A net on that grid can at
+/// best score this in the multi-step test, so its row tells the grid's cost from the net's.
+pub const ORACLE_ON_PLANNING_GRID: &str = "oracle-2cm";
+
 /// How much evaluation to do.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -144,7 +150,7 @@ fn chains(episodes: &[&Episode], steps: usize, wanted: usize) -> Vec<(usize, usi
 /// actions, each step from the model's own last prediction; the error is the mean
 /// |prediction − recorded state| in mm. "no-change" (the state before the chain) is the
 /// reference every model must beat; "calibrated" (the height field on `weights.calibrated`)
-/// joins them when it is set.
+/// joins them when it is set, and [`ORACLE_ON_PLANNING_GRID`] whenever the oracle does.
 pub fn multistep(
     config: &SimConfig,
     episodes: &[&Episode],
@@ -195,9 +201,22 @@ pub fn multistep(
         let LoadedModel::Dynamics(dynamics) = model else {
             continue;
         };
-        evaluate(name, &|state, action| {
+        let predict = |state: &HeightMap, action: &scoopnet_world::ScoopDump| {
             dynamics.predict(state, &[*action]).remove(0).next
-        });
+        };
+        evaluate(name, &predict);
+        if name == ModelChoice::Oracle.name() {
+            let pool = scoopnet_models::nets::NetConfig::cpu().pool;
+            evaluate(ORACLE_ON_PLANNING_GRID, &|state, action| {
+                let next = predict(state, action);
+                scoopnet_models::grid::apply_coarse_change(
+                    state,
+                    &scoopnet_models::grid::pool_mean(state, pool),
+                    &scoopnet_models::grid::pool_mean(&next, pool),
+                    pool,
+                )
+            });
+        }
     }
     Ok(rows)
 }
@@ -346,16 +365,18 @@ pub fn run_tasks(
     Ok(results)
 }
 
-/// Report order of a model name (the calibrated simulator right after the oracle).
+/// Report order of a model name (the oracle on the planning grid and the calibrated simulator
+/// right after the oracle).
 pub fn model_rank(name: &str) -> usize {
     let of = |name: &str| {
         ModelChoice::ALL
             .iter()
             .position(|m| m.name() == name)
-            .map_or(usize::MAX, |k| 2 * k)
+            .map_or(usize::MAX, |k| 3 * k)
     };
     match name {
-        CALIBRATED => of(ModelChoice::Oracle.name()) + 1,
+        ORACLE_ON_PLANNING_GRID => of(ModelChoice::Oracle.name()) + 1,
+        CALIBRATED => of(ModelChoice::Oracle.name()) + 2,
         _ => of(name),
     }
 }
@@ -544,6 +565,13 @@ mod tests {
         // The same simulator on the same parameters predicts what the oracle predicts.
         assert_eq!(of("calibrated").len(), 3, "{rows:?}");
         assert_eq!(of("calibrated"), of("oracle"));
+        // Seen through the 2 cm grid the oracle loses detail, and stays ahead of no change.
+        let coarse = of(ORACLE_ON_PLANNING_GRID);
+        assert_eq!(coarse.len(), 3, "{rows:?}");
+        for ((k, fine), (_, coarse)) in of("oracle").into_iter().zip(coarse) {
+            assert!(coarse > fine, "step {k}: 2 cm {coarse} vs 1 cm {fine}");
+            assert!(coarse < of("no-change")[k - 1].1, "step {k}: {coarse}");
+        }
     }
 
     /// The same evaluation in the particle world, with a calibrated simulator beside the

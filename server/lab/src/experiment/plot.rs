@@ -31,6 +31,7 @@ pub fn model_colour(model: &str) -> &'static str {
         "value" => "#d62728",
         "oracle" => "#7f7f7f",
         "calibrated" => "#8c564b",
+        "oracle-2cm" => "#c7c7c7",
         "random" => "#bcbd22",
         _ => "#9467bd",
     }

@@ -185,7 +185,7 @@ fn multistep_chart(rows: &[MultiStepRow]) -> Chart {
             .map(|&name| Series {
                 name: name.to_string(),
                 colour: model_colour(name),
-                dashed: name == "oracle" || name == "no-change",
+                dashed: matches!(name, "oracle" | "no-change" | "oracle-2cm"),
                 points: rows
                     .iter()
                     .filter(|r| r.model == name)
@@ -211,7 +211,10 @@ fn task_chart(task: &Task, runs: &[TaskRun], panel: &str) -> Chart {
                 (!r.is_empty()).then(|| Series {
                     name: m.clone(),
                     colour: model_colour(m),
-                    dashed: matches!(m.as_str(), "oracle" | "random" | "calibrated"),
+                    dashed: matches!(
+                        m.as_str(),
+                        "oracle" | "random" | "calibrated" | "oracle-2cm"
+                    ),
                     points: mean_curve(&r, |r| &r.error_mm)
                         .into_iter()
                         .enumerate()
@@ -377,6 +380,18 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
             md,
             "\nmm, mean ± std over {chains} chains of recorded test-episode transitions; \"no-change\" predicts the state before the chain.\n"
         );
+        if results
+            .multistep
+            .iter()
+            .any(|r| r.model == super::eval::ORACLE_ON_PLANNING_GRID)
+        {
+            let _ = writeln!(
+                md,
+                "`{}` is the oracle's prediction pooled to the CPU nets' 2 cm planning grid and brought back as a change, \
+                 as a net's prediction is: the best a net on that grid can score.\n",
+                super::eval::ORACLE_ON_PLANNING_GRID
+            );
+        }
     }
     for (k, task) in tasks.iter().enumerate() {
         let slug = task.name.to_lowercase();

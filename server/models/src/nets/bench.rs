@@ -70,8 +70,9 @@ pub fn measure(
     let (h, w) = (state.height().div_ceil(pool), state.width().div_ceil(pool));
     let cell_cm = f64::from(state.cell_cm()) * pool as f64;
     let batch = 16;
-    let s = random([batch, 1, h, w], &mut rng, 40.0, &train);
-    let t = random([batch, 1, h, w], &mut rng, 40.0, &train);
+    let planes = config.grid().planes();
+    let s = random([batch, planes, h, w], &mut rng, 40.0, &train);
+    let t = random([batch, planes, h, w], &mut rng, 40.0, &train);
     let a = action_tensor(&actions[..batch], w, h, cell_cm, &train);
     let mut optim = AdamConfig::new().init();
     let mut net = SingleNet::new(config, &train);
@@ -90,6 +91,8 @@ pub fn measure(
     let mut optim = AdamConfig::new().init();
     let mut net = value_config.init(&train);
     let change: Tensor<2> = Tensor::zeros([batch, 1], &train);
+    // The value-net always sees the pooled state and goal.
+    let (s, t) = (s.narrow(1, 0, 1), t.narrow(1, 0, 1));
     let value_train_step_s = time_per_call(2, || {
         let loss = value_loss(&net, s.clone(), t.clone(), a.clone(), change.clone());
         let grads = GradientsParams::from_grads(loss.backward(), &net);
@@ -194,8 +197,9 @@ pub fn net_only(
 
     let train = device.clone().autodiff();
     let batch = NET_ONLY_TRAIN_BATCH;
-    let s = random([batch, 1, h, w], &mut rng, 40.0, &train);
-    let t = random([batch, 1, h, w], &mut rng, 40.0, &train);
+    let planes = config.grid().planes();
+    let s = random([batch, planes, h, w], &mut rng, 40.0, &train);
+    let t = random([batch, planes, h, w], &mut rng, 40.0, &train);
     let a = random([batch, 6, h, w], &mut rng, 1.0, &train);
     let change: Tensor<2> = Tensor::zeros([batch, 1], &train);
     let train_step_s = match kind {
@@ -249,8 +253,9 @@ pub fn train_steps_s(
     let [h, w] = grid;
     let train = device.clone().autodiff();
     let mut rng = SimRng::seed_from_u64(11);
-    let s = random([batch, 1, h, w], &mut rng, 40.0, &train);
-    let t = random([batch, 1, h, w], &mut rng, 40.0, &train);
+    let planes = config.grid().planes();
+    let s = random([batch, planes, h, w], &mut rng, 40.0, &train);
+    let t = random([batch, planes, h, w], &mut rng, 40.0, &train);
     let a = random([batch, 6, h, w], &mut rng, 1.0, &train);
     let change: Tensor<2> = Tensor::zeros([batch, 1], &train);
     let value_config = ValueNetConfig::new(config.clone())

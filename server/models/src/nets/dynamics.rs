@@ -26,18 +26,20 @@ pub struct SingleNet {
 impl SingleNet {
     pub fn new(config: &NetConfig, device: &Device) -> Self {
         Self {
-            half: DynamicsHalf::new(config, 1, device),
+            half: DynamicsHalf::new(config, config.grid().planes(), device),
         }
     }
 
     /// # Shapes
-    /// state `[batch or 1, 1, H, W]` mm (a batch of 1 is shared by every action), actions
-    /// `[batch, 6, H, W]` → next state `[batch, 1, H, W]` mm.
+    /// state `[batch or 1, planes, H, W]` mm on the planning grid (a batch of 1 is shared by
+    /// every action; planes: [`NetConfig::grid`]), actions `[batch, 6, H, W]` → next state
+    /// `[batch, planes, H, W]` mm.
     pub fn forward(&self, state_mm: Tensor<4>, actions: Tensor<4>) -> Tensor<4> {
         let [batch, _, h, w] = actions.dims();
+        let planes = state_mm.dims()[1];
         let features = self.half.state_features(state_mm.clone() / HEIGHT_SCALE_MM); // [1|batch, c, H, W]
-        let change = self.half.forward_with_features(features, actions) * HEIGHT_SCALE_MM; // [batch, 1, H, W]
-        state_mm.expand([batch, 1, h, w]) + change
+        let change = self.half.forward_with_features(features, actions) * HEIGHT_SCALE_MM; // [batch, planes, H, W]
+        state_mm.expand([batch, planes, h, w]) + change
     }
 }
 
@@ -62,17 +64,18 @@ pub struct ScoopDumpNet {
 /// Both outputs of the scoop & dump-net, in mm.
 #[derive(Debug, Clone)]
 pub struct ScoopDumpOutput {
-    /// `[batch, 1, H, W]`: input + the scoop's change.
+    /// `[batch, planes, H, W]`: input + the scoop's change.
     pub after_scoop: Tensor<4>,
-    /// `[batch, 1, H, W]`: input + both changes.
+    /// `[batch, planes, H, W]`: input + both changes.
     pub next: Tensor<4>,
 }
 
 impl ScoopDumpNet {
     pub fn new(config: &NetConfig, device: &Device) -> Self {
         Self {
-            scoop: DynamicsHalf::new(config, 1, device),
-            dump: DynamicsHalf::new(config, 2, device),
+            scoop: DynamicsHalf::new(config, config.grid().planes(), device),
+            // The state after the scoop, and the scoop's mean change.
+            dump: DynamicsHalf::new(config, config.grid().planes() + 1, device),
         }
     }
 
@@ -81,20 +84,22 @@ impl ScoopDumpNet {
     /// learns only from the intermediate-state loss (paper §5.2).
     ///
     /// # Shapes
-    /// state `[batch or 1, 1, H, W]` mm, actions `[batch, 6, H, W]`.
+    /// state `[batch or 1, planes, H, W]` mm on the planning grid, actions
+    /// `[batch, 6, H, W]`.
     pub fn forward(&self, state_mm: Tensor<4>, actions: Tensor<4>) -> ScoopDumpOutput {
         let [batch, _, h, w] = actions.dims();
-        let state = state_mm.clone() / HEIGHT_SCALE_MM; // [1|batch, 1, H, W]
+        let planes = state_mm.dims()[1];
+        let state = state_mm.clone() / HEIGHT_SCALE_MM; // [1|batch, planes, H, W]
         let features = self.scoop.state_features(state.clone());
-        let scoop_change = self.scoop.forward_with_features(features, actions.clone()); // [batch, 1, H, W]
-        let state = state.expand([batch, 1, h, w]);
+        let scoop_change = self.scoop.forward_with_features(features, actions.clone()); // [batch, planes, H, W]
+        let state = state.expand([batch, planes, h, w]);
         let after_scoop = (state.clone() + scoop_change.clone()) * HEIGHT_SCALE_MM;
         let scoop_change = scoop_change.detach();
         // The summed change in mass, as a mean per cell, tiled over the map.
-        let mass =
-            (scoop_change.clone().sum_dims(&[2, 3]) / (h * w) as f32).expand([batch, 1, h, w]);
-        let dump_input = Tensor::cat(vec![state.clone() + scoop_change.clone(), mass], 1); // [batch, 2, H, W]
-        let dump_change = self.dump.forward(dump_input, actions); // [batch, 1, H, W]
+        let mass = (scoop_change.clone().sum_dims(&[1, 2, 3]) / (planes * h * w) as f32)
+            .expand([batch, 1, h, w]);
+        let dump_input = Tensor::cat(vec![state.clone() + scoop_change.clone(), mass], 1); // [batch, planes + 1, H, W]
+        let dump_change = self.dump.forward(dump_input, actions); // [batch, planes, H, W]
         let next = (state + scoop_change + dump_change) * HEIGHT_SCALE_MM;
         ScoopDumpOutput { after_scoop, next }
     }
@@ -132,8 +137,8 @@ impl From<Device> for Engine {
 pub struct NetDynamics {
     engine: Running,
     name: &'static str,
-    /// The net's planning grid ([`NetConfig::pool`]).
-    pool: usize,
+    /// The net's planning grid ([`NetConfig::grid`]).
+    grid: grid::PlanningGrid,
     /// Candidates per forward pass on a burn backend.
     pub chunk: usize,
 }
@@ -175,7 +180,7 @@ impl NetDynamics {
         Self {
             engine,
             name,
-            pool: config.pool.max(1),
+            grid: config.grid(),
             chunk: 64,
         }
     }
@@ -200,33 +205,25 @@ impl NetDynamics {
         )
     }
 
-    /// Predictions on the fused engine: `requests` pooled to the planning grid, run, and
-    /// refined back to each state's grid.
+    /// Predictions on the fused engine: `requests` encoded on the planning grid, run, and
+    /// decoded back to each state's grid.
     fn predict_fused(
         &self,
         net: &FusedNet,
         requests: &[(&HeightMap, &[ScoopDump])],
     ) -> Vec<Vec<Prediction>> {
-        let coarse: Vec<HeightMap> = requests
-            .iter()
-            .map(|(state, _)| grid::pool_mean(state, self.pool))
-            .collect();
-        let Some(first) = coarse.first() else {
+        let Some((first, _)) = requests.first() else {
             return Vec::new();
         };
-        let (w, h, c) = (first.width(), first.height(), first.cell_cm());
-        let states: Vec<&[f32]> = coarse.iter().map(HeightMap::heights_mm).collect();
+        let (w, h, c) = self.grid.dims(first);
+        let encoded: Vec<Vec<f32>> = requests
+            .iter()
+            .map(|(state, _)| self.grid.encode(state))
+            .collect();
+        let states: Vec<&[f32]> = encoded.iter().map(Vec::as_slice).collect();
         let samples = tagged(requests);
-        let map = |r: usize, values: Vec<f32>| -> HeightMap {
-            let coarse_map =
-                HeightMap::from_vec(w, h, c, values.into_iter().map(|v| v.max(0.0)).collect())
-                    .expect("shape");
-            if self.pool == 1 {
-                coarse_map
-            } else {
-                grid::apply_coarse_change(requests[r].0, &coarse[r], &coarse_map, self.pool)
-            }
-        };
+        let decode =
+            |r: usize, values: &[f32]| self.grid.decode(requests[r].0, &encoded[r], values);
         let mut out: Vec<Vec<Prediction>> = requests
             .iter()
             .map(|(_, a)| Vec::with_capacity(a.len()))
@@ -234,8 +231,8 @@ impl NetDynamics {
         let predictions = net.predict(&states, h, w, f64::from(c), &samples);
         for (&(r, _), p) in samples.iter().zip(predictions) {
             out[r].push(Prediction {
-                next: map(r, p.next),
-                after_scoop: p.after_scoop.map(|s| map(r, s)),
+                next: decode(r, &p.next),
+                after_scoop: p.after_scoop.map(|s| decode(r, &s)),
             });
         }
         out
@@ -276,17 +273,14 @@ pub fn action_tensor(
     )
 }
 
-/// Splits a `[n, 1, H, W]` tensor into height-maps (negative heights clamped to 0).
-pub fn height_maps_from(tensor: Tensor<4>, cell_cm: f32) -> Vec<HeightMap> {
-    let [n, _, h, w] = tensor.dims();
+/// Splits a `[n, planes, H, W]` tensor into its `n` samples, each `[planes, H, W]` planar.
+fn samples_of(tensor: Tensor<4>) -> Vec<Vec<f32>> {
+    let [n, planes, h, w] = tensor.dims();
     let values = tensor.into_data().try_to_vec::<f32>().expect("f32 tensor");
     values
-        .chunks_exact(h * w)
+        .chunks_exact(planes * h * w)
         .take(n)
-        .map(|chunk| {
-            HeightMap::from_vec(w, h, cell_cm, chunk.iter().map(|v| v.max(0.0)).collect())
-                .expect("shape")
-        })
+        .map(<[f32]>::to_vec)
         .collect()
 }
 
@@ -295,22 +289,22 @@ impl Dynamics for NetDynamics {
         self.name
     }
 
-    /// Runs the net on the planning grid; predictions come back at `state`'s resolution (the
-    /// coarse change added to the fine state, see [`crate::grid`]).
+    /// Runs the net on the planning grid; predictions come back at `state`'s resolution (see
+    /// [`grid::PlanningGrid`]).
     fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
         let (net, device) = match &self.engine {
             Running::Fused(net) => return self.predict_fused(net, &[(state, actions)]).remove(0),
             Running::Burn { net, device } => (net.lock().expect("net lock"), device),
         };
-        let coarse = grid::pool_mean(state, self.pool);
-        let (w, h, c) = (coarse.width(), coarse.height(), coarse.cell_cm());
-        let state_tensor = height_map_tensor(&coarse, device);
-        let refine = |maps: Vec<HeightMap>| -> Vec<HeightMap> {
-            if self.pool == 1 {
-                return maps;
-            }
-            maps.iter()
-                .map(|m| grid::apply_coarse_change(state, &coarse, m, self.pool))
+        let (w, h, c) = self.grid.dims(state);
+        let encoded = self.grid.encode(state);
+        let planes = self.grid.planes();
+        let state_tensor =
+            Tensor::from_data(TensorData::new(encoded.clone(), [1, planes, h, w]), device);
+        let decode = |tensor: Tensor<4>| -> Vec<HeightMap> {
+            samples_of(tensor)
+                .iter()
+                .map(|p| self.grid.decode(state, &encoded, p))
                 .collect()
         };
         let mut out = Vec::with_capacity(actions.len());
@@ -319,17 +313,15 @@ impl Dynamics for NetDynamics {
             match &*net {
                 DynamicsNet::Single(net) => {
                     let next = net.forward(state_tensor.clone(), action_maps);
-                    out.extend(refine(height_maps_from(next, c)).into_iter().map(|next| {
-                        Prediction {
-                            next,
-                            after_scoop: None,
-                        }
+                    out.extend(decode(next).into_iter().map(|next| Prediction {
+                        next,
+                        after_scoop: None,
                     }));
                 }
                 DynamicsNet::ScoopDump(net) => {
                     let o = net.forward(state_tensor.clone(), action_maps);
-                    let scoops = refine(height_maps_from(o.after_scoop, c));
-                    let nexts = refine(height_maps_from(o.next, c));
+                    let scoops = decode(o.after_scoop);
+                    let nexts = decode(o.next);
                     out.extend(nexts.into_iter().zip(scoops).map(|(next, s)| Prediction {
                         next,
                         after_scoop: Some(s),
@@ -351,22 +343,18 @@ impl Dynamics for NetDynamics {
             }
             Running::Burn { net, device } => (net.lock().expect("net lock"), device),
         };
-        let coarse: Vec<HeightMap> = requests
-            .iter()
-            .map(|(state, _)| grid::pool_mean(state, self.pool))
-            .collect();
-        let Some(first) = coarse.first() else {
+        let Some((first, _)) = requests.first() else {
             return Vec::new();
         };
-        let (w, h, c) = (first.width(), first.height(), first.cell_cm());
+        let (w, h, c) = self.grid.dims(first);
+        let planes = self.grid.planes();
+        let encoded: Vec<Vec<f32>> = requests
+            .iter()
+            .map(|(state, _)| self.grid.encode(state))
+            .collect();
         let samples = tagged(requests);
-        let refine = |r: usize, map: HeightMap| -> HeightMap {
-            if self.pool == 1 {
-                map
-            } else {
-                grid::apply_coarse_change(requests[r].0, &coarse[r], &map, self.pool)
-            }
-        };
+        let decode =
+            |r: usize, values: &[f32]| self.grid.decode(requests[r].0, &encoded[r], values);
         let mut out: Vec<Vec<Prediction>> = requests
             .iter()
             .map(|(_, a)| Vec::with_capacity(a.len()))
@@ -374,30 +362,29 @@ impl Dynamics for NetDynamics {
         for chunk in samples.chunks(self.chunk.max(1)) {
             let states: Vec<f32> = chunk
                 .iter()
-                .flat_map(|(r, _)| coarse[*r].heights_mm().iter().copied())
+                .flat_map(|(r, _)| encoded[*r].iter().copied())
                 .collect();
             let state_tensor =
-                Tensor::from_data(TensorData::new(states, [chunk.len(), 1, h, w]), device);
+                Tensor::from_data(TensorData::new(states, [chunk.len(), planes, h, w]), device);
             let actions: Vec<ScoopDump> = chunk.iter().map(|(_, a)| *a).collect();
             let action_maps = action_tensor(&actions, w, h, f64::from(c), device);
             let (nexts, scoops) = match &*net {
-                DynamicsNet::Single(net) => (
-                    height_maps_from(net.forward(state_tensor, action_maps), c),
-                    None,
-                ),
+                DynamicsNet::Single(net) => {
+                    (samples_of(net.forward(state_tensor, action_maps)), None)
+                }
                 DynamicsNet::ScoopDump(net) => {
                     let o = net.forward(state_tensor, action_maps);
-                    (
-                        height_maps_from(o.next, c),
-                        Some(height_maps_from(o.after_scoop, c)),
-                    )
+                    (samples_of(o.next), Some(samples_of(o.after_scoop)))
                 }
             };
             let mut scoops = scoops.map(Vec::into_iter);
             for (&(r, _), next) in chunk.iter().zip(nexts) {
-                let after_scoop = scoops.as_mut().and_then(|s| s.next()).map(|s| refine(r, s));
+                let after_scoop = scoops
+                    .as_mut()
+                    .and_then(|s| s.next())
+                    .map(|s| decode(r, &s));
                 out[r].push(Prediction {
-                    next: refine(r, next),
+                    next: decode(r, &next),
                     after_scoop,
                 });
             }

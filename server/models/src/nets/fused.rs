@@ -256,30 +256,45 @@ fn tile<const P: usize, const FMA: bool>(
     *acc_out = acc;
 }
 
-/// The 1×1 conv to one channel at the end of a half.
+/// The 1×1 conv at the end of a half: one output per plane of the planning grid.
 #[derive(Debug, Clone)]
 struct Head {
+    /// `[plane][input channel]`.
     weights: Vec<f32>,
-    bias: f32,
+    /// `[plane]`.
+    bias: Vec<f32>,
 }
 
 impl Head {
     fn from_burn(conv: &Conv2d) -> Self {
         let [cout, _, kh, kw] = conv.weight.dims();
-        assert_eq!([cout, kh, kw], [1, 1, 1], "a 1×1 conv to one channel");
+        assert_eq!([kh, kw], [1, 1], "a 1×1 conv");
         Self {
             weights: floats(conv.weight.val()),
-            bias: conv.bias.as_ref().map_or(0.0, |b| floats(b.val())[0]),
+            bias: conv
+                .bias
+                .as_ref()
+                .map_or(vec![0.0; cout], |b| floats(b.val())),
         }
     }
 
-    /// `out[y * w + x] = bias + weights · input(y, x)`.
+    fn planes(&self) -> usize {
+        self.bias.len()
+    }
+
+    /// `out[(p * h + y) * w + x] = bias[p] + weights[p] · input(y, x)`.
     fn forward(&self, input: &Map, out: &mut [f32]) {
+        let cin = self.weights.len() / self.planes();
+        let plane = input.h * input.w;
         for y in 0..input.h {
             for x in 0..input.w {
-                let cell = &input.data[input.at(y, x)..][..self.weights.len()];
-                let dot: f32 = cell.iter().zip(&self.weights).map(|(a, b)| a * b).sum();
-                out[y * input.w + x] = self.bias + dot;
+                let cell = &input.data[input.at(y, x)..][..cin];
+                for (p, (weights, bias)) in
+                    self.weights.chunks_exact(cin).zip(&self.bias).enumerate()
+                {
+                    let dot: f32 = cell.iter().zip(weights).map(|(a, b)| a * b).sum();
+                    out[p * plane + y * input.w + x] = bias + dot;
+                }
             }
         }
     }
@@ -301,29 +316,30 @@ fn stack(stack: &ConvStack) -> Vec<Conv3> {
 struct Scratch {
     /// The candidate's action map, 6 channels.
     action: Map,
-    /// The dump half's state input: after-scoop state and the scoop's mean change.
+    /// The dump half's state input: after-scoop state (one channel per plane) and the
+    /// scoop's mean change.
     dump_state: Map,
     /// The dump half's state partial (see [`Half::state_partial`]).
     dump_partial: Map,
     /// Ping-pong maps for conv chains, and the trunk's input.
     ping: [Map; 2],
     joined: Map,
-    /// One plane each.
+    /// `[planes, h, w]` each.
     scoop_change: Vec<f32>,
     dump_change: Vec<f32>,
     planar: Vec<f32>,
 }
 
 impl Scratch {
-    fn new(h: usize, w: usize, hidden: usize) -> Self {
+    fn new(h: usize, w: usize, hidden: usize, planes: usize) -> Self {
         Self {
             action: Map::new(h, w, ACTION_CHANNELS),
-            dump_state: Map::new(h, w, 2),
+            dump_state: Map::new(h, w, planes + 1),
             dump_partial: Map::new(h, w, hidden),
             ping: [Map::new(h, w, hidden), Map::new(h, w, hidden)],
             joined: Map::new(h, w, hidden),
-            scoop_change: vec![0.0; h * w],
-            dump_change: vec![0.0; h * w],
+            scoop_change: vec![0.0; planes * h * w],
+            dump_change: vec![0.0; planes * h * w],
             planar: vec![0.0; ACTION_CHANNELS * h * w],
         }
     }
@@ -384,6 +400,11 @@ impl Half {
         self.join_state.stride_out
     }
 
+    /// Planes of the planning grid ([`crate::grid::PlanningGrid::planes`]).
+    fn planes(&self) -> usize {
+        self.head.planes()
+    }
+
     /// The state branch and the state's share of the trunk's first conv (bias included): the
     /// initial accumulators of every candidate's first trunk conv from this state.
     fn state_partial(&self, state: &Map, ping: &mut [Map; 2], out: &mut Map) {
@@ -393,7 +414,7 @@ impl Half {
         }
     }
 
-    /// The predicted change (net units, one plane) for `action` from a state's partial.
+    /// The predicted change (net units, `[planes, h, w]`) for `action` from a state's partial.
     fn change(
         &self,
         partial: &Map,
@@ -436,8 +457,8 @@ pub(crate) enum FusedNet {
     ScoopDump { scoop: Half, dump: Half },
 }
 
-/// The prediction for one candidate, in mm on the net's grid (negative heights kept; the
-/// caller clamps).
+/// The prediction for one candidate, in mm on the net's grid, `[planes, h, w]` (negative
+/// heights kept; the caller clamps).
 pub(crate) struct FusedPrediction {
     pub next: Vec<f32>,
     pub after_scoop: Option<Vec<f32>>,
@@ -445,9 +466,9 @@ pub(crate) struct FusedPrediction {
 
 /// What a state contributes to every candidate from it.
 struct StateContext {
-    /// The state in mm, one plane.
+    /// The state in mm, `[planes, h, w]`.
     mm: Vec<f32>,
-    /// The state in net units (÷ [`HEIGHT_SCALE_MM`]), one plane.
+    /// The state in net units (÷ [`HEIGHT_SCALE_MM`]).
     scaled: Vec<f32>,
     /// The first half's state partial.
     partial: Map,
@@ -474,8 +495,10 @@ impl FusedNet {
     fn context(&self, state_mm: &[f32], h: usize, w: usize) -> StateContext {
         let scaled: Vec<f32> = state_mm.iter().map(|v| v / HEIGHT_SCALE_MM).collect();
         let first = self.first();
-        let mut input = Map::new(h, w, 1);
-        input.fill_planar(&scaled, 1);
+        let planes = first.planes();
+        assert_eq!(state_mm.len(), planes * h * w, "a state of {planes} planes");
+        let mut input = Map::new(h, w, planes);
+        input.fill_planar(&scaled, planes);
         let mut ping = [
             Map::new(h, w, first.hidden()),
             Map::new(h, w, first.hidden()),
@@ -523,17 +546,20 @@ impl FusedNet {
                     .collect();
                 let mass = scoop_change.iter().sum::<f32>() / scoop_change.len() as f32;
                 let (h, w) = (dump_state.h, dump_state.w);
+                let planes = scoop_change.len() / (h * w);
                 for y in 0..h {
                     for x in 0..w {
                         let at = dump_state.at(y, x);
-                        let i = y * w + x;
-                        dump_state.data[at] = state[i] + scoop_change[i];
-                        dump_state.data[at + 1] = mass;
+                        for p in 0..planes {
+                            let i = (p * h + y) * w + x;
+                            dump_state.data[at + p] = state[i] + scoop_change[i];
+                        }
+                        dump_state.data[at + planes] = mass;
                     }
                 }
                 dump.state_partial(dump_state, ping, dump_partial);
                 dump.change(dump_partial, action, ping, joined, dump_change);
-                let next = (0..h * w)
+                let next = (0..planes * h * w)
                     .map(|i| (state[i] + scoop_change[i] + dump_change[i]) * HEIGHT_SCALE_MM)
                     .collect();
                 FusedPrediction {
@@ -544,8 +570,9 @@ impl FusedNet {
         }
     }
 
-    /// Predictions for every `(state, action)` of `samples`, where `states` are `h × w`
-    /// row-major height-maps in mm and each sample names its state by index. Action maps are
+    /// Predictions for every `(state, action)` of `samples`, where `states` are `[planes, h,
+    /// w]` planar height-maps in mm ([`crate::grid::PlanningGrid::encode`]) and each sample
+    /// names its state by index. Action maps are
     /// drawn at `cell_cm`. Candidates run in parallel; the result is in `samples`' order.
     pub fn predict(
         &self,
@@ -599,10 +626,10 @@ impl FusedNet {
             .par_iter()
             .map(|state| self.context(state, h, w))
             .collect();
-        let hidden = self.first().hidden();
+        let (hidden, planes) = (self.first().hidden(), self.first().planes());
         in_parallel(
             n,
-            || Scratch::new(h, w, hidden),
+            || Scratch::new(h, w, hidden, planes),
             |k, scratch| {
                 let state = draw(k, &mut scratch.planar);
                 let planar = std::mem::take(&mut scratch.planar);
@@ -743,7 +770,7 @@ impl FusedValue {
 
         let scratch = || {
             (
-                Scratch::new(h, w, hidden),
+                Scratch::new(h, w, hidden, 1),
                 Map::new(h, w, self.conv_a.stride_out),
                 Map::new(h / 4, w / 4, self.conv_a.stride_out),
                 Map::new(h / 4, w / 4, self.conv_b.stride_out),

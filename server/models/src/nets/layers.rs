@@ -22,6 +22,14 @@ pub struct NetConfig {
     /// grid, 2 = a 2 cm grid with a quarter of the convolution work). Paper: 1.
     #[config(default = 1)]
     pub pool: usize,
+    /// With `pool > 1`, the dynamics nets see and predict every fine cell: each coarse cell's
+    /// `pool²` fine heights enter as planes and its `pool²` changes come out
+    /// ([`PlanningGrid`](crate::grid::PlanningGrid)); the convolutions still run on the coarse
+    /// grid. `false` (and every checkpoint saved before it existed): the block's mean in, one
+    /// change per block out. The value-net always pools.
+    #[config(default = false)]
+    #[serde(default)]
+    pub subcells: bool,
 }
 
 impl NetConfig {
@@ -32,6 +40,7 @@ impl NetConfig {
             branch_depth: 3,
             trunk_depth: 10,
             pool: 1,
+            subcells: false,
         }
     }
 
@@ -42,7 +51,13 @@ impl NetConfig {
             branch_depth: 3,
             trunk_depth: 6,
             pool: 2,
+            subcells: false,
         }
+    }
+
+    /// How the dynamics nets' state enters and leaves their planning grid.
+    pub fn grid(&self) -> crate::grid::PlanningGrid {
+        crate::grid::PlanningGrid::new(self.pool, self.subcells)
     }
 }
 
@@ -77,7 +92,7 @@ impl ConvStack {
 
 /// One dynamics network (the paper's single-net, and each half of the scoop & dump-net): a
 /// state branch and an action-map branch, concatenated, a trunk, and a 1×1 conv to the
-/// per-cell height change.
+/// per-cell height change (one per plane of [`NetConfig::grid`]).
 #[derive(Module, Debug)]
 pub struct DynamicsHalf {
     pub(crate) state_branch: ConvStack,
@@ -93,7 +108,7 @@ impl DynamicsHalf {
             state_branch: ConvStack::new(state_channels, c, config.branch_depth, device),
             action_branch: ConvStack::new(crate::ACTION_CHANNELS, c, config.branch_depth, device),
             trunk: ConvStack::new(2 * c, c, config.trunk_depth, device),
-            head: Conv2dConfig::new([c, 1], [1, 1]).init(device),
+            head: Conv2dConfig::new([c, config.grid().planes()], [1, 1]).init(device),
         }
     }
 
@@ -109,7 +124,7 @@ impl DynamicsHalf {
     ///
     /// # Shapes
     /// features `[batch or 1, channels, H, W]` (a batch of 1 is broadcast), actions
-    /// `[batch, 6, H, W]` → change `[batch, 1, H, W]` (scaled units).
+    /// `[batch, 6, H, W]` → change `[batch, planes, H, W]` (scaled units).
     pub fn forward_with_features(&self, features: Tensor<4>, actions: Tensor<4>) -> Tensor<4> {
         let [batch, _, h, w] = actions.dims();
         let [fb, c, _, _] = features.dims();
@@ -120,11 +135,12 @@ impl DynamicsHalf {
         };
         let action_features = self.action_branch.forward(actions); // [batch, c, H, W]
         let x = Tensor::cat(vec![features, action_features], 1); // [batch, 2c, H, W]
-        self.head.forward(self.trunk.forward(x)) // [batch, 1, H, W]
+        self.head.forward(self.trunk.forward(x)) // [batch, planes, H, W]
     }
 
     /// # Shapes
-    /// state `[batch, state_channels, H, W]`, actions `[batch, 6, H, W]` → `[batch, 1, H, W]`.
+    /// state `[batch, state_channels, H, W]`, actions `[batch, 6, H, W]` →
+    /// `[batch, planes, H, W]`.
     pub fn forward(&self, state: Tensor<4>, actions: Tensor<4>) -> Tensor<4> {
         self.forward_with_features(self.state_features(state), actions)
     }

@@ -14,6 +14,7 @@ fn tiny() -> NetConfig {
         branch_depth: 1,
         trunk_depth: 1,
         pool: 1,
+        subcells: false,
     }
 }
 
@@ -261,6 +262,74 @@ fn a_pooled_net_predicts_at_the_state_resolution_in_blocks() {
     }
 }
 
+/// Checkpoints and training configs saved before `subcells` existed load as pooled nets.
+#[test]
+fn a_net_config_without_subcells_is_a_pooled_net() {
+    let old = r#"{"channels": 16, "branch_depth": 3, "trunk_depth": 6, "pool": 2}"#;
+    let config: NetConfig = serde_json::from_str(old).unwrap();
+    assert_eq!(config, NetConfig::cpu());
+    assert!(!config.grid().subcells);
+}
+
+/// With sub-cells the same 2 cm convolutions predict a change for every 1 cm cell: the fine
+/// cells of a block change by different amounts, and a saved checkpoint keeps the setting.
+#[test]
+fn a_sub_cell_net_predicts_each_fine_cell_and_its_checkpoint_keeps_the_grid() {
+    let d = device();
+    let config = NetConfig {
+        pool: 2,
+        subcells: true,
+        ..tiny()
+    };
+    let net = seeded(&d, 8, || SingleNet::new(&config, &d));
+    assert_eq!(
+        net.half.head.weight.dims()[0],
+        4,
+        "one change per fine cell of a block"
+    );
+    let state = Simulator::new(SimConfig::default(), 5).height_map();
+    let bounds = ActionBounds::for_tray(&SimConfig::default().tray);
+    let mut rng = SimRng::seed_from_u64(9);
+    let actions: Vec<ScoopDump> = (0..3).map(|_| bounds.sample(&mut rng)).collect();
+    let dir = temp_dir("sub-cells");
+    Checkpoint::Single {
+        config: config.clone(),
+        net: net.clone(),
+    }
+    .save(&dir)
+    .unwrap();
+    let Checkpoint::Single {
+        config: loaded_config,
+        net: loaded,
+    } = Checkpoint::load(&dir, &d, Some(NetKind::Single)).unwrap()
+    else {
+        panic!("a single-net checkpoint");
+    };
+    assert_eq!(loaded_config, config);
+    let fused = NetDynamics::single(net, &config, Engine::Fused).predict(&state, &actions);
+    let burn = NetDynamics::single(loaded, &loaded_config, d.clone()).predict(&state, &actions);
+    for (f, b) in fused.iter().zip(&burn) {
+        assert_eq!((f.next.width(), f.next.height()), (64, 48));
+        let gap = f
+            .next
+            .heights_mm()
+            .iter()
+            .zip(b.next.heights_mm())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(gap < 0.01, "fused and burn differ by {gap} mm");
+        let uneven = (0..24)
+            .flat_map(|y| (0..32).map(move |x| (2 * x, 2 * y)))
+            .filter(|&(i, j)| {
+                let c =
+                    |di: usize, dj: usize| f.next.get(i + di, j + dj) - state.get(i + di, j + dj);
+                (c(0, 0) - c(1, 1)).abs() > 1e-3
+            })
+            .count();
+        assert!(uneven > 100, "{uneven} of 768 blocks change unevenly");
+    }
+}
+
 #[test]
 fn requests_of_different_states_batched_together_match_one_at_a_time() {
     let d = device();
@@ -390,10 +459,20 @@ fn fused_inference_predicts_what_burn_predicts() {
         branch_depth: 2,
         trunk_depth: 3,
         pool: 1,
+        subcells: false,
+    };
+    // Sub-cells: four planes in, four changes out.
+    let subcells = NetConfig {
+        subcells: true,
+        ..NetConfig::cpu()
     };
     let mut gaps = Vec::new();
-    for (k, config) in [NetConfig::cpu(), wide, tiny()].iter().enumerate() {
-        let state = random([1, 1, h, w], 10 + k as u64, 40.0, &d);
+    for (k, config) in [NetConfig::cpu(), wide, tiny(), subcells]
+        .iter()
+        .enumerate()
+    {
+        let planes = config.grid().planes();
+        let state = random([1, planes, h, w], 10 + k as u64, 40.0, &d);
         let actions = random([5, 6, h, w], 20 + k as u64, 1.0, &d);
         let state_values = values(state.clone());
         let maps = values(actions.clone());

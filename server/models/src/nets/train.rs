@@ -23,6 +23,13 @@ pub struct Transition {
     pub after: HeightMap,
 }
 
+fn stack(maps: Vec<HeightMap>, device: &Device) -> Tensor<4> {
+    let (w, h) = (maps[0].width(), maps[0].height());
+    let n = maps.len();
+    let data: Vec<f32> = maps.into_iter().flat_map(HeightMap::into_vec).collect();
+    Tensor::from_data(TensorData::new(data, [n, 1, h, w]), device)
+}
+
 /// A batch of transitions as tensors on the net's planning grid.
 struct Batch {
     before: Tensor<4>,
@@ -31,31 +38,20 @@ struct Batch {
     after: Tensor<4>,
 }
 
-fn stack(maps: Vec<HeightMap>, device: &Device) -> Tensor<4> {
-    let (w, h) = (maps[0].width(), maps[0].height());
-    let n = maps.len();
-    let data: Vec<f32> = maps.into_iter().flat_map(HeightMap::into_vec).collect();
-    Tensor::from_data(TensorData::new(data, [n, 1, h, w]), device)
-}
-
 impl Batch {
-    fn new(transitions: &[&Transition], pool: usize, device: &Device) -> Self {
-        let pooled = |f: fn(&Transition) -> &HeightMap| {
-            let maps = transitions
-                .iter()
-                .map(|t| grid::pool_mean(f(t), pool))
-                .collect::<Vec<_>>();
-            stack(maps, device)
+    fn new(transitions: &[&Transition], grid: grid::PlanningGrid, device: &Device) -> Self {
+        let (w, h, cell_cm) = grid.dims(&transitions[0].before);
+        let encoded = |f: fn(&Transition) -> &HeightMap| {
+            let data: Vec<f32> = transitions.iter().flat_map(|t| grid.encode(f(t))).collect();
+            let shape = [transitions.len(), grid.planes(), h, w];
+            Tensor::from_data(TensorData::new(data, shape), device)
         };
-        let before = pooled(|t| &t.before);
-        let [_, _, h, w] = before.dims();
-        let cell_cm = f64::from(transitions[0].before.cell_cm()) * pool as f64;
         let actions: Vec<ScoopDump> = transitions.iter().map(|t| t.action).collect();
         Self {
-            actions: action_tensor(&actions, w, h, cell_cm, device),
-            after_scoop: pooled(|t| &t.after_scoop),
-            after: pooled(|t| &t.after),
-            before,
+            before: encoded(|t| &t.before),
+            actions: action_tensor(&actions, w, h, f64::from(cell_cm), device),
+            after_scoop: encoded(|t| &t.after_scoop),
+            after: encoded(|t| &t.after),
         }
     }
 }
@@ -134,7 +130,7 @@ impl DynamicsTrainer {
 
     /// One Adam step on `transitions`; returns the loss before the step.
     pub fn step(&mut self, transitions: &[&Transition]) -> f32 {
-        let batch = Batch::new(transitions, self.config.pool.max(1), &self.device);
+        let batch = Batch::new(transitions, self.config.grid(), &self.device);
         let loss = self.loss(batch);
         let value = loss.clone().into_scalar::<f32>();
         let grads = loss.backward();
@@ -157,7 +153,7 @@ impl DynamicsTrainer {
     /// The loss on `transitions` without a step (no gradients kept).
     pub fn eval_loss(&self, transitions: &[&Transition]) -> f32 {
         let inner = self.device.clone().inner();
-        let batch = Batch::new(transitions, self.config.pool.max(1), &inner);
+        let batch = Batch::new(transitions, self.config.grid(), &inner);
         let value = match &self.net {
             DynamicsNet::Single(net) => {
                 single_loss(&net.valid(), batch.before, batch.actions, batch.after)
