@@ -6,30 +6,39 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 
-/// Width and depth of a net. Two presets: [`NetConfig::paper`] and [`NetConfig::cpu`].
-#[derive(Config, Debug, PartialEq)]
+/// Width and depth of a net. Two presets: [`NetConfig::paper`] and [`NetConfig::cpu`]. A field
+/// missing from a saved config (JSON or TOML) takes its default: so checkpoints saved before
+/// `subcells` existed load as pooled nets.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct NetConfig {
-    /// Channels of every hidden conv. Paper: 32.
-    #[config(default = 16)]
+    /// Channels of every hidden conv. Default 16; paper: 32.
     pub channels: usize,
-    /// 3×3 convs in each input branch. Paper: 3.
-    #[config(default = 3)]
+    /// 3×3 convs in each input branch. Default and paper: 3.
     pub branch_depth: usize,
-    /// 3×3 convs in the trunk after the branches are concatenated. Paper: 10.
-    #[config(default = 6)]
+    /// 3×3 convs in the trunk after the branches are concatenated. Default 6; paper: 10.
     pub trunk_depth: usize,
     /// The planning grid: state cells pooled per side into one net cell (1 = the 1 cm state
-    /// grid, 2 = a 2 cm grid with a quarter of the convolution work). Paper: 1.
-    #[config(default = 1)]
+    /// grid, 2 = a 2 cm grid with a quarter of the convolution work). Default and paper: 1.
     pub pool: usize,
     /// With `pool > 1`, the dynamics nets see and predict every fine cell: each coarse cell's
     /// `pool²` fine heights enter as planes and its `pool²` changes come out
     /// ([`PlanningGrid`](crate::grid::PlanningGrid)); the convolutions still run on the coarse
-    /// grid. `false` (and every checkpoint saved before it existed): the block's mean in, one
-    /// change per block out. The value-net always pools.
-    #[config(default = false)]
-    #[serde(default)]
+    /// grid. `false` (the default, and every checkpoint saved before it existed): the block's
+    /// mean in, one change per block out. The value-net always pools.
     pub subcells: bool,
+}
+
+impl Default for NetConfig {
+    fn default() -> Self {
+        Self {
+            channels: 16,
+            branch_depth: 3,
+            trunk_depth: 6,
+            pool: 1,
+            subcells: false,
+        }
+    }
 }
 
 impl NetConfig {
