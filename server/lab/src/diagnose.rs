@@ -15,13 +15,20 @@
 //! candidate is already poor points at the model; one whose candidates hold few improving
 //! actions at all points at the action space or the goal. The models see the true height-map
 //! (this is about the model, not perception); errors are the error with spill.
+//!
+//! Two variants of the models can be diagnosed beside them: the nets with their predicted
+//! changes made to conserve the tray's volume ([`DiagnoseSpec::conserve_mass`]; a net's
+//! predicted change in volume is otherwise scored as spill or as media from nowhere), and the
+//! mean of several models' predictions ([`DiagnoseSpec::ensemble`]).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::sync::Arc;
 
 use anyhow::Context as _;
 use scoopnet_models::{Dynamics, Prediction};
 use scoopnet_planner::metrics::error_with_spill_mm;
-use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice, Scorer, plan};
+use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice, Scorer, plan, prediction_scores};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng, Simulator};
 use serde::{Deserialize, Serialize};
 
@@ -46,6 +53,55 @@ pub struct DiagnoseSpec {
     /// change, to measure how much their diffuse small changes confuse the ranking.
     #[serde(default)]
     pub deadband_mm: f32,
+    /// The nets' predicted changes rescaled so that they move media without making or losing
+    /// any ([`ConserveMass`]).
+    #[serde(default)]
+    pub conserve_mass: bool,
+    /// When it names two or more dynamics models, the mean of their predictions is diagnosed
+    /// too, as one more model (`mean(a+b)`).
+    #[serde(default)]
+    pub ensemble: Vec<EnsembleMember>,
+}
+
+/// One model of an ensemble: a model, and for a net the folder its weights are in (default:
+/// the `weights` folder's `<model>/`), so that nets of one kind trained with different seeds
+/// can be averaged. Written `model` or `model=DIR`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EnsembleMember {
+    pub model: ModelChoice,
+    #[serde(default)]
+    pub weights: Option<PathBuf>,
+}
+
+impl FromStr for EnsembleMember {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (name, weights) = match s.split_once('=') {
+            Some((name, dir)) if !dir.is_empty() => (name, Some(PathBuf::from(dir))),
+            Some(_) => return Err(format!("{s:?}: `model=DIR` needs a folder after `=`")),
+            None => (s, None),
+        };
+        let model = ModelChoice::from_name(name).ok_or_else(|| {
+            let names: Vec<&str> = ModelChoice::ALL.iter().map(|m| m.name()).collect();
+            format!("{name:?} is not a model (one of {})", names.join(", "))
+        })?;
+        Ok(Self { model, weights })
+    }
+}
+
+impl EnsembleMember {
+    /// The row name of an ensemble of `members`: `mean(a+b)`, or `mean(3× single)` when they
+    /// are all one kind.
+    fn ensemble_name(members: &[EnsembleMember]) -> String {
+        let first = members[0].model;
+        if members.iter().all(|m| m.model == first) {
+            format!("mean({}× {})", members.len(), first.name())
+        } else {
+            let names: Vec<&str> = members.iter().map(|m| m.model.name()).collect();
+            format!("mean({})", names.join("+"))
+        }
+    }
 }
 
 /// A dynamics model whose predicted changes below `mm` are dropped.
@@ -74,6 +130,83 @@ impl Dynamics for Deadband<'_> {
     }
 }
 
+/// A dynamics model whose predicted change from the state is rescaled to conserve the tray's
+/// volume: its rises and its falls are each scaled to their mean, so the predicted shape of the
+/// change stays and its net volume is 0 (beans stay in the tray inside the default bounds).
+struct ConserveMass<'a> {
+    inner: &'a dyn Dynamics,
+}
+
+impl Dynamics for ConserveMass<'_> {
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+
+    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
+        let mut out = self.inner.predict(state, actions);
+        for p in &mut out {
+            conserve_volume(state, &mut p.next);
+            p.after_scoop = None;
+        }
+        out
+    }
+}
+
+/// Rescales `next − state` so that it sums to 0: rises and falls each to their mean.
+fn conserve_volume(state: &HeightMap, next: &mut HeightMap) {
+    let (mut rise, mut fall) = (0.0f64, 0.0f64);
+    for (h, s) in next.heights_mm().iter().zip(state.heights_mm()) {
+        let d = f64::from(h - s);
+        if d > 0.0 {
+            rise += d;
+        } else {
+            fall -= d;
+        }
+    }
+    if rise <= 0.0 || fall <= 0.0 {
+        return;
+    }
+    let mean = (rise + fall) / 2.0;
+    let (up, down) = ((mean / rise) as f32, (mean / fall) as f32);
+    for (h, s) in next.heights_mm_mut().iter_mut().zip(state.heights_mm()) {
+        let d = *h - s;
+        *h = s + d * if d > 0.0 { up } else { down };
+    }
+}
+
+/// The mean of several dynamics models' predictions.
+struct Mean {
+    name: String,
+    members: Vec<Arc<dyn Dynamics>>,
+}
+
+impl Dynamics for Mean {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
+        let all: Vec<Vec<Prediction>> = self
+            .members
+            .iter()
+            .map(|m| m.predict(state, actions))
+            .collect();
+        let w = 1.0 / self.members.len() as f32;
+        (0..actions.len())
+            .map(|i| {
+                let mut next = all[0][i].next.clone();
+                for (k, h) in next.heights_mm_mut().iter_mut().enumerate() {
+                    *h = all.iter().map(|p| p[i].next.heights_mm()[k]).sum::<f32>() * w;
+                }
+                Prediction {
+                    next,
+                    after_scoop: None,
+                }
+            })
+            .collect()
+    }
+}
+
 impl Default for DiagnoseSpec {
     fn default() -> Self {
         let cem = CemConfig::default();
@@ -86,6 +219,8 @@ impl Default for DiagnoseSpec {
             cem,
             seed: 1,
             deadband_mm: 0.0,
+            conserve_mass: false,
+            ensemble: Vec::new(),
         }
     }
 }
@@ -109,6 +244,21 @@ pub struct ModelDiagnosis {
     pub cem_change_mm: f64,
     /// Share of states where the CEM pick makes the error worse.
     pub cem_worse_share: f64,
+    /// Mean |predicted − true| tray volume after a candidate, cm³ (dynamics models only): a
+    /// net's volume error is scored as spill or as media from nowhere.
+    #[serde(default)]
+    pub volume_error_cm3: Option<f64>,
+    /// Mean L1 between its predicted and the true tray after a candidate, mm (dynamics
+    /// models only): the 1-step error on the states and actions a planner weighs.
+    #[serde(default)]
+    pub prediction_l1_mm: Option<f64>,
+    /// Mean predicted − true error after the truly improving candidates, mm (dynamics models
+    /// only): above 0, the model underrates the actions that help.
+    #[serde(default)]
+    pub bias_improving_mm: Option<f64>,
+    /// The same over the other candidates: below 0, the model overrates the ones that do not.
+    #[serde(default)]
+    pub bias_other_mm: Option<f64>,
 }
 
 /// The diagnosis of every model.
@@ -123,6 +273,9 @@ pub struct Diagnosis {
     /// Mean true change of the truly best candidate, mm: what a perfect ranking would get
     /// from these candidates.
     pub best_change_mm: f64,
+    /// Mean share of the random candidates that truly spill media (over 0.5 cm³).
+    #[serde(default)]
+    pub spilling_share: f64,
     pub models: Vec<ModelDiagnosis>,
 }
 
@@ -131,23 +284,30 @@ struct Truth {
     before_mm: f64,
     /// Error with spill after each candidate, mm.
     after_mm: Vec<f64>,
+    /// The tray after each candidate.
+    after: Vec<HeightMap>,
+    /// What each candidate spills, cm³.
+    spilled_cm3: Vec<f64>,
 }
 
 fn truth(sim: &Simulator, goal: &HeightMap, actions: &[ScoopDump]) -> anyhow::Result<Truth> {
     let error =
         |sim: &Simulator| error_with_spill_mm(&sim.height_map(), goal, sim.tray().spilled_cm3);
-    let after_mm = actions
-        .iter()
-        .map(|a| {
-            let mut copy = sim.clone();
-            copy.step(a)?;
-            Ok(error(&copy))
-        })
-        .collect::<anyhow::Result<_>>()?;
-    Ok(Truth {
+    let mut out = Truth {
         before_mm: error(sim),
-        after_mm,
-    })
+        after_mm: Vec::with_capacity(actions.len()),
+        after: Vec::with_capacity(actions.len()),
+        spilled_cm3: Vec::with_capacity(actions.len()),
+    };
+    for a in actions {
+        let mut copy = sim.clone();
+        copy.step(a)?;
+        out.after_mm.push(error(&copy));
+        out.after.push(copy.height_map());
+        out.spilled_cm3
+            .push(copy.tray().spilled_cm3 - sim.tray().spilled_cm3);
+    }
+    Ok(out)
 }
 
 /// Average ranks (1-based; ties share their mean rank).
@@ -205,6 +365,19 @@ struct Tally {
     pick_worse: usize,
     cem_change: f64,
     cem_worse: usize,
+    volume_error: Option<f64>,
+    prediction_l1: f64,
+    /// Sums of predicted − true error after the improving and the other candidates.
+    bias_improving: f64,
+    bias_other: f64,
+}
+
+/// One diagnosed model: a loaded model or an ensemble of them.
+struct Row {
+    name: String,
+    /// A net, or an ensemble with a net in it (what the net-only variants apply to).
+    net: bool,
+    model: LoadedModel,
 }
 
 /// Diagnoses `models` (loaded from `weights/<model>` for the nets) toward `goal`.
@@ -236,10 +409,48 @@ pub fn diagnose(
                 .with_context(|| format!("loading the {} model", m.name()))
         })
         .collect::<anyhow::Result<_>>()?;
-    let scored: Vec<&(ModelChoice, LoadedModel)> = loaded
+    let mut scored: Vec<Row> = loaded
         .iter()
         .filter(|(_, l)| l.scorer().is_some())
+        .map(|(m, l)| Row {
+            name: m.name().to_string(),
+            net: m.is_net(),
+            model: l.clone(),
+        })
         .collect();
+    if spec.ensemble.len() >= 2 {
+        let members = spec
+            .ensemble
+            .iter()
+            .map(|member| {
+                let m = member.model;
+                let dir = member
+                    .weights
+                    .clone()
+                    .or_else(|| weights.map(|w| w.join(m.name())));
+                let loaded = m
+                    .load(config, spec.seed, dir.as_deref())
+                    .with_context(|| format!("loading the ensemble's {} model", m.name()))?;
+                match loaded {
+                    LoadedModel::Dynamics(d) => Ok(d),
+                    _ => anyhow::bail!(
+                        "an ensemble averages predicted states, so it takes dynamics models \
+                         only, not {}",
+                        m.name()
+                    ),
+                }
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let name = EnsembleMember::ensemble_name(&spec.ensemble);
+        scored.push(Row {
+            net: spec.ensemble.iter().any(|m| m.model.is_net()),
+            model: LoadedModel::Dynamics(Arc::new(Mean {
+                name: name.clone(),
+                members,
+            })),
+            name,
+        });
+    }
     // The trajectories are the same whatever CEM settings are diagnosed.
     let heuristic = ModelChoice::Heuristic.load(config, spec.seed, None)?;
     let (drive, mut drive_rng) = (
@@ -252,6 +463,8 @@ pub fn diagnose(
     // Per state, at most `top` improving candidates can be in a top `top`.
     let (mut states, mut improving_possible) = (0usize, 0usize);
     let (mut state_error, mut improving_share, mut best_change) = (0.0, 0.0, 0.0);
+    let mut spilling_share = 0.0;
+    let (mut improving_total, mut candidates_total) = (0usize, 0usize);
     let mut rng = SimRng::seed_from_u64(spec.seed);
     for t in 0..spec.trajectories {
         let mut sim = Simulator::new(config.clone(), rng.next_u64());
@@ -275,22 +488,49 @@ pub fn diagnose(
             states += 1;
             state_error += truth.before_mm;
             improving_share += improving.len() as f64 / change.len() as f64;
+            spilling_share +=
+                truth.spilled_cm3.iter().filter(|&&v| v > 0.5).count() as f64 / change.len() as f64;
             improving_possible += improving.len().min(spec.top);
+            improving_total += improving.len();
+            candidates_total += change.len();
             best_change += change[best_true[0]];
-            for ((model, loaded), tally) in scored.iter().zip(&mut tallies) {
-                let scorer = loaded.scorer().expect("filtered to scored models");
-                let banded;
-                let scorer = match (scorer, model.is_net() && spec.deadband_mm > 0.0) {
-                    (Scorer::Dynamics(inner), true) => {
-                        banded = Deadband {
-                            inner,
-                            mm: spec.deadband_mm,
-                        };
-                        Scorer::Dynamics(&banded)
+            for (row, tally) in scored.iter().zip(&mut tallies) {
+                let (banded, conserved);
+                let (scorer, scores) = match row.model.scorer().expect("filtered to scored models")
+                {
+                    Scorer::Dynamics(mut model) => {
+                        if row.net && spec.deadband_mm > 0.0 {
+                            banded = Deadband {
+                                inner: model,
+                                mm: spec.deadband_mm,
+                            };
+                            model = &banded;
+                        }
+                        if row.net && spec.conserve_mass {
+                            conserved = ConserveMass { inner: model };
+                            model = &conserved;
+                        }
+                        let predictions = model.predict(&state, &candidates);
+                        let (mut volume_error, mut l1) = (0.0, 0.0);
+                        for (p, after) in predictions.iter().zip(&truth.after) {
+                            volume_error += (p.next.volume_cm3() - after.volume_cm3()).abs();
+                            l1 += p.next.mean_abs_diff_mm(after);
+                        }
+                        let k = predictions.len() as f64;
+                        *tally.volume_error.get_or_insert(0.0) += volume_error / k;
+                        tally.prediction_l1 += l1 / k;
+                        let scores = prediction_scores(&state, goal, &predictions);
+                        for (i, (p, t)) in scores.iter().zip(&truth.after_mm).enumerate() {
+                            if change[i] < 0.0 {
+                                tally.bias_improving += p - t;
+                            } else {
+                                tally.bias_other += p - t;
+                            }
+                        }
+                        (Scorer::Dynamics(model), scores)
                     }
-                    (scorer, _) => scorer,
+                    scorer => (scorer, scorer.score(&state, goal, &candidates)),
                 };
-                let scores = scorer.score(&state, goal, &candidates);
                 tally.correlation += spearman(&scores, &truth.after_mm);
                 let top = lowest(&scores, spec.top);
                 tally.improving_found += top.iter().filter(|i| change[**i] < 0.0).count();
@@ -300,7 +540,7 @@ pub fn diagnose(
                 tally.pick_worse += usize::from(change[top[0]] > 0.0);
                 let mut cem_rng = SimRng::seed_from_u64(spec.seed ^ ((states as u64) << 8));
                 let picked = plan(&state, goal, scorer, &bounds, &spec.cem, &mut cem_rng)
-                    .with_context(|| format!("CEM over the {} model", model.name()))?
+                    .with_context(|| format!("CEM over the {} model", row.name))?
                     .action;
                 let cem = truth_of(&sim, goal, &picked)? - truth.before_mm;
                 tally.cem_change += cem;
@@ -313,8 +553,8 @@ pub fn diagnose(
     let models = scored
         .iter()
         .zip(&tallies)
-        .map(|((model, _), t)| ModelDiagnosis {
-            model: model.name().to_string(),
+        .map(|(row, t)| ModelDiagnosis {
+            model: row.name.clone(),
             rank_correlation: t.correlation / n,
             improving_recall: if improving_possible == 0 {
                 f64::NAN
@@ -326,6 +566,14 @@ pub fn diagnose(
             pick_worse_share: t.pick_worse as f64 / n,
             cem_change_mm: t.cem_change / n,
             cem_worse_share: t.cem_worse as f64 / n,
+            volume_error_cm3: t.volume_error.map(|v| v / n),
+            prediction_l1_mm: t.volume_error.map(|_| t.prediction_l1 / n),
+            bias_improving_mm: t
+                .volume_error
+                .map(|_| t.bias_improving / improving_total.max(1) as f64),
+            bias_other_mm: t
+                .volume_error
+                .map(|_| t.bias_other / (candidates_total - improving_total).max(1) as f64),
         })
         .collect();
     Ok(Diagnosis {
@@ -334,6 +582,7 @@ pub fn diagnose(
         state_error_mm: state_error / n,
         improving_share: improving_share / n,
         best_change_mm: best_change / n,
+        spilling_share: spilling_share / n,
         models,
     })
 }
@@ -347,20 +596,26 @@ impl Diagnosis {
     pub fn table(&self) -> String {
         let mut md = format!(
             "{} states (mean error with spill {:.2} mm), {} random candidates each: {:.1} % of \
-             them truly improve; the truly best changes the error by {:+.3} mm.\n\n\
-             | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick, mm | worse |\n\
-             | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+             them truly improve, {:.1} % spill; the truly best changes the error by {:+.3} mm.{}\n\n\
+             | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick, mm | worse | 1-step L1, mm | volume error, cm³ | bias on improving, mm | bias on others, mm |\n\
+             | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
             self.states,
             self.state_error_mm,
             self.spec.candidates,
             100.0 * self.improving_share,
+            100.0 * self.spilling_share,
             self.best_change_mm,
+            if self.spec.conserve_mass {
+                " The nets' predictions conserve the tray's volume."
+            } else {
+                ""
+            },
             self.spec.top,
             self.spec.top,
         );
         for m in &self.models {
             md.push_str(&format!(
-                "| {} | {:.3} | {:.0} % | {:.0} % | {:+.3} | {:.0} % | {:+.3} | {:.0} % |\n",
+                "| {} | {:.3} | {:.0} % | {:.0} % | {:+.3} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} | {} |\n",
                 m.model,
                 m.rank_correlation,
                 100.0 * m.improving_recall,
@@ -369,6 +624,14 @@ impl Diagnosis {
                 100.0 * m.pick_worse_share,
                 m.cem_change_mm,
                 100.0 * m.cem_worse_share,
+                m.prediction_l1_mm
+                    .map_or_else(|| "–".to_string(), |v| format!("{v:.2}")),
+                m.volume_error_cm3
+                    .map_or_else(|| "–".to_string(), |v| format!("{v:.1}")),
+                m.bias_improving_mm
+                    .map_or_else(|| "–".to_string(), |v| format!("{v:+.3}")),
+                m.bias_other_mm
+                    .map_or_else(|| "–".to_string(), |v| format!("{v:+.3}")),
             ));
         }
         md
@@ -403,6 +666,8 @@ mod tests {
             },
             seed: 3,
             deadband_mm: 0.0,
+            conserve_mass: false,
+            ensemble: vec!["oracle".parse().unwrap(), "heuristic".parse().unwrap()],
         };
         let d = diagnose(
             &config,
@@ -418,10 +683,68 @@ mod tests {
         )
         .unwrap();
         assert_eq!(d.states, 2);
-        assert_eq!(d.models.len(), 2, "the random policy scores nothing");
+        assert_eq!(
+            d.models.len(),
+            3,
+            "the random policy scores nothing; the ensemble is a row"
+        );
         let oracle = &d.models[0];
         assert!(oracle.rank_correlation > 0.5, "{oracle:?}");
         assert!(oracle.pick_change_mm <= d.best_change_mm + 0.5, "{d:?}");
+        // The oracle knows the tray's volume after each candidate but for its own draws of
+        // the spill's noise.
+        assert!(oracle.volume_error_cm3.unwrap() < 2.0, "{oracle:?}");
+        let heuristic = &d.models[1];
+        assert!(
+            oracle.prediction_l1_mm.unwrap() < heuristic.prediction_l1_mm.unwrap(),
+            "{d:?}"
+        );
+        assert!(oracle.bias_improving_mm.unwrap().abs() < 0.2, "{oracle:?}");
+        assert!(d.models[1].bias_other_mm.is_some());
+        let mean = &d.models[2];
+        assert_eq!(mean.model, "mean(oracle+heuristic)");
+        assert!(mean.rank_correlation > 0.0, "{mean:?}");
         assert!(d.table().contains("| oracle |"));
+        assert!(d.table().contains("| mean(oracle+heuristic) |"));
+    }
+
+    #[test]
+    fn ensemble_members_parse_with_and_without_a_folder_and_bad_ones_are_named() {
+        let m: EnsembleMember = "single=/w/seed2".parse().unwrap();
+        assert_eq!(m.model, ModelChoice::Single);
+        assert_eq!(m.weights.as_deref(), Some(Path::new("/w/seed2")));
+        let m: EnsembleMember = "scoop-dump".parse().unwrap();
+        assert_eq!((m.model, m.weights), (ModelChoice::ScoopDump, None));
+        let err = "singel".parse::<EnsembleMember>().unwrap_err();
+        assert!(err.contains("\"singel\" is not a model"), "{err}");
+        assert!("single=".parse::<EnsembleMember>().is_err());
+        let three = vec![
+            EnsembleMember {
+                model: ModelChoice::Single,
+                weights: None
+            };
+            3
+        ];
+        assert_eq!(EnsembleMember::ensemble_name(&three), "mean(3× single)");
+    }
+
+    #[test]
+    fn conserving_volume_keeps_the_change_s_shape_and_zeroes_its_sum() {
+        let config = SimConfig::default();
+        let state = Simulator::new(config, 1).height_map();
+        let mut next = state.clone();
+        // 30 mm taken from one cell, 10 mm added to each of two: 10 mm lost in all.
+        next.heights_mm_mut()[100] -= 30.0;
+        next.heights_mm_mut()[500] += 10.0;
+        next.heights_mm_mut()[900] += 10.0;
+        conserve_volume(&state, &mut next);
+        assert!((next.volume_cm3() - state.volume_cm3()).abs() < 1e-3);
+        let d = |i: usize| next.heights_mm()[i] - state.heights_mm()[i];
+        assert!((d(100) + 25.0).abs() < 1e-3, "{}", d(100));
+        assert!((d(500) - 12.5).abs() < 1e-3 && (d(900) - 12.5).abs() < 1e-3);
+        // No change stays no change.
+        let mut same = state.clone();
+        conserve_volume(&state, &mut same);
+        assert_eq!(same, state);
     }
 }

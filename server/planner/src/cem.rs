@@ -2,7 +2,7 @@
 //! diagonal Gaussian, resample N (clamped to bounds), for I iterations; return the best seen.
 
 use crate::metrics::{error_with_spill_mm, predicted_spill_cm3};
-use scoopnet_models::{Dynamics, Value};
+use scoopnet_models::{Dynamics, Prediction, Value};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
 use serde::{Deserialize, Serialize};
 
@@ -97,11 +97,9 @@ impl Scorer<'_> {
     /// Each candidate's score (lower is better), as CEM ranks them.
     pub fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f64> {
         match self {
-            Scorer::Dynamics(model) => model
-                .predict(state, actions)
-                .iter()
-                .map(|p| error_with_spill_mm(&p.next, goal, predicted_spill_cm3(state, &p.next)))
-                .collect(),
+            Scorer::Dynamics(model) => {
+                prediction_scores(state, goal, &model.predict(state, actions))
+            }
             Scorer::Value(model) => model
                 .score(state, goal, actions)
                 .into_iter()
@@ -109,6 +107,19 @@ impl Scorer<'_> {
                 .collect(),
         }
     }
+}
+
+/// A dynamics model's scores of its predictions from `state` (what [`Scorer::score`] ranks):
+/// each prediction's error with spill to `goal`, its predicted spill counted.
+pub fn prediction_scores(
+    state: &HeightMap,
+    goal: &HeightMap,
+    predictions: &[Prediction],
+) -> Vec<f64> {
+    predictions
+        .iter()
+        .map(|p| error_with_spill_mm(&p.next, goal, predicted_spill_cm3(state, &p.next)))
+        .collect()
 }
 
 /// The chosen action and how the search went.

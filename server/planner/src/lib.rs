@@ -29,5 +29,6 @@ pub mod registry;
 
 pub use cem::{
     CANCEL_CHECK_CANDIDATES, CemConfig, CemError, Plan, Scorer, plan, plan_cancellable, plan_top,
+    prediction_scores,
 };
 pub use registry::{LoadedModel, ModelChoice, ModelRegistry, RANDOM, cores};

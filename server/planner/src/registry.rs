@@ -9,12 +9,12 @@ use anyhow::Context as _;
 use scoopnet_models::nets::{Checkpoint, NetDynamics, NetKind, NetValue, planning_engine};
 use scoopnet_models::{BatchedDynamics, Dynamics, Heuristic, Oracle, Value};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::cem::{CemConfig, Scorer, plan};
 
 /// Which model scores the candidates.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum ModelChoice {

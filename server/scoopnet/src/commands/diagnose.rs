@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use scoopnet_lab::diagnose::{DiagnoseSpec, diagnose};
+use scoopnet_lab::diagnose::{DiagnoseSpec, EnsembleMember, diagnose};
 use scoopnet_lab::progress_bar;
 use scoopnet_planner::{CemConfig, ModelChoice};
 
@@ -52,6 +52,15 @@ pub struct DiagnoseArgs {
     /// Take the nets' predicted changes below this many mm as no change (0: off).
     #[arg(long, default_value_t = 0.0)]
     deadband_mm: f32,
+    /// Rescale the nets' predicted changes to conserve the tray's volume (a net's predicted
+    /// loss of volume is otherwise scored as spill).
+    #[arg(long)]
+    conserve_mass: bool,
+    /// Also diagnose the mean of these dynamics models' predictions: two or more, each
+    /// `model` (its weights from --weights) or `model=DIR` (e.g. nets of one kind trained
+    /// with different seeds: `single=runs/a/best,single=runs/b/best`).
+    #[arg(long, value_delimiter = ',', value_name = "MODEL[=DIR]")]
+    ensemble: Vec<EnsembleMember>,
     /// Print JSON instead of a table.
     #[arg(long)]
     json: bool,
@@ -73,6 +82,8 @@ pub fn run(args: DiagnoseArgs) -> anyhow::Result<()> {
         },
         seed: args.sim.seed,
         deadband_mm: args.deadband_mm,
+        conserve_mass: args.conserve_mass,
+        ensemble: args.ensemble,
     };
     let bar = progress_bar(
         (spec.trajectories * spec.states_per_trajectory) as u64,
