@@ -132,7 +132,8 @@ impl Dynamics for Deadband<'_> {
 
 /// A dynamics model whose predicted change from the state is rescaled to conserve the tray's
 /// volume: its rises and its falls are each scaled to their mean, so the predicted shape of the
-/// change stays and its net volume is 0 (beans stay in the tray inside the default bounds).
+/// change stays and its net volume is 0 (so it also predicts no spill, though within the
+/// default bounds some candidates truly spill a little).
 struct ConserveMass<'a> {
     inner: &'a dyn Dynamics,
 }
