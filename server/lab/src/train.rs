@@ -13,10 +13,11 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
+use scoopnet_models::nets::Contrast;
 use scoopnet_models::nets::{
     Checkpoint, DynamicsTrainer, NetConfig, NetKind, Transition, ValueSample, ValueTrainer,
 };
-use scoopnet_models::{Dynamics, Heuristic};
+use scoopnet_models::{Dynamics, Heuristic, Oracle};
 use scoopnet_recording::Dataset;
 use scoopnet_world::{ActionBounds, SimConfig, SimRng};
 use serde::{Deserialize, Serialize};
@@ -61,6 +62,16 @@ pub struct TrainConfig {
     /// `pretrain_steps = 0` to skip pre-training too).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub init_from: Option<PathBuf>,
+    /// Dynamics nets: from the state before each recorded training transition, the simulator
+    /// also makes this many random actions (the oracle, [`scoopnet_models::Oracle`]), and
+    /// training batches are groups of the recorded transition and its branches (so `batch`
+    /// must be a multiple of `branch_actions + 1`). Only a simulated cell can branch: a real
+    /// tray cannot be put back. 0: recorded transitions only, as the paper trains.
+    pub branch_actions: usize,
+    /// With `branch_actions`, the weight of the within-state error term
+    /// ([`scoopnet_models::nets::contrast_loss`]): the part of the error that changes the
+    /// ranking of a state's candidates. 0: the paper's plain L2 on the grouped batches.
+    pub contrast_weight: f64,
 }
 
 impl Default for TrainConfig {
@@ -82,6 +93,8 @@ impl Default for TrainConfig {
             seed: 1,
             split_seed: None,
             init_from: None,
+            branch_actions: 0,
+            contrast_weight: 0.0,
         }
     }
 }
@@ -182,6 +195,35 @@ fn heuristic_transitions(
             after_scoop: p.after_scoop.unwrap_or_else(|| p.next.clone()),
             after: p.next,
         });
+    }
+    out
+}
+
+/// Each of `recorded` followed by `branches` of the simulator's transitions from its state
+/// under random actions: groups of `branches + 1` consecutive transitions from one state.
+fn branched_transitions(
+    sim: &SimConfig,
+    recorded: Vec<Transition>,
+    branches: usize,
+    seed: u64,
+) -> Vec<Transition> {
+    let bounds = ActionBounds::for_config(sim);
+    let mut rng = SimRng::seed_from_u64(seed ^ 0xB7A9_C4ED);
+    let mut out = Vec::with_capacity(recorded.len() * (branches + 1));
+    for (k, t) in recorded.into_iter().enumerate() {
+        let actions: Vec<_> = (0..branches).map(|_| bounds.sample(&mut rng)).collect();
+        let oracle = Oracle::new(sim.clone(), seed ^ (k as u64).wrapping_mul(0x9E37_79B9));
+        let predicted = oracle.predict(&t.before, &actions);
+        let before = t.before.clone();
+        out.push(t);
+        for (action, p) in actions.into_iter().zip(predicted) {
+            out.push(Transition {
+                before: before.clone(),
+                action,
+                after_scoop: p.after_scoop.unwrap_or_else(|| p.next.clone()),
+                after: p.next,
+            });
+        }
     }
     out
 }
@@ -287,6 +329,26 @@ pub fn train(
                 !train_set.is_empty(),
                 "the recordings have no after-scoop states"
             );
+            let group = config.branch_actions + 1;
+            anyhow::ensure!(
+                config.batch.is_multiple_of(group),
+                "batch {} is not a whole number of groups of {group} (branch_actions {} + the \
+                 recorded transition)",
+                config.batch,
+                config.branch_actions
+            );
+            let train_set = if config.branch_actions > 0 {
+                let branched =
+                    branched_transitions(sim, train_set, config.branch_actions, config.seed);
+                tracing::info!(
+                    transitions = branched.len(),
+                    group,
+                    "branched the recorded states in the simulator"
+                );
+                branched
+            } else {
+                train_set
+            };
             let start_from = match (&done, &config.init_from) {
                 (Some(_), _) => Some(resume(kind)?),
                 (None, Some(dir)) => Some(
@@ -301,10 +363,14 @@ pub fn train(
                 None => DynamicsTrainer::new(kind, &config.net, &device, config.seed),
             };
             trainer.learning_rate = config.learning_rate;
+            trainer.contrast = Contrast {
+                group,
+                weight: config.contrast_weight as f32,
+            };
             let v = run(
                 &mut trainer,
                 &pretrain,
-                &train_set,
+                (&train_set, group),
                 &validation,
                 config,
                 state.clone(),
@@ -314,6 +380,10 @@ pub fn train(
             (train_set.len(), v)
         }
         NetKind::Value => {
+            anyhow::ensure!(
+                config.branch_actions == 0,
+                "branch_actions is for the dynamics nets (the value-net learns from goals)"
+            );
             // The value-net learns toward each transition's own goal.
             let samples = |set: &[&scoopnet_recording::DatasetTransition]| -> Vec<ValueSample> {
                 set.iter()
@@ -352,7 +422,7 @@ pub fn train(
             let v = run(
                 &mut trainer,
                 &pre,
-                &train_samples,
+                (&train_samples, 1),
                 &validation,
                 config,
                 state.clone(),
@@ -405,12 +475,13 @@ fn validate<L: Learner>(learner: &L, samples: &[&L::Sample]) -> f32 {
 
 /// The step loop: pre-training, then training, checkpointing and validating as it goes; the
 /// best weights are kept in `best/` and training stops once `patience` validations in a row
-/// bring no new best.
+/// bring no new best. `train` is the training samples and their group size: a training
+/// batch is whole groups of that many consecutive samples (pre-training draws single ones).
 #[allow(clippy::too_many_arguments)]
 fn run<L: Learner>(
     learner: &mut L,
     pretrain: &[L::Sample],
-    train: &[L::Sample],
+    (train, group): (&[L::Sample], usize),
     validation: &[L::Sample],
     config: &TrainConfig,
     mut state: Progress,
@@ -441,16 +512,20 @@ fn run<L: Learner>(
         resumed_from
     };
     for step in start..total {
-        let (phase, pool) = if step < config.pretrain_steps && !pretrain.is_empty() {
-            ("pretrain", pretrain)
+        let (phase, pool, group) = if step < config.pretrain_steps && !pretrain.is_empty() {
+            ("pretrain", pretrain, 1)
         } else {
-            ("train", train)
+            ("train", train, group.max(1))
         };
         // Each step's batch comes from its own seed, so a resumed run draws what it would have.
         let mut batch_rng =
             SimRng::seed_from_u64(config.seed ^ (step as u64).wrapping_mul(0x9E37_79B9));
-        let batch: Vec<&L::Sample> = (0..config.batch)
-            .map(|_| &pool[batch_rng.below(pool.len())])
+        let groups = pool.len() / group;
+        let batch: Vec<&L::Sample> = (0..config.batch / group)
+            .flat_map(|_| {
+                let first = batch_rng.below(groups) * group;
+                &pool[first..first + group]
+            })
             .collect();
         learner.set_learning_rate(config.learning_rate_at(step));
         let loss = learner.step(&batch);
@@ -526,12 +601,15 @@ mod tests {
         validation: Vec<f32>,
         validations: std::cell::Cell<usize>,
         steps: usize,
+        /// The training batches seen.
+        batches: Vec<Vec<u32>>,
     }
 
     impl Learner for Scripted {
         type Sample = u32;
         fn set_learning_rate(&mut self, _: f64) {}
-        fn step(&mut self, _: &[&u32]) -> f32 {
+        fn step(&mut self, batch: &[&u32]) -> f32 {
+            self.batches.push(batch.iter().map(|&&k| k).collect());
             self.steps += 1;
             self.trainer =
                 DynamicsTrainer::new(NetKind::Single, &tiny(), &cpu_device(), self.steps as u64);
@@ -580,12 +658,13 @@ mod tests {
             validation: vec![0.1, 0.5, 0.3, 0.4, 0.35, 0.31, 0.2],
             validations: 0.into(),
             steps: 0,
+            batches: Vec::new(),
         };
         let samples = [1u32, 2, 3];
         let outcome = run(
             &mut learner,
             &samples,
-            &samples,
+            (&samples, 1),
             &samples,
             &config,
             Progress::default(),
@@ -623,7 +702,7 @@ mod tests {
         let again = run(
             &mut learner,
             &samples,
-            &samples,
+            (&samples, 1),
             &samples,
             &config,
             saved,
@@ -634,6 +713,94 @@ mod tests {
         assert_eq!((again.steps_run, learner.steps), (12, 12));
         assert_eq!(again.best, outcome.best);
         std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    #[test]
+    fn grouped_training_batches_are_whole_groups_of_one_state() {
+        let out = std::env::temp_dir().join(format!("scoopnet-groups-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).unwrap();
+        let config = TrainConfig {
+            pretrain_steps: 3,
+            train_steps: 40,
+            checkpoint_every: 100,
+            batch: 6,
+            ..TrainConfig::default()
+        };
+        let mut learner = Scripted {
+            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), &cpu_device(), 0),
+            validation: vec![0.1],
+            validations: 0.into(),
+            steps: 0,
+            batches: Vec::new(),
+        };
+        let pretrain: Vec<u32> = (100..107).collect();
+        let train: Vec<u32> = (0..12).collect(); // groups {0,1,2}, {3,4,5}, …
+        run(
+            &mut learner,
+            &pretrain,
+            (&train, 3),
+            &[],
+            &config,
+            Progress::default(),
+            &out,
+            |_, _, _| {},
+        )
+        .unwrap();
+        assert_eq!(learner.batches.len(), 43);
+        for batch in &learner.batches[..3] {
+            assert!(batch.iter().all(|k| pretrain.contains(k)), "{batch:?}");
+        }
+        let mut firsts = std::collections::BTreeSet::new();
+        for batch in &learner.batches[3..] {
+            assert_eq!(batch.len(), 6);
+            for g in batch.chunks(3) {
+                assert_eq!(g[0] % 3, 0, "{batch:?}");
+                assert_eq!([g[1], g[2]], [g[0] + 1, g[0] + 2], "{batch:?}");
+                firsts.insert(g[0]);
+            }
+        }
+        assert_eq!(firsts.len(), 4, "every group is drawn: {firsts:?}");
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    #[test]
+    fn branches_share_the_recorded_state_and_follow_the_simulator() {
+        let sim = SimConfig::default();
+        let mut world = scoopnet_world::Simulator::new(sim.clone(), 3);
+        let bounds = ActionBounds::for_config(&sim);
+        let mut rng = SimRng::seed_from_u64(4);
+        let recorded: Vec<Transition> = (0..2)
+            .map(|_| {
+                let before = world.height_map();
+                let action = bounds.sample(&mut rng);
+                let outcome = world.step(&action).unwrap();
+                Transition {
+                    before,
+                    action,
+                    after_scoop: outcome.after_scoop,
+                    after: outcome.after,
+                }
+            })
+            .collect();
+        let branched = branched_transitions(&sim, recorded.clone(), 3, 9);
+        assert_eq!(branched.len(), 8);
+        assert_eq!(branched, branched_transitions(&sim, recorded.clone(), 3, 9));
+        let mut moved = 0.0f64;
+        for (group, t) in branched.chunks(4).zip(&recorded) {
+            assert_eq!(&group[0], t, "the recorded transition leads its group");
+            for b in &group[1..] {
+                assert_eq!(b.before, t.before);
+                assert_ne!(b.action, t.action);
+                b.action.validate(&bounds).unwrap();
+                // The branch's outcome is the simulator's from that state (up to its noise).
+                let truth = Oracle::new(sim.clone(), 1).predict(&b.before, &[b.action]);
+                let error = truth[0].next.mean_abs_diff_mm(&b.after);
+                assert!(error < 1.0, "{error} mm");
+                moved = moved.max(b.after.mean_abs_diff_mm(&b.before));
+            }
+        }
+        assert!(moved > 1.0, "the branches move beans: {moved} mm");
     }
 
     #[test]

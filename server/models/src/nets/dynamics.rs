@@ -17,6 +17,53 @@ fn mse(prediction: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
         .mean()
 }
 
+/// The part of a batch's error that tells candidates apart: with every `group` consecutive
+/// samples sharing one state (different actions from it), the mean square of each sample's
+/// residual less its group's mean residual (in units of [`HEIGHT_SCALE_MM`]).
+///
+/// A planner ranks a state's candidates against one goal, so an error every action from the
+/// state shares cancels in the ranking; one that varies with the action does not (`scoopnet
+/// diagnose` measures both). The plain L2 weights the two alike; adding this term weights the
+/// second more. A `group` of 1, or one that does not divide the batch, gives 0.
+///
+/// # Shapes
+/// prediction and target `[batch, planes, H, W]`, `batch` a multiple of `group`.
+pub fn contrast_loss(prediction: Tensor<4>, target: Tensor<4>, group: usize) -> Tensor<1> {
+    let [batch, planes, h, w] = prediction.dims();
+    let residual = (prediction - target) / HEIGHT_SCALE_MM;
+    if group <= 1 || !batch.is_multiple_of(group) {
+        return residual.sum() * 0.0;
+    }
+    let grouped = residual.reshape([batch / group, group, planes * h * w]);
+    let centred = grouped.clone() - grouped.mean_dim(1);
+    centred.powi_scalar(2).mean()
+}
+
+/// How [`DynamicsTrainer`](super::DynamicsTrainer) weights the within-state error: batches
+/// of groups of `group` transitions from one state, and the loss plus `weight` × the
+/// [`contrast_loss`] of each predicted map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Contrast {
+    pub group: usize,
+    pub weight: f32,
+}
+
+impl Default for Contrast {
+    /// None: the paper's plain L2.
+    fn default() -> Self {
+        Self {
+            group: 1,
+            weight: 0.0,
+        }
+    }
+}
+
+impl Contrast {
+    fn applies(&self, batch: usize) -> bool {
+        self.weight > 0.0 && self.group > 1 && batch.is_multiple_of(self.group)
+    }
+}
+
 /// The single-net: one [`DynamicsHalf`] predicting the whole change.
 #[derive(Module, Debug)]
 pub struct SingleNet {
@@ -50,7 +97,24 @@ pub fn single_loss(
     actions: Tensor<4>,
     next_mm: Tensor<4>,
 ) -> Tensor<1> {
-    mse(net.forward(state_mm, actions), next_mm)
+    single_loss_with(net, state_mm, actions, next_mm, Contrast::default())
+}
+
+/// [`single_loss`] plus `contrast.weight` × the [`contrast_loss`] of the next state.
+pub fn single_loss_with(
+    net: &SingleNet,
+    state_mm: Tensor<4>,
+    actions: Tensor<4>,
+    next_mm: Tensor<4>,
+    contrast: Contrast,
+) -> Tensor<1> {
+    let batch = actions.dims()[0];
+    let next = net.forward(state_mm, actions);
+    if !contrast.applies(batch) {
+        return mse(next, next_mm);
+    }
+    mse(next.clone(), next_mm.clone())
+        + contrast_loss(next, next_mm, contrast.group) * contrast.weight
 }
 
 /// The scoop & dump-net: a scoop half, then a dump half that sees the state after the
@@ -114,8 +178,36 @@ pub fn scoop_dump_loss(
     next_mm: Tensor<4>,
     after_scoop_mm: Tensor<4>,
 ) -> Tensor<1> {
+    scoop_dump_loss_with(
+        net,
+        state_mm,
+        actions,
+        next_mm,
+        after_scoop_mm,
+        Contrast::default(),
+    )
+}
+
+/// [`scoop_dump_loss`] plus `contrast.weight` × the [`contrast_loss`] of both predicted
+/// states.
+pub fn scoop_dump_loss_with(
+    net: &ScoopDumpNet,
+    state_mm: Tensor<4>,
+    actions: Tensor<4>,
+    next_mm: Tensor<4>,
+    after_scoop_mm: Tensor<4>,
+    contrast: Contrast,
+) -> Tensor<1> {
+    let batch = actions.dims()[0];
     let out = net.forward(state_mm, actions);
-    mse(out.next, next_mm) + mse(out.after_scoop, after_scoop_mm)
+    if !contrast.applies(batch) {
+        return mse(out.next, next_mm) + mse(out.after_scoop, after_scoop_mm);
+    }
+    let plain = mse(out.next.clone(), next_mm.clone())
+        + mse(out.after_scoop.clone(), after_scoop_mm.clone());
+    let within = contrast_loss(out.next, next_mm, contrast.group)
+        + contrast_loss(out.after_scoop, after_scoop_mm, contrast.group);
+    plain + within * contrast.weight
 }
 
 /// Where a [`NetDynamics`] runs its forward passes.

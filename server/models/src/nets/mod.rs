@@ -18,7 +18,8 @@ mod value;
 
 pub use checkpoint::{Checkpoint, CheckpointError, NetKind};
 pub use dynamics::{
-    Engine, NetDynamics, ScoopDumpNet, ScoopDumpOutput, SingleNet, scoop_dump_loss, single_loss,
+    Contrast, Engine, NetDynamics, ScoopDumpNet, ScoopDumpOutput, SingleNet, contrast_loss,
+    scoop_dump_loss, scoop_dump_loss_with, single_loss, single_loss_with,
 };
 pub use layers::{DynamicsHalf, NetConfig};
 pub use train::{DynamicsTrainer, Transition, ValueSample, ValueTrainer};

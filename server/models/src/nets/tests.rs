@@ -632,3 +632,66 @@ fn the_training_device_works_on_whatever_this_machine_has() {
     assert_eq!((x * 2.0).sum().into_scalar::<f32>(), 12.0);
     println!("training device: {name}");
 }
+
+#[test]
+fn the_contrast_loss_ignores_an_error_shared_by_a_states_candidates() {
+    let d = device();
+    let target = random([4, 1, 6, 5], 11, 30.0, &d);
+    // Two states, two candidates each; every candidate of a state is off by the same map.
+    let offset = random([2, 1, 6, 5], 12, 10.0, &d);
+    let shared = offset
+        .clone()
+        .reshape([2, 1, 1, 6, 5])
+        .repeat_dim(1, 2)
+        .reshape([4, 1, 6, 5]);
+    let common = scalar(contrast_loss(
+        target.clone() + shared.clone(),
+        target.clone(),
+        2,
+    ));
+    assert!(common < 1e-9, "a common offset costs {common}");
+    // The same error varying with the candidate is what it measures.
+    let varying = random([4, 1, 6, 5], 13, 10.0, &d);
+    let per_candidate = scalar(contrast_loss(
+        target.clone() + varying.clone(),
+        target.clone(),
+        2,
+    ));
+    assert!(per_candidate > 1e-3, "{per_candidate}");
+    // Groups of one, or groups that do not divide the batch, contribute nothing.
+    for group in [1, 3] {
+        let none = scalar(contrast_loss(
+            target.clone() + varying.clone(),
+            target.clone(),
+            group,
+        ));
+        assert_eq!(none, 0.0, "group {group}");
+    }
+    // With the contrast on, the loss is the plain L2 plus weight × the within-state part.
+    let net = SingleNet::new(&tiny(), &d);
+    let state = random([4, 1, 6, 5], 14, 30.0, &d);
+    let actions = random([4, 6, 6, 5], 15, 1.0, &d);
+    let plain = scalar(single_loss(
+        &net,
+        state.clone(),
+        actions.clone(),
+        target.clone(),
+    ));
+    let contrast = Contrast {
+        group: 2,
+        weight: 3.0,
+    };
+    let with = scalar(single_loss_with(
+        &net,
+        state.clone(),
+        actions.clone(),
+        target.clone(),
+        contrast,
+    ));
+    let within = scalar(contrast_loss(net.forward(state, actions), target, 2));
+    assert!(
+        (with - (plain + 3.0 * within)).abs() < 1e-4 * with.max(1.0),
+        "{with} vs {plain} + 3 × {within}"
+    );
+    assert!(within > 0.0);
+}

@@ -6,7 +6,10 @@ use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use scoopnet_world::{HeightMap, ScoopDump};
 
-use super::dynamics::{DynamicsNet, action_tensor, scoop_dump_loss, single_loss};
+use super::dynamics::{
+    Contrast, DynamicsNet, action_tensor, scoop_dump_loss, scoop_dump_loss_with, single_loss,
+    single_loss_with,
+};
 use super::{
     Checkpoint, NetConfig, NetDynamics, NetKind, ScoopDumpNet, SingleNet, ValueNet, ValueNetConfig,
     value_loss,
@@ -64,6 +67,9 @@ pub struct DynamicsTrainer {
     device: Device,
     /// Adam's learning rate (paper: 5e-4).
     pub learning_rate: f64,
+    /// The within-state error term of training steps (none by default; validation losses
+    /// are always the plain L2).
+    pub contrast: Contrast,
     steps: usize,
 }
 
@@ -83,6 +89,7 @@ impl DynamicsTrainer {
             optim: AdamConfig::new().init(),
             device,
             learning_rate: 5e-4,
+            contrast: Contrast::default(),
             steps: 0,
         }
     }
@@ -102,6 +109,7 @@ impl DynamicsTrainer {
             optim: AdamConfig::new().init(),
             device,
             learning_rate: 5e-4,
+            contrast: Contrast::default(),
             steps: 0,
         })
     }
@@ -117,18 +125,22 @@ impl DynamicsTrainer {
 
     fn loss(&self, batch: Batch) -> Tensor<1> {
         match &self.net {
-            DynamicsNet::Single(net) => single_loss(net, batch.before, batch.actions, batch.after),
-            DynamicsNet::ScoopDump(net) => scoop_dump_loss(
+            DynamicsNet::Single(net) => {
+                single_loss_with(net, batch.before, batch.actions, batch.after, self.contrast)
+            }
+            DynamicsNet::ScoopDump(net) => scoop_dump_loss_with(
                 net,
                 batch.before,
                 batch.actions,
                 batch.after,
                 batch.after_scoop,
+                self.contrast,
             ),
         }
     }
 
-    /// One Adam step on `transitions`; returns the loss before the step.
+    /// One Adam step on `transitions` (with [`Self::contrast`], groups of consecutive
+    /// transitions from one state); returns the loss before the step.
     pub fn step(&mut self, transitions: &[&Transition]) -> f32 {
         let batch = Batch::new(transitions, self.config.grid(), &self.device);
         let loss = self.loss(batch);
