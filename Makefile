@@ -139,9 +139,10 @@ clippy-wasm:
 	cargo clippy -p app -p frontend --target wasm32-unknown-unknown -- -D warnings
 
 # One linted build of every target (the server binary included, with the same feature set the
-# tests resolve), then the tests reuse it: no dependency is compiled twice.
+# tests resolve), then the tests reuse it: no dependency is compiled twice. `--timings` leaves
+# the build's per-crate times in $(TARGET)/cargo-timings/cargo-timing.html.
 cargo-test:
-	$(LINTED) cargo build --workspace --all-targets
+	$(LINTED) cargo build --workspace --all-targets --timings
 	$(LINTED) cargo test --workspace
 
 # Our recordings through the official Python reader: the fixture, a fresh recording, and one

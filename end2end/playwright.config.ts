@@ -5,7 +5,10 @@ import { defineConfig } from '@playwright/test';
 export default defineConfig({
   testDir: './tests',
   outputDir: './test-results',
-  timeout: 60_000,
+  // A guard against hangs, not a speed check: CI's machine ran the suite about twice as slowly
+  // as the development one (7.4 against 3.4 min), and the longest test (twelve page loads with
+  // full-page screenshots) took 36 s on the latter and ran out of a 60 s budget on the former.
+  timeout: 150_000,
   expect: { timeout: 10_000 },
   fullyParallel: false,
   workers: 1,

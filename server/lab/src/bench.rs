@@ -33,8 +33,9 @@ pub struct BenchReport {
     pub nets_cpu_preset: NetThroughput,
     pub nets_paper_preset: NetThroughput,
     /// The same CPU-preset scoop & dump-net forward pass on burn-ndarray (flex's figure is in
-    /// `nets_cpu_preset`).
-    pub ndarray_scoop_dump_cpu_forward_samples_per_s: f64,
+    /// `nets_cpu_preset`); absent without the `ndarray` build feature.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ndarray_scoop_dump_cpu_forward_samples_per_s: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -44,8 +45,10 @@ pub struct CemTimes {
     /// The scoop & dump-net at the CPU preset on the planning engine (fused; untrained
     /// weights: the time does not depend on them).
     pub scoop_dump_cpu: f64,
-    /// The same on burn-ndarray and on flex (the training backend).
-    pub scoop_dump_cpu_ndarray: f64,
+    /// The same on burn-ndarray (absent without the `ndarray` build feature) and on flex
+    /// (the training backend).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub scoop_dump_cpu_ndarray: Option<f64>,
     pub scoop_dump_cpu_flex: f64,
 }
 
@@ -96,7 +99,10 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
         heuristic: time_cem(&heuristic, &mut rng),
         oracle: time_cem(&oracle, &mut rng),
         scoop_dump_cpu: time_cem(&scoop_dump_on(planning_engine()), &mut rng),
-        scoop_dump_cpu_ndarray: time_cem(&scoop_dump_on(planning.clone().into()), &mut rng),
+        scoop_dump_cpu_ndarray: scoopnet_models::nets::cpu_backends()
+            .into_iter()
+            .find(|(name, _)| *name == "ndarray")
+            .map(|(_, ndarray)| time_cem(&scoop_dump_on(ndarray.into()), &mut rng)),
         scoop_dump_cpu_flex: time_cem(&scoop_dump_on(device.clone().into()), &mut rng),
     };
     let nets_cpu_preset =

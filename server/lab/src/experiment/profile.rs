@@ -68,15 +68,18 @@ impl Profile {
     }
 
     fn quick() -> Self {
+        // Every stage once, as briefly as still exercises it (the CLI test runs it in a debug
+        // build): small batches, a few checkpoints' worth of steps.
         let train = TrainConfig {
-            pretrain_steps: 30,
-            train_steps: 60,
-            checkpoint_every: 30,
+            pretrain_steps: 20,
+            train_steps: 40,
+            checkpoint_every: 20,
+            batch: 8,
             ..TrainConfig::default()
         };
         // The final single- and value-nets get the scoop & dump-net's whole budget.
         let final_train = TrainConfig {
-            train_steps: 90,
+            train_steps: 60,
             ..train.clone()
         };
         Self {
@@ -93,7 +96,7 @@ impl Profile {
             phase2_explore: 0.1,
             live_frames: 0,
             phase1_train: train,
-            final_scoop_dump_steps: 30,
+            final_scoop_dump_steps: 20,
             final_train,
             train_seeds: 2,
             eval: EvalSpec {

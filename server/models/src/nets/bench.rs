@@ -109,17 +109,18 @@ pub fn measure(
     }
 }
 
-/// Scoop & dump-net forward throughput on burn-ndarray, for the backend comparison
-/// (ndarray is deprecated in burn 0.22 and kept only as the test and reference backend).
-#[allow(deprecated)]
+/// Scoop & dump-net forward throughput on burn-ndarray, for the backend comparison; `None`
+/// in a build without the `ndarray` feature (ndarray is deprecated in burn 0.22).
 pub fn ndarray_scoop_dump_forward_samples_per_s(
     config: &NetConfig,
     state: &HeightMap,
     actions: &[ScoopDump],
-) -> f64 {
-    let device = Device::ndarray();
+) -> Option<f64> {
+    let (_, device) = super::cpu_backends()
+        .into_iter()
+        .find(|(name, _)| *name == "ndarray")?;
     let sd = NetDynamics::scoop_dump(ScoopDumpNet::new(config, &device), config, device);
-    actions.len() as f64 / time_per_call(1, || drop(sd.predict(state, actions)))
+    Some(actions.len() as f64 / time_per_call(1, || drop(sd.predict(state, actions))))
 }
 
 /// One net alone, timed as `server/models/bench/torch_reference.py` times PyTorch's: forward
@@ -308,8 +309,7 @@ pub fn fused_infer(
     batches: &[usize],
     seed: u64,
 ) -> Vec<(usize, f64)> {
-    #[allow(deprecated)]
-    let device = Device::ndarray();
+    let device = super::planning_device();
     let [h, w] = grid;
     let per = crate::ACTION_CHANNELS * h * w;
     let mut rng = SimRng::seed_from_u64(seed);

@@ -2,8 +2,9 @@
 //! value-net, their losses (§5.2) and checkpoints.
 //!
 //! Config → `init(&device)` → Module. Tensors carry their backend in their `Device` (burn
-//! 0.22 dispatches at run time), so this code has no backend type parameter: binaries pick
-//! `Device::flex()` (the default CPU backend here) and tests `Device::ndarray()`.
+//! 0.22 dispatches at run time), so this code has no backend type parameter: binaries and tests
+//! use `Device::flex()`, the one CPU backend of a default build (the `ndarray` feature adds
+//! burn-ndarray for the backend comparison).
 //!
 //! Heights enter the nets divided by [`HEIGHT_SCALE_MM`] and changes leave multiplied by it, so
 //! activations stay near unit scale.
@@ -34,10 +35,9 @@ pub fn cpu_device() -> Device {
 }
 
 /// The burn backend checkpoints are loaded on for planning (the weights then move into the
-/// fused engine, [`planning_engine`]); burn-ndarray, the simplest CPU backend.
-#[allow(deprecated)]
+/// fused engine, [`planning_engine`]): the CPU backend, flex.
 pub fn planning_device() -> Device {
-    Device::ndarray()
+    Device::flex()
 }
 
 /// The engine the nets plan on: the fused CPU engine (`nets::fused`), chosen by measurement
@@ -104,10 +104,14 @@ fn vulkan_device() -> Option<Device> {
 }
 
 /// The CPU backends this build has, by name, for the backend comparison (`scoopnet bench
-/// --compare-torch`).
+/// --compare-torch`): flex, and burn-ndarray with the `ndarray` feature.
 #[allow(deprecated)]
 pub fn cpu_backends() -> Vec<(&'static str, Device)> {
-    vec![("flex", Device::flex()), ("ndarray", Device::ndarray())]
+    vec![
+        ("flex", Device::flex()),
+        #[cfg(feature = "ndarray")]
+        ("ndarray", Device::ndarray()),
+    ]
 }
 
 /// Runs `init` right after seeding `device`, with no other seeded initialisation in

@@ -1,4 +1,4 @@
-//! Tests of the nets on the ndarray test backend: shapes, the stop-gradient, checkpoints,
+//! Tests of the nets on the flex CPU backend: shapes, the stop-gradient, checkpoints,
 //! and a short overfit.
 
 use burn::optim::{AdamConfig, GradientsParams};
@@ -18,11 +18,11 @@ fn tiny() -> NetConfig {
     }
 }
 
-/// The test backend: burn-ndarray, as the design asks (deprecated in burn 0.22, still the
-/// simplest reference CPU backend; the binaries use flex).
-#[allow(deprecated)]
+/// The test backend: flex, the CPU backend the binaries use (burn-ndarray, the design's
+/// original test backend, is behind the `ndarray` feature; see
+/// `every_net_predicts_the_same_on_flex_as_on_ndarray`).
 fn device() -> Device {
-    Device::ndarray()
+    Device::flex()
 }
 
 fn random(shape: [usize; 4], seed: u64, scale: f32, device: &Device) -> Tensor<4> {
@@ -373,8 +373,10 @@ fn requests_of_different_states_batched_together_match_one_at_a_time() {
 /// Measured: the largest difference over every output cell is printed (a few µm at most;
 /// float sums in another order), and must stay under 0.01 mm.
 #[test]
+#[cfg(feature = "ndarray")]
+#[allow(deprecated)]
 fn every_net_predicts_the_same_on_flex_as_on_ndarray() {
-    let reference = device();
+    let reference = Device::ndarray();
     let flex = Device::flex();
     let config = NetConfig::cpu();
     let [h, w] = [24, 32];

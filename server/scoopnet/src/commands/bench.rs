@@ -29,8 +29,8 @@ pub struct BenchArgs {
     /// minutes). `make bench-torch` installs PyTorch and runs this.
     #[arg(long, conflicts_with_all = ["tradeoff", "cells"])]
     compare_torch: bool,
-    /// The backends `--compare-torch` measures (default: every CPU backend of this build,
-    /// flex and ndarray).
+    /// The backends `--compare-torch` measures (default: every CPU backend of this build:
+    /// flex, and ndarray in a build with `--features ndarray`).
     #[arg(long, value_delimiter = ',', requires = "compare_torch")]
     backends: Vec<String>,
     /// The net sizes `--compare-torch` measures: `cpu` (the CPU default), `paper` (default:
