@@ -58,9 +58,11 @@ toolchain: ## the pinned Rust toolchain and the wasm32 target
 	@rustup target list --installed --toolchain $(RUST_TOOLCHAIN) | grep -q wasm32-unknown-unknown || \
 		rustup target add wasm32-unknown-unknown --toolchain $(RUST_TOOLCHAIN)
 
+# Built unoptimised (--debug): 4.5 min of a fresh machine's CI in release, and it only rewrites
+# one bundle per build.
 wasm-bindgen: ## the wasm-bindgen CLI, same version as the crate
 	@[ "$$(wasm-bindgen --version 2>/dev/null)" = "wasm-bindgen $(WASM_BINDGEN_VERSION)" ] || \
-		cargo install --force wasm-bindgen-cli --version $(WASM_BINDGEN_VERSION)
+		CARGO_PROFILE_DEV_DEBUG=false cargo install --debug --force wasm-bindgen-cli --version $(WASM_BINDGEN_VERSION)
 
 wasm-opt: ## binaryen's wasm-opt from npm (Debian's v108 breaks the bundle)
 	@[ -x $(WASM_OPT) ] || npm install --prefix $(TOOLS_DIR)/binaryen-$(BINARYEN_VERSION) \

@@ -19,14 +19,20 @@
 //! Two variants of the models can be diagnosed beside them: the nets with their predicted
 //! changes made to conserve the tray's volume ([`DiagnoseSpec::conserve_mass`]; a net's
 //! predicted change in volume is otherwise scored as spill or as media from nowhere), and the
-//! mean of several models' predictions ([`DiagnoseSpec::ensemble`]).
+//! mean of several models' predictions ([`DiagnoseSpec::ensemble`]). With the oracle comes
+//! `oracle-2cm`, the simulator seen through the pooled 2 cm planning grid of the CPU nets
+//! ([`Coarsened`]): what a pooled net could at best do, so a net's error splits into the
+//! grid's and its own.
 
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
 
 use anyhow::Context as _;
+use scoopnet_models::grid::Coarsened;
 use scoopnet_models::{Dynamics, Prediction};
+
+use crate::experiment::eval::ORACLE_ON_PLANNING_GRID;
 use scoopnet_planner::metrics::error_with_spill_mm;
 use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice, Scorer, plan, prediction_scores};
 use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng, Simulator};
@@ -452,6 +458,21 @@ pub fn diagnose(
             name,
         });
     }
+    // The oracle seen through the CPU nets' pooled planning grid, as in the multi-step test:
+    // the part of a pooled net's error that is the grid's, not the net's.
+    if let Some((_, LoadedModel::Dynamics(oracle))) =
+        loaded.iter().find(|(m, _)| *m == ModelChoice::Oracle)
+    {
+        scored.push(Row {
+            name: ORACLE_ON_PLANNING_GRID.to_string(),
+            net: false,
+            model: LoadedModel::Dynamics(Arc::new(Coarsened::new(
+                ORACLE_ON_PLANNING_GRID,
+                oracle.clone(),
+                scoopnet_models::nets::NetConfig::cpu().pool,
+            ))),
+        });
+    }
     // The trajectories are the same whatever CEM settings are diagnosed.
     let heuristic = ModelChoice::Heuristic.load(config, spec.seed, None)?;
     let (drive, mut drive_rng) = (
@@ -686,8 +707,9 @@ mod tests {
         assert_eq!(d.states, 2);
         assert_eq!(
             d.models.len(),
-            3,
-            "the random policy scores nothing; the ensemble is a row"
+            4,
+            "the random policy scores nothing; the ensemble and the oracle on the 2 cm grid \
+             are rows"
         );
         let oracle = &d.models[0];
         assert!(oracle.rank_correlation > 0.5, "{oracle:?}");
@@ -704,6 +726,19 @@ mod tests {
         assert!(d.models[1].bias_other_mm.is_some());
         let mean = &d.models[2];
         assert_eq!(mean.model, "mean(oracle+heuristic)");
+        // The 2 cm grid loses the detail finer than a block: the coarsened oracle is less
+        // accurate than the oracle, still more than the heuristic, and keeps its volume.
+        let coarse = &d.models[3];
+        assert_eq!(coarse.model, "oracle-2cm");
+        let l1 = |m: &ModelDiagnosis| m.prediction_l1_mm.unwrap();
+        assert!(
+            l1(oracle) < l1(coarse) && l1(coarse) < l1(heuristic),
+            "{d:?}"
+        );
+        assert!(
+            (coarse.volume_error_cm3.unwrap() - oracle.volume_error_cm3.unwrap()).abs() < 1.0,
+            "{d:?}"
+        );
         assert!(mean.rank_correlation > 0.0, "{mean:?}");
         assert!(d.table().contains("| oracle |"));
         assert!(d.table().contains("| mean(oracle+heuristic) |"));

@@ -3,7 +3,11 @@
 //! A prediction made on the coarse grid comes back to the fine grid as a *change*, so cells the
 //! action did not touch keep their full-resolution heights.
 
-use scoopnet_world::HeightMap;
+use std::sync::Arc;
+
+use scoopnet_world::{HeightMap, ScoopDump};
+
+use crate::{Dynamics, Prediction};
 
 /// The map with each `pool × pool` block of cells replaced by its mean height (cells
 /// `pool` times larger; a partial block at the far edge averages the cells it has). The
@@ -54,6 +58,50 @@ pub fn apply_coarse_change(
         }
     }
     out
+}
+
+/// A dynamics model seen through a pooled planning grid: each prediction pooled into
+/// `pool × pool` blocks and brought back to the fine grid as a coarse change
+/// ([`apply_coarse_change`]), as a pooled net's prediction is. Over the simulator it is the best
+/// a pooled net could predict, so it tells the grid's share of such a net's error from the
+/// net's own (`oracle-2cm` in `scoopnet eval` and `scoopnet diagnose`).
+pub struct Coarsened {
+    name: String,
+    inner: Arc<dyn Dynamics>,
+    pool: usize,
+}
+
+impl Coarsened {
+    pub fn new(name: impl Into<String>, inner: Arc<dyn Dynamics>, pool: usize) -> Self {
+        Self {
+            name: name.into(),
+            inner,
+            pool: pool.max(1),
+        }
+    }
+}
+
+impl Dynamics for Coarsened {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
+        let before = pool_mean(state, self.pool);
+        self.inner
+            .predict(state, actions)
+            .into_iter()
+            .map(|p| Prediction {
+                next: apply_coarse_change(
+                    state,
+                    &before,
+                    &pool_mean(&p.next, self.pool),
+                    self.pool,
+                ),
+                after_scoop: None,
+            })
+            .collect()
+    }
 }
 
 /// How a fine height-map enters a dynamics net on its planning grid, and how the net's output
@@ -177,6 +225,61 @@ mod tests {
         assert!((coarse.volume_cm3() - fine.volume_cm3()).abs() < 1e-3);
         let block = (fine.get(2, 4) + fine.get(3, 4) + fine.get(2, 5) + fine.get(3, 5)) / 4.0;
         assert_eq!(coarse.get(1, 2), block);
+    }
+
+    const ACTION: ScoopDump = ScoopDump {
+        start_x_cm: 10.0,
+        start_y_cm: 10.0,
+        start_angle_deg: 0.0,
+        end_x_cm: 20.0,
+        end_y_cm: 10.0,
+        end_angle_deg: 0.0,
+        roll_deg: 0.0,
+        dump_x_cm: 40.0,
+        dump_y_cm: 20.0,
+    };
+
+    /// A model that raises one fine cell by 4 mm and a whole 2 × 2 block by 1 mm.
+    struct Raise;
+
+    impl Dynamics for Raise {
+        fn name(&self) -> &str {
+            "raise"
+        }
+
+        fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
+            let mut next = state.clone();
+            next.set(5, 3, next.get(5, 3) + 4.0);
+            for (i, j) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                next.set(i, j, next.get(i, j) + 1.0);
+            }
+            let p = Prediction {
+                next,
+                after_scoop: None,
+            };
+            vec![p; actions.len()]
+        }
+    }
+
+    #[test]
+    fn a_coarsened_model_keeps_block_changes_and_spreads_finer_ones_over_their_block() {
+        let state = ramp(8, 6);
+        let coarse = Coarsened::new("raise-2cm", Arc::new(Raise), 2);
+        assert_eq!(coarse.name(), "raise-2cm");
+        let fine = Raise.predict(&state, &[ACTION]).remove(0).next;
+        let seen = coarse.predict(&state, &[ACTION]).remove(0).next;
+        // A change the grid can hold passes as it is.
+        for (i, j) in [(0, 0), (1, 1)] {
+            assert!((seen.get(i, j) - fine.get(i, j)).abs() < 1e-5);
+        }
+        // One finer than a block is spread over it: the block (4..6, 2..4) rises 1 mm each.
+        for (i, j) in [(4, 2), (5, 2), (4, 3), (5, 3)] {
+            assert!(
+                (seen.get(i, j) - state.get(i, j) - 1.0).abs() < 1e-5,
+                "({i}, {j})"
+            );
+        }
+        assert!((seen.volume_cm3() - fine.volume_cm3()).abs() < 1e-4);
     }
 
     #[test]

@@ -206,15 +206,13 @@ pub fn multistep(
         };
         evaluate(name, &predict);
         if name == ModelChoice::Oracle.name() {
-            let pool = scoopnet_models::nets::NetConfig::cpu().pool;
+            let coarse = scoopnet_models::grid::Coarsened::new(
+                ORACLE_ON_PLANNING_GRID,
+                dynamics.clone(),
+                scoopnet_models::nets::NetConfig::cpu().pool,
+            );
             evaluate(ORACLE_ON_PLANNING_GRID, &|state, action| {
-                let next = predict(state, action);
-                scoopnet_models::grid::apply_coarse_change(
-                    state,
-                    &scoopnet_models::grid::pool_mean(state, pool),
-                    &scoopnet_models::grid::pool_mean(&next, pool),
-                    pool,
-                )
+                coarse.predict(state, &[*action]).remove(0).next
             });
         }
     }
