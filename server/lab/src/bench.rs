@@ -99,10 +99,8 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
         heuristic: time_cem(&heuristic, &mut rng),
         oracle: time_cem(&oracle, &mut rng),
         scoop_dump_cpu: time_cem(&scoop_dump_on(planning_engine()), &mut rng),
-        scoop_dump_cpu_ndarray: scoopnet_models::nets::cpu_backends()
-            .into_iter()
-            .find(|(name, _)| *name == "ndarray")
-            .map(|(_, ndarray)| time_cem(&scoop_dump_on(ndarray.into()), &mut rng)),
+        scoop_dump_cpu_ndarray: scoopnet_models::nets::ndarray_device()
+            .map(|ndarray| time_cem(&scoop_dump_on(ndarray.into()), &mut rng)),
         scoop_dump_cpu_flex: time_cem(&scoop_dump_on(device.clone().into()), &mut rng),
     };
     let nets_cpu_preset =

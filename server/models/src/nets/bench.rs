@@ -116,9 +116,7 @@ pub fn ndarray_scoop_dump_forward_samples_per_s(
     state: &HeightMap,
     actions: &[ScoopDump],
 ) -> Option<f64> {
-    let (_, device) = super::cpu_backends()
-        .into_iter()
-        .find(|(name, _)| *name == "ndarray")?;
+    let device = super::ndarray_device()?;
     let sd = NetDynamics::scoop_dump(ScoopDumpNet::new(config, &device), config, device);
     Some(actions.len() as f64 / time_per_call(1, || drop(sd.predict(state, actions))))
 }

@@ -114,6 +114,13 @@ pub fn cpu_backends() -> Vec<(&'static str, Device)> {
     ]
 }
 
+/// burn-ndarray, where the build has it (the `ndarray` feature), for the backend comparison.
+pub fn ndarray_device() -> Option<Device> {
+    cpu_backends()
+        .into_iter()
+        .find_map(|(name, device)| (name == "ndarray").then_some(device))
+}
+
 /// Runs `init` right after seeding `device`, with no other seeded initialisation in
 /// between: the backend's generator is shared, so two trainers built at once on different
 /// threads would otherwise interleave their draws and lose their seeds' determinism.
