@@ -1,15 +1,18 @@
 // Playwright drives Debian's Chromium (/usr/bin/chromium); no browser is downloaded.
 // Each test file starts its own scoopnet server on a free loopback port (see tests/server.ts).
 import { defineConfig } from '@playwright/test';
+import { within } from './tests/server';
 
 export default defineConfig({
   testDir: './tests',
   outputDir: './test-results',
-  // A guard against hangs, not a speed check: CI's machine ran the suite about twice as slowly
-  // as the development one (7.4 against 3.4 min), and the longest test (twelve page loads with
-  // full-page screenshots) took 36 s on the latter and ran out of a 60 s budget on the former.
-  timeout: 150_000,
-  expect: { timeout: 10_000 },
+  // Guards against hangs, not speed checks, scaled by TIME_SCALE (3 under CI: its machine ran
+  // the suite two to five times as slowly as the development one, and tests ran out of fixed
+  // budgets there). The longest test takes about a minute here on one core.
+  timeout: within(150_000),
+  expect: { timeout: within(10_000) },
+  // The whole suite, so that a hang cannot eat CI's time: about 3 min here, 7 on one of its two cores.
+  globalTimeout: within(12 * 60_000),
   fullyParallel: false,
   workers: 1,
   retries: 0,
@@ -30,6 +33,9 @@ export default defineConfig({
         '--disable-background-networking',
         '--disable-component-update',
         '--disable-sync',
+        // Containers often give /dev/shm 64 MB; Chromium then stalls or crashes its renderers
+        // (full-page screenshots need more). Its shared memory goes to /tmp instead.
+        '--disable-dev-shm-usage',
       ],
     },
   },

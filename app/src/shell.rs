@@ -47,12 +47,21 @@ pub fn App() -> impl IntoView {
         save_theme(dark.get_untracked());
     };
 
+    // "true" once the browser has hydrated the page (effects run only there): before that a
+    // click follows the server-rendered HTML alone. Browser tests wait for it.
+    let hydrated = RwSignal::new(false);
+    Effect::new(move |_| hydrated.set(true));
+
     view! {
         <Stylesheet id="scoopnet" href="/pkg/scoopnet.css" />
         <Title text="scoopnet" />
         <leptos_meta::Link rel="icon" type_="image/svg+xml" href=FAVICON />
         <Router>
-            <div class="shell" data-theme=move || if dark.get() { "dark" } else { "light" }>
+            <div
+                class="shell"
+                data-theme=move || if dark.get() { "dark" } else { "light" }
+                data-hydrated=move || hydrated.get().to_string()
+            >
                 <header class="app-header">
                     <a class="brand" href="/">
                         "scoopnet"

@@ -8,6 +8,19 @@ import os from 'node:os';
 import path from 'node:path';
 import type { Page } from '@playwright/test';
 
+/**
+ * How much longer than on the development machine a wait may take: 1 there, 3 under CI, whose
+ * machine has run this suite between two and five times as slowly (7.4 and 11.2 min against
+ * 2.3 to 3.4). `E2E_TIME_SCALE` overrides it. Every wait in the tests goes through `within`;
+ * none of them is a speed check (those are the benches').
+ */
+export const TIME_SCALE = Number(process.env.E2E_TIME_SCALE ?? (process.env.CI ? 3 : 1));
+
+/** A wait of `ms` milliseconds on the development machine, scaled for this one. */
+export function within(ms: number): number {
+  return Math.round(ms * TIME_SCALE);
+}
+
 /** The accounts every test server has. */
 export const OPERATOR = { username: 'e2e-operator', password: 'operator password 1' };
 export const VIEWER = { username: 'e2e-viewer', password: 'viewer password 1' };
@@ -92,7 +105,7 @@ export class ScoopnetServer {
   }
 
   private async waitUntilHealthy(): Promise<void> {
-    const deadline = Date.now() + 20_000;
+    const deadline = Date.now() + within(20_000);
     while (Date.now() < deadline) {
       if (this.child?.exitCode !== null) {
         throw new Error(`scoopnet exited early:\n${this.log}`);
@@ -105,7 +118,7 @@ export class ScoopnetServer {
       }
       await new Promise((resolve) => setTimeout(resolve, 100));
     }
-    throw new Error(`scoopnet did not become healthy in 20 s:\n${this.log}`);
+    throw new Error(`scoopnet did not become healthy in ${within(20_000) / 1000} s:\n${this.log}`);
   }
 
   /** Sends SIGTERM and waits for a clean exit (SIGKILL after 10 s). */

@@ -1,6 +1,6 @@
 // The app shell: server-side rendering, hydration, the heartbeat and reconnection.
 import { expect, test } from '@playwright/test';
-import { ScoopnetServer } from './server';
+import { ScoopnetServer, within } from './server';
 
 let server: ScoopnetServer;
 
@@ -83,7 +83,7 @@ test('heartbeats arrive over the websocket', async ({ page }) => {
   await expect(beat).toContainText('heartbeat #');
   const first = await beat.textContent();
   // A second beat with a higher sequence number arrives about a second later.
-  await expect(beat).not.toHaveText(first ?? '', { timeout: 5_000 });
+  await expect(beat).not.toHaveText(first ?? '', { timeout: within(5_000) });
   await expect(page.locator('.conn-uptime')).toContainText(/up \d+ s/);
 });
 
@@ -113,10 +113,10 @@ test('the client reconnects by itself after the server restarts', async ({ page 
   await page.screenshot({ path: test.info().outputPath('reconnecting.png') });
 
   await server.spawn();
-  await expect(indicator).toHaveAttribute('data-state', 'connected', { timeout: 15_000 });
+  await expect(indicator).toHaveAttribute('data-state', 'connected', { timeout: within(15_000) });
   // The heartbeats now come from the new server process, and the page says the server
   // restarted.
-  await expect(page.locator('#last-heartbeat')).not.toContainText(bootBefore!, { timeout: 5_000 });
+  await expect(page.locator('#last-heartbeat')).not.toContainText(bootBefore!, { timeout: within(5_000) });
   await expect(page.locator('#last-heartbeat')).toContainText(/server [0-9a-f]{16}/);
   await expect(page.locator('#server-restarted')).toContainText('The server restarted');
   await expect(tileError).toHaveText(/\d+\.\d\d mm/);

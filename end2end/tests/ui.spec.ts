@@ -1,7 +1,7 @@
 // The operator UI: login, live tiles, the goal designer, previews, runs, roles and replays.
 // Each test saves a screenshot (test-results/<test>/<name>.png).
 import { expect, Page, test } from '@playwright/test';
-import { OPERATOR, ScoopnetServer, VIEWER } from './server';
+import { OPERATOR, ScoopnetServer, VIEWER, within } from './server';
 
 let server: ScoopnetServer;
 
@@ -28,7 +28,8 @@ async function loginThroughTheForm(page: Page, account: { username: string; pass
  * test types is not reset by hydration. */
 async function openHydrated(page: Page, path: string) {
   await page.goto(`${server.url}${path}`);
-  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected', { timeout: 15_000 });
+  await expect(page.locator('.shell')).toHaveAttribute('data-hydrated', 'true', { timeout: within(15_000) });
+  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected', { timeout: within(15_000) });
 }
 
 /** Sets a cell's goal through the API with the page's session. */
@@ -56,6 +57,27 @@ test('login refuses a wrong password, then lets the operator in', async ({ page 
   await shot(page, 'logged-in');
 });
 
+test('what is typed into the login form before the script runs survives hydration', async ({ page }) => {
+  // Hold the bundle back until the fields are filled, as a slow link would.
+  let release = () => {};
+  const held = new Promise<void>((resolve) => (release = resolve));
+  await page.route('**/pkg/scoopnet_bg.wasm', async (route) => {
+    await held;
+    await route.continue();
+  });
+  await page.goto(`${server.url}/login`);
+  await page.locator('#login-username').fill(OPERATOR.username);
+  await page.locator('#login-password').fill(OPERATOR.password);
+  await expect(page.locator('.shell')).toHaveAttribute('data-hydrated', 'false');
+  release();
+  await expect(page.locator('.shell')).toHaveAttribute('data-hydrated', 'true', { timeout: within(15_000) });
+  await expect(page.locator('#login-username')).toHaveValue(OPERATOR.username);
+  await expect(page.locator('#login-password')).toHaveValue(OPERATOR.password);
+  await page.getByRole('button', { name: 'Log in' }).click();
+  await expect(page).toHaveURL(/\/cells$/);
+  await expect(page.locator('#user-menu .role')).toHaveText('operator');
+});
+
 test('pages without a session send the browser to the login page', async ({ page }) => {
   await page.goto(`${server.url}/runs`);
   await expect(page).toHaveURL(/\/login$/);
@@ -79,7 +101,7 @@ test('the dashboard shows seven live tiles that keep updating', async ({ page })
       }),
   );
   console.log(`dashboard: first height-map drawn ${firstMapMs.toFixed(0)} ms after navigation started`);
-  expect(firstMapMs).toBeLessThan(30_000);
+  expect(firstMapMs).toBeLessThan(within(30_000));
   const tiles = page.locator('article.tile');
   await expect(tiles).toHaveCount(7);
   // All seven tiles fit on a 1280 × 800 screen, without scrolling.
@@ -94,7 +116,7 @@ test('the dashboard shows seven live tiles that keep updating', async ({ page })
   const canvas = page.locator('article.tile[data-cell="1"] canvas.map-grid');
   const before = await canvas.evaluate((c: HTMLCanvasElement) => c.toDataURL());
   await expect
-    .poll(async () => (await canvas.evaluate((c: HTMLCanvasElement) => c.toDataURL())) !== before, { timeout: 5_000 })
+    .poll(async () => (await canvas.evaluate((c: HTMLCanvasElement) => c.toDataURL())) !== before, { timeout: within(5_000) })
     .toBe(true);
   // Cell 2 has a goal: its error shows in mm; cell 7 has none, and says so.
   await expect(page.locator('article.tile[data-cell="2"] .error-mm')).toHaveText(/\d+\.\d\d mm/);
@@ -264,7 +286,7 @@ test('a preview shows every model’s prediction; executing shows predicted agai
   await page.locator('#run-preview').click();
   const predictions = page.locator('[data-testid="predictions"]');
   for (const model of ['heuristic', 'single', 'scoop-dump', 'oracle']) {
-    await expect(predictions.locator(`[data-model="${model}"]`)).toContainText(/\d+\.\d\d mm/, { timeout: 30_000 });
+    await expect(predictions.locator(`[data-model="${model}"]`)).toContainText(/\d+\.\d\d mm/, { timeout: within(30_000) });
   }
   await expect(predictions.locator('.value-score')).toContainText('value-net');
   // The candidates show their age.
@@ -281,7 +303,7 @@ test('a preview shows every model’s prediction; executing shows predicted agai
   await shot(page, 'executed-difference');
   // A preview goes stale when the goal changes under it: said, and Execute is refused.
   await page.locator('#run-preview').click();
-  await expect(page.locator('#execute')).toBeEnabled({ timeout: 30_000 });
+  await expect(page.locator('#execute')).toBeEnabled({ timeout: within(30_000) });
   await setPile(page, 1);
   await expect(page.locator('#preview-stale')).toBeVisible();
   await expect(page.locator('#execute')).toBeDisabled();
@@ -301,7 +323,7 @@ test('a long preview shows its progress and can be cancelled, and the server sto
   await expect(page.locator('#preview-candidates')).toHaveValue('4096');
   await page.locator('#run-preview').click();
   const progress = page.locator('#preview-progress');
-  await expect(progress).toContainText(/\d+\.\d s: [1-9]\d* of 65536 candidates scored with scoop-dump/, { timeout: 20_000 });
+  await expect(progress).toContainText(/\d+\.\d s: [1-9]\d* of 65536 candidates scored with scoop-dump/, { timeout: within(20_000) });
   await expect(page.locator('#run-preview')).toBeDisabled();
   await shot(page, 'preview-progress');
   await page.locator('#cancel-preview').click();
@@ -311,12 +333,12 @@ test('a long preview shows its progress and can be cancelled, and the server sto
   // The server stopped searching (the cell reports no search within a few frames), and the
   // cell takes the next preview at once.
   await expect
-    .poll(async () => (await (await page.request.get(`${server.url}/api/cells/6`)).json()).planning, { timeout: 5_000 })
+    .poll(async () => (await (await page.request.get(`${server.url}/api/cells/6`)).json()).planning, { timeout: within(5_000) })
     .toBeNull();
   await page.locator('#preview-candidates').fill('16');
   await page.locator('#preview-iterations').fill('2');
   await page.locator('#run-preview').click();
-  await expect(page.locator('#execute')).toBeEnabled({ timeout: 20_000 });
+  await expect(page.locator('#execute')).toBeEnabled({ timeout: within(20_000) });
 });
 
 test('an operator proposes, approves and aborts a run', async ({ page }) => {
@@ -335,7 +357,7 @@ test('an operator proposes, approves and aborts a run', async ({ page }) => {
   await pending.getByRole('button', { name: 'Approve' }).click();
   const running = page.locator('.runs.running .run').first();
   await expect(running).toContainText(`approved by ${OPERATOR.username}`);
-  await expect(running.locator('.num').first()).toHaveText(/^[1-9]\d*\/500$/, { timeout: 20_000 });
+  await expect(running.locator('.num').first()).toHaveText(/^[1-9]\d*\/500$/, { timeout: within(20_000) });
   await shot(page, 'running');
   await running.getByRole('button', { name: 'Abort' }).click();
   const history = page.locator('table.history tbody tr').first();
@@ -418,7 +440,7 @@ test('no page overflows sideways on a laptop or a tablet, with runs and recordin
   const approved = await page.request.post(`${server.url}/api/runs/${id}/approve`, { headers: { origin: server.url } });
   expect(approved.ok(), await approved.text()).toBeTruthy();
   await expect
-    .poll(async () => (await (await page.request.get(`${server.url}/api/runs/${id}`)).json()).state, { timeout: 30_000 })
+    .poll(async () => (await (await page.request.get(`${server.url}/api/runs/${id}`)).json()).state, { timeout: within(30_000) })
     .toBe('finished');
   for (const [width, height] of [[1280, 800], [820, 1180]]) {
     await page.setViewportSize({ width, height });

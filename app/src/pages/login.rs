@@ -8,8 +8,11 @@ use crate::wire::{LoginRequest, Me};
 #[component]
 pub fn LoginPage() -> impl IntoView {
     let link = expect_context::<LiveLink>();
-    let username = RwSignal::new(String::new());
-    let password = RwSignal::new(String::new());
+    // The fields are read from the DOM when the form is submitted, never written from a
+    // signal: what someone typed before the script ran (a slow link, a password manager) must
+    // survive hydration.
+    let username = NodeRef::<leptos::html::Input>::new();
+    let password = NodeRef::<leptos::html::Input>::new();
     // After a form login that failed (posted before the script ran), the server sent the
     // browser back here with the reason: say it, on the server-rendered page too.
     let failed = leptos_router::hooks::use_query_map()
@@ -21,9 +24,15 @@ pub fn LoginPage() -> impl IntoView {
         ev.prevent_default();
         busy.set(true);
         error.set(None);
+        let value = |field: NodeRef<leptos::html::Input>| {
+            field
+                .get_untracked()
+                .map(|input| input.value())
+                .unwrap_or_default()
+        };
         let request = LoginRequest {
-            username: username.get_untracked(),
-            password: password.get_untracked(),
+            username: value(username),
+            password: value(password),
         };
         leptos::task::spawn_local(async move {
             match crate::api::call::<Me>("POST", "/api/login", &request).await {
@@ -53,8 +62,7 @@ pub fn LoginPage() -> impl IntoView {
                         name="username"
                         autocomplete="username"
                         required
-                        prop:value=username
-                        on:input=move |ev| username.set(event_target_value(&ev))
+                        node_ref=username
                     />
                 </label>
                 <label>
@@ -65,8 +73,7 @@ pub fn LoginPage() -> impl IntoView {
                         type="password"
                         autocomplete="current-password"
                         required
-                        prop:value=password
-                        on:input=move |ev| password.set(event_target_value(&ev))
+                        node_ref=password
                     />
                 </label>
                 <p class="error" id="login-error" role="alert">{move || error.get().unwrap_or_default()}</p>
