@@ -1,7 +1,7 @@
 // The operator UI: login, live tiles, the goal designer, previews, runs, roles and replays.
 // Each test saves a screenshot (test-results/<test>/<name>.png).
 import { expect, Page, test } from '@playwright/test';
-import { OPERATOR, ScoopnetServer, VIEWER, within } from './server';
+import { OPERATOR, ScoopnetServer, TIME_SCALE, VIEWER, within } from './server';
 
 let server: ScoopnetServer;
 
@@ -152,9 +152,9 @@ test('the dashboard shows seven live tiles that keep updating', async ({ page })
   // The frame rate is a measurement (57 fps on the 2-core development machine), printed for
   // the record; what this test asserts is that the page keeps animating while seven cells
   // stream (a page stalled by the stream draws next to nothing in 3 s). A machine busy with
-  // other work (CI) cannot be held to a rate.
+  // other work (CI) cannot be held to a rate: the floor is 5 fps here, scaled down there.
   console.log(`dashboard: ${fps.toFixed(1)} frames per second with seven live cells`);
-  expect(fps).toBeGreaterThanOrEqual(5);
+  expect(fps).toBeGreaterThanOrEqual(5 / TIME_SCALE);
   await shot(page, 'dashboard');
   // At tablet width the tiles reflow and nothing overflows sideways.
   await page.setViewportSize({ width: 820, height: 1180 });
