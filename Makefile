@@ -32,7 +32,7 @@ ADDR ?= 127.0.0.1:3000
 export PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD := 1
 
 .PHONY: help run test setup toolchain wasm-bindgen wasm-opt chromium e2e-deps site server torch-venv bench-torch \
-	server-debug fmt-check clippy clippy-wasm cargo-build cargo-test site-for-test e2e dev wasm-size clean mcap-venv mcap-python
+	server-debug fmt-check clippy clippy-wasm cargo-build cargo-test e2e dev wasm-size clean mcap-venv mcap-python
 
 help: ## list the targets
 	@grep -E '^[a-z0-9-]+:.*## ' $(MAKEFILE_LIST) | sed -E 's/:.*## /\t/' | column -t -s $$'\t'
@@ -46,17 +46,8 @@ run: toolchain wasm-bindgen wasm-opt server site ## build in release mode and se
 run-remote: toolchain wasm-bindgen wasm-opt server site ## as run, but the seven cells are agents: seven `scoopnet cell` processes joined over Zenoh (loopback)
 	ADDR=$(ADDR) SITE=$(SITE) BIN=$(TARGET)/release/scoopnet server/link/run-remote.sh
 
-# The cargo tests leave a core idle for minutes (the longest test binaries run alone at the
-# end), so the browser bundle (its tools included) is built beside them, the two sharing make's
-# two job slots (cargo takes part in make's jobserver); each half's output is printed when it
-# ends (--output-sync). Then the checks that need both.
-test: toolchain chromium e2e-deps mcap-venv ## every check: fmt, clippy (host + wasm), cargo tests, MCAP files through Python's reader, browser tests
-	$(MAKE) --no-print-directory fmt-check cargo-build
-	$(MAKE) --no-print-directory -j2 --output-sync=recurse cargo-test site-for-test
-	$(MAKE) --no-print-directory mcap-python e2e
-
-site-for-test: wasm-bindgen wasm-opt
-	$(MAKE) --no-print-directory SITE_LINT=1 site
+test: toolchain wasm-bindgen wasm-opt chromium e2e-deps mcap-venv ## every check: fmt, clippy (host + wasm), cargo tests, MCAP files through Python's reader, browser tests
+	$(MAKE) --no-print-directory fmt-check cargo-build cargo-test mcap-python SITE_LINT=1 site e2e
 
 # ---------------------------------------------------------------------------------------------
 # Installs (each is a no-op when the tool is already there)
