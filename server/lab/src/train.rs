@@ -13,10 +13,10 @@ use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
-use scoopnet_models::nets::Contrast;
 use scoopnet_models::nets::{
     Checkpoint, DynamicsTrainer, NetConfig, NetKind, Transition, ValueSample, ValueTrainer,
 };
+use scoopnet_models::nets::{Contrast, Norm};
 use scoopnet_models::{Dynamics, Heuristic, Oracle};
 use scoopnet_recording::Dataset;
 use scoopnet_world::{ActionBounds, SimConfig, SimRng};
@@ -72,6 +72,10 @@ pub struct TrainConfig {
     /// ([`scoopnet_models::nets::contrast_loss`]): the part of the error that changes the
     /// ranking of a state's candidates. 0: the paper's plain L2 on the grouped batches.
     pub contrast_weight: f64,
+    /// The per-cell error the dynamics nets are fitted with: `"l2"` (the paper's) or `"l1"`
+    /// (the median rather than the mean of what may happen; the planner scores L1). Validation
+    /// losses are L2 either way.
+    pub norm: Norm,
 }
 
 impl Default for TrainConfig {
@@ -95,6 +99,7 @@ impl Default for TrainConfig {
             init_from: None,
             branch_actions: 0,
             contrast_weight: 0.0,
+            norm: Norm::L2,
         }
     }
 }
@@ -367,6 +372,7 @@ pub fn train(
                 group,
                 weight: config.contrast_weight as f32,
             };
+            trainer.norm = config.norm;
             let v = run(
                 &mut trainer,
                 &pretrain,
@@ -801,6 +807,20 @@ mod tests {
             }
         }
         assert!(moved > 1.0, "the branches move beans: {moved} mm");
+    }
+
+    #[test]
+    fn the_training_norm_is_read_from_the_config_and_a_wrong_one_is_named() {
+        let l1: TrainConfig = toml::from_str("norm = \"l1\"").unwrap();
+        assert_eq!(l1.norm, Norm::L1);
+        let default: TrainConfig = toml::from_str("train_steps = 3").unwrap();
+        assert_eq!(default.norm, Norm::L2, "the paper's L2 unless asked");
+        let err = toml::from_str::<TrainConfig>("norm = \"l3\"")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("l3") && err.contains("l1"), "{err}");
+        let text = toml::to_string(&l1).unwrap();
+        assert!(text.contains("norm = \"l1\""), "{text}");
     }
 
     #[test]

@@ -11,10 +11,26 @@ use super::fused::FusedNet;
 use super::layers::{DynamicsHalf, NetConfig};
 use crate::{ACTION_CHANNELS, ActionMap, Dynamics, Prediction, grid};
 
-fn mse(prediction: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
-    ((prediction - target) / HEIGHT_SCALE_MM)
-        .powi_scalar(2)
-        .mean()
+/// The per-cell error a dynamics net is fitted with (in units of [`HEIGHT_SCALE_MM`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Norm {
+    /// Mean square, the paper's: the best prediction is the mean of what may happen.
+    #[default]
+    L2,
+    /// Mean absolute: the best prediction is the median, and a cell's error counts as the
+    /// planner's L1 to the goal counts it.
+    L1,
+}
+
+impl Norm {
+    pub fn error(self, prediction: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
+        let residual = (prediction - target) / HEIGHT_SCALE_MM;
+        match self {
+            Norm::L2 => residual.powi_scalar(2).mean(),
+            Norm::L1 => residual.abs().mean(),
+        }
+    }
 }
 
 /// The part of a batch's error that tells candidates apart: with every `group` consecutive
@@ -97,23 +113,32 @@ pub fn single_loss(
     actions: Tensor<4>,
     next_mm: Tensor<4>,
 ) -> Tensor<1> {
-    single_loss_with(net, state_mm, actions, next_mm, Contrast::default())
+    single_loss_with(
+        net,
+        state_mm,
+        actions,
+        next_mm,
+        Contrast::default(),
+        Norm::L2,
+    )
 }
 
-/// [`single_loss`] plus `contrast.weight` × the [`contrast_loss`] of the next state.
+/// [`single_loss`] in `norm`, plus `contrast.weight` × the [`contrast_loss`] of the next
+/// state.
 pub fn single_loss_with(
     net: &SingleNet,
     state_mm: Tensor<4>,
     actions: Tensor<4>,
     next_mm: Tensor<4>,
     contrast: Contrast,
+    norm: Norm,
 ) -> Tensor<1> {
     let batch = actions.dims()[0];
     let next = net.forward(state_mm, actions);
     if !contrast.applies(batch) {
-        return mse(next, next_mm);
+        return norm.error(next, next_mm);
     }
-    mse(next.clone(), next_mm.clone())
+    norm.error(next.clone(), next_mm.clone())
         + contrast_loss(next, next_mm, contrast.group) * contrast.weight
 }
 
@@ -185,11 +210,12 @@ pub fn scoop_dump_loss(
         next_mm,
         after_scoop_mm,
         Contrast::default(),
+        Norm::L2,
     )
 }
 
-/// [`scoop_dump_loss`] plus `contrast.weight` × the [`contrast_loss`] of both predicted
-/// states.
+/// [`scoop_dump_loss`] in `norm`, plus `contrast.weight` × the [`contrast_loss`] of both
+/// predicted states.
 pub fn scoop_dump_loss_with(
     net: &ScoopDumpNet,
     state_mm: Tensor<4>,
@@ -197,14 +223,15 @@ pub fn scoop_dump_loss_with(
     next_mm: Tensor<4>,
     after_scoop_mm: Tensor<4>,
     contrast: Contrast,
+    norm: Norm,
 ) -> Tensor<1> {
     let batch = actions.dims()[0];
     let out = net.forward(state_mm, actions);
     if !contrast.applies(batch) {
-        return mse(out.next, next_mm) + mse(out.after_scoop, after_scoop_mm);
+        return norm.error(out.next, next_mm) + norm.error(out.after_scoop, after_scoop_mm);
     }
-    let plain = mse(out.next.clone(), next_mm.clone())
-        + mse(out.after_scoop.clone(), after_scoop_mm.clone());
+    let plain = norm.error(out.next.clone(), next_mm.clone())
+        + norm.error(out.after_scoop.clone(), after_scoop_mm.clone());
     let within = contrast_loss(out.next, next_mm, contrast.group)
         + contrast_loss(out.after_scoop, after_scoop_mm, contrast.group);
     plain + within * contrast.weight

@@ -19,7 +19,7 @@ mod value;
 
 pub use checkpoint::{Checkpoint, CheckpointError, NetKind};
 pub use dynamics::{
-    Contrast, Engine, NetDynamics, ScoopDumpNet, ScoopDumpOutput, SingleNet, contrast_loss,
+    Contrast, Engine, NetDynamics, Norm, ScoopDumpNet, ScoopDumpOutput, SingleNet, contrast_loss,
     scoop_dump_loss, scoop_dump_loss_with, single_loss, single_loss_with,
 };
 pub use layers::{DynamicsHalf, NetConfig};

@@ -689,6 +689,7 @@ fn the_contrast_loss_ignores_an_error_shared_by_a_states_candidates() {
         actions.clone(),
         target.clone(),
         contrast,
+        Norm::L2,
     ));
     let within = scalar(contrast_loss(net.forward(state, actions), target, 2));
     assert!(
@@ -696,4 +697,68 @@ fn the_contrast_loss_ignores_an_error_shared_by_a_states_candidates() {
         "{with} vs {plain} + 3 × {within}"
     );
     assert!(within > 0.0);
+}
+
+/// The two norms a dynamics net can be fitted with weigh a residual as they say: on a
+/// prediction off by +c mm in one cell and −c in another, L2 is the mean square and L1 the
+/// mean absolute value (in units of the height scale), and an outlier weighs less in L1.
+#[test]
+fn the_l1_norm_is_the_mean_absolute_residual() {
+    let d = device();
+    let target = random([1, 1, 2, 2], 21, 30.0, &d);
+    let c = 2.0 * super::HEIGHT_SCALE_MM;
+    let offset: Tensor<4> =
+        Tensor::from_data(TensorData::new(vec![c, -c, 0.0, 0.0], [1, 1, 2, 2]), &d);
+    let prediction = target.clone() + offset;
+    let l2 = scalar(Norm::L2.error(prediction.clone(), target.clone()));
+    let l1 = scalar(Norm::L1.error(prediction, target));
+    assert!((l2 - 2.0).abs() < 1e-4, "L2 {l2}: (4 + 4 + 0 + 0) / 4");
+    assert!((l1 - 1.0).abs() < 1e-4, "L1 {l1}: (2 + 2 + 0 + 0) / 4");
+}
+
+/// What each norm fits when one state and action are followed by different outcomes (three
+/// times no change, once 40 mm more everywhere): L2 the mean (+10 mm), L1 the median (none).
+/// This is why L1 keeps a net from predicting a diffuse change where it cannot tell whether
+/// any will happen.
+#[test]
+fn an_l1_fitted_net_predicts_the_median_outcome_and_an_l2_fitted_one_the_mean() {
+    let fit = |norm: Norm| {
+        let d = Device::flex().autodiff();
+        d.seed(7);
+        let mut net = SingleNet::new(&tiny(), &d);
+        let one_state = random([1, 1, 8, 8], 1, 40.0, &d);
+        let one_action = random([1, 6, 8, 8], 2, 1.0, &d);
+        let state = one_state.clone().repeat_dim(0, 4);
+        let actions = one_action.clone().repeat_dim(0, 4);
+        let raised: Tensor<4> = Tensor::from_data(
+            TensorData::new(
+                [[0.0f32; 64], [0.0; 64], [0.0; 64], [40.0; 64]].concat(),
+                [4, 1, 8, 8],
+            ),
+            &d,
+        );
+        let target = state.clone() + raised;
+        let mut optim = AdamConfig::new().init();
+        for _ in 0..600 {
+            let loss = single_loss_with(
+                &net,
+                state.clone(),
+                actions.clone(),
+                target.clone(),
+                Contrast::default(),
+                norm,
+            );
+            let grads = GradientsParams::from_grads(loss.backward(), &net);
+            net = optim.step(5e-3, net, grads);
+        }
+        let change = net.forward(one_state.clone(), one_action) - one_state;
+        scalar(change.mean())
+    };
+    let l2 = fit(Norm::L2);
+    let l1 = fit(Norm::L1);
+    assert!(
+        (l2 - 10.0).abs() < 2.0,
+        "L2 fits the mean change, 10 mm: {l2}"
+    );
+    assert!(l1.abs() < 2.0, "L1 fits the median change, 0 mm: {l1}");
 }

@@ -7,7 +7,7 @@ use burn::prelude::*;
 use scoopnet_world::{HeightMap, ScoopDump};
 
 use super::dynamics::{
-    Contrast, DynamicsNet, action_tensor, scoop_dump_loss, scoop_dump_loss_with, single_loss,
+    Contrast, DynamicsNet, Norm, action_tensor, scoop_dump_loss, scoop_dump_loss_with, single_loss,
     single_loss_with,
 };
 use super::{
@@ -70,6 +70,9 @@ pub struct DynamicsTrainer {
     /// The within-state error term of training steps (none by default; validation losses
     /// are always the plain L2).
     pub contrast: Contrast,
+    /// The per-cell error of training steps (the paper's L2 by default; validation losses
+    /// are always L2, so runs with either compare).
+    pub norm: Norm,
     steps: usize,
 }
 
@@ -90,6 +93,7 @@ impl DynamicsTrainer {
             device,
             learning_rate: 5e-4,
             contrast: Contrast::default(),
+            norm: Norm::L2,
             steps: 0,
         }
     }
@@ -110,6 +114,7 @@ impl DynamicsTrainer {
             device,
             learning_rate: 5e-4,
             contrast: Contrast::default(),
+            norm: Norm::L2,
             steps: 0,
         })
     }
@@ -125,9 +130,14 @@ impl DynamicsTrainer {
 
     fn loss(&self, batch: Batch) -> Tensor<1> {
         match &self.net {
-            DynamicsNet::Single(net) => {
-                single_loss_with(net, batch.before, batch.actions, batch.after, self.contrast)
-            }
+            DynamicsNet::Single(net) => single_loss_with(
+                net,
+                batch.before,
+                batch.actions,
+                batch.after,
+                self.contrast,
+                self.norm,
+            ),
             DynamicsNet::ScoopDump(net) => scoop_dump_loss_with(
                 net,
                 batch.before,
@@ -135,6 +145,7 @@ impl DynamicsTrainer {
                 batch.after,
                 batch.after_scoop,
                 self.contrast,
+                self.norm,
             ),
         }
     }
