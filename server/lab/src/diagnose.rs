@@ -3,7 +3,8 @@
 //! CEM can only pick what its model ranks best, so a model that predicts the typical action
 //! well can still plan badly: what matters is how it ranks the few actions that truly help.
 //! Along trajectories toward a goal (driven by CEM over the heuristic, so the states are ones
-//! a planner meets), every state gets the same random candidate actions; the simulator says
+//! a planner meets; [`DiagnoseSpec::drive`] picks another model, to see the states that
+//! model's own plans lead to), every state gets the same random candidate actions; the simulator says
 //! what each truly does (a copy of the tray, stepped), and every model scores them. Per model:
 //!
 //! - how its scores rank the candidates against the truth (Spearman's correlation);
@@ -45,9 +46,13 @@ pub struct DiagnoseSpec {
     pub trajectories: usize,
     /// States taken along each trajectory (the first is the fresh tray).
     pub states_per_trajectory: usize,
-    /// Actions of CEM over the heuristic (at the default settings, whatever `cem` is) between
-    /// two states.
+    /// Actions of CEM over the `drive` model (at the default settings, whatever `cem` is)
+    /// between two states.
     pub stride: usize,
+    /// The model whose CEM plans drive the trajectories (a net's weights come from the
+    /// `weights` folder, as the diagnosed nets' do).
+    #[serde(default = "heuristic")]
+    pub drive: ModelChoice,
     /// Random candidate actions scored at each state.
     pub candidates: usize,
     /// The size of a model's "top" (CEM's elites by default).
@@ -214,6 +219,10 @@ impl Dynamics for Mean {
     }
 }
 
+fn heuristic() -> ModelChoice {
+    ModelChoice::Heuristic
+}
+
 impl Default for DiagnoseSpec {
     fn default() -> Self {
         let cem = CemConfig::default();
@@ -221,6 +230,7 @@ impl Default for DiagnoseSpec {
             trajectories: 4,
             states_per_trajectory: 5,
             stride: 10,
+            drive: ModelChoice::Heuristic,
             candidates: 512,
             top: cem.elites,
             cem,
@@ -474,7 +484,16 @@ pub fn diagnose(
         });
     }
     // The trajectories are the same whatever CEM settings are diagnosed.
-    let heuristic = ModelChoice::Heuristic.load(config, spec.seed, None)?;
+    let drive_dir = weights.map(|w| w.join(spec.drive.name()));
+    let driver = spec
+        .drive
+        .load(config, spec.seed, drive_dir.as_deref())
+        .with_context(|| {
+            format!(
+                "loading the {} model to drive the trajectories",
+                spec.drive.name()
+            )
+        })?;
     let (drive, mut drive_rng) = (
         CemConfig::default(),
         SimRng::seed_from_u64(spec.seed ^ 0xD1A6),
@@ -495,7 +514,7 @@ pub fn diagnose(
                 for _ in 0..spec.stride {
                     let state = sim.height_map();
                     let action =
-                        heuristic.next_action(&state, goal, &bounds, &drive, &mut drive_rng)?;
+                        driver.next_action(&state, goal, &bounds, &drive, &mut drive_rng)?;
                     sim.step(&action)?;
                 }
             }
@@ -618,7 +637,7 @@ impl Diagnosis {
     pub fn table(&self) -> String {
         let mut md = format!(
             "{} states (mean error with spill {:.2} mm), {} random candidates each: {:.1} % of \
-             them truly improve, {:.1} % spill; the truly best changes the error by {:+.3} mm.{}\n\n\
+             them truly improve, {:.1} % spill; the truly best changes the error by {:+.3} mm.{}{}\n\n\
              | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick, mm | worse | 1-step L1, mm | volume error, cm³ | bias on improving, mm | bias on others, mm |\n\
              | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
             self.states,
@@ -627,6 +646,14 @@ impl Diagnosis {
             100.0 * self.improving_share,
             100.0 * self.spilling_share,
             self.best_change_mm,
+            if self.spec.drive == ModelChoice::Heuristic {
+                String::new()
+            } else {
+                format!(
+                    " The trajectories follow the {} model's plans.",
+                    self.spec.drive.name()
+                )
+            },
             if self.spec.conserve_mass {
                 " The nets' predictions conserve the tray's volume."
             } else {
@@ -680,6 +707,7 @@ mod tests {
             trajectories: 1,
             states_per_trajectory: 2,
             stride: 2,
+            drive: ModelChoice::Heuristic,
             candidates: 64,
             top: 8,
             cem: CemConfig {
@@ -742,6 +770,51 @@ mod tests {
         assert!(mean.rank_correlation > 0.0, "{mean:?}");
         assert!(d.table().contains("| oracle |"));
         assert!(d.table().contains("| mean(oracle+heuristic) |"));
+    }
+
+    #[test]
+    fn the_drive_model_decides_the_states_and_the_table_names_it() {
+        let config = SimConfig::default();
+        let goal = scoopnet_goals::pile_task_goal(&config);
+        let run = |drive| {
+            let spec = DiagnoseSpec {
+                trajectories: 1,
+                states_per_trajectory: 2,
+                stride: 4,
+                drive,
+                candidates: 8,
+                top: 2,
+                cem: CemConfig {
+                    iterations: 1,
+                    ..CemConfig::with_candidates(16)
+                },
+                ..DiagnoseSpec::default()
+            };
+            diagnose(
+                &config,
+                &goal,
+                &[ModelChoice::Heuristic],
+                None,
+                &spec,
+                &|_, _| {},
+            )
+            .unwrap()
+        };
+        let (planned, random) = (run(ModelChoice::Oracle), run(ModelChoice::Random));
+        // The fresh tray is the same; after it, the oracle's plans lower the error and random
+        // actions raise it.
+        assert!(
+            planned.state_error_mm < random.state_error_mm,
+            "{} vs {}",
+            planned.state_error_mm,
+            random.state_error_mm
+        );
+        assert!(random.table().contains("follow the random model's plans"));
+        assert!(
+            !run(ModelChoice::Heuristic)
+                .table()
+                .contains("trajectories follow")
+        );
     }
 
     #[test]

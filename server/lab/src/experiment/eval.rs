@@ -512,6 +512,42 @@ mod tests {
         assert_ne!(runs[0].l1_mm, runs[1].l1_mm, "runs differ in their seeds");
     }
 
+    /// `--true-state` hands the planner the simulator's height-map: the same start, other
+    /// plans (perception's noise is gone from what CEM scores).
+    #[test]
+    fn planning_on_the_true_state_changes_the_plans_not_the_start() {
+        let config = SimConfig::default();
+        let goal = scoopnet_goals::pile_task_goal(&config);
+        let task = Task {
+            name: "pile".into(),
+            goal,
+            models: vec![ModelChoice::Heuristic],
+        };
+        let run = |perceived| {
+            let spec = EvalSpec {
+                runs: 1,
+                actions: 2,
+                cem: CemConfig::with_candidates(16),
+                emd_every: 2,
+                workers: 1,
+                perceived,
+                ..EvalSpec::default()
+            };
+            run_tasks(
+                &config,
+                std::slice::from_ref(&task),
+                &Weights::default(),
+                &spec,
+                &|_, _| {},
+            )
+            .unwrap()
+            .remove(0)
+        };
+        let (seen, true_state) = (run(true), run(false));
+        assert_eq!(seen.l1_mm[0], true_state.l1_mm[0]);
+        assert_ne!(seen.l1_mm[1..], true_state.l1_mm[1..]);
+    }
+
     /// `--calibrated` adds the height field on those parameters to the multi-step test.
     #[test]
     fn the_multistep_test_scores_a_calibrated_height_field_beside_the_oracle() {

@@ -330,6 +330,12 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         spec.cem.iterations,
         spec.seed
     );
+    if !spec.perceived {
+        md.push_str(
+            "**True state.** The planner saw the simulator's true height-map, not the perceived one \
+             a cell's camera gives.\n\n",
+        );
+    }
     if let crate::worlds::WorldChoice::Particles(_) = &spec.world {
         md.push_str(
             "**World: particles.** The runs act in the particle world (beans as rigid grains in rapier), \

@@ -97,44 +97,50 @@ fn the_shipped_dynamics_nets_plan_the_seeded_pile_run_without_spilling() {
     );
 }
 
-/// The shipped nets fine-tuned on particle-world recordings (`assets/particles/fine-tuned`,
-/// see its `provenance.json`) still load as the nets the code builds, and fine-tuning changed
-/// what they predict without making them predict nonsense: on a height-field tray their
-/// predictions stay within a few mm of the height-field nets'.
-#[test]
-fn the_particle_fine_tuned_nets_load_and_predict_beside_the_height_field_ones() {
+/// The mean difference (mm) between what the shipped `model` and the one in `dir` predict
+/// for 8 random actions on a fresh height-field tray.
+fn prediction_difference_mm(model: ModelChoice, dir: &std::path::Path) -> f64 {
     use scoopnet_planner::LoadedModel;
     let config = SimConfig::default();
-    let tuned = models_dir().join("../particles/fine-tuned");
     let simulator = scoopnet_world::Simulator::new(config.clone(), 3);
     let mut rng = scoopnet_world::SimRng::seed_from_u64(3);
     let state = simulator.height_map();
     let actions: Vec<_> = (0..8)
         .map(|_| simulator.bounds().sample(&mut rng))
         .collect();
-    let dynamics = |model: ModelChoice, dir: Option<PathBuf>| match model
-        .load(&config, 1, dir.as_deref())
+    let dynamics = |dir: Option<&std::path::Path>| match model
+        .load(&config, 1, dir)
         .unwrap_or_else(|e| panic!("{model:?} from {dir:?}: {e:#}"))
     {
         LoadedModel::Dynamics(d) => d,
         _ => panic!("{model:?} is a dynamics model"),
     };
+    let shipped = dynamics(None).predict(&state, &actions);
+    let other = dynamics(Some(dir)).predict(&state, &actions);
+    let differences: Vec<f64> = shipped
+        .iter()
+        .zip(&other)
+        .map(|(a, b)| a.next.mean_abs_diff_mm(&b.next))
+        .collect();
+    differences.iter().sum::<f64>() / differences.len() as f64
+}
+
+/// The shipped nets fine-tuned on particle-world recordings (`assets/particles/fine-tuned`,
+/// see its `provenance.json`) still load as the nets the code builds, and fine-tuning changed
+/// what they predict without making them predict nonsense: on a height-field tray their
+/// predictions stay within a few mm of the height-field nets'.
+#[test]
+fn the_particle_fine_tuned_nets_load_and_predict_beside_the_height_field_ones() {
+    let tuned = models_dir().join("../particles/fine-tuned");
     for (model, name) in [
         (ModelChoice::Single, "single"),
         (ModelChoice::ScoopDump, "scoop-dump"),
     ] {
-        let shipped = dynamics(model, None).predict(&state, &actions);
-        let fine_tuned = dynamics(model, Some(tuned.join(name))).predict(&state, &actions);
-        let differences: Vec<f64> = shipped
-            .iter()
-            .zip(&fine_tuned)
-            .map(|(a, b)| a.next.mean_abs_diff_mm(&b.next))
-            .collect();
-        let mean = differences.iter().sum::<f64>() / differences.len() as f64;
+        let mean = prediction_difference_mm(model, &tuned.join(name));
         println!("{name}: fine-tuned vs shipped prediction {mean:.3} mm");
         assert!(
             mean > 0.01 && mean < 3.0,
-            "{name}: fine-tuned vs shipped {differences:?} mm"
+            "{name}: fine-tuned vs shipped {mean} mm"
         );
     }
     let provenance: serde_json::Value =
@@ -148,4 +154,19 @@ fn the_particle_fine_tuned_nets_load_and_predict_beside_the_height_field_ones() 
             .len(),
         40
     );
+}
+
+/// The single-net fine-tuned on branched height-field data (`assets/models/branched`, see its
+/// `provenance.json`) loads, differs from the shipped one by a little, and says where it came
+/// from.
+#[test]
+fn the_branched_single_net_loads_and_predicts_beside_the_shipped_one() {
+    let dir = models_dir().join("branched");
+    let mean = prediction_difference_mm(ModelChoice::Single, &dir.join("single"));
+    assert!(mean > 0.01 && mean < 3.0, "branched vs shipped {mean} mm");
+    let provenance: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("provenance.json")).unwrap())
+            .unwrap();
+    assert_eq!(provenance["data"]["train_transitions_with_branches"], 18000);
+    assert_eq!(provenance["git_revision"].as_str().unwrap().len(), 40);
 }

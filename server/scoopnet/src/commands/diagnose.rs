@@ -28,9 +28,13 @@ pub struct DiagnoseArgs {
     /// The goal (default: the pile task's goal, holding the tray's media).
     #[command(flatten)]
     goal: GoalArgs,
-    /// Trajectories from fresh trays (CEM over the heuristic toward the goal).
+    /// Trajectories from fresh trays (CEM over the --drive model toward the goal).
     #[arg(long, default_value_t = DiagnoseSpec::default().trajectories)]
     trajectories: usize,
+    /// The model whose CEM plans drive the trajectories: the heuristic, or a net (from
+    /// --weights) to diagnose the states its own plans lead to.
+    #[arg(long, value_enum, default_value = "heuristic")]
+    drive: ModelChoice,
     /// States taken along each trajectory, the fresh tray first.
     #[arg(long, default_value_t = DiagnoseSpec::default().states_per_trajectory)]
     states: usize,
@@ -73,6 +77,7 @@ pub fn run(args: DiagnoseArgs) -> anyhow::Result<()> {
         trajectories: args.trajectories,
         states_per_trajectory: args.states,
         stride: args.stride,
+        drive: args.drive,
         candidates: args.candidates,
         top: args.top,
         cem: CemConfig {

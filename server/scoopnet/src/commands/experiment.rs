@@ -80,6 +80,10 @@ pub struct EvalArgs {
     /// calibrated.toml): each task also runs that simulator as a model, named `calibrated`.
     #[arg(long, value_name = "FILE")]
     calibrated: Option<PathBuf>,
+    /// Plan on the simulator's true height-map instead of the perceived one (what a cell's
+    /// camera and perception make of it), to measure what perception costs each model.
+    #[arg(long)]
+    true_state: bool,
     /// Output folder.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -177,6 +181,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     spec.runs = args.runs.unwrap_or(spec.runs);
     spec.actions = args.actions.unwrap_or(spec.actions);
     spec.world = args.world.load()?;
+    spec.perceived = !args.true_state;
     let mut tasks = if args.goal.is_set() {
         let (name, goal) = args.goal.resolve(&config)?;
         vec![Task {
