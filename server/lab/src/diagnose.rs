@@ -4,8 +4,9 @@
 //! well can still plan badly: what matters is how it ranks the few actions that truly help.
 //! Along trajectories toward a goal (driven by CEM over the heuristic, so the states are ones
 //! a planner meets; [`DiagnoseSpec::drive`] picks another model, to see the states that
-//! model's own plans lead to), every state gets the same random candidate actions; the simulator says
-//! what each truly does (a copy of the tray, stepped), and every model scores them. Per model:
+//! model's own plans lead to), every state gets the same random candidate actions; the
+//! simulator says what each truly does (a copy of the tray, stepped), and every model scores
+//! them. Per model:
 //!
 //! - how its scores rank the candidates against the truth (Spearman's correlation);
 //! - of the candidates that truly lower the error, the share it ranks in its top `top`;
