@@ -88,9 +88,9 @@ pub struct SingleNet {
 
 impl SingleNet {
     pub fn new(config: &NetConfig, device: &Device) -> Self {
-        Self {
+        super::initialised(|| Self {
             half: DynamicsHalf::new(config, config.grid().planes(), device),
-        }
+        })
     }
 
     /// # Shapes
@@ -161,11 +161,11 @@ pub struct ScoopDumpOutput {
 
 impl ScoopDumpNet {
     pub fn new(config: &NetConfig, device: &Device) -> Self {
-        Self {
+        super::initialised(|| Self {
             scoop: DynamicsHalf::new(config, config.grid().planes(), device),
             // The state after the scoop, and the scoop's mean change.
             dump: DynamicsHalf::new(config, config.grid().planes() + 1, device),
-        }
+        })
     }
 
     /// The second half reads the first half's change through `detach`, and `next` adds the

@@ -121,13 +121,61 @@ pub fn ndarray_device() -> Option<Device> {
         .find_map(|(name, device)| (name == "ndarray").then_some(device))
 }
 
-/// Runs `init` right after seeding `device`, with no other seeded initialisation in
-/// between: the backend's generator is shared, so two trainers built at once on different
-/// threads would otherwise interleave their draws and lose their seeds' determinism.
+/// Runs `init` right after seeding `device`, with no other net's initialisation in between:
+/// the backend's generator is shared, so two nets built at once on different threads would
+/// otherwise interleave their draws and lose their seeds' determinism (see [`initialised`]).
 pub fn seeded<T>(device: &Device, seed: u64, init: impl FnOnce() -> T) -> T {
+    one_initialisation_at_a_time(|| {
+        device.seed(seed);
+        init()
+    })
+}
+
+/// Builds a net and draws all its weights while no other thread initialises one. burn
+/// initialises parameters lazily, at their first use, so without the drawing here a seeded
+/// net's weights would be drawn at its first forward pass, outside [`seeded`], from whatever
+/// another thread had left in the shared generator. Every net constructor goes through this.
+/// Re-entrant: inside [`seeded`] (or another constructor) it runs on the lock its caller holds.
+pub(crate) fn initialised<M: burn::module::Module>(build: impl FnOnce() -> M) -> M {
+    one_initialisation_at_a_time(|| {
+        let module = build();
+        module.visit(&mut DrawEveryParameter);
+        module
+    })
+}
+
+/// Reads every float parameter, which draws the lazily initialised ones.
+struct DrawEveryParameter;
+
+impl burn::module::ModuleVisitor for DrawEveryParameter {
+    fn visit_float<const D: usize>(
+        &mut self,
+        param: &burn::module::Param<burn::tensor::Tensor<D>>,
+    ) {
+        let _ = param.val();
+    }
+}
+
+/// Runs `init` holding the one lock under which nets are initialised.
+fn one_initialisation_at_a_time<T>(init: impl FnOnce() -> T) -> T {
+    use std::cell::Cell;
     static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
-    let _one_at_a_time = INIT.lock().unwrap_or_else(|e| e.into_inner());
-    device.seed(seed);
+    thread_local! {
+        static HOLDING: Cell<bool> = const { Cell::new(false) };
+    }
+    if HOLDING.get() {
+        return init();
+    }
+    /// Clears `HOLDING` even when `init` panics, so the thread can initialise again.
+    struct Release;
+    impl Drop for Release {
+        fn drop(&mut self) {
+            HOLDING.set(false);
+        }
+    }
+    let _lock = INIT.lock().unwrap_or_else(|e| e.into_inner());
+    HOLDING.set(true);
+    let _release = Release;
     init()
 }
 

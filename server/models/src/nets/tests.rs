@@ -196,12 +196,52 @@ fn a_mismatched_checkpoint_fails_with_a_clear_error() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The regression behind a flaky CI run: tests (and trainers) build nets on several threads at
+/// once, the backend's generator is shared, and burn draws weights lazily at their first use:
+/// a net used on another thread took draws from a seeded net's stream. Every constructor now
+/// draws its weights at once, one net at a time.
+#[test]
+fn a_seeded_net_is_the_same_while_other_threads_build_nets() {
+    let d = device();
+    let state = random([1, 1, 8, 8], 1, 40.0, &d);
+    let actions = random([2, 6, 8, 8], 2, 1.0, &d);
+    let outcome = |net: &SingleNet| {
+        net.forward(state.clone(), actions.clone())
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    };
+    let alone = outcome(&seeded(&d, 11, || SingleNet::new(&tiny(), &d)));
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    // Built beside the other threads' nets; compared after they stop, so a failure cannot
+    // leave them running.
+    let beside: Vec<Vec<f32>> = std::thread::scope(|scope| {
+        for _ in 0..2 {
+            scope.spawn(|| {
+                // Build and use nets, as the other tests and trainers do.
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    let _ = ScoopDumpNet::new(&tiny(), &d).forward(state.clone(), actions.clone());
+                }
+            });
+        }
+        let beside = (0..40)
+            .map(|_| outcome(&seeded(&d, 11, || SingleNet::new(&tiny(), &d))))
+            .collect();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        beside
+    });
+    for (round, outcome) in beside.iter().enumerate() {
+        assert_eq!(outcome, &alone, "round {round}: the seeded net changed");
+    }
+}
+
 #[test]
 fn a_net_overfits_a_tiny_fixed_dataset() {
     let d = Device::flex().autodiff();
-    // Regression: unseeded initialisation made this test flaky (once 1.1 % of the initial loss).
-    d.seed(7);
-    let mut net = SingleNet::new(&tiny(), &d);
+    // Regression: unseeded initialisation made this test flaky (once 1.1 % of the initial loss),
+    // and so did seeding without `seeded` while another test drew from the same generator
+    // (once 3.2 %).
+    let mut net = seeded(&d, 7, || SingleNet::new(&tiny(), &d));
     let state = random([4, 1, 8, 8], 1, 40.0, &d);
     let actions = random([4, 6, 8, 8], 2, 1.0, &d);
     // A target the net can represent: the state raised along the drawn line, lowered at the dump.
@@ -228,14 +268,14 @@ fn a_net_overfits_a_tiny_fixed_dataset() {
 #[test]
 fn a_pooled_net_predicts_at_the_state_resolution_in_blocks() {
     let d = device();
-    d.seed(3);
     let config = NetConfig { pool: 2, ..tiny() };
+    let net = seeded(&d, 3, || ScoopDumpNet::new(&config, &d));
     let sim = Simulator::new(SimConfig::default(), 5);
     let state = sim.height_map();
     let bounds = ActionBounds::for_tray(&SimConfig::default().tray);
     let mut rng = SimRng::seed_from_u64(9);
     let actions: Vec<ScoopDump> = (0..3).map(|_| bounds.sample(&mut rng)).collect();
-    let model = NetDynamics::scoop_dump(ScoopDumpNet::new(&config, &d), &config, d.clone());
+    let model = NetDynamics::scoop_dump(net, &config, d.clone());
     for p in model.predict(&state, &actions) {
         let next = p.next;
         assert_eq!(
@@ -333,8 +373,10 @@ fn a_sub_cell_net_predicts_each_fine_cell_and_its_checkpoint_keeps_the_grid() {
 #[test]
 fn requests_of_different_states_batched_together_match_one_at_a_time() {
     let d = device();
-    d.seed(4);
     let config = NetConfig { pool: 2, ..tiny() };
+    let (single, scoop_dump) = seeded(&d, 4, || {
+        (SingleNet::new(&config, &d), ScoopDumpNet::new(&config, &d))
+    });
     let bounds = ActionBounds::for_tray(&SimConfig::default().tray);
     let mut rng = SimRng::seed_from_u64(10);
     let states: Vec<_> = (0..3)
@@ -345,8 +387,8 @@ fn requests_of_different_states_batched_together_match_one_at_a_time() {
         .map(|&n| (0..n).map(|_| bounds.sample(&mut rng)).collect())
         .collect();
     for model in [
-        NetDynamics::single(SingleNet::new(&config, &d), &config, d.clone()),
-        NetDynamics::scoop_dump(ScoopDumpNet::new(&config, &d), &config, d.clone()),
+        NetDynamics::single(single, &config, d.clone()),
+        NetDynamics::scoop_dump(scoop_dump, &config, d.clone()),
     ] {
         let mut model = model;
         model.chunk = 3; // chunks that straddle requests
@@ -724,8 +766,7 @@ fn the_l1_norm_is_the_mean_absolute_residual() {
 fn an_l1_fitted_net_predicts_the_median_outcome_and_an_l2_fitted_one_the_mean() {
     let fit = |norm: Norm| {
         let d = Device::flex().autodiff();
-        d.seed(7);
-        let mut net = SingleNet::new(&tiny(), &d);
+        let mut net = seeded(&d, 7, || SingleNet::new(&tiny(), &d));
         let one_state = random([1, 1, 8, 8], 1, 40.0, &d);
         let one_action = random([1, 6, 8, 8], 2, 1.0, &d);
         let state = one_state.clone().repeat_dim(0, 4);

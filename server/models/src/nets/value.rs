@@ -60,7 +60,7 @@ impl ValueNetConfig {
                 .init(device)
         };
         let pooled = (self.height / 16) * (self.width / 16);
-        ValueNet {
+        super::initialised(|| ValueNet {
             state_branch: ConvStack::new(1, c, depth, device),
             goal_branch: ConvStack::new(1, c, depth, device),
             action_branch: ConvStack::new(crate::ACTION_CHANNELS, c, depth, device),
@@ -70,7 +70,7 @@ impl ValueNetConfig {
             conv_b: conv16(16),
             pool_b: AvgPool2dConfig::new([4, 4]).init(),
             fc: LinearConfig::new(16 * pooled, 1).init(device),
-        }
+        })
     }
 }
 
