@@ -202,6 +202,7 @@ fn a_mismatched_checkpoint_fails_with_a_clear_error() {
 /// draws its weights at once, one net at a time.
 #[test]
 fn a_seeded_net_is_the_same_while_other_threads_build_nets() {
+    use std::sync::atomic::{AtomicBool, Ordering};
     let d = device();
     let state = random([1, 1, 8, 8], 1, 40.0, &d);
     let actions = random([2, 6, 8, 8], 2, 1.0, &d);
@@ -212,14 +213,14 @@ fn a_seeded_net_is_the_same_while_other_threads_build_nets() {
             .unwrap()
     };
     let alone = outcome(&seeded(&d, 11, || SingleNet::new(&tiny(), &d)));
-    let stop = std::sync::atomic::AtomicBool::new(false);
+    let stop = AtomicBool::new(false);
     // Built beside the other threads' nets; compared after they stop, so a failure cannot
     // leave them running.
     let beside: Vec<Vec<f32>> = std::thread::scope(|scope| {
         for _ in 0..2 {
             scope.spawn(|| {
                 // Build and use nets, as the other tests and trainers do.
-                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                while !stop.load(Ordering::Relaxed) {
                     let _ = ScoopDumpNet::new(&tiny(), &d).forward(state.clone(), actions.clone());
                 }
             });
@@ -227,7 +228,7 @@ fn a_seeded_net_is_the_same_while_other_threads_build_nets() {
         let beside = (0..40)
             .map(|_| outcome(&seeded(&d, 11, || SingleNet::new(&tiny(), &d))))
             .collect();
-        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        stop.store(true, Ordering::Relaxed);
         beside
     });
     for (round, outcome) in beside.iter().enumerate() {
