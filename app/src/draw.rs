@@ -85,6 +85,74 @@ pub fn draw_contours(ctx: &CanvasRenderingContext2d, goal: &[f32], width: usize,
     }
 }
 
+/// Where a goal is judged: the cells outside the region veiled, and its edge as a dashed
+/// amber line. `inside` is row-major, y up like the maps.
+pub fn draw_region(ctx: &CanvasRenderingContext2d, inside: &[bool], width: usize, height: usize) {
+    if inside.len() != width * height || inside.iter().all(|&c| c) {
+        return;
+    }
+    let h = height as f64 * OVERLAY_PX;
+    let at = |i: usize, j: usize| inside[j * width + i];
+    ctx.set_fill_style_str("rgba(20,20,30,0.38)");
+    for j in 0..height {
+        for i in 0..width {
+            if !at(i, j) {
+                let y = h - (j + 1) as f64 * OVERLAY_PX;
+                ctx.fill_rect(i as f64 * OVERLAY_PX, y, OVERLAY_PX, OVERLAY_PX);
+            }
+        }
+    }
+    // Edges between a cell inside and one outside (or the grid's border).
+    ctx.begin_path();
+    for j in 0..height {
+        for i in 0..width {
+            if !at(i, j) {
+                continue;
+            }
+            let (x0, x1) = (i as f64 * OVERLAY_PX, (i + 1) as f64 * OVERLAY_PX);
+            let (y0, y1) = (h - j as f64 * OVERLAY_PX, h - (j + 1) as f64 * OVERLAY_PX);
+            if i == 0 || !at(i - 1, j) {
+                ctx.move_to(x0, y0);
+                ctx.line_to(x0, y1);
+            }
+            if i + 1 == width || !at(i + 1, j) {
+                ctx.move_to(x1, y0);
+                ctx.line_to(x1, y1);
+            }
+            if j == 0 || !at(i, j - 1) {
+                ctx.move_to(x0, y0);
+                ctx.line_to(x1, y0);
+            }
+            if j + 1 == height || !at(i, j + 1) {
+                ctx.move_to(x0, y1);
+                ctx.line_to(x1, y1);
+            }
+        }
+    }
+    let _ = ctx.set_line_dash(&js_sys::Array::of2(&6.0.into(), &4.0.into()));
+    ctx.set_stroke_style_str("#ffbf47");
+    ctx.set_line_width(2.0);
+    ctx.stroke();
+    let _ = ctx.set_line_dash(&js_sys::Array::new());
+}
+
+/// Marks cells (a goal's too-steep ones) with a translucent red square each.
+pub fn draw_marked(ctx: &CanvasRenderingContext2d, marked: &[bool], width: usize, height: usize) {
+    if marked.len() != width * height {
+        return;
+    }
+    let h = height as f64 * OVERLAY_PX;
+    ctx.set_fill_style_str("rgba(230,40,40,0.45)");
+    for j in 0..height {
+        for i in 0..width {
+            if marked[j * width + i] {
+                let y = h - (j + 1) as f64 * OVERLAY_PX;
+                ctx.fill_rect(i as f64 * OVERLAY_PX, y, OVERLAY_PX, OVERLAY_PX);
+            }
+        }
+    }
+}
+
 /// An action as the paper's action map draws it: the scoop as a line from red (start) to
 /// green (end), and a dot where it dumps. Coordinates in cm, the grid's cell size `cell_cm`.
 pub fn draw_action(

@@ -6,14 +6,16 @@ use leptos::prelude::*;
 use leptos_router::hooks::{use_params_map, use_query_map};
 
 use crate::colormap::{HEIGHT_SCALE_MM, Scale};
-use crate::draw::{ErrorChart, draw_grid};
+use crate::draw::{ErrorChart, clear_overlay, draw_action, draw_grid, draw_region};
 use crate::live::LiveLink;
 use crate::pages::ReplayViewer;
 use crate::pages::runs::{RunsPanel, models_resource};
-use crate::pages::widgets::{ERROR_WITH_SPILL, GridView, LiveMap, MapMode, StateBadge, mm};
+use crate::pages::widgets::{
+    ERROR_WITH_SPILL, GridView, LiveMap, MapMode, ProposalsSelect, StateBadge, mm,
+};
 use crate::wire::{
-    Action, ActionInfo, CellState, CemSettings, ExecuteRequest, GridKind, GridValues,
-    PreviewRequest, PreviewResponse, RecordingInfo, RecordingsInfo,
+    Action, ActionInfo, CellState, CemSettings, ExecuteRequest, Grid, GridKind, GridValues,
+    PreviewRequest, PreviewResponse, RecordingInfo, RecordingsInfo, RegionMask,
 };
 
 #[component]
@@ -208,6 +210,7 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
     let error = RwSignal::new(None::<String>);
     let executed = RwSignal::new(None::<(ActionInfo, Option<f64>)>);
     let iterations = RwSignal::new(CemSettings::default().iterations);
+    let proposals = RwSignal::new(CemSettings::default().proposals);
     // The preview's request can be abandoned (Cancel): the server then stops its search.
     let abort = StoredValue::new_local(None::<web_sys::AbortController>);
     let started_ms = RwSignal::new(0.0f64);
@@ -225,6 +228,7 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                 candidates: n,
                 elites: (n / 8).max(2),
                 iterations: iterations.get_untracked(),
+                proposals: proposals.get_untracked(),
                 ..CemSettings::default()
             },
             top: 3,
@@ -346,6 +350,7 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                     <input id="preview-iterations" type="number" min="1" max="64" prop:value=move || iterations.get().to_string()
                         on:input=move |ev| iterations.set(event_target_value(&ev).parse().unwrap_or(0)) />
                 </label>
+                <ProposalsSelect id="preview-proposals" value=proposals />
                 <button id="run-preview" class="primary" on:click=run_preview disabled=busy>"Preview"</button>
                 <span class="muted" id="preview-age">{move || preview.get().map(|p| {
                     link.tick.track();
@@ -389,11 +394,27 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                         {move || {
                             let answer = preview.get()?;
                             let pick = answer.candidates.get(chosen.get())?.clone();
+                            let change = pick
+                                .predictions
+                                .iter()
+                                .find(|p| p.model == answer.model)
+                                .or(pick.predictions.first())
+                                .map(|p| (p.model.clone(), p.grid.clone()));
+                            let action = pick.action;
                             Some(view! {
                                 <figure class="prediction">
                                     <GridView grid=Signal::derive(move || preview.get().map(|p| p.goal)) max_mm label="goal" />
-                                    <figcaption>"goal"</figcaption>
+                                    <figcaption>{format!("goal, judged on {} cells", answer.region.len())}</figcaption>
                                 </figure>
+                                {change.map(|(model, predicted)| {
+                                    let (state, region) = (answer.state.clone(), answer.region.clone());
+                                    view! {
+                                        <figure class="prediction change" data-testid="predicted-change">
+                                            <ChangeView state predicted region action />
+                                            <figcaption>{format!("where {model} takes beans (blue) and puts them (red)")}</figcaption>
+                                        </figure>
+                                    }
+                                })}
                                 {pick.predictions.into_iter().map(|p| {
                                     let grid = p.grid.clone();
                                     view! {
@@ -420,6 +441,40 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                     {format!("predicted {}, actual {} (was {})", mm(predicted), mm(info.error_after_mm), mm(info.error_before_mm))}
                 </p>
             })}
+        </div>
+    }
+}
+
+/// A candidate's predicted change (prediction − state) on a diverging scale, ±20 mm: where
+/// it takes beans from and where it puts them; the region's edge and the action over it.
+#[component]
+fn ChangeView(state: Grid, predicted: Grid, region: RegionMask, action: Action) -> impl IntoView {
+    let grid = NodeRef::<Canvas>::new();
+    let overlay = NodeRef::<Canvas>::new();
+    Effect::new(move |_| {
+        let (Some(node), Some(over)) = (grid.get(), overlay.get()) else {
+            return;
+        };
+        if state.heights_mm.len() != predicted.heights_mm.len() {
+            return;
+        }
+        let change: Vec<f32> = predicted
+            .heights_mm
+            .iter()
+            .zip(&state.heights_mm)
+            .map(|(p, s)| p - s)
+            .collect();
+        let (w, h) = (state.width, state.height);
+        draw_grid(&node, &change, w, h, Scale::Diverging { span: 20.0 }, true);
+        if let Some(ctx) = clear_overlay(&over, w, h) {
+            draw_region(&ctx, &region.cells(), region.width, region.height);
+            draw_action(&ctx, &action, h, f64::from(state.cell_cm), 1.0);
+        }
+    });
+    view! {
+        <div class="map-stack thumb-stack">
+            <canvas node_ref=grid class="map-grid thumb" aria-label="predicted change"></canvas>
+            <canvas node_ref=overlay class="map-overlay" aria-hidden="true"></canvas>
         </div>
     }
 }

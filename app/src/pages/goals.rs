@@ -1,14 +1,28 @@
 //! The goal designer: draw on the tray's grid with piles, glyphs and brushes; compare the
-//! goal's volume with the media in the tray; save goals by name; assign them to cells.
+//! goal's volume with the media in the tray; see where it will be judged and where it stands
+//! steeper than the beans can hold (with the nearest shape they can); save goals by name;
+//! assign them to cells.
 
 use leptos::html::Canvas;
 use leptos::prelude::*;
 
 use crate::colormap::{HEIGHT_SCALE_MM, Scale};
-use crate::draw::{Legend, draw_grid};
+use crate::draw::{Legend, draw_grid, draw_marked, draw_region};
 use crate::goal_edit::{Brush, History, path_segment};
 use crate::live::LiveLink;
-use crate::wire::{GlyphGoal, GoalRequest, Grid, Remainder, SavedGoal, SetGoal, TrayInfo};
+use crate::wire::{
+    GlyphGoal, GoalRequest, GoalTarget, Grid, HoldableGoal, RegionChoice, Remainder, SavedGoal,
+    SetGoal, TrayInfo,
+};
+
+/// The body of `POST /api/goals/holdable` and `PUT /api/cells/N/goal` without a target.
+#[derive(serde::Serialize)]
+struct ShapeCheck {
+    #[serde(flatten)]
+    goal: GoalRequest,
+    remainder: Remainder,
+    region: RegionChoice,
+}
 
 /// The designer's tools.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -97,6 +111,31 @@ pub fn GoalsPage() -> impl IntoView {
     let size = RwSignal::new(20.0f64);
     let name = RwSignal::new(String::new());
     let assign_to = RwSignal::new(Vec::<u8>::new());
+    let region = RwSignal::new(RegionChoice::Auto);
+    let target = RwSignal::new(GoalTarget::Drawn);
+    // The server's reading of the current drawing: its region and how it stands against the
+    // angle of repose (or why it cannot be a goal); `None` until checked, cleared by edits.
+    let checked = RwSignal::new(None::<Result<HoldableGoal, String>>);
+    let check = move || {
+        let Some(grid) = goal.get_untracked() else {
+            return;
+        };
+        if grid.volume_cm3() <= 0.0 {
+            checked.set(None);
+            return;
+        }
+        let request = ShapeCheck {
+            goal: GoalRequest::Grid(grid),
+            remainder: remainder.get_untracked(),
+            region: region.get_untracked(),
+        };
+        leptos::task::spawn_local(async move {
+            let answer = crate::api::call::<HoldableGoal>("POST", "/api/goals/holdable", &request)
+                .await
+                .map_err(|failure| failure.message());
+            checked.set(Some(answer));
+        });
+    };
 
     // Undo and redo (50 edits back); `edits` moves on every change so the buttons follow.
     let history = StoredValue::new(History::new(50));
@@ -105,6 +144,7 @@ pub fn GoalsPage() -> impl IntoView {
         if let Some(g) = goal.get_untracked() {
             history.update_value(|h| h.record(&g));
             edits.update(|e| *e += 1);
+            checked.set(None);
         }
     };
     // Undo (back) or redo (forward) one edit.
@@ -124,6 +164,7 @@ pub fn GoalsPage() -> impl IntoView {
         if let Some(grid) = moved {
             goal.set(Some(grid));
             edits.update(|e| *e += 1);
+            check();
         }
     };
     let undo = move || travel(false);
@@ -230,6 +271,7 @@ pub fn GoalsPage() -> impl IntoView {
                             g.clamp(wall());
                         }
                     });
+                    check();
                 }
                 Err(failure) => message.set(Some(failure.message())),
             }
@@ -265,17 +307,23 @@ pub fn GoalsPage() -> impl IntoView {
         };
         drag.set(None);
         drag_to.set(None);
-        if tool.get_untracked() == Tool::Pile {
-            // The drag's length sets the pile's width (a click gives 4 cm).
-            let (x1, y1) = position(&ev).unwrap_or((x0, y0));
-            let sigma = ((x1 - x0).hypot(y1 - y0) / 2.0).max(4.0);
-            record();
-            goal.update(|g| {
-                if let Some(g) = g {
-                    g.add_pile(x0, y0, sigma, volume.get_untracked());
-                    g.clamp(wall());
-                }
-            });
+        match tool.get_untracked() {
+            Tool::Pile => {
+                // The drag's length sets the pile's width (a click gives 4 cm).
+                let (x1, y1) = position(&ev).unwrap_or((x0, y0));
+                let sigma = ((x1 - x0).hypot(y1 - y0) / 2.0).max(4.0);
+                record();
+                goal.update(|g| {
+                    if let Some(g) = g {
+                        g.add_pile(x0, y0, sigma, volume.get_untracked());
+                        g.clamp(wall());
+                    }
+                });
+                check();
+            }
+            // A stroke ended; a text is checked once the server rendered it.
+            Tool::Text => {}
+            _ => check(),
         }
     };
     // Keyboard: arrows move a cursor, Enter applies the tool there.
@@ -299,11 +347,13 @@ pub fn GoalsPage() -> impl IntoView {
                                 g.clamp(wall());
                             }
                         });
+                        check();
                     }
                     Tool::Text => place_text(x, y),
                     _ => {
                         record();
                         dab(x, y);
+                        check();
                     }
                 }
                 return;
@@ -314,7 +364,8 @@ pub fn GoalsPage() -> impl IntoView {
         cursor.set(next);
     };
 
-    // The overlay: the pile being dragged (its 2σ circle) and the keyboard cursor.
+    // The overlay: where the goal will be judged, its too-steep cells, the pile being dragged
+    // (its 2σ circle) and the keyboard cursor.
     let overlay = NodeRef::<Canvas>::new();
     Effect::new(move |_| {
         let (from, to, (cx, cy)) = (drag.get(), drag_to.get(), cursor.get());
@@ -324,6 +375,13 @@ pub fn GoalsPage() -> impl IntoView {
         let Some(ctx) = crate::draw::clear_overlay(&node, info.width, info.height) else {
             return;
         };
+        checked.with(|c| {
+            if let Some(Ok(answer)) = c {
+                let (w, h) = (answer.region.width, answer.region.height);
+                draw_region(&ctx, &answer.region.cells(), w, h);
+                draw_marked(&ctx, &answer.holdable.too_steep.cells(), w, h);
+            }
+        });
         let px = crate::draw::OVERLAY_PX / f64::from(info.cell_cm);
         let h = info.height as f64 * crate::draw::OVERLAY_PX;
         // The divider, and which half the media starts in (where the remainder goes).
@@ -409,6 +467,7 @@ pub fn GoalsPage() -> impl IntoView {
                     goal.set(Some(grid));
                     message.set(None);
                     name.set(label);
+                    check();
                 }
                 Err(failure) => message.set(Some(failure.message())),
             }
@@ -429,6 +488,8 @@ pub fn GoalsPage() -> impl IntoView {
                 let request = SetGoal {
                     goal: GoalRequest::Grid(grid.clone()),
                     remainder: remainder.get_untracked(),
+                    region: region.get_untracked(),
+                    target: target.get_untracked(),
                 };
                 match crate::api::call_unit("PUT", &format!("/api/cells/{cell}/goal"), &request)
                     .await
@@ -504,7 +565,7 @@ pub fn GoalsPage() -> impl IntoView {
                         <label>"The rest of the media, when assigned"
                             <select id="goal-remainder" on:change=move |ev| {
                                 let key = event_target_value(&ev);
-                                if let Some(r) = Remainder::ALL.into_iter().find(|r| r.key() == key) { remainder.set(r) }
+                                if let Some(r) = Remainder::ALL.into_iter().find(|r| r.key() == key) { remainder.set(r); check(); }
                             }>
                                 {Remainder::ALL.into_iter().map(|r| view! {
                                     <option value=r.key() selected=move || remainder.get() == r>{r.label()}</option>
@@ -517,6 +578,54 @@ pub fn GoalsPage() -> impl IntoView {
                                 r => format!("{:.0} cm³ {}", rest(), r.label()),
                             }}
                         </p>
+                    </div>
+                    <div class="panel holdable" id="goal-check">
+                        <h2>"Where it is judged, and what the beans can hold"</h2>
+                        <label>"Judged on"
+                            <select id="goal-region" on:change=move |ev| {
+                                let key = event_target_value(&ev);
+                                if let Some(r) = RegionChoice::NAMED.into_iter().find(|r| r.key() == key) {
+                                    region.set(r);
+                                    check();
+                                }
+                            }>
+                                {RegionChoice::NAMED.into_iter().map(|r| {
+                                    let selected = r == RegionChoice::Auto;
+                                    view! { <option value=r.key() selected=selected>{r.label()}</option> }
+                                }).collect_view()}
+                            </select>
+                        </label>
+                        {move || match checked.get() {
+                            None => view! { <p class="muted" id="goal-check-text">"Draw a shape: it is checked against the beans' angle of repose as you go."</p> }.into_any(),
+                            Some(Err(reason)) => view! { <p class="error" role="alert" id="goal-check-text">{format!("Not a goal yet: {reason}")}</p> }.into_any(),
+                            Some(Ok(answer)) => {
+                                let held = answer.holdable.clone();
+                                let steep = held.too_steep.len();
+                                let holdable_grid = held.holdable.clone();
+                                view! {
+                                    <p class="num" id="goal-check-text">
+                                        {format!("judged on {} ({} cells, veiled outside on the canvas). ", answer.region_description, answer.region.len())}
+                                        {if steep == 0 {
+                                            format!("Its slopes stand within the beans' {:.0}° (steepest {:.0}°): they can hold it.", held.repose_deg, held.steepest_deg)
+                                        } else {
+                                            format!("{steep} cells (red) stand steeper than the beans' {:.0}° (steepest {:.0}°). The nearest shape they can hold at the same volume is {:.2} mm from this drawing on average: no robot gets closer to it.", held.repose_deg, held.steepest_deg, held.distance_mm)
+                                        }}
+                                    </p>
+                                    {holdable_grid.map(|grid| view! {
+                                        <button id="goal-use-holdable" title="replace the drawing by the nearest holdable shape (undoable)"
+                                            on:click=move |_| { record(); goal.set(Some(grid.clone())); check(); }>
+                                            "Use the holdable shape"
+                                        </button>
+                                    })}
+                                }.into_any()
+                            }
+                        }}
+                        <label>
+                            <input type="checkbox" id="goal-target-holdable"
+                                prop:checked=move || target.get() == GoalTarget::Holdable
+                                on:change=move |ev| target.set(if event_target_checked(&ev) { GoalTarget::Holdable } else { GoalTarget::Drawn }) />
+                            "assign the nearest holdable shape instead of the drawing"
+                        </label>
                     </div>
                     <div class="panel">
                         <h2>"Save and assign"</h2>

@@ -4,10 +4,10 @@ use leptos::prelude::*;
 
 use crate::draw::{ErrorChart, Sparkline};
 use crate::live::LiveLink;
-use crate::pages::widgets::{ERROR_WITH_SPILL, mm};
+use crate::pages::widgets::{ERROR_WITH_SPILL, ProposalsSelect, mm};
 use crate::wire::{
-    CemSettings, GoalRequest, Grid, ModelsInfo, Remainder, RunInfo, RunProposal, RunState,
-    SavedGoal,
+    CemSettings, GoalRequest, GoalTarget, Grid, ModelsInfo, RegionChoice, Remainder, RunInfo,
+    RunProposal, RunState, SavedGoal,
 };
 
 /// The loaded models (for the pickers), fetched once per page.
@@ -227,6 +227,7 @@ fn ProposeForm(
     let actions = RwSignal::new(100u32);
     let candidates = RwSignal::new(CemSettings::default().candidates);
     let iterations = RwSignal::new(CemSettings::default().iterations);
+    let proposals = RwSignal::new(CemSettings::default().proposals);
     // The goal: the cell's own (empty name) or a saved one.
     let goal_name = RwSignal::new(String::new());
     let saved = RwSignal::new(Vec::<SavedGoal>::new());
@@ -249,11 +250,14 @@ fn ProposeForm(
                 candidates,
                 elites: (candidates / 8).max(2),
                 iterations: iterations.get_untracked(),
+                proposals: proposals.get_untracked(),
                 ..CemSettings::default()
             },
             seed: 1,
             goal: None,
             remainder: Remainder::default(),
+            region: RegionChoice::default(),
+            target: GoalTarget::default(),
             goal_name: (!goal_name.is_empty()).then(|| goal_name.clone()),
         };
         error.set(None);
@@ -323,6 +327,7 @@ fn ProposeForm(
                     prop:value=move || iterations.get().to_string()
                     on:input=move |ev| iterations.set(event_target_value(&ev).parse().unwrap_or(0)) />
             </label>
+            <ProposalsSelect id="run-proposals" value=proposals />
             <button type="submit" class="primary" id="propose-run">"Propose run"</button>
         </form>
     }

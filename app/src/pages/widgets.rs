@@ -7,9 +7,9 @@ use leptos::html::Canvas;
 use leptos::prelude::*;
 
 use crate::colormap::{HEIGHT_SCALE_MM, Scale};
-use crate::draw::{Legend, clear_overlay, draw_action, draw_contours, draw_grid};
+use crate::draw::{Legend, clear_overlay, draw_action, draw_contours, draw_grid, draw_region};
 use crate::live::LiveLink;
-use crate::wire::{Action, CellState, GridFrame, GridKind, GridValues};
+use crate::wire::{Action, CellState, GridFrame, GridKind, GridValues, Proposals};
 
 /// What a map canvas shows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -21,7 +21,7 @@ pub enum MapMode {
 }
 
 /// What every error on these pages is (a tooltip beside each).
-pub const ERROR_WITH_SPILL: &str = "error with spill: the tray's mean |height − goal| plus the media that left the tray, spread over the tray (mm)";
+pub const ERROR_WITH_SPILL: &str = "region error with spill: the mean |height − goal| over the cells the goal is judged on (outside them veiled on the map), plus the media that left the tray, spread over them (mm)";
 
 /// A Unix time in ms as `YYYY-MM-DD HH:MM UTC` (the same on every operator's screen).
 pub fn utc_minute(unix_ms: u64) -> String {
@@ -163,7 +163,8 @@ pub fn LiveMap(
             }
         });
     });
-    let overlay_key = Rc::new(Cell::new(None::<(u64, Option<u64>, Option<Action>)>));
+    type OverlayKey = (u64, u64, Option<u64>, Option<Action>);
+    let overlay_key = Rc::new(Cell::new(None::<OverlayKey>));
     Effect::new(move |_| {
         link.tick.track();
         let last = link
@@ -172,7 +173,14 @@ pub fn LiveMap(
         let extra = action.and_then(|a| a.get());
         let Some(canvas) = overlay.get() else { return };
         let goal_seq = link.with_frame(cell, GridKind::Goal, |g| g.seq);
-        let key = (goal_seq.unwrap_or(0), last.as_ref().map(|a| a.index), extra);
+        // The region's frame follows its goal's: redraw when either arrives.
+        let region_seq = link.with_frame(cell, GridKind::Region, |g| g.seq);
+        let key = (
+            goal_seq.unwrap_or(0),
+            region_seq.unwrap_or(u64::MAX),
+            last.as_ref().map(|a| a.index),
+            extra,
+        );
         if overlay_key.replace(Some(key)) == Some(key) {
             return;
         }
@@ -188,6 +196,17 @@ pub fn LiveMap(
         let Some(ctx) = clear_overlay(&canvas, w, h) else {
             return;
         };
+        let _ = link.with_frame(cell, GridKind::Region, |region| {
+            if let Some(values) = f32_values(region) {
+                let inside: Vec<bool> = values.iter().map(|&v| v > 0.5).collect();
+                draw_region(
+                    &ctx,
+                    &inside,
+                    usize::from(region.width),
+                    usize::from(region.height),
+                );
+            }
+        });
         let _ = link.with_frame(cell, GridKind::Goal, |goal| {
             if let Some(values) = f32_values(goal) {
                 draw_contours(
@@ -228,6 +247,27 @@ pub fn LiveMap(
                 </Show>
             }.into_any())}
         </div>
+    }
+}
+
+/// Where CEM's first candidates come from: guided (scoops through the media's surplus toward
+/// the goal's deficit) or uniform (the paper's sampler).
+#[component]
+pub fn ProposalsSelect(id: &'static str, value: RwSignal<Proposals>) -> impl IntoView {
+    view! {
+        <label title="guided: most first candidates scoop where the media is in surplus and dump where the goal lacks it; uniform: the paper's sampler">
+            "first candidates"
+            <select id=id on:change=move |ev| {
+                let key = event_target_value(&ev);
+                if let Some(p) = Proposals::ALL.into_iter().find(|p| p.key() == key) {
+                    value.set(p);
+                }
+            }>
+                {Proposals::ALL.into_iter().map(|p| view! {
+                    <option value=p.key() selected=move || value.get() == p>{p.label()}</option>
+                }).collect_view()}
+            </select>
+        </label>
     }
 }
 

@@ -17,6 +17,9 @@ pub enum GridKind {
     Prediction = 3,
     /// A cell's goal: f32 mm per cell.
     Goal = 4,
+    /// Where a cell's goal is judged: f32 1 in the region's cells, 0 elsewhere; sent with
+    /// each goal, the same `seq`.
+    Region = 5,
 }
 
 impl GridKind {
@@ -26,6 +29,7 @@ impl GridKind {
             2 => GridKind::Depth,
             3 => GridKind::Prediction,
             4 => GridKind::Goal,
+            5 => GridKind::Region,
             _ => return None,
         })
     }

@@ -198,8 +198,8 @@ pub struct ActionInfo {
     pub index: u64,
     pub action: Action,
     pub model: String,
-    /// The error with spill before and after, mm: the tray's L1 to the goal plus the media
-    /// the cell no longer sees, spread over the tray.
+    /// The region error with spill before and after, mm: the L1 to the goal over its region
+    /// plus the media the cell no longer sees, spread over the region.
     pub error_before_mm: Option<f64>,
     pub error_after_mm: Option<f64>,
     pub predicted_error_mm: Option<f64>,
@@ -219,7 +219,8 @@ pub struct CellInfo {
     pub goal_seq: u64,
     /// Bumped on every action and new goal: previews made at an earlier version are stale.
     pub state_version: u64,
-    /// The error with spill of the live height-map to the goal, mm.
+    /// The region error with spill of the live height-map to the goal, mm: mean |h − g| over
+    /// the cells the goal is judged on, plus the media the cell no longer sees spread over them.
     pub error_mm: Option<f64>,
     pub actions: u64,
     pub last_action: Option<ActionInfo>,
@@ -254,6 +255,11 @@ pub struct CemSettings {
     pub elites: usize,
     pub iterations: usize,
     pub min_std_fraction: f64,
+    /// Where the first iteration's candidates come from.
+    pub proposals: Proposals,
+    /// With guided proposals, the share drawn from the transport plan.
+    pub guided_fraction: f64,
+    pub lookahead: LookaheadSettings,
 }
 
 impl Default for CemSettings {
@@ -263,6 +269,79 @@ impl Default for CemSettings {
             elites: 16,
             iterations: 3,
             min_std_fraction: 0.02,
+            proposals: Proposals::Guided,
+            guided_fraction: 0.75,
+            lookahead: LookaheadSettings::default(),
+        }
+    }
+}
+
+impl CemSettings {
+    /// The model evaluations a search with these settings asks for: N × I, and with a
+    /// lookahead, each of the beam's deeper searches (what the server's budget counts).
+    pub fn evaluations(&self) -> usize {
+        let first = self.candidates.saturating_mul(self.iterations);
+        let ahead = &self.lookahead;
+        let mut deeper = 0usize;
+        for _ in 1..ahead.depth.min(3) {
+            deeper = ahead.beam.saturating_mul(
+                ahead
+                    .candidates
+                    .saturating_mul(ahead.iterations)
+                    .saturating_add(deeper)
+                    .saturating_add(1),
+            );
+        }
+        first.saturating_add(deeper)
+    }
+}
+
+/// Where CEM's first iteration draws its candidates: `guided` (mostly from a transport plan
+/// between the media's surplus and the goal's deficit) or `uniform` (the paper's).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Proposals {
+    #[default]
+    Guided,
+    Uniform,
+}
+
+impl Proposals {
+    pub const ALL: [Proposals; 2] = [Proposals::Guided, Proposals::Uniform];
+
+    pub fn key(self) -> &'static str {
+        match self {
+            Proposals::Guided => "guided",
+            Proposals::Uniform => "uniform",
+        }
+    }
+
+    /// In words, for the CEM settings.
+    pub fn label(self) -> &'static str {
+        match self {
+            Proposals::Guided => "toward the goal (guided)",
+            Proposals::Uniform => "uniformly (the paper's)",
+        }
+    }
+}
+
+/// A short receding horizon (`depth` 1 is greedy, the default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LookaheadSettings {
+    pub depth: usize,
+    pub beam: usize,
+    pub candidates: usize,
+    pub iterations: usize,
+}
+
+impl Default for LookaheadSettings {
+    fn default() -> Self {
+        Self {
+            depth: 1,
+            beam: 4,
+            candidates: 64,
+            iterations: 2,
         }
     }
 }
@@ -313,9 +392,9 @@ pub struct RunInfo {
     pub started_unix_ms: Option<u64>,
     pub ended_unix_ms: Option<u64>,
     pub done: u32,
-    /// The error with spill before the first action, mm.
+    /// The region error with spill before the first action, mm.
     pub start_error_mm: Option<f64>,
-    /// The error with spill after each action, mm.
+    /// The region error with spill after each action, mm.
     pub errors_mm: Vec<f64>,
     /// Why it stopped, for aborted and failed runs.
     pub message: Option<String>,
@@ -335,8 +414,11 @@ impl RunInfo {
 /// How a finished (or aborted) run left the tray.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinalMetrics {
-    /// The error with spill, mm (none for runs saved before it was recorded).
+    /// The region error with spill, mm (none for runs saved before it was recorded).
     pub error_mm: Option<f64>,
+    /// The whole-tray error with spill, mm (none for runs saved before goals had regions).
+    #[serde(default)]
+    pub tray_error_mm: Option<f64>,
     /// The paper's plain tray L1, mm.
     pub l1_mm: f64,
     /// Mean height error where the goal has media, mm.
@@ -378,13 +460,16 @@ pub enum GoalRequest {
     Glyph(GlyphGoal),
 }
 
-/// The body that sets a cell's goal (`PUT /api/cells/N/goal`): a goal request and where the
-/// media its shape does not hold goes.
+/// The body that sets a cell's goal (`PUT /api/cells/N/goal`): a goal request, where the
+/// media its shape does not hold goes, where it is judged, and whether the cell gets it as
+/// drawn or as its holdable shape.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct SetGoal {
     #[serde(flatten)]
     pub goal: GoalRequest,
     pub remainder: Remainder,
+    pub region: RegionChoice,
+    pub target: GoalTarget,
 }
 
 impl Remainder {
@@ -456,7 +541,7 @@ pub struct PreviewRequest {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelPrediction {
     pub model: String,
-    /// Predicted error with spill, mm.
+    /// Predicted region error with spill, mm.
     pub error_mm: f64,
     pub grid: Grid,
 }
@@ -479,10 +564,12 @@ pub struct PreviewResponse {
     pub elapsed_ms: f64,
     /// The cell's state version the plan was made at (see [`CellInfo::state_version`]).
     pub state_version: u64,
-    /// The error with spill of the state planned from, mm.
+    /// The region error with spill of the state planned from, mm.
     pub error_mm: f64,
     pub state: Grid,
     pub goal: Grid,
+    /// Where the goal is judged.
+    pub region: RegionMask,
     pub candidates: Vec<PreviewCandidate>,
     /// Models this server could not load (their predictions are absent).
     pub missing_models: Vec<String>,
@@ -517,6 +604,12 @@ pub struct RunProposal {
     /// Where the media `goal`'s shape does not hold goes.
     #[serde(default)]
     pub remainder: Remainder,
+    /// Where `goal` is judged.
+    #[serde(default)]
+    pub region: RegionChoice,
+    /// Whether the cell gets `goal` as drawn or as its holdable shape.
+    #[serde(default)]
+    pub target: GoalTarget,
     /// The saved goal's name, when `goal` is one (for the run history).
     #[serde(default)]
     pub goal_name: Option<String>,
@@ -717,4 +810,155 @@ pub struct SavedGoal {
     pub volume_cm3: f64,
     pub max_mm: f32,
     pub modified_unix_ms: u64,
+}
+
+/// A set of the tray's cells (where a goal is judged, or where it stands too steep): runs of
+/// cells that are in, row-major, each `[first cell, cells]`, in order. The engine's region has
+/// the same JSON.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RegionMask {
+    pub width: usize,
+    pub height: usize,
+    pub runs: Vec<[usize; 2]>,
+}
+
+impl RegionMask {
+    /// One flag per cell, row-major (cells past the grid in a malformed mask are dropped).
+    pub fn cells(&self) -> Vec<bool> {
+        let n = self.width.saturating_mul(self.height).min(MAX_GRID_VALUES);
+        let mut cells = vec![false; n];
+        for &[start, len] in &self.runs {
+            let end = start.saturating_add(len).min(n);
+            for c in cells.iter_mut().take(end).skip(start) {
+                *c = true;
+            }
+        }
+        cells
+    }
+
+    /// The mask of `cells` (row-major flags of a `width × height` grid).
+    pub fn from_cells(width: usize, height: usize, cells: &[bool]) -> Self {
+        let mut runs = Vec::new();
+        let mut k = 0;
+        while k < cells.len() {
+            if cells[k] {
+                let start = k;
+                while k < cells.len() && cells[k] {
+                    k += 1;
+                }
+                runs.push([start, k - start]);
+            } else {
+                k += 1;
+            }
+        }
+        Self {
+            width,
+            height,
+            runs,
+        }
+    }
+
+    /// Cells in the mask.
+    pub fn len(&self) -> usize {
+        self.runs.iter().map(|r| r[1]).sum()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Where a goal set on a cell is judged (the `region` key beside a goal request): `"auto"`
+/// (the default: the half the shape is drawn in, the other half being its supply; the whole
+/// tray for a shape across both halves), `"left_half"`, `"right_half"`, `"whole_tray"`, or
+/// `{"cells": RegionMask}` for a drawn region.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RegionChoice {
+    #[default]
+    Auto,
+    LeftHalf,
+    RightHalf,
+    WholeTray,
+    Cells(RegionMask),
+}
+
+impl RegionChoice {
+    /// The named choices, for the designer's menu.
+    pub const NAMED: [RegionChoice; 4] = [
+        RegionChoice::Auto,
+        RegionChoice::LeftHalf,
+        RegionChoice::RightHalf,
+        RegionChoice::WholeTray,
+    ];
+
+    /// The wire name (`auto`, ...; `cells` for a mask).
+    pub fn key(&self) -> &'static str {
+        match self {
+            RegionChoice::Auto => "auto",
+            RegionChoice::LeftHalf => "left_half",
+            RegionChoice::RightHalf => "right_half",
+            RegionChoice::WholeTray => "whole_tray",
+            RegionChoice::Cells(_) => "cells",
+        }
+    }
+
+    /// In words, for the designer.
+    pub fn label(&self) -> &'static str {
+        match self {
+            RegionChoice::Auto => "where the shape is (its half, or the whole tray)",
+            RegionChoice::LeftHalf => "the left half",
+            RegionChoice::RightHalf => "the right half",
+            RegionChoice::WholeTray => "the whole tray",
+            RegionChoice::Cells(_) => "drawn cells",
+        }
+    }
+}
+
+/// Which goal a cell is given (the `target` key beside a goal request): the shape as drawn
+/// (the default), or its nearest holdable shape (no steeper than the media's angle of repose,
+/// the same volume).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GoalTarget {
+    #[default]
+    Drawn,
+    Holdable,
+}
+
+/// How a goal stands against the media's angle of repose, and the nearest shape it can hold.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Holdability {
+    /// The steepest slope between neighbouring cells of one half, degrees.
+    pub steepest_deg: f64,
+    /// The media's angle of repose, degrees.
+    pub repose_deg: f64,
+    /// The cells at either end of a slope steeper than the angle.
+    pub too_steep: RegionMask,
+    /// The nearest shape the media can hold at the same volume (absent when the goal already
+    /// can be held: it is its own).
+    pub holdable: Option<Grid>,
+    /// Mean |goal − holdable| over the region, mm: the floor of the goal's error.
+    pub distance_mm: f64,
+}
+
+/// `GET /api/cells/N/goal`: the cell's goal, the region it is judged on, and how it stands.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CellGoal {
+    pub goal: Grid,
+    pub region: RegionMask,
+    /// The region in words (`the right half`).
+    pub region_description: String,
+    pub holdable: Holdability,
+}
+
+/// `POST /api/goals/holdable`'s answer: a goal request's shape, the region it would be judged
+/// on, and its holdability.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HoldableGoal {
+    pub shape: Grid,
+    pub region: RegionMask,
+    pub region_description: String,
+    pub holdable: Holdability,
 }

@@ -13,9 +13,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use scoopnet_goals::{PileSpec, pile_goal};
 use scoopnet_models::Dynamics;
-use scoopnet_planner::{CemConfig, Scorer, plan};
+use scoopnet_planner::{ActionSpace, CemConfig, Scorer, plan};
 use scoopnet_recording::{Recorder, RecorderOptions};
-use scoopnet_world::{ActionBounds, Cell, CellId, Half, SimConfig, SimRng, Simulator, TrayGrid};
+use scoopnet_world::{Cell, CellId, Goal, Half, SimConfig, SimRng, Simulator, TrayGrid};
 
 use crate::{CellSessionError, RecordedCell, SessionOptions};
 
@@ -188,7 +188,8 @@ fn collect_cell(
         actions: 0,
         files: Vec::new(),
     };
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
+    let bounds = space.bounds;
     let per_episode = u64::from(spec.actions_per_episode);
     for group in 0..spec.groups_per_cell {
         let episodes = [2 * group, 2 * group + 1];
@@ -217,7 +218,11 @@ fn collect_cell(
         let mut simulator = Some(make_world(seed));
         let halves = [config.media.initial_half.other(), config.media.initial_half];
         for (k, (&episode, path)) in episodes.iter().zip(&paths).enumerate() {
-            let goal = pile_goal(config, &random_pile(config, halves[k], &mut rng));
+            // The paper's goal: the pile alone, judged over the whole tray.
+            let goal = Goal::whole_tray(
+                pile_goal(config, &random_pile(config, halves[k], &mut rng)),
+                &TrayGrid::new(&config.tray),
+            );
             let tmp = partial(path);
             let recorder = Recorder::create(&tmp, cell, &config.tray, spec.recorder.clone())?;
             let mut session = SessionOptions {
@@ -234,7 +239,7 @@ fn collect_cell(
             )?;
             let mut state = recorded.start_episode(episode, &goal, false)?;
             for _ in 0..spec.actions_per_episode {
-                let error_before = state.mean_abs_diff_mm(&goal);
+                let error_before = state.mean_abs_diff_mm(&goal.map);
                 let (action, policy, score) = if rng.uniform() < spec.explore {
                     (bounds.sample(&mut rng), "random", None)
                 } else {
@@ -242,7 +247,7 @@ fn collect_cell(
                         &state,
                         &goal,
                         Scorer::Dynamics(model),
-                        &bounds,
+                        &space,
                         &spec.cem,
                         &mut rng,
                     )

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use scoopnet_world::clock::Clock;
 
 use scoopnet_recording::{EventKind, Recorder, RecorderOptions};
-use scoopnet_world::{Cell, CellError, CellId, HeightMap, ScoopDump, TrayConfig};
+use scoopnet_world::{Cell, CellError, CellId, Goal, HeightMap, ScoopDump, TrayConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::disk::RecordingsDisk;
@@ -57,7 +57,7 @@ pub trait CellLink: Send {
     fn observe(&mut self) -> Result<HeightMap, CellSessionError>;
 
     /// Records a new goal (an operator's).
-    fn set_goal(&mut self, goal: &HeightMap, by: Option<String>) -> Result<(), CellSessionError>;
+    fn set_goal(&mut self, goal: &Goal, by: Option<String>) -> Result<(), CellSessionError>;
 
     /// Records an event.
     fn event(
@@ -81,7 +81,7 @@ pub trait CellLink: Send {
     /// Once a frame: keeps the recording going (opening, rotating and stopping files by the
     /// disk's policy where the cell records; `goal` goes into each new file) and says where it
     /// stands.
-    fn maintain_recording(&mut self, goal: Option<&HeightMap>) -> RecordingState;
+    fn maintain_recording(&mut self, goal: Option<&Goal>) -> RecordingState;
 
     /// The cell is going away (`failure`: why): the failure goes into the recording, and a
     /// local recording is finished.
@@ -186,7 +186,7 @@ impl LocalLink {
     }
 
     /// Starts a new recording (finishing the open one, if any).
-    fn open_recording(&mut self, goal: Option<&HeightMap>) -> Result<(), String> {
+    fn open_recording(&mut self, goal: Option<&Goal>) -> Result<(), String> {
         let (path, recorder) = self.new_recording()?;
         self.disk.opened(&path);
         let previous = match self.recorded.start_recording(recorder, goal) {
@@ -295,7 +295,7 @@ impl CellLink for LocalLink {
         }
     }
 
-    fn set_goal(&mut self, goal: &HeightMap, by: Option<String>) -> Result<(), CellSessionError> {
+    fn set_goal(&mut self, goal: &Goal, by: Option<String>) -> Result<(), CellSessionError> {
         self.recorded.set_goal(goal, by)
     }
 
@@ -326,7 +326,7 @@ impl CellLink for LocalLink {
         Ok(state)
     }
 
-    fn maintain_recording(&mut self, goal: Option<&HeightMap>) -> RecordingState {
+    fn maintain_recording(&mut self, goal: Option<&Goal>) -> RecordingState {
         let disk = self.disk.clone();
         let now = self.clock.now();
         if self.recorded.is_recording() {

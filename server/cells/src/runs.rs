@@ -80,10 +80,14 @@ impl RunState {
 /// How a finished (or aborted) run left the tray.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinalMetrics {
-    /// The error with spill of the state the run left, mm
-    /// ([`scoopnet_planner::metrics::cell_error_mm`]; none in runs saved before it existed).
+    /// The region error with spill of the state the run left, mm
+    /// ([`scoopnet_planner::metrics::cell_error_mm`]; none in runs saved before it existed;
+    /// the whole tray's in runs saved before goals had regions).
     #[serde(default)]
     pub error_mm: Option<f64>,
+    /// The whole-tray error with spill, mm (none in runs saved before goals had regions).
+    #[serde(default)]
+    pub tray_error_mm: Option<f64>,
     /// The paper's plain tray L1, mm.
     pub l1_mm: f64,
     /// Mean height error where the goal has media, mm (none for an empty goal).
@@ -124,9 +128,9 @@ pub struct RunRecord {
     pub started_unix_ms: Option<u64>,
     pub ended_unix_ms: Option<u64>,
     pub done: u32,
-    /// L1 to the goal before the first action, mm.
+    /// The region error with spill before the first action, mm.
     pub start_error_mm: Option<f64>,
-    /// L1 to the goal after each action, mm.
+    /// The region error with spill after each action, mm.
     pub errors_mm: Vec<f64>,
     /// Why it stopped, for aborted, withdrawn and failed runs.
     pub message: Option<String>,
@@ -430,6 +434,7 @@ mod tests {
             height: 3,
             cell_cm: 1.0,
             heights_mm: vec![0.0; 12],
+            region: None,
         };
         let second = book
             .propose(

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use scoopnet_perception::{Perceiver, PerceptionError};
 use scoopnet_recording::{ActionRecord, CellEvent, EventKind, Recorder, RecordingError};
-use scoopnet_world::{Cell, CellError, DepthFrame, Executed, HeightMap, ScoopDump};
+use scoopnet_world::{Cell, CellError, DepthFrame, Executed, Goal, HeightMap, ScoopDump};
 
 /// Why a step of a recorded cell failed. The recording keeps everything written before it.
 #[derive(Debug, thiserror::Error)]
@@ -174,11 +174,7 @@ impl<C: Cell> RecordedCell<C> {
     }
 
     /// Sets a new goal outside an episode start (an operator's), recording it.
-    pub fn set_goal(
-        &mut self,
-        goal: &HeightMap,
-        by: Option<String>,
-    ) -> Result<(), CellSessionError> {
+    pub fn set_goal(&mut self, goal: &Goal, by: Option<String>) -> Result<(), CellSessionError> {
         let t = self.last_time_ns;
         if let Some(r) = self.recorder.as_mut() {
             r.goal(goal, t)?;
@@ -191,7 +187,7 @@ impl<C: Cell> RecordedCell<C> {
     pub fn start_episode(
         &mut self,
         episode: u32,
-        goal: &HeightMap,
+        goal: &Goal,
         reset: bool,
     ) -> Result<HeightMap, CellSessionError> {
         if reset {
@@ -327,7 +323,7 @@ impl<C: Cell> RecordedCell<C> {
     pub fn start_recording(
         &mut self,
         mut recorder: Recorder,
-        goal: Option<&HeightMap>,
+        goal: Option<&Goal>,
     ) -> Result<Option<PathBuf>, CellSessionError> {
         let previous = self.stop_recording().transpose()?;
         let t = self.last_time_ns;

@@ -4,9 +4,11 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
-use scoopnet_world::{HeightMap, SimConfig};
+use scoopnet_world::{Goal, HeightMap, SimConfig, TrayGrid};
 
-use crate::remainder::{Remainder, complete_goal};
+use crate::holdable::{Holdable, holdable};
+use crate::region::{RegionChoice, shape_goal};
+use crate::remainder::Remainder;
 use crate::shapes::{
     GlyphSpec, GoalError, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, glyph_goal, pile_goal,
     validate_goal,
@@ -64,33 +66,171 @@ impl GoalSource {
         }
     }
 
-    /// The goal's short name and the goal: its shape completed by `remainder`
-    /// ([`complete_goal`]).
+    /// The goal made from this source by `options`: its shape completed by the remainder
+    /// rule, judged on its region, and its nearest holdable shape ([`holdable`]).
     pub fn resolve(
         &self,
         config: &SimConfig,
-        remainder: Remainder,
-    ) -> anyhow::Result<(String, HeightMap)> {
+        options: &GoalOptions,
+    ) -> anyhow::Result<ResolvedGoal> {
         let (name, shape) = self.shape(config)?;
-        let goal = complete_goal(config, &shape, remainder)
-            .with_context(|| format!("goal {name:?} with {}", remainder.describe()))?;
-        Ok((name, goal))
+        // A goal file's own region, unless another was asked for.
+        let region = match (&options.region, self) {
+            (RegionChoice::Auto, GoalSource::File(path)) => {
+                file_region(path)?.map_or(RegionChoice::Auto, RegionChoice::Cells)
+            }
+            (choice, _) => choice.clone(),
+        };
+        let drawn = shape_goal(config, &shape, options.remainder, &region)
+            .with_context(|| format!("goal {name:?} with {}", options.remainder.describe()))?;
+        Ok(ResolvedGoal::new(config, name, drawn, options.target))
     }
 }
 
-/// The pile task's goal: the paper's Gaussian pile (1,000 cm³, σ = 6 cm) centred on the
-/// empty half, and the rest of the tray's media levelled over the source half.
-pub fn pile_task_goal(config: &SimConfig) -> HeightMap {
-    let pile = pile_goal(config, &PileSpec::paper_default(config));
-    complete_goal(config, &pile, Remainder::SourceHalf)
-        .expect("the paper's pile fits any valid tray with room for its media")
+/// Which goal the planner is given: the drawn one, or its nearest holdable shape.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub enum Target {
+    /// The nearest shape the media can hold at the same volume ([`holdable`]); the drawn
+    /// goal itself when it is already holdable. The default.
+    #[default]
+    Holdable,
+    /// The goal as drawn, however steep.
+    Drawn,
 }
 
-/// The letter-G task's goal: the paper's G in Libre Baskerville Bold, upright on the empty
-/// half (1,000 cm³), and the rest of the media levelled over the source half.
-pub fn g_task_goal(config: &SimConfig) -> Result<HeightMap, GoalError> {
+impl Target {
+    pub const ALL: [Target; 2] = [Target::Holdable, Target::Drawn];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Target::Holdable => "holdable",
+            Target::Drawn => "drawn",
+        }
+    }
+}
+
+impl std::fmt::Display for Target {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Target {
+    type Err = GoalError;
+
+    fn from_str(text: &str) -> Result<Self, GoalError> {
+        Target::ALL
+            .into_iter()
+            .find(|t| t.name() == text.trim())
+            .ok_or_else(|| GoalError {
+                field: "target",
+                reason: format!("{text:?} is not one of holdable, drawn"),
+            })
+    }
+}
+
+/// How a shape becomes a goal.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GoalOptions {
+    /// Where the media the shape does not hold goes.
+    pub remainder: Remainder,
+    /// Where the goal is judged.
+    pub region: RegionChoice,
+    /// Whether the planner gets the drawn goal or its holdable shape.
+    pub target: Target,
+}
+
+/// A goal as drawn, its nearest holdable shape, and which of the two the planner is given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResolvedGoal {
+    /// The goal's short name (for reports and file names).
+    pub name: String,
+    /// The goal as drawn (completed, with its region).
+    pub drawn: Goal,
+    /// Its nearest holdable shape and how far that is from the drawing.
+    pub holdable: Holdable,
+    pub target: Target,
+    /// The region in words (`the right half`).
+    pub region_description: String,
+}
+
+impl ResolvedGoal {
+    pub fn new(config: &SimConfig, name: String, drawn: Goal, target: Target) -> Self {
+        let holdable = holdable(config, &drawn);
+        let region_description = drawn.region.describe(&TrayGrid::new(&config.tray));
+        Self {
+            name,
+            drawn,
+            holdable,
+            target,
+            region_description,
+        }
+    }
+
+    /// What the planner is given.
+    pub fn goal(&self) -> &Goal {
+        match self.target {
+            Target::Holdable => &self.holdable.goal,
+            Target::Drawn => &self.drawn,
+        }
+    }
+
+    pub fn into_goal(self) -> Goal {
+        match self.target {
+            Target::Holdable => self.holdable.goal,
+            Target::Drawn => self.drawn,
+        }
+    }
+}
+
+/// The pile task: the paper's Gaussian pile (1,000 cm³, σ = 6 cm) centred on the empty half,
+/// judged on that half, the rest of the tray's media levelled over the source half. The pile
+/// stands within the angle of repose, so its holdable shape is itself.
+pub fn pile_task(config: &SimConfig) -> ResolvedGoal {
+    let pile = pile_goal(config, &PileSpec::paper_default(config));
+    let drawn = shape_goal(config, &pile, Remainder::SourceHalf, &RegionChoice::Auto)
+        .expect("the paper's pile fits any valid tray with room for its media");
+    ResolvedGoal::new(config, "pile".into(), drawn, Target::Holdable)
+}
+
+/// The pile task's goal ([`pile_task`]).
+pub fn pile_task_goal(config: &SimConfig) -> Goal {
+    pile_task(config).into_goal()
+}
+
+/// The letter-G task: the paper's G in Libre Baskerville Bold, upright on the empty half
+/// (1,000 cm³) and judged there, the rest of the media levelled over the source half. Its
+/// strokes stand far steeper than beans can, so the planner is given the holdable G; the
+/// drawn G and its distance (the floor) stay beside it.
+pub fn g_task(config: &SimConfig) -> Result<ResolvedGoal, GoalError> {
     let g = glyph_goal(config, &GlyphSpec::paper_g(config), LIBRE_BASKERVILLE_BOLD)?;
-    complete_goal(config, &g, Remainder::SourceHalf)
+    let drawn = shape_goal(config, &g, Remainder::SourceHalf, &RegionChoice::Auto)?;
+    Ok(ResolvedGoal::new(
+        config,
+        "G".into(),
+        drawn,
+        Target::Holdable,
+    ))
+}
+
+/// The letter-G task's goal: the holdable G ([`g_task`]).
+pub fn g_task_goal(config: &SimConfig) -> Result<Goal, GoalError> {
+    Ok(g_task(config)?.into_goal())
+}
+
+/// The region a JSON goal file carries (PNG files carry none).
+fn file_region(path: &Path) -> anyhow::Result<Option<scoopnet_world::Region>> {
+    let is_json = path
+        .extension()
+        .is_some_and(|e| e.to_string_lossy().eq_ignore_ascii_case("json"));
+    if !is_json {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let grid: GoalGrid = serde_json::from_str(&text)
+        .with_context(|| format!("--goal {}: not a goal grid", path.display()))?;
+    Ok(grid.region)
 }
 
 /// A goal file, by extension: `.png` or `.json`.
@@ -216,7 +356,7 @@ mod tests {
         let config = SimConfig::default();
         let dir = std::env::temp_dir().join(format!("scoopnet-goals-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let pile = pile_task_goal(&config);
+        let pile = pile_task_goal(&config).map;
         let png = dir.join("pile.png");
         save_height_map_mm(&pile, &png).unwrap();
         let loaded = load_goal_file(&png, &config).unwrap();
@@ -263,16 +403,46 @@ mod tests {
         let (name, g) = args.shape(&config).unwrap();
         assert_eq!(name, "glyph-G");
         assert!((g.volume_cm3() - 1000.0).abs() < 1.0);
-        let (_, completed) = args.resolve(&config, Remainder::SourceHalf).unwrap();
+        let options = |remainder| GoalOptions {
+            remainder,
+            ..GoalOptions::default()
+        };
+        let resolved = args
+            .resolve(&config, &options(Remainder::SourceHalf))
+            .unwrap();
+        let completed = &resolved.goal().map;
         let media = config.media.initial_volume_cm3();
         assert!((completed.volume_cm3() - media).abs() < 1.0);
-        assert!((completed.volume_cm3() - g_task_goal(&config).unwrap().volume_cm3()).abs() < 1e-3);
+        assert_eq!(resolved.goal(), &g_task_goal(&config).unwrap());
+        // The G is steep: the planner gets its holdable shape unless told otherwise.
+        assert!(resolved.holdable.distance_mm > 1.0);
+        let drawn = GoalSource::Glyph {
+            text: "G".into(),
+            font: None,
+        }
+        .resolve(
+            &config,
+            &GoalOptions {
+                target: Target::Drawn,
+                ..options(Remainder::SourceHalf)
+            },
+        )
+        .unwrap();
+        assert_eq!(drawn.goal(), &drawn.drawn);
         let args = GoalSource::Pile("20,10,4,300".parse().unwrap());
-        let (_, p) = args.resolve(&config, Remainder::None).unwrap();
+        let p = args
+            .resolve(&config, &options(Remainder::None))
+            .unwrap()
+            .into_goal()
+            .map;
         assert!((p.volume_cm3() - 300.0).abs() < 0.5);
         assert!(p.get(20, 10) > p.get(28, 10));
         // A pile on the source half sits on the levelled remainder.
-        let (_, on_source) = args.resolve(&config, Remainder::SourceHalf).unwrap();
+        let on_source = args
+            .resolve(&config, &options(Remainder::SourceHalf))
+            .unwrap()
+            .into_goal()
+            .map;
         assert!((on_source.volume_cm3() - media).abs() < 1.0);
         assert!(on_source.get(20, 10) > on_source.get(28, 10));
         assert!(on_source.get(28, 40) > 20.0);

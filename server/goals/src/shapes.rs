@@ -1,6 +1,6 @@
 //! Goal shapes: Gaussian piles, glyphs, drawn grids, and their validation.
 
-use scoopnet_world::{HeightMap, SimConfig, TrayGrid};
+use scoopnet_world::{Goal, HeightMap, Region, SimConfig, TrayGrid};
 use serde::{Deserialize, Serialize};
 
 /// A Gaussian pile goal.
@@ -372,7 +372,10 @@ pub fn validate_goal(config: &SimConfig, goal: &HeightMap) -> Result<(), GoalErr
     Ok(())
 }
 
-/// A goal as JSON: `{"width", "height", "cell_cm", "heights_mm": [row-major, mm]}`.
+/// A goal as JSON: `{"width", "height", "cell_cm", "heights_mm": [row-major, mm]}`, and the
+/// region it is judged on (`"region": {"width", "height", "runs": [[start, len], ...]}`,
+/// [`Region`]) where one was chosen. A file without a region is judged by the rule its reader
+/// states ([`GoalGrid::into_goal`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GoalGrid {
@@ -380,16 +383,45 @@ pub struct GoalGrid {
     pub height: usize,
     pub cell_cm: f32,
     pub heights_mm: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub region: Option<Region>,
 }
 
 impl GoalGrid {
+    /// A height-map without a region.
     pub fn from_map(map: &HeightMap) -> Self {
         Self {
             width: map.width(),
             height: map.height(),
             cell_cm: map.cell_cm(),
             heights_mm: map.heights_mm().to_vec(),
+            region: None,
         }
+    }
+
+    /// A goal with its region.
+    pub fn from_goal(goal: &Goal) -> Self {
+        Self {
+            region: Some(goal.region.clone()),
+            ..Self::from_map(&goal.map)
+        }
+    }
+
+    /// The goal, checked against the tray: its region where the grid has one, else
+    /// `default_region` of the height-map. A region that does not cover the grid, or that holds
+    /// no floor cell, is refused by name.
+    pub fn into_goal(
+        self,
+        config: &SimConfig,
+        default_region: impl FnOnce(&HeightMap) -> Region,
+    ) -> Result<Goal, GoalError> {
+        let region = self.region.clone();
+        let map = self.into_map(config)?;
+        let region = match region {
+            Some(region) => crate::region::RegionChoice::Cells(region).resolve(config, &map)?,
+            None => default_region(&map),
+        };
+        Ok(Goal::new(map, region))
     }
 
     /// The height-map, checked against the tray ([`validate_goal`]).
@@ -408,6 +440,20 @@ impl GoalGrid {
         }
         if !(self.cell_cm.is_finite() && self.cell_cm > 0.0) {
             return goal_error("cell_cm", format!("must be positive, got {}", self.cell_cm));
+        }
+        if let Some(region) = &self.region
+            && (region.width(), region.height()) != (self.width, self.height)
+        {
+            return goal_error(
+                "region",
+                format!(
+                    "covers {} x {} cells, the grid {} x {}",
+                    region.width(),
+                    region.height(),
+                    self.width,
+                    self.height
+                ),
+            );
         }
         let map = HeightMap::from_vec(self.width, self.height, self.cell_cm, self.heights_mm)
             .expect("length checked above");
@@ -539,6 +585,7 @@ mod tests {
             height: 2,
             cell_cm: 1.0,
             heights_mm: vec![0.0; 6],
+            region: None,
         };
         assert_eq!(small.into_map(&config).unwrap_err().field, "shape");
         let short = GoalGrid {
@@ -546,8 +593,17 @@ mod tests {
             height: 48,
             cell_cm: 1.0,
             heights_mm: vec![0.0; 6],
+            region: None,
         };
         assert_eq!(short.into_map(&config).unwrap_err().field, "heights_mm");
+        // A region of another grid's size is refused by name.
+        let mut framed = GoalGrid::from_map(&goal);
+        framed.region = Some(Region::all(3, 3));
+        assert_eq!(framed.into_map(&config).unwrap_err().field, "region");
+        let judged = GoalGrid::from_goal(&Goal::new(goal.clone(), Region::all(64, 48)));
+        let back = judged.into_goal(&config, |_| unreachable!()).unwrap();
+        // The divider's cells are never part of a region.
+        assert_eq!(back.region.len(), 64 * 48 - 48);
         assert_eq!(GoalGrid::parse("{", &config).unwrap_err().field, "json");
     }
 

@@ -128,8 +128,15 @@ impl GoalStore {
         config: &SimConfig,
     ) -> Result<SavedGoal, StoreError> {
         let path = self.path(name)?;
+        let region = grid.region.clone();
         let map: HeightMap = grid.into_map(config)?;
-        let grid = GoalGrid::from_map(&map);
+        if let Some(region) = &region {
+            crate::region::RegionChoice::Cells(region.clone()).resolve(config, &map)?;
+        }
+        let grid = GoalGrid {
+            region,
+            ..GoalGrid::from_map(&map)
+        };
         let io = |source| StoreError::Io {
             name: name.to_owned(),
             source,

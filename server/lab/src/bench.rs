@@ -8,8 +8,8 @@ use scoopnet_models::nets::{
     Engine, NetConfig, NetDynamics, ScoopDumpNet, cpu_device, planning_engine,
 };
 use scoopnet_models::{Dynamics, Heuristic, Oracle};
-use scoopnet_planner::{CemConfig, Scorer, plan};
-use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
+use scoopnet_planner::{ActionSpace, CemConfig, Scorer, plan};
+use scoopnet_world::{SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
 use crate::sim_report::noise_floor;
@@ -67,7 +67,8 @@ fn predictions_per_s(
 
 pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
     let mut rng = SimRng::seed_from_u64(seed);
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
+    let bounds = space.bounds;
     let state = Simulator::new(config.clone(), rng.next_u64()).height_map();
     let actions: Vec<_> = (0..256).map(|_| bounds.sample(&mut rng)).collect();
     let heuristic = Heuristic::new(config);
@@ -81,7 +82,7 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
         let started = Instant::now();
         let rounds = 2;
         for _ in 0..rounds {
-            plan(&state, &goal, Scorer::Dynamics(model), &bounds, &cem, rng)
+            plan(&state, &goal, Scorer::Dynamics(model), &space, &cem, rng)
                 .expect("default CEM settings are valid");
         }
         started.elapsed().as_secs_f64() / f64::from(rounds)
@@ -171,17 +172,17 @@ fn cells_throughput(
     cem: &CemConfig,
     seed: u64,
 ) -> f64 {
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
     let goal = default_pile(config);
     let started = Instant::now();
     std::thread::scope(|scope| {
         for cell in 0..cells {
-            let (model, bounds, goal) = (models[cell % models.len()], &bounds, &goal);
+            let (model, space, goal) = (models[cell % models.len()], &space, &goal);
             scope.spawn(move || {
                 let state = Simulator::new(config.clone(), seed + cell as u64).height_map();
                 let mut rng = SimRng::seed_from_u64(seed ^ cell as u64);
                 for _ in 0..rounds {
-                    plan(&state, goal, Scorer::Dynamics(model), bounds, cem, &mut rng)
+                    plan(&state, goal, Scorer::Dynamics(model), space, cem, &mut rng)
                         .expect("default CEM settings are valid");
                 }
             });

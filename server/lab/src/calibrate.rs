@@ -23,9 +23,9 @@ use std::time::Instant;
 use anyhow::Context as _;
 use scoopnet_cells::collect::random_pile;
 use scoopnet_particles::{ParticleConfig, ParticleSim};
-use scoopnet_planner::{CemConfig, ModelChoice};
+use scoopnet_planner::{ActionSpace, CemConfig, ModelChoice};
 use scoopnet_world::{
-    ActionBounds, HeightMap, Physics, ScoopDump, SimConfig, SimRng, Tray, scoop_dump,
+    Goal, HeightMap, Physics, ScoopDump, SimConfig, SimRng, Tray, TrayGrid, scoop_dump,
 };
 use serde::{Deserialize, Serialize};
 
@@ -290,12 +290,22 @@ fn collect_episode(
         .wrapping_add(episode as u64);
     let mut rng = SimRng::seed_from_u64(seed ^ 0xca1b);
     let mut world = ParticleSim::new(config.clone(), particles.clone(), seed);
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
+    let bounds = space.bounds;
     let heuristic = ModelChoice::Heuristic.load(config, seed, None)?;
-    let cem = CemConfig::with_candidates(64);
-    let goal = scoopnet_goals::pile_goal(
-        config,
-        &random_pile(config, config.media.initial_half.other(), &mut rng),
+    // The collection's policy (uniform proposals toward the pile alone, judged over the
+    // tray), so that the calibration data stays what it was.
+    let cem = CemConfig {
+        candidates: 64,
+        elites: 8,
+        ..CemConfig::paper()
+    };
+    let goal = Goal::whole_tray(
+        scoopnet_goals::pile_goal(
+            config,
+            &random_pile(config, config.media.initial_half.other(), &mut rng),
+        ),
+        &TrayGrid::new(&config.tray),
     );
     let grains = world.grain_balance().3;
     let mut out = Vec::with_capacity(spec.actions_per_episode);
@@ -304,7 +314,7 @@ fn collect_episode(
         let (action, policy) = if rng.uniform() < 0.5 {
             (bounds.sample(&mut rng), "random")
         } else {
-            let action = heuristic.next_action(&before, &goal, &bounds, &cem, &mut rng)?;
+            let action = heuristic.next_action(&before, &goal, &space, &cem, &mut rng)?;
             (action, "heuristic")
         };
         let started = Instant::now();
@@ -730,7 +740,7 @@ mod tests {
         other.media.residual_layer_mm = 5.0;
         other.spoon.capacity_cm3 = 110.0;
         other.media.pour_spread_cm = 3.0;
-        let bounds = ActionBounds::for_config(&base);
+        let bounds = scoopnet_world::ActionBounds::for_config(&base);
         let mut transitions = Vec::new();
         for episode in 0..6 {
             let mut sim = scoopnet_world::Simulator::new(other.clone(), episode as u64);

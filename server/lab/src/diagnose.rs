@@ -16,7 +16,11 @@
 //! A model that ranks well but whose CEM pick is poor points at the planner; one whose best
 //! candidate is already poor points at the model; one whose candidates hold few improving
 //! actions at all points at the action space or the goal. The models see the true height-map
-//! (this is about the model, not perception); errors are the error with spill.
+//! (this is about the model, not perception); errors are the region error with spill.
+//!
+//! The two samplers of CEM's first iteration are measured side by side: the share of truly
+//! improving candidates among uniform draws and among guided ones (drawn from the transport
+//! plan toward the goal), the best of each set, and each model's CEM pick with each sampler.
 //!
 //! Two variants of the models can be diagnosed beside them: the nets with their predicted
 //! changes made to conserve the tray's volume ([`DiagnoseSpec::conserve_mass`]; a net's
@@ -35,9 +39,12 @@ use scoopnet_models::grid::Coarsened;
 use scoopnet_models::{Dynamics, Prediction};
 
 use crate::experiment::eval::ORACLE_ON_PLANNING_GRID;
-use scoopnet_planner::metrics::error_with_spill_mm;
-use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice, Scorer, plan, prediction_scores};
-use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng, Simulator};
+use scoopnet_planner::metrics::region_error_mm;
+use scoopnet_planner::proposals::propose;
+use scoopnet_planner::{
+    ActionSpace, CemConfig, LoadedModel, ModelChoice, Proposals, Scorer, plan, prediction_scores,
+};
+use scoopnet_world::{Goal, HeightMap, ScoopDump, SimConfig, SimRng, Simulator};
 use serde::{Deserialize, Serialize};
 
 /// What to diagnose on.
@@ -258,10 +265,15 @@ pub struct ModelDiagnosis {
     pub pick_change_mm: f64,
     /// Share of states where that candidate makes the error worse.
     pub pick_worse_share: f64,
-    /// True change in error of its own CEM search's pick, mm.
+    /// True change in error of its own CEM search's pick with uniform proposals, mm.
     pub cem_change_mm: f64,
     /// Share of states where the CEM pick makes the error worse.
     pub cem_worse_share: f64,
+    /// The same with guided proposals (`spec.cem` otherwise).
+    #[serde(default)]
+    pub cem_guided_change_mm: Option<f64>,
+    #[serde(default)]
+    pub cem_guided_worse_share: Option<f64>,
     /// Mean |predicted − true| tray volume after a candidate, cm³ (dynamics models only): a
     /// net's volume error is scored as spill or as media from nowhere.
     #[serde(default)]
@@ -294,7 +306,50 @@ pub struct Diagnosis {
     /// Mean share of the random candidates that truly spill media (over 0.5 cm³).
     #[serde(default)]
     pub spilling_share: f64,
+    /// The same three for each sampler's candidates (uniform: the ones above; guided: as many
+    /// drawn from the transport plan, CEM's first iteration without its uniform share).
+    #[serde(default)]
+    pub samplers: Vec<SamplerDiagnosis>,
     pub models: Vec<ModelDiagnosis>,
+}
+
+/// What one sampler's candidates hold, as means over the states.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SamplerDiagnosis {
+    pub sampler: Proposals,
+    /// Share of its candidates that truly lower the error.
+    pub improving_share: f64,
+    /// True change of its best candidate, mm.
+    pub best_change_mm: f64,
+    /// Share that truly spill (over 0.5 cm³).
+    pub spilling_share: f64,
+}
+
+/// Sums toward a [`SamplerDiagnosis`].
+#[derive(Default)]
+struct SamplerTally {
+    improving: f64,
+    best: f64,
+    spilling: f64,
+}
+
+impl SamplerTally {
+    fn add(&mut self, truth: &Truth) {
+        let n = truth.after_mm.len().max(1) as f64;
+        let change: Vec<f64> = truth.after_mm.iter().map(|a| a - truth.before_mm).collect();
+        self.improving += change.iter().filter(|&&c| c < 0.0).count() as f64 / n;
+        self.best += change.iter().copied().fold(f64::INFINITY, f64::min);
+        self.spilling += truth.spilled_cm3.iter().filter(|&&v| v > 0.5).count() as f64 / n;
+    }
+
+    fn finish(&self, sampler: Proposals, states: f64) -> SamplerDiagnosis {
+        SamplerDiagnosis {
+            sampler,
+            improving_share: self.improving / states,
+            best_change_mm: self.best / states,
+            spilling_share: self.spilling / states,
+        }
+    }
 }
 
 /// What each candidate truly does at one state.
@@ -308,9 +363,8 @@ struct Truth {
     spilled_cm3: Vec<f64>,
 }
 
-fn truth(sim: &Simulator, goal: &HeightMap, actions: &[ScoopDump]) -> anyhow::Result<Truth> {
-    let error =
-        |sim: &Simulator| error_with_spill_mm(&sim.height_map(), goal, sim.tray().spilled_cm3);
+fn truth(sim: &Simulator, goal: &Goal, actions: &[ScoopDump]) -> anyhow::Result<Truth> {
+    let error = |sim: &Simulator| region_error_mm(&sim.height_map(), goal, sim.tray().spilled_cm3);
     let mut out = Truth {
         before_mm: error(sim),
         after_mm: Vec::with_capacity(actions.len()),
@@ -383,6 +437,8 @@ struct Tally {
     pick_worse: usize,
     cem_change: f64,
     cem_worse: usize,
+    cem_guided_change: f64,
+    cem_guided_worse: usize,
     volume_error: Option<f64>,
     prediction_l1: f64,
     /// Sums of predicted − true error after the improving and the other candidates.
@@ -401,7 +457,7 @@ struct Row {
 /// Diagnoses `models` (loaded from `weights/<model>` for the nets) toward `goal`.
 pub fn diagnose(
     config: &SimConfig,
-    goal: &HeightMap,
+    goal: &Goal,
     models: &[ModelChoice],
     weights: Option<&Path>,
     spec: &DiagnoseSpec,
@@ -499,8 +555,10 @@ pub fn diagnose(
         CemConfig::default(),
         SimRng::seed_from_u64(spec.seed ^ 0xD1A6),
     );
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
+    let bounds = space.bounds;
     let total = spec.trajectories * spec.states_per_trajectory;
+    let mut guided_tally = SamplerTally::default();
     let mut tallies: Vec<Tally> = scored.iter().map(|_| Tally::default()).collect();
     // Per state, at most `top` improving candidates can be in a top `top`.
     let (mut states, mut improving_possible) = (0usize, 0usize);
@@ -515,7 +573,7 @@ pub fn diagnose(
                 for _ in 0..spec.stride {
                     let state = sim.height_map();
                     let action =
-                        driver.next_action(&state, goal, &bounds, &drive, &mut drive_rng)?;
+                        driver.next_action(&state, goal, &space, &drive, &mut drive_rng)?;
                     sim.step(&action)?;
                 }
             }
@@ -524,6 +582,16 @@ pub fn diagnose(
                 .map(|_| bounds.sample(&mut rng))
                 .collect();
             let truth = truth(&sim, goal, &candidates)?;
+            let guided = propose(
+                &state,
+                goal,
+                &space,
+                Proposals::Guided,
+                1.0,
+                spec.candidates,
+                &mut rng,
+            );
+            guided_tally.add(&self::truth(&sim, goal, &guided)?);
             let change: Vec<f64> = truth.after_mm.iter().map(|a| a - truth.before_mm).collect();
             let improving: Vec<usize> = (0..change.len()).filter(|&i| change[i] < 0.0).collect();
             let best_true = lowest(&change, spec.top);
@@ -580,13 +648,25 @@ pub fn diagnose(
                     top.iter().filter(|i| best_true.contains(i)).count() as f64 / spec.top as f64;
                 tally.pick_change += change[top[0]];
                 tally.pick_worse += usize::from(change[top[0]] > 0.0);
-                let mut cem_rng = SimRng::seed_from_u64(spec.seed ^ ((states as u64) << 8));
-                let picked = plan(&state, goal, scorer, &bounds, &spec.cem, &mut cem_rng)
-                    .with_context(|| format!("CEM over the {} model", row.name))?
-                    .action;
-                let cem = truth_of(&sim, goal, &picked)? - truth.before_mm;
-                tally.cem_change += cem;
-                tally.cem_worse += usize::from(cem > 0.0);
+                for proposals in Proposals::ALL {
+                    let cem = CemConfig {
+                        proposals,
+                        ..spec.cem.clone()
+                    };
+                    let mut cem_rng = SimRng::seed_from_u64(spec.seed ^ ((states as u64) << 8));
+                    let picked = plan(&state, goal, scorer, &space, &cem, &mut cem_rng)
+                        .with_context(|| format!("CEM over the {} model", row.name))?
+                        .action;
+                    let change = truth_of(&sim, goal, &picked)? - truth.before_mm;
+                    let (sum, worse) = match proposals {
+                        Proposals::Uniform => (&mut tally.cem_change, &mut tally.cem_worse),
+                        Proposals::Guided => {
+                            (&mut tally.cem_guided_change, &mut tally.cem_guided_worse)
+                        }
+                    };
+                    *sum += change;
+                    *worse += usize::from(change > 0.0);
+                }
             }
             progress(t * spec.states_per_trajectory + s + 1, total);
         }
@@ -608,6 +688,8 @@ pub fn diagnose(
             pick_worse_share: t.pick_worse as f64 / n,
             cem_change_mm: t.cem_change / n,
             cem_worse_share: t.cem_worse as f64 / n,
+            cem_guided_change_mm: Some(t.cem_guided_change / n),
+            cem_guided_worse_share: Some(t.cem_guided_worse as f64 / n),
             volume_error_cm3: t.volume_error.map(|v| v / n),
             prediction_l1_mm: t.volume_error.map(|_| t.prediction_l1 / n),
             bias_improving_mm: t
@@ -625,22 +707,54 @@ pub fn diagnose(
         improving_share: improving_share / n,
         best_change_mm: best_change / n,
         spilling_share: spilling_share / n,
+        samplers: vec![
+            SamplerDiagnosis {
+                sampler: Proposals::Uniform,
+                improving_share: improving_share / n,
+                best_change_mm: best_change / n,
+                spilling_share: spilling_share / n,
+            },
+            guided_tally.finish(Proposals::Guided, n),
+        ],
         models,
     })
 }
 
-fn truth_of(sim: &Simulator, goal: &HeightMap, action: &ScoopDump) -> anyhow::Result<f64> {
+fn truth_of(sim: &Simulator, goal: &Goal, action: &ScoopDump) -> anyhow::Result<f64> {
     Ok(truth(sim, goal, std::slice::from_ref(action))?.after_mm[0])
 }
 
 impl Diagnosis {
+    /// The samplers side by side, a Markdown table and a blank line (empty for a diagnosis
+    /// made before they were measured).
+    fn sampler_table(&self) -> String {
+        if self.samplers.is_empty() {
+            return String::new();
+        }
+        let mut md = String::from(
+            "| sampler | truly improving | truly best, mm | spilling |\n| --- | ---: | ---: | ---: |\n",
+        );
+        for s in &self.samplers {
+            md.push_str(&format!(
+                "| {} | {:.1} % | {:+.3} | {:.1} % |\n",
+                s.sampler,
+                100.0 * s.improving_share,
+                s.best_change_mm,
+                100.0 * s.spilling_share
+            ));
+        }
+        md.push('\n');
+        md
+    }
+
     /// The diagnosis as a Markdown table.
     pub fn table(&self) -> String {
         let mut md = format!(
-            "{} states (mean error with spill {:.2} mm), {} random candidates each: {:.1} % of \
+            "{} states (mean region error with spill {:.2} mm), {} random candidates each: {:.1} % of \
              them truly improve, {:.1} % spill; the truly best changes the error by {:+.3} mm.{}{}\n\n\
-             | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick, mm | worse | 1-step L1, mm | volume error, cm³ | bias on improving, mm | bias on others, mm |\n\
-             | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+             {}\
+             | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick (uniform), mm | worse | its CEM pick (guided), mm | worse | 1-step L1, mm | volume error, cm³ | bias on improving, mm | bias on others, mm |\n\
+             | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
             self.states,
             self.state_error_mm,
             self.spec.candidates,
@@ -660,12 +774,13 @@ impl Diagnosis {
             } else {
                 ""
             },
+            self.sampler_table(),
             self.spec.top,
             self.spec.top,
         );
         for m in &self.models {
             md.push_str(&format!(
-                "| {} | {:.3} | {:.0} % | {:.0} % | {:+.3} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} | {} |\n",
+                "| {} | {:.3} | {:.0} % | {:.0} % | {:+.3} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} | {} | {} | {} |\n",
                 m.model,
                 m.rank_correlation,
                 100.0 * m.improving_recall,
@@ -674,6 +789,10 @@ impl Diagnosis {
                 100.0 * m.pick_worse_share,
                 m.cem_change_mm,
                 100.0 * m.cem_worse_share,
+                m.cem_guided_change_mm
+                    .map_or_else(|| "–".to_string(), |v| format!("{v:+.3}")),
+                m.cem_guided_worse_share
+                    .map_or_else(|| "–".to_string(), |v| format!("{:.0} %", 100.0 * v)),
                 m.prediction_l1_mm
                     .map_or_else(|| "–".to_string(), |v| format!("{v:.2}")),
                 m.volume_error_cm3
@@ -734,6 +853,17 @@ mod tests {
         )
         .unwrap();
         assert_eq!(d.states, 2);
+        // Guided proposals hold more candidates that truly help than uniform draws do.
+        let (uniform, guided) = (&d.samplers[0], &d.samplers[1]);
+        assert_eq!(
+            (uniform.sampler, guided.sampler),
+            (Proposals::Uniform, Proposals::Guided)
+        );
+        assert!(
+            guided.improving_share > 2.0 * uniform.improving_share,
+            "{d:?}"
+        );
+        assert!(d.models[0].cem_guided_change_mm.is_some());
         assert_eq!(
             d.models.len(),
             4,

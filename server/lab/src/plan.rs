@@ -5,10 +5,11 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use scoopnet_cells::SessionOptions;
+use scoopnet_goals::ResolvedGoal;
 use scoopnet_perception::Perceiver;
-use scoopnet_planner::metrics::error_with_spill_mm;
-use scoopnet_planner::{CemConfig, LoadedModel, ModelChoice};
-use scoopnet_world::{ActionBounds, HeightMap, SimConfig, SimRng};
+use scoopnet_planner::metrics::{GoalErrors, region_error_mm};
+use scoopnet_planner::{ActionSpace, CemConfig, LoadedModel, ModelChoice};
+use scoopnet_world::{HeightMap, Region, SimConfig, SimRng, TrayGrid};
 use serde::Serialize;
 
 use crate::worlds::{TrueWorld, WorldChoice};
@@ -21,15 +22,31 @@ pub struct PlanReport {
     pub goal_name: String,
     pub seed: u64,
     pub cem: CemConfig,
-    /// The error with spill to the goal, mm (`scoopnet_planner::metrics::error_with_spill_mm`:
-    /// the tray's L1 plus the spilled volume spread over the tray's cells).
-    pub errors_mm: Vec<f64>,
+    /// Where the goal is judged (`region` as runs of cells), in words.
+    pub region_description: String,
+    pub region: Region,
+    /// Which goal the planner was given: `holdable` (the nearest shape the media can hold,
+    /// the default) or `drawn`.
+    pub target: String,
+    /// **The error**: the region error with spill to the goal the planner was given, mm
+    /// (`scoopnet_planner::metrics::region_error_mm`: mean |h − g| over the region plus the
+    /// spilled volume spread over it).
+    pub region_error_mm: Vec<f64>,
+    /// The region error with spill to the goal as drawn, mm (the same series as
+    /// `region_error_mm` when the drawn goal is holdable or is the target).
+    pub drawn_region_error_mm: Vec<f64>,
+    /// The whole-tray error with spill to the planned goal, mm (every cell, both halves).
+    pub tray_errors_mm: Vec<f64>,
     /// The paper's plain L1 over the tray, mm.
     pub tray_l1_mm: Vec<f64>,
     /// Media in the catch tray (left the tray since the start), cm³.
     pub spilled_cm3: Vec<f64>,
-    /// The goal the planner used, and the final true state.
+    /// The goal as drawn (completed), its nearest holdable shape, and the mean distance
+    /// between them over the region (the floor of the drawn goal's error), mm.
     pub goal: HeightMap,
+    pub holdable_goal: HeightMap,
+    pub holdable_floor_mm: f64,
+    /// The final true state.
     pub final_state: HeightMap,
     /// Seconds spent planning each action.
     pub planning_s: Vec<f64>,
@@ -42,8 +59,8 @@ pub struct PlanRequest {
     pub model: ModelChoice,
     /// Checkpoint folder for the nets.
     pub weights: Option<PathBuf>,
-    pub goal_name: String,
-    pub goal: HeightMap,
+    /// The goal: as drawn, its holdable shape, and which the planner is given.
+    pub goal: ResolvedGoal,
     pub cem: CemConfig,
     pub actions: usize,
     pub seed: u64,
@@ -66,7 +83,7 @@ impl PlanRequest {
 }
 
 /// Runs the planned actions on a fresh simulated cell. `on_action(step, state, error_mm)` is
-/// called after each with the state it left and its error with spill.
+/// called after each with the state it left and its region error with spill.
 pub fn run(
     config: &SimConfig,
     request: &PlanRequest,
@@ -92,8 +109,7 @@ pub fn run_with(
     let PlanRequest {
         model,
         weights: _,
-        goal_name,
-        goal,
+        goal: resolved,
         cem,
         actions,
         seed,
@@ -102,21 +118,20 @@ pub fn run_with(
     } = request;
     let (model, actions, seed) = (*model, *actions, *seed);
     cem.validate()?;
+    let goal = resolved.goal();
     let mut rng = SimRng::seed_from_u64(seed);
     // The first draw seeded the world (`PlanRequest::fresh_world`).
     rng.next_u64();
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
     let measure = |sim: &dyn TrueWorld| {
         let (state, spilled) = (sim.true_state(), sim.spilled_cm3());
-        (
-            error_with_spill_mm(&state, goal, spilled),
-            state.mean_abs_diff_mm(goal),
-            spilled,
-            state,
-        )
+        let errors = GoalErrors::of(&state, goal, spilled);
+        let drawn = region_error_mm(&state, &resolved.drawn, spilled);
+        (errors, drawn, spilled, state)
     };
-    let (error, l1, spilled, _) = measure(sim);
-    let (mut errors_mm, mut tray_l1_mm, mut spilled_cm3) = (vec![error], vec![l1], vec![spilled]);
+    let mut series = Series::default();
+    let (errors, drawn, spilled, _) = measure(sim);
+    series.push(errors, drawn, spilled);
     let mut planning_s = Vec::with_capacity(actions);
     let mut perceiver = Perceiver::new(&sim.calibration(), &config.tray);
     let frames_per_estimate = SessionOptions::default().frames_per_estimate;
@@ -130,30 +145,56 @@ pub fn run_with(
             sim.true_state()
         };
         let started = Instant::now();
-        let action = scorer_model.next_action(&state, goal, &bounds, cem, &mut rng)?;
+        let action = scorer_model.next_action(&state, goal, &space, cem, &mut rng)?;
         planning_s.push(started.elapsed().as_secs_f64());
         sim.act(&action)?;
-        let (error, l1, spilled, state) = measure(sim);
-        errors_mm.push(error);
-        tray_l1_mm.push(l1);
-        spilled_cm3.push(spilled);
-        on_action(step, &state, error);
+        let (errors, drawn, spilled, state) = measure(sim);
+        series.push(errors, drawn, spilled);
+        on_action(step, &state, errors.region_mm);
     }
     let mean_planning_s_per_action =
         planning_s.iter().sum::<f64>() / planning_s.len().max(1) as f64;
+    let grid = TrayGrid::new(&config.tray);
     Ok(PlanReport {
         model,
-        goal_name: goal_name.clone(),
+        goal_name: resolved.name.clone(),
         seed,
         cem: cem.clone(),
-        errors_mm,
-        tray_l1_mm,
-        spilled_cm3,
-        goal: goal.clone(),
+        region_description: goal.region.describe(&grid),
+        region: goal.region.clone(),
+        target: resolved.target.name().to_owned(),
+        region_error_mm: series.region,
+        drawn_region_error_mm: series.drawn,
+        tray_errors_mm: series.tray,
+        tray_l1_mm: series.l1,
+        spilled_cm3: series.spilled,
+        goal: resolved.drawn.map.clone(),
+        holdable_goal: resolved.holdable.goal.map.clone(),
+        holdable_floor_mm: resolved.holdable.distance_mm,
         final_state: sim.true_state(),
         planning_s,
         mean_planning_s_per_action,
     })
+}
+
+/// The error series of a run, one entry per measurement.
+#[derive(Default)]
+struct Series {
+    region: Vec<f64>,
+    drawn: Vec<f64>,
+    tray: Vec<f64>,
+    l1: Vec<f64>,
+    spilled: Vec<f64>,
+}
+
+impl Series {
+    fn push(&mut self, errors: GoalErrors, drawn: f64, spilled: f64) {
+        self.region.push(errors.region_mm);
+        self.drawn.push(drawn);
+        self.tray.push(errors.tray_with_spill_mm);
+        self.l1.push(errors.tray_l1_mm);
+        self.spilled.push(spilled);
+    }
 }
 
 #[cfg(test)]
@@ -163,7 +204,7 @@ mod tests {
     #[test]
     fn the_oracle_ends_at_least_as_close_to_the_pile_as_the_heuristic() {
         let config = SimConfig::default();
-        let goal = scoopnet_goals::pile_task_goal(&config);
+        let goal = scoopnet_goals::pile_task(&config);
         let cem = CemConfig {
             candidates: 64,
             elites: 8,
@@ -174,7 +215,6 @@ mod tests {
             let request = PlanRequest {
                 weights: None,
                 model,
-                goal_name: "pile".into(),
                 goal: goal.clone(),
                 cem: cem.clone(),
                 actions: 6,
@@ -186,12 +226,21 @@ mod tests {
         };
         let oracle = run_model(ModelChoice::Oracle);
         let heuristic = run_model(ModelChoice::Heuristic);
-        assert_eq!(oracle.errors_mm.len(), 7);
+        assert_eq!(oracle.region_error_mm.len(), 7);
         let (o, h) = (
-            *oracle.errors_mm.last().unwrap(),
-            *heuristic.errors_mm.last().unwrap(),
+            *oracle.region_error_mm.last().unwrap(),
+            *heuristic.region_error_mm.last().unwrap(),
         );
         assert!(o <= h, "oracle {o} mm, heuristic {h} mm");
-        assert!(o < oracle.errors_mm[0], "the oracle made progress");
+        assert!(
+            o < oracle.region_error_mm[0] - 0.5,
+            "the oracle made progress"
+        );
+        // The pile is holdable: the drawn and planned goals are one.
+        assert_eq!(oracle.region_error_mm, oracle.drawn_region_error_mm);
+        assert_eq!(oracle.region_description, "the right half");
+        assert_eq!(oracle.target, "holdable");
+        // The source half's trenches count in the whole-tray error, not in the region's.
+        assert!(oracle.tray_errors_mm[6] > oracle.region_error_mm[6]);
     }
 }

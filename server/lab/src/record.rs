@@ -6,9 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 use scoopnet_cells::{RecordedCell, SessionOptions};
 use scoopnet_models::{Dynamics, Heuristic};
-use scoopnet_planner::{CemConfig, Scorer, plan};
+use scoopnet_planner::metrics::cell_error_mm;
+use scoopnet_planner::{ActionSpace, CemConfig, Scorer, plan};
 use scoopnet_recording::{CellMessage, Recorder, RecorderOptions, RecordingReader};
-use scoopnet_world::{ActionBounds, CellId, SimConfig, SimRng, Simulator};
+use scoopnet_world::{CellId, HeightMap, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
 use scoopnet_goals::pile_task_goal as default_pile;
@@ -31,6 +32,7 @@ pub struct RecordSimReport {
     pub out: PathBuf,
     pub actions: usize,
     pub episodes: u32,
+    /// The region error with spill to the pile after each action (as the cell sees it), mm.
     pub errors_mm: Vec<f64>,
     pub bytes: u64,
 }
@@ -46,24 +48,26 @@ pub fn record_sim(
     let recorder = Recorder::create(&spec.out, CellId(1), &config.tray, spec.recorder.clone())?;
     let mut cell = RecordedCell::new(simulator, recorder, spec.session.clone())?;
     let heuristic = Heuristic::new(config);
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
     let goal = default_pile(config);
+    let media_cm3 = config.media.initial_volume_cm3();
+    let error = |state: &HeightMap| cell_error_mm(state, &goal, media_cm3);
     let mut rng = SimRng::seed_from_u64(spec.seed ^ 0xC0FFEE);
     let mut episode = 0;
     let mut state = cell.start_episode(episode, &goal, false)?;
-    let mut errors_mm = vec![state.mean_abs_diff_mm(&goal)];
+    let mut errors_mm = vec![error(&state)];
     for k in 0..spec.actions {
         if k > 0 && k % spec.episode_actions.max(1) == 0 {
             cell.end_episode(format!("{} actions", spec.episode_actions))?;
             episode += 1;
             state = cell.start_episode(episode, &goal, true)?;
         }
-        let error_before = state.mean_abs_diff_mm(&goal);
+        let error_before = error(&state);
         let planned = plan(
             &state,
             &goal,
             Scorer::Dynamics(&heuristic),
-            &bounds,
+            &space,
             &spec.cem,
             &mut rng,
         )?;
@@ -76,7 +80,7 @@ pub fn record_sim(
             &[("heuristic", &predicted)],
         )?;
         state = next;
-        errors_mm.push(state.mean_abs_diff_mm(&goal));
+        errors_mm.push(error(&state));
         progress(k + 1);
     }
     cell.end_episode(format!("{} actions", spec.actions))?;

@@ -10,7 +10,7 @@ use std::time::Instant;
 use indicatif::{ProgressBar, ProgressStyle};
 use scoopnet_models::nets::{DynamicsTrainer, NetConfig, NetKind, Transition, cpu_device};
 use scoopnet_models::{Dynamics, Heuristic};
-use scoopnet_planner::{CemConfig, Scorer, plan};
+use scoopnet_planner::{ActionSpace, CemConfig, Scorer, plan};
 use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
@@ -137,7 +137,7 @@ pub fn run(config: &SimConfig, spec: &TradeoffSpec, seed: u64) -> TradeoffReport
     let heuristic_test_l1_mm = one_step_l1_mm(&Heuristic::new(config), &test);
     let identity_test_l1_mm = one_step_l1_mm(&Identity, &test);
     let goal = default_pile(config);
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
     let state = Simulator::new(config.clone(), rng.next_u64()).height_map();
     let device = cpu_device();
     let cem_defaults = CemConfig::default();
@@ -181,7 +181,7 @@ pub fn run(config: &SimConfig, spec: &TradeoffSpec, seed: u64) -> TradeoffReport
                     &state,
                     &goal,
                     Scorer::Dynamics(&model),
-                    &bounds,
+                    &space,
                     &cem,
                     &mut rng,
                 )

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use scoopnet_cells::{CellLink, LocalLink};
 use scoopnet_recording::messages::{encode_depth, encode_grid};
 use scoopnet_recording::{CellEvent, EventKind};
-use scoopnet_world::{CellId, DepthFrame, HeightMap};
+use scoopnet_world::{CellId, DepthFrame, Goal, HeightMap};
 use zenoh::Wait as _;
 use zenoh::handlers::FifoChannel;
 use zenoh::qos::CongestionControl;
@@ -251,7 +251,7 @@ struct Agent {
     cell: CellId,
     source: String,
     /// The goal each new recording starts with.
-    goal: Option<HeightMap>,
+    goal: Option<Goal>,
     status: AgentStatus,
     server_seen: bool,
 }

@@ -5,7 +5,7 @@
 
 use scoopnet_cells::RecordingState;
 use scoopnet_recording::EventKind;
-use scoopnet_world::{CameraCalibration, CellId, HeightMap, ScoopDump, TrayConfig};
+use scoopnet_world::{CameraCalibration, CellId, Goal, HeightMap, ScoopDump, TrayConfig};
 use serde::{Deserialize, Serialize};
 
 /// The key expressions of cell `N`: `scoopnet/cell/N/...`.
@@ -103,7 +103,7 @@ pub enum Request {
     /// A fused state estimate (recorded).
     Observe,
     SetGoal {
-        goal: HeightMap,
+        goal: Goal,
         by: Option<String>,
     },
     Event {

@@ -14,7 +14,7 @@ use scoopnet_cells::runtime::{CellSource, DepthPreview};
 use scoopnet_cells::{CellLink, CellSessionError, LiveCapture, RecordingState, RecordingsDisk};
 use scoopnet_recording::EventKind;
 use scoopnet_recording::messages::{decode_depth, decode_grid};
-use scoopnet_world::{CellId, HeightMap, ScoopDump, SimConfig, TrayConfig};
+use scoopnet_world::{CellId, Goal, HeightMap, ScoopDump, SimConfig, TrayConfig};
 use zenoh::Wait as _;
 use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::liveliness::LivelinessToken;
@@ -396,7 +396,7 @@ impl CellLink for RemoteLink {
         Self::state(reply)
     }
 
-    fn set_goal(&mut self, goal: &HeightMap, by: Option<String>) -> Result<(), CellSessionError> {
+    fn set_goal(&mut self, goal: &Goal, by: Option<String>) -> Result<(), CellSessionError> {
         let request = Request::SetGoal {
             goal: goal.clone(),
             by,
@@ -451,7 +451,7 @@ impl CellLink for RemoteLink {
         }
     }
 
-    fn maintain_recording(&mut self, _goal: Option<&HeightMap>) -> RecordingState {
+    fn maintain_recording(&mut self, _goal: Option<&Goal>) -> RecordingState {
         while let Ok(Some(sample)) = self.status.try_recv() {
             match serde_json::from_slice::<AgentStatus>(&sample.payload().to_bytes()) {
                 Ok(status) => self.last_status = status,

@@ -1,9 +1,11 @@
-//! Greedy CEM: sample N actions uniformly within bounds, score them, keep the best K, fit a
+//! Greedy CEM: propose N actions (most from the transport plan toward the goal, the rest
+//! uniformly within bounds: [`crate::proposals`]), score them, keep the best K, fit a
 //! diagonal Gaussian, resample N (clamped to bounds), for I iterations; return the best seen.
 
-use crate::metrics::{error_with_spill_mm, predicted_spill_cm3};
+use crate::metrics::{predicted_spill_cm3, region_error_mm};
+use crate::proposals::{ActionSpace, Proposals, propose};
 use scoopnet_models::{Dynamics, Prediction, Value};
-use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
+use scoopnet_world::{Goal, HeightMap, ScoopDump, SimRng};
 use serde::{Deserialize, Serialize};
 
 /// CEM settings. The defaults are what `scoopnet plan` uses.
@@ -18,6 +20,41 @@ pub struct CemConfig {
     pub iterations: usize,
     /// The Gaussian's σ never drops below this fraction of a parameter's range. Default 0.02.
     pub min_std_fraction: f64,
+    /// Where the first iteration's candidates come from. Default guided.
+    pub proposals: Proposals,
+    /// With guided proposals, the share of the first iteration drawn from the transport plan
+    /// (the rest uniform). Default 0.75.
+    pub guided_fraction: f64,
+    /// A short receding horizon (dynamics models only). Default: none (greedy, depth 1).
+    pub lookahead: Lookahead,
+}
+
+/// A short receding horizon: the best first-step candidates of the search (the beam) are each
+/// followed by a smaller search from their predicted next state, `depth − 1` steps deep, and
+/// the first step whose line ends lowest is taken. Only dynamics models predict a next state,
+/// so a value model plans greedily whatever this says.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Lookahead {
+    /// Steps looked at: 1 (greedy, the default) to 3.
+    pub depth: usize,
+    /// First-step candidates followed.
+    pub beam: usize,
+    /// Each deeper search's candidates per iteration.
+    pub candidates: usize,
+    /// Each deeper search's iterations.
+    pub iterations: usize,
+}
+
+impl Default for Lookahead {
+    fn default() -> Self {
+        Self {
+            depth: 1,
+            beam: 4,
+            candidates: 64,
+            iterations: 2,
+        }
+    }
 }
 
 impl Default for CemConfig {
@@ -27,6 +64,9 @@ impl Default for CemConfig {
             elites: 16,
             iterations: 3,
             min_std_fraction: 0.02,
+            proposals: Proposals::Guided,
+            guided_fraction: 0.75,
+            lookahead: Lookahead::default(),
         }
     }
 }
@@ -40,6 +80,15 @@ pub struct CemError {
 }
 
 impl CemConfig {
+    /// The paper's search: candidates drawn uniformly (no transport plan), greedy. What data
+    /// collection uses, so that its phase-1 data stays the paper's.
+    pub fn paper() -> Self {
+        Self {
+            proposals: Proposals::Uniform,
+            ..Self::default()
+        }
+    }
+
     /// The defaults with `candidates` per iteration and the elites scaled to match (N / 8,
     /// at least 2, as 16 of 128 by default).
     pub fn with_candidates(candidates: usize) -> Self {
@@ -48,6 +97,24 @@ impl CemConfig {
             elites: (candidates / 8).max(2),
             ..Self::default()
         }
+    }
+
+    /// The model evaluations a search with these settings makes: N × I, and with a lookahead
+    /// the beam's predictions and each of its deeper searches ([`Plan::evaluated`]).
+    pub fn evaluations(&self) -> usize {
+        let first = self.candidates.saturating_mul(self.iterations);
+        let ahead = &self.lookahead;
+        let mut deeper = 0usize;
+        for _ in 1..ahead.depth.min(3) {
+            deeper = ahead.beam.saturating_mul(
+                ahead
+                    .candidates
+                    .saturating_mul(ahead.iterations)
+                    .saturating_add(deeper)
+                    .saturating_add(1),
+            );
+        }
+        first.saturating_add(deeper)
     }
 
     pub fn validate(&self) -> Result<(), CemError> {
@@ -79,6 +146,37 @@ impl CemConfig {
                 format!("must be in [0, 1], got {}", self.min_std_fraction),
             );
         }
+        if !(self.guided_fraction.is_finite() && (0.0..=1.0).contains(&self.guided_fraction)) {
+            return fail(
+                "guided_fraction",
+                format!("must be in [0, 1], got {}", self.guided_fraction),
+            );
+        }
+        let ahead = &self.lookahead;
+        if !(1..=3).contains(&ahead.depth) {
+            return fail(
+                "lookahead.depth",
+                format!("must be in [1, 3], got {}", ahead.depth),
+            );
+        }
+        if !(1..=16).contains(&ahead.beam) {
+            return fail(
+                "lookahead.beam",
+                format!("must be in [1, 16], got {}", ahead.beam),
+            );
+        }
+        if !(2..=4096).contains(&ahead.candidates) {
+            return fail(
+                "lookahead.candidates",
+                format!("must be in [2, 4096], got {}", ahead.candidates),
+            );
+        }
+        if !(1..=10).contains(&ahead.iterations) {
+            return fail(
+                "lookahead.iterations",
+                format!("must be in [1, 10], got {}", ahead.iterations),
+            );
+        }
         Ok(())
     }
 }
@@ -86,22 +184,24 @@ impl CemConfig {
 /// What scores a candidate: lower is better.
 #[derive(Clone, Copy)]
 pub enum Scorer<'a> {
-    /// The predicted error with spill, mm ([`error_with_spill_mm`]): mean |predicted next
-    /// state − goal| plus the predicted spill ([`predicted_spill_cm3`]) over the tray.
+    /// The predicted region error with spill, mm ([`region_error_mm`]): mean |predicted next
+    /// state − goal| over the goal's region plus the predicted spill
+    /// ([`predicted_spill_cm3`]) spread over it.
     Dynamics(&'a dyn Dynamics),
-    /// The value model's output (predicted change in error to the goal).
+    /// The value model's output (predicted change in error to the goal; it sees the goal's
+    /// heights, not its region).
     Value(&'a dyn Value),
 }
 
 impl Scorer<'_> {
     /// Each candidate's score (lower is better), as CEM ranks them.
-    pub fn score(&self, state: &HeightMap, goal: &HeightMap, actions: &[ScoopDump]) -> Vec<f64> {
+    pub fn score(&self, state: &HeightMap, goal: &Goal, actions: &[ScoopDump]) -> Vec<f64> {
         match self {
             Scorer::Dynamics(model) => {
                 prediction_scores(state, goal, &model.predict(state, actions))
             }
             Scorer::Value(model) => model
-                .score(state, goal, actions)
+                .score(state, &goal.map, actions)
                 .into_iter()
                 .map(f64::from)
                 .collect(),
@@ -110,15 +210,11 @@ impl Scorer<'_> {
 }
 
 /// A dynamics model's scores of its predictions from `state` (what [`Scorer::score`] ranks):
-/// each prediction's error with spill to `goal`, its predicted spill counted.
-pub fn prediction_scores(
-    state: &HeightMap,
-    goal: &HeightMap,
-    predictions: &[Prediction],
-) -> Vec<f64> {
+/// each prediction's region error with spill to `goal`, its predicted spill counted.
+pub fn prediction_scores(state: &HeightMap, goal: &Goal, predictions: &[Prediction]) -> Vec<f64> {
     predictions
         .iter()
-        .map(|p| error_with_spill_mm(&p.next, goal, predicted_spill_cm3(state, &p.next)))
+        .map(|p| region_error_mm(&p.next, goal, predicted_spill_cm3(state, &p.next)))
         .collect()
 }
 
@@ -142,13 +238,13 @@ pub struct Plan {
 /// Plans one action from `state` towards `goal`.
 pub fn plan(
     state: &HeightMap,
-    goal: &HeightMap,
+    goal: &Goal,
     scorer: Scorer<'_>,
-    bounds: &ActionBounds,
+    space: &ActionSpace,
     config: &CemConfig,
     rng: &mut SimRng,
 ) -> Result<Plan, CemError> {
-    plan_top(state, goal, scorer, bounds, config, rng, 1)
+    plan_top(state, goal, scorer, space, config, rng, 1)
 }
 
 /// As [`plan`], and keeps the `top` best candidates seen over all iterations (an operator's
@@ -156,16 +252,69 @@ pub fn plan(
 /// same action whatever `top` is.
 pub fn plan_top(
     state: &HeightMap,
-    goal: &HeightMap,
+    goal: &Goal,
     scorer: Scorer<'_>,
-    bounds: &ActionBounds,
+    space: &ActionSpace,
     config: &CemConfig,
     rng: &mut SimRng,
     top: usize,
 ) -> Result<Plan, CemError> {
     let never = |_: usize| false;
-    let plan = plan_cancellable(state, goal, scorer, bounds, config, rng, top, &never)?;
+    let plan = plan_cancellable(state, goal, scorer, space, config, rng, top, &never)?;
     Ok(plan.expect("never cancelled"))
+}
+
+#[cfg(test)]
+mod lookahead_tests {
+    use super::*;
+    use scoopnet_models::Oracle;
+    use scoopnet_world::{SimConfig, Simulator};
+
+    #[test]
+    fn a_lookahead_counts_every_evaluation_and_picks_a_first_step_from_its_beam() {
+        let config = SimConfig::default();
+        let space = ActionSpace::for_config(&config);
+        let state = Simulator::new(config.clone(), 1).height_map();
+        let goal = scoopnet_goals::pile_task_goal(&config);
+        let oracle = Oracle::new(config.clone(), 2);
+        let cem = CemConfig {
+            candidates: 24,
+            elites: 4,
+            iterations: 2,
+            lookahead: Lookahead {
+                depth: 2,
+                beam: 3,
+                candidates: 8,
+                iterations: 1,
+            },
+            ..CemConfig::default()
+        };
+        let greedy = CemConfig {
+            lookahead: Lookahead::default(),
+            ..cem.clone()
+        };
+        let scorer = Scorer::Dynamics(&oracle);
+        let rng = || SimRng::seed_from_u64(5);
+        let ahead = plan_top(&state, &goal, scorer, &space, &cem, &mut rng(), 3).unwrap();
+        let first = plan_top(&state, &goal, scorer, &space, &greedy, &mut rng(), 3).unwrap();
+        // 24 × 2 first-step candidates, the beam of 3 predicted, 3 searches of 8 × 1.
+        assert_eq!(ahead.evaluated, 48 + 3 + 3 * 8);
+        assert_eq!(cem.evaluations(), ahead.evaluated);
+        assert_eq!(greedy.evaluations(), 48);
+        let beam: Vec<ScoopDump> = first.top.iter().map(|(a, _)| *a).collect();
+        assert!(
+            beam.contains(&ahead.action),
+            "the pick is one of the greedy beam"
+        );
+        // Two steps deep, the line ends lower than one step can.
+        assert!(
+            ahead.score_mm < first.score_mm,
+            "{} vs {}",
+            ahead.score_mm,
+            first.score_mm
+        );
+        assert!(ahead.top.windows(2).all(|w| w[0].1 <= w[1].1));
+    }
 }
 
 /// Candidates scored per model call when a search may be cancelled: the cancellation is
@@ -180,19 +329,47 @@ pub const CANCEL_CHECK_CANDIDATES: usize = 256;
 #[allow(clippy::too_many_arguments)]
 pub fn plan_cancellable(
     state: &HeightMap,
-    goal: &HeightMap,
+    goal: &Goal,
     scorer: Scorer<'_>,
-    bounds: &ActionBounds,
+    space: &ActionSpace,
     config: &CemConfig,
     rng: &mut SimRng,
     top: usize,
     watch: &dyn Fn(usize) -> bool,
 ) -> Result<Option<Plan>, CemError> {
     config.validate()?;
+    match scorer {
+        Scorer::Dynamics(model) if config.lookahead.depth > 1 => {
+            look_ahead(state, goal, model, space, config, rng, top, watch)
+        }
+        _ => search(state, goal, scorer, space, config, rng, top, watch),
+    }
+}
+
+/// The greedy search (module docs) behind [`plan_cancellable`].
+#[allow(clippy::too_many_arguments)]
+fn search(
+    state: &HeightMap,
+    goal: &Goal,
+    scorer: Scorer<'_>,
+    space: &ActionSpace,
+    config: &CemConfig,
+    rng: &mut SimRng,
+    top: usize,
+    watch: &dyn Fn(usize) -> bool,
+) -> Result<Option<Plan>, CemError> {
+    let bounds = &space.bounds;
     let keep = top.max(1);
     let mut kept: Vec<(ScoopDump, f64)> = Vec::with_capacity(keep * 2);
-    let mut candidates: Vec<ScoopDump> =
-        (0..config.candidates).map(|_| bounds.sample(rng)).collect();
+    let mut candidates = propose(
+        state,
+        goal,
+        space,
+        config.proposals,
+        config.guided_fraction,
+        config.candidates,
+        rng,
+    );
     let mut best: Option<(f64, ScoopDump)> = None;
     let mut iteration_best = Vec::with_capacity(config.iterations);
     let mut evaluated = 0;
@@ -257,6 +434,73 @@ pub fn plan_cancellable(
     }))
 }
 
+/// [`Lookahead`]: the search's best `beam` first steps, each followed by a smaller search from
+/// the model's prediction of where it leads; the first step of the lowest line wins. A line's
+/// score is its last predicted state's region error, with every step's predicted spill.
+#[allow(clippy::too_many_arguments)]
+fn look_ahead(
+    state: &HeightMap,
+    goal: &Goal,
+    model: &dyn Dynamics,
+    space: &ActionSpace,
+    config: &CemConfig,
+    rng: &mut SimRng,
+    top: usize,
+    watch: &dyn Fn(usize) -> bool,
+) -> Result<Option<Plan>, CemError> {
+    let ahead = &config.lookahead;
+    let scorer = Scorer::Dynamics(model);
+    let Some(first) = search(state, goal, scorer, space, config, rng, ahead.beam, watch)? else {
+        return Ok(None);
+    };
+    let deeper = CemConfig {
+        candidates: ahead.candidates,
+        elites: (ahead.candidates / 8).max(2),
+        iterations: ahead.iterations,
+        lookahead: Lookahead {
+            depth: ahead.depth - 1,
+            ..ahead.clone()
+        },
+        ..config.clone()
+    };
+    let beam: Vec<ScoopDump> = first.top.iter().map(|(a, _)| *a).collect();
+    let next_states = model.predict(state, &beam);
+    let mut evaluated = first.evaluated + beam.len();
+    let mut lines = Vec::with_capacity(beam.len());
+    for (action, predicted) in beam.iter().zip(&next_states) {
+        let spilled = predicted_spill_cm3(state, &predicted.next);
+        let offset = evaluated;
+        let watch_deeper = |n: usize| watch(offset + n);
+        let Some(rest) = plan_cancellable(
+            &predicted.next,
+            goal,
+            scorer,
+            space,
+            &deeper,
+            rng,
+            1,
+            &watch_deeper,
+        )?
+        else {
+            return Ok(None);
+        };
+        evaluated += rest.evaluated;
+        // The deeper search counts its own step's spill; add the first step's.
+        let score = rest.score_mm + crate::metrics::region_spill_mm(goal, state.cell_cm(), spilled);
+        lines.push((*action, score));
+    }
+    lines.sort_by(|a, b| a.1.total_cmp(&b.1));
+    let (action, score_mm) = lines[0];
+    lines.truncate(top.max(1));
+    Ok(Some(Plan {
+        action,
+        score_mm,
+        iteration_best: first.iteration_best,
+        evaluated,
+        top: lines,
+    }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -282,18 +526,18 @@ mod tests {
         }
     }
 
-    /// A fresh levelled tray, its action bounds and the pile goal.
-    fn levelled_tray_and_pile_goal() -> (SimConfig, ActionBounds, HeightMap, HeightMap) {
+    /// A fresh levelled tray, its action space and the pile goal.
+    fn levelled_tray_and_pile_goal() -> (SimConfig, ActionSpace, HeightMap, Goal) {
         let config = SimConfig::default();
-        let bounds = ActionBounds::for_config(&config);
+        let space = ActionSpace::for_config(&config);
         let state = Simulator::new(config.clone(), 1).height_map();
         let goal = scoopnet_goals::pile_task_goal(&config);
-        (config, bounds, state, goal)
+        (config, space, state, goal)
     }
 
     #[test]
     fn plan_top_keeps_the_best_distinct_candidates_and_picks_what_plan_picks() {
-        let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
+        let (config, space, state, goal) = levelled_tray_and_pile_goal();
         let model = Heuristic::new(&config);
         let cem = CemConfig::with_candidates(48);
         let rng = || SimRng::seed_from_u64(11);
@@ -301,7 +545,7 @@ mod tests {
             &state,
             &goal,
             Scorer::Dynamics(&model),
-            &bounds,
+            &space,
             &cem,
             &mut rng(),
         )
@@ -310,7 +554,7 @@ mod tests {
             &state,
             &goal,
             Scorer::Dynamics(&model),
-            &bounds,
+            &space,
             &cem,
             &mut rng(),
             5,
@@ -331,7 +575,7 @@ mod tests {
 
     #[test]
     fn cem_never_proposes_out_of_bounds_actions_and_batches_each_iteration() {
-        let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
+        let (config, space, state, goal) = levelled_tray_and_pile_goal();
         let spy = Spy {
             inner: Heuristic::new(&config),
             seen: Mutex::new(Vec::new()),
@@ -342,29 +586,30 @@ mod tests {
             elites: 8,
             iterations: 5,
             min_std_fraction: 0.0,
+            ..CemConfig::default()
         };
         for seed in 0..5 {
             let plan = plan(
                 &state,
                 &goal,
                 Scorer::Dynamics(&spy),
-                &bounds,
+                &space,
                 &cem,
                 &mut SimRng::seed_from_u64(seed),
             )
             .unwrap();
-            plan.action.validate(&bounds).unwrap();
+            plan.action.validate(&space.bounds).unwrap();
             assert!(plan.iteration_best.windows(2).all(|w| w[1] <= w[0]));
         }
         for action in spy.seen.lock().unwrap().iter() {
-            action.validate(&bounds).unwrap();
+            action.validate(&space.bounds).unwrap();
         }
         assert!(spy.batches.lock().unwrap().iter().all(|&n| n == 64));
     }
 
     #[test]
     fn same_seed_same_plan() {
-        let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
+        let (config, space, state, goal) = levelled_tray_and_pile_goal();
         let model = Heuristic::new(&config);
         let cem = CemConfig::default();
         let run = |seed| {
@@ -373,7 +618,7 @@ mod tests {
                 &state,
                 &goal,
                 Scorer::Dynamics(&model),
-                &bounds,
+                &space,
                 &cem,
                 &mut rng,
             )
@@ -386,7 +631,7 @@ mod tests {
     #[test]
     fn on_the_oracle_cem_reduces_the_error_within_a_few_actions() {
         let config = SimConfig::default();
-        let bounds = ActionBounds::for_config(&config);
+        let space = ActionSpace::for_config(&config);
         let goal = scoopnet_goals::pile_task_goal(&config);
         let mut sim = Simulator::new(config.clone(), 2);
         let oracle = Oracle::new(config.clone(), 3);
@@ -397,23 +642,25 @@ mod tests {
             ..CemConfig::default()
         };
         let mut rng = SimRng::seed_from_u64(4);
-        let start = sim.height_map().mean_abs_diff_mm(&goal);
+        let error =
+            |sim: &Simulator| region_error_mm(&sim.height_map(), &goal, sim.tray().spilled_cm3);
+        let start = error(&sim);
         for _ in 0..8 {
             let plan = plan(
                 &sim.height_map(),
                 &goal,
                 Scorer::Dynamics(&oracle),
-                &bounds,
+                &space,
                 &cem,
                 &mut rng,
             )
             .unwrap();
             sim.step(&plan.action).unwrap();
         }
-        let end = sim.height_map().mean_abs_diff_mm(&goal);
-        // The goal holds all the media, so each action can gain little (the scoop leaves a
-        // trench in the source half that the goal levels): 6.51 → 6.34 mm in 8 actions.
-        assert!(end < start - 0.1, "error {start} -> {end} mm");
+        let end = error(&sim);
+        // The region (the empty half, 1,488 cells) starts 6.7 mm from the pile's 1,000 cm³;
+        // a spoonful of about 45 cm³ placed well brings it up to 0.3 mm closer.
+        assert!(end < start - 1.0, "error {start} -> {end} mm");
     }
 
     #[test]
@@ -429,7 +676,7 @@ mod tests {
 
     #[test]
     fn a_cancelled_search_stops_between_batches_and_an_uncancelled_one_is_plan_top() {
-        let (config, bounds, state, goal) = levelled_tray_and_pile_goal();
+        let (config, space, state, goal) = levelled_tray_and_pile_goal();
         let heuristic = Heuristic::new(&config);
         let cem = CemConfig {
             candidates: 3 * CANCEL_CHECK_CANDIDATES,
@@ -446,10 +693,8 @@ mod tests {
             calls.get() > 2
         };
         let mut rng = SimRng::seed_from_u64(5);
-        let cancelled = plan_cancellable(
-            &state, &goal, scorer, &bounds, &cem, &mut rng, 2, &after_two,
-        )
-        .unwrap();
+        let cancelled =
+            plan_cancellable(&state, &goal, scorer, &space, &cem, &mut rng, 2, &after_two).unwrap();
         assert!(cancelled.is_none());
         assert_eq!(calls.get(), 3, "stopped at the third batch's check");
         let batch = CANCEL_CHECK_CANDIDATES;
@@ -463,7 +708,7 @@ mod tests {
             &state,
             &goal,
             scorer,
-            &bounds,
+            &space,
             &cem,
             &mut SimRng::seed_from_u64(5),
             2,
@@ -475,7 +720,7 @@ mod tests {
             &state,
             &goal,
             scorer,
-            &bounds,
+            &space,
             &cem,
             &mut SimRng::seed_from_u64(5),
             2,

@@ -1,12 +1,16 @@
-//! How close a tray is to its goal, beyond the paper's L1.
+//! How close a tray is to its goal.
 //!
-//! - [`error_with_spill_mm`]: **the error** this system scores everywhere (CEM, `plan`, the
-//!   evaluation): the tray's mean |h − g| (the paper's L1) plus the spilled volume spread over
-//!   the tray's cells ([`spill_mm`]). Beans that leave the tray are error, never progress: the
-//!   plain L1 can be lowered by pouring media over the rim when the goal holds less than the
-//!   tray (Σ|h − g| ≥ |Σh − Σg|), this one cannot.
+//! - [`region_error_mm`]: **the error** this system scores everywhere (CEM, `plan`, the
+//!   evaluation, the live error, run history and previews): the mean |h − g| over the goal's
+//!   region (where the operator drew the shape) plus the media that left the tray spread over
+//!   the region's cells ([`region_spill_mm`]). Media moved to a cell outside the region is
+//!   neither error nor spill (a pile's supply half is dug up by every scoop, and that is not
+//!   the operator's concern); media over the rim always counts, so spilling can never lower it.
 //!   A cell without a catch-tray scale estimates the spill from what it sees
 //!   ([`cell_error_mm`]).
+//! - [`error_with_spill_mm`]: the same over the whole tray (the error before goals had regions,
+//!   reported beside it as "whole-tray error with spill"); the paper's plain L1 is
+//!   [`HeightMap::mean_abs_diff_mm`], reported as "tray L1".
 //! - [`in_goal_error_mm`]: mean |h − g| over the cells where the goal has media, so a goal
 //!   that covers a small part of the tray is not drowned out by the empty cells around it.
 //! - [`sinkhorn_emd_cm`]: a 2-D earth mover's distance with height as mass, both maps
@@ -15,11 +19,25 @@
 //! - [`volume_moved_cm3`]: how much media an action displaced.
 
 use scoopnet_models::grid::pool_mean;
-use scoopnet_world::HeightMap;
+use scoopnet_world::{Goal, HeightMap};
 use serde::{Deserialize, Serialize};
 
-/// The error with spill, mm: `state`'s L1 to `goal` plus `spilled_cm3` (what has left the
-/// tray) spread evenly over the tray's cells.
+/// The region error with spill, mm: the mean |state − goal| over the goal's region plus
+/// `spilled_cm3` (what has left the tray) spread over the region's cells.
+pub fn region_error_mm(state: &HeightMap, goal: &Goal, spilled_cm3: f64) -> f64 {
+    goal.region_l1_mm(state) + region_spill_mm(goal, state.cell_cm(), spilled_cm3)
+}
+
+/// `spilled_cm3` as a height spread over the cells of `goal`'s region, mm (negative volumes
+/// count 0).
+pub fn region_spill_mm(goal: &Goal, cell_cm: f32, spilled_cm3: f64) -> f64 {
+    let c = f64::from(cell_cm);
+    let cells = goal.region.len().max(1) as f64;
+    spilled_cm3.max(0.0) / (cells * c * c * 0.1)
+}
+
+/// The whole-tray error with spill, mm: `state`'s L1 to `goal` over every cell plus
+/// `spilled_cm3` spread evenly over the tray's cells.
 pub fn error_with_spill_mm(state: &HeightMap, goal: &HeightMap, spilled_cm3: f64) -> f64 {
     state.mean_abs_diff_mm(goal) + spill_mm(state, spilled_cm3)
 }
@@ -47,11 +65,32 @@ pub fn missing_media_cm3(state: &HeightMap, media_cm3: f64) -> f64 {
     (media_cm3 - state.volume_cm3()).max(0.0)
 }
 
-/// The error with spill of what a cell sees ([`error_with_spill_mm`] with
+/// The region error with spill of what a cell sees ([`region_error_mm`] with
 /// [`missing_media_cm3`] as the spill): the live error, run history and previews of the
 /// server.
-pub fn cell_error_mm(state: &HeightMap, goal: &HeightMap, media_cm3: f64) -> f64 {
-    error_with_spill_mm(state, goal, missing_media_cm3(state, media_cm3))
+pub fn cell_error_mm(state: &HeightMap, goal: &Goal, media_cm3: f64) -> f64 {
+    region_error_mm(state, goal, missing_media_cm3(state, media_cm3))
+}
+
+/// Every error of one state to a goal, as reports list them side by side.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GoalErrors {
+    /// The region error with spill ([`region_error_mm`]): what is optimised and reported.
+    pub region_mm: f64,
+    /// The whole-tray error with spill ([`error_with_spill_mm`]).
+    pub tray_with_spill_mm: f64,
+    /// The paper's plain L1 over the tray.
+    pub tray_l1_mm: f64,
+}
+
+impl GoalErrors {
+    pub fn of(state: &HeightMap, goal: &Goal, spilled_cm3: f64) -> Self {
+        Self {
+            region_mm: region_error_mm(state, goal, spilled_cm3),
+            tray_with_spill_mm: error_with_spill_mm(state, &goal.map, spilled_cm3),
+            tray_l1_mm: state.mean_abs_diff_mm(&goal.map),
+        }
+    }
 }
 
 /// Goal cells count as "having media" above this height, mm.
@@ -249,6 +288,29 @@ mod tests {
         let d = sinkhorn_emd_cm(&a, &c, &config).unwrap();
         assert!((d - 20.0).abs() < 1.3, "{d}");
         assert!(sinkhorn_emd_cm(&a, &HeightMap::zeros(64, 48, 1.0), &config).is_none());
+    }
+
+    #[test]
+    fn the_region_error_ignores_media_moved_outside_the_region_and_counts_every_spill() {
+        use scoopnet_world::Region;
+        let mut map = HeightMap::zeros(8, 2, 1.0);
+        map.set(6, 0, 20.0);
+        // Judged on the right half (i ≥ 4): 8 cells.
+        let goal = Goal::new(map, Region::from_fn(8, 2, |i, _| i >= 4));
+        let mut state = HeightMap::zeros(8, 2, 1.0);
+        let before = region_error_mm(&state, &goal, 0.0);
+        assert_eq!(before, 20.0 / 8.0);
+        // Media piled on the supply half changes nothing.
+        state.set(0, 0, 40.0);
+        assert_eq!(region_error_mm(&state, &goal, 0.0), before);
+        // Spilled media is spread over the region's 8 cells, not the tray's 16: 1.6 cm³ is
+        // 16 mm over one 1 cm² cell, 2 mm over the region.
+        assert!((region_error_mm(&state, &goal, 1.6) - (before + 2.0)).abs() < 1e-9);
+        // The whole-tray error sees the supply half's media.
+        let all = GoalErrors::of(&state, &goal, 0.0);
+        assert_eq!(all.tray_l1_mm, 60.0 / 16.0);
+        assert_eq!(all.tray_with_spill_mm, all.tray_l1_mm);
+        assert_eq!(all.region_mm, before);
     }
 
     #[test]

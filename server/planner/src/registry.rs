@@ -8,10 +8,11 @@ use std::sync::Arc;
 use anyhow::Context as _;
 use scoopnet_models::nets::{Checkpoint, NetDynamics, NetKind, NetValue, planning_engine};
 use scoopnet_models::{BatchedDynamics, Dynamics, Heuristic, Oracle, Value};
-use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng};
+use scoopnet_world::{Goal, HeightMap, ScoopDump, SimConfig, SimRng};
 use serde::{Deserialize, Serialize};
 
 use crate::cem::{CemConfig, Scorer, plan};
+use crate::proposals::ActionSpace;
 
 /// Which model scores the candidates.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -57,14 +58,14 @@ impl LoadedModel {
     pub fn next_action(
         &self,
         state: &HeightMap,
-        goal: &HeightMap,
-        bounds: &ActionBounds,
+        goal: &Goal,
+        space: &ActionSpace,
         cem: &CemConfig,
         rng: &mut SimRng,
     ) -> anyhow::Result<ScoopDump> {
         Ok(match self.scorer() {
-            Some(scorer) => plan(state, goal, scorer, bounds, cem, rng)?.action,
-            None => bounds.sample(rng),
+            Some(scorer) => plan(state, goal, scorer, space, cem, rng)?.action,
+            None => space.bounds.sample(rng),
         })
     }
 }

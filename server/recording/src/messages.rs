@@ -9,7 +9,7 @@ use foxglove::messages::{
     Quaternion, RawImage, Timestamp, Vector2, Vector3, packed_element_field::NumericType,
 };
 use prost::Message as _;
-use scoopnet_world::{CameraCalibration, CellId, DepthFrame, HeightMap, ScoopDump};
+use scoopnet_world::{CameraCalibration, CellId, DepthFrame, HeightMap, Region, ScoopDump};
 use serde::{Deserialize, Serialize};
 
 /// The topics of cell `n` (numbered from 1).
@@ -28,6 +28,9 @@ pub enum Topic {
     AfterScoop,
     /// `/cellN/goal`: `foxglove.Grid`.
     Goal,
+    /// `/cellN/goal/region`: `foxglove.Grid`, 1 in the cells the goal is judged on and 0
+    /// elsewhere; written right after each goal.
+    GoalRegion,
     /// `/cellN/prediction/<model>`: `foxglove.Grid`, a model's predicted next state for the
     /// chosen action.
     Prediction(String),
@@ -46,6 +49,7 @@ impl Topic {
             Topic::HeightMap => "heightmap".to_owned(),
             Topic::AfterScoop => "heightmap/after_scoop".to_owned(),
             Topic::Goal => "goal".to_owned(),
+            Topic::GoalRegion => "goal/region".to_owned(),
             Topic::Prediction(model) => format!("prediction/{model}"),
             Topic::Action => "action".to_owned(),
             Topic::Events => "events".to_owned(),
@@ -65,6 +69,7 @@ impl Topic {
             "heightmap" => Topic::HeightMap,
             "heightmap/after_scoop" => Topic::AfterScoop,
             "goal" => Topic::Goal,
+            "goal/region" => Topic::GoalRegion,
             "action" => Topic::Action,
             "events" => Topic::Events,
             other => Topic::Prediction(other.strip_prefix("prediction/")?.to_owned()),
@@ -78,9 +83,11 @@ impl Topic {
             Topic::Depth => ChannelSchema::foxglove::<RawImage>(),
             Topic::CameraInfo => ChannelSchema::foxglove::<FoxCalibration>(),
             Topic::Tf => ChannelSchema::foxglove::<FrameTransform>(),
-            Topic::HeightMap | Topic::AfterScoop | Topic::Goal | Topic::Prediction(_) => {
-                ChannelSchema::foxglove::<Grid>()
-            }
+            Topic::HeightMap
+            | Topic::AfterScoop
+            | Topic::Goal
+            | Topic::GoalRegion
+            | Topic::Prediction(_) => ChannelSchema::foxglove::<Grid>(),
             Topic::Action => ChannelSchema::json(ACTION_SCHEMA_NAME, ACTION_JSON_SCHEMA),
             Topic::Events => ChannelSchema::json(EVENT_SCHEMA_NAME, EVENT_JSON_SCHEMA),
         }
@@ -207,7 +214,12 @@ pub enum CellMessage {
     HeightMap(HeightMap),
     AfterScoop(HeightMap),
     Goal(HeightMap),
-    Prediction { model: String, map: HeightMap },
+    /// The region of the goal before it.
+    GoalRegion(Region),
+    Prediction {
+        model: String,
+        map: HeightMap,
+    },
     Action(ActionRecord),
     Event(CellEvent),
 }
@@ -545,6 +557,23 @@ pub fn decode_grid(bytes: &[u8]) -> Result<HeightMap, DecodeError> {
     HeightMap::from_vec(w, h, cell_cm, heights).ok_or_else(|| invalid("shape".to_owned()))
 }
 
+/// A region as a grid of 1 (in) and 0 (out) on cells of `cell_cm`.
+pub fn region_grid(region: &Region, cell_cm: f32) -> HeightMap {
+    let cells = region
+        .cells()
+        .iter()
+        .map(|&c| f32::from(u8::from(c)))
+        .collect();
+    HeightMap::from_vec(region.width(), region.height(), cell_cm, cells).expect("region shape")
+}
+
+/// A `/cellN/goal/region` grid back as a region (cells above ½ are in).
+pub fn decode_region(bytes: &[u8]) -> Result<Region, DecodeError> {
+    let grid = decode_grid(bytes)?;
+    let cells = grid.heights_mm().iter().map(|&v| v > 0.5).collect();
+    Ok(Region::from_cells(grid.width(), grid.height(), cells).expect("grid shape"))
+}
+
 pub fn encode_json<T: Serialize>(value: &T) -> Vec<u8> {
     serde_json::to_vec(value).expect("records serialise")
 }
@@ -566,6 +595,7 @@ impl CellMessage {
             Topic::HeightMap => CellMessage::HeightMap(decode_grid(bytes)?),
             Topic::AfterScoop => CellMessage::AfterScoop(decode_grid(bytes)?),
             Topic::Goal => CellMessage::Goal(decode_grid(bytes)?),
+            Topic::GoalRegion => CellMessage::GoalRegion(decode_region(bytes)?),
             Topic::Prediction(model) => CellMessage::Prediction {
                 model: model.clone(),
                 map: decode_grid(bytes)?,
@@ -590,6 +620,7 @@ mod tests {
             Topic::HeightMap,
             Topic::AfterScoop,
             Topic::Goal,
+            Topic::GoalRegion,
             Topic::Prediction("scoop-dump".into()),
             Topic::Action,
             Topic::Events,

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{WriteOptions, Writer};
-use scoopnet_world::{CameraCalibration, CellId, DepthFrame, HeightMap, TrayConfig};
+use scoopnet_world::{CameraCalibration, CellId, DepthFrame, Goal, HeightMap, TrayConfig};
 
 use crate::RecordingError;
 use crate::messages::{
@@ -257,8 +257,11 @@ impl Recorder {
         self.grid(&Topic::AfterScoop, map, log_time_ns)
     }
 
-    pub fn goal(&mut self, map: &HeightMap, log_time_ns: u64) -> Result<(), RecordingError> {
-        self.grid(&Topic::Goal, map, log_time_ns)
+    /// A new goal: its heights on `/goal`, then its region on `/goal/region`.
+    pub fn goal(&mut self, goal: &Goal, log_time_ns: u64) -> Result<(), RecordingError> {
+        self.grid(&Topic::Goal, &goal.map, log_time_ns)?;
+        let region = crate::messages::region_grid(&goal.region, goal.map.cell_cm());
+        self.grid(&Topic::GoalRegion, &region, log_time_ns)
     }
 
     /// `model`'s predicted next state for the chosen action.

@@ -7,7 +7,10 @@ use scoopnet_recording::{
     ActionRecord, CellEvent, CellMessage, Ending, EventKind, Recorder, RecorderOptions,
     RecordingError, RecordingReader, Topic, inspect, recover,
 };
-use scoopnet_world::{ActionBounds, Cell, CellId, HeightMap, SimConfig, SimRng, Simulator};
+use scoopnet_world::{
+    ActionBounds, Cell, CellId, Goal, Half, HeightMap, Region, SimConfig, SimRng, Simulator,
+    TrayGrid,
+};
 
 fn temp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("scoopnet-recording-{}", std::process::id()));
@@ -45,8 +48,12 @@ fn write_sample(path: &Path, actions: usize) -> Written {
     messages.push((1_500, CellMessage::Event(event)));
     let mut goal = HeightMap::zeros(64, 48, 1.0);
     goal.set(40, 20, 12.5);
-    recorder.goal(&goal, 1_600).unwrap();
+    let region = Region::half(&TrayGrid::new(&config.tray), Half::Right);
+    recorder
+        .goal(&Goal::new(goal.clone(), region.clone()), 1_600)
+        .unwrap();
     messages.push((1_600, CellMessage::Goal(goal)));
+    messages.push((1_600, CellMessage::GoalRegion(region)));
     let mut t = 2_000;
     for index in 0..actions {
         let frame = sim.render();

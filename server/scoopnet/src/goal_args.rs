@@ -1,11 +1,15 @@
 //! The goal options of `plan` and `eval`: `--goal FILE` (a 16-bit grey PNG in mm, or a JSON
 //! grid), `--glyph TEXT [--font FILE]`, or `--pile x,y,sigma,volume`; none of them means the
-//! pile task's pile; `--remainder` says where the media the shape leaves over goes. What they mean is [`scoopnet_goals::GoalSource`]'s to say.
+//! pile task's pile; `--remainder` says where the media the shape leaves over goes, `--region`
+//! where the goal is judged and `--target` whether the planner gets it as drawn or as its
+//! holdable shape. What they mean is [`scoopnet_goals::GoalSource`]'s to say.
 
 use std::path::PathBuf;
 
-use scoopnet_goals::{GoalSource, PileSpec, Remainder};
-use scoopnet_world::{HeightMap, SimConfig};
+use scoopnet_goals::{
+    GoalOptions, GoalSource, PileSpec, RegionChoice, Remainder, ResolvedGoal, Target,
+};
+use scoopnet_world::SimConfig;
 
 /// The goal options shared by `plan` and `eval`.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -31,6 +35,17 @@ pub struct GoalArgs {
     /// paper: the error then has a floor, the remainder spread over the tray).
     #[arg(long, value_name = "RULE", default_value_t = Remainder::SourceHalf)]
     pub remainder: Remainder,
+    /// Where the goal is judged (the error CEM minimises and every report gives): auto (the
+    /// half the shape is drawn in, the other half being its supply; the whole tray for a
+    /// shape across both halves, or the region a goal file carries), left-half, right-half
+    /// or whole-tray.
+    #[arg(long, value_name = "REGION", default_value_t = RegionChoice::Auto)]
+    pub region: RegionChoice,
+    /// The goal the planner is given: holdable (the nearest shape the beans can hold at the
+    /// same volume, no steeper than their angle of repose; a goal within the angle is
+    /// itself) or drawn (as given, however steep). Reports give the error to both.
+    #[arg(long, value_name = "TARGET", default_value_t = Target::Holdable)]
+    pub target: Target,
 }
 
 impl GoalArgs {
@@ -55,9 +70,14 @@ impl GoalArgs {
         }
     }
 
-    /// The goal's short name (for reports and file names) and its height-map: the shape,
-    /// checked against the tray and completed by `--remainder`.
-    pub fn resolve(&self, config: &SimConfig) -> anyhow::Result<(String, HeightMap)> {
-        self.source().resolve(config, self.remainder)
+    /// The goal: the shape checked against the tray, completed by `--remainder`, judged on
+    /// `--region`, and its holdable shape beside it (`--target` says which the planner gets).
+    pub fn resolve(&self, config: &SimConfig) -> anyhow::Result<ResolvedGoal> {
+        let options = GoalOptions {
+            remainder: self.remainder,
+            region: self.region.clone(),
+            target: self.target,
+        };
+        self.source().resolve(config, &options)
     }
 }

@@ -7,11 +7,11 @@ use app::wire;
 use scoopnet_cells::runtime::{ActionSummary, CellSnapshot};
 use scoopnet_cells::{CellStatus, RunRecord, RunState};
 use scoopnet_goals::{
-    GlyphSpec, GoalError, GoalGrid, LIBRE_BASKERVILLE_BOLD, PileSpec, Remainder, SavedGoal,
-    complete_goal, glyph_goal, pile_goal,
+    GlyphSpec, GoalError, GoalGrid, Holdable, LIBRE_BASKERVILLE_BOLD, PileSpec, RegionChoice,
+    Remainder, SavedGoal, glyph_goal, holdable, pile_goal, shape_goal,
 };
-use scoopnet_planner::CemConfig;
-use scoopnet_world::{CellId, HeightMap, ScoopDump, SimConfig};
+use scoopnet_planner::{CemConfig, Lookahead, Proposals};
+use scoopnet_world::{CellId, Goal, Half, HeightMap, Region, ScoopDump, SimConfig};
 
 /// The wire's cell number.
 pub fn wire_cell(cell: CellId) -> u8 {
@@ -44,6 +44,7 @@ pub fn goal_grid(grid: wire::Grid) -> GoalGrid {
         height,
         cell_cm,
         heights_mm,
+        region: None,
     }
 }
 
@@ -53,6 +54,7 @@ pub fn wire_grid(grid: GoalGrid) -> wire::Grid {
         height,
         cell_cm,
         heights_mm,
+        region: _,
     } = grid;
     wire::Grid {
         width,
@@ -73,20 +75,77 @@ pub fn engine_action(a: &wire::Action) -> ScoopDump {
 
 /// The planner's settings from the wire's.
 pub fn cem_config(cem: &wire::CemSettings) -> CemConfig {
+    let ahead = &cem.lookahead;
     CemConfig {
         candidates: cem.candidates,
         elites: cem.elites,
         iterations: cem.iterations,
         min_std_fraction: cem.min_std_fraction,
+        proposals: match cem.proposals {
+            wire::Proposals::Guided => Proposals::Guided,
+            wire::Proposals::Uniform => Proposals::Uniform,
+        },
+        guided_fraction: cem.guided_fraction,
+        lookahead: Lookahead {
+            depth: ahead.depth,
+            beam: ahead.beam,
+            candidates: ahead.candidates,
+            iterations: ahead.iterations,
+        },
     }
 }
 
 pub fn cem_settings(cem: &CemConfig) -> wire::CemSettings {
+    let ahead = &cem.lookahead;
     wire::CemSettings {
         candidates: cem.candidates,
         elites: cem.elites,
         iterations: cem.iterations,
         min_std_fraction: cem.min_std_fraction,
+        proposals: match cem.proposals {
+            Proposals::Guided => wire::Proposals::Guided,
+            Proposals::Uniform => wire::Proposals::Uniform,
+        },
+        guided_fraction: cem.guided_fraction,
+        lookahead: wire::LookaheadSettings {
+            depth: ahead.depth,
+            beam: ahead.beam,
+            candidates: ahead.candidates,
+            iterations: ahead.iterations,
+        },
+    }
+}
+
+/// A region on the wire (the same runs).
+pub fn region_mask(region: &Region) -> wire::RegionMask {
+    wire::RegionMask::from_cells(region.width(), region.height(), region.cells())
+}
+
+/// The engine's region choice for the wire's; a drawn mask is checked (runs in order,
+/// inside its grid).
+pub fn region_choice(choice: wire::RegionChoice) -> Result<RegionChoice, GoalError> {
+    Ok(match choice {
+        wire::RegionChoice::Auto => RegionChoice::Auto,
+        wire::RegionChoice::LeftHalf => RegionChoice::Half(Half::Left),
+        wire::RegionChoice::RightHalf => RegionChoice::Half(Half::Right),
+        wire::RegionChoice::WholeTray => RegionChoice::WholeTray,
+        wire::RegionChoice::Cells(mask) => RegionChoice::Cells(
+            Region::from_runs(mask.width, mask.height, &mask.runs).map_err(|e| GoalError {
+                field: "region",
+                reason: e.0,
+            })?,
+        ),
+    })
+}
+
+/// How a goal stands against the angle of repose, for the wire.
+pub fn holdability(held: &Holdable) -> wire::Holdability {
+    wire::Holdability {
+        steepest_deg: held.drawn.steepest_deg,
+        repose_deg: held.repose_deg,
+        too_steep: region_mask(&held.drawn.too_steep),
+        holdable: (!held.unchanged()).then(|| grid(&held.goal.map)),
+        distance_mm: held.distance_mm,
     }
 }
 
@@ -160,6 +219,7 @@ pub fn run_info(run: &RunRecord) -> wire::RunInfo {
         message: run.message.clone(),
         final_metrics: run.final_metrics.as_ref().map(|m| wire::FinalMetrics {
             error_mm: m.error_mm,
+            tray_error_mm: m.tray_error_mm,
             l1_mm: m.l1_mm,
             in_goal_mm: m.in_goal_mm,
             volume_moved_cm3: m.volume_moved_cm3,
@@ -229,14 +289,26 @@ pub fn remainder(rule: wire::Remainder) -> Remainder {
     }
 }
 
-/// The goal a cell is given for a request: its shape ([`goal_map`]) completed by `rule`, so
-/// that it holds the tray's media.
-pub fn cell_goal(
-    request: wire::GoalRequest,
-    rule: wire::Remainder,
-    config: &SimConfig,
-) -> Result<HeightMap, GoalError> {
-    complete_goal(config, &goal_map(request, config)?, remainder(rule))
+/// Where a goal set on a cell comes from: the request and the keys beside it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellGoalRequest {
+    pub goal: wire::GoalRequest,
+    pub remainder: wire::Remainder,
+    pub region: wire::RegionChoice,
+    pub target: wire::GoalTarget,
+}
+
+/// The goal a cell is given for a request: its shape ([`goal_map`]) completed by the
+/// remainder rule (so that it holds the tray's media), judged on its region, as drawn or as
+/// its holdable shape.
+pub fn cell_goal(request: CellGoalRequest, config: &SimConfig) -> Result<Goal, GoalError> {
+    let shape = goal_map(request.goal, config)?;
+    let region = region_choice(request.region)?;
+    let drawn = shape_goal(config, &shape, remainder(request.remainder), &region)?;
+    Ok(match request.target {
+        wire::GoalTarget::Drawn => drawn,
+        wire::GoalTarget::Holdable => holdable(config, &drawn).goal,
+    })
 }
 
 /// The goal shape a request describes, checked against the tray (what the designer adds to
@@ -331,14 +403,23 @@ mod tests {
             elites: 3,
             iterations: 2,
             min_std_fraction: 0.5,
+            proposals: Proposals::Uniform,
+            guided_fraction: 0.5,
+            lookahead: Lookahead {
+                depth: 2,
+                beam: 3,
+                candidates: 10,
+                iterations: 1,
+            },
         };
+        assert_eq!(cem_settings(&odd).evaluations(), odd.evaluations());
         assert_eq!(cem_config(&cem_settings(&odd)), odd);
     }
 
     #[test]
     fn grids_round_trip_and_goal_requests_become_validated_maps() {
         let config = SimConfig::default();
-        let pile = scoopnet_goals::pile_task_goal(&config);
+        let pile = scoopnet_goals::pile_task_goal(&config).map;
         let wire = grid(&pile);
         assert_eq!(goal_grid(wire.clone()), GoalGrid::from_map(&pile));
         assert_eq!(wire_grid(goal_grid(wire.clone())), wire);
@@ -382,6 +463,7 @@ mod tests {
             message: Some("withdrawn before approval (ada)".into()),
             final_metrics: Some(FinalMetrics {
                 error_mm: Some(1.5),
+                tray_error_mm: Some(2.5),
                 l1_mm: 1.0,
                 in_goal_mm: Some(2.0),
                 volume_moved_cm3: 3.0,

@@ -9,12 +9,12 @@
 
 use std::sync::Arc;
 
-use app::wire::{CellInfo, GridFrame, GridKind, GridValues, ServerMessage};
+use app::wire::{CellInfo, GridFrame, GridKind, GridValues, Holdability, ServerMessage};
 use axum::body::Bytes;
 use scoopnet_cells::runtime::{
     CellHandle, CellSnapshot, CellSource, LiveFrame, RuntimeOptions, Shared,
 };
-use scoopnet_world::{CellId, HeightMap};
+use scoopnet_world::{CellId, Goal, HeightMap};
 use tokio::sync::watch;
 
 use crate::convert::{cell_info, wire_cell};
@@ -32,7 +32,9 @@ pub struct EncodedInfo {
     pub json: Bytes,
     pub goal_seq: u64,
     pub goal: Option<Bytes>,
-    pub goal_map: Option<Arc<HeightMap>>,
+    /// The goal's region as a [`GridKind::Region`] frame.
+    pub region: Option<Bytes>,
+    pub goal_map: Option<Arc<Goal>>,
 }
 
 /// One cell as the web layer sees it.
@@ -40,6 +42,27 @@ pub struct ServedCell {
     pub handle: Arc<CellHandle>,
     pub frames: watch::Receiver<Option<Arc<EncodedFrame>>>,
     pub info: watch::Receiver<Arc<EncodedInfo>>,
+    /// How the cell's current goal stands against the angle of repose, once worked out.
+    pub holdable: HoldableCache,
+}
+
+/// The holdability of one goal of a cell (by its `goal_seq`): worked out on the first ask,
+/// kept until the goal changes. One entry: a new goal replaces the old.
+#[derive(Default)]
+pub struct HoldableCache(std::sync::Mutex<Option<(u64, Holdability)>>);
+
+impl HoldableCache {
+    /// The holdability of goal `goal_seq`, if it was worked out.
+    pub fn cached(&self, goal_seq: u64) -> Option<Holdability> {
+        let kept = self.0.lock().expect("holdable cache lock");
+        kept.as_ref()
+            .filter(|(seq, _)| *seq == goal_seq)
+            .map(|(_, held)| held.clone())
+    }
+
+    pub fn keep(&self, goal_seq: u64, held: Holdability) {
+        *self.0.lock().expect("holdable cache lock") = Some((goal_seq, held));
+    }
 }
 
 /// All cells, numbered from 1, and what they share (the models, the run book).
@@ -68,6 +91,7 @@ impl Fleet {
                     handle,
                     frames,
                     info,
+                    holdable: HoldableCache::default(),
                 })
             })
             .collect();
@@ -170,22 +194,31 @@ fn spawn_monitor(
 fn encode_info(snapshot: &CellSnapshot, previous: Option<&EncodedInfo>) -> EncodedInfo {
     let info = cell_info(snapshot);
     let json = Bytes::from(ServerMessage::Cell(Box::new(info.clone())).to_json());
-    // The goal frame is encoded only when the goal changes.
-    let (goal, goal_map) = match previous {
-        Some(p) if p.goal_seq == snapshot.goal_seq => (p.goal.clone(), p.goal_map.clone()),
-        _ => (
-            snapshot
-                .goal
-                .as_ref()
-                .map(|g| grid_frame(GridKind::Goal, snapshot.cell, snapshot.goal_seq, g, 0)),
-            snapshot.goal.clone(),
-        ),
+    // The goal's frames are encoded only when the goal changes.
+    let (goal, region, goal_map) = match previous {
+        Some(p) if p.goal_seq == snapshot.goal_seq => {
+            (p.goal.clone(), p.region.clone(), p.goal_map.clone())
+        }
+        _ => {
+            let (cell, seq) = (snapshot.cell, snapshot.goal_seq);
+            let goal = snapshot.goal.as_ref();
+            (
+                goal.map(|g| grid_frame(GridKind::Goal, cell, seq, &g.map, 0)),
+                goal.map(|g| {
+                    let region =
+                        scoopnet_recording::messages::region_grid(&g.region, g.map.cell_cm());
+                    grid_frame(GridKind::Region, cell, seq, &region, 0)
+                }),
+                snapshot.goal.clone(),
+            )
+        }
     };
     EncodedInfo {
         info,
         json,
         goal_seq: snapshot.goal_seq,
         goal,
+        region,
         goal_map,
     }
 }

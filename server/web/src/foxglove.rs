@@ -137,6 +137,7 @@ struct CellChannels {
     cell: CellId,
     height_map: Arc<RawChannel>,
     goal: Arc<RawChannel>,
+    goal_region: Arc<RawChannel>,
 }
 
 impl CellChannels {
@@ -157,12 +158,14 @@ impl CellChannels {
             cell,
             height_map: channel(Topic::HeightMap)?,
             goal: channel(Topic::Goal)?,
+            goal_region: channel(Topic::GoalRegion)?,
         })
     }
 }
 
-/// Logs each live frame of a cell as `/cellN/heightmap`, and its goal as `/cellN/goal` on
-/// every change and every [`GOAL_EVERY`]; until the cell stops.
+/// Logs each live frame of a cell as `/cellN/heightmap`, and its goal as `/cellN/goal` (its
+/// region as `/cellN/goal/region`) on every change and every [`GOAL_EVERY`]; until the cell
+/// stops.
 async fn publish(
     channels: CellChannels,
     mut live: watch::Receiver<Option<Arc<LiveFrame>>>,
@@ -195,16 +198,21 @@ async fn publish(
 }
 
 fn publish_goal(channels: &CellChannels, snapshot: &watch::Receiver<Arc<CellSnapshot>>) {
-    let goal = snapshot.borrow().goal.clone();
-    if let Some(goal) = goal.filter(|_| channels.goal.has_sinks()) {
-        let at_ns = scoopnet_world::clock::unix_us() * 1000;
-        let grid = encode_grid(channels.cell, &goal, at_ns);
-        channels.goal.log_with_meta(
-            &grid,
-            PartialMetadata {
-                log_time: Some(at_ns),
-            },
-        );
+    let Some(goal) = snapshot.borrow().goal.clone() else {
+        return;
+    };
+    let at_ns = scoopnet_world::clock::unix_us() * 1000;
+    let meta = || PartialMetadata {
+        log_time: Some(at_ns),
+    };
+    if channels.goal.has_sinks() {
+        let grid = encode_grid(channels.cell, &goal.map, at_ns);
+        channels.goal.log_with_meta(&grid, meta());
+    }
+    if channels.goal_region.has_sinks() {
+        let region = scoopnet_recording::messages::region_grid(&goal.region, goal.map.cell_cm());
+        let grid = encode_grid(channels.cell, &region, at_ns);
+        channels.goal_region.log_with_meta(&grid, meta());
     }
 }
 

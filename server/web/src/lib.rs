@@ -89,6 +89,9 @@ pub struct WebState {
     pub accounts: Arc<users::Accounts>,
     /// Replay streams being read (bounded: [`api::recordings::REPLAY_STREAMS`]).
     pub replay_streams: Arc<tokio::sync::Semaphore>,
+    /// Goals being shaped (completed, judged, made holdable) off the async threads (bounded:
+    /// [`api::goals::GOAL_WORK_AT_ONCE`]).
+    pub goal_work: Arc<tokio::sync::Semaphore>,
     pub login_limiter: Arc<LoginLimiter>,
     /// The Foxglove live server, when `[server.foxglove] enabled`.
     pub foxglove: Option<Arc<foxglove::FoxgloveLive>>,
@@ -125,6 +128,7 @@ impl WebState {
             )),
             accounts: Arc::new(users::Accounts::new(config.users_file())),
             replay_streams: Arc::new(tokio::sync::Semaphore::new(api::recordings::REPLAY_STREAMS)),
+            goal_work: Arc::new(tokio::sync::Semaphore::new(api::goals::GOAL_WORK_AT_ONCE)),
             login_limiter: Arc::new(LoginLimiter::default()),
             config: Arc::new(config.clone()),
             sim_config: Arc::new(sim_config),
@@ -213,6 +217,7 @@ pub fn router(state: WebState) -> Router {
         .route("/tray", get(goals::tray))
         .route("/goals", get(goals::goals))
         .route("/goals/render", post(goals::render_goal))
+        .route("/goals/holdable", post(goals::holdable_goal))
         .route(
             "/goals/{name}",
             get(goals::saved_goal_grid).put(goals::save_goal),

@@ -38,6 +38,8 @@ enum StateKey {
     Cell(u8),
     /// A cell's goal grid (binary).
     Goal(u8),
+    /// The region of a cell's goal (binary).
+    Region(u8),
     Heartbeat,
 }
 
@@ -204,6 +206,13 @@ fn forward(
                     queue.push(Queued::State {
                         key: StateKey::Goal(cell),
                         bytes: goal.clone(),
+                        binary: true,
+                    });
+                }
+                if let Some(region) = &current.region {
+                    queue.push(Queued::State {
+                        key: StateKey::Region(cell),
+                        bytes: region.clone(),
                         binary: true,
                     });
                 }

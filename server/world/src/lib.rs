@@ -25,6 +25,7 @@ pub mod clock;
 mod config;
 pub mod files;
 mod geometry;
+mod goal;
 mod heightmap;
 mod rng;
 mod scoop;
@@ -41,6 +42,7 @@ pub use config::{
     TrayConfig,
 };
 pub use geometry::{Pose, Vec3};
+pub use goal::{Goal, Region, RegionError};
 pub use heightmap::HeightMap;
 pub use rng::SimRng;
 pub use scoop::{ActionOutcome, Physics, scoop_dump};

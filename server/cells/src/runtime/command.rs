@@ -2,7 +2,7 @@
 
 use tokio::sync::oneshot;
 
-use scoopnet_world::{HeightMap, ScoopDump};
+use scoopnet_world::{Goal, ScoopDump};
 
 use super::{ActionSummary, CommandError, Control, PreviewRequest, PreviewResult};
 use crate::status::{CellStatus, TransitionError};
@@ -12,7 +12,7 @@ pub(super) type Reply<T> = oneshot::Sender<Result<T, CommandError>>;
 /// What the cell thread is asked to do.
 pub(super) enum Command {
     SetGoal {
-        goal: HeightMap,
+        goal: Goal,
         by: String,
         reply: Reply<()>,
     },

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use std::sync::mpsc::{self, Sender};
 use std::thread::JoinHandle;
 
-use scoopnet_world::{CellId, HeightMap, ScoopDump};
+use scoopnet_world::{CellId, Goal, ScoopDump};
 use tokio::sync::{oneshot, watch};
 
 use super::command::{Command, Reply};
@@ -81,7 +81,7 @@ impl CellHandle {
     }
 
     /// Sets the goal (validated against the cell's tray).
-    pub async fn set_goal(&self, goal: HeightMap, by: &str) -> Result<(), CommandError> {
+    pub async fn set_goal(&self, goal: Goal, by: &str) -> Result<(), CommandError> {
         let by = by.to_owned();
         self.ask(|reply| Command::SetGoal { goal, by, reply }).await
     }

@@ -41,7 +41,7 @@ use std::time::Duration;
 use scoopnet_planner::{CemConfig, CemError, ModelRegistry};
 use scoopnet_recording::{Pacing, RecorderOptions, ReplayCell};
 use scoopnet_world::clock::{Clock, SystemClock};
-use scoopnet_world::{Cell, CellId, DepthFrame, HeightMap, ScoopDump, SimConfig, Simulator};
+use scoopnet_world::{Cell, CellId, DepthFrame, Goal, HeightMap, ScoopDump, SimConfig, Simulator};
 use serde::Serialize;
 
 use crate::disk::RecordingsDisk;
@@ -291,9 +291,9 @@ pub struct CellSnapshot {
     /// the next, and executing its candidate is refused ([`CommandError::Stale`]).
     pub state_version: u64,
     #[serde(skip)]
-    pub goal: Option<Arc<HeightMap>>,
-    /// The error with spill of the live height-map to the goal, mm (refreshed every half
-    /// second; [`scoopnet_planner::metrics::cell_error_mm`]).
+    pub goal: Option<Arc<Goal>>,
+    /// The region error with spill of the live height-map to the goal, mm (refreshed every
+    /// half second; [`scoopnet_planner::metrics::cell_error_mm`]).
     pub error_mm: Option<f64>,
     /// Actions executed since the server started.
     pub actions: u64,
@@ -383,7 +383,7 @@ pub struct PreviewCandidate {
     pub action: ScoopDump,
     /// The planning model's score (predicted L1 in mm, or the value).
     pub score: f64,
-    /// Each dynamics model's predicted next height-map and its L1 to the goal.
+    /// Each dynamics model's predicted next height-map and its region error with spill.
     pub predictions: Vec<(String, HeightMap, f64)>,
     /// The value-net's score of the candidate, when it is loaded.
     pub value_score: Option<f64>,
@@ -397,7 +397,7 @@ pub struct PreviewResult {
     /// The model that planned.
     pub model: String,
     pub state: HeightMap,
-    pub goal: HeightMap,
+    pub goal: Goal,
     pub error_mm: f64,
     pub candidates: Vec<PreviewCandidate>,
     pub elapsed_ms: f64,

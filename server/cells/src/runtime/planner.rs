@@ -9,8 +9,8 @@ use std::sync::mpsc::{Receiver, Sender};
 use std::time::Instant;
 
 use scoopnet_planner::metrics::cell_error_mm;
-use scoopnet_planner::{CemConfig, ModelRegistry, RANDOM, plan_cancellable};
-use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimRng};
+use scoopnet_planner::{ActionSpace, CemConfig, ModelRegistry, RANDOM, plan_cancellable};
+use scoopnet_world::{Goal, HeightMap, ScoopDump, SimRng};
 
 use super::context::panic_message;
 use super::{CommandError, PreviewCandidate, PreviewResult};
@@ -21,7 +21,7 @@ pub(super) struct Job {
     /// The cell's state version when the job was made.
     pub(super) state_version: u64,
     pub(super) state: Arc<HeightMap>,
-    pub(super) goal: Arc<HeightMap>,
+    pub(super) goal: Arc<Goal>,
     pub(super) model: String,
     pub(super) cem: CemConfig,
     pub(super) top: usize,
@@ -41,7 +41,7 @@ impl Job {
         if self.model == RANDOM {
             0
         } else {
-            self.cem.candidates * self.cem.iterations
+            self.cem.evaluations()
         }
     }
 }
@@ -54,7 +54,7 @@ pub(super) struct JobResult {
 /// The planner thread's loop: until the worker drops its job sender.
 pub(super) fn run_planner(
     models: Arc<ModelRegistry>,
-    bounds: ActionBounds,
+    space: ActionSpace,
     media_cm3: f64,
     jobs: Receiver<Job>,
     results: Sender<JobResult>,
@@ -62,7 +62,7 @@ pub(super) fn run_planner(
     for job in jobs {
         let id = job.id;
         let outcome = catch_unwind(AssertUnwindSafe(|| {
-            plan_job(&models, &bounds, media_cm3, job)
+            plan_job(&models, &space, media_cm3, job)
         }))
         .unwrap_or_else(|payload| {
             Err(CommandError::Failed(format!(
@@ -78,7 +78,7 @@ pub(super) fn run_planner(
 
 fn plan_job(
     models: &ModelRegistry,
-    bounds: &ActionBounds,
+    space: &ActionSpace,
     media_cm3: f64,
     job: Job,
 ) -> Result<PreviewResult, CommandError> {
@@ -87,7 +87,7 @@ fn plan_job(
     let (state, goal) = (job.state.as_ref(), job.goal.as_ref());
     let top: Vec<(ScoopDump, f64)> = if job.model == RANDOM {
         (0..job.top.max(1))
-            .map(|_| (bounds.sample(&mut rng), f64::NAN))
+            .map(|_| (space.bounds.sample(&mut rng), f64::NAN))
             .collect()
     } else {
         let scorer = models
@@ -98,7 +98,7 @@ fn plan_job(
             job.cancel.load(Ordering::Relaxed)
         };
         plan_cancellable(
-            state, goal, scorer, bounds, &job.cem, &mut rng, job.top, &watch,
+            state, goal, scorer, space, &job.cem, &mut rng, job.top, &watch,
         )?
         .ok_or(CommandError::Cancelled)?
         .top
@@ -130,7 +130,7 @@ fn plan_job(
     {
         for (candidate, score) in candidates
             .iter_mut()
-            .zip(value.score(state, goal, &actions))
+            .zip(value.score(state, &goal.map, &actions))
         {
             candidate.value_score = Some(f64::from(score));
         }

@@ -651,6 +651,7 @@ fn a_cell_that_cannot_create_its_recording_streams_and_tries_again() {
     worker.finish(None);
     let recording = rig.snapshot.borrow().recording.clone().unwrap();
     assert!(topics(&recording).contains(&"/cell1/goal".to_owned()));
+    assert!(topics(&recording).contains(&"/cell1/goal/region".to_owned()));
     std::fs::remove_dir_all(&blocked).unwrap();
     std::fs::remove_dir_all(&rig.dir).unwrap();
 }
@@ -674,8 +675,19 @@ fn a_cell_keeps_its_goal_across_a_server_restart_and_ignores_a_damaged_one() {
         .clone()
         .expect("the goal is back");
     let goal = scoopnet_goals::pile_task_goal(&config);
-    assert!(restored.mean_abs_diff_mm(&goal) < 1e-6);
+    assert!(restored.map.mean_abs_diff_mm(&goal.map) < 1e-6);
+    // The region comes back with it: the pile's half, not the whole tray.
+    assert_eq!(restored.region, goal.region);
     assert_eq!(rig.snapshot.borrow().goal_seq, 2);
+    worker.finish(None);
+    // A goal kept before goals had regions is judged over the whole tray, as it was.
+    let legacy = scoopnet_goals::GoalGrid::from_map(&goal.map);
+    std::fs::write(&kept, serde_json::to_vec(&legacy).unwrap()).unwrap();
+    rig.context.snapshot.goal = None;
+    let mut worker = Worker::start(&mut rig.context, 0).unwrap();
+    let restored = rig.snapshot.borrow().goal.clone().expect("the legacy goal");
+    let tray = scoopnet_world::TrayGrid::new(&config.tray);
+    assert_eq!(restored.region, scoopnet_world::Region::floor(&tray));
     worker.finish(None);
     // A damaged file: the cell starts without a goal, and runs.
     std::fs::write(&kept, b"{\"width\": 3").unwrap();

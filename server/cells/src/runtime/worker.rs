@@ -8,12 +8,17 @@ use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use scoopnet_goals::{GoalGrid, validate_goal};
-use scoopnet_planner::metrics::{cell_error_mm, in_goal_error_mm, volume_moved_cm3};
+use scoopnet_goals::{GoalGrid, RegionChoice, validate_goal};
+use scoopnet_planner::ActionSpace;
+use scoopnet_planner::metrics::{
+    cell_error_mm, error_with_spill_mm, in_goal_error_mm, missing_media_cm3, volume_moved_cm3,
+};
 use scoopnet_recording::EventKind;
 use scoopnet_world::clock::Clock;
 use scoopnet_world::files::{Access, write_atomic};
-use scoopnet_world::{ActionBounds, HeightMap, ScoopDump, SimConfig, SimRng};
+use scoopnet_world::{
+    ActionBounds, Goal, HeightMap, Region, ScoopDump, SimConfig, SimRng, TrayGrid,
+};
 
 use super::command::{Command, Reply};
 use super::context::CellContext;
@@ -44,7 +49,7 @@ struct ActiveRun {
     id: u64,
     model: String,
     cem: scoopnet_planner::CemConfig,
-    goal: Arc<HeightMap>,
+    goal: Arc<Goal>,
     start_state: Arc<HeightMap>,
     rng: SimRng,
 }
@@ -92,14 +97,15 @@ impl<'s> Worker<'s> {
     pub(super) fn start(ctx: &'s mut CellContext, restart: u32) -> Result<Self, String> {
         let clock = ctx.options.clock.clone();
         let (link, config) = ctx.source.open_link(ctx, restart)?;
-        let bounds = ActionBounds::for_config(&config);
+        let space = ActionSpace::for_config(&config);
+        let bounds = space.bounds;
         let (jobs, job_rx) = mpsc::channel();
         let (result_tx, results) = mpsc::channel();
         let models = ctx.shared.models.clone();
         let media_cm3 = config.media.initial_volume_cm3();
         let planner = std::thread::Builder::new()
             .name(format!("cell{}-planner", ctx.cell))
-            .spawn(move || run_planner(models, bounds, media_cm3, job_rx, result_tx))
+            .spawn(move || run_planner(models, space, media_cm3, job_rx, result_tx))
             .map_err(|e| format!("starting the planner thread: {e}"))?;
         tracing::info!(cell = %ctx.cell, source = ctx.source.label(), "cell started");
         let now = clock.now();
@@ -151,9 +157,17 @@ impl<'s> Worker<'s> {
                 return;
             }
         };
-        match GoalGrid::parse(&text, &self.config) {
+        // A goal kept before goals had regions is judged over the whole tray, as it was.
+        let grid = TrayGrid::new(&self.config.tray);
+        let parsed = serde_json::from_str::<GoalGrid>(&text)
+            .map_err(|e| e.to_string())
+            .and_then(|g| {
+                g.into_goal(&self.config, |_| Region::floor(&grid))
+                    .map_err(|e| e.to_string())
+            });
+        match parsed {
             Ok(goal) => {
-                tracing::info!(cell = %self.ctx.cell, volume_cm3 = goal.volume_cm3(), "goal restored from {}", path.display());
+                tracing::info!(cell = %self.ctx.cell, volume_cm3 = goal.map.volume_cm3(), region = %goal.region.describe(&grid), "goal restored from {}", path.display());
                 self.ctx.snapshot.goal = Some(Arc::new(goal));
                 self.ctx.snapshot.goal_seq += 1;
                 self.ctx.snapshot.state_version += 1;
@@ -166,11 +180,11 @@ impl<'s> Worker<'s> {
     }
 
     /// Keeps `goal` for the next start (logged, not refused, when it cannot be written).
-    fn keep_goal(&self, goal: &HeightMap) {
+    fn keep_goal(&self, goal: &Goal) {
         let Some(path) = self.goal_file() else {
             return;
         };
-        let written = serde_json::to_vec(&GoalGrid::from_map(goal))
+        let written = serde_json::to_vec(&GoalGrid::from_goal(goal))
             .map_err(std::io::Error::other)
             .and_then(|bytes| {
                 if let Some(dir) = path.parent() {
@@ -392,7 +406,7 @@ impl<'s> Worker<'s> {
         self.ctx.publish();
     }
 
-    fn goal(&self) -> Result<Arc<HeightMap>, CommandError> {
+    fn goal(&self) -> Result<Arc<Goal>, CommandError> {
         self.ctx.snapshot.goal.clone().ok_or(CommandError::NoGoal)
     }
 
@@ -521,20 +535,26 @@ impl<'s> Worker<'s> {
         Ok(())
     }
 
-    fn set_goal(&mut self, goal: HeightMap, by: &str) -> Result<(), CommandError> {
+    fn set_goal(&mut self, goal: Goal, by: &str) -> Result<(), CommandError> {
         if matches!(self.status(), CellStatus::Autonomous { .. }) {
             return Err(CommandError::Transition(TransitionError {
                 state: self.status().name(),
                 event: "change the goal".into(),
             }));
         }
-        validate_goal(&self.config, &goal).map_err(|e| CommandError::Invalid {
+        validate_goal(&self.config, &goal.map).map_err(|e| CommandError::Invalid {
             field: format!("goal.{}", e.field),
             reason: e.reason,
         })?;
+        RegionChoice::Cells(goal.region.clone())
+            .resolve(&self.config, &goal.map)
+            .map_err(|e| CommandError::Invalid {
+                field: format!("goal.{}", e.field),
+                reason: e.reason,
+            })?;
         let recorded = self.link().set_goal(&goal, Some(by.to_owned()));
         self.linked(recorded)?;
-        tracing::info!(target: "audit", cell = %self.ctx.cell, by, volume_cm3 = goal.volume_cm3(), "goal set");
+        tracing::info!(target: "audit", cell = %self.ctx.cell, by, volume_cm3 = goal.map.volume_cm3(), region_cells = goal.region.len(), "goal set");
         self.keep_goal(&goal);
         let goal = Arc::new(goal);
         self.ctx.snapshot.error_mm = self.last_state.as_ref().map(|s| self.error_mm(s, &goal));
@@ -635,7 +655,7 @@ impl<'s> Worker<'s> {
 
     /// The cell's error with spill for what it sees ([`cell_error_mm`]): the live error,
     /// each action's errors and the run history's.
-    fn error_mm(&self, state: &HeightMap, goal: &HeightMap) -> f64 {
+    fn error_mm(&self, state: &HeightMap, goal: &Goal) -> f64 {
         cell_error_mm(state, goal, self.config.media.initial_volume_cm3())
     }
 
@@ -728,8 +748,13 @@ impl<'s> Worker<'s> {
         };
         let metrics = self.last_state.as_ref().map(|state| FinalMetrics {
             error_mm: Some(self.error_mm(state, &run.goal)),
-            l1_mm: state.mean_abs_diff_mm(&run.goal),
-            in_goal_mm: in_goal_error_mm(state, &run.goal),
+            tray_error_mm: Some(error_with_spill_mm(
+                state,
+                &run.goal.map,
+                missing_media_cm3(state, self.config.media.initial_volume_cm3()),
+            )),
+            l1_mm: state.mean_abs_diff_mm(&run.goal.map),
+            in_goal_mm: in_goal_error_mm(state, &run.goal.map),
             volume_moved_cm3: volume_moved_cm3(&run.start_state, state),
         });
         match self.ctx.shared.runs.end(run.id, outcome, metrics) {

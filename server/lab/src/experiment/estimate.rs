@@ -18,8 +18,8 @@ use scoopnet_models::nets::{
     self, NetConfig, NetDynamics, NetKind, NetValue, ScoopDumpNet, SingleNet, ValueNetConfig,
 };
 use scoopnet_models::{Dynamics, Heuristic, Oracle, Value};
-use scoopnet_planner::{ModelChoice, Scorer, plan};
-use scoopnet_world::{ActionBounds, HeightMap, SimConfig, SimRng, Simulator};
+use scoopnet_planner::{ActionSpace, ModelChoice, Scorer, plan};
+use scoopnet_world::{HeightMap, SimConfig, SimRng, Simulator};
 use serde::Serialize;
 
 use super::{Profile, ProfileName, collect_phase, g_models, pile_models};
@@ -155,7 +155,8 @@ pub fn estimate(
 
     // Evaluation: one CEM search per model at the evaluation's settings.
     let spec = &profile.eval;
-    let bounds = ActionBounds::for_config(config);
+    let space = ActionSpace::for_config(config);
+    let bounds = space.bounds;
     let goal = scoopnet_goals::pile_task_goal(config);
     let models = EvalModels::new(config, &f.net, &state, seed);
     let mut rng = SimRng::seed_from_u64(seed);
@@ -164,7 +165,7 @@ pub fn estimate(
         let started = Instant::now();
         match models.scorer(choice) {
             Some(scorer) => {
-                plan(&state, &goal, scorer, &bounds, &spec.cem, &mut rng)?;
+                plan(&state, &goal, scorer, &space, &spec.cem, &mut rng)?;
             }
             None => drop(bounds.sample(&mut rng)),
         }

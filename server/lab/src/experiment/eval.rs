@@ -7,6 +7,7 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use anyhow::Context as _;
+use scoopnet_goals::ResolvedGoal;
 use scoopnet_models::Dynamics;
 use scoopnet_planner::CemConfig;
 use scoopnet_planner::metrics::{
@@ -226,9 +227,16 @@ pub struct TaskRun {
     pub model: String,
     pub run: usize,
     pub seed: u64,
-    /// The error with spill to the goal, mm (`metrics::error_with_spill_mm`): before the
-    /// first action, then after each.
+    /// **The error**: the region error with spill to the task's goal, mm
+    /// (`metrics::region_error_mm`): before the first action, then after each.
     pub error_mm: Vec<f64>,
+    /// The region error with spill to the goal as drawn, mm (the same as `error_mm` when the
+    /// drawn goal is holdable).
+    #[serde(default)]
+    pub drawn_error_mm: Vec<f64>,
+    /// The whole-tray error with spill, mm, at the same points.
+    #[serde(default)]
+    pub tray_error_mm: Vec<f64>,
     /// The paper's plain L1 over the tray, mm, at the same points.
     pub l1_mm: Vec<f64>,
     /// Mean |h − g| over the goal's cells, mm, at the same points.
@@ -245,11 +253,11 @@ pub struct TaskRun {
     pub final_state: Option<HeightMap>,
 }
 
-/// A task: a named goal.
+/// A task: a named goal (as drawn, its holdable shape, and which one is planned for).
 #[derive(Debug, Clone)]
 pub struct Task {
     pub name: String,
-    pub goal: HeightMap,
+    pub goal: ResolvedGoal,
     pub models: Vec<ModelChoice>,
 }
 
@@ -404,8 +412,10 @@ fn run_one(
     let request = PlanRequest {
         model,
         weights: None,
-        goal_name: task.name.clone(),
-        goal: task.goal.clone(),
+        goal: ResolvedGoal {
+            name: task.name.clone(),
+            ..task.goal.clone()
+        },
         cem: spec.cem.clone(),
         actions: spec.actions,
         seed,
@@ -413,7 +423,7 @@ fn run_one(
         world: spec.world.clone(),
     };
     let sinkhorn = SinkhornConfig::default();
-    let goal = &task.goal;
+    let goal = &task.goal.goal().map;
     let mut world = request.fresh_world(config);
     let initial = world.true_state();
     let emd = |state: &HeightMap| sinkhorn_emd_cm(state, goal, &sinkhorn).unwrap_or(f64::NAN);
@@ -447,7 +457,9 @@ fn run_one(
         model: player.name().to_string(),
         run,
         seed,
-        error_mm: report.errors_mm,
+        error_mm: report.region_error_mm,
+        drawn_error_mm: report.drawn_region_error_mm,
+        tray_error_mm: report.tray_errors_mm,
         l1_mm: report.tray_l1_mm,
         in_goal_mm,
         emd_cm,
@@ -465,7 +477,7 @@ mod tests {
     #[test]
     fn every_model_of_a_task_starts_from_the_same_tray_and_metrics_line_up() {
         let config = SimConfig::default();
-        let goal = scoopnet_goals::pile_task_goal(&config);
+        let goal = scoopnet_goals::pile_task(&config);
         let spec = EvalSpec {
             runs: 2,
             actions: 3,
@@ -493,7 +505,8 @@ mod tests {
                 (r.l1_mm.len(), r.error_mm.len(), r.spilled_cm3.len()),
                 (4, 4, 3)
             );
-            for (k, (e, l1)) in r.error_mm.iter().zip(&r.l1_mm).enumerate() {
+            assert_eq!((r.tray_error_mm.len(), r.drawn_error_mm.len()), (4, 4));
+            for (k, (e, l1)) in r.tray_error_mm.iter().zip(&r.l1_mm).enumerate() {
                 let spilled = if k == 0 { 0.0 } else { r.spilled_cm3[k - 1] };
                 // 3,072 cells of 1 cm²: 0.1 cm³ per mm each.
                 assert!(
@@ -501,6 +514,13 @@ mod tests {
                     "{e} = {l1} + {spilled} / 307.2"
                 );
             }
+            // The region (the empty half) starts at the pile's mean height: 1,000 cm³ over
+            // 1,488 cells.
+            assert!(
+                (r.error_mm[0] - 1000.0 / 148.8).abs() < 0.05,
+                "{}",
+                r.error_mm[0]
+            );
             assert_eq!(r.in_goal_mm.len(), 4);
             assert_eq!(r.moved_cm3.len(), 3);
             assert_eq!(r.emd_cm.iter().map(|e| e.0).collect::<Vec<_>>(), [0, 2, 3]);
@@ -517,7 +537,7 @@ mod tests {
     #[test]
     fn planning_on_the_true_state_changes_the_plans_not_the_start() {
         let config = SimConfig::default();
-        let goal = scoopnet_goals::pile_task_goal(&config);
+        let goal = scoopnet_goals::pile_task(&config);
         let task = Task {
             name: "pile".into(),
             goal,
@@ -614,7 +634,8 @@ mod tests {
     #[test]
     fn the_tasks_run_in_the_particle_world_with_a_calibrated_model() {
         let config = SimConfig::default();
-        let goal = scoopnet_goals::pile_task_goal(&config);
+        let task_goal = scoopnet_goals::pile_task(&config);
+        let goal = task_goal.goal().map.clone();
         let spec = EvalSpec {
             runs: 1,
             actions: 2,
@@ -632,7 +653,7 @@ mod tests {
         };
         let task = Task {
             name: "pile".into(),
-            goal: goal.clone(),
+            goal: task_goal,
             models: vec![ModelChoice::Heuristic],
         };
         let runs = run_tasks(

@@ -28,7 +28,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context as _;
-use scoopnet_goals::g_task_goal;
+use scoopnet_goals::{g_task, pile_task};
 use scoopnet_models::nets::NetKind;
 use scoopnet_recording::Dataset;
 use scoopnet_world::SimConfig;
@@ -39,7 +39,6 @@ pub use profile::{Profile, ProfileName};
 pub use report::EvalResults;
 
 use crate::train::TrainConfig;
-use scoopnet_goals::pile_task_goal as default_pile;
 use scoopnet_planner::ModelChoice;
 
 /// Progress reporting for the long stages: `(stage, done, total)`.
@@ -58,19 +57,19 @@ pub fn g_models() -> Vec<ModelChoice> {
         .collect()
 }
 
-/// The two tasks of the paper on this tray, each goal holding the tray's media (the paper's
-/// pile and G on the empty half, the rest levelled over the source half).
+/// The two tasks of the paper on this tray: the paper's pile and G on the empty half, judged
+/// there (the rest of the media levelled over the source half, for the whole-tray error); the
+/// G is planned for as its holdable shape, the drawn G's floor beside it.
 pub fn paper_tasks(config: &SimConfig) -> anyhow::Result<Vec<Task>> {
-    let g = g_task_goal(config)?;
     Ok(vec![
         Task {
             name: "pile".into(),
-            goal: default_pile(config),
+            goal: pile_task(config),
             models: pile_models(),
         },
         Task {
             name: "G".into(),
-            goal: g,
+            goal: g_task(config)?,
             models: g_models(),
         },
     ])

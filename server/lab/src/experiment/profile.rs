@@ -33,7 +33,7 @@ pub struct Profile {
     pub phase2_groups: u32,
     /// Scoop & dumps per episode (paper: 75).
     pub actions_per_episode: u32,
-    /// CEM during collection.
+    /// CEM during collection (the paper's uniform proposals: [`CemConfig::paper`]).
     pub collect_cem: CemConfig,
     /// Share of random actions in each phase (0 is the paper's pure policy).
     pub phase1_explore: f64,
@@ -90,7 +90,9 @@ impl Profile {
             actions_per_episode: 8,
             collect_cem: CemConfig {
                 iterations: 2,
-                ..CemConfig::with_candidates(24)
+                candidates: 24,
+                elites: 3,
+                ..CemConfig::paper()
             },
             phase1_explore: 0.25,
             phase2_explore: 0.1,
@@ -133,7 +135,7 @@ impl Profile {
             phase1_groups: 15,
             phase2_groups: 1,
             actions_per_episode: 75,
-            collect_cem: CemConfig::default(),
+            collect_cem: CemConfig::paper(),
             phase1_explore: 0.25,
             phase2_explore: 0.1,
             live_frames: 0,
@@ -171,7 +173,7 @@ impl Profile {
             phase1_groups: 10,
             phase2_groups: 5,
             actions_per_episode: 75,
-            collect_cem: CemConfig::default(),
+            collect_cem: CemConfig::paper(),
             phase1_explore: 0.0,
             phase2_explore: 0.0,
             live_frames: 30,

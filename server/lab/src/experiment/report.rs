@@ -16,14 +16,22 @@ pub struct TaskSummary {
     pub task: String,
     pub model: String,
     pub runs: usize,
-    /// The error with spill (the tray's L1 plus the spilled volume spread over the tray's
-    /// cells, mm): at the start, and mean and standard deviation after the last action.
+    /// The region error with spill (mean |h − g| over the goal's region plus the spilled
+    /// volume spread over the region's cells, mm): at the start, and mean and standard
+    /// deviation after the last action.
     pub start_error_mm: f64,
     pub final_error_mm: f64,
     pub final_error_std_mm: f64,
     /// The standard error of `final_error_mm` over the runs.
     #[serde(deserialize_with = "nan_from_null")]
     pub final_error_se_mm: f64,
+    /// The whole-tray error with spill after the last action, mm.
+    #[serde(default)]
+    pub final_tray_error_mm: f64,
+    /// The region error with spill to the goal as drawn after the last action, mm (the
+    /// same as `final_error_mm` for a holdable goal).
+    #[serde(default)]
+    pub final_drawn_error_mm: f64,
     /// The paper's plain tray L1 after the last action, mm.
     pub final_l1_mm: f64,
     pub final_in_goal_mm: f64,
@@ -145,6 +153,14 @@ pub fn summarise(tasks: &[Task], runs: &[TaskRun]) -> Vec<TaskSummary> {
                 final_error_mm: mean_final,
                 final_error_std_mm: std(&finals),
                 final_error_se_mm: standard_error(&finals),
+                final_tray_error_mm: mean(
+                    r.iter()
+                        .map(|r| r.tray_error_mm.last().copied().unwrap_or(f64::NAN)),
+                ),
+                final_drawn_error_mm: mean(
+                    r.iter()
+                        .map(|r| r.drawn_error_mm.last().copied().unwrap_or(f64::NAN)),
+                ),
                 final_l1_mm: mean(r.iter().map(|r| *r.l1_mm.last().expect("l1"))),
                 final_in_goal_mm: mean(r.iter().map(|r| *r.in_goal_mm.last().expect("in goal"))),
                 final_emd_cm: mean(emds.iter().copied()),
@@ -198,9 +214,13 @@ fn multistep_chart(rows: &[MultiStepRow]) -> Chart {
 
 fn task_chart(task: &Task, runs: &[TaskRun], panel: &str) -> Chart {
     Chart {
-        title: format!("({panel}) {} task: error to the goal", task.name),
+        title: format!(
+            "({panel}) {} task: error in {}",
+            task.name,
+            region_words(task)
+        ),
         x_label: "scoop & dump actions".into(),
-        y_label: "error with spill to goal (mm)".into(),
+        y_label: "region error with spill (mm)".into(),
         series: super::eval::players_of(task, runs)
             .iter()
             .filter_map(|m| {
@@ -238,10 +258,12 @@ pub fn write_all(tasks: &[Task], results: &EvalResults, out: &Path) -> anyhow::R
     }
     write(&out.join("multistep.csv"), &csv)?;
     let mut csv = String::from(
-        "task,model,run,actions,error_mm,l1_mm,in_goal_mm,moved_cm3,spilled_cm3,emd_cm\n",
+        "task,model,run,actions,region_error_mm,drawn_region_error_mm,tray_error_mm,l1_mm,in_goal_mm,moved_cm3,spilled_cm3,emd_cm\n",
     );
     for r in &results.runs {
         for (k, (error, l1)) in r.error_mm.iter().zip(&r.l1_mm).enumerate() {
+            let at = |series: &[f64]| series.get(k).map_or(String::new(), |v| v.to_string());
+            let (drawn, tray) = (at(&r.drawn_error_mm), at(&r.tray_error_mm));
             let emd = r
                 .emd_cm
                 .iter()
@@ -251,7 +273,7 @@ pub fn write_all(tasks: &[Task], results: &EvalResults, out: &Path) -> anyhow::R
             let spilled = if k == 0 { 0.0 } else { r.spilled_cm3[k - 1] };
             let _ = writeln!(
                 csv,
-                "{},{},{},{k},{error},{l1},{},{moved},{spilled},{emd}",
+                "{},{},{},{k},{error},{drawn},{tray},{l1},{},{moved},{spilled},{emd}",
                 r.task, r.model, r.run, r.in_goal_mm[k]
             );
         }
@@ -276,13 +298,13 @@ pub fn write_all(tasks: &[Task], results: &EvalResults, out: &Path) -> anyhow::R
             &out.join(format!("fig5-{slug}.svg")),
             &task_chart(task, &results.runs, panels[k.min(panels.len() - 1)]).to_svg(),
         )?;
-        crate::images::save_height_map(
-            &task.goal,
-            max_mm,
-            6,
-            &out.join(format!("goal-{slug}.png")),
-        )?;
-        let mut strip = vec![("goal".to_owned(), &task.goal)];
+        let planned = &task.goal.goal().map;
+        crate::images::save_height_map(planned, max_mm, 6, &out.join(format!("goal-{slug}.png")))?;
+        let mut strip = Vec::new();
+        if !task.goal.holdable.unchanged() {
+            strip.push(("drawn".to_owned(), &task.goal.drawn.map));
+        }
+        strip.push(("goal".to_owned(), planned));
         for r in results
             .runs
             .iter()
@@ -320,9 +342,12 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         md,
         "{} runs × {} actions per model and task; CEM N = {}, K = {}, I = {}; seed {}. \
          Every run r of every model starts from the same simulated tray (3.75 kg levelled in one half). \
-         The error is the error with spill: the tray's L1 (mean absolute height error over the tray, mm, \
-         the paper's metric) plus the volume spilled into the catch tray spread over the tray's cells, so that \
-         beans poured over the rim count against a model, never for it. The plain tray L1 is listed beside it.\n",
+         **The error is the region error with spill**: the mean absolute height error over the goal's region \
+         (the half the shape is drawn in; the other half is its supply, dug up by every scoop), plus the volume \
+         spilled into the catch tray spread over the region's cells, so that beans poured over the rim count \
+         against a model, never for it. Beside it: the whole-tray error with spill (every cell of both halves) \
+         and the paper's plain tray L1. A goal steeper than the beans' angle of repose is planned for as its \
+         nearest holdable shape; the error to the goal as drawn, and its floor, are listed beside it.\n",
         spec.runs,
         spec.actions,
         spec.cem.candidates,
@@ -411,8 +436,22 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
             task.name,
             crate::images::HEIGHT_SCALE_MM
         );
-        md.push_str("| model | final error with spill (mm) | plain tray L1 (mm) | in-goal error (mm) | EMD (cm) | moved (cm³) | spilled (cm³) | actions to heuristic's final | share of oracle's gain | planning (s/action) |\n");
-        md.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
+        let held = &task.goal.holdable;
+        if !held.unchanged() {
+            let _ = writeln!(
+                md,
+                "The drawn {} stands at up to {:.0}° where the beans hold {:.0}°: the planner is given its \
+                 nearest holdable shape at the same volume, {:.2} mm (mean over {}) from the drawing. That \
+                 is the floor of the error to the drawn goal: no pile of beans gets closer.\n",
+                task.name,
+                held.drawn.steepest_deg,
+                held.repose_deg,
+                held.distance_mm,
+                region_words(task)
+            );
+        }
+        md.push_str("| model | final region error with spill (mm) | to the drawn goal (mm) | whole-tray error with spill (mm) | plain tray L1 (mm) | in-goal error (mm) | EMD (cm) | moved (cm³) | spilled (cm³) | actions to heuristic's final | share of oracle's gain | planning (s/action) |\n");
+        md.push_str("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n");
         let summaries: Vec<&TaskSummary> = results
             .summaries
             .iter()
@@ -421,10 +460,12 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         for s in &summaries {
             let _ = writeln!(
                 md,
-                "| {} | {:.2} ± {} | {:.2} | {:.2} | {} ± {} | {:.0} | {:.0} | {} | {} | {:.3} |",
+                "| {} | {:.2} ± {} | {} | {} | {:.2} | {:.2} | {} ± {} | {:.0} | {:.0} | {} | {} | {:.3} |",
                 s.model,
                 s.final_error_mm,
                 fmt_opt(Some(s.final_error_se_mm), 2),
+                fmt_opt(Some(s.final_drawn_error_mm), 2),
+                fmt_opt(Some(s.final_tray_error_mm), 2),
                 s.final_l1_mm,
                 s.final_in_goal_mm,
                 fmt_opt(Some(s.final_emd_cm), 2),
@@ -461,7 +502,7 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
                 let emd = verdict_short(s.vs_heuristic_emd.as_ref(), "cm");
                 let _ = writeln!(
                     md,
-                    "- {} {verdict} on the error with spill, {emd} on the EMD, and is {:.2} mm from the oracle{}.",
+                    "- {} {verdict} on the region error with spill, {emd} on the EMD, and is {:.2} mm from the oracle{}.",
                     s.model,
                     s.final_error_mm - o.final_error_mm,
                     s.actions_to_heuristic_final
@@ -481,6 +522,11 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
     );
     let _ = writeln!(md, "Evaluation took {:.0} s.", results.seconds);
     md
+}
+
+/// The region a task is judged on, in words.
+fn region_words(task: &Task) -> &str {
+    &task.goal.region_description
 }
 
 /// How a paired comparison with the heuristic reads: "beats the heuristic (−0.52 ± 0.10 mm,

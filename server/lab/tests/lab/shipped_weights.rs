@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use scoopnet_goals::pile_task_goal as default_pile;
+use scoopnet_goals::pile_task as default_pile;
 use scoopnet_lab::plan::{PlanRequest, run};
 use scoopnet_planner::{CemConfig, ModelChoice, ModelRegistry};
 use scoopnet_world::SimConfig;
@@ -50,26 +50,22 @@ fn the_shipped_weights_load_by_default_and_say_where_they_came_from() {
     }
 }
 
-/// Run 0 of the pile task as `scoopnet eval` runs it (seed 1, default CEM, 100 actions, the
-/// planner on the perceived state), on the pile goal that holds all the tray's media. The
-/// shipped single-net lowers the error with spill (6.51 → 5.59 mm; the heuristic reaches 5.11,
-/// the oracle 3.88). The shipped scoop & dump-net hardly moves it (6.51 → 6.42; over the five
-/// runs of the evaluation it ends worse than it starts, 6.68: `scoopnet diagnose` finds it
-/// ranks the few improving actions poorly, issue 17); what must hold of it is that it keeps
-/// the beans in the tray and does not wreck the tray, as the value-net does (9.17).
+/// Run 0 of the pile task as `scoopnet eval` runs it (seed 1, the default planner, 100
+/// actions, the planner on the perceived state), judged on the empty half where the pile is
+/// drawn. Both shipped dynamics nets lower the region error with spill and keep the beans in
+/// the tray (the numbers of this run are in `assets/models/eval/report.md`).
 #[test]
 fn the_shipped_dynamics_nets_plan_the_seeded_pile_run_without_spilling() {
     let config = SimConfig::default();
     let goal = default_pile(&config);
     assert!(
-        (goal.volume_cm3() - config.media.initial_volume_cm3()).abs() < 1.0,
+        (goal.goal().map.volume_cm3() - config.media.initial_volume_cm3()).abs() < 1.0,
         "the goal holds the tray's media"
     );
     let plan = |model| {
         let request = PlanRequest {
             model,
             weights: None,
-            goal_name: "pile".into(),
             goal: goal.clone(),
             cem: CemConfig::default(),
             actions: 100,
@@ -78,7 +74,8 @@ fn the_shipped_dynamics_nets_plan_the_seeded_pile_run_without_spilling() {
             world: scoopnet_lab::worlds::WorldChoice::HeightField,
         };
         let report = run(&config, &request, |_, _, _| {}).unwrap();
-        let (start, end) = (report.errors_mm[0], *report.errors_mm.last().unwrap());
+        let errors = &report.region_error_mm;
+        let (start, end) = (errors[0], *errors.last().unwrap());
         let spilled = *report.spilled_cm3.last().unwrap();
         println!("{model:?}: error with spill {start:.2} → {end:.2} mm, spilled {spilled:.0} cm³");
         (start, end, spilled)

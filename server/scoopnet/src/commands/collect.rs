@@ -62,7 +62,12 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
         args.model
             .load_dynamics_copies(&config, args.sim.seed, args.weights.as_deref(), copies)?;
     let models: Vec<&dyn scoopnet_models::Dynamics> = models.iter().map(|m| m.as_ref()).collect();
-    let cem = scoopnet_planner::CemConfig::with_candidates(args.candidates);
+    // The paper's collection: candidates drawn uniformly toward the pile alone.
+    let cem = scoopnet_planner::CemConfig {
+        candidates: args.candidates,
+        elites: (args.candidates / 8).max(2),
+        ..scoopnet_planner::CemConfig::paper()
+    };
     cem.validate()?;
     let spec = scoopnet_cells::CollectSpec {
         cells: args.cells,

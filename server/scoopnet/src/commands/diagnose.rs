@@ -72,7 +72,7 @@ pub struct DiagnoseArgs {
 
 pub fn run(args: DiagnoseArgs) -> anyhow::Result<()> {
     let config = args.sim.load()?;
-    let (_, goal) = args.goal.resolve(&config)?;
+    let goal = args.goal.resolve(&config)?.into_goal();
     let spec = DiagnoseSpec {
         trajectories: args.trajectories,
         states_per_trajectory: args.states,

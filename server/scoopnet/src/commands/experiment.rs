@@ -49,6 +49,8 @@ pub struct ExperimentArgs {
 pub struct EvalArgs {
     #[command(flatten)]
     sim: SimArgs,
+    #[command(flatten)]
+    search: super::SearchArgs,
     /// Runs, actions and CEM settings of this profile's evaluation.
     #[arg(long, value_enum, default_value = "default")]
     profile: scoopnet_lab::experiment::ProfileName,
@@ -182,10 +184,11 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     spec.actions = args.actions.unwrap_or(spec.actions);
     spec.world = args.world.load()?;
     spec.perceived = !args.true_state;
+    spec.cem = args.search.apply(spec.cem.clone());
     let mut tasks = if args.goal.is_set() {
-        let (name, goal) = args.goal.resolve(&config)?;
+        let goal = args.goal.resolve(&config)?;
         vec![Task {
-            name,
+            name: goal.name.clone(),
             goal,
             models: experiment::pile_models(),
         }]

@@ -17,6 +17,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use scoopnet_particles::ParticleConfig;
+use scoopnet_planner::{CemConfig, Lookahead, Proposals};
 use scoopnet_world::SimConfig;
 
 /// The simulator options most commands share.
@@ -36,6 +37,40 @@ impl SimArgs {
             Some(path) => SimConfig::from_toml_file(path)
                 .with_context(|| format!("loading simulator config {}", path.display())),
             None => Ok(SimConfig::default()),
+        }
+    }
+}
+
+/// How CEM searches, beyond N, K and I: where its first candidates come from and whether it
+/// looks ahead.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SearchArgs {
+    /// Where CEM's first iteration draws its candidates: guided (mostly from a transport plan
+    /// between where the media is in surplus and where the goal lacks it: scoops through the
+    /// surplus toward the deficit, dumps on it; a quarter uniform) or uniform (the paper's).
+    #[arg(long, value_name = "SAMPLER", default_value = "guided", value_parser = parse_proposals)]
+    pub proposals: Proposals,
+    /// Look this many actions ahead (1 = greedy, as the paper; 2 or 3: the best first steps
+    /// are each followed by a smaller search from their predicted outcome; dynamics models
+    /// only).
+    #[arg(long, value_name = "STEPS", default_value_t = 1)]
+    pub lookahead: usize,
+}
+
+fn parse_proposals(text: &str) -> Result<Proposals, String> {
+    Proposals::from_name(text).ok_or_else(|| format!("{text:?} is not one of guided, uniform"))
+}
+
+impl SearchArgs {
+    /// `cem` with these choices.
+    pub fn apply(&self, cem: CemConfig) -> CemConfig {
+        CemConfig {
+            proposals: self.proposals,
+            lookahead: Lookahead {
+                depth: self.lookahead,
+                ..cem.lookahead.clone()
+            },
+            ..cem
         }
     }
 }

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use scoopnet_lab::plan;
 use scoopnet_planner::{CemConfig, ModelChoice};
 
-use super::SimArgs;
+use super::{SearchArgs, SimArgs};
 use crate::goal_args::GoalArgs;
 
 #[derive(Debug, clap::Args)]
@@ -34,11 +34,17 @@ pub struct PlanArgs {
     /// CEM: iterations (I).
     #[arg(long, default_value_t = CemConfig::default().iterations)]
     iterations: usize,
+    #[command(flatten)]
+    search: SearchArgs,
     /// Print one JSON object instead of a table: per action (and before the first) the
-    /// error with spill (`errors_mm`: the tray's L1 to the goal plus the spilled volume
-    /// spread over the tray's cells, mm), the plain tray L1 (`tray_l1_mm`), the cumulative
-    /// spill (`spilled_cm3`); the planning times; and the goal used and the final true state
-    /// as grids (`goal`, `final_state`: width, height, cell_cm, heights_mm).
+    /// region error with spill (`region_error_mm`: mean |h − g| over the goal's region plus
+    /// the spilled volume spread over it, mm; what CEM minimises), the same to the goal as
+    /// drawn (`drawn_region_error_mm`), the whole-tray error with spill (`tray_errors_mm`),
+    /// the paper's plain tray L1 (`tray_l1_mm`) and the cumulative spill (`spilled_cm3`); the
+    /// planning times; the region (`region`: runs of cells, and `region_description`), the
+    /// goal as drawn (`goal`), its holdable shape (`holdable_goal`) and their distance
+    /// (`holdable_floor_mm`), and the final true state, as grids (width, height, cell_cm,
+    /// heights_mm).
     #[arg(long)]
     json: bool,
     /// Plan from the simulator's true height-map instead of what the cell perceives (three
@@ -54,13 +60,13 @@ pub struct PlanArgs {
 
 pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let config = args.sim.load()?;
-    let (goal_name, goal) = args.goal.resolve(&config)?;
-    let cem = CemConfig {
+    let goal = args.goal.resolve(&config)?;
+    let cem = args.search.apply(CemConfig {
         candidates: args.candidates,
         elites: args.elites,
         iterations: args.iterations,
         ..CemConfig::default()
-    };
+    });
     let bar = indicatif::ProgressBar::new(args.actions as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} actions  {msg}  eta {eta}")
@@ -69,7 +75,6 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let request = plan::PlanRequest {
         model: args.model,
         weights: args.weights.clone(),
-        goal_name,
         goal,
         cem,
         actions: args.actions,
@@ -78,18 +83,27 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         world: args.world.load()?,
     };
     let report = plan::run(&config, &request, |_, _, error| {
-        bar.set_message(format!("error with spill {error:.2} mm"));
+        bar.set_message(format!("region error with spill {error:.2} mm"));
         bar.inc(1);
     })?;
     bar.finish_and_clear();
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("actions | error with spill (mm) | tray L1 (mm) | spilled (cm³)");
-        for (step, error) in report.errors_mm.iter().enumerate() {
+        println!(
+            "goal {} judged on {}; the planner targets the {} goal ({:.2} mm from the drawing)",
+            report.goal_name, report.region_description, report.target, report.holdable_floor_mm
+        );
+        println!(
+            "actions | region error with spill (mm) | to the drawn goal (mm) | whole-tray error with spill (mm) | tray L1 (mm) | spilled (cm³)"
+        );
+        for (step, error) in report.region_error_mm.iter().enumerate() {
             println!(
-                "{step:>7} | {error:21.3} | {:12.3} | {:13.1}",
-                report.tray_l1_mm[step], report.spilled_cm3[step]
+                "{step:>7} | {error:28.3} | {:22.3} | {:32.3} | {:12.3} | {:13.1}",
+                report.drawn_region_error_mm[step],
+                report.tray_errors_mm[step],
+                report.tray_l1_mm[step],
+                report.spilled_cm3[step]
             );
         }
         println!(

@@ -1,19 +1,21 @@
 //! Cells: what runs here, goals, previews with every model, single actions, restarts.
 
 use app::wire::{
-    CellInfo, ExecuteRequest, Grid, MissingModel, ModelPrediction, ModelsInfo, PreviewCandidate,
-    PreviewResponse, Role,
+    CellGoal, CellInfo, ExecuteRequest, MissingModel, ModelPrediction, ModelsInfo,
+    PreviewCandidate, PreviewResponse, Role,
 };
 use axum::Json;
 use axum::extract::State;
 use axum::http::StatusCode;
 use scoopnet_cells::runtime::{Control, PreviewRequest};
 
-use super::goals::parse_cell_goal;
+use super::goals::{goal_work, parse_cell_goal};
 use super::{ApiResult, cell_config, invalid_goal, served};
 use crate::WebState;
 use crate::auth::{Operator, Viewer};
-use crate::convert::{action_info, cell_goal, cem_config, engine_action, grid, wire_action};
+use crate::convert::{
+    action_info, cell_goal, cem_config, engine_action, grid, holdability, region_mask, wire_action,
+};
 use crate::error::{ApiFailure, ApiPath, Body};
 
 pub async fn models(_: Viewer, State(state): State<WebState>) -> Json<ModelsInfo> {
@@ -50,20 +52,43 @@ pub async fn cell(
     Ok(Json(served(&state, cell)?.info.borrow().info.clone()))
 }
 
+/// `GET /api/cells/N/goal`: the cell's goal, the region it is judged on and how it stands
+/// against the angle of repose (worked out once per goal, then kept).
 pub async fn goal(
     _: Viewer,
     State(state): State<WebState>,
     ApiPath(cell): ApiPath<u8>,
-) -> ApiResult<Grid> {
+) -> ApiResult<CellGoal> {
+    let served = served(&state, cell)?;
     // The cell's own snapshot: a goal just set is there as soon as the PUT answered.
-    let goal = served(&state, cell)?
-        .handle
-        .snapshot()
-        .borrow()
-        .goal
-        .clone();
-    goal.map(|g| Json(grid(&g)))
-        .ok_or_else(|| ApiFailure::not_found("goal", format!("cell {cell} has no goal yet")))
+    let (goal, goal_seq) = {
+        let snapshot = served.handle.snapshot();
+        let snapshot = snapshot.borrow();
+        (snapshot.goal.clone(), snapshot.goal_seq)
+    };
+    let goal =
+        goal.ok_or_else(|| ApiFailure::not_found("goal", format!("cell {cell} has no goal yet")))?;
+    let config = cell_config(served, &state.sim_config);
+    let held = match served.holdable.cached(goal_seq) {
+        Some(held) => held,
+        None => {
+            let (goal, config) = (goal.clone(), config.clone());
+            let held = goal_work(&state, move || {
+                holdability(&scoopnet_goals::holdable(&config, &goal))
+            })
+            .await?;
+            served.holdable.keep(goal_seq, held.clone());
+            held
+        }
+    };
+    Ok(Json(CellGoal {
+        goal: grid(&goal.map),
+        region: region_mask(&goal.region),
+        region_description: goal
+            .region
+            .describe(&scoopnet_world::TrayGrid::new(&config.tray)),
+        holdable: held,
+    }))
 }
 
 pub async fn set_goal(
@@ -72,10 +97,12 @@ pub async fn set_goal(
     ApiPath(cell): ApiPath<u8>,
     Body(body): Body<serde_json::Map<String, serde_json::Value>>,
 ) -> ApiResult<CellInfo> {
-    let (request, rule) = parse_cell_goal(body)?;
+    let request = parse_cell_goal(body)?;
     let served = served(&state, cell)?;
     let config = cell_config(served, &state.sim_config);
-    let goal = cell_goal(request, rule, &config).map_err(invalid_goal)?;
+    let goal = goal_work(&state, move || cell_goal(request, &config))
+        .await?
+        .map_err(invalid_goal)?;
     served.handle.set_goal(goal, &operator.user).await?;
     Ok(Json(served.info.borrow().info.clone()))
 }
@@ -92,14 +119,22 @@ pub fn cem_within_budget(
     config: &crate::config::ServeConfig,
     cem: &app::wire::CemSettings,
 ) -> Result<(), ApiFailure> {
-    let asked = cem.candidates.saturating_mul(cem.iterations);
+    let asked = cem.evaluations();
     let budget = config.operator_cem_evaluations;
     if asked > budget {
+        let ahead = if cem.lookahead.depth > 1 {
+            format!(
+                " with a lookahead {} deep over a beam of {}",
+                cem.lookahead.depth, cem.lookahead.beam
+            )
+        } else {
+            String::new()
+        };
         return Err(ApiFailure::invalid(
             "cem",
             format!(
-                "cem: {} candidates × {} iterations = {asked} model evaluations, over the \
-                 server's budget of {budget} per search (server.operator_cem_evaluations)",
+                "cem: {} candidates × {} iterations{ahead} = {asked} model evaluations, over \
+                 the server's budget of {budget} per search (server.operator_cem_evaluations)",
                 cem.candidates, cem.iterations
             ),
         ));
@@ -115,6 +150,16 @@ pub async fn preview(
 ) -> ApiResult<PreviewResponse> {
     if viewer.role != Role::Operator {
         let cem = &request.cem;
+        let most = VIEWER_MAX_CANDIDATES * VIEWER_MAX_ITERATIONS;
+        if cem.evaluations() > most {
+            return Err(ApiFailure::invalid(
+                "cem.lookahead",
+                format!(
+                    "cem: a viewer's preview takes at most {most} model evaluations, this one {}",
+                    cem.evaluations()
+                ),
+            ));
+        }
         for (field, got, most) in [
             ("cem.candidates", cem.candidates, VIEWER_MAX_CANDIDATES),
             ("cem.iterations", cem.iterations, VIEWER_MAX_ITERATIONS),
@@ -163,7 +208,8 @@ pub async fn preview(
         state_version: result.state_version,
         error_mm: result.error_mm,
         state: grid(&result.state),
-        goal: grid(&result.goal),
+        goal: grid(&result.goal.map),
+        region: region_mask(&result.goal.region),
         candidates,
         missing_models: state
             .fleet

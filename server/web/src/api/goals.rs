@@ -1,7 +1,7 @@
 //! Goals: the tray they are drawn on, the saved-goal store, rendering a goal request to a
 //! grid, and the font glyph goals are set in.
 
-use app::wire::{GoalRequest, Grid, Remainder, SavedGoal, TrayInfo};
+use app::wire::{GoalRequest, Grid, HoldableGoal, SavedGoal, TrayInfo};
 use axum::Json;
 use axum::extract::State;
 use axum::http::{HeaderValue, StatusCode, header};
@@ -11,7 +11,10 @@ use scoopnet_goals::{GoalStore, LIBRE_BASKERVILLE_BOLD, StoreError};
 use super::{ApiResult, invalid_goal};
 use crate::WebState;
 use crate::auth::{Operator, Viewer};
-use crate::convert::{goal_grid, goal_map, grid, saved_goal, wire_grid};
+use crate::convert::{
+    CellGoalRequest, goal_grid, goal_map, grid, holdability, region_choice, region_mask, remainder,
+    saved_goal, wire_grid,
+};
 use crate::error::{ApiFailure, ApiPath, Body};
 
 impl From<StoreError> for ApiFailure {
@@ -33,21 +36,68 @@ impl WebState {
     }
 }
 
-/// A goal request for a cell and the `remainder` key beside it (where the media its shape
-/// does not hold goes; default: levelled over the source half).
+/// Goals shaped at once off the async threads (completing, judging and projecting a goal to
+/// its holdable shape is up to a second or two of work each); more are refused as busy.
+pub const GOAL_WORK_AT_ONCE: usize = 2;
+
+/// Runs `work` (a goal computation) on a blocking thread, holding one of
+/// [`GOAL_WORK_AT_ONCE`] permits; refused at once (503) when all are taken.
+pub(super) async fn goal_work<T: Send + 'static>(
+    state: &WebState,
+    work: impl FnOnce() -> T + Send + 'static,
+) -> Result<T, ApiFailure> {
+    let permit = state.goal_work.clone().try_acquire_owned().map_err(|_| {
+        ApiFailure::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            None,
+            "the server is shaping other goals: try again in a moment".to_owned(),
+        )
+    })?;
+    tokio::task::spawn_blocking(move || {
+        let _permit = permit;
+        work()
+    })
+    .await
+    .map_err(|e| ApiFailure::internal(format!("shaping a goal: {e}")))
+}
+
+/// A goal request for a cell and the keys beside it: `remainder` (where the media its shape
+/// does not hold goes; default: levelled over the source half), `region` (where it is
+/// judged; default `auto`) and `target` (`drawn`, the default, or `holdable`).
 pub(super) fn parse_cell_goal(
     mut body: serde_json::Map<String, serde_json::Value>,
-) -> Result<(GoalRequest, Remainder), ApiFailure> {
-    let rule = match body.remove("remainder") {
-        None => Remainder::default(),
-        Some(value) => serde_json::from_value(value).map_err(|e| {
-            ApiFailure::invalid(
-                "remainder",
-                format!("remainder: {e} (source_half, whole_tray or none)"),
-            )
-        })?,
-    };
-    Ok((parse_goal(body)?, rule))
+) -> Result<CellGoalRequest, ApiFailure> {
+    fn key<T: serde::de::DeserializeOwned + Default>(
+        body: &mut serde_json::Map<String, serde_json::Value>,
+        name: &str,
+        allowed: &str,
+    ) -> Result<T, ApiFailure> {
+        match body.remove(name) {
+            None => Ok(T::default()),
+            Some(value) => serde_path_to_error::deserialize(value).map_err(|e| {
+                let path = e.path().to_string();
+                let field = if path == "." {
+                    name.to_owned()
+                } else {
+                    format!("{name}.{path}")
+                };
+                ApiFailure::invalid(&field, format!("{field}: {} ({allowed})", e.inner()))
+            }),
+        }
+    }
+    let remainder = key(&mut body, "remainder", "source_half, whole_tray or none")?;
+    let region = key(
+        &mut body,
+        "region",
+        "auto, left_half, right_half, whole_tray or {\"cells\": {width, height, runs}}",
+    )?;
+    let target = key(&mut body, "target", "drawn or holdable")?;
+    Ok(CellGoalRequest {
+        goal: parse_goal(body)?,
+        remainder,
+        region,
+        target,
+    })
 }
 
 /// Parses a goal request naming the bad field: serde loses the path inside an internally
@@ -148,6 +198,35 @@ pub async fn render_goal(
     let request = parse_goal(body)?;
     let map = goal_map(request, &state.sim_config).map_err(invalid_goal)?;
     Ok(Json(grid(&map)))
+}
+
+/// `POST /api/goals/holdable`: a goal request's shape (with the `remainder` and `region` keys
+/// a cell goal takes), the region it would be judged on, where it stands steeper than the
+/// media's angle of repose, and the nearest shape the media can hold at the same volume.
+pub async fn holdable_goal(
+    _: Viewer,
+    State(state): State<WebState>,
+    Body(body): Body<serde_json::Map<String, serde_json::Value>>,
+) -> ApiResult<HoldableGoal> {
+    let request = parse_cell_goal(body)?;
+    let config = state.sim_config.clone();
+    let answer = goal_work(&state, move || {
+        let shape = goal_map(request.goal, &config)?;
+        let region = region_choice(request.region)?;
+        let drawn =
+            scoopnet_goals::shape_goal(&config, &shape, remainder(request.remainder), &region)?;
+        let held = scoopnet_goals::holdable(&config, &drawn);
+        let grid_of = scoopnet_world::TrayGrid::new(&config.tray);
+        Ok::<_, scoopnet_goals::GoalError>(HoldableGoal {
+            shape: grid(&shape),
+            region: region_mask(&drawn.region),
+            region_description: drawn.region.describe(&grid_of),
+            holdable: holdability(&held),
+        })
+    })
+    .await?
+    .map_err(invalid_goal)?;
+    Ok(Json(answer))
 }
 
 /// `GET /assets/fonts/LibreBaskerville-Bold.ttf`: the font glyph goals are set in (OFL).

@@ -9,10 +9,13 @@ use axum::extract::State;
 use scoopnet_cells::runtime::Control;
 use scoopnet_cells::{RunError, RunPlan, RunState};
 
+use super::goals::goal_work;
 use super::{ApiResult, cell_config, invalid_goal, served};
 use crate::WebState;
 use crate::auth::{Operator, Viewer};
-use crate::convert::{cell_goal, cell_id, cem_config, describe_goal, run_info, wire_cell};
+use crate::convert::{
+    CellGoalRequest, cell_goal, cell_id, cem_config, describe_goal, run_info, wire_cell,
+};
 use crate::error::{ApiFailure, ApiPath, Body};
 
 /// The largest run an operator may propose.
@@ -95,9 +98,16 @@ pub async fn propose(
     let goal = match &proposal.goal {
         Some(request) => {
             let config = cell_config(served, &state.sim_config);
-            let map =
-                cell_goal(request.clone(), proposal.remainder, &config).map_err(invalid_goal)?;
-            Some(scoopnet_goals::GoalGrid::from_map(&map))
+            let request = CellGoalRequest {
+                goal: request.clone(),
+                remainder: proposal.remainder,
+                region: proposal.region.clone(),
+                target: proposal.target,
+            };
+            let goal = goal_work(&state, move || cell_goal(request, &config))
+                .await?
+                .map_err(invalid_goal)?;
+            Some(scoopnet_goals::GoalGrid::from_goal(&goal))
         }
         None => None,
     };
@@ -133,8 +143,13 @@ pub async fn approve(
     let started = async {
         if let Some(goal) = state.runs.goal_of(id) {
             let config = cell_config(served, &state.sim_config);
-            let map = goal.into_map(&config).map_err(invalid_goal)?;
-            served.handle.set_goal(map, &operator.user).await?;
+            // A goal proposed before goals had regions is judged over the whole tray, as it
+            // was then.
+            let tray = scoopnet_world::TrayGrid::new(&config.tray);
+            let goal = goal
+                .into_goal(&config, |_| scoopnet_world::Region::floor(&tray))
+                .map_err(invalid_goal)?;
+            served.handle.set_goal(goal, &operator.user).await?;
         }
         served.handle.start_run(id).await?;
         Ok::<(), ApiFailure>(())
