@@ -203,6 +203,9 @@ test('drawing a goal with each tool changes its volume; it saves and assigns', a
   await stroke([0.2, 0.5], [0.3, 0.5]);
   await expect.poll(read).toBeGreaterThan(900);
   const pile = await read();
+  // Checked while drawing: this tall pile on the source half, with the rest of the media
+  // levelled there too, would rise above the walls; the designer says so before Assign.
+  await expect(page.locator('#goal-check-text')).toContainText('above the 100 mm walls');
 
   await page.locator('#tool-text').check();
   await page.locator('#goal-text').fill('S');
@@ -268,6 +271,12 @@ test('drawing a goal with each tool changes its volume; it saves and assigns', a
   await expect(page.locator('#goal-message')).toContainText('above the 100 mm walls; choose another rule');
   await page.locator('#goal-remainder').selectOption('whole_tray');
   await expect(page.locator('#goal-remainder-text')).toContainText('levelled over both halves');
+  // Now a goal: judged on the whole tray (it spans both halves), its pile far steeper than
+  // beans stand, with the nearest shape they can hold offered.
+  await expect(page.locator('#goal-check-text')).toContainText('judged on the whole tray');
+  await expect(page.locator('#goal-check-text')).toContainText('steeper than the beans');
+  await expect(page.locator('#goal-use-holdable')).toBeVisible();
+  await shot(page, 'designer-steep');
   await page.locator('#goal-assign').click();
   await expect(page.locator('#goal-message')).toContainText('assigned to cell 3');
 

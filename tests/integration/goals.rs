@@ -80,7 +80,7 @@ async fn the_designer_api_saves_renders_and_replays() {
     server.set_goal(1, &op, &pile).await;
     let goal_volume = |answer: scoopnet_tests::HttpResponse| {
         assert_eq!(answer.status, 200, "{}", answer.text());
-        scoopnet_tests::grid_volume_cm3(&answer.json())
+        scoopnet_tests::grid_volume_cm3(&answer.json()["goal"])
     };
     let completed = goal_volume(server.get("/api/cells/1/goal", &viewer).await);
     assert!(
@@ -142,6 +142,13 @@ async fn the_designer_api_saves_renders_and_replays() {
         .collect();
     assert!(estimates >= 1, "a state estimate for the preview");
     assert!(!goals.is_empty(), "the goal set before it");
+    // Each goal's region follows it, with its sequence number.
+    let regions: Vec<&GridFrame> = decoded
+        .iter()
+        .filter(|f| f.kind == GridKind::Region)
+        .collect();
+    assert_eq!(regions.len(), goals.len());
+    assert!(goals.iter().zip(&regions).all(|(g, r)| g.seq == r.seq));
     let first_estimate = decoded
         .iter()
         .find(|f| f.kind == GridKind::HeightMap)
@@ -163,5 +170,115 @@ async fn the_designer_api_saves_renders_and_replays() {
     .await;
     assert_eq!(font.status, 200);
     assert_eq!(&font.body[..4], &[0, 1, 0, 0], "a TrueType file");
+    server.stop().await;
+}
+
+/// A cell's goal carries the region it is judged on and how it stands against the beans'
+/// angle of repose; the designer can ask for the same of a drawing; the cell can be given the
+/// holdable shape; the live error is the region's.
+#[tokio::test]
+async fn goals_are_judged_on_their_region_and_measured_against_the_angle_of_repose() {
+    let server = TestServer::start("regions", |config| {
+        config.cells = 1;
+    })
+    .await;
+    let op = server.login(OPERATOR).await;
+    let viewer = server.login(VIEWER).await;
+    // A pile on the empty half is judged there, and beans can hold it.
+    let pile = json!({"kind": "pile", "x_cm": 48, "y_cm": 24, "sigma_cm": 6, "volume_cm3": 1000});
+    server.set_goal(1, &op, &pile).await;
+    let goal = server.get("/api/cells/1/goal", &viewer).await.json();
+    assert_eq!(
+        goal["region_description"], "the right half",
+        "{}",
+        goal["region"]
+    );
+    assert_eq!(goal["holdable"]["too_steep"]["runs"], json!([]));
+    assert!(
+        goal["holdable"]["holdable"].is_null(),
+        "its own holdable shape"
+    );
+    assert!(goal["holdable"]["steepest_deg"].as_f64().unwrap() < 30.0);
+    // The live error is the region's: the empty half is 1,000 cm³ short over its 1,488 cells
+    // (6.7 mm), and the supply half's full bed is not counted.
+    let mut error = None;
+    for _ in 0..100 {
+        error = server.get("/api/cells/1", &viewer).await.json()["error_mm"].as_f64();
+        if error.is_some() {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    let error = error.expect("the cell reports its error within 10 s");
+    assert!((5.5..8.0).contains(&error), "{error} mm");
+
+    // The drawn G stands far steeper than beans can: the designer's check says where, and
+    // offers the holdable shape at the same volume.
+    let g = json!({"kind": "glyph", "text": "G", "x_cm": 48, "y_cm": 24, "size_cm": 24, "volume_cm3": 1000});
+    let checked = server
+        .send("POST", "/api/goals/holdable", &viewer, &g)
+        .await;
+    assert_eq!(checked.status, 200, "{}", checked.text());
+    let checked = checked.json();
+    let held = &checked["holdable"];
+    assert!(held["steepest_deg"].as_f64().unwrap() > 45.0, "{held}");
+    assert!(!held["too_steep"]["runs"].as_array().unwrap().is_empty());
+    assert!(held["distance_mm"].as_f64().unwrap() > 1.0, "{held}");
+    let holdable = &held["holdable"];
+    let shape = scoopnet_tests::grid_volume_cm3(&checked["shape"]);
+    let holdable_volume = scoopnet_tests::grid_volume_cm3(holdable);
+    assert!((shape - 1000.0).abs() < 2.0, "{shape}");
+    // The holdable shape holds the completed goal (the rest levelled on the source half).
+    let media = server.get("/api/tray", &viewer).await.json()["media_volume_cm3"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        (holdable_volume - media).abs() < 0.01 * media,
+        "{holdable_volume}"
+    );
+    // Set as the cell's target, it is what the cell is given: within the angle.
+    let mut target = g.clone();
+    target["target"] = json!("holdable");
+    server.set_goal(1, &op, &target).await;
+    let goal = server.get("/api/cells/1/goal", &viewer).await.json();
+    assert!(
+        goal["holdable"]["steepest_deg"].as_f64().unwrap() < 33.0,
+        "{goal}"
+    );
+    assert!(goal["holdable"]["holdable"].is_null());
+
+    // A region asked for by name or drawn as cells; a bad one is refused by name.
+    let mut whole = pile.clone();
+    whole["region"] = json!("whole_tray");
+    server.set_goal(1, &op, &whole).await;
+    let goal = server.get("/api/cells/1/goal", &viewer).await.json();
+    assert_eq!(goal["region_description"], "the whole tray");
+    let mut drawn = pile.clone();
+    drawn["region"] = json!({"cells": {"width": 64, "height": 48, "runs": [[40, 10], [104, 10]]}});
+    server.set_goal(1, &op, &drawn).await;
+    let goal = server.get("/api/cells/1/goal", &viewer).await.json();
+    assert_eq!(goal["region_description"], "20 cells");
+    for (region, field) in [
+        (json!("corner"), "region"),
+        (
+            json!({"cells": {"width": 64, "height": 48, "runs": [[3070, 9]]}}),
+            "goal.region",
+        ),
+        (
+            json!({"cells": {"width": 3, "height": 3, "runs": [[0, 1]]}}),
+            "goal.region",
+        ),
+    ] {
+        let mut bad = pile.clone();
+        bad["region"] = region.clone();
+        let refused = server.send("PUT", "/api/cells/1/goal", &op, &bad).await;
+        assert_eq!(refused.status, 422, "{region}: {}", refused.text());
+        assert_eq!(
+            refused.json()["field"],
+            field,
+            "{region}: {}",
+            refused.text()
+        );
+    }
     server.stop().await;
 }

@@ -15,7 +15,7 @@ async fn preview_execute_and_a_run_through_approval_pause_and_abort() {
     let op = server.login(OPERATOR).await;
     let pile = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
     server.set_goal(1, &op, &pile).await;
-    let goal = server.get("/api/cells/1/goal", &op).await.json();
+    let goal = server.get("/api/cells/1/goal", &op).await.json()["goal"].clone();
     assert_eq!(
         goal["width"].as_u64().unwrap() * goal["height"].as_u64().unwrap(),
         goal["heights_mm"].as_array().unwrap().len() as u64
@@ -183,14 +183,15 @@ async fn preview_execute_and_a_run_through_approval_pause_and_abort() {
     assert!(aborted["message"].as_str().unwrap().contains(OPERATOR.0));
     let errors = aborted["errors_mm"].as_array().unwrap();
     assert!(errors.len() >= 3 && errors.len() < 1000);
-    // The final metrics describe the tray as the run left it: media moved, and an L1 within
-    // perception noise of the last action's.
+    // The final metrics describe the tray as the run left it: media moved, and a region
+    // error within perception noise of the last action's (the whole tray's beside it).
     let metrics = &aborted["final_metrics"];
     let last = errors.last().unwrap().as_f64().unwrap();
     assert!(
-        (metrics["l1_mm"].as_f64().unwrap() - last).abs() < 0.5,
+        (metrics["error_mm"].as_f64().unwrap() - last).abs() < 0.5,
         "{aborted}"
     );
+    assert!(metrics["tray_error_mm"].as_f64().is_some(), "{aborted}");
     assert!(
         metrics["volume_moved_cm3"].as_f64().unwrap() > 1.0,
         "{aborted}"
@@ -280,7 +281,9 @@ async fn a_run_proposed_with_a_goal_sets_that_goal_when_approved() {
     assert_eq!(server.get("/api/cells/1", &op).await.json()["goal_seq"], 1);
     // The pile's 400 cm³ and the rest of the tray's media levelled over the source half.
     let goal = server.get("/api/cells/1/goal", &op).await.json();
-    let volume = scoopnet_tests::grid_volume_cm3(&goal);
+    let volume = scoopnet_tests::grid_volume_cm3(&goal["goal"]);
+    // Judged where the pile is drawn (x 12 cm: the source half).
+    assert_eq!(goal["region_description"], "the left half");
     let media = server.get("/api/tray", &op).await.json()["media_volume_cm3"]
         .as_f64()
         .unwrap();

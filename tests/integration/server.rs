@@ -277,7 +277,7 @@ async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
     // A valid goal gives the grid's shape; a negative height in it is refused.
     let pile = json!({"kind": "pile", "x_cm": 12, "y_cm": 20, "sigma_cm": 4, "volume_cm3": 400});
     assert_eq!(server.send("PUT", goal_path, &op, &pile).await.status, 200);
-    let goal = server.get(goal_path, &op).await.json();
+    let goal = server.get(goal_path, &op).await.json()["goal"].clone();
     let (width, height) = (
         goal["width"].as_u64().unwrap() as usize,
         goal["height"].as_u64().unwrap() as usize,
@@ -373,7 +373,7 @@ async fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
     // Nothing was half-applied: one goal set (the valid one), no action, no run.
     let after = server.get("/api/cells/1", &op).await.json();
     assert_eq!(after["goal_seq"], 1);
-    assert_eq!(server.get(goal_path, &op).await.json(), goal);
+    assert_eq!(server.get(goal_path, &op).await.json()["goal"], goal);
     assert_eq!(after["actions"], 0);
     assert_eq!(after["status"]["state"], "idle");
     assert_eq!(

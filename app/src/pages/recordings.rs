@@ -6,7 +6,7 @@ use leptos::prelude::*;
 use leptos_router::hooks::use_params_map;
 
 use crate::colormap::{HEIGHT_SCALE_MM, Scale};
-use crate::draw::{Legend, clear_overlay, draw_contours, draw_grid};
+use crate::draw::{Legend, clear_overlay, draw_contours, draw_grid, draw_region};
 use crate::pages::widgets::{count, span, utc_minute};
 use crate::wire::{
     GridFrame, GridKind, GridValues, RecordingInfo, RecordingsInfo, RecordingsUsage,
@@ -132,10 +132,13 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
     let done = RwSignal::new(false);
     // The goals set during the recording, in order (each frame shows the one in force).
     let goals = RwSignal::new(Vec::<GridFrame>::new());
+    // The regions those goals were judged on (recordings made before regions have none).
+    let regions = RwSignal::new(Vec::<GridFrame>::new());
     Effect::new(move |_| {
         let name = name();
         frames.set(Vec::new());
         goals.set(Vec::new());
+        regions.set(Vec::new());
         at.set(0);
         perceived.set(false);
         done.set(false);
@@ -166,8 +169,11 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
                 )),
                 Ok(out) => {
                     let (maps, set): (Vec<GridFrame>, Vec<GridFrame>) =
-                        out.into_iter().partition(|f| f.kind != GridKind::Goal);
+                        out.into_iter().partition(|f| f.kind == GridKind::HeightMap);
+                    let (set, judged): (Vec<GridFrame>, Vec<GridFrame>) =
+                        set.into_iter().partition(|f| f.kind == GridKind::Goal);
                     goals.set(set);
+                    regions.set(judged);
                     frames.set(maps);
                 }
                 Err(message) => error.set(Some(message)),
@@ -209,6 +215,16 @@ pub fn ReplayViewer(#[prop(into)] name: Signal<String>) -> impl IntoView {
             else {
                 return;
             };
+            regions.with(|r| {
+                let region = r.iter().rev().find(|r| r.captured_us <= frame.captured_us);
+                if let Some(region) = region
+                    && let GridValues::F32(v) = &region.values
+                {
+                    let inside: Vec<bool> = v.iter().map(|&c| c > 0.5).collect();
+                    let (w, h) = (usize::from(region.width), usize::from(region.height));
+                    draw_region(&ctx, &inside, w, h);
+                }
+            });
             goals.with(|g| {
                 let goal = g.iter().rev().find(|g| g.captured_us <= frame.captured_us);
                 if let Some(goal) = goal

@@ -13,8 +13,7 @@
 //! let request = PlanRequest {
 //!     model: ModelChoice::Heuristic,
 //!     weights: None,
-//!     goal_name: "pile".into(),
-//!     goal: scoopnet_goals::pile_task_goal(&config),
+//!     goal: scoopnet_goals::pile_task(&config),
 //!     cem: CemConfig::default(),
 //!     actions: 10,
 //!     seed: 1,
@@ -22,7 +21,7 @@
 //!     world: scoopnet_lab::worlds::WorldChoice::HeightField,
 //! };
 //! let report = run(&config, &request, |_, _, _| {}).unwrap();
-//! assert_eq!(report.errors_mm.len(), 11);
+//! assert_eq!(report.region_error_mm.len(), 11);
 //! ```
 
 pub mod bench;

@@ -182,7 +182,15 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
         String::from_utf8_lossy(&planned.stderr)
     );
     let planned: serde_json::Value = serde_json::from_slice(&planned.stdout).unwrap();
-    assert_eq!(planned["errors_mm"].as_array().unwrap().len(), 3);
+    assert_eq!(planned["region_error_mm"].as_array().unwrap().len(), 3);
+    assert_eq!(planned["tray_errors_mm"].as_array().unwrap().len(), 3);
+    assert_eq!(planned["region_description"], "the right half");
+    assert!(
+        planned["region"]["runs"]
+            .as_array()
+            .is_some_and(|r| r.len() == 48)
+    );
+    assert!(planned["holdable_goal"]["heights_mm"].is_array());
     let custom = dir.join("custom");
     scoopnet(&[
         "eval",

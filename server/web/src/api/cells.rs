@@ -150,16 +150,6 @@ pub async fn preview(
 ) -> ApiResult<PreviewResponse> {
     if viewer.role != Role::Operator {
         let cem = &request.cem;
-        let most = VIEWER_MAX_CANDIDATES * VIEWER_MAX_ITERATIONS;
-        if cem.evaluations() > most {
-            return Err(ApiFailure::invalid(
-                "cem.lookahead",
-                format!(
-                    "cem: a viewer's preview takes at most {most} model evaluations, this one {}",
-                    cem.evaluations()
-                ),
-            ));
-        }
         for (field, got, most) in [
             ("cem.candidates", cem.candidates, VIEWER_MAX_CANDIDATES),
             ("cem.iterations", cem.iterations, VIEWER_MAX_ITERATIONS),
@@ -170,6 +160,17 @@ pub async fn preview(
                     format!("{field}: a viewer's preview takes at most {most}, got {got}"),
                 ));
             }
+        }
+        // A lookahead multiplies the work: the whole search is held to the same bound.
+        let most = VIEWER_MAX_CANDIDATES * VIEWER_MAX_ITERATIONS;
+        if cem.evaluations() > most {
+            return Err(ApiFailure::invalid(
+                "cem.lookahead",
+                format!(
+                    "cem: a viewer's preview takes at most {most} model evaluations, this one {}",
+                    cem.evaluations()
+                ),
+            ));
         }
     }
     cem_within_budget(&state.config, &request.cem)?;

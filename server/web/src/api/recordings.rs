@@ -225,6 +225,7 @@ const REPLAY_FRAMES_IN_FLIGHT: usize = 8;
 fn heightmap_frames(mut reader: RecordingReader, mut send: impl FnMut(Bytes) -> bool) {
     use scoopnet_recording::{CellMessage, Topic};
     let (mut seq, mut goals) = (0u64, 0u64);
+    let mut goal_cell_cm = 1.0f32;
     // A recording still being written ends in an unfinished chunk: stop there.
     while let Some(Ok(raw)) = reader.next() {
         let frame = match raw.topic() {
@@ -241,12 +242,24 @@ fn heightmap_frames(mut reader: RecordingReader, mut send: impl FnMut(Bytes) -> 
                 }
                 _ => continue,
             },
-            // Goals go along (as few as were set), for the scrubber's contours.
+            // Goals and their regions go along (as few as were set), for the scrubber's
+            // contours and veil.
             Some((_, Topic::Goal)) if goals < MAX_REPLAY_FRAMES as u64 => {
                 match raw.decode(reader.path()) {
                     Ok((cell, CellMessage::Goal(map))) => {
                         goals += 1;
+                        goal_cell_cm = map.cell_cm();
                         replay_frame(GridKind::Goal, cell, goals - 1, map, raw.log_time_ns / 1000)
+                    }
+                    _ => continue,
+                }
+            }
+            Some((_, Topic::GoalRegion)) if goals > 0 && goals < MAX_REPLAY_FRAMES as u64 => {
+                match raw.decode(reader.path()) {
+                    Ok((cell, CellMessage::GoalRegion(region))) => {
+                        let grid = scoopnet_recording::messages::region_grid(&region, goal_cell_cm);
+                        let at_us = raw.log_time_ns / 1000;
+                        replay_frame(GridKind::Region, cell, goals - 1, grid, at_us)
                     }
                     _ => continue,
                 }
