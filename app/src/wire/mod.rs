@@ -339,8 +339,8 @@ impl Default for LookaheadSettings {
     fn default() -> Self {
         Self {
             depth: 1,
-            beam: 4,
-            candidates: 64,
+            beam: 3,
+            candidates: 48,
             iterations: 2,
         }
     }

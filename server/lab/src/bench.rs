@@ -50,6 +50,15 @@ pub struct CemTimes {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub scoop_dump_cpu_ndarray: Option<f64>,
     pub scoop_dump_cpu_flex: f64,
+    /// Every model `serve` and `eval` plan with, as shipped (`assets/models`), at the default
+    /// settings (guided proposals): seconds per action, by model name; a net whose weights do
+    /// not load is left out.
+    pub shipped: Vec<(String, f64)>,
+    /// The heuristic's search with the paper's uniform proposals (beside `heuristic`, guided).
+    pub heuristic_uniform: f64,
+    /// Drawing the first iteration's guided candidates (the transport plan between surplus
+    /// and deficit, then its share of 128 candidates), milliseconds.
+    pub guided_proposals_ms: f64,
 }
 
 fn predictions_per_s(
@@ -103,6 +112,51 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
         scoop_dump_cpu_ndarray: scoopnet_models::nets::ndarray_device()
             .map(|ndarray| time_cem(&scoop_dump_on(ndarray.into()), &mut rng)),
         scoop_dump_cpu_flex: time_cem(&scoop_dump_on(device.clone().into()), &mut rng),
+        shipped: [
+            scoopnet_planner::ModelChoice::Single,
+            scoopnet_planner::ModelChoice::ScoopDump,
+            scoopnet_planner::ModelChoice::Value,
+        ]
+        .into_iter()
+        .filter_map(|choice| {
+            let loaded = choice.load(config, seed, None).ok()?;
+            let scorer = loaded.scorer()?;
+            let started = Instant::now();
+            let rounds = 2;
+            for _ in 0..rounds {
+                plan(&state, &goal, scorer, &space, &cem, &mut rng).ok()?;
+            }
+            Some((choice.name().to_owned(), started.elapsed().as_secs_f64() / 2.0))
+        })
+        .collect(),
+        heuristic_uniform: {
+            let uniform = CemConfig {
+                proposals: scoopnet_planner::Proposals::Uniform,
+                ..cem.clone()
+            };
+            let started = Instant::now();
+            for _ in 0..20 {
+                plan(&state, &goal, Scorer::Dynamics(&heuristic), &space, &uniform, &mut rng)
+                    .expect("default CEM settings are valid");
+            }
+            started.elapsed().as_secs_f64() / 20.0
+        },
+        guided_proposals_ms: {
+            let started = Instant::now();
+            let rounds = 50;
+            for _ in 0..rounds {
+                std::hint::black_box(scoopnet_planner::proposals::propose(
+                    &state,
+                    &goal,
+                    &space,
+                    cem.proposals,
+                    cem.guided_fraction,
+                    cem.candidates,
+                    &mut rng,
+                ));
+            }
+            started.elapsed().as_secs_f64() * 1e3 / f64::from(rounds)
+        },
     };
     let nets_cpu_preset =
         scoopnet_models::nets::bench::measure(&NetConfig::cpu(), &device, &state, &actions, seed);

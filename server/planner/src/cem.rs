@@ -47,11 +47,13 @@ pub struct Lookahead {
 }
 
 impl Default for Lookahead {
+    /// Greedy; at depth 2 a beam of 3 followed by searches of 48 × 2 (1.76× the greedy
+    /// search's evaluations at the default N = 128, I = 3).
     fn default() -> Self {
         Self {
             depth: 1,
-            beam: 4,
-            candidates: 64,
+            beam: 3,
+            candidates: 48,
             iterations: 2,
         }
     }

@@ -104,6 +104,9 @@ pub struct TransportPlan {
 /// Cells pooled per side for the plan.
 const POOL: usize = 2;
 
+/// Surplus and deficit cells paired at most, each (the largest kept).
+const MAX_PAIRED: usize = 2048;
+
 /// One pooled cell's surplus or deficit: its volume-weighted centre and volume.
 #[derive(Debug, Clone, Copy)]
 struct Mass {
@@ -188,20 +191,32 @@ impl TransportPlan {
         }
         let surplus_cm3 = sources.iter().map(|m| m.volume_cm3).sum();
         let deficit_cm3 = sinks.iter().map(|m| m.volume_cm3).sum();
-        let mut pairs: Vec<(f64, u32, u32)> = Vec::with_capacity(sources.len() * sinks.len());
+        // On a very large tray only the largest surpluses and deficits are paired, so that
+        // the pairs stay bounded (the default tray has at most 768 pooled cells a side).
+        for masses in [&mut sources, &mut sinks] {
+            if masses.len() > MAX_PAIRED {
+                masses.sort_by(|p, q| q.volume_cm3.total_cmp(&p.volume_cm3));
+                masses.truncate(MAX_PAIRED);
+            }
+        }
+        // Pairs nearest first, as one sortable key each: the distance in 1/1024 cm (24 bits)
+        // above the source and sink indices (20 bits each), so that the sort compares
+        // integers (a few times faster than sorting tuples of floats).
+        let mut pairs: Vec<u64> = Vec::with_capacity(sources.len() * sinks.len());
         for (a, s) in sources.iter().enumerate() {
             for (b, d) in sinks.iter().enumerate() {
                 let distance = (s.x_cm - d.x_cm).hypot(s.y_cm - d.y_cm);
-                pairs.push((distance, a as u32, b as u32));
+                let key = ((distance * 1024.0) as u64).min((1 << 24) - 1);
+                pairs.push(key << 40 | (a as u64) << 20 | b as u64);
             }
         }
-        pairs.sort_unstable_by(|p, q| p.0.total_cmp(&q.0).then(p.1.cmp(&q.1)).then(p.2.cmp(&q.2)));
+        pairs.sort_unstable();
         let mut left_s: Vec<f64> = sources.iter().map(|m| m.volume_cm3).collect();
         let mut left_d: Vec<f64> = sinks.iter().map(|m| m.volume_cm3).collect();
         let mut moves = Vec::new();
         let mut unmet = deficit_cm3;
-        for (_, a, b) in pairs {
-            let (a, b) = (a as usize, b as usize);
+        for key in pairs {
+            let (a, b) = ((key >> 20 & 0xF_FFFF) as usize, (key & 0xF_FFFF) as usize);
             let v = left_s[a].min(left_d[b]);
             if v <= 1e-9 {
                 continue;

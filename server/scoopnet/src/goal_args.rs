@@ -15,7 +15,9 @@ use scoopnet_world::SimConfig;
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct GoalArgs {
     /// A goal height-map: a 16-bit greyscale PNG (one pixel per 1 cm cell, row 0 at y = 0,
-    /// values in mm) or a JSON grid {"width","height","cell_cm","heights_mm":[row-major]}.
+    /// values in mm) or a JSON grid {"width","height","cell_cm","heights_mm":[row-major]},
+    /// optionally with the region it is judged on, "region":{"width","height","runs":[[first
+    /// cell, cells],...]} (as `plan --json` writes it).
     #[arg(long, value_name = "FILE", group = "goal_source")]
     pub goal: Option<PathBuf>,
     /// Text as the goal, e.g. G: its ink over the empty half, 1000 cm³ of media, in Libre
