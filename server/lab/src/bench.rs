@@ -126,7 +126,10 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
             for _ in 0..rounds {
                 plan(&state, &goal, scorer, &space, &cem, &mut rng).ok()?;
             }
-            Some((choice.name().to_owned(), started.elapsed().as_secs_f64() / 2.0))
+            Some((
+                choice.name().to_owned(),
+                started.elapsed().as_secs_f64() / f64::from(rounds),
+            ))
         })
         .collect(),
         heuristic_uniform: {
@@ -136,8 +139,15 @@ pub fn run(config: &SimConfig, seed: u64) -> BenchReport {
             };
             let started = Instant::now();
             for _ in 0..20 {
-                plan(&state, &goal, Scorer::Dynamics(&heuristic), &space, &uniform, &mut rng)
-                    .expect("default CEM settings are valid");
+                plan(
+                    &state,
+                    &goal,
+                    Scorer::Dynamics(&heuristic),
+                    &space,
+                    &uniform,
+                    &mut rng,
+                )
+                .expect("default CEM settings are valid");
             }
             started.elapsed().as_secs_f64() / 20.0
         },
