@@ -11,6 +11,7 @@ sanity-checks the payloads. Exits non-zero with a message naming the file on any
 """
 
 import json
+import struct
 import sys
 
 from mcap.reader import make_reader
@@ -26,6 +27,7 @@ EXPECTED = {
     "heightmap": ("foxglove.Grid", "protobuf", "protobuf"),
     "heightmap/after_scoop": ("foxglove.Grid", "protobuf", "protobuf"),
     "goal": ("foxglove.Grid", "protobuf", "protobuf"),
+    "goal/region": ("foxglove.Grid", "protobuf", "protobuf"),
     "prediction": ("foxglove.Grid", "protobuf", "protobuf"),
     "action": ("scoopnet.Action", "jsonschema", "json"),
     "events": ("scoopnet.CellEvent", "jsonschema", "json"),
@@ -50,7 +52,12 @@ def check_channel(path, schema, channel):
 
 
 def check_payload(path, topic, decoded, raw):
-    if topic.endswith("/depth"):
+    if topic.endswith("/goal/region"):
+        assert decoded.fields[0].type == 7, f"{path}: {topic} is not FLOAT32 cells"
+        values = struct.unpack(f"<{len(decoded.data) // 4}f", decoded.data)
+        assert set(values) <= {0.0, 1.0}, f"{path}: {topic} holds values other than 0 and 1"
+        assert 1.0 in values, f"{path}: {topic} judges no cell"
+    elif topic.endswith("/depth"):
         assert decoded.encoding == "16UC1", f"{path}: {topic} encoding {decoded.encoding}"
         assert len(decoded.data) == decoded.step * decoded.height, f"{path}: {topic} size"
     elif "heightmap" in topic or topic.endswith("/goal") or "/prediction/" in topic:
