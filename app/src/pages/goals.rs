@@ -620,7 +620,7 @@ pub fn GoalsPage() -> impl IntoView {
                                 }.into_any()
                             }
                         }}
-                        <label>
+                        <label class="check">
                             <input type="checkbox" id="goal-target-holdable"
                                 prop:checked=move || target.get() == GoalTarget::Holdable
                                 on:change=move |ev| target.set(if event_target_checked(&ev) { GoalTarget::Holdable } else { GoalTarget::Drawn }) />

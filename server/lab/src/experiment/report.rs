@@ -340,7 +340,8 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
     let mut md = String::from("# scoopnet evaluation\n\n");
     let _ = writeln!(
         md,
-        "{} runs × {} actions per model and task; CEM N = {}, K = {}, I = {}; seed {}. \
+        "{} runs × {} actions per model and task; CEM N = {}, K = {}, I = {}, {} proposals, \
+         lookahead {}; seed {}. \
          Every run r of every model starts from the same simulated tray (3.75 kg levelled in one half). \
          **The error is the region error with spill**: the mean absolute height error over the goal's region \
          (the half the shape is drawn in; the other half is its supply, dug up by every scoop), plus the volume \
@@ -353,6 +354,8 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         spec.cem.candidates,
         spec.cem.elites,
         spec.cem.iterations,
+        spec.cem.proposals.name(),
+        spec.cem.lookahead.depth,
         spec.seed
     );
     if !spec.perceived {
