@@ -121,12 +121,14 @@ impl CemConfig {
 
     pub fn validate(&self) -> Result<(), CemError> {
         let fail = |field, reason: String| Err(CemError { field, reason });
-        if !(1..=65_536).contains(&self.candidates) {
-            return fail(
-                "candidates",
-                format!("must be in [1, 65536], got {}", self.candidates),
-            );
-        }
+        let within = |field, value: usize, lo: usize, hi: usize| {
+            if (lo..=hi).contains(&value) {
+                Ok(())
+            } else {
+                fail(field, format!("must be in [{lo}, {hi}], got {value}"))
+            }
+        };
+        within("candidates", self.candidates, 1, 65_536)?;
         if self.elites == 0 || self.elites > self.candidates {
             return fail(
                 "elites",
@@ -136,12 +138,7 @@ impl CemConfig {
                 ),
             );
         }
-        if !(1..=100).contains(&self.iterations) {
-            return fail(
-                "iterations",
-                format!("must be in [1, 100], got {}", self.iterations),
-            );
-        }
+        within("iterations", self.iterations, 1, 100)?;
         if !(self.min_std_fraction.is_finite() && (0.0..=1.0).contains(&self.min_std_fraction)) {
             return fail(
                 "min_std_fraction",
@@ -155,30 +152,10 @@ impl CemConfig {
             );
         }
         let ahead = &self.lookahead;
-        if !(1..=3).contains(&ahead.depth) {
-            return fail(
-                "lookahead.depth",
-                format!("must be in [1, 3], got {}", ahead.depth),
-            );
-        }
-        if !(1..=16).contains(&ahead.beam) {
-            return fail(
-                "lookahead.beam",
-                format!("must be in [1, 16], got {}", ahead.beam),
-            );
-        }
-        if !(2..=4096).contains(&ahead.candidates) {
-            return fail(
-                "lookahead.candidates",
-                format!("must be in [2, 4096], got {}", ahead.candidates),
-            );
-        }
-        if !(1..=10).contains(&ahead.iterations) {
-            return fail(
-                "lookahead.iterations",
-                format!("must be in [1, 10], got {}", ahead.iterations),
-            );
-        }
+        within("lookahead.depth", ahead.depth, 1, 3)?;
+        within("lookahead.beam", ahead.beam, 1, 16)?;
+        within("lookahead.candidates", ahead.candidates, 2, 4096)?;
+        within("lookahead.iterations", ahead.iterations, 1, 10)?;
         Ok(())
     }
 }
@@ -504,7 +481,7 @@ fn look_ahead(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use scoopnet_models::{Heuristic, Oracle, Prediction};
     use scoopnet_world::{SimConfig, Simulator};
@@ -529,7 +506,7 @@ mod tests {
     }
 
     /// A fresh levelled tray, its action space and the pile goal.
-    fn levelled_tray_and_pile_goal() -> (SimConfig, ActionSpace, HeightMap, Goal) {
+    pub(crate) fn levelled_tray_and_pile_goal() -> (SimConfig, ActionSpace, HeightMap, Goal) {
         let config = SimConfig::default();
         let space = ActionSpace::for_config(&config);
         let state = Simulator::new(config.clone(), 1).height_map();

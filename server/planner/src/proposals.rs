@@ -393,15 +393,8 @@ pub fn propose(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use scoopnet_world::{Region, Simulator};
-
-    fn pile_setup() -> (SimConfig, ActionSpace, HeightMap, Goal) {
-        let config = SimConfig::default();
-        let space = ActionSpace::for_config(&config);
-        let state = Simulator::new(config.clone(), 1).height_map();
-        let goal = scoopnet_goals::pile_task_goal(&config);
-        (config, space, state, goal)
-    }
+    use crate::cem::tests::levelled_tray_and_pile_goal as pile_setup;
+    use scoopnet_world::Region;
 
     #[test]
     fn the_plan_carries_the_pile_s_volume_from_the_full_half_to_the_pile() {
