@@ -8,7 +8,7 @@
 use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use scoopnet_models::nets::{DynamicsTrainer, NetConfig, NetKind, Transition, cpu_device};
+use scoopnet_models::nets::{DynamicsTrainer, NetConfig, NetKind, TrainEngine, Transition};
 use scoopnet_models::{Dynamics, Heuristic};
 use scoopnet_planner::{ActionSpace, CemConfig, Scorer, plan};
 use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
@@ -139,7 +139,6 @@ pub fn run(config: &SimConfig, spec: &TradeoffSpec, seed: u64) -> TradeoffReport
     let goal = default_pile(config);
     let space = ActionSpace::for_config(config);
     let state = Simulator::new(config.clone(), rng.next_u64()).height_map();
-    let device = cpu_device();
     let cem_defaults = CemConfig::default();
 
     let mut rows = Vec::new();
@@ -149,7 +148,8 @@ pub fn run(config: &SimConfig, spec: &TradeoffSpec, seed: u64) -> TradeoffReport
             pool,
             ..NetConfig::cpu()
         };
-        let mut trainer = DynamicsTrainer::new(NetKind::ScoopDump, &net_config, &device, seed);
+        let mut trainer =
+            DynamicsTrainer::new(NetKind::ScoopDump, &net_config, TrainEngine::Fused, seed);
         let bar = ProgressBar::new(spec.steps as u64).with_style(
             ProgressStyle::with_template(
                 "{msg} [{bar:30}] {pos}/{len} steps, {per_sec}, ETA {eta}",

@@ -307,8 +307,9 @@ pub fn train(
         .min(config.pretrain_steps * config.batch);
     let pretrain = heuristic_transitions(sim, &states, pretrain_count, &mut rng);
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let (device, device_name) = scoopnet_models::nets::training_device();
-    tracing::info!(device = device_name, "training {kind:?}");
+    let (engine, engine_name) = scoopnet_models::nets::training_engine();
+    let device = engine.device();
+    tracing::info!(engine = engine_name, "training {kind:?}");
     let latest = out.join("checkpoint");
     let done: Option<Progress> = std::fs::read_to_string(latest.join("progress.json"))
         .ok()
@@ -363,9 +364,9 @@ pub fn train(
                 (None, None) => None,
             };
             let mut trainer = match start_from {
-                Some(checkpoint) => DynamicsTrainer::from_checkpoint(checkpoint, &device)
+                Some(checkpoint) => DynamicsTrainer::from_checkpoint(checkpoint, engine.clone())
                     .expect("a dynamics checkpoint"),
-                None => DynamicsTrainer::new(kind, &config.net, &device, config.seed),
+                None => DynamicsTrainer::new(kind, &config.net, engine.clone(), config.seed),
             };
             trainer.learning_rate = config.learning_rate;
             trainer.contrast = Contrast {
@@ -414,13 +415,13 @@ pub fn train(
                 .collect();
             let first = &train_samples[0].before;
             let mut trainer = match done {
-                Some(_) => ValueTrainer::from_checkpoint(resume(kind)?, &device)
+                Some(_) => ValueTrainer::from_checkpoint(resume(kind)?, engine.clone())
                     .expect("a value checkpoint"),
                 None => ValueTrainer::new(
                     &config.net,
                     first.width(),
                     first.height(),
-                    &device,
+                    engine.clone(),
                     config.seed,
                 ),
             };
@@ -598,7 +599,7 @@ fn run<L: Learner>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use scoopnet_models::nets::cpu_device;
+    use scoopnet_models::nets::TrainEngine;
 
     /// A learner whose validation losses are scripted; its checkpoints are a real (tiny) net
     /// whose weights change at every step, so `final` can be told from `best`.
@@ -617,8 +618,12 @@ mod tests {
         fn step(&mut self, batch: &[&u32]) -> f32 {
             self.batches.push(batch.iter().map(|&&k| k).collect());
             self.steps += 1;
-            self.trainer =
-                DynamicsTrainer::new(NetKind::Single, &tiny(), &cpu_device(), self.steps as u64);
+            self.trainer = DynamicsTrainer::new(
+                NetKind::Single,
+                &tiny(),
+                TrainEngine::Fused,
+                self.steps as u64,
+            );
             0.0
         }
         fn eval(&self, _: &[&u32]) -> f32 {
@@ -660,7 +665,7 @@ mod tests {
         };
         // Validations at steps 2 (pre-training), 4, 6, 8, 10, 12, 14, …: the best is at 6.
         let mut learner = Scripted {
-            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), &cpu_device(), 0),
+            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), TrainEngine::Fused, 0),
             validation: vec![0.1, 0.5, 0.3, 0.4, 0.35, 0.31, 0.2],
             validations: 0.into(),
             steps: 0,
@@ -734,7 +739,7 @@ mod tests {
             ..TrainConfig::default()
         };
         let mut learner = Scripted {
-            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), &cpu_device(), 0),
+            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), TrainEngine::Fused, 0),
             validation: vec![0.1],
             validations: 0.into(),
             steps: 0,

@@ -75,7 +75,7 @@ impl Default for Contrast {
 }
 
 impl Contrast {
-    fn applies(&self, batch: usize) -> bool {
+    pub(crate) fn applies(&self, batch: usize) -> bool {
         self.weight > 0.0 && self.group > 1 && batch.is_multiple_of(self.group)
     }
 }

@@ -31,13 +31,25 @@ use scoopnet_world::ScoopDump;
 
 use super::HEIGHT_SCALE_MM;
 use super::dynamics::{ScoopDumpNet, SingleNet};
+
+mod train;
 use super::layers::{ConvStack, DynamicsHalf};
 use crate::{ACTION_CHANNELS, ActionMap};
+#[cfg(test)]
+pub(crate) use train::Params;
+pub(crate) use train::{
+    DynamicsBatch, DynamicsLoss, FusedDynamicsTrainer, FusedValueTrainer, ValueBatch,
+};
 
-/// Output channels per register block (one AVX-512 vector of f32).
+/// Output channels per register block (one AVX-512 vector of f32, two AVX2 ones).
 const LANES: usize = 16;
-/// Output pixels per register block.
+/// Output pixels per register block with AVX-512 (and plain loops): 8 accumulators of one
+/// zmm register each, of 32.
 const PIXELS: usize = 8;
+/// Output pixels per register block with AVX2: 6 × 2 ymm accumulators, 2 for the weights and
+/// 1 for the broadcast input fill 15 of its 16 registers (8 pixels would spill every
+/// accumulator to the stack on each tap; measured in the crate README).
+const AVX2_PIXELS: usize = 6;
 
 /// A feature map, channels last, with a one-cell zero border:
 /// `data[((y + 1) * (w + 2) + x + 1) * stride + c]` is channel `c` of cell `(y, x)`.
@@ -123,6 +135,26 @@ impl Conv3 {
         }
     }
 
+    /// Writes these weights back into input channels `from..from + cin` of `conv` (and its
+    /// bias when `with_bias`): the inverse of [`Conv3::from_burn`].
+    fn write_burn(&self, conv: &mut Conv2d, from: usize, with_bias: bool) {
+        let [cout, cin_all, _, _] = conv.weight.dims();
+        let mut weight = floats(conv.weight.val());
+        for co in 0..cout {
+            for ci in 0..self.cin {
+                for tap in 0..9 {
+                    let (block, lane) = (co / LANES, co % LANES);
+                    weight[(co * cin_all + from + ci) * 9 + tap] =
+                        self.weights[((block * 9 + tap) * self.cin + ci) * LANES + lane];
+                }
+            }
+        }
+        set_param(&mut conv.weight, weight);
+        if with_bias && let Some(bias) = &mut conv.bias {
+            set_param(bias, self.bias[..cout].to_vec());
+        }
+    }
+
     /// `out = act(conv(input) + init)`, where `init` is a map of initial accumulators
     /// (already holding a bias) or, when `None`, this conv's bias.
     fn forward(&self, input: &Map, init: Option<&Map>, relu: bool, out: &mut Map) {
@@ -146,29 +178,30 @@ impl Conv3 {
                 // SAFETY: as above.
                 return unsafe { self.forward_avx2(input, init, relu, out) };
             }
-            self.forward_with::<false>(input, init, relu, out)
+            self.forward_with::<PIXELS, false>(input, init, relu, out)
         }
         #[cfg(not(target_arch = "x86_64"))]
-        self.forward_with::<true>(input, init, relu, out)
+        self.forward_with::<PIXELS, true>(input, init, relu, out)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f,fma")]
     fn forward_avx512(&self, input: &Map, init: Option<&Map>, relu: bool, out: &mut Map) {
-        self.forward_with::<true>(input, init, relu, out)
+        self.forward_with::<PIXELS, true>(input, init, relu, out)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
     fn forward_avx2(&self, input: &Map, init: Option<&Map>, relu: bool, out: &mut Map) {
-        self.forward_with::<true>(input, init, relu, out)
+        self.forward_with::<AVX2_PIXELS, true>(input, init, relu, out)
     }
 
     /// The convolution, inlined into each target-feature wrapper above so that the compiler
-    /// vectorises it for that instruction set. `FMA`: use fused multiply-adds (only where
-    /// the hardware has them: without, `mul_add` is a slow library call).
+    /// vectorises it for that instruction set. `P`: output pixels per register block. `FMA`:
+    /// use fused multiply-adds (only where the hardware has them: without, `mul_add` is a
+    /// slow library call).
     #[inline(always)]
-    fn forward_with<const FMA: bool>(
+    fn forward_with<const P: usize, const FMA: bool>(
         &self,
         input: &Map,
         init: Option<&Map>,
@@ -184,8 +217,8 @@ impl Conv3 {
             for y in 0..h {
                 let mut x = 0;
                 while x < w {
-                    let n = (w - x).min(PIXELS);
-                    let mut acc = [[0.0f32; LANES]; PIXELS];
+                    let n = (w - x).min(P);
+                    let mut acc = [[0.0f32; LANES]; P];
                     for (q, a) in acc.iter_mut().enumerate().take(n) {
                         let from = match init {
                             Some(init) => &init.data[init.at(y, x + q) + lane0..][..LANES],
@@ -195,8 +228,8 @@ impl Conv3 {
                     }
                     // The window of output (y, x) starts at padded cell (y, x).
                     let start = y * row + x * input.stride;
-                    if n == PIXELS {
-                        tile::<PIXELS, FMA>(input, start, row, self.cin, weights, &mut acc);
+                    if n == P {
+                        tile::<P, FMA>(input, start, row, self.cin, weights, &mut acc);
                     } else {
                         for (q, a) in acc.iter_mut().enumerate().take(n) {
                             let mut one = [*a];
@@ -282,6 +315,13 @@ impl Head {
         self.bias.len()
     }
 
+    fn write_burn(&self, conv: &mut Conv2d) {
+        set_param(&mut conv.weight, self.weights.clone());
+        if let Some(bias) = &mut conv.bias {
+            set_param(bias, self.bias.clone());
+        }
+    }
+
     /// `out[(p * h + y) * w + x] = bias[p] + weights[p] · input(y, x)`.
     fn forward(&self, input: &Map, out: &mut [f32]) {
         let cin = self.weights.len() / self.planes();
@@ -297,6 +337,20 @@ impl Head {
                 }
             }
         }
+    }
+}
+
+/// Replaces a parameter's values, keeping its id, shape and device.
+fn set_param<const D: usize>(param: &mut burn::module::Param<Tensor<D>>, values: Vec<f32>) {
+    *param = param.clone().map(|t| {
+        let device = t.device();
+        Tensor::from_data(TensorData::new(values, t.dims()), &device)
+    });
+}
+
+fn write_stack(convs: &[Conv3], stack: &mut ConvStack) {
+    for (conv, burn) in convs.iter().zip(&mut stack.convs) {
+        conv.write_burn(burn, 0, true);
     }
 }
 
@@ -400,6 +454,20 @@ impl Half {
         self.join_state.stride_out
     }
 
+    /// Writes these weights back into `half`: the inverse of [`Half::from_burn`].
+    fn write_burn(&self, half: &mut DynamicsHalf) {
+        write_stack(&self.state_branch, &mut half.state_branch);
+        write_stack(&self.action_branch, &mut half.action_branch);
+        let (first, rest) = half.trunk.convs.split_first_mut().expect("a trunk");
+        self.join_state.write_burn(first, 0, true);
+        self.join_action
+            .write_burn(first, self.join_state.cin, false);
+        for (conv, burn) in self.trunk.iter().zip(rest) {
+            conv.write_burn(burn, 0, true);
+        }
+        self.head.write_burn(&mut half.head);
+    }
+
     /// Planes of the planning grid ([`crate::grid::PlanningGrid::planes`]).
     fn planes(&self) -> usize {
         self.head.planes()
@@ -484,6 +552,23 @@ impl FusedNet {
             scoop: Half::from_burn(&net.scoop),
             dump: Half::from_burn(&net.dump),
         }
+    }
+
+    /// Writes these weights back into `net` (a single-net for [`FusedNet::Single`], a
+    /// scoop & dump-net otherwise).
+    pub fn write_single(&self, net: &mut SingleNet) {
+        let Self::Single(half) = self else {
+            panic!("a single-net's weights")
+        };
+        half.write_burn(&mut net.half);
+    }
+
+    pub fn write_scoop_dump(&self, net: &mut ScoopDumpNet) {
+        let Self::ScoopDump { scoop, dump } = self else {
+            panic!("a scoop & dump-net's weights")
+        };
+        scoop.write_burn(&mut net.scoop);
+        dump.write_burn(&mut net.dump);
     }
 
     fn first(&self) -> &Half {
@@ -733,6 +818,27 @@ impl FusedValue {
             conv_b: conv(&net.conv_b),
             fc: floats(net.fc.weight.val()),
             fc_bias: net.fc.bias.as_ref().map_or(0.0, |b| floats(b.val())[0]),
+        }
+    }
+
+    /// Writes these weights back into `net`: the inverse of [`FusedValue::new`].
+    pub fn write_burn(&self, net: &mut super::value::ValueNet) {
+        write_stack(&self.state_branch, &mut net.state_branch);
+        write_stack(&self.goal_branch, &mut net.goal_branch);
+        write_stack(&self.action_branch, &mut net.action_branch);
+        let (first, rest) = net.trunk.convs.split_first_mut().expect("a trunk");
+        self.join_state.write_burn(first, 0, true);
+        self.join_goal.write_burn(first, self.join_state.cin, false);
+        self.join_action
+            .write_burn(first, self.join_state.cin + self.join_goal.cin, false);
+        for (conv, burn) in self.trunk.iter().zip(rest) {
+            conv.write_burn(burn, 0, true);
+        }
+        self.conv_a.write_burn(&mut net.conv_a, 0, true);
+        self.conv_b.write_burn(&mut net.conv_b, 0, true);
+        set_param(&mut net.fc.weight, self.fc.clone());
+        if let Some(bias) = &mut net.fc.bias {
+            set_param(bias, vec![self.fc_bias]);
         }
     }
 

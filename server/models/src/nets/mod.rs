@@ -23,7 +23,7 @@ pub use dynamics::{
     scoop_dump_loss, scoop_dump_loss_with, single_loss, single_loss_with,
 };
 pub use layers::{DynamicsHalf, NetConfig};
-pub use train::{DynamicsTrainer, Transition, ValueSample, ValueTrainer};
+pub use train::{DynamicsTrainer, TrainEngine, Transition, ValueSample, ValueTrainer};
 pub use value::{NetValue, ValueNet, ValueNetConfig, value_loss};
 
 pub use burn::tensor::Device;
@@ -46,7 +46,20 @@ pub fn planning_engine() -> Engine {
     Engine::Fused
 }
 
-/// Where training runs, and its name for logs and reports:
+/// The engine the trainers run on, and its name for logs and reports: a GPU when
+/// [`training_device`] finds one (burn), else the fused CPU engine (`nets::fused`: ~4× burn
+/// flex here, see the crate README's backend table). `SCOOPNET_TRAIN_ENGINE=burn` trains on
+/// burn's CPU backend instead (the reference).
+pub fn training_engine() -> (TrainEngine, &'static str) {
+    let (device, name) = training_device();
+    let burn_asked = std::env::var("SCOOPNET_TRAIN_ENGINE").is_ok_and(|e| e == "burn");
+    if name.starts_with("cpu") && !burn_asked {
+        return (TrainEngine::Fused, "cpu (fused)");
+    }
+    (TrainEngine::Burn(device), name)
+}
+
+/// The burn device training runs on when it runs on burn, and its name:
 /// - with the `cuda` feature and an NVIDIA device (`/dev/nvidiactl`): CUDA device 0;
 /// - with the `gpu` feature and a GPU that Vulkan finds (checked by running one small op):
 ///   burn's wgpu backend on Vulkan;
@@ -184,3 +197,5 @@ pub const HEIGHT_SCALE_MM: f32 = 50.0;
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod train_tests;

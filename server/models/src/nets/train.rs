@@ -10,6 +10,10 @@ use super::dynamics::{
     Contrast, DynamicsNet, Norm, action_tensor, scoop_dump_loss, scoop_dump_loss_with, single_loss,
     single_loss_with,
 };
+use super::fused::{
+    DynamicsBatch, DynamicsLoss, FusedDynamicsTrainer, FusedNet, FusedValue, FusedValueTrainer,
+    ValueBatch,
+};
 use super::{
     Checkpoint, NetConfig, NetDynamics, NetKind, ScoopDumpNet, SingleNet, ValueNet, ValueNetConfig,
     value_loss,
@@ -24,13 +28,6 @@ pub struct Transition {
     pub action: ScoopDump,
     pub after_scoop: HeightMap,
     pub after: HeightMap,
-}
-
-fn stack(maps: Vec<HeightMap>, device: &Device) -> Tensor<4> {
-    let (w, h) = (maps[0].width(), maps[0].height());
-    let n = maps.len();
-    let data: Vec<f32> = maps.into_iter().flat_map(HeightMap::into_vec).collect();
-    Tensor::from_data(TensorData::new(data, [n, 1, h, w]), device)
 }
 
 /// A batch of transitions as tensors on the net's planning grid.
@@ -59,12 +56,115 @@ impl Batch {
     }
 }
 
+/// Where a trainer runs its steps.
+#[derive(Debug, Clone)]
+pub enum TrainEngine {
+    /// The fused CPU engine (`nets::fused`): the forward and backward passes and Adam in
+    /// plain Rust over the planning engine's kernels. The default on a CPU.
+    Fused,
+    /// A burn backend (its autodiff twin): the reference, and GPUs.
+    Burn(Device),
+}
+
+impl From<&Device> for TrainEngine {
+    fn from(device: &Device) -> Self {
+        Self::Burn(device.clone())
+    }
+}
+
+impl From<Device> for TrainEngine {
+    fn from(device: Device) -> Self {
+        Self::Burn(device)
+    }
+}
+
+impl TrainEngine {
+    /// The burn device checkpoints for this engine are loaded on (made autodiff by the
+    /// caller): the backend's own, or flex for the fused engine.
+    pub fn device(&self) -> Device {
+        match self {
+            Self::Fused => super::cpu_device(),
+            Self::Burn(device) => device.clone(),
+        }
+    }
+}
+
+/// The batch tensors' data on a planning grid, for the fused engine.
+fn fill_dynamics_batch(
+    batch: &mut DynamicsBatch,
+    transitions: &[&Transition],
+    grid: grid::PlanningGrid,
+) {
+    let (w, h, cell_cm) = grid.dims(&transitions[0].before);
+    let planes = grid.planes();
+    let per_action = crate::ACTION_CHANNELS * w * h;
+    batch.n = transitions.len();
+    (batch.h, batch.w, batch.planes) = (h, w, planes);
+    batch.state.clear();
+    batch.after_scoop.clear();
+    batch.after.clear();
+    for t in transitions {
+        batch.state.extend(grid.encode(&t.before));
+        batch.after_scoop.extend(grid.encode(&t.after_scoop));
+        batch.after.extend(grid.encode(&t.after));
+    }
+    batch.actions.resize(transitions.len() * per_action, 0.0);
+    for (t, out) in transitions
+        .iter()
+        .zip(batch.actions.chunks_exact_mut(per_action))
+    {
+        crate::ActionMap::write(&t.action, w, h, f64::from(cell_cm), out);
+    }
+}
+
+/// A dynamics trainer's net and optimiser, on one engine.
+#[allow(clippy::large_enum_variant)] // one per trainer
+enum DynamicsRun {
+    Burn {
+        net: DynamicsNet,
+        optim: ModuleOptimizer,
+        device: Device,
+    },
+    Fused {
+        trainer: FusedDynamicsTrainer,
+        /// A burn net of the same shape (flex), that checkpoints are written into.
+        template: DynamicsNet,
+        batch: DynamicsBatch,
+    },
+}
+
+impl DynamicsRun {
+    /// `net` on `engine` (a net made on `device.autodiff()`, for the burn engine).
+    fn new(net: DynamicsNet, engine: TrainEngine) -> Self {
+        match engine {
+            TrainEngine::Burn(device) => Self::Burn {
+                net,
+                optim: AdamConfig::new().init(),
+                device: device.autodiff(),
+            },
+            TrainEngine::Fused => {
+                let template = match net {
+                    DynamicsNet::Single(net) => DynamicsNet::Single(net.valid()),
+                    DynamicsNet::ScoopDump(net) => DynamicsNet::ScoopDump(net.valid()),
+                };
+                let fused = match &template {
+                    DynamicsNet::Single(net) => FusedNet::single(net),
+                    DynamicsNet::ScoopDump(net) => FusedNet::scoop_dump(net),
+                };
+                Self::Fused {
+                    trainer: FusedDynamicsTrainer::new(fused),
+                    template,
+                    batch: DynamicsBatch::default(),
+                }
+            }
+        }
+    }
+}
+
 /// A single-net or scoop & dump-net being trained with Adam.
 pub struct DynamicsTrainer {
     config: NetConfig,
-    net: DynamicsNet,
-    optim: ModuleOptimizer,
-    device: Device,
+    run: DynamicsRun,
     /// Adam's learning rate (paper: 5e-4).
     pub learning_rate: f64,
     /// The within-state error term of training steps (none by default; validation losses
@@ -78,9 +178,17 @@ pub struct DynamicsTrainer {
 
 impl DynamicsTrainer {
     /// A freshly initialised net of `kind` (single or scoop & dump), its parameters drawn
-    /// from `seed`. `device` is the inference device; training runs on its autodiff twin.
-    pub fn new(kind: NetKind, config: &NetConfig, device: &Device, seed: u64) -> Self {
-        let device = device.clone().autodiff();
+    /// from `seed` (on the engine's burn device, so both engines start from the same
+    /// weights), training on `engine`: [`TrainEngine::Fused`], or a burn device (`&device`;
+    /// training runs on its autodiff twin).
+    pub fn new(
+        kind: NetKind,
+        config: &NetConfig,
+        engine: impl Into<TrainEngine>,
+        seed: u64,
+    ) -> Self {
+        let engine = engine.into();
+        let device = engine.device().autodiff();
         let net = super::seeded(&device, seed, || match kind {
             NetKind::Single => DynamicsNet::Single(SingleNet::new(config, &device)),
             NetKind::ScoopDump => DynamicsNet::ScoopDump(ScoopDumpNet::new(config, &device)),
@@ -88,9 +196,7 @@ impl DynamicsTrainer {
         });
         Self {
             config: config.clone(),
-            net,
-            optim: AdamConfig::new().init(),
-            device,
+            run: DynamicsRun::new(net, engine),
             learning_rate: 5e-4,
             contrast: Contrast::default(),
             norm: Norm::L2,
@@ -99,9 +205,9 @@ impl DynamicsTrainer {
     }
 
     /// Continues from a saved dynamics checkpoint (fresh Adam moments). The checkpoint must
-    /// have been loaded onto `device.autodiff()`, so that its parameters are tracked.
-    pub fn from_checkpoint(checkpoint: Checkpoint, device: &Device) -> Option<Self> {
-        let device = device.clone().autodiff();
+    /// have been loaded onto `engine.device().autodiff()`, so that a burn engine tracks its
+    /// parameters.
+    pub fn from_checkpoint(checkpoint: Checkpoint, engine: impl Into<TrainEngine>) -> Option<Self> {
         let (config, net) = match checkpoint {
             Checkpoint::Single { config, net } => (config, DynamicsNet::Single(net)),
             Checkpoint::ScoopDump { config, net } => (config, DynamicsNet::ScoopDump(net)),
@@ -109,9 +215,7 @@ impl DynamicsTrainer {
         };
         Some(Self {
             config,
-            net,
-            optim: AdamConfig::new().init(),
-            device,
+            run: DynamicsRun::new(net, engine.into()),
             learning_rate: 5e-4,
             contrast: Contrast::default(),
             norm: Norm::L2,
@@ -128,93 +232,175 @@ impl DynamicsTrainer {
         self.steps
     }
 
-    fn loss(&self, batch: Batch) -> Tensor<1> {
-        match &self.net {
-            DynamicsNet::Single(net) => single_loss_with(
-                net,
-                batch.before,
-                batch.actions,
-                batch.after,
-                self.contrast,
-                self.norm,
-            ),
-            DynamicsNet::ScoopDump(net) => scoop_dump_loss_with(
-                net,
-                batch.before,
-                batch.actions,
-                batch.after,
-                batch.after_scoop,
-                self.contrast,
-                self.norm,
-            ),
+    /// `"fused"` or `"burn"`.
+    pub fn engine_name(&self) -> &'static str {
+        match self.run {
+            DynamicsRun::Burn { .. } => "burn",
+            DynamicsRun::Fused { .. } => "fused",
+        }
+    }
+
+    fn fused_loss(&self, batch: usize) -> DynamicsLoss {
+        DynamicsLoss {
+            norm: self.norm,
+            group: self.contrast.group,
+            contrast_weight: if self.contrast.applies(batch) {
+                self.contrast.weight
+            } else {
+                0.0
+            },
         }
     }
 
     /// One Adam step on `transitions` (with [`Self::contrast`], groups of consecutive
     /// transitions from one state); returns the loss before the step.
     pub fn step(&mut self, transitions: &[&Transition]) -> f32 {
-        let batch = Batch::new(transitions, self.config.grid(), &self.device);
-        let loss = self.loss(batch);
-        let value = loss.clone().into_scalar::<f32>();
-        let grads = loss.backward();
         let lr = self.learning_rate;
-        // Modules are cheap to clone (their tensors are shared until the step replaces them).
-        self.net = match &self.net {
-            DynamicsNet::Single(net) => {
-                let grads = GradientsParams::from_grads(grads, net);
-                DynamicsNet::Single(self.optim.step(lr, net.clone(), grads))
+        let loss_spec = self.fused_loss(transitions.len());
+        let grid = self.config.grid();
+        let value = match &mut self.run {
+            DynamicsRun::Burn { net, optim, device } => {
+                let batch = Batch::new(transitions, grid, device);
+                let loss = burn_loss(net, batch, self.contrast, self.norm);
+                let value = loss.clone().into_scalar::<f32>();
+                let grads = loss.backward();
+                // Modules are cheap to clone (their tensors are shared until the step
+                // replaces them).
+                *net = match &*net {
+                    DynamicsNet::Single(n) => {
+                        let grads = GradientsParams::from_grads(grads, n);
+                        DynamicsNet::Single(optim.step(lr, n.clone(), grads))
+                    }
+                    DynamicsNet::ScoopDump(n) => {
+                        let grads = GradientsParams::from_grads(grads, n);
+                        DynamicsNet::ScoopDump(optim.step(lr, n.clone(), grads))
+                    }
+                };
+                value
             }
-            DynamicsNet::ScoopDump(net) => {
-                let grads = GradientsParams::from_grads(grads, net);
-                DynamicsNet::ScoopDump(self.optim.step(lr, net.clone(), grads))
+            DynamicsRun::Fused { trainer, batch, .. } => {
+                fill_dynamics_batch(batch, transitions, grid);
+                trainer.step(batch, loss_spec, lr as f32)
             }
         };
         self.steps += 1;
         value
     }
 
-    /// The loss on `transitions` without a step (no gradients kept).
+    /// The loss on `transitions` without a step (no gradients kept): the plain L2.
     pub fn eval_loss(&self, transitions: &[&Transition]) -> f32 {
-        let inner = self.device.clone().inner();
-        let batch = Batch::new(transitions, self.config.grid(), &inner);
-        let value = match &self.net {
-            DynamicsNet::Single(net) => {
-                single_loss(&net.valid(), batch.before, batch.actions, batch.after)
+        match &self.run {
+            DynamicsRun::Burn { net, device, .. } => {
+                let inner = device.clone().inner();
+                let batch = Batch::new(transitions, self.config.grid(), &inner);
+                let value = match net {
+                    DynamicsNet::Single(net) => {
+                        single_loss(&net.valid(), batch.before, batch.actions, batch.after)
+                    }
+                    DynamicsNet::ScoopDump(net) => scoop_dump_loss(
+                        &net.valid(),
+                        batch.before,
+                        batch.actions,
+                        batch.after,
+                        batch.after_scoop,
+                    ),
+                };
+                value.into_scalar::<f32>()
             }
-            DynamicsNet::ScoopDump(net) => scoop_dump_loss(
-                &net.valid(),
-                batch.before,
-                batch.actions,
-                batch.after,
-                batch.after_scoop,
-            ),
-        };
-        value.into_scalar::<f32>()
+            DynamicsRun::Fused { trainer, .. } => {
+                let mut batch = DynamicsBatch::default();
+                fill_dynamics_batch(&mut batch, transitions, self.config.grid());
+                let plain = DynamicsLoss {
+                    norm: Norm::L2,
+                    group: 1,
+                    contrast_weight: 0.0,
+                };
+                trainer.loss(&batch, plain)
+            }
+        }
     }
 
-    /// The net as it stands, behind [`Dynamics`](crate::Dynamics), for evaluation or planning.
-    pub fn dynamics(&self) -> NetDynamics {
-        let device = self.device.clone().inner();
-        match &self.net {
-            DynamicsNet::Single(net) => NetDynamics::single(net.valid(), &self.config, device),
-            DynamicsNet::ScoopDump(net) => {
-                NetDynamics::scoop_dump(net.valid(), &self.config, device)
+    /// The net as it stands as a burn module (not tracked by autodiff).
+    fn burn_net(&self) -> DynamicsNet {
+        match &self.run {
+            DynamicsRun::Burn { net, .. } => match net {
+                DynamicsNet::Single(n) => DynamicsNet::Single(n.valid()),
+                DynamicsNet::ScoopDump(n) => DynamicsNet::ScoopDump(n.valid()),
+            },
+            DynamicsRun::Fused {
+                trainer, template, ..
+            } => {
+                let mut net = template.clone();
+                match &mut net {
+                    DynamicsNet::Single(n) => trainer.net().write_single(n),
+                    DynamicsNet::ScoopDump(n) => trainer.net().write_scoop_dump(n),
+                }
+                net
             }
+        }
+    }
+
+    /// The net as it stands, behind [`Dynamics`](crate::Dynamics), for evaluation or planning
+    /// (on the fused planning engine when training on it; else on the training backend).
+    pub fn dynamics(&self) -> NetDynamics {
+        let engine = match &self.run {
+            DynamicsRun::Burn { device, .. } => super::Engine::Burn(device.clone().inner()),
+            DynamicsRun::Fused { .. } => super::Engine::Fused,
+        };
+        match self.burn_net() {
+            DynamicsNet::Single(net) => NetDynamics::single(net, &self.config, engine),
+            DynamicsNet::ScoopDump(net) => NetDynamics::scoop_dump(net, &self.config, engine),
         }
     }
 
     /// The net as a checkpoint, for [`Checkpoint::save`].
     pub fn checkpoint(&self) -> Checkpoint {
-        match &self.net {
+        match self.burn_net() {
             DynamicsNet::Single(net) => Checkpoint::Single {
                 config: self.config.clone(),
-                net: net.valid(),
+                net,
             },
             DynamicsNet::ScoopDump(net) => Checkpoint::ScoopDump {
                 config: self.config.clone(),
-                net: net.valid(),
+                net,
             },
         }
+    }
+
+    /// The loss of `transitions` and the gradient of every parameter, in the fused engine's
+    /// packed layout (the gradient tests compare it with burn's autodiff).
+    #[cfg(test)]
+    pub(crate) fn fused_gradients(&mut self, transitions: &[&Transition]) -> (f32, FusedNet) {
+        let loss_spec = self.fused_loss(transitions.len());
+        let grid = self.config.grid();
+        let DynamicsRun::Fused { trainer, batch, .. } = &mut self.run else {
+            panic!("a fused trainer")
+        };
+        fill_dynamics_batch(batch, transitions, grid);
+        trainer.gradients(batch, loss_spec)
+    }
+}
+
+/// The training loss of a batch on burn.
+fn burn_loss(net: &DynamicsNet, batch: Batch, contrast: Contrast, norm: Norm) -> Tensor<1> {
+    match net {
+        DynamicsNet::Single(net) => single_loss_with(
+            net,
+            batch.before,
+            batch.actions,
+            batch.after,
+            contrast,
+            norm,
+        ),
+        DynamicsNet::ScoopDump(net) => scoop_dump_loss_with(
+            net,
+            batch.before,
+            batch.actions,
+            batch.after,
+            batch.after_scoop,
+            contrast,
+            norm,
+        ),
     }
 }
 
@@ -241,104 +427,251 @@ impl ValueSample {
     }
 }
 
+/// A value trainer's net and optimiser, on one engine.
+#[allow(clippy::large_enum_variant)] // one per trainer
+enum ValueRun {
+    Burn {
+        net: ValueNet,
+        optim: ModuleOptimizer,
+        device: Device,
+    },
+    Fused {
+        trainer: FusedValueTrainer,
+        template: ValueNet,
+    },
+}
+
+impl ValueRun {
+    fn new(net: ValueNet, engine: TrainEngine) -> Self {
+        match engine {
+            TrainEngine::Burn(device) => Self::Burn {
+                net,
+                optim: AdamConfig::new().init(),
+                device: device.autodiff(),
+            },
+            TrainEngine::Fused => {
+                let template = net.valid();
+                Self::Fused {
+                    trainer: FusedValueTrainer::new(FusedValue::new(&template)),
+                    template,
+                }
+            }
+        }
+    }
+}
+
 /// The value-net being trained with Adam on L2 of the change in error (paper §5.2).
 pub struct ValueTrainer {
     config: ValueNetConfig,
-    net: ValueNet,
-    optim: ModuleOptimizer,
-    device: Device,
+    run: ValueRun,
     pub learning_rate: f64,
 }
 
 impl ValueTrainer {
-    /// A fresh value-net for a `width × height` state grid (pooled by `net.pool`).
-    pub fn new(net: &NetConfig, width: usize, height: usize, device: &Device, seed: u64) -> Self {
-        let device = device.clone().autodiff();
+    /// A fresh value-net for a `width × height` state grid (pooled by `net.pool`), training
+    /// on `engine` (see [`DynamicsTrainer::new`]).
+    pub fn new(
+        net: &NetConfig,
+        width: usize,
+        height: usize,
+        engine: impl Into<TrainEngine>,
+        seed: u64,
+    ) -> Self {
+        let engine = engine.into();
+        let device = engine.device().autodiff();
         let config = ValueNetConfig::for_state_grid(net.clone(), width, height);
         Self {
-            net: super::seeded(&device, seed, || config.init(&device)),
+            run: ValueRun::new(
+                super::seeded(&device, seed, || config.init(&device)),
+                engine,
+            ),
             config,
-            optim: AdamConfig::new().init(),
-            device,
             learning_rate: 5e-4,
         }
     }
 
-    /// Continues from a value checkpoint loaded onto `device.autodiff()`.
-    pub fn from_checkpoint(checkpoint: Checkpoint, device: &Device) -> Option<Self> {
+    /// Continues from a value checkpoint loaded onto `engine.device().autodiff()`.
+    pub fn from_checkpoint(checkpoint: Checkpoint, engine: impl Into<TrainEngine>) -> Option<Self> {
         let Checkpoint::Value { config, net } = checkpoint else {
             return None;
         };
         Some(Self {
             config,
-            net,
-            optim: AdamConfig::new().init(),
-            device: device.clone().autodiff(),
+            run: ValueRun::new(net, engine.into()),
             learning_rate: 5e-4,
         })
     }
 
-    fn tensors(&self, samples: &[&ValueSample], device: &Device) -> [Tensor<4>; 3] {
+    /// The batch's data, pooled to the net's grid: `[before, goal, actions]`, and the
+    /// changes.
+    fn data(&self, samples: &[&ValueSample]) -> ValueBatch {
         let pool = self.config.net.pool.max(1);
-        let before = stack(
+        let pooled = |f: fn(&ValueSample) -> &HeightMap| -> Vec<HeightMap> {
             samples
                 .iter()
-                .map(|s| grid::pool_mean(&s.before, pool))
-                .collect(),
-            device,
-        );
-        let goal = stack(
-            samples
-                .iter()
-                .map(|s| grid::pool_mean(&s.goal, pool))
-                .collect(),
-            device,
-        );
-        let [_, _, h, w] = before.dims();
+                .map(|s| grid::pool_mean(f(s), pool))
+                .collect()
+        };
+        let (before, goal) = (pooled(|s| &s.before), pooled(|s| &s.goal));
+        let (h, w) = (before[0].height(), before[0].width());
         let cell_cm = f64::from(samples[0].before.cell_cm()) * pool as f64;
-        let actions: Vec<ScoopDump> = samples.iter().map(|s| s.action).collect();
-        [before, goal, action_tensor(&actions, w, h, cell_cm, device)]
+        let per_action = crate::ACTION_CHANNELS * w * h;
+        let mut actions = vec![0.0; samples.len() * per_action];
+        for (s, out) in samples.iter().zip(actions.chunks_exact_mut(per_action)) {
+            crate::ActionMap::write(&s.action, w, h, cell_cm, out);
+        }
+        ValueBatch {
+            n: samples.len(),
+            h,
+            w,
+            state: before.into_iter().flat_map(HeightMap::into_vec).collect(),
+            goal: goal.into_iter().flat_map(HeightMap::into_vec).collect(),
+            actions,
+            change: samples.iter().map(|s| s.change_mm).collect(),
+        }
     }
 
-    fn change(samples: &[&ValueSample], device: &Device) -> Tensor<2> {
-        let values: Vec<f32> = samples.iter().map(|s| s.change_mm).collect();
-        Tensor::from_data(TensorData::new(values, [samples.len(), 1]), device)
+    fn tensors(data: &ValueBatch, device: &Device) -> ([Tensor<4>; 3], Tensor<2>) {
+        let (n, h, w) = (data.n, data.h, data.w);
+        let t = |v: &[f32], c: usize| {
+            Tensor::from_data(TensorData::new(v.to_vec(), [n, c, h, w]), device)
+        };
+        let change = Tensor::from_data(TensorData::new(data.change.clone(), [n, 1]), device);
+        (
+            [
+                t(&data.state, 1),
+                t(&data.goal, 1),
+                t(&data.actions, crate::ACTION_CHANNELS),
+            ],
+            change,
+        )
     }
 
     /// One Adam step; returns the loss before it.
     pub fn step(&mut self, samples: &[&ValueSample]) -> f32 {
-        let [before, goal, actions] = self.tensors(samples, &self.device);
-        let loss = value_loss(
-            &self.net,
-            before,
-            goal,
-            actions,
-            Self::change(samples, &self.device),
-        );
-        let value = loss.clone().into_scalar::<f32>();
-        let grads = GradientsParams::from_grads(loss.backward(), &self.net);
-        self.net = self.optim.step(self.learning_rate, self.net.clone(), grads);
-        value
+        let data = self.data(samples);
+        let lr = self.learning_rate;
+        match &mut self.run {
+            ValueRun::Burn { net, optim, device } => {
+                let ([before, goal, actions], change) = Self::tensors(&data, device);
+                let loss = value_loss(net, before, goal, actions, change);
+                let value = loss.clone().into_scalar::<f32>();
+                let grads = GradientsParams::from_grads(loss.backward(), &*net);
+                *net = optim.step(lr, net.clone(), grads);
+                value
+            }
+            ValueRun::Fused { trainer, .. } => trainer.step(&data, lr as f32),
+        }
     }
 
     /// The loss on `samples` without a step.
     pub fn eval_loss(&self, samples: &[&ValueSample]) -> f32 {
-        let inner = self.device.clone().inner();
-        let [before, goal, actions] = self.tensors(samples, &inner);
-        value_loss(
-            &self.net.valid(),
-            before,
-            goal,
-            actions,
-            Self::change(samples, &inner),
-        )
-        .into_scalar::<f32>()
+        let data = self.data(samples);
+        match &self.run {
+            ValueRun::Burn { net, device, .. } => {
+                let inner = device.clone().inner();
+                let ([before, goal, actions], change) = Self::tensors(&data, &inner);
+                value_loss(&net.valid(), before, goal, actions, change).into_scalar::<f32>()
+            }
+            ValueRun::Fused { trainer, .. } => trainer.loss(&data),
+        }
+    }
+
+    /// The loss and every parameter's gradient in the fused engine's layout (tests).
+    #[cfg(test)]
+    pub(crate) fn fused_gradients(&mut self, samples: &[&ValueSample]) -> (f32, FusedValue) {
+        let data = self.data(samples);
+        let ValueRun::Fused { trainer, .. } = &mut self.run else {
+            panic!("a fused trainer")
+        };
+        trainer.gradients(&data)
     }
 
     pub fn checkpoint(&self) -> Checkpoint {
+        let net = match &self.run {
+            ValueRun::Burn { net, .. } => net.valid(),
+            ValueRun::Fused { trainer, template } => {
+                let mut net = template.clone();
+                trainer.net().write_burn(&mut net);
+                net
+            }
+        };
         Checkpoint::Value {
             config: self.config.clone(),
-            net: self.net.valid(),
+            net,
         }
+    }
+}
+
+/// Replaces every float parameter of a module by its gradient (0 where it has none): the
+/// gradients of a burn net shaped as the net, so the fused engine can pack them.
+#[cfg(test)]
+struct ToGradients<'a>(&'a GradientsParams);
+
+#[cfg(test)]
+impl burn::module::ModuleMapper for ToGradients<'_> {
+    fn map_float<const D: usize>(
+        &mut self,
+        param: burn::module::Param<Tensor<D>>,
+    ) -> burn::module::Param<Tensor<D>> {
+        let value = param.val().inner();
+        let grad = self
+            .0
+            .get::<D>(param.id)
+            .unwrap_or_else(|| value.zeros_like());
+        burn::module::Param::initialized(param.id, grad)
+    }
+}
+
+#[cfg(test)]
+impl DynamicsTrainer {
+    pub(crate) fn fused_net(&self) -> &FusedNet {
+        let DynamicsRun::Fused { trainer, .. } = &self.run else {
+            panic!("a fused trainer")
+        };
+        trainer.net()
+    }
+
+    /// The loss and every parameter's gradient by burn's autodiff, packed as the fused
+    /// engine packs weights (a burn trainer).
+    pub(crate) fn burn_gradients(&self, transitions: &[&Transition]) -> (f32, FusedNet) {
+        use burn::module::Module as _;
+        let DynamicsRun::Burn { net, device, .. } = &self.run else {
+            panic!("a burn trainer")
+        };
+        let batch = Batch::new(transitions, self.config.grid(), device);
+        let loss = burn_loss(net, batch, self.contrast, self.norm);
+        let value = loss.clone().into_scalar::<f32>();
+        let grads = loss.backward();
+        match net {
+            DynamicsNet::Single(n) => {
+                let grads = GradientsParams::from_grads(grads, n);
+                let g = n.clone().map(&mut ToGradients(&grads));
+                (value, FusedNet::single(&g))
+            }
+            DynamicsNet::ScoopDump(n) => {
+                let grads = GradientsParams::from_grads(grads, n);
+                let g = n.clone().map(&mut ToGradients(&grads));
+                (value, FusedNet::scoop_dump(&g))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+impl ValueTrainer {
+    /// As [`DynamicsTrainer::burn_gradients`], for the value-net.
+    pub(crate) fn burn_gradients(&self, samples: &[&ValueSample]) -> (f32, FusedValue) {
+        use burn::module::Module as _;
+        let ValueRun::Burn { net, device, .. } = &self.run else {
+            panic!("a burn trainer")
+        };
+        let data = self.data(samples);
+        let ([before, goal, actions], change) = Self::tensors(&data, device);
+        let loss = value_loss(net, before, goal, actions, change);
+        let value = loss.clone().into_scalar::<f32>();
+        let grads = GradientsParams::from_grads(loss.backward(), net);
+        let g = net.clone().map(&mut ToGradients(&grads));
+        (value, FusedValue::new(&g))
     }
 }
