@@ -301,17 +301,19 @@ pub struct ComparisonRow {
     pub net: scoopnet_models::nets::NetKind,
     pub backend: &'static str,
     pub grid: [usize; 2],
-    /// `(batch, burn samples/s, torch samples/s, burn / torch)`.
+    /// `(batch, ours samples/s, torch samples/s, ours / torch)`.
     pub infer: Vec<(usize, f64, f64, f64)>,
-    /// `None` for an inference-only engine (fused).
-    pub train_step_s: Option<f64>,
-    pub torch_train_step_s: f64,
-    /// PyTorch's step time over burn's: above 1 means burn is faster.
-    pub train_ratio: Option<f64>,
+    /// `(batch, ours s per Adam step, torch s per step, torch / ours)`: above 1 means ours
+    /// is faster. Burn's backends at [`NET_ONLY_TRAIN_BATCH`] only (their steps at batch 64
+    /// take seconds), the fused engine at each of [`TRAIN_BATCHES`].
+    pub train: Vec<(usize, f64, f64, f64)>,
 }
 
 /// The batch sizes inference is compared at.
 pub const COMPARE_BATCHES: [usize; 2] = [64, 256];
+
+/// The batch sizes a training step is compared at.
+pub const TRAIN_BATCHES: [usize; 2] = [16, 64];
 
 /// Runs the comparison; `python` is the interpreter of a venv with PyTorch (see
 /// `make torch-venv`). `progress` hears each step's name.
@@ -327,7 +329,6 @@ pub fn compare_torch(
         .into_iter()
         .filter(|(name, _)| backends.is_empty() || backends.iter().any(|b| b == name))
         .collect();
-    // The fused engine is inference only: it gets rows for the dynamics nets.
     let fused = backends.is_empty() || backends.iter().any(|b| b == "fused");
     anyhow::ensure!(
         !chosen.is_empty() || fused,
@@ -340,15 +341,14 @@ pub fn compare_torch(
             .join(", ")
     );
     use scoopnet_models::nets::NetKind;
-    use scoopnet_models::nets::bench::{fused_infer, net_only};
+    use scoopnet_models::nets::bench::{NET_ONLY_TRAIN_BATCH, fused_infer, fused_train, net_only};
     let log_row = |row: &ComparisonRow| {
         tracing::info!(
             size = row.size,
             net = ?row.net,
             backend = row.backend,
             infer = ?row.infer,
-            train_step_s = ?row.train_step_s,
-            torch_train_step_s = row.torch_train_step_s,
+            train = ?row.train,
             "measured"
         );
     };
@@ -374,7 +374,11 @@ pub fn compare_torch(
                     .as_f64()
                     .unwrap_or(f64::NAN)
             };
-            let torch_train = torch["train_step_s"].as_f64().unwrap_or(f64::NAN);
+            let torch_train = |batch: usize| {
+                torch["train"][batch.to_string()]["step_s"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN)
+            };
             for (backend, device) in &chosen {
                 progress(&format!("{size} {net:?}: burn {backend}"));
                 let burn = net_only(net, &net_config, grid, &COMPARE_BATCHES, device, seed);
@@ -391,9 +395,12 @@ pub fn compare_torch(
                             (batch, ours, theirs, ours / theirs)
                         })
                         .collect(),
-                    train_step_s: Some(burn.train_step_s),
-                    torch_train_step_s: torch_train,
-                    train_ratio: Some(torch_train / burn.train_step_s),
+                    train: vec![(
+                        NET_ONLY_TRAIN_BATCH,
+                        burn.train_step_s,
+                        torch_train(NET_ONLY_TRAIN_BATCH),
+                        torch_train(NET_ONLY_TRAIN_BATCH) / burn.train_step_s,
+                    )],
                 });
                 log_row(rows.last().expect("just pushed"));
             }
@@ -401,6 +408,7 @@ pub fn compare_torch(
                 progress(&format!("{size} {net:?}: fused"));
                 {
                     let infer = fused_infer(net, &net_config, grid, &COMPARE_BATCHES, seed);
+                    let train = fused_train(net, &net_config, grid, &TRAIN_BATCHES, seed);
                     rows.push(ComparisonRow {
                         size,
                         net,
@@ -413,9 +421,13 @@ pub fn compare_torch(
                                 (batch, ours, theirs, ours / theirs)
                             })
                             .collect(),
-                        train_step_s: None,
-                        torch_train_step_s: torch_train,
-                        train_ratio: None,
+                        train: train
+                            .into_iter()
+                            .map(|(batch, ours)| {
+                                let theirs = torch_train(batch);
+                                (batch, ours, theirs, theirs / ours)
+                            })
+                            .collect(),
                     });
                     log_row(rows.last().expect("just pushed"));
                 }
@@ -440,7 +452,7 @@ fn run_torch(
 ) -> anyhow::Result<serde_json::Value> {
     use anyhow::Context as _;
     use scoopnet_models::nets::NetKind;
-    use scoopnet_models::nets::bench::{NET_ONLY_ROUNDS, NET_ONLY_TRAIN_BATCH};
+    use scoopnet_models::nets::bench::NET_ONLY_ROUNDS;
     let name = match net {
         NetKind::Single => "single",
         NetKind::ScoopDump => "scoop-dump",
@@ -455,7 +467,10 @@ fn run_torch(
         .args(["--trunk-depth", &config.trunk_depth.to_string()])
         .args(["--height", &h.to_string(), "--width", &w.to_string()])
         .args(["--batch-infer", &batches])
-        .args(["--batch-train", &NET_ONLY_TRAIN_BATCH.to_string()])
+        .args([
+            "--batch-train",
+            &TRAIN_BATCHES.map(|b| b.to_string()).join(","),
+        ])
         .args(["--threads", &threads.to_string()])
         .args(["--rounds", &NET_ONLY_ROUNDS.to_string()])
         .args(["--train-rounds", &NET_ONLY_ROUNDS.to_string()])
@@ -477,12 +492,12 @@ fn run_torch(
 }
 
 impl TorchComparison {
-    /// A Markdown table: samples/s (or s per step) for burn and PyTorch, and the ratio.
+    /// A Markdown table: samples/s (or s per step) for ours and PyTorch, and the ratio.
     pub fn table(&self) -> String {
         let mut out = format!(
-            "PyTorch {} on {} threads; ratio = burn / PyTorch speed (above 1: burn is faster)\n\n\
-             | size | net | backend | infer b64 burn / torch (ratio) | infer b256 burn / torch (ratio) | train step b16 burn / torch s (ratio) |\n\
-             | --- | --- | --- | --- | --- | --- |\n",
+            "PyTorch {} on {} threads; ratio = ours / PyTorch speed (above 1: ours is faster)\n\n\
+             | size | net | backend | infer b64 ours / torch (ratio) | infer b256 ours / torch (ratio) | train step b16 ours / torch s (ratio) | train step b64 ours / torch s (ratio) |\n\
+             | --- | --- | --- | --- | --- | --- | --- |\n",
             self.torch_version, self.threads
         );
         for row in &self.rows {
@@ -491,18 +506,22 @@ impl TorchComparison {
                 .iter()
                 .map(|(_, ours, theirs, ratio)| format!("{ours:.0} / {theirs:.0} ({ratio:.2}×)"))
                 .collect();
-            let train = match (row.train_step_s, row.train_ratio) {
-                (Some(ours), Some(ratio)) => {
-                    format!("{ours:.4} / {:.4} ({ratio:.2}×)", row.torch_train_step_s)
-                }
-                _ => "– (inference only)".to_owned(),
-            };
+            let train: Vec<String> = TRAIN_BATCHES
+                .iter()
+                .map(|b| match row.train.iter().find(|t| t.0 == *b) {
+                    Some((_, ours, theirs, ratio)) => {
+                        format!("{ours:.4} / {theirs:.4} ({ratio:.2}×)")
+                    }
+                    None => "–".to_owned(),
+                })
+                .collect();
             out.push_str(&format!(
-                "| {} | {:?} | {} | {} | {train} |\n",
+                "| {} | {:?} | {} | {} | {} |\n",
                 row.size,
                 row.net,
                 row.backend,
                 infer.join(" | "),
+                train.join(" | "),
             ));
         }
         out

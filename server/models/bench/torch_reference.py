@@ -195,7 +195,7 @@ def main():
     p.add_argument("--height", type=int, default=48)
     p.add_argument("--width", type=int, default=64)
     p.add_argument("--batch-infer", default="64", help="one batch size, or a comma list")
-    p.add_argument("--batch-train", type=int, default=16)
+    p.add_argument("--batch-train", default="16", help="one batch size, or a comma list")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--channels-last", action="store_true", help="use torch.channels_last")
     p.add_argument("--rounds", type=int, default=20, help="timed inference passes")
@@ -248,30 +248,40 @@ def main():
     infer_s = infer[str(batches[0])]["batch_s"]
     infer_min_s = infer[str(batches[0])]["batch_min_s"]
 
-    # Training: batch states, Adam lr 5e-4 on the net's loss.
-    net = make()
-    net.train()
-    optim = torch.optim.Adam(net.parameters(), lr=5e-4)
-    s = data(args.batch_train, 1, h, w, scale=40.0)
-    t = data(args.batch_train, 1, h, w, scale=40.0)
-    a = data(args.batch_train, ACTION_CHANNELS, h, w)
-    change = torch.zeros(args.batch_train, 1)
+    # Training: batch states, Adam lr 5e-4 on the net's loss, at each training batch size.
+    train_batches = [int(b) for b in str(args.batch_train).split(",")]
+    train = {}
+    for batch in train_batches:
+        net = make()
+        net.train()
+        optim = torch.optim.Adam(net.parameters(), lr=5e-4)
+        s = data(batch, 1, h, w, scale=40.0)
+        t = data(batch, 1, h, w, scale=40.0)
+        a = data(batch, ACTION_CHANNELS, h, w)
+        change = torch.zeros(batch, 1)
 
-    def loss():
-        if args.net == "single":
-            return mse(net(s, a), t)
-        if args.net == "value":
-            return (net(s, t, a) - change).pow(2).mean()
-        return scoop_dump_loss(net, s, a, t, s)
+        def loss():
+            if args.net == "single":
+                return mse(net(s, a), t)
+            if args.net == "value":
+                return (net(s, t, a) - change).pow(2).mean()
+            return scoop_dump_loss(net, s, a, t, s)
 
-    def step():
-        optim.zero_grad(set_to_none=True)
-        value = loss()
-        value.backward()
-        optim.step()
-        return value
+        def step():
+            optim.zero_grad(set_to_none=True)
+            value = loss()
+            value.backward()
+            optim.step()
+            return value
 
-    train_s, train_min_s = timed(args.train_rounds, args.warmup, step)
+        mean_s, min_s = timed(args.train_rounds, args.warmup, step)
+        train[str(batch)] = {
+            "step_s": round(mean_s, 5),
+            "step_min_s": round(min_s, 5),
+            "samples_per_s": round(batch / mean_s, 2),
+        }
+    train_s = train[str(train_batches[0])]["step_s"]
+    train_min_s = train[str(train_batches[0])]["step_min_s"]
 
     print(
         json.dumps(
@@ -289,7 +299,7 @@ def main():
                     "height": h,
                     "width": w,
                     "batch_infer": batches,
-                    "batch_train": args.batch_train,
+                    "batch_train": train_batches,
                 },
                 "params": params,
                 "rounds": args.rounds,
@@ -301,7 +311,8 @@ def main():
                 "infer": infer,
                 "train_step_s": round(train_s, 5),
                 "train_step_min_s": round(train_min_s, 5),
-                "train_samples_per_s": round(args.batch_train / train_s, 2),
+                "train_samples_per_s": round(train_batches[0] / train_s, 2),
+                "train": train,
                 "loadavg_before": [round(x, 2) for x in load_before],
                 "loadavg_after": [round(x, 2) for x in os.getloadavg()],
             }

@@ -53,7 +53,7 @@ pub fn estimate(
     mut progress: impl FnMut(&str),
 ) -> anyhow::Result<Estimate> {
     let cores = scoopnet_planner::cores();
-    let (training, training_name) = nets::training_device();
+    let (training, training_name) = nets::training_engine();
     let state = Simulator::new(config.clone(), seed).height_map();
     let mut stages = Vec::new();
     let (phase1_actions, phase2_actions) = profile.actions();

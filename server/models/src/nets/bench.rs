@@ -238,17 +238,29 @@ pub fn net_only(
     }
 }
 
-/// `steps` Adam steps of net `kind` at `batch` on random tensors of `grid`, on `device`
-/// (made autodiff here): seconds in all, after one untimed step. What the GPU check times
-/// (2,000 paper-size scoop & dump steps) and what `experiment --dry-run` extrapolates from.
+/// `steps` Adam steps of net `kind` at `batch` on random data of `grid`, on `engine`:
+/// seconds in all, after one untimed step. What the GPU check times (2,000 paper-size scoop
+/// & dump steps) and what `experiment --dry-run` extrapolates from.
 pub fn train_steps_s(
     kind: NetKind,
     config: &NetConfig,
     grid: [usize; 2],
     batch: usize,
     steps: usize,
-    device: &Device,
+    engine: &super::TrainEngine,
 ) -> f64 {
+    let device = match engine {
+        super::TrainEngine::Fused => {
+            let mut step = fused_train_step(kind, config, grid, batch, 11);
+            step();
+            let started = Instant::now();
+            for _ in 0..steps {
+                step();
+            }
+            return started.elapsed().as_secs_f64();
+        }
+        super::TrainEngine::Burn(device) => device,
+    };
     let [h, w] = grid;
     let train = device.clone().autodiff();
     let mut rng = SimRng::seed_from_u64(11);
@@ -295,6 +307,95 @@ pub fn train_steps_s(
     // A GPU queues work: wait for it.
     train.sync().expect("the training device finished its work");
     started.elapsed().as_secs_f64()
+}
+
+/// One Adam step (lr 5e-4) of net `kind` on the fused engine, on random data of `grid` at
+/// `batch`, shaped as [`net_only`]'s burn step and the PyTorch reference's: states and
+/// targets uniform in [0, 40) mm, action maps in [0, 1), the after-scoop target the state,
+/// the value-net's target change 0.
+fn fused_train_step(
+    kind: NetKind,
+    config: &NetConfig,
+    grid: [usize; 2],
+    batch: usize,
+    seed: u64,
+) -> Box<dyn FnMut()> {
+    use super::fused::{
+        DynamicsBatch, DynamicsLoss, FusedDynamicsTrainer, FusedNet, FusedValue, FusedValueTrainer,
+        ValueBatch,
+    };
+    let [h, w] = grid;
+    let device = super::cpu_device();
+    let mut rng = SimRng::seed_from_u64(seed);
+    let mut uniform = |n: usize, scale: f32| -> Vec<f32> {
+        (0..n).map(|_| rng.uniform() as f32 * scale).collect()
+    };
+    let planes = config.grid().planes();
+    let per = planes * h * w;
+    let actions = uniform(batch * 6 * h * w, 1.0);
+    let state = uniform(batch * per, 40.0);
+    let after = uniform(batch * per, 40.0);
+    let loss = DynamicsLoss {
+        norm: super::Norm::L2,
+        group: 1,
+        contrast_weight: 0.0,
+    };
+    let dynamics = |net: FusedNet| -> Box<dyn FnMut()> {
+        let batch = DynamicsBatch {
+            n: batch,
+            h,
+            w,
+            planes,
+            after_scoop: state.clone(),
+            state: state.clone(),
+            actions: actions.clone(),
+            after: after.clone(),
+        };
+        let mut trainer = FusedDynamicsTrainer::new(net);
+        Box::new(move || {
+            trainer.step(&batch, loss, 5e-4);
+        })
+    };
+    match kind {
+        NetKind::Single => dynamics(FusedNet::single(&SingleNet::new(config, &device))),
+        NetKind::ScoopDump => dynamics(FusedNet::scoop_dump(&ScoopDumpNet::new(config, &device))),
+        NetKind::Value => {
+            let value_config = ValueNetConfig::new(config.clone())
+                .with_height(h)
+                .with_width(w);
+            let batch = ValueBatch {
+                n: batch,
+                h,
+                w,
+                state: state[..batch * h * w].to_vec(),
+                goal: after[..batch * h * w].to_vec(),
+                actions,
+                change: vec![0.0; batch],
+            };
+            let mut trainer = FusedValueTrainer::new(FusedValue::new(&value_config.init(&device)));
+            Box::new(move || {
+                trainer.step(&batch, 5e-4);
+            })
+        }
+    }
+}
+
+/// Seconds per Adam step of net `kind` on the fused engine at each of `batches`, timed as
+/// [`net_only`] times burn's ([`NET_ONLY_ROUNDS`] after a warm-up).
+pub fn fused_train(
+    kind: NetKind,
+    config: &NetConfig,
+    grid: [usize; 2],
+    batches: &[usize],
+    seed: u64,
+) -> Vec<(usize, f64)> {
+    batches
+        .iter()
+        .map(|&batch| {
+            let mut step = fused_train_step(kind, config, grid, batch, seed);
+            (batch, time_per_call(NET_ONLY_ROUNDS, &mut step))
+        })
+        .collect()
 }
 
 /// Inference samples per second of the fused CPU engine (`nets::fused`, what planning runs

@@ -51,6 +51,21 @@ const PIXELS: usize = 8;
 /// accumulator to the stack on each tap; measured in the crate README).
 const AVX2_PIXELS: usize = 6;
 
+/// The AVX2 kernel's pixels per register block: [`AVX2_PIXELS`], or 4 or 8 when the
+/// environment sets `SCOOPNET_FUSED_AVX2_PIXELS` (how the choice was measured: `scoopnet
+/// bench --compare-torch` under each).
+#[cfg(target_arch = "x86_64")]
+fn avx2_pixels() -> usize {
+    static PIXELS_AVX2: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *PIXELS_AVX2.get_or_init(|| {
+        std::env::var("SCOOPNET_FUSED_AVX2_PIXELS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .filter(|p| [4, 6, 8].contains(p))
+            .unwrap_or(AVX2_PIXELS)
+    })
+}
+
 /// A feature map, channels last, with a one-cell zero border:
 /// `data[((y + 1) * (w + 2) + x + 1) * stride + c]` is channel `c` of cell `(y, x)`.
 /// Only the interior is ever written, so the border stays zero.
@@ -176,7 +191,13 @@ impl Conv3 {
                 && std::arch::is_x86_feature_detected!("fma")
             {
                 // SAFETY: as above.
-                return unsafe { self.forward_avx2(input, init, relu, out) };
+                return unsafe {
+                    match avx2_pixels() {
+                        4 => self.forward_avx2::<4>(input, init, relu, out),
+                        8 => self.forward_avx2::<8>(input, init, relu, out),
+                        _ => self.forward_avx2::<AVX2_PIXELS>(input, init, relu, out),
+                    }
+                };
             }
             self.forward_with::<PIXELS, false>(input, init, relu, out)
         }
@@ -192,8 +213,14 @@ impl Conv3 {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    fn forward_avx2(&self, input: &Map, init: Option<&Map>, relu: bool, out: &mut Map) {
-        self.forward_with::<AVX2_PIXELS, true>(input, init, relu, out)
+    fn forward_avx2<const P: usize>(
+        &self,
+        input: &Map,
+        init: Option<&Map>,
+        relu: bool,
+        out: &mut Map,
+    ) {
+        self.forward_with::<P, true>(input, init, relu, out)
     }
 
     /// The convolution, inlined into each target-feature wrapper above so that the compiler

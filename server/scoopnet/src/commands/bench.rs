@@ -70,14 +70,14 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
             (1..=1_000_000).contains(&steps),
             "--train-steps must be in [1, 1000000]"
         );
-        let (device, name) = scoopnet_models::nets::training_device();
+        let (engine, name) = scoopnet_models::nets::training_engine();
         let seconds = scoopnet_models::nets::bench::train_steps_s(
             scoopnet_models::nets::NetKind::ScoopDump,
             &scoopnet_models::nets::NetConfig::paper(),
             [48, 64],
             scoopnet_models::nets::bench::NET_ONLY_TRAIN_BATCH,
             steps,
-            &device,
+            &engine,
         );
         let per_step = seconds / steps as f64;
         let report = serde_json::json!({

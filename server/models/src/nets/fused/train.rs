@@ -284,6 +284,12 @@ fn weight_grad_avx2(cin: usize, input: &Map, dpre: &Map, grad: &mut [f32]) {
     weight_grad_with::<WGRAD_CI_AVX2, true>(cin, input, dpre, grad)
 }
 
+/// Pixels per band of the weight-gradient kernel: every tile of a band runs before the next
+/// band, so the band's input rows and output gradients stay in the core's L2 cache (at the
+/// paper's size a whole map of either is 420 kB; streaming them from L3 once per tile made a
+/// paper-size training step 1.4× slower).
+const WGRAD_BAND_PIXELS: usize = 512;
+
 #[inline(always)]
 fn weight_grad_with<const CI: usize, const FMA: bool>(
     cin: usize,
@@ -292,51 +298,73 @@ fn weight_grad_with<const CI: usize, const FMA: bool>(
     grad: &mut [f32],
 ) {
     let blocks = dpre.stride / LANES;
-    for block in 0..blocks {
-        for tap in 0..9 {
-            let (ky, kx) = (tap / 3, tap % 3);
-            let mut ci = 0;
-            while ci < cin {
-                let n = if cin - ci >= CI { CI } else { 1 };
-                let at = ((block * 9 + tap) * cin + ci) * LANES;
-                if n == CI {
-                    wgrad_tile::<CI, FMA>(input, dpre, ky, kx, ci, block, &mut grad[at..]);
-                } else {
-                    wgrad_tile::<1, FMA>(input, dpre, ky, kx, ci, block, &mut grad[at..]);
+    let band = (WGRAD_BAND_PIXELS / dpre.w.max(1)).max(1);
+    let mut y0 = 0;
+    while y0 < dpre.h {
+        let rows = y0..(y0 + band).min(dpre.h);
+        for block in 0..blocks {
+            for tap in 0..9 {
+                let (ky, kx) = (tap / 3, tap % 3);
+                let mut ci = 0;
+                while ci < cin {
+                    let n = if cin - ci >= CI { CI } else { 1 };
+                    let at = ((block * 9 + tap) * cin + ci) * LANES;
+                    let tile = Tile {
+                        rows: rows.clone(),
+                        ky,
+                        kx,
+                        ci,
+                        block,
+                    };
+                    if n == CI {
+                        wgrad_tile::<CI, FMA>(input, dpre, &tile, &mut grad[at..]);
+                    } else {
+                        wgrad_tile::<1, FMA>(input, dpre, &tile, &mut grad[at..]);
+                    }
+                    ci += n;
                 }
-                ci += n;
             }
         }
+        y0 = rows.end;
     }
 }
 
-/// `C` input channels from `ci` × 16 output channels of block `block`, one tap, summed over
-/// every pixel into `grad[c * LANES + lane]`.
-#[inline(always)]
-fn wgrad_tile<const C: usize, const FMA: bool>(
-    input: &Map,
-    dpre: &Map,
+/// What one call of [`wgrad_tile`] sums: output rows `rows`, tap `(ky, kx)`, input channels
+/// from `ci`, output channels of block `block`.
+struct Tile {
+    rows: std::ops::Range<usize>,
     ky: usize,
     kx: usize,
     ci: usize,
     block: usize,
+}
+
+/// `C` input channels × 16 output channels, one tap, summed over the pixels of `tile.rows`
+/// into `grad[c * LANES + lane]`.
+#[inline(always)]
+fn wgrad_tile<const C: usize, const FMA: bool>(
+    input: &Map,
+    dpre: &Map,
+    tile: &Tile,
     grad: &mut [f32],
 ) {
-    let (h, w, s) = (dpre.h, dpre.w, input.stride);
+    let (w, s) = (dpre.w, input.stride);
     let row = (w + 2) * s;
-    let first = ky * row + kx * s + ci;
-    // The last pixel reads padded cell (h − 1 + ky, w − 1 + kx): inside the map.
-    assert!(first + (h - 1) * row + (w - 1) * s + C <= input.data.len());
-    assert!(dpre.at(h - 1, w - 1) + (block + 1) * LANES <= dpre.data.len());
+    let first = tile.ky * row + tile.kx * s + tile.ci;
+    let last_y = tile.rows.end - 1;
+    // The last pixel reads padded cell (last_y + ky, w − 1 + kx): inside the map.
+    assert!(tile.rows.end <= dpre.h && w > 0);
+    assert!(first + last_y * row + (w - 1) * s + C <= input.data.len());
+    assert!(dpre.at(last_y, w - 1) + (tile.block + 1) * LANES <= dpre.data.len());
     assert!(grad.len() >= C * LANES);
     let mut acc = [[0.0f32; LANES]; C];
     for (c, a) in acc.iter_mut().enumerate() {
         a.copy_from_slice(&grad[c * LANES..(c + 1) * LANES]);
     }
     let (ip, dp) = (input.data.as_ptr(), dpre.data.as_ptr());
-    for y in 0..h {
+    for y in tile.rows.clone() {
         let in_row = first + y * row;
-        let d_row = dpre.at(y, 0) + block * LANES;
+        let d_row = dpre.at(y, 0) + tile.block * LANES;
         for x in 0..w {
             // SAFETY: `d_row + x * stride + LANES` and `in_row + x * s + C` are within the
             // bounds asserted above.
