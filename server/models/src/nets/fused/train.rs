@@ -1548,6 +1548,67 @@ mod tests {
         );
     }
 
+    /// Every instantiation of the kernels that some instruction set runs (AVX-512: 8 pixels,
+    /// 8 input channels per weight-gradient block; AVX2: 4, 6 or 8 pixels, 4 channels; plain
+    /// loops without FMA) computes the same thing, whatever this machine's own path is.
+    #[test]
+    fn every_kernel_instantiation_computes_the_same() {
+        let mut rng = SimRng::seed_from_u64(8);
+        let (h, w, cin, cout) = (5, 13, 19, 20);
+        let mut input = Map::new(h, w, 32);
+        let mut dpre = Map::new(h, w, 32);
+        for y in 0..h {
+            for x in 0..w {
+                let (a, b) = (input.at(y, x), dpre.at(y, x));
+                for c in 0..cin {
+                    input.data[a + c] = rng.uniform() as f32 - 0.5;
+                }
+                for c in 0..cout {
+                    dpre.data[b + c] = rng.uniform() as f32 - 0.5;
+                }
+            }
+        }
+        let conv = Conv3 {
+            cin,
+            stride_out: 32,
+            weights: uniform(32 * 9 * cin, &mut rng, 1.0),
+            bias: uniform(32, &mut rng, 1.0),
+        };
+        let close = |a: &[f32], b: &[f32], what: &str| {
+            let worst = a
+                .iter()
+                .zip(b)
+                .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
+            assert!(worst < 1e-4, "{what}: differs by {worst}");
+        };
+        let mut reference = vec![0.0; conv.weights.len()];
+        weight_grad_with::<4, false>(cin, &input, &dpre, &mut reference);
+        for (name, run) in [
+            (
+                "CI 8, FMA",
+                weight_grad_with::<8, true> as fn(usize, &Map, &Map, &mut [f32]),
+            ),
+            ("CI 4, FMA", weight_grad_with::<4, true>),
+            ("CI 1", weight_grad_with::<1, false>),
+        ] {
+            let mut grad = vec![0.0; conv.weights.len()];
+            run(cin, &input, &dpre, &mut grad);
+            close(&grad, &reference, name);
+        }
+        let mut reference = Map::new(h, w, 32);
+        conv.forward_with::<8, false>(&input, None, true, &mut reference);
+        for (p, fma) in [(8, true), (6, true), (4, true), (1, false)] {
+            let mut out = Map::new(h, w, 32);
+            match (p, fma) {
+                (8, _) => conv.forward_with::<8, true>(&input, None, true, &mut out),
+                (6, _) => conv.forward_with::<6, true>(&input, None, true, &mut out),
+                (4, _) => conv.forward_with::<4, true>(&input, None, true, &mut out),
+                _ => conv.forward_with::<1, false>(&input, None, true, &mut out),
+            }
+            close(&out.data, &reference.data, &format!("forward, {p} pixels"));
+        }
+    }
+
     /// Adam as burn runs it: one step from zero moments moves every parameter with a
     /// gradient by the learning rate against the gradient's sign (ε aside).
     #[test]
