@@ -114,7 +114,7 @@ pub fn estimate(
         });
     }
 
-    // Training: each net's step at the profile's size and batch on the training device.
+    // Training: each net's step at the profile's size and batch on the training engine.
     let grid = |net: &NetConfig| {
         let pool = net.pool.max(1);
         [state.height().div_ceil(pool), state.width().div_ceil(pool)]

@@ -23,14 +23,15 @@ pub struct BenchArgs {
     #[arg(long, conflicts_with = "tradeoff")]
     cells: Option<usize>,
     /// Instead: every net (single, scoop & dump, value) at the CPU-default and paper sizes on
-    /// each CPU backend of burn, then the PyTorch reference
+    /// the fused engine and each CPU backend of burn, then the PyTorch reference
     /// (`server/models/bench/torch_reference.py`) on the same nets, shapes and batch sizes,
-    /// and the ratios: inference at batch 64 and 256, an Adam step at batch 16 (several
-    /// minutes). `make bench-torch` installs PyTorch and runs this.
+    /// and the ratios: inference at batch 64 and 256, an Adam step at batch 16 (and 64 on the
+    /// fused engine; several minutes). `make bench-torch` installs PyTorch and runs this.
     #[arg(long, conflicts_with_all = ["tradeoff", "cells"])]
     compare_torch: bool,
-    /// The backends `--compare-torch` measures (default: every CPU backend of this build:
-    /// flex, and ndarray in a build with `--features ndarray`).
+    /// The backends `--compare-torch` measures (default: all: `fused`, the fused CPU engine,
+    /// and every burn CPU backend of this build: `flex`, and `ndarray` in a build with
+    /// `--features ndarray`).
     #[arg(long, value_delimiter = ',', requires = "compare_torch")]
     backends: Vec<String>,
     /// The net sizes `--compare-torch` measures: `cpu` (the CPU default), `paper` (default:
@@ -38,8 +39,9 @@ pub struct BenchArgs {
     #[arg(long, value_delimiter = ',', requires = "compare_torch")]
     sizes: Vec<String>,
     /// Instead: this many Adam steps of the paper-size scoop & dump-net (batch 16, 48 × 64)
-    /// on the training device (CUDA when built with `--features gpu` and a device is
-    /// present), and the samples per second.
+    /// on the training engine (the fused CPU engine; burn on a GPU when built with
+    /// `--features gpu` or `cuda` and one is present; burn flex with
+    /// `SCOOPNET_TRAIN_ENGINE=burn`), and the samples per second.
     #[arg(long, conflicts_with_all = ["tradeoff", "cells", "compare_torch"])]
     train_steps: Option<usize>,
     /// The Python with PyTorch for `--compare-torch`.
