@@ -8,7 +8,7 @@ use scoopnet_world::{ActionBounds, ScoopDump, SimConfig, SimRng, Simulator};
 use super::*;
 use crate::Dynamics;
 
-fn tiny() -> NetConfig {
+pub(super) fn tiny() -> NetConfig {
     NetConfig {
         channels: 4,
         branch_depth: 1,

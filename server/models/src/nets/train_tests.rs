@@ -5,6 +5,7 @@
 use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
 
 use super::fused::{FusedNet, FusedValue, Params};
+use super::tests::tiny;
 use super::*;
 use crate::Dynamics;
 
@@ -59,16 +60,6 @@ fn largest_relative_difference<P: Params>(ours: &P, reference: &P) -> f32 {
         k += 1;
     });
     worst
-}
-
-fn tiny() -> NetConfig {
-    NetConfig {
-        channels: 4,
-        branch_depth: 1,
-        trunk_depth: 1,
-        pool: 1,
-        subcells: false,
-    }
 }
 
 /// The sizes the gradient test covers, with their batch sizes: a tiny net (4 channels in

@@ -156,6 +156,18 @@ fn zeroed<N: Params + Clone>(net: &N) -> N {
     z
 }
 
+/// `flat` (laid out as [`Params`] visits `net`) shaped as `net`: the gradients as a net.
+#[cfg(test)]
+fn shaped_like<N: Params + Clone>(net: &N, flat: &[f32]) -> N {
+    let mut out = net.clone();
+    let mut at = 0;
+    out.visit_mut(&mut |p| {
+        p.copy_from_slice(&flat[at..at + p.len()]);
+        at += p.len();
+    });
+    out
+}
+
 /// Adam as burn's `AdamConfig::new()` runs it (β₁ 0.9, β₂ 0.999, ε 1e-5, no weight decay):
 /// the same update, in the same order of operations.
 #[derive(Debug, Clone)]
@@ -980,14 +992,7 @@ impl FusedDynamicsTrainer {
     #[cfg(test)]
     pub fn gradients(&mut self, batch: &DynamicsBatch, loss: DynamicsLoss) -> (f32, FusedNet) {
         let value = self.loss_and_grads(batch, loss);
-        let mut out = zeroed(&self.net);
-        let mut at = 0;
-        let grads = &self.grads;
-        out.visit_mut(&mut |p| {
-            p.copy_from_slice(&grads[at..at + p.len()]);
-            at += p.len();
-        });
-        (value, out)
+        (value, shaped_like(&self.net, &self.grads))
     }
 
     /// The loss of `batch` without gradients.
@@ -1378,14 +1383,7 @@ impl FusedValueTrainer {
     #[cfg(test)]
     pub fn gradients(&mut self, batch: &ValueBatch) -> (f32, FusedValue) {
         let value = self.loss_and_grads(batch);
-        let mut out = zeroed(&self.net);
-        let mut at = 0;
-        let grads = &self.grads;
-        out.visit_mut(&mut |p| {
-            p.copy_from_slice(&grads[at..at + p.len()]);
-            at += p.len();
-        });
-        (value, out)
+        (value, shaped_like(&self.net, &self.grads))
     }
 
     /// The loss of `batch` without gradients.
