@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
-use scoopnet_goals::{PileSpec, pile_goal};
+use scoopnet_goals::{GoalMix, PileSpec, pile_goal, random_goal};
 use scoopnet_models::Dynamics;
 use scoopnet_planner::{ActionSpace, CemConfig, Scorer, plan};
 use scoopnet_recording::{Recorder, RecorderOptions};
@@ -37,6 +37,21 @@ pub struct CollectSpec {
     pub explore: f64,
     pub session: SessionOptions,
     pub recorder: RecorderOptions,
+    /// The goals episodes work toward.
+    pub goals: CollectGoals,
+}
+
+/// The goals of a collection run's episodes.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum CollectGoals {
+    /// The paper's: a pile at a corner or the centre of the empty half, then of the other,
+    /// judged over the whole tray (module docs).
+    #[default]
+    PaperPiles,
+    /// Goals of the kinds operators draw ([`scoopnet_goals::random_goal`]: piles, glyphs and
+    /// strokes on either half or across both, each judged on its region and planned for as
+    /// its holdable shape), a new one for each episode.
+    Operator(GoalMix),
 }
 
 impl CollectSpec {
@@ -57,6 +72,9 @@ pub struct CollectReport {
     pub episodes_kept: u32,
     pub actions: u64,
     pub files: Vec<PathBuf>,
+    /// Actions recorded by this run, by the sampler that proposed them (`random` for the
+    /// exploration's uniform actions).
+    pub proposers: std::collections::BTreeMap<String, u64>,
 }
 
 /// `out/cellN/episode-NNNN.mcap`.
@@ -149,9 +167,13 @@ pub fn collect_in(
         episodes_kept: 0,
         actions: 0,
         files: Vec::new(),
+        proposers: Default::default(),
     };
     for r in results {
         let r = r?;
+        for (name, n) in r.proposers {
+            *report.proposers.entry(name).or_default() += n;
+        }
         report.episodes_recorded += r.recorded;
         report.episodes_kept += r.kept;
         report.actions += r.actions;
@@ -166,6 +188,7 @@ struct CellResult {
     kept: u32,
     actions: u64,
     files: Vec<PathBuf>,
+    proposers: std::collections::BTreeMap<String, u64>,
 }
 
 fn collect_cell(
@@ -187,6 +210,7 @@ fn collect_cell(
         kept: 0,
         actions: 0,
         files: Vec::new(),
+        proposers: Default::default(),
     };
     let space = ActionSpace::for_config(config);
     let bounds = space.bounds;
@@ -218,11 +242,17 @@ fn collect_cell(
         let mut simulator = Some(make_world(seed));
         let halves = [config.media.initial_half.other(), config.media.initial_half];
         for (k, (&episode, path)) in episodes.iter().zip(&paths).enumerate() {
-            // The paper's goal: the pile alone, judged over the whole tray.
-            let goal = Goal::whole_tray(
-                pile_goal(config, &random_pile(config, halves[k], &mut rng)),
-                &TrayGrid::new(&config.tray),
-            );
+            let goal = match &spec.goals {
+                // The paper's goal: the pile alone, judged over the whole tray.
+                CollectGoals::PaperPiles => Goal::whole_tray(
+                    pile_goal(config, &random_pile(config, halves[k], &mut rng)),
+                    &TrayGrid::new(&config.tray),
+                ),
+                CollectGoals::Operator(mix) => random_goal(config, mix, &mut rng)
+                    .map_err(|e| CellSessionError::Goal(e.to_string()))?
+                    .goal
+                    .into_goal(),
+            };
             let tmp = partial(path);
             let recorder = Recorder::create(&tmp, cell, &config.tray, spec.recorder.clone())?;
             let mut session = SessionOptions {
@@ -240,8 +270,8 @@ fn collect_cell(
             let mut state = recorded.start_episode(episode, &goal, false)?;
             for _ in 0..spec.actions_per_episode {
                 let error_before = state.mean_abs_diff_mm(&goal.map);
-                let (action, policy, score) = if rng.uniform() < spec.explore {
-                    (bounds.sample(&mut rng), "random", None)
+                let (action, policy, score, proposer) = if rng.uniform() < spec.explore {
+                    (bounds.sample(&mut rng), "random", None, None)
                 } else {
                     let planned = plan(
                         &state,
@@ -252,12 +282,22 @@ fn collect_cell(
                         &mut rng,
                     )
                     .expect("collection CEM settings are validated up front");
-                    (planned.action, model.name(), Some(planned.score_mm))
+                    (
+                        planned.action,
+                        model.name(),
+                        Some(planned.score_mm),
+                        Some(planned.proposer.name()),
+                    )
                 };
+                *result
+                    .proposers
+                    .entry(proposer.unwrap_or("random").to_owned())
+                    .or_default() += 1;
                 let predicted = model.predict(&state, &[action]).remove(0).next;
-                let (_, next) = recorded.act(
+                let (_, next) = recorded.act_proposed(
                     &action,
                     policy,
+                    proposer,
                     Some(error_before),
                     score,
                     &[(model.name(), &predicted)],

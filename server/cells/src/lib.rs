@@ -12,7 +12,7 @@ pub mod runtime;
 mod session;
 mod status;
 
-pub use collect::{CollectReport, CollectSpec, collect};
+pub use collect::{CollectGoals, CollectReport, CollectSpec, collect};
 pub use disk::{DiskUsage, RecordingsDisk};
 pub use link::{CellLink, LiveCapture, LocalLink, RecordingState};
 pub use runs::{RunBook, RunError, RunPlan, RunRecord, RunState};

@@ -25,6 +25,9 @@ pub enum CellSessionError {
     /// A cell on another machine refused or failed a request; its message.
     #[error("{0}")]
     Remote(String),
+    /// A goal could not be made (a collection run's random goal, say); the reason.
+    #[error("goal: {0}")]
+    Goal(String),
 }
 
 /// How a recorded cell observes.
@@ -234,6 +237,27 @@ impl<C: Cell> RecordedCell<C> {
         predicted_error_mm: Option<f64>,
         predictions: &[(&str, &HeightMap)],
     ) -> Result<(Executed, HeightMap), CellSessionError> {
+        self.act_proposed(
+            action,
+            model,
+            None,
+            error_before_mm,
+            predicted_error_mm,
+            predictions,
+        )
+    }
+
+    /// [`act`](Self::act), recording which CEM sampler proposed the action
+    /// ([`ActionRecord::proposer`]).
+    pub fn act_proposed(
+        &mut self,
+        action: &ScoopDump,
+        model: &str,
+        proposer: Option<&str>,
+        error_before_mm: Option<f64>,
+        predicted_error_mm: Option<f64>,
+        predictions: &[(&str, &HeightMap)],
+    ) -> Result<(Executed, HeightMap), CellSessionError> {
         if self.recorder.is_none() {
             return Err(CellSessionError::NotRecording);
         }
@@ -250,6 +274,7 @@ impl<C: Cell> RecordedCell<C> {
             model: model.to_owned(),
             error_before_mm,
             predicted_error_mm,
+            proposer: proposer.map(str::to_owned),
         };
         if let Some(r) = self.recorder.as_mut() {
             r.action(&record, t)?;

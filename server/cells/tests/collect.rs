@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use scoopnet_cells::collect::episode_path;
-use scoopnet_cells::{CollectSpec, SessionOptions, collect};
+use scoopnet_cells::{CollectGoals, CollectSpec, SessionOptions, collect};
 use scoopnet_models::Heuristic;
 use scoopnet_planner::CemConfig;
 use scoopnet_recording::{Dataset, inspect};
@@ -29,6 +29,7 @@ fn spec(out: PathBuf) -> CollectSpec {
             ..SessionOptions::default()
         },
         recorder: Default::default(),
+        goals: CollectGoals::PaperPiles,
     }
 }
 
@@ -76,4 +77,65 @@ fn collection_writes_one_file_per_episode_and_resumes_exactly() {
     assert!(!PathBuf::from(&partial).exists());
     // The group was redone from its seed: the same bytes as the first time.
     assert_eq!(std::fs::read(&lost).unwrap(), before);
+}
+
+#[test]
+fn operator_goals_are_judged_on_their_regions_and_every_planned_action_names_its_sampler() {
+    let out = std::env::temp_dir().join(format!("scoopnet-collect-op-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let config = SimConfig::default();
+    let heuristic = Heuristic::new(&config);
+    let spec = CollectSpec {
+        groups_per_cell: 2,
+        actions_per_episode: 3,
+        explore: 0.3,
+        goals: CollectGoals::Operator(Default::default()),
+        ..spec(out.clone())
+    };
+    let report = collect(&config, &spec, &[&heuristic], &|_| {}).unwrap();
+    assert_eq!(report.actions, 2 * 2 * 2 * 3);
+    assert_eq!(report.proposers.values().sum::<u64>(), report.actions);
+    assert!(
+        report.proposers.contains_key("random"),
+        "{:?}",
+        report.proposers
+    );
+    assert!(
+        report.proposers.keys().any(|k| k != "random"),
+        "{:?}",
+        report.proposers
+    );
+    // Each episode has a goal of its own that holds the tray's media.
+    let dataset = Dataset::load(&report.files).unwrap();
+    let goals: Vec<_> = dataset
+        .episodes
+        .iter()
+        .map(|e| e.transitions[0].goal.clone().unwrap())
+        .collect();
+    assert_eq!(goals.len(), 8);
+    for g in &goals {
+        let media = config.media.initial_volume_cm3();
+        assert!(
+            (g.volume_cm3() - media).abs() < 0.02 * media,
+            "{}",
+            g.volume_cm3()
+        );
+    }
+    assert!(goals.windows(2).any(|w| w[0] != w[1]));
+    // The recorded actions carry their proposer.
+    let mut proposers = std::collections::BTreeMap::<String, u64>::new();
+    for file in &report.files {
+        for message in scoopnet_recording::RecordingReader::open(file).unwrap() {
+            let message = message.unwrap();
+            if let (_, scoopnet_recording::CellMessage::Action(action)) =
+                message.decode(file).unwrap()
+            {
+                *proposers
+                    .entry(action.proposer.unwrap_or_else(|| "random".into()))
+                    .or_default() += 1;
+            }
+        }
+    }
+    assert_eq!(proposers, report.proposers);
+    let _ = std::fs::remove_dir_all(&out);
 }

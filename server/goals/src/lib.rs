@@ -27,6 +27,7 @@
 
 pub mod files;
 pub mod holdable;
+pub mod random;
 mod region;
 mod remainder;
 mod shapes;
@@ -37,6 +38,7 @@ pub use files::{
     pile_task_goal,
 };
 pub use holdable::{Holdable, Steepness, holdable, steepness};
+pub use random::{GoalMix, Placement, RandomGoal, ShapeKind, random_goal, random_goals};
 pub use region::{RegionChoice, SHAPE_MEDIA_MM, shape_goal, shape_region};
 pub use remainder::{OVERFULL_TOLERANCE, Remainder, complete_goal};
 pub use shapes::{

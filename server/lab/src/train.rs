@@ -8,6 +8,12 @@
 //! loss so far) and `OUT/final` (the best weights, or the last step's without `keep_best`);
 //! with `patience`, training stops once the validation loss stops improving. Rerunning the
 //! same command resumes from the latest checkpoint (with fresh Adam moments).
+//!
+//! **Selection by planning** ([`PlanningCheck`]): a net is used to plan, and a lower loss does
+//! not always plan better. With `planning.episodes > 0`, each validation also plans a few short
+//! episodes with the net as it stands (fresh simulated beds, random goals of the kinds
+//! operators draw, from a seed no collection uses), and `best/` keeps the weights of the lowest
+//! mean final region error with spill instead of the lowest loss; `losses.csv` logs both.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -76,6 +82,88 @@ pub struct TrainConfig {
     /// (the median rather than the mean of what may happen; the planner scores L1). Validation
     /// losses are L2 either way.
     pub norm: Norm,
+    /// Selection by planning (module docs); off by default.
+    pub planning: PlanningCheck,
+}
+
+/// Short planning episodes that judge a net while it trains (module docs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlanningCheck {
+    /// Episodes per check; 0 turns selection by planning off.
+    pub episodes: usize,
+    /// Actions per episode.
+    pub actions: usize,
+    /// CEM candidates per iteration (elites N / 8) and iterations; guided proposals.
+    pub candidates: usize,
+    pub iterations: usize,
+    /// The seed of the check's beds and goals (the same at every check and for every net).
+    pub seed: u64,
+}
+
+impl Default for PlanningCheck {
+    fn default() -> Self {
+        Self {
+            episodes: 0,
+            actions: 10,
+            candidates: 64,
+            iterations: 2,
+            seed: 0x5E1E_C7E5,
+        }
+    }
+}
+
+impl PlanningCheck {
+    pub fn enabled(&self) -> bool {
+        self.episodes > 0 && self.actions > 0
+    }
+
+    /// The check's goals: random goals of the kinds operators draw.
+    pub fn goals(&self, sim: &SimConfig) -> anyhow::Result<Vec<scoopnet_goals::ResolvedGoal>> {
+        Ok(scoopnet_goals::random_goals(
+            sim,
+            &scoopnet_goals::GoalMix::default(),
+            self.episodes,
+            self.seed,
+        )?
+        .into_iter()
+        .map(|g| g.goal)
+        .collect())
+    }
+
+    /// The mean final region error with spill (mm) of `model` planning each of `goals` from a
+    /// fresh bed of its own, on the true state.
+    pub fn score(
+        &self,
+        sim: &SimConfig,
+        goals: &[scoopnet_goals::ResolvedGoal],
+        choice: scoopnet_planner::ModelChoice,
+        model: &scoopnet_planner::LoadedModel,
+    ) -> anyhow::Result<f64> {
+        let cem = scoopnet_planner::CemConfig {
+            candidates: self.candidates,
+            elites: (self.candidates / 8).max(2),
+            iterations: self.iterations,
+            ..scoopnet_planner::CemConfig::default()
+        };
+        let mut total = 0.0;
+        for (k, goal) in goals.iter().enumerate() {
+            let request = crate::plan::PlanRequest {
+                model: choice,
+                weights: None,
+                goal: goal.clone(),
+                cem: cem.clone(),
+                actions: self.actions,
+                seed: self.seed.wrapping_add(k as u64),
+                perceived: false,
+                world: crate::worlds::WorldChoice::HeightField,
+            };
+            let mut world = request.fresh_world(sim);
+            let report = crate::plan::run_with(sim, &request, model, world.as_mut(), |_, _, _| {})?;
+            total += report.region_error_mm.last().copied().unwrap_or(f64::NAN);
+        }
+        Ok(total / goals.len().max(1) as f64)
+    }
 }
 
 impl Default for TrainConfig {
@@ -100,6 +188,7 @@ impl Default for TrainConfig {
             branch_actions: 0,
             contrast_weight: 0.0,
             norm: Norm::L2,
+            planning: PlanningCheck::default(),
         }
     }
 }
@@ -134,6 +223,9 @@ struct Progress {
     /// Validations since the best one.
     #[serde(default)]
     since_best: usize,
+    /// The lowest validation loss while training, when `best` is chosen by planning.
+    #[serde(default)]
+    lowest_loss: Option<Best>,
     /// Training stopped here because the validation loss stopped improving.
     #[serde(default)]
     stopped_early: bool,
@@ -143,7 +235,20 @@ struct Progress {
 pub struct Best {
     pub step: usize,
     pub validation_loss: f32,
+    /// The planning check's score there (mm), when selecting by planning.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub planning_mm: Option<f64>,
 }
+
+impl Best {
+    /// What selection compares: the planning score where there is one, else the loss.
+    fn criterion(&self) -> f64 {
+        self.planning_mm.unwrap_or(f64::from(self.validation_loss))
+    }
+}
+
+/// Judges a learner by planning with it (mm, lower is better).
+type Judge<'a, L> = &'a dyn Fn(&L) -> anyhow::Result<f64>;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainReport {
@@ -158,8 +263,11 @@ pub struct TrainReport {
     pub resumed_from: usize,
     /// The validation loss of the weights in `final` (the best one's when `keep_best`).
     pub final_validation_loss: Option<f32>,
-    /// Where the lowest validation loss was, when `final` holds it.
+    /// The weights `final` holds, when they are the best ones: the lowest validation loss,
+    /// or with selection by planning the lowest planning score.
     pub best: Option<Best>,
+    /// With selection by planning, where the lowest validation loss was.
+    pub lowest_loss: Option<Best>,
     pub stopped_early: bool,
     pub seconds: f64,
 }
@@ -324,6 +432,11 @@ pub fn train(
         )?)
     };
     let resumed_from = done.as_ref().map_or(0, |p| p.step);
+    let check_goals = if config.planning.enabled() {
+        config.planning.goals(sim)?
+    } else {
+        Vec::new()
+    };
     let state = done.clone().unwrap_or_default();
     let (n_train, outcome) = match kind {
         NetKind::Single | NetKind::ScoopDump => {
@@ -374,6 +487,15 @@ pub fn train(
                 weight: config.contrast_weight as f32,
             };
             trainer.norm = config.norm;
+            let choice = match kind {
+                NetKind::Single => scoopnet_planner::ModelChoice::Single,
+                _ => scoopnet_planner::ModelChoice::ScoopDump,
+            };
+            let judge = |t: &DynamicsTrainer| {
+                let model =
+                    scoopnet_planner::LoadedModel::Dynamics(std::sync::Arc::new(t.dynamics()));
+                config.planning.score(sim, &check_goals, choice, &model)
+            };
             let v = run(
                 &mut trainer,
                 &pretrain,
@@ -382,6 +504,10 @@ pub fn train(
                 config,
                 state.clone(),
                 out,
+                config
+                    .planning
+                    .enabled()
+                    .then_some(&judge as Judge<'_, DynamicsTrainer>),
                 progress,
             )?;
             (train_set.len(), v)
@@ -426,6 +552,28 @@ pub fn train(
                 ),
             };
             trainer.learning_rate = config.learning_rate;
+            let judge = |t: &ValueTrainer| {
+                let Checkpoint::Value {
+                    net,
+                    config: net_config,
+                } = t.checkpoint()
+                else {
+                    unreachable!("a value trainer's checkpoint is a value-net")
+                };
+                let model = scoopnet_planner::LoadedModel::Value(std::sync::Arc::new(
+                    scoopnet_models::nets::NetValue::new(
+                        net,
+                        &net_config,
+                        scoopnet_models::nets::planning_engine(),
+                    ),
+                ));
+                config.planning.score(
+                    sim,
+                    &check_goals,
+                    scoopnet_planner::ModelChoice::Value,
+                    &model,
+                )
+            };
             let v = run(
                 &mut trainer,
                 &pre,
@@ -434,6 +582,10 @@ pub fn train(
                 config,
                 state.clone(),
                 out,
+                config
+                    .planning
+                    .enabled()
+                    .then_some(&judge as Judge<'_, ValueTrainer>),
                 progress,
             )?;
             (train_samples.len(), v)
@@ -449,6 +601,7 @@ pub fn train(
         resumed_from,
         final_validation_loss: outcome.validation_loss,
         best: outcome.best,
+        lowest_loss: outcome.lowest_loss,
         stopped_early: outcome.stopped_early,
         seconds: started.elapsed().as_secs_f64(),
     })
@@ -457,6 +610,7 @@ pub fn train(
 /// What the step loop ends with.
 struct Outcome {
     validation_loss: Option<f32>,
+    lowest_loss: Option<Best>,
     best: Option<Best>,
     stopped_early: bool,
     steps_run: usize,
@@ -493,6 +647,7 @@ fn run<L: Learner>(
     config: &TrainConfig,
     mut state: Progress,
     out: &Path,
+    judge: Option<Judge<'_, L>>,
     mut progress: impl FnMut(usize, usize, f32),
 ) -> anyhow::Result<Outcome> {
     let latest = out.join("checkpoint");
@@ -508,7 +663,7 @@ fn run<L: Learner>(
         .open(&csv_path)
         .with_context(|| format!("opening {}", csv_path.display()))?;
     if fresh {
-        writeln!(csv, "phase,step,train_loss,validation_loss")?;
+        writeln!(csv, "phase,step,train_loss,validation_loss,planning_mm")?;
     }
     let total = config.pretrain_steps + config.train_steps;
     let validation = fixed_subset(validation, config.validation_samples.max(1));
@@ -539,17 +694,29 @@ fn run<L: Learner>(
         state.step = step + 1;
         let mut last = state.step == total;
         let mut val = String::new();
+        let mut planned = String::new();
         if state.step.is_multiple_of(config.checkpoint_every.max(1)) || last {
             if !validation.is_empty() {
                 let l = validate(learner, &validation);
                 validation_loss = Some(l);
                 val = format!("{l}");
                 if phase == "train" {
-                    if state.best.is_none_or(|b| l < b.validation_loss) {
-                        state.best = Some(Best {
-                            step: state.step,
-                            validation_loss: l,
-                        });
+                    let planning_mm = judge.map(|judge| judge(learner)).transpose()?;
+                    if let Some(p) = planning_mm {
+                        planned = format!("{p}");
+                    }
+                    let here = Best {
+                        step: state.step,
+                        validation_loss: l,
+                        planning_mm,
+                    };
+                    if planning_mm.is_some()
+                        && state.lowest_loss.is_none_or(|b| l < b.validation_loss)
+                    {
+                        state.lowest_loss = Some(here);
+                    }
+                    if state.best.is_none_or(|b| here.criterion() < b.criterion()) {
+                        state.best = Some(here);
                         state.since_best = 0;
                         if config.keep_best {
                             learner.checkpoint().save(&best_dir)?;
@@ -566,7 +733,7 @@ fn run<L: Learner>(
             learner.checkpoint().save(&latest)?;
             std::fs::write(latest.join("progress.json"), serde_json::to_string(&state)?)?;
         }
-        writeln!(csv, "{phase},{},{loss},{val}", step + 1)?;
+        writeln!(csv, "{phase},{},{loss},{val},{planned}", step + 1)?;
         progress(state.step, total, loss);
         if last {
             break;
@@ -581,6 +748,7 @@ fn run<L: Learner>(
             tracing::info!(
                 step = best.step,
                 validation_loss = best.validation_loss,
+                planning_mm = best.planning_mm,
                 stopped_early = state.stopped_early,
                 "kept the best weights"
             );
@@ -590,6 +758,7 @@ fn run<L: Learner>(
     }
     Ok(Outcome {
         validation_loss,
+        lowest_loss: state.lowest_loss,
         best: state.best.filter(|_| config.keep_best),
         stopped_early: state.stopped_early,
         steps_run: state.step,
@@ -680,6 +849,7 @@ mod tests {
             &config,
             Progress::default(),
             &out,
+            None,
             |_, _, _| {},
         )
         .unwrap();
@@ -687,7 +857,8 @@ mod tests {
             outcome.best,
             Some(Best {
                 step: 6,
-                validation_loss: 0.3
+                validation_loss: 0.3,
+                planning_mm: None,
             }),
             "pre-training's lower loss does not count"
         );
@@ -718,11 +889,78 @@ mod tests {
             &config,
             saved,
             &out,
+            None,
             |_, _, _| {},
         )
         .unwrap();
         assert_eq!((again.steps_run, learner.steps), (12, 12));
         assert_eq!(again.best, outcome.best);
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+
+    #[test]
+    fn selection_by_planning_keeps_the_best_planner_not_the_lowest_loss() {
+        let out = std::env::temp_dir().join(format!("scoopnet-plan-best-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).unwrap();
+        let config = TrainConfig {
+            pretrain_steps: 0,
+            train_steps: 12,
+            checkpoint_every: 2,
+            patience: 3,
+            batch: 1,
+            ..TrainConfig::default()
+        };
+        // Validations at steps 2, 4, …, 12: the loss is lowest at 10, planning best at 4.
+        let mut learner = Scripted {
+            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), TrainEngine::Fused, 0),
+            validation: vec![0.5, 0.4, 0.3, 0.25, 0.2, 0.3],
+            validations: 0.into(),
+            steps: 0,
+            batches: Vec::new(),
+        };
+        let scores = [3.0, 2.0, 2.5, 2.6, 2.4, 2.7];
+        let checks = std::cell::Cell::new(0usize);
+        let judge = |_: &Scripted| {
+            let k = checks.get();
+            checks.set(k + 1);
+            Ok(scores[k])
+        };
+        let samples = [1u32, 2, 3];
+        let outcome = run(
+            &mut learner,
+            &samples,
+            (&samples, 1),
+            &samples,
+            &config,
+            Progress::default(),
+            &out,
+            Some(&judge),
+            |_, _, _| {},
+        )
+        .unwrap();
+        let planned = Best {
+            step: 4,
+            validation_loss: 0.4,
+            planning_mm: Some(2.0),
+        };
+        assert_eq!(outcome.best, Some(planned));
+        assert_eq!(
+            outcome.lowest_loss.map(|b| (b.step, b.validation_loss)),
+            Some((10, 0.2))
+        );
+        // Patience counts checks without a better plan: three after step 4.
+        assert!(outcome.stopped_early);
+        assert_eq!(outcome.steps_run, 10);
+        assert_eq!(weights(&out.join("final")), weights(&out.join("best")));
+        let csv = std::fs::read_to_string(out.join("losses.csv")).unwrap();
+        let logged: Vec<f64> = csv
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').nth(4).filter(|p| !p.is_empty()))
+            .map(|p| p.parse().unwrap())
+            .collect();
+        assert_eq!(logged, scores[..5]);
         std::fs::remove_dir_all(&out).unwrap();
     }
 
@@ -755,6 +993,7 @@ mod tests {
             &config,
             Progress::default(),
             &out,
+            None,
             |_, _, _| {},
         )
         .unwrap();

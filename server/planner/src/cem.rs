@@ -3,7 +3,7 @@
 //! diagonal Gaussian, resample N (clamped to bounds), for I iterations; return the best seen.
 
 use crate::metrics::{predicted_spill_cm3, region_error_mm};
-use crate::proposals::{ActionSpace, Proposals, propose};
+use crate::proposals::{ActionSpace, Proposals, propose_counted};
 use scoopnet_models::{Dynamics, Prediction, Value};
 use scoopnet_world::{Goal, HeightMap, ScoopDump, SimRng};
 use serde::{Deserialize, Serialize};
@@ -212,6 +212,30 @@ pub struct Plan {
     /// The best candidates seen, best first (`top` of [`plan_top`]; just the chosen action for
     /// [`plan`]), each with its score.
     pub top: Vec<(ScoopDump, f64)>,
+    /// Which sampler proposed the chosen action.
+    pub proposer: Proposer,
+}
+
+/// Where a CEM candidate came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Proposer {
+    /// The first iteration's draws from the transport plan toward the goal.
+    Guided,
+    /// The first iteration's uniform draws within bounds.
+    Uniform,
+    /// A later iteration's draw from the Gaussian fitted to the elites.
+    Refit,
+}
+
+impl Proposer {
+    pub fn name(self) -> &'static str {
+        match self {
+            Proposer::Guided => "guided",
+            Proposer::Uniform => "uniform",
+            Proposer::Refit => "refit",
+        }
+    }
 }
 
 /// Plans one action from `state` towards `goal`.
@@ -321,11 +345,12 @@ pub fn plan_cancellable(
         Scorer::Dynamics(model) if config.lookahead.depth > 1 => {
             look_ahead(state, goal, model, space, config, rng, top, watch)
         }
-        _ => search(state, goal, scorer, space, config, rng, top, watch),
+        _ => Ok(search(state, goal, scorer, space, config, rng, top, watch)?.map(|(p, _)| p)),
     }
 }
 
-/// The greedy search (module docs) behind [`plan_cancellable`].
+/// The greedy search (module docs) behind [`plan_cancellable`], and who proposed each of
+/// its `top`.
 #[allow(clippy::too_many_arguments)]
 fn search(
     state: &HeightMap,
@@ -336,11 +361,11 @@ fn search(
     rng: &mut SimRng,
     top: usize,
     watch: &dyn Fn(usize) -> bool,
-) -> Result<Option<Plan>, CemError> {
+) -> Result<Option<(Plan, Vec<Proposer>)>, CemError> {
     let bounds = &space.bounds;
     let keep = top.max(1);
-    let mut kept: Vec<(ScoopDump, f64)> = Vec::with_capacity(keep * 2);
-    let mut candidates = propose(
+    let mut kept: Vec<(ScoopDump, f64, Proposer)> = Vec::with_capacity(keep * 2);
+    let (mut candidates, guided) = propose_counted(
         state,
         goal,
         space,
@@ -349,7 +374,12 @@ fn search(
         config.candidates,
         rng,
     );
-    let mut best: Option<(f64, ScoopDump)> = None;
+    let origin = |iteration: usize, k: usize| match (iteration, k < guided) {
+        (0, true) => Proposer::Guided,
+        (0, false) => Proposer::Uniform,
+        _ => Proposer::Refit,
+    };
+    let mut best: Option<(f64, ScoopDump, Proposer)> = None;
     let mut iteration_best = Vec::with_capacity(config.iterations);
     let mut evaluated = 0;
     for iteration in 0..config.iterations {
@@ -366,15 +396,20 @@ fn search(
         let first = order[0];
         if best
             .as_ref()
-            .is_none_or(|(score, _)| scores[first] < *score)
+            .is_none_or(|(score, _, _)| scores[first] < *score)
         {
-            best = Some((scores[first], candidates[first]));
+            best = Some((scores[first], candidates[first], origin(iteration, first)));
         }
-        kept.extend(order.iter().take(keep).map(|&k| (candidates[k], scores[k])));
+        kept.extend(
+            order
+                .iter()
+                .take(keep)
+                .map(|&k| (candidates[k], scores[k], origin(iteration, k))),
+        );
         kept.sort_by(|a, b| a.1.total_cmp(&b.1));
         kept.dedup_by(|a, b| a.0 == b.0);
         kept.truncate(keep);
-        iteration_best.push(best.as_ref().map(|(s, _)| *s).unwrap_or(f64::INFINITY));
+        iteration_best.push(best.as_ref().map(|b| b.0).unwrap_or(f64::INFINITY));
         if iteration + 1 == config.iterations {
             break;
         }
@@ -403,14 +438,19 @@ fn search(
             })
             .collect();
     }
-    let (score_mm, action) = best.expect("at least one iteration ran");
-    Ok(Some(Plan {
-        action,
-        score_mm,
-        iteration_best,
-        evaluated: config.candidates * config.iterations,
-        top: kept,
-    }))
+    let (score_mm, action, proposer) = best.expect("at least one iteration ran");
+    let proposers = kept.iter().map(|k| k.2).collect();
+    Ok(Some((
+        Plan {
+            action,
+            score_mm,
+            iteration_best,
+            evaluated: config.candidates * config.iterations,
+            top: kept.into_iter().map(|(a, s, _)| (a, s)).collect(),
+            proposer,
+        },
+        proposers,
+    )))
 }
 
 /// [`Lookahead`]: the search's best `beam` first steps, each followed by a smaller search from
@@ -429,7 +469,9 @@ fn look_ahead(
 ) -> Result<Option<Plan>, CemError> {
     let ahead = &config.lookahead;
     let scorer = Scorer::Dynamics(model);
-    let Some(first) = search(state, goal, scorer, space, config, rng, ahead.beam, watch)? else {
+    let Some((first, proposers)) =
+        search(state, goal, scorer, space, config, rng, ahead.beam, watch)?
+    else {
         return Ok(None);
     };
     let deeper = CemConfig {
@@ -468,15 +510,16 @@ fn look_ahead(
         let score = rest.score_mm + crate::metrics::region_spill_mm(goal, state.cell_cm(), spilled);
         lines.push((*action, score));
     }
-    lines.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let (action, score_mm) = lines[0];
-    lines.truncate(top.max(1));
+    let mut order: Vec<usize> = (0..lines.len()).collect();
+    order.sort_by(|&a, &b| lines[a].1.total_cmp(&lines[b].1));
+    let (action, score_mm) = lines[order[0]];
     Ok(Some(Plan {
         action,
         score_mm,
         iteration_best: first.iteration_best,
         evaluated,
-        top: lines,
+        top: order.iter().take(top.max(1)).map(|&k| lines[k]).collect(),
+        proposer: proposers[order[0]],
     }))
 }
 
@@ -512,6 +555,59 @@ pub(crate) mod tests {
         let state = Simulator::new(config.clone(), 1).height_map();
         let goal = scoopnet_goals::pile_task_goal(&config);
         (config, space, state, goal)
+    }
+
+    #[test]
+    fn a_plan_names_the_sampler_that_proposed_its_action() {
+        let (config, space, state, goal) = levelled_tray_and_pile_goal();
+        let model = Heuristic::new(&config);
+        let scorer = Scorer::Dynamics(&model);
+        let one_round = |proposals, guided_fraction| CemConfig {
+            iterations: 1,
+            proposals,
+            guided_fraction,
+            ..CemConfig::with_candidates(32)
+        };
+        let rng = || SimRng::seed_from_u64(2);
+        let proposer = |cem: &CemConfig| {
+            plan(&state, &goal, scorer, &space, cem, &mut rng())
+                .unwrap()
+                .proposer
+        };
+        assert_eq!(
+            proposer(&one_round(Proposals::Uniform, 0.75)),
+            Proposer::Uniform
+        );
+        assert_eq!(
+            proposer(&one_round(Proposals::Guided, 1.0)),
+            Proposer::Guided
+        );
+        assert_eq!(
+            proposer(&one_round(Proposals::Guided, 0.0)),
+            Proposer::Uniform
+        );
+        // Over several iterations the refit Gaussian's draws win at least sometimes.
+        let refits = (0..8)
+            .filter(|&k| {
+                let cem = CemConfig {
+                    iterations: 4,
+                    min_std_fraction: 0.005,
+                    ..CemConfig::with_candidates(32)
+                };
+                plan(
+                    &state,
+                    &goal,
+                    scorer,
+                    &space,
+                    &cem,
+                    &mut SimRng::seed_from_u64(k),
+                )
+                .unwrap()
+                .proposer
+                    == Proposer::Refit
+            })
+            .count();
+        assert!(refits > 0);
     }
 
     #[test]

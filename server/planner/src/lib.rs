@@ -31,8 +31,8 @@ pub mod proposals;
 pub mod registry;
 
 pub use cem::{
-    CANCEL_CHECK_CANDIDATES, CemConfig, CemError, Lookahead, Plan, Scorer, plan, plan_cancellable,
-    plan_top, prediction_scores,
+    CANCEL_CHECK_CANDIDATES, CemConfig, CemError, Lookahead, Plan, Proposer, Scorer, plan,
+    plan_cancellable, plan_top, prediction_scores,
 };
 pub use proposals::{ActionSpace, Proposals, TransportPlan};
 pub use registry::{LoadedModel, ModelChoice, ModelRegistry, RANDOM, cores};

@@ -366,6 +366,19 @@ pub fn propose(
     count: usize,
     rng: &mut SimRng,
 ) -> Vec<ScoopDump> {
+    propose_counted(state, goal, space, proposals, guided_fraction, count, rng).0
+}
+
+/// [`propose`], and how many of the candidates (the first ones) came from the transport plan.
+pub fn propose_counted(
+    state: &HeightMap,
+    goal: &Goal,
+    space: &ActionSpace,
+    proposals: Proposals,
+    guided_fraction: f64,
+    count: usize,
+    rng: &mut SimRng,
+) -> (Vec<ScoopDump>, usize) {
     let plan = match proposals {
         Proposals::Guided => {
             Some(TransportPlan::new(state, goal, space)).filter(|p| p.is_useful(space))
@@ -384,10 +397,11 @@ pub fn propose(
             }
         }
     }
+    let from_plan = candidates.len();
     while candidates.len() < count {
         candidates.push(space.bounds.sample(rng));
     }
-    candidates
+    (candidates, from_plan)
 }
 
 #[cfg(test)]

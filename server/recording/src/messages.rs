@@ -151,7 +151,8 @@ pub const ACTION_JSON_SCHEMA: &str = r#"{
     },
     "model": {"type": "string", "description": "The policy's model: heuristic, single, scoop-dump, value, oracle or random"},
     "error_before_mm": {"type": ["number", "null"], "description": "L1 error to the goal before the action, mm"},
-    "predicted_error_mm": {"type": ["number", "null"], "description": "The planner's score for this action, mm"}
+    "predicted_error_mm": {"type": ["number", "null"], "description": "The planner's score for this action, mm"},
+    "proposer": {"type": "string", "description": "Which CEM sampler proposed the action: guided (the transport plan toward the goal), uniform, or refit (a later iteration); absent for random and hand-given actions"}
   },
   "required": ["episode", "index", "action", "model"]
 }"#;
@@ -179,6 +180,10 @@ pub struct ActionRecord {
     pub model: String,
     pub error_before_mm: Option<f64>,
     pub predicted_error_mm: Option<f64>,
+    /// Which CEM sampler proposed the action (`guided`, `uniform`, `refit`); none for random
+    /// and hand-given actions and in recordings made before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proposer: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -79,6 +79,7 @@ fn write_sample(path: &Path, actions: usize) -> Written {
             model: "heuristic".into(),
             error_before_mm: Some(3.25),
             predicted_error_mm: None,
+            proposer: (index % 2 == 0).then(|| "guided".into()),
         };
         recorder.action(&action, t).unwrap();
         messages.push((t, CellMessage::Action(action.clone())));

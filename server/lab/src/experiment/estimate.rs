@@ -73,32 +73,45 @@ pub fn estimate(
         nets::planning_engine(),
     );
     let heuristic = Heuristic::new(config);
-    let phases: [(&str, &dyn Dynamics, u64, f64); 2] = [
+    let phase2_goals = match &profile.phase2_goals {
+        Some(mix) => scoopnet_cells::CollectGoals::Operator(mix.clone()),
+        None => scoopnet_cells::CollectGoals::PaperPiles,
+    };
+    let phases: [(&str, &dyn Dynamics, u64, f64, _, _); 2] = [
         (
             "collect phase 1 (heuristic)",
             &heuristic,
             phase1_actions,
             profile.phase1_explore,
+            &profile.collect_cem,
+            scoopnet_cells::CollectGoals::PaperPiles,
         ),
         (
             "collect phase 2 (scoop & dump-net)",
             &phase1_net,
             phase2_actions,
             profile.phase2_explore,
+            &profile.phase2_cem,
+            phase2_goals,
         ),
     ];
-    for (k, (stage, model, actions, explore)) in phases.into_iter().enumerate() {
+    for (k, (stage, model, actions, explore, cem, goals)) in phases.into_iter().enumerate() {
         progress(stage);
         let started = Instant::now();
+        let out = scratch.join(format!("phase{k}"));
         let measured = collect_phase(
             config,
             &small,
-            1,
-            seed,
-            &scratch.join(format!("phase{k}")),
+            super::Phase {
+                groups: 1,
+                seed,
+                out: &out,
+                cem,
+                goals,
+                explore,
+                stage,
+            },
             &[model],
-            explore,
-            stage,
             &|_, _, _| {},
         );
         let elapsed = started.elapsed().as_secs_f64();
@@ -227,19 +240,68 @@ pub fn estimate(
         ),
         seconds: predictions * one,
     });
+    // Selection by planning: every validation of every net plans the check's episodes
+    // (a search of N × I over each action, at about the evaluation's cost per candidate).
+    let check = &f.planning;
+    let checks_s = if check.enabled() {
+        let evaluations = (spec.cem.candidates * spec.cem.iterations).max(1) as f64;
+        let per_candidate =
+            |m: ModelChoice| per_model.get(m.name()).copied().unwrap_or(0.0) / evaluations;
+        let per_check = |m: ModelChoice| {
+            (check.episodes * check.actions * check.candidates * check.iterations) as f64
+                * per_candidate(m)
+        };
+        let validations = |steps: usize| (steps / f.checkpoint_every.max(1)) as f64;
+        let s = validations(p1.train_steps) * per_check(ModelChoice::ScoopDump)
+            + validations(sd_steps) * per_check(ModelChoice::ScoopDump)
+            + validations(f.train_steps)
+                * (per_check(ModelChoice::Single) + per_check(ModelChoice::Value));
+        stages.push(StageEstimate {
+            stage: "selection by planning (inside training)".into(),
+            work: format!(
+                "a check of {} × {} actions ({} candidates × {} iterations) at every validation",
+                plural(check.episodes, "episode"),
+                check.actions,
+                check.candidates,
+                check.iterations
+            ),
+            seconds: s,
+        });
+        s
+    } else {
+        0.0
+    };
     let extra_seeds = profile.train_seeds.saturating_sub(1);
     if extra_seeds > 0 {
-        let per_seed = p1_steps as f64 * sd1 + sd_steps as f64 * sd + f_steps as f64 * single;
+        let per_seed = p1_steps as f64 * sd1
+            + sd_steps as f64 * sd
+            + f_steps as f64 * (single + value)
+            + checks_s;
+        let nets_tasks: f64 = [
+            ModelChoice::ScoopDump,
+            ModelChoice::Single,
+            ModelChoice::Value,
+        ]
+        .iter()
+        .map(|m| {
+            let tasks =
+                usize::from(pile_models().contains(m)) + usize::from(g_models().contains(m));
+            per_model.get(m.name()).copied().unwrap_or(0.0)
+                * (tasks * spec.runs * spec.actions) as f64
+        })
+        .sum::<f64>()
+            / parallel;
         stages.push(StageEstimate {
             stage: "seed study".into(),
             work: format!(
-                "{} more: scoop & dump {} + {} steps, single {} steps, and their multi-step test",
+                "{} more: scoop & dump {} + {} steps, single and value {} steps each, their \
+                 pile and G tasks and multi-step test",
                 plural(extra_seeds as usize, "seed"),
                 thousands(p1_steps as u64),
                 thousands(sd_steps as u64),
                 thousands(f_steps as u64)
             ),
-            seconds: f64::from(extra_seeds) * (per_seed + predictions * one / 2.0),
+            seconds: f64::from(extra_seeds) * (per_seed + nets_tasks + predictions * one / 2.0),
         });
     }
     let total_seconds = stages.iter().map(|s| s.seconds).sum();

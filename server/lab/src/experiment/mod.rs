@@ -216,26 +216,42 @@ pub fn mcap_files(paths: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-#[allow(clippy::too_many_arguments)]
+/// One collection phase's settings.
+struct Phase<'a> {
+    groups: u32,
+    seed: u64,
+    out: &'a Path,
+    cem: &'a scoopnet_planner::CemConfig,
+    goals: scoopnet_cells::CollectGoals,
+    explore: f64,
+    stage: &'a str,
+}
+
 fn collect_phase(
     config: &SimConfig,
     profile: &Profile,
-    groups: u32,
-    seed: u64,
-    out: &Path,
+    phase: Phase<'_>,
     models: &[&dyn scoopnet_models::Dynamics],
-    explore: f64,
-    stage: &str,
     progress: Progress<'_>,
 ) -> anyhow::Result<u64> {
+    let Phase {
+        groups,
+        seed,
+        out,
+        cem,
+        goals,
+        explore,
+        stage,
+    } = phase;
     let spec = scoopnet_cells::CollectSpec {
         cells: profile.cells,
         groups_per_cell: groups,
         actions_per_episode: profile.actions_per_episode,
         seed,
         out_dir: out.to_owned(),
-        cem: profile.collect_cem.clone(),
+        cem: cem.clone(),
         explore,
+        goals,
         session: scoopnet_cells::SessionOptions {
             live_frames_per_action: profile.live_frames,
             epoch_ns: 1_765_584_000_000_000_000,
@@ -245,6 +261,7 @@ fn collect_phase(
     };
     let total = spec.total_actions();
     let report = scoopnet_cells::collect(config, &spec, models, &|n| progress(stage, n, total))?;
+    tracing::info!(stage, proposers = ?report.proposers, "collected");
     Ok(report.actions + u64::from(report.episodes_kept) * u64::from(profile.actions_per_episode))
 }
 
@@ -305,12 +322,16 @@ pub fn run(
     log.phase1_actions = collect_phase(
         config,
         profile,
-        profile.phase1_groups,
-        seed,
-        &phase1_dir,
+        Phase {
+            groups: profile.phase1_groups,
+            seed,
+            out: &phase1_dir,
+            cem: &profile.collect_cem,
+            goals: scoopnet_cells::CollectGoals::PaperPiles,
+            explore: profile.phase1_explore,
+            stage: "collect phase 1",
+        },
         &[&heuristic],
-        profile.phase1_explore,
-        "collect phase 1",
         progress,
     )?;
     timed("collect phase 1 (heuristic)", t, &mut log)?;
@@ -350,12 +371,19 @@ pub fn run(
     log.phase2_actions = collect_phase(
         config,
         profile,
-        profile.phase2_groups,
-        seed ^ 0x2222,
-        &phase2_dir,
+        Phase {
+            groups: profile.phase2_groups,
+            seed: seed ^ 0x2222,
+            out: &phase2_dir,
+            cem: &profile.phase2_cem,
+            goals: match &profile.phase2_goals {
+                Some(mix) => scoopnet_cells::CollectGoals::Operator(mix.clone()),
+                None => scoopnet_cells::CollectGoals::PaperPiles,
+            },
+            explore: profile.phase2_explore,
+            stage: "collect phase 2",
+        },
         &models,
-        profile.phase2_explore,
-        "collect phase 2",
         progress,
     )?;
     drop(models);
@@ -455,20 +483,36 @@ pub fn run(
 }
 
 /// Copies the final weights into `ship` (`single/`, `scoop-dump/`, `value/`) with a
-/// `provenance.json`: the command, profile, seed, data sizes, git revision, training time
-/// and final metrics.
+/// `provenance.json` (the command, profile, seed, data sizes, git revision, training time,
+/// final metrics and, with a seed study, every seed's results and whether each net won at
+/// every seed) and the evaluation's report, plots, pictures and tables in `ship/eval/`.
 pub fn ship(
     out: &Path,
     ship: &Path,
     command: &str,
     log: &ExperimentLog,
     results: &EvalResults,
+    study: Option<&seeds::SeedStudy>,
 ) -> anyhow::Result<()> {
     for name in ["single", "scoop-dump", "value"] {
         scoopnet_models::nets::Checkpoint::copy_dir(
             &out.join("nets").join(name).join("final"),
             &ship.join(name),
         )?;
+    }
+    let eval_out = ship.join("eval");
+    std::fs::create_dir_all(&eval_out)
+        .with_context(|| format!("creating {}", eval_out.display()))?;
+    for entry in std::fs::read_dir(out.join("eval"))? {
+        let path = entry?.path();
+        let keep = path
+            .extension()
+            .is_some_and(|e| ["md", "svg", "png", "csv", "toml"].iter().any(|k| e == *k));
+        if keep && path.is_file() {
+            let name = path.file_name().expect("a file name");
+            std::fs::copy(&path, eval_out.join(name))
+                .with_context(|| format!("copying {}", path.display()))?;
+        }
     }
     // The revision this binary was built from (see build.rs).
     let git_revision = env!("SCOOPNET_GIT_REVISION");
@@ -488,22 +532,20 @@ pub fn ship(
         "training": log.training,
         "final_metrics": results.summaries,
         "multistep": results.multistep,
+        "train_seeds": study,
+        "wins_at_every_seed": study.map(|study| {
+            seeds::NETS
+                .iter()
+                .map(|m| {
+                    let tasks = ["pile", "G"];
+                    (m.name().to_owned(), study.wins_at_every_seed(m.name(), &tasks))
+                })
+                .collect::<std::collections::BTreeMap<_, _>>()
+        }),
     });
     std::fs::write(
         ship.join("provenance.json"),
         serde_json::to_string_pretty(&provenance)?,
     )?;
-    Ok(())
-}
-
-/// Adds the seed study to a shipped `provenance.json` (`"train_seeds"`).
-pub fn ship_seed_study(ship: &Path, study: &seeds::SeedStudy) -> anyhow::Result<()> {
-    let path = ship.join("provenance.json");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let mut provenance: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    provenance["train_seeds"] = serde_json::to_value(study)?;
-    std::fs::write(&path, serde_json::to_string_pretty(&provenance)?)?;
     Ok(())
 }

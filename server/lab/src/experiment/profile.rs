@@ -7,7 +7,8 @@ use scoopnet_planner::CemConfig;
 use serde::{Deserialize, Serialize};
 
 use super::eval::EvalSpec;
-use crate::train::TrainConfig;
+use crate::train::{PlanningCheck, TrainConfig};
+use scoopnet_goals::GoalMix;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -33,8 +34,16 @@ pub struct Profile {
     pub phase2_groups: u32,
     /// Scoop & dumps per episode (paper: 75).
     pub actions_per_episode: u32,
-    /// CEM during collection (the paper's uniform proposals: [`CemConfig::paper`]).
+    /// CEM during phase-1 collection (the paper's uniform proposals: [`CemConfig::paper`]).
     pub collect_cem: CemConfig,
+    /// CEM during phase 2: the planner the nets will serve (guided proposals, the default)
+    /// or the paper's.
+    #[serde(default = "CemConfig::paper")]
+    pub phase2_cem: CemConfig,
+    /// Phase 2's goals: random goals of the kinds operators draw, from this mix; none keeps
+    /// the paper's piles.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub phase2_goals: Option<GoalMix>,
     /// Share of random actions in each phase (0 is the paper's pure policy).
     pub phase1_explore: f64,
     pub phase2_explore: f64,
@@ -75,6 +84,13 @@ impl Profile {
             train_steps: 40,
             checkpoint_every: 20,
             batch: 8,
+            planning: PlanningCheck {
+                episodes: 1,
+                actions: 2,
+                candidates: 8,
+                iterations: 1,
+                ..PlanningCheck::default()
+            },
             ..TrainConfig::default()
         };
         // The final single- and value-nets get the scoop & dump-net's whole budget.
@@ -94,6 +110,13 @@ impl Profile {
                 elites: 3,
                 ..CemConfig::paper()
             },
+            phase2_cem: CemConfig {
+                iterations: 2,
+                candidates: 24,
+                elites: 3,
+                ..CemConfig::default()
+            },
+            phase2_goals: Some(GoalMix::default()),
             phase1_explore: 0.25,
             phase2_explore: 0.1,
             live_frames: 0,
@@ -121,21 +144,31 @@ impl Profile {
         // phase 1 collects 15,750 actions; training on them is what costs. Every net keeps
         // its lowest validation loss, stops after 3,000 steps without a new one, and anneals
         // its learning rate (cosine, 5e-4 to 5e-5) over its training steps.
+        // Each validation also plans 6 short episodes toward random operator goals, and the
+        // weights that plan best are kept (selection by planning).
         let train = TrainConfig {
             pretrain_steps: 1_000,
             train_steps: 8_000,
             checkpoint_every: 500,
             patience: 6,
             final_learning_rate: Some(5e-5),
+            planning: PlanningCheck {
+                episodes: 6,
+                ..PlanningCheck::default()
+            },
             ..TrainConfig::default()
         };
         Self {
             name: ProfileName::Default,
             cells: 7,
             phase1_groups: 15,
-            phase2_groups: 1,
+            // Phase 2 plans as a server does (guided proposals, goal regions) toward goals of
+            // the kinds operators draw: 3,150 actions.
+            phase2_groups: 3,
             actions_per_episode: 75,
             collect_cem: CemConfig::paper(),
+            phase2_cem: CemConfig::default(),
+            phase2_goals: Some(GoalMix::default()),
             phase1_explore: 0.25,
             phase2_explore: 0.1,
             live_frames: 0,
@@ -174,6 +207,8 @@ impl Profile {
             phase2_groups: 5,
             actions_per_episode: 75,
             collect_cem: CemConfig::paper(),
+            phase2_cem: CemConfig::paper(),
+            phase2_goals: None,
             phase1_explore: 0.0,
             phase2_explore: 0.0,
             live_frames: 30,
@@ -250,6 +285,7 @@ mod tests {
                 profile.name
             );
             profile.collect_cem.validate().unwrap();
+            profile.phase2_cem.validate().unwrap();
             profile.eval.cem.validate().unwrap();
         }
     }

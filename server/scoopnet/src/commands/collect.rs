@@ -32,6 +32,12 @@ pub struct CollectArgs {
     /// CEM candidates per iteration.
     #[arg(long, default_value_t = 128)]
     candidates: usize,
+    /// The episodes' goals: `paper` (a pile at a corner or the centre of each half in turn,
+    /// judged over the whole tray; candidates drawn uniformly, as the paper collects) or
+    /// `operator` (random piles, letters and strokes on either half or across both, each
+    /// judged on its region and planned for as its holdable shape, by the default guided CEM).
+    #[arg(long, value_enum, default_value = "paper")]
+    goals: GoalsArg,
     /// Share of actions drawn uniformly at random instead of planned (0 to 1).
     #[arg(long, default_value_t = 0.0)]
     explore: f64,
@@ -43,6 +49,12 @@ pub struct CollectArgs {
     world: super::sim::WorldArgs,
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum GoalsArg {
+    Paper,
+    Operator,
 }
 
 pub fn run(args: CollectArgs) -> anyhow::Result<()> {
@@ -62,11 +74,22 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
         args.model
             .load_dynamics_copies(&config, args.sim.seed, args.weights.as_deref(), copies)?;
     let models: Vec<&dyn scoopnet_models::Dynamics> = models.iter().map(|m| m.as_ref()).collect();
-    // The paper's collection: candidates drawn uniformly toward the pile alone.
+    // The paper's collection: candidates drawn uniformly toward the pile alone; operators'
+    // goals with the planner a server uses.
+    let (goals, base) = match args.goals {
+        GoalsArg::Paper => (
+            scoopnet_cells::CollectGoals::PaperPiles,
+            scoopnet_planner::CemConfig::paper(),
+        ),
+        GoalsArg::Operator => (
+            scoopnet_cells::CollectGoals::Operator(Default::default()),
+            scoopnet_planner::CemConfig::default(),
+        ),
+    };
     let cem = scoopnet_planner::CemConfig {
         candidates: args.candidates,
         elites: (args.candidates / 8).max(2),
-        ..scoopnet_planner::CemConfig::paper()
+        ..base
     };
     cem.validate()?;
     let spec = scoopnet_cells::CollectSpec {
@@ -83,6 +106,7 @@ pub fn run(args: CollectArgs) -> anyhow::Result<()> {
             ..Default::default()
         },
         recorder: Default::default(),
+        goals,
     };
     let bar = progress_bar(spec.total_actions(), "collecting");
     let started = std::time::Instant::now();

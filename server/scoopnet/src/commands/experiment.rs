@@ -21,9 +21,15 @@ pub struct ExperimentArgs {
     /// Output folder: data/, nets/, eval/, profile.toml, experiment.json.
     #[arg(long, value_name = "DIR", required_unless_present_any = ["print_profile", "dry_run"])]
     out: Option<PathBuf>,
-    /// Also copy the final weights, with provenance.json, here (e.g. assets/models).
+    /// Also copy the final weights, with provenance.json and the evaluation, here (e.g.
+    /// assets/models). With more than one training seed they ship only if the scoop &
+    /// dump-net beats the heuristic on both tasks at every seed (see --ship-anyway).
     #[arg(long, value_name = "DIR")]
     ship: Option<PathBuf>,
+    /// With --ship: ship the weights even when the scoop & dump-net does not win at every
+    /// seed (provenance.json says so).
+    #[arg(long, requires = "ship")]
+    ship_anyway: bool,
     /// Print the profile as TOML and exit.
     #[arg(long)]
     print_profile: bool,
@@ -37,10 +43,11 @@ pub struct ExperimentArgs {
     /// A profile as TOML (start from `--print-profile`) in place of --profile.
     #[arg(long, value_name = "FILE")]
     profile_file: Option<PathBuf>,
-    /// Training seeds of the dynamics nets (overrides the profile's `train_seeds`). After the
-    /// evaluation and the shipping, seeds 2.. retrain the single- and scoop & dump-nets on the
-    /// same data and score them by the multi-step test (`eval/seeds.csv`, a section of
-    /// report.md, `train_seeds` in provenance.json); 1 skips that study.
+    /// Training seeds of the nets (overrides the profile's `train_seeds`). After the
+    /// evaluation, seeds 2.. retrain the scoop & dump-, single- and value-nets on the same data,
+    /// plan the pile and G tasks with them against the heuristic and score them by the
+    /// multi-step test (`eval/seeds.csv`, a section of report.md, `train_seeds` in
+    /// provenance.json); 1 skips that study.
     #[arg(long, value_name = "N")]
     train_seeds: Option<u32>,
 }
@@ -160,15 +167,33 @@ pub fn run(args: ExperimentArgs) -> anyhow::Result<()> {
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     let progress = stage_bars();
     let (results, log) = experiment::run(&config, &profile, args.sim.seed, &out, &progress)?;
+    let study = if profile.train_seeds > 1 {
+        let tasks = experiment::paper_tasks(&config)?;
+        Some(experiment::seeds::run(
+            &config,
+            &profile,
+            args.sim.seed,
+            &out,
+            &tasks,
+            &results,
+            &progress,
+        )?)
+    } else {
+        None
+    };
     if let Some(ship) = &args.ship {
-        experiment::ship(&out, ship, &command, &log, &results)?;
-        tracing::info!(to = %ship.display(), "weights shipped with provenance.json");
-    }
-    if profile.train_seeds > 1 {
-        let study =
-            experiment::seeds::run(&config, &profile, args.sim.seed, &out, &results, &progress)?;
-        if let Some(ship) = &args.ship {
-            experiment::ship_seed_study(ship, &study)?;
+        let wins = study
+            .as_ref()
+            .is_none_or(|s| s.wins_at_every_seed("scoop-dump", &["pile", "G"]));
+        if wins || args.ship_anyway {
+            experiment::ship(&out, ship, &command, &log, &results, study.as_ref())?;
+            tracing::info!(to = %ship.display(), wins, "weights shipped with provenance.json");
+        } else {
+            tracing::warn!(
+                "not shipping: the scoop & dump-net does not beat the heuristic on the pile and \
+                 the G at every training seed (eval/report.md, \"Training seeds\"); \
+                 --ship-anyway ships it regardless"
+            );
         }
     }
     println!("{}", std::fs::read_to_string(out.join("eval/report.md"))?);
