@@ -18,6 +18,7 @@
 
 pub mod estimate;
 pub mod eval;
+pub mod heldout;
 pub mod plot;
 pub mod profile;
 pub mod report;

@@ -81,6 +81,12 @@ pub struct EvalArgs {
     /// Instead of the pile and G tasks, one task with this goal.
     #[command(flatten)]
     goal: GoalArgs,
+    /// Instead of the pile and G tasks, the held-out set: 8 beds (the default one, other
+    /// angles of repose, masses and scoop fills) each with a random goal no training or
+    /// tuning used (default: 3 runs × 60 actions of the heuristic, scoop & dump-net,
+    /// single-net and oracle; `out/heldout.md`).
+    #[arg(long, conflicts_with_all = ["data", "calibrated"])]
+    held_out: bool,
     /// The world the task runs act in (`particles`: the particle world, which no model was
     /// trained on; there `oracle` is the height-field simulator planning as a model).
     #[command(flatten)]
@@ -210,6 +216,30 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     spec.world = args.world.load()?;
     spec.perceived = !args.true_state;
     spec.cem = args.search.apply(spec.cem.clone());
+    if args.held_out {
+        anyhow::ensure!(!args.goal.is_set(), "--held-out brings its own goals");
+        spec.runs = args.runs.unwrap_or(3);
+        spec.actions = args.actions.unwrap_or(60);
+        let models = if args.models.is_empty() {
+            vec![
+                ModelChoice::Heuristic,
+                ModelChoice::ScoopDump,
+                ModelChoice::Single,
+                ModelChoice::Oracle,
+            ]
+        } else {
+            args.models.clone()
+        };
+        let weights = args
+            .weights
+            .as_deref()
+            .map(Weights::in_dir)
+            .unwrap_or_default();
+        let progress = stage_bars();
+        experiment::heldout::run(&config, &models, &weights, &spec, &args.out, &progress)?;
+        println!("{}", std::fs::read_to_string(args.out.join("heldout.md"))?);
+        return Ok(());
+    }
     let mut tasks = if args.goal.is_set() {
         let goal = args.goal.resolve(&config)?;
         vec![Task {
