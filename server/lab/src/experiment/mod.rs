@@ -24,6 +24,7 @@ pub mod profile;
 pub mod report;
 pub mod seeds;
 mod stats;
+pub mod training;
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -480,6 +481,7 @@ pub fn run(
         )?,
     };
     timed("evaluate", t, &mut log)?;
+    training::write(&nets, &out.join("eval"))?;
     Ok((results, log.with_time_of(earlier.as_ref())))
 }
 
