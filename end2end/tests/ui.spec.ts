@@ -1,5 +1,6 @@
 // The operator UI: login, live tiles, the goal designer, previews, runs, roles and replays.
 // Each test saves a screenshot (test-results/<test>/<name>.png).
+import * as nodePath from 'path';
 import { expect, Page, test } from '@playwright/test';
 import { OPERATOR, ScoopnetServer, TIME_SCALE, VIEWER, within } from './server';
 
@@ -460,7 +461,26 @@ test('no page overflows sideways on a laptop or a tablet, with runs and recordin
       if (path === '/recordings') await expect(page.locator('tr[data-name]').first()).toBeVisible();
       const overflow = await page.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
       expect(overflow, `${path} at ${width} × ${height} overflows by ${overflow} px`).toBeLessThanOrEqual(0);
+      if (path === '/cells') {
+        // Every child of every tile (its badges, map and numbers) lies within the tile's box.
+        const outside = await page.evaluate(() =>
+          [...document.querySelectorAll('.tile')].flatMap((tile) => {
+            const box = tile.getBoundingClientRect();
+            return [...tile.querySelectorAll('*')]
+              .map((child) => [child, child.getBoundingClientRect()] as const)
+              .filter(([, r]) => r.width > 0 && (r.left < box.left - 0.5 || r.right > box.right + 0.5
+                || r.top < box.top - 0.5 || r.bottom > box.bottom + 0.5))
+              .map(([child, r]) => `${tile.getAttribute('data-cell')}: ${child.className || child.tagName} `
+                + `[${Math.round(r.left)}, ${Math.round(r.right)}] outside [${Math.round(box.left)}, ${Math.round(box.right)}]`);
+          }));
+        expect(outside, `at ${width} × ${height}`).toEqual([]);
+      }
       await shot(page, `fit-${width}x${height}${path.replaceAll('/', '-')}`);
+      if (width === 1280 && (path === '/cells' || path === '/cells/3')) {
+        // The README's pictures: made here, from a real server, so that they stay current.
+        const name = path === '/cells' ? 'dashboard' : 'cell';
+        await page.screenshot({ path: nodePath.join(__dirname, '..', '..', 'assets', 'screenshots', `${name}.png`), fullPage: path !== '/cells' });
+      }
     }
   }
   // The one-action run is drawn as a point, not an empty chart.
