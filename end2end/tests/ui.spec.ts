@@ -452,6 +452,14 @@ test('no page overflows sideways on a laptop or a tablet, with runs and recordin
   await expect
     .poll(async () => (await (await page.request.get(`${server.url}/api/runs/${id}`)).json()).state, { timeout: within(30_000) })
     .toBe('finished');
+  // Goals on a few more cells, so the dashboard (and the README's picture of it) shows them.
+  for (const [cell, x, y] of [[1, 44, 14], [2, 52, 32], [5, 48, 24]]) {
+    const set = await page.request.put(`${server.url}/api/cells/${cell}/goal`, {
+      data: { kind: 'pile', x_cm: x, y_cm: y, sigma_cm: 6, volume_cm3: 900 },
+      headers: { origin: server.url },
+    });
+    expect(set.ok(), await set.text()).toBeTruthy();
+  }
   for (const [width, height] of [[1280, 800], [820, 1180]]) {
     await page.setViewportSize({ width, height });
     for (const path of ['/cells', '/cells/3', '/goals', '/runs', '/recordings', '/login']) {
