@@ -224,10 +224,14 @@ async fn demotion_removal_and_logout_take_effect_at_once_sockets_included() {
     let mut socket = server.ws(Some(&op), Some(&server.origin())).await.unwrap();
     // Demote ada in users.toml: her next change is refused, her socket closes.
     let users_file = server.dir.join("users.toml");
+    // (The role alone: a new password would end the session outright, tested in auth.)
     let mut users = Users::load(&users_file).unwrap().unwrap();
-    users
-        .add(OPERATOR.0, Role::Viewer, OPERATOR.1, true)
+    let ada = users
+        .users
+        .iter_mut()
+        .find(|u| u.name == OPERATOR.0)
         .unwrap();
+    ada.role = Role::Viewer;
     users.save(&users_file).unwrap();
     let refused = server.send("PUT", "/api/cells/1/goal", &op, &pile).await;
     assert_eq!(refused.status, 403, "{}", refused.text());
@@ -267,6 +271,42 @@ async fn demotion_removal_and_logout_take_effect_at_once_sockets_included() {
     })
     .await;
     assert!(ended.is_ok(), "the socket outlived the logout");
+    server.stop().await;
+}
+
+/// A new password (`scoopnet users add NAME --replace`) ends every session of the account,
+/// its sockets included; the new password logs in.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_changed_password_ends_the_account_s_sessions() {
+    use futures_util::StreamExt;
+    use scoopnet_web::users::{Role, Users};
+    let server = TestServer::simulated("password", 1).await;
+    let viewer = server.login(VIEWER).await;
+    let mut socket = server
+        .ws(Some(&viewer), Some(&server.origin()))
+        .await
+        .unwrap();
+    assert_eq!(server.get("/api/me", &viewer).await.status, 200);
+    let users_file = server.dir.join("users.toml");
+    let mut users = Users::load(&users_file).unwrap().unwrap();
+    users
+        .add(VIEWER.0, Role::Viewer, "a brand new password", true)
+        .unwrap();
+    users.save(&users_file).unwrap();
+    let me = server.get("/api/me", &viewer).await;
+    assert_eq!(me.status, 401, "{}", me.text());
+    let ended = tokio::time::timeout(std::time::Duration::from_secs(5), async {
+        while let Some(Ok(message)) = socket.next().await {
+            if matches!(message, tokio_tungstenite::tungstenite::Message::Close(_)) {
+                return true;
+            }
+        }
+        true
+    })
+    .await;
+    assert!(ended.is_ok(), "the socket outlived the password");
+    let again = server.login((VIEWER.0, "a brand new password")).await;
+    assert_eq!(server.get("/api/me", &again).await.status, 200);
     server.stop().await;
 }
 

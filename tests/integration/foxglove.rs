@@ -182,3 +182,64 @@ async fn foxglove_live_is_off_unless_configured() {
     assert!(link.text().contains("server.foxglove"), "{}", link.text());
     server.stop().await;
 }
+
+#[tokio::test]
+async fn a_foxglove_link_is_no_session_cookie_and_ends_with_its_login() {
+    let server = TestServer::start("foxglove-link", |config| {
+        config.cells = 1;
+        config.foxglove.enabled = true;
+    })
+    .await;
+    let operator = server.login(OPERATOR).await;
+    let link = ask_for_token(&server, &operator).await;
+    assert_eq!(link.status, 200, "{}", link.text());
+    let link = link.json();
+    let token = link["token"].as_str().unwrap().to_owned();
+    let expires = link["expires_unix_s"].as_u64().unwrap();
+    let now = scoopnet_world::clock::unix_us() / 1_000_000;
+    assert!(expires <= now + 12 * 3600 + 5, "{link}");
+    // As the session cookie it opens nothing: not the API, not a write, not another link.
+    let as_cookie = format!("scoopnet_session={token}");
+    assert_eq!(server.get("/api/me", &as_cookie).await.status, 401);
+    let write = server
+        .send(
+            "POST",
+            "/api/cells/1/restart",
+            &as_cookie,
+            &serde_json::json!({}),
+        )
+        .await;
+    assert_eq!(write.status, 401, "{}", write.text());
+    assert_eq!(ask_for_token(&server, &as_cookie).await.status, 401);
+    // It opens /foxglove (503 while the SDK server is still starting, never 401).
+    let status = match connect(&server, &format!("?token={token}")).await {
+        Ok(_) => 101,
+        Err(e) => refused_with(Err::<(), _>(e)),
+    };
+    assert!(matches!(status, 101 | 503), "{status}");
+    // Logging out of the browser ends the link.
+    let out = server
+        .send("POST", "/api/logout", &operator, &serde_json::json!({}))
+        .await;
+    assert_eq!(out.status, 204);
+    assert_eq!(
+        refused_with(connect(&server, &format!("?token={token}")).await),
+        401
+    );
+    // Minting is rate-limited per account.
+    let fresh = server.login(OPERATOR).await;
+    let statuses: Vec<u16> = {
+        let mut s = Vec::new();
+        for _ in 0..12 {
+            s.push(ask_for_token(&server, &fresh).await.status);
+        }
+        s
+    };
+    assert!(statuses.contains(&429), "{statuses:?}");
+    assert_eq!(
+        statuses.iter().filter(|&&s| s == 200).count(),
+        9,
+        "{statuses:?}"
+    );
+    server.stop().await;
+}

@@ -33,6 +33,8 @@ pub const LOGIN_FAILURES_PER_ACCOUNT: usize = 5;
 /// Failed logins allowed per client address in [`LOGIN_WINDOW`] (several people may share one).
 pub const LOGIN_FAILURES_PER_ADDRESS: usize = 20;
 pub const LOGIN_WINDOW: Duration = Duration::from_secs(60);
+/// The most distinct account names and addresses the login limiter tracks at once.
+pub const LIMITER_KEYS: usize = 10_000;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 struct Session {
@@ -40,6 +42,45 @@ struct Session {
     role: Role,
     /// Seconds since the Unix epoch.
     expires_unix_s: u64,
+    /// The fingerprint of the account's password when the session opened
+    /// ([`crate::users::credential_fingerprint`]): a new password ends it.
+    #[serde(default)]
+    credential: String,
+    /// A Foxglove link's token: the key of the login session that minted it. Such a token
+    /// opens only `/foxglove`, never counts as a session cookie, and ends with its login.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    foxglove_of: Option<String>,
+    /// When it was issued, µs since the Unix epoch (distinct per session: the oldest
+    /// Foxglove link is the one to end).
+    #[serde(default)]
+    issued_us: u64,
+}
+
+/// How a request names its session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Via {
+    /// The session cookie: a login session.
+    Cookie,
+    /// A Foxglove link's `?token=` (only `/foxglove` reads it).
+    FoxgloveToken,
+}
+
+/// The longest a Foxglove link lives (and never past the login that minted it).
+pub const FOXGLOVE_TOKEN_TTL: Duration = Duration::from_secs(12 * 3600);
+/// Foxglove links an account may mint per [`FOXGLOVE_MINT_WINDOW`].
+pub const FOXGLOVE_MINTS_PER_WINDOW: usize = 10;
+pub const FOXGLOVE_MINT_WINDOW: Duration = Duration::from_secs(3600);
+/// Live Foxglove links per account; minting another ends the oldest.
+pub const FOXGLOVE_TOKENS_PER_ACCOUNT: usize = 4;
+
+/// Why no Foxglove link was minted.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum MintRefusal {
+    /// The caller's login is gone.
+    NoLogin,
+    /// Over the account's allowance: retry after this many seconds.
+    TooMany(u64),
+    Failed(String),
 }
 
 fn now_unix_s() -> u64 {
@@ -62,6 +103,9 @@ pub struct Sessions {
     map: Mutex<HashMap<String, Session>>,
     ttl: Duration,
     file: Option<PathBuf>,
+    /// When each account minted its recent Foxglove links (bounded: one entry per account
+    /// that minted within the window, at most [`FOXGLOVE_MINTS_PER_WINDOW`] times each).
+    mints: Mutex<HashMap<String, VecDeque<Instant>>>,
 }
 
 impl Sessions {
@@ -78,6 +122,7 @@ impl Sessions {
             map: Mutex::new(map),
             ttl,
             file,
+            mints: Mutex::new(HashMap::new()),
         }
     }
 
@@ -95,23 +140,102 @@ impl Sessions {
         }
     }
 
-    fn create(&self, user: String, role: Role) -> anyhow::Result<String> {
+    /// An issue time after every session's in `map`.
+    fn issue_time(map: &HashMap<String, Session>) -> u64 {
+        let latest = map.values().map(|s| s.issued_us).max().unwrap_or(0);
+        scoopnet_world::clock::unix_us().max(latest + 1)
+    }
+
+    fn new_token() -> anyhow::Result<String> {
         let mut bytes = [0u8; 32];
         getrandom::fill(&mut bytes).map_err(|e| anyhow::anyhow!("no randomness: {e}"))?;
-        let token: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+        Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+    }
+
+    /// A login session for `user` (with `role` and the fingerprint of its password).
+    fn create(&self, user: String, role: Role, credential: String) -> anyhow::Result<String> {
+        let token = Self::new_token()?;
         let mut map = self.map.lock().expect("sessions");
         let now = now_unix_s();
         map.retain(|_, s| s.expires_unix_s > now);
+        let issued_us = Self::issue_time(&map);
         map.insert(
             token_key(&token),
             Session {
                 user,
                 role,
                 expires_unix_s: now + self.ttl.as_secs(),
+                credential,
+                foxglove_of: None,
+                issued_us,
             },
         );
         self.save(&map);
         Ok(token)
+    }
+
+    /// A Foxglove link for the login session `login`: read-only, at most
+    /// [`FOXGLOVE_TOKEN_TTL`] and never past the login, rate-limited per account
+    /// ([`FOXGLOVE_MINTS_PER_WINDOW`]), at most [`FOXGLOVE_TOKENS_PER_ACCOUNT`] live (the
+    /// oldest ends). Returns the token and its expiry (Unix seconds).
+    fn create_foxglove(&self, login: &str) -> Result<(String, u64), MintRefusal> {
+        let login_key = token_key(login);
+        let now = now_unix_s();
+        let parent = {
+            let map = self.map.lock().expect("sessions");
+            map.get(&login_key)
+                .filter(|s| s.expires_unix_s > now && s.foxglove_of.is_none())
+                .cloned()
+                .ok_or(MintRefusal::NoLogin)?
+        };
+        {
+            let mut mints = self.mints.lock().expect("foxglove mints");
+            let at = Instant::now();
+            mints.retain(|_, times| {
+                while times
+                    .front()
+                    .is_some_and(|t| at - *t > FOXGLOVE_MINT_WINDOW)
+                {
+                    times.pop_front();
+                }
+                !times.is_empty()
+            });
+            let times = mints.entry(parent.user.clone()).or_default();
+            if times.len() >= FOXGLOVE_MINTS_PER_WINDOW {
+                let oldest = *times.front().expect("non-empty");
+                let wait = FOXGLOVE_MINT_WINDOW.saturating_sub(at - oldest);
+                return Err(MintRefusal::TooMany(wait.as_secs().max(1)));
+            }
+            times.push_back(at);
+        }
+        let token = Self::new_token().map_err(|e| MintRefusal::Failed(e.to_string()))?;
+        let expires = parent
+            .expires_unix_s
+            .min(now + FOXGLOVE_TOKEN_TTL.as_secs());
+        let mut map = self.map.lock().expect("sessions");
+        map.retain(|_, s| s.expires_unix_s > now);
+        let mut live: Vec<(String, u64)> = map
+            .iter()
+            .filter(|(_, s)| s.user == parent.user && s.foxglove_of.is_some())
+            .map(|(k, s)| (k.clone(), s.issued_us))
+            .collect();
+        live.sort_by_key(|(_, issued)| *issued);
+        let excess = (live.len() + 1).saturating_sub(FOXGLOVE_TOKENS_PER_ACCOUNT);
+        for (key, _) in live.into_iter().take(excess) {
+            map.remove(&key);
+        }
+        let issued_us = Self::issue_time(&map);
+        map.insert(
+            token_key(&token),
+            Session {
+                expires_unix_s: expires,
+                foxglove_of: Some(login_key),
+                issued_us,
+                ..parent
+            },
+        );
+        self.save(&map);
+        Ok((token, expires))
     }
 
     fn get(&self, token: &str) -> Option<Session> {
@@ -121,9 +245,43 @@ impl Sessions {
             .cloned()
     }
 
+    /// The session `token` names as it may be used `via`, if it still stands for `accounts`:
+    /// unexpired, opened with the account's current password, a login for the cookie and a
+    /// Foxglove link (whose login still stands, with the role it was minted with) for
+    /// `?token=`. Returns the session and the account's current role.
+    fn resolve(
+        &self,
+        token: &str,
+        via: Via,
+        accounts: &crate::users::Accounts,
+    ) -> Option<(Session, crate::users::Role)> {
+        let session = self.get(token)?;
+        let (role, credential) = accounts.current(&session.user)?;
+        if session.credential != credential {
+            return None;
+        }
+        match (via, &session.foxglove_of) {
+            (Via::Cookie, None) => Some((session, role)),
+            (Via::FoxgloveToken, Some(login)) => {
+                let map = self.map.lock().expect("sessions");
+                let login_stands = map
+                    .get(login)
+                    .is_some_and(|l| l.expires_unix_s > now_unix_s() && l.credential == credential);
+                drop(map);
+                (login_stands && Role::from(role) == session.role).then_some((session, role))
+            }
+            _ => None,
+        }
+    }
+
+    /// Ends the session `token` and every Foxglove link it minted.
     fn remove(&self, token: &str) {
+        let key = token_key(token);
         let mut map = self.map.lock().expect("sessions");
-        if map.remove(&token_key(token)).is_some() {
+        let before = map.len();
+        map.remove(&key);
+        map.retain(|_, s| s.foxglove_of.as_deref() != Some(key.as_str()));
+        if map.len() != before {
             self.save(&map);
         }
     }
@@ -189,6 +347,12 @@ impl LoginLimiter {
         map.retain(|_, times| !times.is_empty());
         if wait > 0 {
             return Err(wait);
+        }
+        // Bounded bookkeeping: past LIMITER_KEYS distinct names and addresses in one window,
+        // attempts under new keys wait for the window to move on.
+        let new_keys = keys.iter().filter(|(k, _)| !map.contains_key(k)).count();
+        if map.len() + new_keys > LIMITER_KEYS {
+            return Err(LOGIN_WINDOW.as_secs());
         }
         for (key, _) in keys {
             map.entry(key.clone()).or_default().push_back(now);
@@ -280,22 +444,20 @@ pub fn viewer_of(
     headers: &HeaderMap,
     token: Option<&str>,
 ) -> Result<Viewer, ApiFailure> {
-    let token = match token {
-        Some(token) => Some(token.to_owned()),
-        None => session_token(headers),
+    let (token, via) = match token {
+        Some(token) => (Some(token.to_owned()), Via::FoxgloveToken),
+        None => (session_token(headers), Via::Cookie),
     };
-    let session = token
-        .and_then(|token| state.sessions.get(&token))
+    let (session, role) = token
+        .and_then(|token| state.sessions.resolve(&token, via, &state.accounts))
         .ok_or_else(|| {
-            ApiFailure::new(StatusCode::UNAUTHORIZED, Some("session"), "log in first")
+            ApiFailure::new(
+                StatusCode::UNAUTHORIZED,
+                Some("session"),
+                "log in first (a session ends at logout, when its account is removed or its \
+                 password changes)",
+            )
         })?;
-    let role = state.accounts.role_of(&session.user).ok_or_else(|| {
-        ApiFailure::new(
-            StatusCode::UNAUTHORIZED,
-            Some("session"),
-            "this account no longer exists: log in again",
-        )
-    })?;
     Ok(Viewer {
         user: session.user,
         role: Role::from(role),
@@ -305,11 +467,14 @@ pub fn viewer_of(
 /// What `POST /api/foxglove/token` answers.
 #[derive(Debug, Serialize)]
 pub struct FoxgloveLink {
-    /// A session of its own for the caller (same account and role, same lifetime as a login;
-    /// logging out of the browser does not end it, removing the account does).
+    /// A read-only link for the caller's Foxglove client: it opens `/foxglove` and nothing
+    /// else, and ends with the login that minted it (logout, a role or password change, the
+    /// account's removal), after at most 12 h.
     pub token: String,
     /// The address to open in Foxglove ("Open connection" → Foxglove WebSocket).
     pub url: String,
+    /// When the link ends at the latest, Unix seconds.
+    pub expires_unix_s: u64,
 }
 
 /// `POST /api/foxglove/token`: a session token for a Foxglove client, which cannot carry this
@@ -325,13 +490,31 @@ pub async fn foxglove_token(
             "Foxglove live is off: set [server.foxglove] enabled = true",
         ));
     }
-    let role = state.accounts.role_of(&viewer.user).ok_or_else(|| {
+    let login = session_token(&headers).ok_or_else(|| {
         ApiFailure::new(StatusCode::UNAUTHORIZED, Some("session"), "log in first")
     })?;
-    let token = state
-        .sessions
-        .create(viewer.user.clone(), Role::from(role))
-        .map_err(|e| ApiFailure::internal(e.to_string()))?;
+    let (token, expires_unix_s) = match state.sessions.create_foxglove(&login) {
+        Ok(minted) => minted,
+        Err(MintRefusal::NoLogin) => {
+            return Err(ApiFailure::new(
+                StatusCode::UNAUTHORIZED,
+                Some("session"),
+                "log in first",
+            ));
+        }
+        Err(MintRefusal::TooMany(wait_s)) => {
+            tracing::warn!(target: "audit", user = viewer.user, "foxglove token refused: too many");
+            return Err(ApiFailure::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                Some("token"),
+                format!(
+                    "at most {FOXGLOVE_MINTS_PER_WINDOW} Foxglove links an hour per account; \
+                     try again in {wait_s} s"
+                ),
+            ));
+        }
+        Err(MintRefusal::Failed(e)) => return Err(ApiFailure::internal(e)),
+    };
     let host = headers
         .get(header::HOST)
         .and_then(|h| h.to_str().ok())
@@ -344,6 +527,7 @@ pub async fn foxglove_token(
             crate::foxglove::FOXGLOVE_PATH
         ),
         token,
+        expires_unix_s,
     }))
 }
 
@@ -443,7 +627,11 @@ async fn authenticate(
             LOGIN_FAILURES_PER_ADDRESS,
         ),
         (
-            format!("user:{}", body.username),
+            // Clipped: a key is at most LOGGED_CHARS characters whatever the body holds.
+            format!(
+                "user:{}",
+                body.username.chars().take(LOGGED_CHARS).collect::<String>()
+            ),
             LOGIN_FAILURES_PER_ACCOUNT,
         ),
     ];
@@ -497,9 +685,15 @@ async fn authenticate(
     };
     state.login_limiter.forgive(&keys);
     let role = Role::from(role);
+    // The password's fingerprint as the users file holds it now (the check just read it).
+    let credential = state
+        .accounts
+        .current(&body.username)
+        .map(|(_, credential)| credential)
+        .unwrap_or_default();
     let token = state
         .sessions
-        .create(body.username.clone(), role)
+        .create(body.username.clone(), role, credential)
         .map_err(|e| ApiFailure::internal(e.to_string()).into_response())?;
     tracing::info!(target: "audit", user = logged_user, ?role, ?ip, "logged in");
     let me = Me {
@@ -525,10 +719,9 @@ pub async fn logout(State(state): State<WebState>, headers: HeaderMap) -> Respon
 /// an open socket checks every heartbeat (a logout or a role change closes it).
 pub fn session_still_valid(state: &WebState, headers: &HeaderMap, as_viewer: &Viewer) -> bool {
     session_token(headers)
-        .and_then(|token| state.sessions.get(&token))
-        .is_some_and(|session| {
-            session.user == as_viewer.user
-                && state.accounts.role_of(&session.user).map(Role::from) == Some(as_viewer.role)
+        .and_then(|token| state.sessions.resolve(&token, Via::Cookie, &state.accounts))
+        .is_some_and(|(session, role)| {
+            session.user == as_viewer.user && Role::from(role) == as_viewer.role
         })
 }
 
@@ -650,8 +843,8 @@ pub async fn require_session(
         return next.run(request).await;
     }
     let signed_in = session_token(request.headers())
-        .and_then(|token| state.sessions.get(&token))
-        .is_some_and(|session| state.accounts.role_of(&session.user).is_some());
+        .and_then(|token| state.sessions.resolve(&token, Via::Cookie, &state.accounts))
+        .is_some();
     if signed_in {
         next.run(request).await
     } else {
@@ -663,13 +856,145 @@ pub async fn require_session(
 mod tests {
     use super::*;
 
+    /// A users file with `ada` (operator) in a fresh folder, and its accounts.
+    fn accounts(tag: &str) -> (PathBuf, crate::users::Accounts) {
+        let dir = std::env::temp_dir().join(format!("scoopnet-acc-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let file = dir.join("users.toml");
+        let mut users = Users::default();
+        users
+            .add(
+                "ada",
+                crate::users::Role::Operator,
+                "correct horse battery",
+                false,
+            )
+            .unwrap();
+        users.save(&file).unwrap();
+        (file.clone(), crate::users::Accounts::new(file))
+    }
+
+    fn login(sessions: &Sessions, accounts: &crate::users::Accounts) -> String {
+        let (role, credential) = accounts.current("ada").unwrap();
+        sessions
+            .create("ada".into(), Role::from(role), credential)
+            .unwrap()
+    }
+
+    #[test]
+    fn a_foxglove_link_is_read_only_bounded_and_ends_with_its_login() {
+        let (_, accounts) = accounts("fox");
+        let sessions = Sessions::open(None, Duration::from_secs(48 * 3600));
+        let cookie = login(&sessions, &accounts);
+        assert!(sessions.resolve(&cookie, Via::Cookie, &accounts).is_some());
+        // A login is not a Foxglove link, and a link is never a session cookie.
+        assert!(
+            sessions
+                .resolve(&cookie, Via::FoxgloveToken, &accounts)
+                .is_none()
+        );
+        let (link, expires) = sessions.create_foxglove(&cookie).unwrap();
+        assert!(
+            sessions
+                .resolve(&link, Via::FoxgloveToken, &accounts)
+                .is_some()
+        );
+        assert!(sessions.resolve(&link, Via::Cookie, &accounts).is_none());
+        assert!(expires <= now_unix_s() + FOXGLOVE_TOKEN_TTL.as_secs());
+        // A link cannot mint links.
+        assert_eq!(sessions.create_foxglove(&link), Err(MintRefusal::NoLogin));
+        // At most FOXGLOVE_TOKENS_PER_ACCOUNT live: the oldest goes.
+        let more: Vec<String> = (0..FOXGLOVE_TOKENS_PER_ACCOUNT)
+            .map(|_| sessions.create_foxglove(&cookie).unwrap().0)
+            .collect();
+        assert!(
+            sessions
+                .resolve(&link, Via::FoxgloveToken, &accounts)
+                .is_none()
+        );
+        assert!(
+            more.iter()
+                .all(|t| sessions.resolve(t, Via::FoxgloveToken, &accounts).is_some())
+        );
+        // Rate-limited per account.
+        for _ in more.len() + 1..FOXGLOVE_MINTS_PER_WINDOW {
+            sessions.create_foxglove(&cookie).unwrap();
+        }
+        assert!(matches!(
+            sessions.create_foxglove(&cookie),
+            Err(MintRefusal::TooMany(wait)) if wait > 0
+        ));
+        // Logging out ends the login and every link it minted.
+        let live = more.last().unwrap().clone();
+        sessions.remove(&cookie);
+        assert!(
+            sessions
+                .resolve(&live, Via::FoxgloveToken, &accounts)
+                .is_none()
+        );
+        assert!(
+            sessions.map.lock().unwrap().is_empty(),
+            "nothing left behind"
+        );
+    }
+
+    #[test]
+    fn a_new_password_or_role_ends_the_account_s_sessions_and_links() {
+        let (file, accounts) = accounts("pw");
+        let sessions = Sessions::open(None, Duration::from_secs(3600));
+        let cookie = login(&sessions, &accounts);
+        let (link, _) = sessions.create_foxglove(&cookie).unwrap();
+        // A demotion: the login stands with its new role, the link (minted as an operator)
+        // does not.
+        let mut users = Users::load(&file).unwrap().unwrap();
+        users.users[0].role = crate::users::Role::Viewer;
+        users.save(&file).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        let (_, role) = sessions.resolve(&cookie, Via::Cookie, &accounts).unwrap();
+        assert_eq!(role, crate::users::Role::Viewer);
+        assert!(
+            sessions
+                .resolve(&link, Via::FoxgloveToken, &accounts)
+                .is_none()
+        );
+        // A new password (`users add ada --replace`) ends the login too.
+        let mut users = Users::load(&file).unwrap().unwrap();
+        users
+            .add(
+                "ada",
+                crate::users::Role::Viewer,
+                "another long password",
+                true,
+            )
+            .unwrap();
+        users.save(&file).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        assert!(sessions.resolve(&cookie, Via::Cookie, &accounts).is_none());
+        let fresh = login(&sessions, &accounts);
+        assert!(sessions.resolve(&fresh, Via::Cookie, &accounts).is_some());
+    }
+
+    #[test]
+    fn the_login_limiter_clips_names_and_holds_a_bounded_number_of_keys() {
+        let limiter = LoginLimiter::default();
+        for k in 0..LIMITER_KEYS {
+            limiter.admit(&[(format!("user:{k}"), 5)]).unwrap();
+        }
+        assert!(limiter.admit(&[("user:one-more".into(), 5)]).is_err());
+        // A key already tracked still counts.
+        assert!(limiter.admit(&[("user:7".into(), 5)]).is_ok());
+        assert_eq!(limiter.attempts.lock().unwrap().len(), LIMITER_KEYS);
+    }
+
     #[test]
     fn sessions_survive_a_reopen_and_expire() {
         let dir = std::env::temp_dir().join(format!("scoopnet-sessions-{}", std::process::id()));
         let file = dir.join("sessions.json");
         let _ = std::fs::remove_dir_all(&dir);
         let sessions = Sessions::open(Some(file.clone()), Duration::from_secs(3600));
-        let token = sessions.create("ada".into(), Role::Operator).unwrap();
+        let token = sessions
+            .create("ada".into(), Role::Operator, "c1".into())
+            .unwrap();
         assert_eq!(token.len(), 64);
         let reopened = Sessions::open(Some(file.clone()), Duration::from_secs(3600));
         let session = reopened.get(&token).expect("kept across a restart");
@@ -694,7 +1019,9 @@ mod tests {
             assert_eq!(mode & 0o777, 0o600);
         }
         let short = Sessions::open(None, Duration::ZERO);
-        let token = short.create("vic".into(), Role::Viewer).unwrap();
+        let token = short
+            .create("vic".into(), Role::Viewer, "c2".into())
+            .unwrap();
         assert!(
             short.get(&token).is_none(),
             "a zero-length session has expired"

@@ -61,6 +61,13 @@ impl Accounts {
 
     /// The current role of `name`; `None` once the account is gone (or the file unreadable).
     pub fn role_of(&self, name: &str) -> Option<Role> {
+        self.current(name).map(|(role, _)| role)
+    }
+
+    /// The current role of `name` and a fingerprint of its password hash (which changes with
+    /// the password: a session carries the fingerprint it was made with, so a new password
+    /// ends every older session).
+    pub fn current(&self, name: &str) -> Option<(Role, String)> {
         let meta = std::fs::metadata(&self.path).ok()?;
         let stamp = (meta.modified().ok()?, meta.len());
         let mut cached = self.cached.lock().expect("accounts");
@@ -72,8 +79,22 @@ impl Accounts {
             *cached = Some((stamp.0, stamp.1, users));
         }
         let (_, _, users) = cached.as_ref()?;
-        users.users.iter().find(|u| u.name == name).map(|u| u.role)
+        users
+            .users
+            .iter()
+            .find(|u| u.name == name)
+            .map(|u| (u.role, credential_fingerprint(&u.password_hash)))
     }
+}
+
+/// A short fingerprint of a password hash (BLAKE2s, hex): what a session remembers of the
+/// password it was opened with, without holding anything that checks a password.
+pub fn credential_fingerprint(password_hash: &str) -> String {
+    use blake2::Digest as _;
+    blake2::Blake2s256::digest(password_hash.as_bytes())[..12]
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
 }
 
 /// Shortest password accepted.

@@ -132,5 +132,8 @@ fn every_scoopnet_command_and_flag_the_readmes_show_exists() {
     missing.sort();
     missing.dedup();
     assert!(missing.is_empty(), "{}", missing.join("\n"));
-    assert!(checked > 50, "only {checked} flags found: is the parser reading the READMEs?");
+    assert!(
+        checked > 50,
+        "only {checked} flags found: is the parser reading the READMEs?"
+    );
 }
