@@ -66,6 +66,24 @@ pub struct ZenohOptions {
     /// A link that stays silent this long is dropped (ms): a cable pulled or a host gone is
     /// seen within it; a killed process at once (its socket closes).
     pub lease_ms: u64,
+    /// The server's: which cells each agent user may serve, beyond the default (user
+    /// `cellN` serves cell N and nothing else). An agent answering for a cell its user may not
+    /// serve is refused, and so is everything it sends.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub agent_cells: std::collections::BTreeMap<String, Vec<u8>>,
+}
+
+/// Whether agent user `user` may serve `cell`: listed for it in `agent_cells`, or (when the
+/// user is not listed) named `cellN` for that cell.
+pub fn may_serve(
+    user: &str,
+    cell: scoopnet_world::CellId,
+    agent_cells: &std::collections::BTreeMap<String, Vec<u8>>,
+) -> bool {
+    match agent_cells.get(user) {
+        Some(cells) => cells.contains(&cell.0),
+        None => user == format!("cell{}", cell.0),
+    }
 }
 
 impl Default for ZenohOptions {
@@ -77,6 +95,7 @@ impl Default for ZenohOptions {
             password: None,
             dictionary_file: None,
             lease_ms: 1000,
+            agent_cells: Default::default(),
         }
     }
 }

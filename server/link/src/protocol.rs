@@ -63,6 +63,61 @@ impl Keys {
     }
 }
 
+/// The deepest a height-map from an agent may say the media stands, as a multiple of the
+/// tray's walls (perception of a real camera overshoots a little; more is a bad message).
+const HEIGHT_SLACK: f32 = 2.0;
+
+/// Checks a height-map an agent sent against the tray the server expects for its cell: the
+/// grid's shape and cell size, and every height finite and within the walls (with slack).
+/// What a peer sends is input: a bad one is refused here, before any cell thread sees it.
+pub fn check_height_map(map: &HeightMap, tray: &TrayConfig) -> Result<(), String> {
+    let grid = scoopnet_world::TrayGrid::new(tray);
+    if (map.width(), map.height()) != (grid.nx, grid.ny) {
+        return Err(format!(
+            "a {} × {} grid where the tray's is {} × {}",
+            map.width(),
+            map.height(),
+            grid.nx,
+            grid.ny
+        ));
+    }
+    if (f64::from(map.cell_cm()) - grid.cell_cm).abs() > 1e-3 {
+        return Err(format!(
+            "{} cm cells where the tray's are {} cm",
+            map.cell_cm(),
+            grid.cell_cm
+        ));
+    }
+    let wall_mm = (tray.wall_height_cm * 10.0) as f32;
+    let limit = HEIGHT_SLACK * wall_mm;
+    if let Some((k, h)) = map
+        .heights_mm()
+        .iter()
+        .enumerate()
+        .find(|(_, h)| !h.is_finite() || h.abs() > limit)
+    {
+        return Err(format!(
+            "height {h} mm at cell {k}: not within ±{limit:.0} mm (the walls are {wall_mm:.0} mm)"
+        ));
+    }
+    Ok(())
+}
+
+/// Checks a depth preview's shape: at most the camera's size, and as many values as pixels.
+pub fn check_depth(width: u32, height: u32, values: usize) -> Result<(), String> {
+    if width > 4096 || height > 4096 {
+        return Err(format!(
+            "a {width} × {height} depth image is larger than any camera's"
+        ));
+    }
+    if values != width as usize * height as usize {
+        return Err(format!(
+            "{values} depth values for a {width} × {height} image"
+        ));
+    }
+    Ok(())
+}
+
 /// What the server asks for on an agent's `files` queryable.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case")]
@@ -172,4 +227,57 @@ pub struct AgentStatus {
     pub actions: u64,
     /// The id of the last action carried out (see [`Request::Act`]).
     pub last_action_id: Option<u64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_height_map_of_another_shape_size_or_with_bad_heights_is_refused_naming_why() {
+        let tray = TrayConfig::default();
+        let grid = scoopnet_world::TrayGrid::new(&tray);
+        let good = HeightMap::zeros(grid.nx, grid.ny, grid.cell_cm as f32);
+        assert!(check_height_map(&good, &tray).is_ok());
+        let small = HeightMap::zeros(grid.nx - 1, grid.ny, grid.cell_cm as f32);
+        assert!(
+            check_height_map(&small, &tray)
+                .unwrap_err()
+                .contains("grid")
+        );
+        let coarse = HeightMap::zeros(grid.nx, grid.ny, 2.0 * grid.cell_cm as f32);
+        assert!(
+            check_height_map(&coarse, &tray)
+                .unwrap_err()
+                .contains("cells")
+        );
+        for bad in [f32::NAN, f32::INFINITY, 1.0e6, -1.0e6] {
+            let mut map = good.clone();
+            map.heights_mm_mut()[5] = bad;
+            let e = check_height_map(&map, &tray).unwrap_err();
+            assert!(e.contains("cell 5"), "{e}");
+        }
+        assert!(check_depth(640, 480, 640 * 480).is_ok());
+        assert!(check_depth(640, 480, 10).is_err());
+        assert!(check_depth(100_000, 1, 100_000).is_err());
+    }
+
+    #[test]
+    fn an_agent_user_serves_its_own_cell_unless_the_server_lists_others() {
+        use std::collections::BTreeMap;
+        let none = BTreeMap::new();
+        assert!(crate::may_serve("cell3", CellId(3), &none));
+        assert!(!crate::may_serve("cell3", CellId(4), &none));
+        assert!(!crate::may_serve("lab-pc", CellId(3), &none));
+        let listed = BTreeMap::from([
+            ("lab-pc".to_owned(), vec![3, 4]),
+            ("cell5".to_owned(), vec![6]),
+        ]);
+        assert!(crate::may_serve("lab-pc", CellId(4), &listed));
+        assert!(
+            !crate::may_serve("cell5", CellId(5), &listed),
+            "a listed user serves only its list"
+        );
+        assert!(crate::may_serve("cell5", CellId(6), &listed));
+    }
 }

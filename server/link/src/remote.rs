@@ -24,7 +24,9 @@ use zenoh::sample::{Sample, SampleKind};
 
 use crate::agent::SERVER_ALIVE;
 use crate::files::RecordingsCopier;
-use crate::protocol::{AgentInfo, AgentStatus, Keys, Reply, Request};
+use crate::protocol::{
+    AgentInfo, AgentStatus, Keys, Reply, Request, check_depth, check_height_map,
+};
 use crate::sign::{Credentials, Signer, read_dictionary};
 use crate::{LinkError, ZenohOptions};
 
@@ -47,6 +49,8 @@ pub struct RemoteCells {
     credentials: Arc<Credentials>,
     _alive: LivelinessToken,
     copier: std::sync::Mutex<Option<RecordingsCopier>>,
+    /// Which cells each agent user may serve ([`crate::may_serve`]).
+    agent_cells: Arc<std::collections::BTreeMap<String, Vec<u8>>>,
 }
 
 impl std::fmt::Debug for RemoteCells {
@@ -72,6 +76,7 @@ impl RemoteCells {
             credentials: Arc::new(credentials),
             _alive: alive,
             copier: std::sync::Mutex::new(None),
+            agent_cells: Arc::new(options.agent_cells.clone()),
         }))
     }
 
@@ -102,6 +107,7 @@ impl RemoteCells {
                     cell,
                     tray.clone(),
                 )
+                .map(|link| link.serving_only(cells.agent_cells.clone()))
                 .map(|link| Box::new(link) as Box<dyn CellLink>)
                 .map_err(|e| e.to_string())
             }),
@@ -132,6 +138,8 @@ pub struct RemoteLink {
     credentials: Arc<Credentials>,
     /// Signs requests for the connected agent (from its `info`).
     signer: Option<Signer>,
+    /// Which cells each agent user may serve ([`crate::may_serve`]).
+    agent_cells: Arc<std::collections::BTreeMap<String, Vec<u8>>>,
 }
 
 impl RemoteLink {
@@ -174,7 +182,26 @@ impl RemoteLink {
             next_action: 1,
             credentials,
             signer: None,
+            agent_cells: Arc::default(),
         })
+    }
+
+    /// With `agent_cells` for who may serve which cell (default: user `cellN` serves N).
+    pub fn serving_only(
+        mut self,
+        agent_cells: Arc<std::collections::BTreeMap<String, Vec<u8>>>,
+    ) -> Self {
+        self.agent_cells = agent_cells;
+        self
+    }
+
+    /// A bad message from the agent: it is disconnected, with the reason shown on the cell.
+    fn refuse(&mut self, what: &str, reason: &str) -> CellSessionError {
+        tracing::warn!(target: "audit", cell = %self.cell, what, reason, "bad message from a cell agent");
+        self.down(&format!(
+            "the agent sent a bad {what} ({reason}) and was disconnected"
+        ));
+        self.disconnected()
     }
 
     /// Takes the liveliness changes; a token that came back is checked with `info` before
@@ -201,6 +228,15 @@ impl RemoteLink {
                         "the agent's user {:?} is not in the server's dictionary, so its \
                          requests cannot be signed",
                         info.user
+                    ));
+                }
+                Ok(info) if !crate::may_serve(&info.user, self.cell, &self.agent_cells) => {
+                    let user = info.user.chars().take(64).collect::<String>();
+                    tracing::warn!(target: "audit", cell = %self.cell, user, "an agent answered for a cell its user may not serve");
+                    self.down(&format!(
+                        "the agent's user {user:?} may not serve cell {} (user cell{} does, or \
+                         list it in the server's link.agent_cells)",
+                        self.cell, self.cell.0
                     ));
                 }
                 Ok(info) => {
@@ -315,12 +351,24 @@ impl RemoteLink {
         }
     }
 
-    fn state(reply: Reply) -> Result<HeightMap, CellSessionError> {
+    fn state(&mut self, reply: Reply) -> Result<HeightMap, CellSessionError> {
         match reply {
-            Reply::State { height_map } => Ok(height_map),
-            other => Err(CellSessionError::Remote(format!(
-                "expected a state estimate, got {other:?}"
-            ))),
+            Reply::State { height_map } => match check_height_map(&height_map, &self.tray) {
+                Ok(()) => Ok(height_map),
+                Err(e) => Err(self.refuse("state estimate", &e)),
+            },
+            other => {
+                let what = match other {
+                    Reply::Info(_) => "info",
+                    Reply::Done => "done",
+                    Reply::Failed { .. } => "failure",
+                    Reply::State { .. } => unreachable!("matched above"),
+                };
+                Err(self.refuse(
+                    "answer",
+                    &format!("a state estimate was asked for, it answered {what}"),
+                ))
+            }
         }
     }
 }
@@ -347,7 +395,13 @@ impl CellLink for RemoteLink {
             return Err(self.disconnected());
         }
         while let Ok(Some(sample)) = self.depth.try_recv() {
-            match decode_depth(&sample.payload().to_bytes(), 0) {
+            let frame = decode_depth(&sample.payload().to_bytes(), 0)
+                .map_err(|e| e.to_string())
+                .and_then(|frame| {
+                    check_depth(frame.width_px, frame.height_px, frame.depth_mm.len())
+                        .map(|()| frame)
+                });
+            match frame {
                 Ok(frame) => {
                     self.last_depth = Some(DepthPreview {
                         width: frame.width_px as usize,
@@ -355,7 +409,7 @@ impl CellLink for RemoteLink {
                         mm: frame.depth_mm,
                     });
                 }
-                Err(e) => tracing::warn!(cell = %self.cell, "a bad live depth image: {e}"),
+                Err(e) => return Err(self.refuse("live depth image", &e)),
             }
         }
         let sample = match self.heightmaps.recv_timeout(FRAME_WAIT) {
@@ -371,12 +425,12 @@ impl CellLink for RemoteLink {
                 return Ok(None);
             }
         };
-        let height_map = match decode_grid(&sample.payload().to_bytes()) {
+        let height_map = match decode_grid(&sample.payload().to_bytes())
+            .map_err(|e| e.to_string())
+            .and_then(|map| check_height_map(&map, &self.tray).map(|()| map))
+        {
             Ok(map) => map,
-            Err(e) => {
-                tracing::warn!(cell = %self.cell, "a bad live height-map: {e}");
-                return Ok(None);
-            }
+            Err(e) => return Err(self.refuse("live height-map", &e)),
         };
         self.last_frame = Instant::now();
         let depth = self.last_depth.clone().unwrap_or(DepthPreview {
@@ -393,7 +447,7 @@ impl CellLink for RemoteLink {
 
     fn observe(&mut self) -> Result<HeightMap, CellSessionError> {
         let reply = self.call(&Request::Observe, REQUEST_TIMEOUT)?;
-        Self::state(reply)
+        self.state(reply)
     }
 
     fn set_goal(&mut self, goal: &Goal, by: Option<String>) -> Result<(), CellSessionError> {
@@ -437,7 +491,7 @@ impl CellLink for RemoteLink {
                 .collect(),
         };
         match self.call(&request, ACTION_TIMEOUT) {
-            Ok(reply) => Self::state(reply),
+            Ok(reply) => self.state(reply),
             Err(CellSessionError::Disconnected(reason)) => {
                 let message = format!(
                     "action {id} ({model}) was sent and the link dropped before its answer \
@@ -455,7 +509,9 @@ impl CellLink for RemoteLink {
         while let Ok(Some(sample)) = self.status.try_recv() {
             match serde_json::from_slice::<AgentStatus>(&sample.payload().to_bytes()) {
                 Ok(status) => self.last_status = status,
-                Err(e) => tracing::warn!(cell = %self.cell, "a bad agent status: {e}"),
+                Err(e) => {
+                    let _ = self.refuse("status", &e.to_string());
+                }
             }
         }
         self.last_status.recording.clone()

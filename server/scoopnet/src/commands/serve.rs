@@ -44,6 +44,10 @@ pub struct ServeArgs {
     /// The agents' `user:password` lines (server.link.dictionary_file).
     #[arg(long, value_name = "FILE")]
     link_dictionary: Option<PathBuf>,
+    /// Agent user USER may serve these cells (repeatable; server.link.agent_cells). Without
+    /// it, user `cellN` serves cell N and nothing else.
+    #[arg(long, value_name = "USER=N,N,...")]
+    agent_cells: Vec<String>,
     /// These cells run the particle world (beans as rigid grains in rapier; about 2 s of a
     /// core per action) instead of the height-field simulator.
     #[arg(long, value_name = "N,N,...", value_delimiter = ',')]
@@ -90,6 +94,25 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     if let Some(file) = args.link_dictionary {
         config.link.dictionary_file = Some(file);
+    }
+    for entry in &args.agent_cells {
+        let (user, cells) = entry
+            .split_once('=')
+            .with_context(|| format!("--agent-cells {entry:?}: USER=N,N,... expected"))?;
+        let cells = cells
+            .split(',')
+            .map(|n| {
+                n.trim()
+                    .parse::<u8>()
+                    .ok()
+                    .filter(|n| (1..=7).contains(n))
+                    .with_context(|| format!("--agent-cells {entry:?}: {n:?} is not a cell 1 to 7"))
+            })
+            .collect::<anyhow::Result<Vec<u8>>>()?;
+        config
+            .link
+            .agent_cells
+            .insert(user.trim().to_owned(), cells);
     }
     config.validate().map_err(anyhow::Error::msg)?;
     if !config
