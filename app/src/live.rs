@@ -172,8 +172,15 @@ pub(crate) mod browser {
             .is_some_and(|p| p == "/login")
     }
 
-    /// Asks who is logged in; connects, or sends the browser to the login page.
+    /// Asks who is logged in; connects, or sends the browser to the login page. The login
+    /// page does not ask: the server sends only a browser without a session there, and the
+    /// question would only log a 401 in the console.
     pub fn check_session(link: LiveLink) {
+        if on_login_page() {
+            link.me.set(None);
+            link.checked.set(true);
+            return;
+        }
         leptos::task::spawn_local(async move {
             match crate::api::get::<Me>("/api/me").await {
                 Ok(me) => {

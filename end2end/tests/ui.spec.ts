@@ -58,6 +58,28 @@ test('login refuses a wrong password, then lets the operator in', async ({ page 
   await shot(page, 'logged-in');
 });
 
+test('a walk through every page logs no console error', async ({ page }) => {
+  const errors: string[] = [];
+  page.on('pageerror', (error) => errors.push(`${page.url()}: ${error}`));
+  page.on('console', (message) => {
+    if (message.type() === 'error') errors.push(`${page.url()}: ${message.text()}`);
+  });
+  await page.goto(`${server.url}/login`);
+  await expect(page.locator('.shell')).toHaveAttribute('data-hydrated', 'true', { timeout: within(15_000) });
+  await loginThroughTheForm(page, OPERATOR);
+  await expect(page).toHaveURL(/\/cells$/);
+  for (const path of ['/cells', '/cells/2', '/goals', '/runs', '/recordings']) {
+    await page.goto(`${server.url}${path}`);
+    await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
+    // Let the page's requests and the first frames arrive.
+    await page.waitForTimeout(1500);
+  }
+  await page.getByRole('button', { name: 'Log out' }).click();
+  await expect(page).toHaveURL(/\/login$/);
+  await page.waitForTimeout(500);
+  expect(errors, errors.join('\n')).toEqual([]);
+});
+
 test('what is typed into the login form before the script runs survives hydration', async ({ page }) => {
   // Hold the bundle back until the fields are filled, as a slow link would.
   let release = () => {};
