@@ -14,6 +14,7 @@
 //! episodes with the net as it stands (fresh simulated beds, random goals of the kinds
 //! operators draw, from a seed no collection uses), and `best/` keeps the weights of the lowest
 //! mean final region error with spill instead of the lowest loss; `losses.csv` logs both.
+//! `patience` then stops training once neither has improved for that many validations.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -710,17 +711,23 @@ fn run<L: Learner>(
                         validation_loss: l,
                         planning_mm,
                     };
-                    if planning_mm.is_some()
-                        && state.lowest_loss.is_none_or(|b| l < b.validation_loss)
-                    {
+                    // With selection by planning, a new lowest loss still counts as progress
+                    // for `patience`: the noisy check alone does not stop a net that is
+                    // still learning.
+                    let lower_loss = planning_mm.is_some()
+                        && state.lowest_loss.is_none_or(|b| l < b.validation_loss);
+                    if lower_loss {
                         state.lowest_loss = Some(here);
                     }
-                    if state.best.is_none_or(|b| here.criterion() < b.criterion()) {
+                    let better = state.best.is_none_or(|b| here.criterion() < b.criterion());
+                    if better {
                         state.best = Some(here);
-                        state.since_best = 0;
                         if config.keep_best {
                             learner.checkpoint().save(&best_dir)?;
                         }
+                    }
+                    if better || lower_loss {
+                        state.since_best = 0;
                     } else {
                         state.since_best += 1;
                         if config.patience > 0 && state.since_best >= config.patience {
@@ -949,9 +956,10 @@ mod tests {
             outcome.lowest_loss.map(|b| (b.step, b.validation_loss)),
             Some((10, 0.2))
         );
-        // Patience counts checks without a better plan: three after step 4.
-        assert!(outcome.stopped_early);
-        assert_eq!(outcome.steps_run, 10);
+        // Patience counts checks with neither a better plan nor a lower loss: the loss fell
+        // until step 10, so training ran to its end.
+        assert!(!outcome.stopped_early);
+        assert_eq!(outcome.steps_run, 12);
         assert_eq!(weights(&out.join("final")), weights(&out.join("best")));
         let csv = std::fs::read_to_string(out.join("losses.csv")).unwrap();
         let logged: Vec<f64> = csv
@@ -960,7 +968,7 @@ mod tests {
             .filter_map(|l| l.split(',').nth(4).filter(|p| !p.is_empty()))
             .map(|p| p.parse().unwrap())
             .collect();
-        assert_eq!(logged, scores[..5]);
+        assert_eq!(logged, scores);
         std::fs::remove_dir_all(&out).unwrap();
     }
 
