@@ -229,6 +229,11 @@ test('drawing a goal with each tool changes its volume; it saves and assigns', a
   // Checked while drawing: this tall pile on the source half, with the rest of the media
   // levelled there too, would rise above the walls; the designer says so before Assign.
   await expect(page.locator('#goal-check-text')).toContainText('above the 100 mm walls');
+  // Beside Assign: it cannot be assigned, why, and the rule that would make it a goal.
+  const assignable = page.locator('#goal-assignable');
+  await expect(assignable).toHaveAttribute('data-assignable', 'no');
+  await expect(assignable).toContainText('cannot be assigned yet');
+  await expect(page.locator('#goal-fix-none')).toBeVisible();
 
   await page.locator('#tool-text').check();
   await page.locator('#goal-text').fill('S');
@@ -292,8 +297,11 @@ test('drawing a goal with each tool changes its volume; it saves and assigns', a
   await page.locator('#assign-3').check();
   await page.locator('#goal-assign').click();
   await expect(page.locator('#goal-message')).toContainText('above the 100 mm walls; choose another rule');
-  await page.locator('#goal-remainder').selectOption('whole_tray');
+  // The designer offers the rule that makes it a goal; taking it sets the rule.
+  await page.locator('#goal-fix-whole_tray').click();
+  await expect(page.locator('#goal-remainder')).toHaveValue('whole_tray');
   await expect(page.locator('#goal-remainder-text')).toContainText('levelled over both halves');
+  await expect(assignable).toHaveAttribute('data-assignable', 'yes');
   // Now a goal: judged on the whole tray (it spans both halves), its pile far steeper than
   // beans stand, with the nearest shape they can hold offered.
   await expect(page.locator('#goal-check-text')).toContainText('judged on the whole tray');

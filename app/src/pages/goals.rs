@@ -16,7 +16,7 @@ use crate::wire::{
 };
 
 /// The body of `POST /api/goals/holdable` and `PUT /api/cells/N/goal` without a target.
-#[derive(serde::Serialize)]
+#[derive(Clone, serde::Serialize)]
 struct ShapeCheck {
     #[serde(flatten)]
     goal: GoalRequest,
@@ -115,7 +115,13 @@ pub fn GoalsPage() -> impl IntoView {
     let target = RwSignal::new(GoalTarget::Drawn);
     // The server's reading of the current drawing: its region and how it stands against the
     // angle of repose (or why it cannot be a goal); `None` until checked, cleared by edits.
-    let checked = RwSignal::new(None::<Result<HoldableGoal, String>>);
+    let checked = RwSignal::new(None::<Result<HoldableGoal, (Option<String>, String)>>);
+    // Rules for the rest of the media under which a drawing refused for its remainder would
+    // be a goal (each asked of the server in turn): the fixes the designer offers.
+    let fixes = RwSignal::new(Vec::<Remainder>::new());
+    // Each check's number: an answer to an older one is dropped, and an older check stops
+    // probing fixes, so at most two checks are at the server at once (its limit).
+    let generation = StoredValue::new(0u64);
     let check = move || {
         let Some(grid) = goal.get_untracked() else {
             return;
@@ -124,16 +130,43 @@ pub fn GoalsPage() -> impl IntoView {
             checked.set(None);
             return;
         }
+        let rule = remainder.get_untracked();
         let request = ShapeCheck {
             goal: GoalRequest::Grid(grid),
-            remainder: remainder.get_untracked(),
+            remainder: rule,
             region: region.get_untracked(),
         };
+        fixes.set(Vec::new());
+        generation.update_value(|g| *g += 1);
+        let mine = generation.get_value();
         leptos::task::spawn_local(async move {
             let answer = crate::api::call::<HoldableGoal>("POST", "/api/goals/holdable", &request)
                 .await
-                .map_err(|failure| failure.message());
+                .map_err(|failure| (failure.error.field.clone(), failure.message()));
+            if generation.get_value() != mine {
+                return;
+            }
+            let for_remainder =
+                matches!(&answer, Err((Some(field), _)) if field == "goal.remainder");
             checked.set(Some(answer));
+            if for_remainder {
+                let mut found = Vec::new();
+                for other in Remainder::ALL.into_iter().filter(|r| *r != rule) {
+                    let mut request = request.clone();
+                    request.remainder = other;
+                    let works =
+                        crate::api::call::<HoldableGoal>("POST", "/api/goals/holdable", &request)
+                            .await
+                            .is_ok();
+                    if generation.get_value() != mine {
+                        return;
+                    }
+                    if works {
+                        found.push(other);
+                    }
+                }
+                fixes.set(found);
+            }
         });
     };
 
@@ -568,7 +601,7 @@ pub fn GoalsPage() -> impl IntoView {
                                 if let Some(r) = Remainder::ALL.into_iter().find(|r| r.key() == key) { remainder.set(r); check(); }
                             }>
                                 {Remainder::ALL.into_iter().map(|r| view! {
-                                    <option value=r.key() selected=move || remainder.get() == r>{r.label()}</option>
+                                    <option value=r.key() prop:selected=move || remainder.get() == r>{r.label()}</option>
                                 }).collect_view()}
                             </select>
                         </label>
@@ -597,7 +630,7 @@ pub fn GoalsPage() -> impl IntoView {
                         </label>
                         {move || match checked.get() {
                             None => view! { <p class="muted" id="goal-check-text">"Draw a shape: it is checked against the beans' angle of repose as you go."</p> }.into_any(),
-                            Some(Err(reason)) => view! { <p class="error" role="alert" id="goal-check-text">{format!("Not a goal yet: {reason}")}</p> }.into_any(),
+                            Some(Err((_, reason))) => view! { <p class="error" role="alert" id="goal-check-text">{format!("Not a goal yet: {reason}")}</p> }.into_any(),
                             Some(Ok(answer)) => {
                                 let held = answer.holdable.clone();
                                 let steep = held.too_steep.len();
@@ -644,6 +677,27 @@ pub fn GoalsPage() -> impl IntoView {
                                     </label>
                                 }).collect_view()}
                             </fieldset>
+                            {move || match checked.get() {
+                                None => view! { <p class="muted" id="goal-assignable" data-assignable="unknown">
+                                    {if goal.get().is_some_and(|g| g.volume_cm3() > 0.0) { "Checking whether it can be assigned…" } else { "Draw a shape to assign it." }}
+                                </p> }.into_any(),
+                                Some(Ok(answer)) => view! { <p class="ok" id="goal-assignable" data-assignable="yes">
+                                    {format!("It can be assigned: judged on {}, the rest of the media {}.", answer.region_description, remainder.get().label())}
+                                </p> }.into_any(),
+                                Some(Err((_, reason))) => {
+                                    view! {
+                                        <p class="error" role="alert" id="goal-assignable" data-assignable="no">
+                                            {format!("It cannot be assigned yet: {reason}")}
+                                        </p>
+                                        {move || fixes.get().into_iter().map(|r| view! {
+                                            <button class="fix" id=format!("goal-fix-{}", r.key())
+                                                on:click=move |_| { remainder.set(r); check(); }>
+                                                {format!("Fix: the rest of the media {}", r.label())}
+                                            </button>
+                                        }).collect_view()}
+                                    }.into_any()
+                                }
+                            }}
                             <button id="goal-assign" class="primary" on:click=assign>"Assign"</button>
                         </Show>
                         <p class="status" role="status" id="goal-message">{move || message.get().unwrap_or_default()}</p>
