@@ -34,6 +34,7 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
         out.to_str().unwrap(),
         "--ship",
         ship.to_str().unwrap(),
+        "--ship-anyway",
     ]);
     let report = String::from_utf8(output.stdout).unwrap();
     let eval = out.join("eval");
@@ -161,6 +162,42 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
     );
     let report_md = std::fs::read_to_string(eval.join("report.md")).unwrap();
     assert!(report_md.contains("## Training seeds"), "{report_md}");
+    assert!(
+        report_md.contains("beats the heuristic at every seed"),
+        "{report_md}"
+    );
+    assert!(report_md.contains("## Training curves"), "{report_md}");
+    assert!(eval.join("training-planning.svg").exists());
+    // Each seed's nets planned the tasks against the heuristic's runs.
+    for run in seeds["runs"].as_array().unwrap() {
+        let planned: Vec<&str> = run["tasks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["model"].as_str().unwrap())
+            .collect();
+        for net in ["scoop-dump", "single", "value"] {
+            assert!(planned.contains(&net), "{net} in {run}");
+        }
+    }
+    // The evaluation ships beside the weights, and provenance says whether each net won at
+    // every seed. Without --ship-anyway, a recipe that did not win does not ship: the same
+    // command resumes (every stage is done) and decides.
+    assert!(ship.join("eval/report.md").exists());
+    let wins = provenance["wins_at_every_seed"]["scoop-dump"]
+        .as_bool()
+        .unwrap();
+    let strict = dir.join("ship-strict");
+    scoopnet(&[
+        "experiment",
+        "--profile",
+        "quick",
+        "--out",
+        out.to_str().unwrap(),
+        "--ship",
+        strict.to_str().unwrap(),
+    ]);
+    assert_eq!(strict.join("provenance.json").exists(), wins);
     // ...which plan loads (SCOOPNET_MODELS points the default at them) and eval takes.
     let planned = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
         .env("SCOOPNET_MODELS", &ship)
