@@ -186,7 +186,15 @@ fn UserMenu(link: LiveLink) -> impl IntoView {
 /// "connected / reconnecting" badge, plus the server's uptime from the last heartbeat.
 #[component]
 fn ConnectionIndicator(link: LiveLink) -> impl IntoView {
-    let state = move || link.state.get().label();
+    // Logged out (the login page opens no live link): say so rather than "connecting".
+    let logged_out = move || link.checked.get() && link.me.get().is_none();
+    let state = move || {
+        if logged_out() {
+            "logged out"
+        } else {
+            link.state.get().label()
+        }
+    };
     // While disconnected the last uptime would be a frozen lie: none is shown.
     let uptime = move || {
         if link.state.get() != crate::wire::ConnectionState::Connected {

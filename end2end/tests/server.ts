@@ -59,7 +59,8 @@ export class ScoopnetServer {
 
   private prepare(bin: string): string {
     const users = path.join(this.dir, 'users.toml');
-    for (const [account, role] of [[OPERATOR, 'operator'], [VIEWER, 'viewer']] as const) {
+    // Accounts are made once: a restart keeps them (a new password would end their sessions).
+    for (const [account, role] of fs.existsSync(users) ? [] : [[OPERATOR, 'operator'], [VIEWER, 'viewer']] as const) {
       const added = spawnSync(bin, ['users', 'add', account.username, '--role', role, '--replace', '--file', users], {
         input: `${account.password}\n`,
       });

@@ -494,7 +494,9 @@ test('no page overflows sideways on a laptop or a tablet, with runs and recordin
     await page.setViewportSize({ width, height });
     for (const path of ['/cells', '/cells/3', '/goals', '/runs', '/recordings', '/login']) {
       await page.goto(`${server.url}${path}`);
-      await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
+      // The login page hydrates but opens no live link.
+      if (path === '/login') await expect(page.locator('.shell')).toHaveAttribute('data-hydrated', 'true');
+      else await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
       if (path === '/runs') await expect(page.locator('table.history tbody tr').first()).toBeVisible();
       if (path === '/recordings') await expect(page.locator('tr[data-name]').first()).toBeVisible();
       const overflow = await page.evaluate(() => document.documentElement.scrollWidth - window.innerWidth);
