@@ -166,7 +166,9 @@ pub fn run(
             summaries: summaries.clone(),
             seconds: t.elapsed().as_secs_f64(),
         };
-        report::write_all(tasks, &evaluation, &out.join(&case.name))?;
+        let dir = out.join(&case.name);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        report::write_all(tasks, &evaluation, &dir)?;
         results.push(CaseResult {
             case: case.name,
             bed: case.bed,
@@ -269,6 +271,46 @@ pub fn report_md(held: &HeldOut, models: &[ModelChoice]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_held_out_evaluation_runs_every_case_into_its_folder_and_counts_the_wins() {
+        let out = std::env::temp_dir().join(format!("scoopnet-heldout-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let spec = EvalSpec {
+            runs: 1,
+            actions: 1,
+            cem: scoopnet_planner::CemConfig {
+                iterations: 1,
+                ..scoopnet_planner::CemConfig::with_candidates(8)
+            },
+            perceived: false,
+            ..EvalSpec::default()
+        };
+        let models = [ModelChoice::Heuristic, ModelChoice::Random];
+        let held = run(
+            &SimConfig::default(),
+            &models,
+            &Weights::default(),
+            &spec,
+            &out,
+            &|_, _, _| {},
+        )
+        .unwrap();
+        assert_eq!(held.cases.len(), 8);
+        for case in &held.cases {
+            assert_eq!(case.summaries.len(), 2, "{}", case.case);
+            assert!(out.join(&case.case).join("report.md").exists());
+        }
+        let (won, all) = held.wins("random");
+        assert_eq!(all, 8);
+        assert!(won <= all);
+        let md = std::fs::read_to_string(out.join("heldout.md")).unwrap();
+        assert!(
+            md.contains(&format!("random beats the heuristic on {won} of 8 cases")),
+            "{md}"
+        );
+        std::fs::remove_dir_all(&out).unwrap();
+    }
 
     #[test]
     fn the_held_out_cases_are_fixed_valid_and_unlike_the_training_goals() {
