@@ -788,6 +788,19 @@ mod tests {
         batches: Vec<Vec<u32>>,
     }
 
+    impl Scripted {
+        /// A tiny single-net whose validations answer `validation` in turn.
+        fn new(validation: Vec<f32>) -> Self {
+            Self {
+                trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), TrainEngine::Fused, 0),
+                validation,
+                validations: 0.into(),
+                steps: 0,
+                batches: Vec::new(),
+            }
+        }
+    }
+
     impl Learner for Scripted {
         type Sample = u32;
         fn set_learning_rate(&mut self, _: f64) {}
@@ -840,13 +853,7 @@ mod tests {
             ..TrainConfig::default()
         };
         // Validations at steps 2 (pre-training), 4, 6, 8, 10, 12, 14, …: the best is at 6.
-        let mut learner = Scripted {
-            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), TrainEngine::Fused, 0),
-            validation: vec![0.1, 0.5, 0.3, 0.4, 0.35, 0.31, 0.2],
-            validations: 0.into(),
-            steps: 0,
-            batches: Vec::new(),
-        };
+        let mut learner = Scripted::new(vec![0.1, 0.5, 0.3, 0.4, 0.35, 0.31, 0.2]);
         let samples = [1u32, 2, 3];
         let outcome = run(
             &mut learner,
@@ -919,13 +926,7 @@ mod tests {
             ..TrainConfig::default()
         };
         // Validations at steps 2, 4, …, 12: the loss is lowest at 10, planning best at 4.
-        let mut learner = Scripted {
-            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), TrainEngine::Fused, 0),
-            validation: vec![0.5, 0.4, 0.3, 0.25, 0.2, 0.3],
-            validations: 0.into(),
-            steps: 0,
-            batches: Vec::new(),
-        };
+        let mut learner = Scripted::new(vec![0.5, 0.4, 0.3, 0.25, 0.2, 0.3]);
         let scores = [3.0, 2.0, 2.5, 2.6, 2.4, 2.7];
         let checks = std::cell::Cell::new(0usize);
         let judge = |_: &Scripted| {
@@ -984,13 +985,7 @@ mod tests {
             batch: 6,
             ..TrainConfig::default()
         };
-        let mut learner = Scripted {
-            trainer: DynamicsTrainer::new(NetKind::Single, &tiny(), TrainEngine::Fused, 0),
-            validation: vec![0.1],
-            validations: 0.into(),
-            steps: 0,
-            batches: Vec::new(),
-        };
+        let mut learner = Scripted::new(vec![0.1]);
         let pretrain: Vec<u32> = (100..107).collect();
         let train: Vec<u32> = (0..12).collect(); // groups {0,1,2}, {3,4,5}, …
         run(
