@@ -38,8 +38,12 @@ pub struct DiskUsage {
     /// Deleted by retention since the server started.
     pub deleted_files: u64,
     pub deleted_bytes: u64,
-    /// Over budget with nothing left that retention may delete: the cells do not record.
+    /// Over budget with nothing left that retention may delete, or the disk itself under
+    /// `recordings.min_free_mb`: the cells do not record.
     pub full: bool,
+    /// What the file system the recordings are on has free for them (`None` where it cannot
+    /// be read), as of the last sweep.
+    pub free_bytes: Option<u64>,
     /// Why the last sweep failed, if it did.
     pub error: Option<String>,
     pub swept_unix_ms: u64,
@@ -146,6 +150,16 @@ impl RecordingsDisk {
     /// Why the cells do not record, when the disk is full.
     pub fn full_reason(&self) -> String {
         let usage = self.usage();
+        if let Some(free) = usage.free_bytes
+            && free < self.low_space_bytes(true)
+        {
+            return format!(
+                "the disk the recordings are on has {:.2} GB free, under recordings.min_free_mb \
+                 ({:.2} GB): recording and acting are stopped until space is freed",
+                free as f64 / 1e9,
+                self.policy.min_free_bytes() as f64 / 1e9
+            );
+        }
         format!(
             "recordings use {:.2} GB of their {:.2} GB budget and every file left holds \
              actions or events: recording and acting are stopped until space is freed \
@@ -153,6 +167,32 @@ impl RecordingsDisk {
             usage.used_bytes as f64 / 1e9,
             usage.budget_bytes as f64 / 1e9
         )
+    }
+
+    /// What the file system the recordings are on has free for an unprivileged writer, now;
+    /// `None` where it cannot be read (the folder is missing, or the platform says nothing).
+    pub fn free_bytes(&self) -> Option<u64> {
+        #[cfg(unix)]
+        {
+            use std::os::unix::ffi::OsStrExt as _;
+            let stat = rustix::fs::statvfs(self.dir.as_os_str().as_bytes()).ok()?;
+            stat.f_bavail.checked_mul(stat.f_frsize)
+        }
+        #[cfg(not(unix))]
+        {
+            None
+        }
+    }
+
+    /// Below this much free space the recordings are full (`was_full`: the level at which
+    /// they resume, a tenth higher, so that cells do not flap at the edge).
+    fn low_space_bytes(&self, was_full: bool) -> u64 {
+        let floor = self.policy.min_free_bytes();
+        if was_full {
+            floor.saturating_add(floor / 10)
+        } else {
+            floor
+        }
     }
 
     /// A cell opened `path`: it is not deleted while open.
@@ -226,16 +266,20 @@ impl RecordingsDisk {
         }
         let budget = self.policy.budget_bytes();
         let was_full = self.is_full();
-        let full = if was_full {
+        let over_budget = if was_full {
             used as f64 > budget as f64 * RESUME_SHARE
         } else {
             used > budget
         };
+        let free = self.free_bytes();
+        let low_space = free.is_some_and(|free| free < self.low_space_bytes(was_full));
+        let full = over_budget || low_space;
         if full != was_full {
             if full {
                 tracing::error!(
                     used_bytes = used,
                     budget_bytes = budget,
+                    free_bytes = free,
                     "recordings full: cells stop recording and acting"
                 );
             } else {
@@ -254,6 +298,7 @@ impl RecordingsDisk {
         usage.files = kept.clone().count();
         usage.work_files = kept.filter(|f| f.contents == Contents::Work).count();
         usage.full = full;
+        usage.free_bytes = free;
         usage.error = error;
         usage.clone()
     }
@@ -314,6 +359,33 @@ mod tests {
         );
         assert!(!usage.full && !disk.is_full());
         let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn a_disk_with_less_free_space_than_the_policy_keeps_is_full_whatever_the_budget() {
+        let dir = temp_dir("low-space");
+        let policy = RetentionPolicy {
+            min_free_mb: 1e9, // a petabyte: more than any disk here has
+            ..RetentionPolicy::default()
+        };
+        let disk = RecordingsDisk::new(dir.clone(), policy);
+        let usage = disk.sweep(SystemTime::now());
+        assert!(usage.free_bytes.is_some_and(|free| free > 0), "{usage:?}");
+        assert!(usage.full && disk.is_full());
+        let reason = disk.full_reason();
+        assert!(
+            reason.contains("min_free_mb") && reason.contains("GB free"),
+            "{reason}"
+        );
+        let roomy = RecordingsDisk::new(
+            dir.clone(),
+            RetentionPolicy {
+                min_free_mb: 0.0,
+                ..RetentionPolicy::default()
+            },
+        );
+        assert!(!roomy.sweep(SystemTime::now()).full);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -193,6 +193,9 @@ impl LocalLink {
             Ok(previous) => previous,
             Err(e) => {
                 self.disk.closed(&path);
+                // Nothing worth keeping was written (a full disk, say): no empty file is left
+                // behind for each retry.
+                let _ = std::fs::remove_file(&path);
                 return Err(format!("starting the recording {}: {e}", path.display()));
             }
         };
@@ -230,7 +233,12 @@ impl LocalLink {
             match Recorder::create_new(&path, self.cell, &tray, self.options.clone()) {
                 Ok(recorder) => return Ok((path, recorder)),
                 Err(e) if e.already_exists() => continue,
-                Err(e) => return Err(format!("starting the recording: {e}")),
+                Err(e) => {
+                    // The name was free (the file is created exclusively), so whatever is
+                    // there now is this attempt's: a header cut short by a full disk.
+                    let _ = std::fs::remove_file(&path);
+                    return Err(format!("starting the recording: {e}"));
+                }
             }
         }
         Err(format!(

@@ -163,7 +163,38 @@ pub enum RunError {
 /// The runs of a server: proposals, live runs and the history, kept in memory and on disk.
 pub struct RunBook {
     dir: PathBuf,
-    runs: Mutex<BTreeMap<u64, RunRecord>>,
+    runs: Mutex<Runs>,
+}
+
+/// The runs, and those whose end could not be saved yet (a full disk): their files are
+/// rewritten by the next transition that saves.
+#[derive(Default)]
+struct Runs {
+    all: BTreeMap<u64, RunRecord>,
+    unsaved: std::collections::BTreeSet<u64>,
+}
+
+impl std::ops::Deref for Runs {
+    type Target = BTreeMap<u64, RunRecord>;
+    fn deref(&self) -> &Self::Target {
+        &self.all
+    }
+}
+
+impl std::ops::DerefMut for Runs {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.all
+    }
+}
+
+/// Whether a transition waits for its file ([`RunBook::transition`]).
+#[derive(Debug, Clone, Copy)]
+enum Save {
+    /// Nothing changes unless the file is written (a start, an approval).
+    First,
+    /// The change happened in the cell already (an action done, a pause, an end): it is kept
+    /// in memory now and written as soon as a save works.
+    OrLater,
 }
 
 impl RunBook {
@@ -197,7 +228,10 @@ impl RunBook {
         }
         Ok(Self {
             dir: dir.to_owned(),
-            runs: Mutex::new(runs),
+            runs: Mutex::new(Runs {
+                all: runs,
+                unsaved: Default::default(),
+            }),
         })
     }
 
@@ -266,12 +300,17 @@ impl RunBook {
 
     /// One transition: `change` runs under the lock only if the run's state is one of `from`,
     /// and the changed run is saved before the lock is released. A failed save leaves the run
-    /// as it was.
+    /// as it was, except for an ending ([`Save::OrLater`]): a run that has stopped acting is
+    /// over whether or not its file could be written, so it ends in memory at once (nothing
+    /// can leave it live and unabortable) and its file is written by the next save that
+    /// works; until then the run book's files say it was live, which a restart reads as
+    /// failed.
     fn transition(
         &self,
         id: u64,
         from: &[RunState],
         action: &'static str,
+        save: Save,
         change: impl FnOnce(&mut RunRecord),
     ) -> Result<RunRecord, RunError> {
         let mut runs = self.runs.lock().expect("run book");
@@ -285,35 +324,76 @@ impl RunBook {
         }
         let mut changed = run.clone();
         change(&mut changed);
-        self.save(&changed)?;
-        *run = changed.clone();
+        match (self.save(&changed), save) {
+            (Ok(()), _) => {
+                *run = changed.clone();
+                runs.unsaved.remove(&id);
+            }
+            (Err(e), Save::OrLater) => {
+                tracing::error!(
+                    run = id,
+                    "the run ended, and saving it failed (retried with the next save): {e}"
+                );
+                *run = changed.clone();
+                runs.unsaved.insert(id);
+                return Ok(changed);
+            }
+            (Err(e), Save::First) => return Err(e),
+        }
+        // A save worked: the disk has room again for the ends that could not be saved.
+        let pending: Vec<u64> = runs.unsaved.iter().copied().collect();
+        for other in pending {
+            if let Some(record) = runs.all.get(&other)
+                && self.save(record).is_ok()
+            {
+                runs.unsaved.remove(&other);
+            }
+        }
         Ok(changed)
     }
 
     /// Approves a proposed run. Exactly one of a racing approval and withdrawal succeeds.
     pub fn approve(&self, id: u64, by: &str) -> Result<RunRecord, RunError> {
-        self.transition(id, &[RunState::Proposed], "approve it", |run| {
-            run.state = RunState::Approved;
-            run.approved_by = Some(by.to_owned());
-        })
+        self.transition(
+            id,
+            &[RunState::Proposed],
+            "approve it",
+            Save::First,
+            |run| {
+                run.state = RunState::Approved;
+                run.approved_by = Some(by.to_owned());
+            },
+        )
     }
 
     /// Takes back an approval that could not be carried out (the cell refused the goal or the
     /// run): the run awaits approval again, as if never approved.
     pub fn unapprove(&self, id: u64) -> Result<RunRecord, RunError> {
-        self.transition(id, &[RunState::Approved], "take back its approval", |run| {
-            run.state = RunState::Proposed;
-            run.approved_by = None;
-        })
+        self.transition(
+            id,
+            &[RunState::Approved],
+            "take back its approval",
+            Save::First,
+            |run| {
+                run.state = RunState::Proposed;
+                run.approved_by = None;
+            },
+        )
     }
 
     /// Withdraws a proposed run. Exactly one of a racing approval and withdrawal succeeds.
     pub fn withdraw(&self, id: u64, by: &str) -> Result<RunRecord, RunError> {
-        self.transition(id, &[RunState::Proposed], "withdraw it", |run| {
-            run.ended_unix_ms = Some(unix_ms());
-            run.state = RunState::Withdrawn;
-            run.message = Some(format!("withdrawn before approval ({by})"));
-        })
+        self.transition(
+            id,
+            &[RunState::Proposed],
+            "withdraw it",
+            Save::OrLater,
+            |run| {
+                run.ended_unix_ms = Some(unix_ms());
+                run.state = RunState::Withdrawn;
+                run.message = Some(format!("withdrawn before approval ({by})"));
+            },
+        )
     }
 
     /// Stops a run its cell has not started: a proposed one is withdrawn, an approved one
@@ -324,6 +404,7 @@ impl RunBook {
             id,
             &[RunState::Proposed, RunState::Approved],
             "stop it before it starts",
+            Save::OrLater,
             |run| {
                 run.ended_unix_ms = Some(unix_ms());
                 if run.state == RunState::Proposed {
@@ -340,7 +421,7 @@ impl RunBook {
     /// The cell starts an approved run: the only way into `Running`. Refused once the run
     /// was withdrawn or aborted, so such a run never issues an action.
     pub fn start(&self, id: u64, start_error_mm: f64) -> Result<RunRecord, RunError> {
-        self.transition(id, &[RunState::Approved], "start it", |run| {
+        self.transition(id, &[RunState::Approved], "start it", Save::First, |run| {
             run.state = RunState::Running;
             run.started_unix_ms = Some(unix_ms());
             run.start_error_mm = Some(start_error_mm);
@@ -349,10 +430,16 @@ impl RunBook {
 
     /// One action of a running run is done; `error_mm` is the error with spill after it.
     pub fn progress(&self, id: u64, error_mm: f64) -> Result<RunRecord, RunError> {
-        self.transition(id, &[RunState::Running], "record an action", |run| {
-            run.done += 1;
-            run.errors_mm.push(error_mm);
-        })
+        self.transition(
+            id,
+            &[RunState::Running],
+            "record an action",
+            Save::OrLater,
+            |run| {
+                run.done += 1;
+                run.errors_mm.push(error_mm);
+            },
+        )
     }
 
     /// Pauses (`true`) or resumes (`false`) a live run.
@@ -362,7 +449,7 @@ impl RunBook {
         } else {
             (RunState::Paused, "resume it")
         };
-        self.transition(id, &[from], action, |run| {
+        self.transition(id, &[from], action, Save::OrLater, |run| {
             run.state = if paused {
                 RunState::Paused
             } else {
@@ -382,6 +469,7 @@ impl RunBook {
             id,
             &[RunState::Approved, RunState::Running, RunState::Paused],
             "end it",
+            Save::OrLater,
             |run| {
                 run.ended_unix_ms = Some(unix_ms());
                 run.final_metrics = metrics;
@@ -462,6 +550,47 @@ mod tests {
         assert_eq!(runs[0].approved_by.as_deref(), Some("bob"));
         assert_eq!(runs[1].state, RunState::Finished);
         assert_eq!(reopened.propose(plan(), "ada").unwrap().id, 3);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_run_whose_end_cannot_be_saved_still_ends_and_its_file_follows_when_a_save_works() {
+        let (dir, book) = temp_book("unsaved");
+        let id = book.propose(plan(), "ada").unwrap().id;
+        book.approve(id, "bob").unwrap();
+        book.start(id, 9.0).unwrap();
+        // The run's file cannot be replaced (a directory in its place stands for a full or
+        // failing disk; permissions would not stop root).
+        let file = dir.join(format!("{id}.json"));
+        std::fs::remove_file(&file).unwrap();
+        std::fs::create_dir_all(file.join("blocker")).unwrap();
+        assert!(
+            matches!(book.progress(id, 5.0), Ok(run) if run.done == 1),
+            "an action done is kept"
+        );
+        let ended = book
+            .end(
+                id,
+                RunOutcome::Aborted {
+                    by: "bob".into(),
+                    reason: "aborted".into(),
+                },
+                None,
+            )
+            .unwrap();
+        assert_eq!(ended.state, RunState::Aborted);
+        assert_eq!(
+            book.get(id).unwrap().state,
+            RunState::Aborted,
+            "ended in memory"
+        );
+        let other = book.propose(plan(), "ada").unwrap().id;
+        book.approve(other, "bob").unwrap();
+        std::fs::remove_dir_all(&file).unwrap();
+        // The next save that works writes the ended run's file too.
+        book.start(other, 9.0).unwrap();
+        let saved: RunRecord = serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+        assert_eq!((saved.state, saved.done), (RunState::Aborted, 1));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -20,7 +20,7 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::SampleKind;
 
 use crate::files::FileServer;
-use crate::protocol::{AgentInfo, AgentStatus, Keys, Reply, Request};
+use crate::protocol::{AgentInfo, AgentStatus, Keys, Reply, Request, tag};
 use crate::sign::Verifier;
 use crate::{LinkError, ZenohOptions};
 
@@ -73,6 +73,7 @@ pub fn run(
         ));
     };
     let verifier = Arc::new(Mutex::new(Verifier::new(user, password)?));
+    let nonce = verifier.lock().expect("verifier").nonce();
     let session = options.zenoh.open()?;
     let keys = Keys::new(options.cell);
     let _alive = session.liveliness().declare_token(keys.alive()).wait()?;
@@ -181,7 +182,11 @@ pub fn run(
                 },
             };
             let bytes = serde_json::to_vec(&reply).expect("replies serialise");
-            if let Err(e) = query.reply(query.key_expr().clone(), bytes).wait() {
+            if let Err(e) = query
+                .reply(query.key_expr().clone(), bytes)
+                .attachment(tag(nonce, &[]))
+                .wait()
+            {
                 tracing::warn!(cell = %options.cell, "answering a request: {e}");
             }
         }
@@ -191,7 +196,7 @@ pub fn run(
             match link.live_frame(options.depth_preview_width) {
                 Ok(Some(capture)) => {
                     let t_ns = unix_ns();
-                    let attachment = (t_ns / 1000).to_le_bytes().to_vec();
+                    let attachment = tag(nonce, &(t_ns / 1000).to_le_bytes());
                     let grid = encode_grid(options.cell, &capture.height_map, t_ns);
                     let depth = DepthFrame {
                         timestamp_ns: t_ns,
@@ -230,7 +235,7 @@ pub fn run(
                 || status_sent.elapsed() >= options.status_every
             {
                 let bytes = serde_json::to_vec(&agent.status).expect("status serialises");
-                let _ = status_pub.put(bytes).wait();
+                let _ = status_pub.put(bytes).attachment(tag(nonce, &[])).wait();
                 published_status = Some(agent.status.clone());
                 status_sent = Instant::now();
             }

@@ -25,7 +25,10 @@
 //! [`protocol`] and ARCHITECTURE.md.
 
 pub mod agent;
+mod ask;
 pub mod files;
+#[cfg(test)]
+mod loopback;
 pub mod protocol;
 pub mod remote;
 pub mod sign;
@@ -80,10 +83,91 @@ pub fn may_serve(
     cell: scoopnet_world::CellId,
     agent_cells: &std::collections::BTreeMap<String, Vec<u8>>,
 ) -> bool {
+    cells_of(user, agent_cells).contains(&cell.0)
+}
+
+/// The cells agent user `user` may serve (see [`may_serve`]).
+pub fn cells_of(user: &str, agent_cells: &std::collections::BTreeMap<String, Vec<u8>>) -> Vec<u8> {
     match agent_cells.get(user) {
-        Some(cells) => cells.contains(&cell.0),
-        None => user == format!("cell{}", cell.0),
+        Some(cells) => cells.clone(),
+        None => user
+            .strip_prefix("cell")
+            .and_then(|n| n.parse::<u8>().ok())
+            .filter(|n| user == format!("cell{n}"))
+            .into_iter()
+            .collect(),
     }
+}
+
+/// The server's Zenoh access control (its `access_control` setting): the transport's own
+/// enforcement of [`may_serve`]. Zenoh names each connected peer by the user it authenticated
+/// as (`usrpwd`), so each agent user may, on the server's session, publish, declare a
+/// queryable or a liveliness token and answer queries only under `scoopnet/cell/N/**` for its
+/// own cells N, and watch the server's token; the server sends it queries and subscriptions
+/// for those keys only. Anything else is denied (`default_permission: deny`): a peer whose user
+/// serves cell 2 cannot even declare cell 1's queryable, so it is never asked, and its
+/// messages under cell 1's keys are dropped before any subscriber sees them.
+pub fn access_control(
+    users: &[String],
+    agent_cells: &std::collections::BTreeMap<String, Vec<u8>>,
+) -> serde_json::Value {
+    use serde_json::json;
+    let mut users = users.to_vec();
+    users.sort();
+    let mut cells: Vec<u8> = users
+        .iter()
+        .flat_map(|user| cells_of(user, agent_cells))
+        .collect();
+    cells.sort_unstable();
+    cells.dedup();
+    let mut rules = vec![json!({
+        "id": "server-alive",
+        "permission": "allow",
+        "flows": ["ingress", "egress"],
+        "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
+        "key_exprs": [agent::SERVER_ALIVE],
+    })];
+    for cell in &cells {
+        let keys = format!("scoopnet/cell/{cell}/**");
+        rules.push(json!({
+            "id": format!("cell{cell}-from-agent"),
+            "permission": "allow",
+            "flows": ["ingress"],
+            "messages": ["put", "delete", "declare_queryable", "reply", "liveliness_token"],
+            "key_exprs": [keys],
+        }));
+        rules.push(json!({
+            "id": format!("cell{cell}-to-agent"),
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": ["query", "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+            "key_exprs": [keys],
+        }));
+    }
+    let subjects: Vec<_> = users
+        .iter()
+        .enumerate()
+        .map(|(k, user)| json!({ "id": format!("agent-{k}"), "usernames": [user] }))
+        .collect();
+    let policies: Vec<_> = users
+        .iter()
+        .enumerate()
+        .map(|(k, user)| {
+            let mut rules = vec!["server-alive".to_owned()];
+            for cell in cells_of(user, agent_cells) {
+                rules.push(format!("cell{cell}-from-agent"));
+                rules.push(format!("cell{cell}-to-agent"));
+            }
+            json!({ "id": format!("agent-{k}"), "rules": rules, "subjects": [format!("agent-{k}")] })
+        })
+        .collect();
+    json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    })
 }
 
 impl Default for ZenohOptions {
@@ -150,6 +234,11 @@ impl ZenohOptions {
             set(
                 "transport/auth/usrpwd/dictionary_file",
                 json(&file.display().to_string()),
+            )?;
+            let users: Vec<String> = sign::read_dictionary(file)?.into_keys().collect();
+            set(
+                "access_control",
+                access_control(&users, &self.agent_cells).to_string(),
             )?;
         }
         Ok(config)

@@ -118,6 +118,33 @@ pub fn check_depth(width: u32, height: u32, values: usize) -> Result<(), String>
     Ok(())
 }
 
+/// The attachment on everything an agent sends (live frames, status, replies) starts with its
+/// nonce (u64 LE, drawn when it starts), so that the server can tell two processes serving the
+/// same cell apart and keep to the one it connected to. Live frames add their capture time
+/// (µs since the Unix epoch, u64 LE); file replies add a status byte ([`FILE_OK`] or
+/// [`FILE_ERR`]).
+pub fn tag(nonce: u64, rest: &[u8]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(8 + rest.len());
+    out.extend_from_slice(&nonce.to_le_bytes());
+    out.extend_from_slice(rest);
+    out
+}
+
+/// The sending agent's nonce, from an attachment made by [`tag`].
+pub fn tag_nonce(attachment: &[u8]) -> Option<u64> {
+    Some(u64::from_le_bytes(attachment.get(..8)?.try_into().ok()?))
+}
+
+/// What follows the nonce in an attachment made by [`tag`].
+pub fn tag_rest(attachment: &[u8]) -> &[u8] {
+    attachment.get(8..).unwrap_or_default()
+}
+
+/// A file reply's status byte: the payload is the answer.
+pub const FILE_OK: u8 = 0;
+/// A file reply's status byte: the payload is the reason it failed (UTF-8).
+pub const FILE_ERR: u8 = 1;
+
 /// What the server asks for on an agent's `files` queryable.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case")]

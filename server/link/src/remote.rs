@@ -19,13 +19,14 @@ use zenoh::Wait as _;
 use zenoh::handlers::{FifoChannel, FifoChannelHandler, RingChannel, RingChannelHandler};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Subscriber;
-use zenoh::query::{ConsolidationMode, QueryTarget};
 use zenoh::sample::{Sample, SampleKind};
 
 use crate::agent::SERVER_ALIVE;
+use crate::ask::{self, Next, Strangers};
 use crate::files::RecordingsCopier;
 use crate::protocol::{
-    AgentInfo, AgentStatus, Keys, Reply, Request, check_depth, check_height_map,
+    AgentInfo, AgentStatus, Keys, Reply, Request, check_depth, check_height_map, tag_nonce,
+    tag_rest,
 };
 use crate::sign::{Credentials, Signer, read_dictionary};
 use crate::{LinkError, ZenohOptions};
@@ -38,6 +39,11 @@ const REQUEST_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// How long an action may take (a real arm's scoop & dump takes tens of seconds).
 const ACTION_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// After a bad message, the agent is not taken back for this long: the reason stays on the
+/// cell, and an agent sending garbage at the camera's rate costs one `info` a while, not
+/// thirty a second.
+const REFUSAL_BACKOFF: Duration = Duration::from_secs(5);
 
 /// How long [`CellLink::live_frame`] waits for a frame before it says there is none yet.
 const FRAME_WAIT: Duration = Duration::from_millis(20);
@@ -86,6 +92,7 @@ impl RemoteCells {
         let copier = RecordingsCopier::start(
             self.session.clone(),
             self.credentials.clone(),
+            self.agent_cells.clone(),
             cells,
             disk,
             every,
@@ -140,6 +147,12 @@ pub struct RemoteLink {
     signer: Option<Signer>,
     /// Which cells each agent user may serve ([`crate::may_serve`]).
     agent_cells: Arc<std::collections::BTreeMap<String, Vec<u8>>>,
+    /// The nonce of the agent process this link keeps to, once connected.
+    agent_nonce: Option<u64>,
+    /// Other agent processes that answered for this cell, refused.
+    strangers: Strangers,
+    /// Not reconnected before this, after a bad message.
+    refused_until: Option<Instant>,
 }
 
 impl RemoteLink {
@@ -183,6 +196,9 @@ impl RemoteLink {
             credentials,
             signer: None,
             agent_cells: Arc::default(),
+            agent_nonce: None,
+            strangers: Strangers::default(),
+            refused_until: None,
         })
     }
 
@@ -195,12 +211,47 @@ impl RemoteLink {
         self
     }
 
+    /// How many other agent processes answered for this cell and were refused.
+    pub fn second_agents(&self) -> usize {
+        self.strangers.count()
+    }
+
+    /// Whether `attachment` comes from the agent this link keeps to; another agent's is noted
+    /// and refused.
+    fn sent_by_our_agent(&mut self, attachment: Option<&[u8]>, what: &str) -> bool {
+        match (attachment.and_then(tag_nonce), self.agent_nonce) {
+            (Some(nonce), Some(ours)) if nonce == ours => true,
+            (Some(nonce), _) => {
+                self.strangers.note(self.cell, nonce, what);
+                false
+            }
+            (None, _) => false,
+        }
+    }
+
+    /// Whether any agent still holds cell's token (a second agent's token going must not
+    /// take the first one down).
+    fn token_remains(&self) -> bool {
+        let Ok(replies) = self
+            .session
+            .liveliness()
+            .get(self.keys.alive())
+            .timeout(Duration::from_millis(500))
+            .wait()
+        else {
+            return false;
+        };
+        matches!(replies.recv(), Ok(reply) if reply.result().is_ok())
+    }
+
     /// A bad message from the agent: it is disconnected, with the reason shown on the cell.
     fn refuse(&mut self, what: &str, reason: &str) -> CellSessionError {
+        let reason: String = reason.chars().take(300).collect();
         tracing::warn!(target: "audit", cell = %self.cell, what, reason, "bad message from a cell agent");
         self.down(&format!(
             "the agent sent a bad {what} ({reason}) and was disconnected"
         ));
+        self.refused_until = Some(Instant::now() + REFUSAL_BACKOFF);
         self.disconnected()
     }
 
@@ -208,29 +259,32 @@ impl RemoteLink {
     /// the link is used again.
     fn poll_alive(&mut self) {
         while let Ok(Some(sample)) = self.alive.try_recv() {
-            self.token = sample.kind() == SampleKind::Put;
+            self.token = sample.kind() == SampleKind::Put || self.token_remains();
             if !self.token {
                 self.down("the cell's agent went away (its process stopped or its link dropped)");
             }
         }
-        if self.token && !self.connected {
+        let backing_off = self
+            .refused_until
+            .is_some_and(|until| Instant::now() < until);
+        if self.token && !self.connected && !backing_off {
             match self.info() {
-                Ok(info) if info.tray != self.tray => {
+                Ok((_, info)) if info.tray != self.tray => {
                     self.down(
                         "the agent's tray differs from this server's configuration for the cell",
                     );
                 }
-                Ok(info) if info.cell != self.cell => {
+                Ok((_, info)) if info.cell != self.cell => {
                     self.down(&format!("the agent says it is cell {}", info.cell));
                 }
-                Ok(info) if !self.credentials.contains_key(&info.user) => {
+                Ok((_, info)) if !self.credentials.contains_key(&info.user) => {
                     self.down(&format!(
                         "the agent's user {:?} is not in the server's dictionary, so its \
                          requests cannot be signed",
                         info.user
                     ));
                 }
-                Ok(info) if !crate::may_serve(&info.user, self.cell, &self.agent_cells) => {
+                Ok((_, info)) if !crate::may_serve(&info.user, self.cell, &self.agent_cells) => {
                     let user = info.user.chars().take(64).collect::<String>();
                     tracing::warn!(target: "audit", cell = %self.cell, user, "an agent answered for a cell its user may not serve");
                     self.down(&format!(
@@ -239,8 +293,9 @@ impl RemoteLink {
                         self.cell, self.cell.0
                     ));
                 }
-                Ok(info) => {
+                Ok((nonce, info)) => {
                     tracing::info!(cell = %self.cell, source = info.source, "cell agent connected");
+                    self.agent_nonce = Some(nonce);
                     self.signer = Some(Signer::new(
                         &info.user,
                         &self.credentials[&info.user],
@@ -269,12 +324,42 @@ impl RemoteLink {
         CellSessionError::Disconnected(self.down_reason.clone())
     }
 
-    fn info(&mut self) -> Result<AgentInfo, String> {
-        match self.ask(&Request::Info, REQUEST_TIMEOUT, false) {
-            Ok(Reply::Info(info)) => Ok(*info),
-            Ok(other) => Err(format!("unexpected answer {other:?}")),
-            Err(e) => Err(e),
+    /// Who answers for the cell. One agent: that one. Several (the same user's processes):
+    /// the one this link kept to before, if it is among them; else none, until all but one
+    /// stop.
+    fn info(&mut self) -> Result<(u64, AgentInfo), String> {
+        let payload = serde_json::to_vec(&Request::Info).map_err(|e| e.to_string())?;
+        let asked = ask::ask(
+            &self.session,
+            &self.keys.rpc(),
+            payload,
+            None,
+            REQUEST_TIMEOUT,
+        )?;
+        let mut infos = ask::infos(asked.all())?;
+        let keep = match infos.len() {
+            1 => 0,
+            n => match infos
+                .iter()
+                .position(|(nonce, _)| Some(*nonce) == self.agent_nonce)
+            {
+                Some(k) => k,
+                None => {
+                    for (nonce, _) in &infos {
+                        self.strangers.note(self.cell, *nonce, "info");
+                    }
+                    return Err(format!(
+                        "{n} agents answer for cell {}: none is used until all but one stop",
+                        self.cell.0
+                    ));
+                }
+            },
+        };
+        let chosen = infos.swap_remove(keep);
+        for (nonce, _) in &infos {
+            self.strangers.note(self.cell, *nonce, "info");
         }
+        Ok(chosen)
     }
 
     /// Sends `request` and waits for its answer until `timeout`, giving up as soon as the
@@ -292,43 +377,38 @@ impl RemoteLink {
                     .sign(&key_expr, &payload),
             ),
         };
-        let mut get = self
-            .session
-            .get(key_expr)
-            .payload(payload)
-            .target(QueryTarget::BestMatching)
-            .consolidation(ConsolidationMode::None)
-            .timeout(timeout);
-        if let Some(attachment) = attachment {
-            get = get.attachment(attachment);
-        }
-        let replies = get.wait().map_err(|e| e.to_string())?;
-        let deadline = Instant::now() + timeout + Duration::from_secs(1);
+        let asked = ask::ask(&self.session, &key_expr, payload, attachment, timeout)?;
+        let started = Instant::now();
         loop {
-            match replies.recv_timeout(Duration::from_millis(50)) {
-                Ok(Some(reply)) => {
-                    return match reply.result() {
-                        Ok(sample) => serde_json::from_slice(&sample.payload().to_bytes())
+            match asked.next(Duration::from_millis(50)) {
+                Next::Answer(answer) => {
+                    // Another process on this cell's key: set aside (it cannot check a
+                    // signature made for this agent's nonce, so it did nothing).
+                    if answer.nonce != self.agent_nonce {
+                        if let Some(nonce) = answer.nonce {
+                            self.strangers.note(self.cell, nonce, "answer");
+                        }
+                        continue;
+                    }
+                    return match answer.payload {
+                        Ok(bytes) => serde_json::from_slice(&bytes)
                             .map_err(|e| format!("a malformed answer: {e}")),
-                        Err(e) => Err(format!(
-                            "the agent failed: {}",
-                            String::from_utf8_lossy(&e.payload().to_bytes())
-                        )),
+                        Err(e) => Err(format!("the agent failed: {}", String::from_utf8_lossy(&e))),
                     };
                 }
-                Ok(None) => {
+                Next::Waiting => {
                     if watch {
                         self.poll_alive();
                         if !self.token {
                             return Err(self.down_reason.clone());
                         }
                     }
-                    if Instant::now() >= deadline {
-                        return Err(format!("no answer within {} s", timeout.as_secs()));
-                    }
                 }
-                // The query ended without an answer: nobody serves the cell.
-                Err(_) => {
+                Next::Ended if started.elapsed() >= timeout => {
+                    return Err(format!("no answer within {} s", timeout.as_secs()));
+                }
+                // The query ended without an answer from this agent.
+                Next::Ended => {
                     return Err("no answer: the agent went away, or none serves this cell".into());
                 }
             }
@@ -373,10 +453,14 @@ impl RemoteLink {
     }
 }
 
+/// A sample's attachment.
+fn attachment_of(sample: &Sample) -> Option<Vec<u8>> {
+    sample.attachment().map(|a| a.to_bytes().into_owned())
+}
+
 /// The capture time an agent attaches to its live messages (µs since the Unix epoch).
-fn captured_us(sample: &Sample) -> Option<u64> {
-    let bytes = sample.attachment()?.to_bytes();
-    Some(u64::from_le_bytes(bytes.as_ref().try_into().ok()?))
+fn captured_us(attachment: Option<&[u8]>) -> Option<u64> {
+    Some(u64::from_le_bytes(tag_rest(attachment?).try_into().ok()?))
 }
 
 impl CellLink for RemoteLink {
@@ -395,6 +479,9 @@ impl CellLink for RemoteLink {
             return Err(self.disconnected());
         }
         while let Ok(Some(sample)) = self.depth.try_recv() {
+            if !self.sent_by_our_agent(attachment_of(&sample).as_deref(), "live depth image") {
+                continue;
+            }
             let frame = decode_depth(&sample.payload().to_bytes(), 0)
                 .map_err(|e| e.to_string())
                 .and_then(|frame| {
@@ -413,6 +500,13 @@ impl CellLink for RemoteLink {
             }
         }
         let sample = match self.heightmaps.recv_timeout(FRAME_WAIT) {
+            // Another agent's frame: not this cell's, and not a sign of life.
+            Ok(Some(sample))
+                if !self
+                    .sent_by_our_agent(attachment_of(&sample).as_deref(), "live height-map") =>
+            {
+                return Ok(None);
+            }
             Ok(Some(sample)) => sample,
             Ok(None) | Err(_) => {
                 if self.last_frame.elapsed() >= FRAME_SILENCE {
@@ -441,7 +535,7 @@ impl CellLink for RemoteLink {
         Ok(Some(LiveCapture {
             depth,
             height_map,
-            captured_unix_us: captured_us(&sample),
+            captured_unix_us: captured_us(attachment_of(&sample).as_deref()),
         }))
     }
 
@@ -507,6 +601,9 @@ impl CellLink for RemoteLink {
 
     fn maintain_recording(&mut self, _goal: Option<&Goal>) -> RecordingState {
         while let Ok(Some(sample)) = self.status.try_recv() {
+            if !self.sent_by_our_agent(attachment_of(&sample).as_deref(), "status") {
+                continue;
+            }
             match serde_json::from_slice::<AgentStatus>(&sample.payload().to_bytes()) {
                 Ok(status) => self.last_status = status,
                 Err(e) => {

@@ -34,6 +34,7 @@ use crate::messages::Topic;
 /// idle_keep_hours = 24.0  # recordings without actions or events, kept this long
 /// rotate_minutes = 60.0   # a cell starts a new file this often ...
 /// rotate_mb = 1024.0      # ... or when its file reaches this size
+/// min_free_mb = 1000.0    # the disk itself keeps this much free
 /// ```
 ///
 /// Measured (`scoopnet serve`, 640 × 480 camera, live depth at 0.5 Hz): an idle cell writes
@@ -54,6 +55,10 @@ pub struct RetentionPolicy {
     pub rotate_minutes: f64,
     /// ... and when its recording reaches this size, in MB (10⁶ bytes).
     pub rotate_mb: f64,
+    /// The file system the recordings are on keeps at least this much free, in MB: below it
+    /// the recordings are full whatever their budget says (a disk shared with other data,
+    /// or a budget larger than the disk), so that no file is ever cut short by a full disk.
+    pub min_free_mb: f64,
 }
 
 impl Default for RetentionPolicy {
@@ -63,6 +68,7 @@ impl Default for RetentionPolicy {
             idle_keep_hours: 24.0,
             rotate_minutes: 60.0,
             rotate_mb: 1024.0,
+            min_free_mb: 1000.0,
         }
     }
 }
@@ -84,6 +90,10 @@ impl RetentionPolicy {
         (self.rotate_mb * 1e6) as u64
     }
 
+    pub fn min_free_bytes(&self) -> u64 {
+        (self.min_free_mb * 1e6) as u64
+    }
+
     /// Checks ranges, naming the field.
     pub fn validate(&self) -> Result<(), String> {
         let check = |name: &str, value: f64, low: f64, high: f64| {
@@ -99,7 +109,8 @@ impl RetentionPolicy {
         check("budget_gb", self.budget_gb, 1e-6, 1e6)?;
         check("idle_keep_hours", self.idle_keep_hours, 0.0, 24.0 * 365.0)?;
         check("rotate_minutes", self.rotate_minutes, 0.1, 24.0 * 60.0)?;
-        check("rotate_mb", self.rotate_mb, 1.0, 1e6)
+        check("rotate_mb", self.rotate_mb, 1.0, 1e6)?;
+        check("min_free_mb", self.min_free_mb, 0.0, 1e9)
     }
 }
 

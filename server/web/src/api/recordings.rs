@@ -175,7 +175,7 @@ async fn replay_stream(
         )
     };
     let (frames, receiver) = tokio::sync::mpsc::channel::<Bytes>(REPLAY_FRAMES_IN_FLIGHT);
-    let send = move |frame| frames.blocking_send(frame).is_ok();
+    let send = move |frame| send_or_give_up(&frames, frame, REPLAY_STALL);
     // Open it first, so that a file that is no recording is a 422, not a broken stream.
     match replayed {
         Replayed::Estimates => {
@@ -219,6 +219,34 @@ pub const MAX_REPLAY_FRAMES: usize = 20_000;
 pub const REPLAY_STREAMS: usize = 2;
 /// Frames read ahead of a replay stream's client.
 const REPLAY_FRAMES_IN_FLIGHT: usize = 8;
+/// A client that takes no frame for this long loses its replay stream, and its slot goes to
+/// the next (a client that never reads cannot hold one of the [`REPLAY_STREAMS`]).
+pub const REPLAY_STALL: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Hands `frame` to the stream; `false` once the client went away or took nothing for
+/// `stall` (the reading thread then stops, releasing its slot).
+fn send_or_give_up(
+    frames: &tokio::sync::mpsc::Sender<Bytes>,
+    mut frame: Bytes,
+    stall: std::time::Duration,
+) -> bool {
+    use tokio::sync::mpsc::error::TrySendError;
+    let since = std::time::Instant::now();
+    loop {
+        match frames.try_send(frame) {
+            Ok(()) => return true,
+            Err(TrySendError::Closed(_)) => return false,
+            Err(TrySendError::Full(back)) => {
+                if since.elapsed() >= stall {
+                    tracing::info!("a replay's client took no frame for {stall:?}: stream ended");
+                    return false;
+                }
+                frame = back;
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+        }
+    }
+}
 
 /// Sends each state estimate of `reader` as an encoded grid frame to `send` until it says
 /// stop (the client went away) or [`MAX_REPLAY_FRAMES`] went out.
@@ -327,6 +355,27 @@ pub fn recordings_dir(data_dir: &FsPath) -> std::path::PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_replay_client_that_takes_nothing_loses_its_stream_after_the_stall() {
+        let (frames, mut receiver) = tokio::sync::mpsc::channel::<Bytes>(1);
+        let stall = std::time::Duration::from_millis(150);
+        assert!(send_or_give_up(&frames, Bytes::from_static(b"a"), stall));
+        let started = std::time::Instant::now();
+        assert!(
+            !send_or_give_up(&frames, Bytes::from_static(b"b"), stall),
+            "nobody reads: given up"
+        );
+        assert!(started.elapsed() >= stall);
+        // A reader that takes frames keeps its stream.
+        assert_eq!(receiver.try_recv().unwrap(), Bytes::from_static(b"a"));
+        assert!(send_or_give_up(&frames, Bytes::from_static(b"c"), stall));
+        drop(receiver);
+        assert!(
+            !send_or_give_up(&frames, Bytes::from_static(b"d"), stall),
+            "gone: stop at once"
+        );
+    }
 
     #[test]
     fn recording_names_are_plain_mcap_files() {
