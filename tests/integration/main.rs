@@ -8,4 +8,5 @@ mod retention;
 mod runs;
 mod server;
 mod shell;
+mod tls;
 mod websocket;

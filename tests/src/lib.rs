@@ -115,10 +115,22 @@ impl TestServer {
             .expect("bind port 0");
         let addr = listener.local_addr().expect("local addr");
         let serving = state.clone();
+        let tls = config
+            .tls_cert
+            .as_ref()
+            .zip(config.tls_key.as_ref())
+            .map(|(cert, key)| {
+                web::tls::server_config(cert, key).expect("the test's certificate loads")
+            });
         let task = tokio::spawn(async move {
-            web::serve(listener, serving, std::future::pending())
-                .await
-                .expect("server runs");
+            match tls {
+                Some(tls) => {
+                    let listener = web::tls::TlsListener::new(listener, tls).expect("TLS listener");
+                    web::serve(listener, serving, std::future::pending()).await
+                }
+                None => web::serve(listener, serving, std::future::pending()).await,
+            }
+            .expect("server runs");
         });
         Self {
             addr,

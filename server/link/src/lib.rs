@@ -74,6 +74,12 @@ pub struct ZenohOptions {
     /// serve is refused, and so is everything it sends.
     #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub agent_cells: std::collections::BTreeMap<String, Vec<u8>>,
+    /// An agent's, for `tls/` endpoints: the CA certificate (PEM) the server's link
+    /// certificate is checked against (its host name or IP address must be in it).
+    pub tls_ca: Option<PathBuf>,
+    /// The server's, for `tls/` endpoints it listens on: its certificate chain and key (PEM).
+    pub tls_cert: Option<PathBuf>,
+    pub tls_key: Option<PathBuf>,
 }
 
 /// Whether agent user `user` may serve `cell`: listed for it in `agent_cells`, or (when the
@@ -180,6 +186,9 @@ impl Default for ZenohOptions {
             dictionary_file: None,
             lease_ms: 1000,
             agent_cells: Default::default(),
+            tls_ca: None,
+            tls_cert: None,
+            tls_key: None,
         }
     }
 }
@@ -209,6 +218,7 @@ impl ZenohOptions {
             )));
         }
         set("transport/link/tx/lease", self.lease_ms.to_string())?;
+        self.tls(&mut set)?;
         match (&self.user, &self.password) {
             (Some(user), Some(password)) => {
                 set("transport/auth/usrpwd/user", json(user))?;
@@ -242,6 +252,51 @@ impl ZenohOptions {
             )?;
         }
         Ok(config)
+    }
+
+    /// The TLS link's files: each must be readable, and a `tls/` endpoint needs its side's.
+    fn tls(
+        &self,
+        set: &mut impl FnMut(&str, String) -> Result<(), LinkError>,
+    ) -> Result<(), LinkError> {
+        let tls = |endpoints: &[String]| endpoints.iter().any(|e| e.starts_with("tls/"));
+        let file = |setting: &str, path: &PathBuf| {
+            std::fs::metadata(path).map_err(|e| {
+                LinkError::Config(format!("link.{setting} {}: {e}", path.display()))
+            })?;
+            Ok::<_, LinkError>(
+                serde_json::to_string(&path.display().to_string()).expect("a string"),
+            )
+        };
+        if tls(&self.listen) && (self.tls_cert.is_none() || self.tls_key.is_none()) {
+            return Err(LinkError::Config(
+                "a tls/ endpoint to listen on needs link.tls_cert and link.tls_key".into(),
+            ));
+        }
+        if tls(&self.connect) && self.tls_ca.is_none() {
+            return Err(LinkError::Config(
+                "a tls/ endpoint to connect to needs link.tls_ca (the CA that signed the \
+                 server's link certificate)"
+                    .into(),
+            ));
+        }
+        if let Some(ca) = &self.tls_ca {
+            set(
+                "transport/link/tls/root_ca_certificate",
+                file("tls_ca", ca)?,
+            )?;
+        }
+        if let (Some(cert), Some(key)) = (&self.tls_cert, &self.tls_key) {
+            set(
+                "transport/link/tls/listen_certificate",
+                file("tls_cert", cert)?,
+            )?;
+            set(
+                "transport/link/tls/listen_private_key",
+                file("tls_key", key)?,
+            )?;
+        }
+        Ok(())
     }
 
     /// Opens a Zenoh session with [`ZenohOptions::config`].

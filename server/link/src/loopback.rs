@@ -524,3 +524,97 @@ fn every_kind_of_malformed_message_disconnects_the_agent_naming_it() {
         assert!(message.contains(expected), "{what}: {message}");
     }
 }
+
+/// A CA, a link certificate it signed for 127.0.0.1 and its key, as PEM files: (ca, cert, key).
+fn certificates(dir: &std::path::Path, name: &str) -> (PathBuf, PathBuf, PathBuf) {
+    let ca_key = rcgen::KeyPair::generate().unwrap();
+    let mut ca_params = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+    ca_params.distinguished_name.push(
+        rcgen::DnType::CommonName,
+        format!("scoopnet link CA {name}"),
+    );
+    let ca = rcgen::CertifiedIssuer::self_signed(ca_params, ca_key).unwrap();
+    let key = rcgen::KeyPair::generate().unwrap();
+    let params = rcgen::CertificateParams::new(vec!["127.0.0.1".to_owned()]).unwrap();
+    let cert = params.signed_by(&key, &ca).unwrap();
+    let paths = (
+        dir.join(format!("{name}-ca.pem")),
+        dir.join(format!("{name}-cert.pem")),
+        dir.join(format!("{name}-key.pem")),
+    );
+    std::fs::write(&paths.0, ca.pem()).unwrap();
+    std::fs::write(&paths.1, cert.pem()).unwrap();
+    std::fs::write(&paths.2, key.serialize_pem()).unwrap();
+    paths
+}
+
+#[test]
+fn an_agent_joins_over_tls_only_when_it_trusts_the_servers_certificate() {
+    let net = Net::new("tls");
+    let (ca, cert, key) = certificates(&net.dir, "link");
+    let (other_ca, _, _) = certificates(&net.dir, "other");
+    let endpoint = format!("tls/127.0.0.1:{}", net.port);
+    let server = ZenohOptions {
+        listen: vec![endpoint.clone()],
+        dictionary_file: Some(net.dictionary.clone()),
+        tls_cert: Some(cert),
+        tls_key: Some(key),
+        ..Default::default()
+    }
+    .open()
+    .unwrap();
+    let heard = server
+        .declare_subscriber(Keys::new(CellId(1)).live_heightmap())
+        .with(FifoChannel::new(64))
+        .wait()
+        .unwrap();
+    let agent = |ca: &PathBuf| ZenohOptions {
+        connect: vec![endpoint.clone()],
+        tls_ca: Some(ca.clone()),
+        ..net.agent_options("cell1")
+    };
+    // A peer that does not trust the server's certificate never joins.
+    if let Ok(stranger) = agent(&other_ca).open() {
+        let until = Instant::now() + Duration::from_secs(2);
+        while Instant::now() < until {
+            stranger
+                .put(Keys::new(CellId(1)).live_heightmap(), "stranger")
+                .wait()
+                .unwrap();
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        assert!(
+            heard.try_recv().unwrap().is_none(),
+            "nothing arrives from a peer that refused the server's certificate"
+        );
+    }
+    let trusted = agent(&ca).open().unwrap();
+    let sample = wait_for(Duration::from_secs(10), "a frame over TLS", || {
+        trusted
+            .put(Keys::new(CellId(1)).live_heightmap(), "over tls")
+            .wait()
+            .unwrap();
+        heard.try_recv().ok().flatten()
+    });
+    assert_eq!(&*sample.payload().to_bytes(), b"over tls");
+    // A tls/ endpoint without its side's files is a configuration error that says so.
+    let no_files = ZenohOptions {
+        listen: vec!["tls/127.0.0.1:0".into()],
+        ..Default::default()
+    };
+    let e = no_files.config().unwrap_err().to_string();
+    assert!(e.contains("tls_cert"), "{e}");
+    let no_ca = ZenohOptions {
+        connect: vec![endpoint.clone()],
+        ..Default::default()
+    };
+    let e = no_ca.config().unwrap_err().to_string();
+    assert!(e.contains("tls_ca"), "{e}");
+    let missing = ZenohOptions {
+        tls_ca: Some(net.dir.join("absent.pem")),
+        ..Default::default()
+    };
+    let e = missing.config().unwrap_err().to_string();
+    assert!(e.contains("absent.pem"), "{e}");
+}

@@ -557,10 +557,12 @@ fn client_ip(parts_ext: &axum::http::Extensions) -> Option<IpAddr> {
         .map(|ConnectInfo(addr)| addr.ip())
 }
 
-fn session_cookie(token: &str, max_age: Duration) -> HeaderValue {
+/// The session cookie; `Secure` (sent over HTTPS only) when the server speaks HTTPS.
+fn session_cookie(token: &str, max_age: Duration, secure: bool) -> HeaderValue {
     HeaderValue::from_str(&format!(
-        "{SESSION_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={}",
-        max_age.as_secs()
+        "{SESSION_COOKIE}={token}; HttpOnly; SameSite=Strict; Path=/; Max-Age={}{}",
+        max_age.as_secs(),
+        if secure { "; Secure" } else { "" }
     ))
     .expect("a cookie of hex and ascii")
 }
@@ -700,7 +702,10 @@ async fn authenticate(
         user: body.username,
         role,
     };
-    Ok((me, session_cookie(&token, state.sessions.ttl())))
+    Ok((
+        me,
+        session_cookie(&token, state.sessions.ttl(), state.https()),
+    ))
 }
 
 /// `POST /api/logout`: ends the session and clears the cookie.
@@ -709,9 +714,10 @@ pub async fn logout(State(state): State<WebState>, headers: HeaderMap) -> Respon
         state.sessions.remove(&token);
     }
     let mut response = StatusCode::NO_CONTENT.into_response();
-    response
-        .headers_mut()
-        .insert(header::SET_COOKIE, session_cookie("", Duration::ZERO));
+    response.headers_mut().insert(
+        header::SET_COOKIE,
+        session_cookie("", Duration::ZERO, state.https()),
+    );
     response
 }
 
@@ -805,7 +811,9 @@ pub async fn check_origin(State(state): State<WebState>, request: Request, next:
             .get(header::HOST)
             .and_then(|h| h.to_str().ok())
             .unwrap_or("");
-        let own = [format!("http://{host}"), format!("https://{host}")];
+        // Over HTTPS, a page of the server's own host on plain HTTP is not its own.
+        let own = [format!("https://{host}"), format!("http://{host}")];
+        let own = if state.https() { &own[..1] } else { &own[..] };
         let allowed = own.iter().any(|o| o == origin)
             || state.config.allowed_origins.iter().any(|o| o == origin);
         if !allowed {

@@ -46,7 +46,51 @@ pub async fn http(
     headers: &[(&str, &str)],
     body: Option<&[u8]>,
 ) -> anyhow::Result<HttpResponse> {
-    let mut stream = tokio::net::TcpStream::connect(addr).await?;
+    let stream = tokio::net::TcpStream::connect(addr).await?;
+    request_on(stream, addr, method, path, headers, body).await
+}
+
+/// The same request over HTTPS, trusting only the CA certificate `ca_pem` (PEM); the server's
+/// certificate must name `server_name` (a host name or an IP address).
+pub async fn https(
+    addr: SocketAddr,
+    server_name: &str,
+    ca_pem: &[u8],
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: Option<&[u8]>,
+) -> anyhow::Result<HttpResponse> {
+    use rustls::pki_types::pem::PemObject as _;
+    use rustls::pki_types::{CertificateDer, ServerName};
+    let mut roots = rustls::RootCertStore::empty();
+    for cert in CertificateDer::pem_slice_iter(ca_pem) {
+        roots.add(cert?)?;
+    }
+    let config = rustls::ClientConfig::builder_with_provider(crate::tls::provider())
+        .with_safe_default_protocol_versions()?
+        .with_root_certificates(roots)
+        .with_no_client_auth();
+    let connector = tokio_rustls::TlsConnector::from(std::sync::Arc::new(config));
+    let tcp = tokio::net::TcpStream::connect(addr).await?;
+    let stream = connector
+        .connect(ServerName::try_from(server_name.to_owned())?, tcp)
+        .await?;
+    request_on(stream, addr, method, path, headers, body).await
+}
+
+/// One request on an open connection; the answer is read until the server closes it.
+async fn request_on<S>(
+    mut stream: S,
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &[(&str, &str)],
+    body: Option<&[u8]>,
+) -> anyhow::Result<HttpResponse>
+where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
+{
     let mut request = format!("{method} {path} HTTP/1.1\r\nconnection: close\r\n");
     if !headers
         .iter()

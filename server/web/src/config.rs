@@ -37,6 +37,8 @@ pub enum ConfigError {
 /// session_hours = 12
 /// operator_cem_evaluations = 65536   # candidates × iterations per search
 /// fault_injection = false
+/// tls_cert = "cert.pem"      # HTTPS with this certificate chain (PEM) ...
+/// tls_key = "key.pem"        # ... and its key; without them, plain HTTP
 ///
 /// [server.recordings]        # retention: see scoopnet_recording::retention
 /// budget_gb = 100.0
@@ -103,6 +105,11 @@ pub struct ServeConfig {
     pub particle_cells: Vec<u8>,
     /// The particle world's grains and time step (`[server.particles]`).
     pub particles: scoopnet_particles::ParticleConfig,
+    /// HTTPS: the server's certificate chain (PEM, leaf first) and its private key (PEM). With
+    /// them the session cookie is `Secure` and answers carry HSTS; without, plain HTTP (for
+    /// loopback, or behind a TLS proxy).
+    pub tls_cert: Option<PathBuf>,
+    pub tls_key: Option<PathBuf>,
 }
 
 impl ServeConfig {
@@ -160,6 +167,12 @@ impl ServeConfig {
             return Err(
                 "server.link.dictionary_file: remote cells need one (`user:password` lines), \
                  so that no unauthenticated peer can publish as a cell or send actions"
+                    .into(),
+            );
+        }
+        if self.tls_cert.is_some() != self.tls_key.is_some() {
+            return Err(
+                "server.tls_cert and server.tls_key: HTTPS needs both the certificate and its key"
                     .into(),
             );
         }
@@ -228,6 +241,8 @@ impl Default for ServeConfig {
             },
             particle_cells: Vec::new(),
             particles: scoopnet_particles::ParticleConfig::default(),
+            tls_cert: None,
+            tls_key: None,
         }
     }
 }

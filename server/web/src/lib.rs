@@ -39,6 +39,7 @@ pub mod error;
 pub mod fleet;
 pub mod foxglove;
 pub mod load;
+pub mod tls;
 pub mod users;
 pub mod ws;
 
@@ -104,6 +105,11 @@ impl FromRef<WebState> for LeptosOptions {
 }
 
 impl WebState {
+    /// Whether the server answers over HTTPS (`server.tls_cert`).
+    pub fn https(&self) -> bool {
+        self.config.tls_cert.is_some()
+    }
+
     pub fn new(
         config: &ServeConfig,
         sim_config: SimConfig,
@@ -248,7 +254,10 @@ pub fn router(state: WebState) -> Router {
             state.clone(),
             auth::check_origin,
         ))
-        .layer(axum::middleware::from_fn(security_headers))
+        .layer(axum::middleware::from_fn_with_state(
+            state.https(),
+            security_headers,
+        ))
         .with_state(state)
 }
 
@@ -306,6 +315,7 @@ fn provide_request_context() {
 /// Headers on every answer: a Content-Security-Policy with a fresh nonce, no framing by other
 /// sites (clickjacking), no content sniffing, no referrer leaving the server.
 async fn security_headers(
+    State(https): State<bool>,
     mut request: axum::extract::Request,
     next: axum::middleware::Next,
 ) -> Response {
@@ -333,28 +343,40 @@ async fn security_headers(
         header::REFERRER_POLICY,
         HeaderValue::from_static("same-origin"),
     );
+    if https {
+        headers.insert(
+            header::STRICT_TRANSPORT_SECURITY,
+            HeaderValue::from_static(tls::HSTS),
+        );
+    }
     response
 }
 
 /// How long a shutdown waits for requests in flight before it drops their connections.
 const SHUTDOWN_DRAIN: Duration = Duration::from_secs(2);
 
-/// Serves the router on `listener` (with client addresses, for the login rate limit) until
+/// Serves the router on `listener` (a `TcpListener`, or a [`tls::TlsListener`] for HTTPS;
+/// with client addresses, for the login rate limit) until
 /// `shutdown` resolves. Then: open sockets are told to close, the cells stop at once (runs
 /// aborted, searches cancelled, so a preview in flight is answered rather than waited for),
 /// requests still open after [`SHUTDOWN_DRAIN`] are dropped, and it returns once every cell has
 /// finished its recording.
-pub async fn serve(
-    listener: tokio::net::TcpListener,
+pub async fn serve<L>(
+    listener: L,
     state: WebState,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-) -> std::io::Result<()> {
+) -> std::io::Result<()>
+where
+    L: axum::serve::Listener<Addr = SocketAddr>,
+{
+    use axum::serve::ListenerExt as _;
     let fleet = state.fleet.clone();
     let closing = state.clone();
     let began = Arc::new(tokio::sync::Notify::new());
     let signal = began.clone();
     let server = axum::serve(
-        listener,
+        // (`tap_io` gives any listener's connections their address as `ConnectInfo`.)
+        listener.tap_io(|_| ()),
         router(state).into_make_service_with_connect_info::<SocketAddr>(),
     )
     .with_graceful_shutdown(async move {

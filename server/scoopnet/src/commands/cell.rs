@@ -22,9 +22,14 @@ pub struct CellArgs {
     /// The cell's number (the server serves it when its `remote_cells` lists it).
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u8).range(1..=16))]
     cell: u8,
-    /// The server's Zenoh endpoint (its `server.link.listen`), retried until it answers.
+    /// The server's Zenoh endpoint (its `server.link.listen`), retried until it answers:
+    /// `tcp/HOST:PORT`, or `tls/HOST:PORT` for an encrypted link (with `--link-ca`).
     #[arg(long, value_name = "ENDPOINT", default_value = "tcp/127.0.0.1:7447")]
     connect: Vec<String>,
+    /// For `tls/` endpoints: the CA certificate (PEM) that signed the server's link
+    /// certificate; the server's name or address must be in that certificate.
+    #[arg(long, value_name = "FILE")]
+    link_ca: Option<PathBuf>,
     /// The user name this agent authenticates with (default: `cellN`).
     #[arg(long)]
     user: Option<String>,
@@ -70,6 +75,7 @@ pub fn run(args: CellArgs) -> anyhow::Result<()> {
         ),
         password: Some(password),
         lease_ms: args.lease_ms,
+        tls_ca: args.link_ca.clone(),
         ..Default::default()
     };
     std::fs::create_dir_all(&args.recordings)

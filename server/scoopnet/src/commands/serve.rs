@@ -44,6 +44,19 @@ pub struct ServeArgs {
     /// The agents' `user:password` lines (server.link.dictionary_file).
     #[arg(long, value_name = "FILE")]
     link_dictionary: Option<PathBuf>,
+    /// For `tls/` link endpoints: the server's link certificate (PEM) and its key
+    /// (server.link.tls_cert, tls_key); agents verify it with `scoopnet cell --link-ca`.
+    #[arg(long, value_name = "FILE", requires = "link_tls_key")]
+    link_tls_cert: Option<PathBuf>,
+    #[arg(long, value_name = "FILE", requires = "link_tls_cert")]
+    link_tls_key: Option<PathBuf>,
+    /// Serve HTTPS with this certificate chain (PEM, leaf first; server.tls_cert): the
+    /// session cookie becomes `Secure` and answers carry HSTS.
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// The HTTPS certificate's private key (PEM; server.tls_key).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
     /// Agent user USER may serve these cells (repeatable; server.link.agent_cells). Without
     /// it, user `cellN` serves cell N and nothing else.
     #[arg(long, value_name = "USER=N,N,...")]
@@ -94,6 +107,14 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     }
     if let Some(file) = args.link_dictionary {
         config.link.dictionary_file = Some(file);
+    }
+    if args.link_tls_cert.is_some() {
+        config.link.tls_cert = args.link_tls_cert;
+        config.link.tls_key = args.link_tls_key;
+    }
+    if args.tls_cert.is_some() {
+        config.tls_cert = args.tls_cert;
+        config.tls_key = args.tls_key;
     }
     for entry in &args.agent_cells {
         let (user, cells) = entry
@@ -165,19 +186,31 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("binding {}", config.addr))?;
         let local_addr = listener.local_addr()?;
+        // Read before anything starts: a bad certificate is an error at once.
+        let tls = match (&config.tls_cert, &config.tls_key) {
+            (Some(cert), Some(key)) => Some(scoopnet_web::tls::server_config(cert, key)?),
+            _ => None,
+        };
         let state = scoopnet_web::start(&config, sim, models)?;
         let fleet = state.fleet.clone();
+        let scheme = if tls.is_some() { "https" } else { "http" };
         tracing::info!(
             boot_id = format!("{:016x}", state.boot_id()),
             cells = fleet.cells.len(),
             data = %config.data_dir.display(),
-            "listening on http://{local_addr}"
+            "listening on {scheme}://{local_addr}"
         );
-        scoopnet_web::serve(listener, state, async {
+        let shutdown = async {
             shutdown_signal().await;
             tracing::info!("shutting down: closing sockets, stopping runs, finishing recordings");
-        })
-        .await
+        };
+        match tls {
+            Some(tls) => {
+                let listener = scoopnet_web::tls::TlsListener::new(listener, tls)?;
+                scoopnet_web::serve(listener, state, shutdown).await
+            }
+            None => scoopnet_web::serve(listener, state, shutdown).await,
+        }
         .context("serving")?;
         tokio::task::spawn_blocking(move || fleet.shutdown())
             .await

@@ -3,7 +3,8 @@
 //! with SIGKILL in the middle of a run is `disconnected` within 2 s, its run pauses and the
 //! other six keep streaming; restarted, it is live again within 5 s, the operator resumes and
 //! the run finishes; the killed agent's recording of the run reads cleanly, and the server has
-//! copied it: listed, downloadable byte for byte and replayable.
+//! copied it (recovered, when the kill left it without a summary): listed, downloadable and
+//! replayable.
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
@@ -443,10 +444,24 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
     };
     let copy = download(&format!("/api/recordings/{name}"));
     assert_eq!(copy.status, 200);
-    assert!(
-        copy.body == std::fs::read(&files[0]).unwrap(),
-        "the server's copy is the agent's file, byte for byte"
-    );
+    if scoopnet_recording::retention::summary(&files[0])
+        .unwrap()
+        .is_some()
+    {
+        assert!(
+            copy.body == std::fs::read(&files[0]).unwrap(),
+            "the server's copy is the agent's file, byte for byte"
+        );
+    } else {
+        // Killed before its summary: the server keeps its recovery, finished and indexed, with
+        // every action the agent recorded.
+        let recovered = dir.join("copy.mcap");
+        std::fs::write(&recovered, &copy.body).unwrap();
+        let summary = scoopnet_recording::inspect(&recovered).unwrap();
+        assert!(summary.complete, "the copy is finished");
+        let copied: u32 = summary.episodes.iter().map(|e| e.actions).sum();
+        assert_eq!(copied, actions, "every recorded action is in the copy");
+    }
     let replay = download(&format!("/api/recordings/{name}/heightmaps"));
     assert_eq!(replay.status, 200);
     let mut estimates = 0;
