@@ -1,26 +1,35 @@
 //! Foxglove live (`[server.foxglove] enabled = true`): every cell's live stream over the
-//! Foxglove SDK's WebSocket protocol, with the recordings' topics and schemas
-//! (`/cellN/heightmap` and `/cellN/goal` as `foxglove.Grid` in the `cellN_tray` frame), so the
-//! Foxglove app opens a live cell with the layout it uses for a recording.
+//! Foxglove WebSocket protocol (v1), with the recordings' topics and schemas (`/cellN/heightmap`
+//! and `/cellN/goal` as `foxglove.Grid` in the `cellN_tray` frame), so the Foxglove app opens a
+//! live cell with the layout it uses for a recording.
 //!
-//! The SDK's server (the `foxglove` crate's `WebSocketServer`) listens on a port of its own on
-//! 127.0.0.1 only, and is never the door: clients connect to `/foxglove` on this server, which
-//! checks the login as for every page (the session cookie, or `?token=` for the Foxglove app,
-//! which cannot carry this site's cookie; `POST /api/foxglove/token` issues one), refuses a
-//! client over [`FoxgloveConfig::max_clients`], and relays the WebSocket both ways. Viewers and
-//! operators alike only read: the SDK server offers no client publishing or services.
+//! The cells log to a Foxglove SDK context; its one sink is the [`Hub`], which speaks the
+//! protocol to the clients of `/foxglove` on this server itself. There is no other port (the
+//! SDK's own WebSocket server is not used, since any process on the machine could open its
+//! loopback port without a login): `/foxglove` checks the login as every page does (the session
+//! cookie, or `?token=` for the Foxglove app, which cannot carry this site's cookie;
+//! `POST /api/foxglove/token` issues one) and refuses a client over
+//! [`FoxgloveConfig::max_clients`]. Viewers and operators alike only read: no client
+//! publishing, services or parameters.
 //!
-//! Bounded: the SDK keeps at most [`BACKLOG`] messages per client and drops the oldest for a
-//! slow one; the relay holds one message at a time and closes a client that has not taken a
-//! message for [`STALLED_AFTER`]; client messages are at most [`MAX_CLIENT_MESSAGE_BYTES`].
+//! Bounded: at most [`BACKLOG`] messages wait per client (more are dropped for a slow one); a
+//! client that has not taken a message for [`STALLED_AFTER`] is closed; client messages are at
+//! most [`MAX_CLIENT_MESSAGE_BYTES`]; a client holds at most one subscription per channel.
 
-use std::sync::{Arc, OnceLock};
+use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use axum::extract::ws::{Message as AxumMessage, WebSocket, WebSocketUpgrade};
 use axum::http::{HeaderMap, StatusCode, Uri};
 use axum::response::{IntoResponse, Response};
-use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema};
+use foxglove::websocket::ws_protocol::client::ClientMessage;
+use foxglove::websocket::ws_protocol::server::advertise::advertise_channels;
+use foxglove::websocket::ws_protocol::server::{MessageData, ServerInfo, Unadvertise};
+use foxglove::websocket::ws_protocol::{BinaryMessage as _, JsonMessage as _};
+use foxglove::{
+    ChannelBuilder, ChannelId, Context, PartialMetadata, RawChannel, Schema, Sink, SinkId,
+};
 use futures_util::{SinkExt, StreamExt};
 use scoopnet_cells::{CellSnapshot, LiveFrame};
 use scoopnet_recording::Topic;
@@ -28,7 +37,6 @@ use scoopnet_recording::messages::encode_grid;
 use scoopnet_world::CellId;
 use serde::{Deserialize, Serialize};
 use tokio::sync::{Semaphore, watch};
-use tokio_tungstenite::tungstenite::Message as WsMessage;
 
 use crate::WebState;
 use crate::error::ApiFailure;
@@ -37,10 +45,11 @@ use crate::fleet::Fleet;
 /// Where `/foxglove` is served.
 pub const FOXGLOVE_PATH: &str = "/foxglove";
 
-/// The subprotocols the SDK's server speaks, newest first.
-pub const SUBPROTOCOLS: [&str; 2] = ["foxglove.sdk.v1.1", "foxglove.sdk.v1"];
+/// The subprotocols `/foxglove` speaks: v1 of the Foxglove WebSocket protocol, under its
+/// current name and its older one.
+pub const SUBPROTOCOLS: [&str; 2] = ["foxglove.sdk.v1", "foxglove.websocket.v1"];
 
-/// Messages the SDK queues per client before it drops the oldest.
+/// Messages queued per client; beyond, messages are dropped for that client.
 pub const BACKLOG: usize = 64;
 
 /// A client that has not taken a message for this long is closed.
@@ -72,24 +81,22 @@ impl Default for FoxgloveConfig {
     }
 }
 
-/// The running Foxglove live server: the SDK's context (its channels live as long as it does)
-/// and server (known once it listens), and the client slots.
+/// The running Foxglove live server: the SDK's context (its channels live as long as it
+/// does), the [`Hub`] that speaks the protocol to the clients of `/foxglove`, and the client
+/// slots.
 pub struct FoxgloveLive {
     _context: Arc<Context>,
-    server: OnceLock<foxglove::WebSocketServerHandle>,
+    hub: Arc<Hub>,
     clients: Arc<Semaphore>,
 }
 
 impl FoxgloveLive {
-    /// Starts the SDK's server on a loopback port and one publisher per cell. Call inside the
-    /// tokio runtime; the port is known a moment later ([`FoxgloveLive::port`]).
+    /// Puts the hub on a context of its own and starts one publisher per cell. Call inside the
+    /// tokio runtime.
     pub fn start(fleet: &Fleet, config: &FoxgloveConfig) -> Arc<Self> {
         let context = Context::new();
-        let live = Arc::new(Self {
-            _context: context.clone(),
-            server: OnceLock::new(),
-            clients: Arc::new(Semaphore::new(config.max_clients)),
-        });
+        let hub = Hub::new(&context);
+        context.add_sink(hub.clone());
         for cell in &fleet.cells {
             match CellChannels::new(&context, cell.handle.cell()) {
                 Ok(channels) => {
@@ -102,33 +109,216 @@ impl FoxgloveLive {
                 Err(e) => tracing::error!(cell = %cell.handle.cell(), "foxglove channels: {e}"),
             }
         }
-        let starting = live.clone();
-        tokio::spawn(async move {
-            let server = foxglove::WebSocketServer::new()
-                .name("scoopnet")
-                .bind("127.0.0.1", 0)
-                .message_backlog_size(BACKLOG)
-                .context(&context)
-                .start()
-                .await;
-            match server {
-                Ok(handle) => {
-                    let port = handle.port();
-                    let _ = starting.server.set(handle);
-                    tracing::info!(
-                        port,
-                        "foxglove live: the SDK server listens on loopback; clients connect to {FOXGLOVE_PATH}"
-                    );
-                }
-                Err(e) => tracing::error!("foxglove live could not start: {e}"),
-            }
-        });
-        live
+        tracing::info!("foxglove live: clients connect to {FOXGLOVE_PATH}");
+        Arc::new(Self {
+            _context: context,
+            hub,
+            clients: Arc::new(Semaphore::new(config.max_clients)),
+        })
+    }
+}
+
+/// The Foxglove WebSocket protocol (v1) for the clients of `/foxglove`, as a sink of the SDK's
+/// context: it advertises the context's channels, subscribes the context to a channel while a
+/// client wants it (so that an unwatched cell costs no encoding), and hands each message to the
+/// clients subscribed to its channel. Read only: clients cannot publish, call services or set
+/// parameters. There is no port of its own; the only way in is `/foxglove`, after the login.
+pub struct Hub {
+    id: SinkId,
+    /// This server run's session id (Foxglove drops what it cached from another session).
+    session: String,
+    context: std::sync::Weak<Context>,
+    state: Mutex<HubState>,
+}
+
+#[derive(Default)]
+struct HubState {
+    channels: BTreeMap<u64, Arc<RawChannel>>,
+    clients: Vec<Arc<HubClient>>,
+}
+
+/// One connected client: its subscriptions (channel → its subscription id, at most one per
+/// channel) and its outgoing queue ([`BACKLOG`] messages; more are dropped for a slow client).
+struct HubClient {
+    subscriptions: Mutex<HashMap<ChannelId, u32>>,
+    out: tokio::sync::mpsc::Sender<AxumMessage>,
+}
+
+impl Hub {
+    fn new(context: &Arc<Context>) -> Arc<Self> {
+        Arc::new(Self {
+            id: SinkId::next(),
+            session: format!("{:x}", scoopnet_world::clock::unix_us()),
+            context: Arc::downgrade(context),
+            state: Mutex::default(),
+        })
     }
 
-    /// The SDK server's loopback port, once it listens.
-    pub fn port(&self) -> Option<u16> {
-        self.server.get().map(foxglove::WebSocketServerHandle::port)
+    /// A new client: its queue, and the greeting (server info and every channel) queued first.
+    fn join(&self) -> (Arc<HubClient>, tokio::sync::mpsc::Receiver<AxumMessage>) {
+        let (out, queue) = tokio::sync::mpsc::channel(BACKLOG);
+        let client = Arc::new(HubClient {
+            subscriptions: Mutex::default(),
+            out,
+        });
+        let mut state = self.state.lock().expect("hub");
+        let info = ServerInfo::new("scoopnet").with_session_id(self.session.clone());
+        let _ = client
+            .out
+            .try_send(AxumMessage::Text(info.to_string().into()));
+        let advertise = advertise_channels(state.channels.values());
+        let _ = client
+            .out
+            .try_send(AxumMessage::Text(advertise.to_string().into()));
+        state.clients.push(client.clone());
+        (client, queue)
+    }
+
+    /// A client went away: its subscriptions end with it.
+    fn leave(&self, client: &Arc<HubClient>) {
+        let channels: Vec<ChannelId> = {
+            let mut state = self.state.lock().expect("hub");
+            state.clients.retain(|c| !Arc::ptr_eq(c, client));
+            client
+                .subscriptions
+                .lock()
+                .expect("subscriptions")
+                .keys()
+                .copied()
+                .collect()
+        };
+        self.unsubscribe_unwatched(&channels);
+    }
+
+    /// What `client` sent: subscriptions and unsubscriptions; anything else is not offered.
+    fn handle(&self, client: &HubClient, text: &str) {
+        match ClientMessage::parse_json(text) {
+            Ok(ClientMessage::Subscribe(subscribe)) => {
+                let mut added = Vec::new();
+                {
+                    let state = self.state.lock().expect("hub");
+                    let mut subscriptions = client.subscriptions.lock().expect("subscriptions");
+                    for subscription in subscribe.subscriptions {
+                        let id = ChannelId::new(subscription.channel_id);
+                        if state.channels.contains_key(&subscription.channel_id) {
+                            subscriptions.insert(id, subscription.id);
+                            added.push(id);
+                        }
+                    }
+                }
+                if let Some(context) = self.context.upgrade() {
+                    context.subscribe_channels(self.id, &added);
+                }
+            }
+            Ok(ClientMessage::Unsubscribe(unsubscribe)) => {
+                let removed: Vec<ChannelId> = {
+                    let mut subscriptions = client.subscriptions.lock().expect("subscriptions");
+                    let gone: Vec<ChannelId> = subscriptions
+                        .iter()
+                        .filter(|(_, id)| unsubscribe.subscription_ids.contains(id))
+                        .map(|(channel, _)| *channel)
+                        .collect();
+                    for channel in &gone {
+                        subscriptions.remove(channel);
+                    }
+                    gone
+                };
+                self.unsubscribe_unwatched(&removed);
+            }
+            Ok(_) => tracing::debug!("foxglove client: a request this server does not offer"),
+            Err(e) => tracing::debug!("foxglove client: a message that does not parse: {e}"),
+        }
+    }
+
+    /// The channels of `channels` that no client watches any more stop being encoded.
+    fn unsubscribe_unwatched(&self, channels: &[ChannelId]) {
+        let unwatched: Vec<ChannelId> = {
+            let state = self.state.lock().expect("hub");
+            channels
+                .iter()
+                .copied()
+                .filter(|channel| {
+                    !state.clients.iter().any(|c| {
+                        c.subscriptions
+                            .lock()
+                            .expect("subscriptions")
+                            .contains_key(channel)
+                    })
+                })
+                .collect()
+        };
+        if let Some(context) = self.context.upgrade() {
+            context.unsubscribe_channels(self.id, &unwatched);
+        }
+    }
+
+    fn broadcast(&self, message: &str) {
+        for client in &self.state.lock().expect("hub").clients {
+            let _ = client
+                .out
+                .try_send(AxumMessage::Text(message.to_owned().into()));
+        }
+    }
+}
+
+impl Sink for Hub {
+    fn id(&self) -> SinkId {
+        self.id
+    }
+
+    fn log(
+        &self,
+        channel: &RawChannel,
+        msg: &[u8],
+        metadata: &foxglove::Metadata,
+    ) -> Result<(), foxglove::FoxgloveError> {
+        for client in &self.state.lock().expect("hub").clients {
+            let subscription = client
+                .subscriptions
+                .lock()
+                .expect("subscriptions")
+                .get(&channel.id())
+                .copied();
+            if let Some(subscription) = subscription {
+                let data = MessageData::new(subscription, metadata.log_time, msg).to_bytes();
+                // A full queue: this client is slow, and this message is dropped for it.
+                let _ = client.out.try_send(AxumMessage::Binary(data.into()));
+            }
+        }
+        Ok(())
+    }
+
+    fn add_channels(&self, channels: &[&Arc<RawChannel>]) -> Option<Vec<ChannelId>> {
+        {
+            let mut state = self.state.lock().expect("hub");
+            for channel in channels {
+                state
+                    .channels
+                    .insert(u64::from(channel.id()), Arc::clone(channel));
+            }
+        }
+        self.broadcast(&advertise_channels(channels.iter().copied()).to_string());
+        None
+    }
+
+    fn remove_channel(&self, channel: &RawChannel) {
+        let id = channel.id();
+        {
+            let mut state = self.state.lock().expect("hub");
+            state.channels.remove(&u64::from(id));
+            for client in &state.clients {
+                client
+                    .subscriptions
+                    .lock()
+                    .expect("subscriptions")
+                    .remove(&id);
+            }
+        }
+        self.broadcast(&Unadvertise::new([u64::from(id)]).to_string());
+    }
+
+    fn auto_subscribe(&self) -> bool {
+        false
     }
 }
 
@@ -267,14 +457,6 @@ pub async fn upgrade(
         )
         .into_response();
     };
-    let Some(port) = live.port() else {
-        return ApiFailure::new(
-            StatusCode::SERVICE_UNAVAILABLE,
-            Some("foxglove"),
-            "Foxglove live is starting; try again in a moment",
-        )
-        .into_response();
-    };
     let Ok(slot) = live.clients.clone().try_acquire_owned() else {
         return ApiFailure::new(
             StatusCode::SERVICE_UNAVAILABLE,
@@ -293,59 +475,41 @@ pub async fn upgrade(
         .max_message_size(MAX_CLIENT_MESSAGE_BYTES)
         .on_upgrade(move |socket| async move {
             let _slot = slot;
-            if let Err(e) = relay(socket, port, protocol, shutdown, still_valid).await {
-                tracing::debug!("foxglove relay ended: {e}");
+            if let Err(e) = serve_client(socket, &live.hub, shutdown, still_valid).await {
+                tracing::debug!("foxglove client ended: {e}");
             }
             tracing::info!(user = viewer.user, "foxglove client disconnected");
         })
 }
 
-/// Relays one client's WebSocket to the SDK's server and back, until either side closes, the
-/// server shuts down, the client's session ends (`still_valid`), or the client stalls for
-/// [`STALLED_AFTER`].
-async fn relay(
-    client: WebSocket,
-    port: u16,
-    protocol: &str,
+/// Serves one client: the hub's messages out, its subscriptions in, until either side closes,
+/// the server shuts down, the client's session ends (`still_valid`), or the client has taken
+/// no message for [`STALLED_AFTER`].
+async fn serve_client(
+    socket: WebSocket,
+    hub: &Hub,
     mut shutdown: watch::Receiver<bool>,
     still_valid: impl Fn() -> bool + Send,
 ) -> anyhow::Result<()> {
-    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-    let mut request = format!("ws://127.0.0.1:{port}/").into_client_request()?;
-    request.headers_mut().insert(
-        axum::http::header::SEC_WEBSOCKET_PROTOCOL,
-        axum::http::HeaderValue::from_str(protocol)?,
-    );
-    let (upstream, _) = tokio_tungstenite::connect_async(request).await?;
-    let (mut up_tx, mut up_rx) = upstream.split();
-    let (mut client_tx, mut client_rx) = client.split();
-    let to_client = async {
-        while let Some(message) = up_rx.next().await {
-            let message = match message? {
-                WsMessage::Text(text) => AxumMessage::Text(text.as_str().into()),
-                WsMessage::Binary(bytes) => AxumMessage::Binary(bytes),
-                WsMessage::Ping(bytes) => AxumMessage::Ping(bytes),
-                WsMessage::Pong(bytes) => AxumMessage::Pong(bytes),
-                WsMessage::Close(_) => break,
-                WsMessage::Frame(_) => continue,
-            };
-            match tokio::time::timeout(STALLED_AFTER, client_tx.send(message)).await {
+    let (client, mut queue) = hub.join();
+    let (mut to_client, mut from_client) = socket.split();
+    let sending = async {
+        while let Some(message) = queue.recv().await {
+            match tokio::time::timeout(STALLED_AFTER, to_client.send(message)).await {
                 Ok(sent) => sent?,
                 Err(_) => anyhow::bail!("the client took no message for {STALLED_AFTER:?}"),
             }
         }
         anyhow::Ok(())
     };
-    let to_server = async {
-        while let Some(message) = client_rx.next().await {
-            let message = match message? {
-                AxumMessage::Text(text) => WsMessage::Text(text.as_str().into()),
-                AxumMessage::Binary(bytes) => WsMessage::Binary(bytes),
-                AxumMessage::Ping(bytes) => WsMessage::Ping(bytes),
-                AxumMessage::Pong(bytes) => WsMessage::Pong(bytes),
+    let receiving = async {
+        while let Some(message) = from_client.next().await {
+            match message? {
+                AxumMessage::Text(text) => hub.handle(&client, text.as_str()),
                 AxumMessage::Close(_) => break,
-            };
-            up_tx.send(message).await?;
+                // Client publishing is not offered; pings are answered by axum.
+                _ => {}
+            }
         }
         anyhow::Ok(())
     };
@@ -358,10 +522,82 @@ async fn relay(
             }
         }
     };
-    tokio::select! {
-        result = to_client => result,
-        result = to_server => result,
+    let result = tokio::select! {
+        result = sending => result,
+        result = receiving => result,
         _ = shutdown.wait_for(|stopping| *stopping) => Ok(()),
-        () = session_ended => anyhow::bail!("the session ended"),
+        () = session_ended => Err(anyhow::anyhow!("the session ended")),
+    };
+    hub.leave(&client);
+    result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn text(message: Option<AxumMessage>) -> serde_json::Value {
+        match message {
+            Some(AxumMessage::Text(text)) => serde_json::from_str(text.as_str()).unwrap(),
+            other => panic!("expected a text message, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_hub_greets_sends_only_what_a_client_subscribed_to_and_drops_for_a_slow_one() {
+        let context = Context::new();
+        let hub = Hub::new(&context);
+        context.add_sink(hub.clone());
+        let channel = ChannelBuilder::new("/cell1/heightmap")
+            .message_encoding("json")
+            .context(&context)
+            .build_raw()
+            .unwrap();
+        let id = u64::from(channel.id());
+        let (client, mut queue) = hub.join();
+        assert_eq!(text(queue.try_recv().ok())["op"], "serverInfo");
+        let advertise = text(queue.try_recv().ok());
+        assert_eq!(advertise["op"], "advertise");
+        assert_eq!(advertise["channels"][0]["topic"], "/cell1/heightmap");
+        assert!(!channel.has_sinks(), "nobody watches: nothing is encoded");
+
+        // Unknown channels and requests that are not offered change nothing.
+        hub.handle(
+            &client,
+            r#"{"op":"subscribe","subscriptions":[{"id":1,"channelId":999999}]}"#,
+        );
+        hub.handle(&client, r#"{"op":"getParameters","parameterNames":[]}"#);
+        hub.handle(&client, "not json at all");
+        assert!(!channel.has_sinks());
+        hub.handle(
+            &client,
+            &format!(r#"{{"op":"subscribe","subscriptions":[{{"id":3,"channelId":{id}}}]}}"#),
+        );
+        assert!(channel.has_sinks());
+        channel.log(b"frame");
+        match queue.try_recv() {
+            Ok(AxumMessage::Binary(bytes)) => {
+                assert_eq!(bytes[0], 1, "messageData");
+                assert_eq!(u32::from_le_bytes(bytes[1..5].try_into().unwrap()), 3);
+                assert_eq!(&bytes[13..], b"frame");
+            }
+            other => panic!("expected a frame, got {other:?}"),
+        }
+        // A client that reads nothing: its queue stays at the backlog, the logger never waits.
+        for _ in 0..BACKLOG + 50 {
+            channel.log(b"frame");
+        }
+        assert_eq!(queue.len(), BACKLOG);
+        while queue.try_recv().is_ok() {}
+        hub.handle(&client, r#"{"op":"unsubscribe","subscriptionIds":[3]}"#);
+        assert!(!channel.has_sinks(), "unsubscribed: encoding stops");
+        channel.log(b"frame");
+        assert!(queue.try_recv().is_err());
+        hub.handle(
+            &client,
+            &format!(r#"{{"op":"subscribe","subscriptions":[{{"id":4,"channelId":{id}}}]}}"#),
+        );
+        hub.leave(&client);
+        assert!(!channel.has_sinks(), "a client that left watches nothing");
     }
 }
