@@ -329,6 +329,11 @@ struct FakeAgent {
 
 impl FakeAgent {
     fn start(net: &Net) -> Self {
+        Self::with_last_rpc(net, 0)
+    }
+
+    /// One that says it has accepted `last_rpc` requests already.
+    fn with_last_rpc(net: &Net, last_rpc: u64) -> Self {
         let session = net.agent_options("cell1").open().unwrap();
         let keys = Keys::new(CellId(1));
         let nonce = 0x5eed_f00d;
@@ -339,7 +344,7 @@ impl FakeAgent {
             cell: CellId(1),
             user: "cell1".into(),
             nonce,
-            last_rpc: 0,
+            last_rpc,
             last_files: 0,
             source: "a fake agent".into(),
             tray: SimConfig::default().tray,
@@ -523,6 +528,15 @@ fn every_kind_of_malformed_message_disconnects_the_agent_naming_it() {
         let message = reason(link.observe()).unwrap_or_else(|| panic!("{what}: not refused"));
         assert!(message.contains(expected), "{what}: {message}");
     }
+    // Counters near overflow, in `info`: refused before anything is signed with them.
+    drop(agent);
+    let absurd = FakeAgent::with_last_rpc(&net, u64::MAX);
+    let mut link = net.remote_link(&server);
+    let message = wait_for(Duration::from_secs(15), "absurd counters refused", || {
+        absurd.good_frame();
+        reason(link.live_frame(160)).filter(|m| m.contains("counters"))
+    });
+    assert!(message.contains("bad info"), "{message}");
 }
 
 /// A CA, a link certificate it signed for 127.0.0.1 and its key, as PEM files: (ca, cert, key).

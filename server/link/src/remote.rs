@@ -277,6 +277,15 @@ impl RemoteLink {
                 Ok((_, info)) if info.cell != self.cell => {
                     self.down(&format!("the agent says it is cell {}", info.cell));
                 }
+                Ok((_, info)) if absurd_counters(&info) => {
+                    let _ = self.refuse(
+                        "info",
+                        &format!(
+                            "counters beyond {MAX_COUNTER}: rpc {}, files {}, last action {:?}",
+                            info.last_rpc, info.last_files, info.status.last_action_id
+                        ),
+                    );
+                }
                 Ok((_, info)) if !self.credentials.contains_key(&info.user) => {
                     self.down(&format!(
                         "the agent's user {:?} is not in the server's dictionary, so its \
@@ -451,6 +460,21 @@ impl RemoteLink {
             }
         }
     }
+}
+
+/// The largest request counter or action id an agent may report: far beyond what a lifetime of
+/// requests reaches, far below where adding to it overflows.
+const MAX_COUNTER: u64 = 1 << 62;
+
+/// Whether `info` reports counters no agent reaches (a peer trying to make the server's
+/// counters overflow).
+fn absurd_counters(info: &AgentInfo) -> bool {
+    info.last_rpc > MAX_COUNTER
+        || info.last_files > MAX_COUNTER
+        || info
+            .status
+            .last_action_id
+            .is_some_and(|id| id > MAX_COUNTER)
 }
 
 /// A sample's attachment.

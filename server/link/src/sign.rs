@@ -64,7 +64,8 @@ impl Signer {
 
     /// The attachment for `payload` sent to `key_expr`.
     pub fn sign(&mut self, key_expr: &str, payload: &[u8]) -> Vec<u8> {
-        self.counter += 1;
+        // (Saturates rather than wraps: a repeated counter is refused by the agent.)
+        self.counter = self.counter.saturating_add(1);
         let tag = mac(&self.key, self.nonce, self.counter, key_expr, payload)
             .finalize()
             .into_bytes();
