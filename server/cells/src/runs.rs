@@ -279,6 +279,7 @@ impl RunBook {
         };
         self.save(&run)?;
         runs.insert(id, run.clone());
+        self.save_unsaved(&mut runs);
         Ok(run)
     }
 
@@ -340,7 +341,13 @@ impl RunBook {
             }
             (Err(e), Save::First) => return Err(e),
         }
-        // A save worked: the disk has room again for the ends that could not be saved.
+        self.save_unsaved(&mut runs);
+        Ok(changed)
+    }
+
+    /// After a save that worked (the disk has room again): the runs whose changes could not be
+    /// saved are written now.
+    fn save_unsaved(&self, runs: &mut Runs) {
         let pending: Vec<u64> = runs.unsaved.iter().copied().collect();
         for other in pending {
             if let Some(record) = runs.all.get(&other)
@@ -349,7 +356,6 @@ impl RunBook {
                 runs.unsaved.remove(&other);
             }
         }
-        Ok(changed)
     }
 
     /// Approves a proposed run. Exactly one of a racing approval and withdrawal succeeds.

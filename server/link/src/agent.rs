@@ -76,7 +76,10 @@ pub fn run(
     let nonce = verifier.lock().expect("verifier").nonce();
     let session = options.zenoh.open()?;
     let keys = Keys::new(options.cell);
-    let _alive = session.liveliness().declare_token(keys.alive()).wait()?;
+    let _alive = session
+        .liveliness()
+        .declare_token(keys.alive_of(nonce))
+        .wait()?;
     let live = |key: String| {
         session
             .declare_publisher(key)

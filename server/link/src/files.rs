@@ -244,7 +244,17 @@ struct Copier {
     copied: BTreeMap<String, u64>,
     /// The last reason a cell's file was not copied, so that it is logged once.
     held_back: BTreeMap<CellId, String>,
+    /// Bytes copied since the sweep that `used_as_of` names (the disk's usage is as of its last
+    /// sweep, every 10 s; copies made since count against the budget too, across all cells).
+    added: u64,
+    used_as_of: u64,
+    /// Failed copies by file name; a file that failed [`MAX_COPY_FAILURES`] times is given up
+    /// (it stays on the agent) so that it does not hold the cell's later files.
+    failures: BTreeMap<String, u32>,
 }
+
+/// Copies of one file that may fail before it is given up.
+const MAX_COPY_FAILURES: u32 = 3;
 
 /// Who to copy from this round: the agent's signer and its nonce.
 struct Source {
@@ -271,6 +281,9 @@ impl Copier {
             disk,
             copied,
             held_back: BTreeMap::new(),
+            added: 0,
+            used_as_of: 0,
+            failures: BTreeMap::new(),
         }
     }
 
@@ -318,8 +331,14 @@ impl Copier {
             !name.starts_with(&prefix) || listed.files.iter().any(|f| &f.name == name)
         });
         let mut changed = self.copied.len() != before;
-        // What this round has added since the last sweep counted the folder.
-        let mut added: u64 = 0;
+        self.failures
+            .retain(|name, _| listed.files.iter().any(|f| &f.name == name));
+        // What was copied since the last sweep counted the folder.
+        let swept = disk.usage().swept_unix_ms;
+        if swept != self.used_as_of {
+            self.used_as_of = swept;
+            self.added = 0;
+        }
         for file in listed.files.iter().filter(|f| !f.active) {
             // Only this cell's recordings, under plain names: an agent cannot place a file
             // under another cell's name (or any other name) in the server's folder.
@@ -356,7 +375,7 @@ impl Copier {
                 );
                 continue;
             }
-            if let Err(reason) = room_for(&disk, added, file) {
+            if let Err(reason) = room_for(&disk, self.added, file) {
                 self.hold_back(
                     cell,
                     format!("{reason}; {} stays on the agent only", file.name),
@@ -377,13 +396,28 @@ impl Copier {
                         }
                     }
                     self.copied.insert(file.name.clone(), file.bytes);
-                    added = added.saturating_add(file.bytes);
+                    self.failures.remove(&file.name);
+                    self.added = self.added.saturating_add(file.bytes);
                     self.held_back.remove(&cell);
                     changed = true;
                 }
                 Err(e) => {
-                    self.hold_back(cell, format!("copying {}: {e}", file.name));
-                    break;
+                    // This file's trouble (it changed, it stalled): the next ones go on, and
+                    // after a few tries it is given up and stays on the agent.
+                    let failures = self.failures.entry(file.name.clone()).or_default();
+                    *failures += 1;
+                    if *failures >= MAX_COPY_FAILURES {
+                        tracing::warn!(%cell, recording = file.name, "copying failed {MAX_COPY_FAILURES} times ({e}): given up, it stays on the agent");
+                        self.failures.remove(&file.name);
+                        self.copied.insert(file.name.clone(), 0);
+                        changed = true;
+                    } else {
+                        self.hold_back(cell, format!("copying {}: {e}", file.name));
+                    }
+                    // The agent gone: nothing more from it this round.
+                    if e.starts_with("no answer") {
+                        break;
+                    }
                 }
             }
         }

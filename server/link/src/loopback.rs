@@ -129,12 +129,12 @@ fn the_transport_drops_what_an_agent_sends_under_another_cells_keys() {
         .unwrap();
     let _own_token = agent
         .liveliness()
-        .declare_token(Keys::new(CellId(2)).alive())
+        .declare_token(Keys::new(CellId(2)).alive_of(2))
         .wait()
         .unwrap();
     let _other_token = agent
         .liveliness()
-        .declare_token(Keys::new(CellId(1)).alive())
+        .declare_token(Keys::new(CellId(1)).alive_of(1))
         .wait()
         .unwrap();
     let mut keys = Vec::new();
@@ -289,7 +289,7 @@ impl Drop for RunningAgent {
 }
 
 #[test]
-fn a_second_agent_for_a_served_cell_is_refused_and_the_first_keeps_the_cell() {
+fn a_second_agent_for_a_served_cell_is_refused_until_the_first_is_gone() {
     let net = Net::new("second");
     let server = net.server();
     let mut link = net.remote_link(&server);
@@ -312,9 +312,21 @@ fn a_second_agent_for_a_served_cell_is_refused_and_the_first_keeps_the_cell() {
     let grid = TrayGrid::new(&config.tray);
     assert_eq!((state.width(), state.height()), (grid.nx, grid.ny));
     assert!(link.live_frame(160).is_ok());
-    link.finish(None);
-    assert_eq!(second.stop(), 0, "the second agent carried out nothing");
     assert_eq!(first.stop(), 1, "the first agent carried out the action");
+    // The first one gone (its own token gone, the second's still there): the link does not
+    // stay on a dead agent; the remaining one is checked and serves the cell from here on.
+    wait_for(Duration::from_secs(15), "the second agent serving", || {
+        link.live_frame(160).ok().flatten()
+    });
+    let action = ActionBounds::for_config(&config).sample(&mut SimRng::seed_from_u64(6));
+    link.act(&action, "heuristic", None, None, &[])
+        .expect("the remaining agent acts");
+    link.finish(None);
+    assert_eq!(
+        second.stop(),
+        1,
+        "the second agent carried out only the action after"
+    );
 }
 
 /// A hand-written agent for cell 1 (user `cell1`): it answers `info` truthfully and
@@ -372,7 +384,7 @@ impl FakeAgent {
             .unwrap();
         let token = session
             .liveliness()
-            .declare_token(keys.alive())
+            .declare_token(keys.alive_of(nonce))
             .wait()
             .unwrap();
         Self {

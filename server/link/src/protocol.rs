@@ -21,9 +21,21 @@ impl Keys {
         }
     }
 
-    /// Liveliness token: declared while the agent runs.
+    /// Liveliness token of the agent process with `nonce`: declared while it runs (one key
+    /// per process, so that the server sees which agent went).
+    pub fn alive_of(&self, nonce: u64) -> String {
+        format!("{}/alive/{nonce:016x}", self.prefix)
+    }
+
+    /// Every agent process's token for the cell ([`Keys::alive_of`]).
     pub fn alive(&self) -> String {
-        format!("{}/alive", self.prefix)
+        format!("{}/alive/*", self.prefix)
+    }
+
+    /// The nonce in a token's key made by [`Keys::alive_of`].
+    pub fn nonce_of_alive(key: &str) -> Option<u64> {
+        let (_, hex) = key.rsplit_once("/alive/")?;
+        (hex.len() == 16).then(|| u64::from_str_radix(hex, 16).ok())?
     }
 
     /// `foxglove.Grid`: the live height-map (perception of one frame), at the camera's rate.

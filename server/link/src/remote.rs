@@ -134,8 +134,10 @@ pub struct RemoteLink {
     alive: Subscriber<FifoChannelHandler<Sample>>,
     /// The token is there and the agent answered `info` with the expected tray.
     connected: bool,
-    /// Whether the token is there.
+    /// Whether the token is there: the connected agent's, or (while none is) any agent's.
     token: bool,
+    /// The agent processes whose tokens are there, by nonce (at most a few are remembered).
+    tokens: std::collections::BTreeSet<u64>,
     /// Why the link is not usable, while it is not.
     down_reason: String,
     last_frame: Instant,
@@ -172,10 +174,11 @@ impl RemoteLink {
                 .wait()
         };
         Ok(Self {
-            // Only the newest live frame is worth anything: one slot, the older dropped.
-            heightmaps: ring(keys.live_heightmap(), 1)?,
-            depth: ring(keys.live_depth(), 1)?,
-            status: ring(keys.status(), 4)?,
+            // Only the newest live frame is worth anything; a few slots, so that a second
+            // agent's frames (set aside) cannot push this agent's out between two polls.
+            heightmaps: ring(keys.live_heightmap(), 8)?,
+            depth: ring(keys.live_depth(), 8)?,
+            status: ring(keys.status(), 8)?,
             alive: session
                 .liveliness()
                 .declare_subscriber(keys.alive())
@@ -188,6 +191,7 @@ impl RemoteLink {
             tray,
             connected: false,
             token: false,
+            tokens: Default::default(),
             down_reason: "the cell's agent has not connected yet".into(),
             last_frame: Instant::now(),
             last_depth: None,
@@ -216,32 +220,17 @@ impl RemoteLink {
         self.strangers.count()
     }
 
-    /// Whether `attachment` comes from the agent this link keeps to; another agent's is noted
-    /// and refused.
+    /// Whether `attachment` comes from the agent this link keeps to; while connected, another
+    /// agent's is noted and refused.
     fn sent_by_our_agent(&mut self, attachment: Option<&[u8]>, what: &str) -> bool {
         match (attachment.and_then(tag_nonce), self.agent_nonce) {
             (Some(nonce), Some(ours)) if nonce == ours => true,
-            (Some(nonce), _) => {
+            (Some(nonce), Some(_)) if self.connected => {
                 self.strangers.note(self.cell, nonce, what);
                 false
             }
-            (None, _) => false,
+            _ => false,
         }
-    }
-
-    /// Whether any agent still holds cell's token (a second agent's token going must not
-    /// take the first one down).
-    fn token_remains(&self) -> bool {
-        let Ok(replies) = self
-            .session
-            .liveliness()
-            .get(self.keys.alive())
-            .timeout(Duration::from_millis(500))
-            .wait()
-        else {
-            return false;
-        };
-        matches!(replies.recv(), Ok(reply) if reply.result().is_ok())
     }
 
     /// A bad message from the agent: it is disconnected, with the reason shown on the cell.
@@ -259,10 +248,25 @@ impl RemoteLink {
     /// the link is used again.
     fn poll_alive(&mut self) {
         while let Ok(Some(sample)) = self.alive.try_recv() {
-            self.token = sample.kind() == SampleKind::Put || self.token_remains();
-            if !self.token {
-                self.down("the cell's agent went away (its process stopped or its link dropped)");
+            let Some(nonce) = Keys::nonce_of_alive(sample.key_expr().as_str()) else {
+                continue;
+            };
+            if sample.kind() == SampleKind::Put {
+                // Bounded: a peer cannot make the server remember many processes.
+                if self.tokens.len() < 16 {
+                    self.tokens.insert(nonce);
+                }
+            } else {
+                self.tokens.remove(&nonce);
             }
+        }
+        // The connected agent's own token decides; another process's coming or going does not.
+        self.token = match self.agent_nonce.filter(|_| self.connected) {
+            Some(ours) => self.tokens.contains(&ours),
+            None => !self.tokens.is_empty(),
+        };
+        if self.connected && !self.token {
+            self.down("the cell's agent went away (its process stopped or its link dropped)");
         }
         let backing_off = self
             .refused_until
@@ -523,25 +527,39 @@ impl CellLink for RemoteLink {
                 Err(e) => return Err(self.refuse("live depth image", &e)),
             }
         }
-        let sample = match self.heightmaps.recv_timeout(FRAME_WAIT) {
-            // Another agent's frame: not this cell's, and not a sign of life.
-            Ok(Some(sample))
-                if !self
-                    .sent_by_our_agent(attachment_of(&sample).as_deref(), "live height-map") =>
-            {
-                return Ok(None);
-            }
-            Ok(Some(sample)) => sample,
-            Ok(None) | Err(_) => {
-                if self.last_frame.elapsed() >= FRAME_SILENCE {
-                    self.down(&format!(
-                        "no live frame for {:.1} s",
-                        self.last_frame.elapsed().as_secs_f64()
-                    ));
-                    return Err(self.disconnected());
+        // The newest frame of this agent among those waiting (another agent's are set aside),
+        // waiting up to FRAME_WAIT for one.
+        let until = Instant::now() + FRAME_WAIT;
+        let mut newest = None;
+        loop {
+            let next = match newest {
+                Some(_) => self.heightmaps.try_recv(),
+                None => self
+                    .heightmaps
+                    .recv_timeout(until.saturating_duration_since(Instant::now())),
+            };
+            match next {
+                Ok(Some(sample)) => {
+                    if self.sent_by_our_agent(attachment_of(&sample).as_deref(), "live height-map")
+                    {
+                        newest = Some(sample);
+                    }
                 }
-                return Ok(None);
+                Ok(None) | Err(_) => break,
             }
+            if newest.is_none() && Instant::now() >= until {
+                break;
+            }
+        }
+        let Some(sample) = newest else {
+            if self.last_frame.elapsed() >= FRAME_SILENCE {
+                self.down(&format!(
+                    "no live frame for {:.1} s",
+                    self.last_frame.elapsed().as_secs_f64()
+                ));
+                return Err(self.disconnected());
+            }
+            return Ok(None);
         };
         let height_map = match decode_grid(&sample.payload().to_bytes())
             .map_err(|e| e.to_string())

@@ -129,6 +129,10 @@ pub struct Hub {
     session: String,
     context: std::sync::Weak<Context>,
     state: Mutex<HubState>,
+    /// Held around a change of subscriptions and the context call that follows it, so that
+    /// one client's unsubscribing cannot undo another's subscribing in between. (Never taken
+    /// by a `Sink` callback, and `state` is never held across the context call.)
+    subscribing: Mutex<()>,
 }
 
 #[derive(Default)]
@@ -151,6 +155,7 @@ impl Hub {
             session: format!("{:x}", scoopnet_world::clock::unix_us()),
             context: Arc::downgrade(context),
             state: Mutex::default(),
+            subscribing: Mutex::new(()),
         })
     }
 
@@ -176,6 +181,7 @@ impl Hub {
 
     /// A client went away: its subscriptions end with it.
     fn leave(&self, client: &Arc<HubClient>) {
+        let _subscribing = self.subscribing.lock().expect("hub subscriptions");
         let channels: Vec<ChannelId> = {
             let mut state = self.state.lock().expect("hub");
             state.clients.retain(|c| !Arc::ptr_eq(c, client));
@@ -192,6 +198,7 @@ impl Hub {
 
     /// What `client` sent: subscriptions and unsubscriptions; anything else is not offered.
     fn handle(&self, client: &HubClient, text: &str) {
+        let _subscribing = self.subscribing.lock().expect("hub subscriptions");
         match ClientMessage::parse_json(text) {
             Ok(ClientMessage::Subscribe(subscribe)) => {
                 let mut added = Vec::new();
@@ -370,7 +377,7 @@ async fn publish(
                 }
                 let frame = live.borrow_and_update().clone();
                 if let Some(frame) = frame.filter(|_| channels.height_map.has_sinks()) {
-                    let at_ns = frame.captured_unix_us * 1000;
+                    let at_ns = frame.captured_unix_us.saturating_mul(1000);
                     let grid = encode_grid(channels.cell, &frame.height_map, at_ns);
                     channels.height_map.log_with_meta(&grid, PartialMetadata { log_time: Some(at_ns) });
                 }
@@ -492,6 +499,14 @@ async fn serve_client(
     still_valid: impl Fn() -> bool + Send,
 ) -> anyhow::Result<()> {
     let (client, mut queue) = hub.join();
+    // However this ends (the future dropped at shutdown included), the client leaves.
+    struct Leaving<'a>(&'a Hub, Arc<HubClient>);
+    impl Drop for Leaving<'_> {
+        fn drop(&mut self) {
+            self.0.leave(&self.1);
+        }
+    }
+    let leaving = Leaving(hub, client.clone());
     let (mut to_client, mut from_client) = socket.split();
     let sending = async {
         while let Some(message) = queue.recv().await {
@@ -528,7 +543,7 @@ async fn serve_client(
         _ = shutdown.wait_for(|stopping| *stopping) => Ok(()),
         () = session_ended => Err(anyhow::anyhow!("the session ended")),
     };
-    hub.leave(&client);
+    drop(leaving);
     result
 }
 
