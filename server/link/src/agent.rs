@@ -395,12 +395,7 @@ fn unix_ns() -> u64 {
 
 #[cfg(test)]
 mod tests {
-
-    use scoopnet_cells::{RecordedCell, RecordingsDisk, SessionOptions};
-    use scoopnet_recording::RecorderOptions;
-    use scoopnet_recording::retention::RetentionPolicy;
-    use scoopnet_world::clock::SystemClock;
-    use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
+    use scoopnet_world::{ActionBounds, SimConfig, SimRng};
 
     use super::*;
 
@@ -410,19 +405,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let config = SimConfig::default();
         let bounds = ActionBounds::for_config(&config);
-        let recorded = RecordedCell::without_recording(
-            Box::new(Simulator::new(config, 1)) as Box<dyn scoopnet_cells::Cell>,
-            SessionOptions::default(),
-        );
-        let disk = RecordingsDisk::new(dir.clone(), RetentionPolicy::default());
-        let mut link = LocalLink::new(
-            recorded,
-            CellId(1),
-            disk,
-            RecorderOptions::default(),
-            0,
-            Arc::new(SystemClock),
-        );
+        let mut link = crate::loopback::simulated_link(&dir, 1);
         // A session of its own, on no endpoint: nothing leaves this process.
         let session = ZenohOptions::default().open().unwrap();
         let state = session.declare_publisher("test/state").wait().unwrap();

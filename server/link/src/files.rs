@@ -653,22 +653,10 @@ mod tests {
 
     /// A finished recording of a simulated cell with one action, in `dir`.
     fn finished_recording(dir: &Path) -> PathBuf {
-        use scoopnet_cells::{CellLink, LocalLink, RecordedCell, SessionOptions};
-        use scoopnet_world::{ActionBounds, SimConfig, SimRng, Simulator};
+        use scoopnet_cells::CellLink;
+        use scoopnet_world::{ActionBounds, SimConfig, SimRng};
         let config = SimConfig::default();
-        let recorded = RecordedCell::without_recording(
-            Box::new(Simulator::new(config.clone(), 1)) as Box<dyn scoopnet_cells::Cell>,
-            SessionOptions::default(),
-        );
-        let disk = RecordingsDisk::new(dir.to_owned(), RetentionPolicy::default());
-        let mut link = LocalLink::new(
-            recorded,
-            CellId(1),
-            disk,
-            scoopnet_recording::RecorderOptions::default(),
-            0,
-            Arc::new(scoopnet_world::clock::SystemClock),
-        );
+        let mut link = crate::loopback::simulated_link(dir, 1);
         let path = link.maintain_recording(None).file.unwrap();
         let action = ActionBounds::for_config(&config).sample(&mut SimRng::seed_from_u64(2));
         link.act(&action, "heuristic", None, None, &[]).unwrap();

@@ -26,6 +26,24 @@ use crate::remote::RemoteLink;
 use crate::sign::read_dictionary;
 use scoopnet_cells::RecordingsDisk;
 
+/// Cell 1 as a simulator (seed `seed`) with perception and a recorder writing into `dir`: what
+/// an agent runs, for the link's tests.
+pub(crate) fn simulated_link(dir: &std::path::Path, seed: u64) -> LocalLink {
+    let recorded = RecordedCell::without_recording(
+        Box::new(Simulator::new(SimConfig::default(), seed)) as Box<dyn scoopnet_cells::Cell>,
+        SessionOptions::default(),
+    );
+    let disk = RecordingsDisk::new(dir.to_owned(), RetentionPolicy::default());
+    LocalLink::new(
+        recorded,
+        CellId(1),
+        disk,
+        RecorderOptions::default(),
+        0,
+        Arc::new(SystemClock),
+    )
+}
+
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
@@ -228,19 +246,7 @@ impl RunningAgent {
     fn start(net: &Net, name: &str, seed: u64) -> Self {
         let dir = net.dir.join(name);
         std::fs::create_dir_all(&dir).unwrap();
-        let recorded = RecordedCell::without_recording(
-            Box::new(Simulator::new(SimConfig::default(), seed)) as Box<dyn scoopnet_cells::Cell>,
-            SessionOptions::default(),
-        );
-        let disk = RecordingsDisk::new(dir.clone(), RetentionPolicy::default());
-        let link = LocalLink::new(
-            recorded,
-            CellId(1),
-            disk,
-            RecorderOptions::default(),
-            0,
-            Arc::new(SystemClock),
-        );
+        let link = simulated_link(&dir, seed);
         let mut options = AgentOptions::new(
             CellId(1),
             format!("agent {name}"),
