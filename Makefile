@@ -31,7 +31,7 @@ ADDR ?= 127.0.0.1:3000
 
 export PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD := 1
 
-.PHONY: help run test setup toolchain wasm-bindgen wasm-opt chromium e2e-deps site server torch-venv bench-torch \
+.PHONY: help run test setup toolchain wasm-bindgen wasm-opt chromium e2e-deps site site-wasm server server-serve check-serve torch-venv bench-torch \
 	server-debug fmt-check clippy clippy-wasm cargo-build cargo-test e2e dev wasm-size clean mcap-venv mcap-python
 
 help: ## list the targets
@@ -40,14 +40,23 @@ help: ## list the targets
 # ---------------------------------------------------------------------------------------------
 # The two commands
 
-run: toolchain wasm-bindgen wasm-opt server site ## build in release mode and serve http://$(ADDR)
-	exec $(TARGET)/release/scoopnet serve --addr $(ADDR) --site-root $(SITE)
+# The server of `make run` is the embedded default alone (`serve` and `users`: no experiment
+# side, particle world or Zenoh link; `cargo build --release -p scoopnet` has everything) in the
+# `serve` profile (release, burn's crates unoptimised: they only load the checkpoints). The
+# server, the browser bundle and the wasm-bindgen CLI build side by side. See README.md for the
+# first build's time.
+SERVE_BIN := $(TARGET)/serve/scoopnet
+
+run: toolchain wasm-opt ## build (the embedded default) and serve http://$(ADDR)
+	@[ -x $(SERVE_BIN) ] || echo "make run: the first build takes about 13 minutes on two cores (later ones seconds): the server, the browser bundle and the wasm-bindgen CLI, side by side."
+	@$(MAKE) --no-print-directory -j3 server-serve site
+	exec $(SERVE_BIN) serve --addr $(ADDR) --site-root $(SITE)
 
 run-remote: toolchain wasm-bindgen wasm-opt server site ## as run, but the seven cells are agents: seven `scoopnet cell` processes joined over Zenoh (loopback)
 	ADDR=$(ADDR) SITE=$(SITE) BIN=$(TARGET)/release/scoopnet server/link/run-remote.sh
 
-test: toolchain wasm-bindgen wasm-opt chromium e2e-deps mcap-venv ## every check: fmt, clippy (host + wasm), cargo tests, MCAP files through Python's reader, browser tests
-	$(MAKE) --no-print-directory fmt-check cargo-build cargo-test mcap-python SITE_LINT=1 site e2e
+test: toolchain wasm-bindgen wasm-opt chromium e2e-deps mcap-venv ## every check: fmt, clippy (host + wasm), cargo tests, MCAP files through Python's reader, browser tests, make run's reduced build
+	$(MAKE) --no-print-directory fmt-check cargo-build cargo-test mcap-python SITE_LINT=1 site e2e check-serve
 
 # ---------------------------------------------------------------------------------------------
 # Installs (each is a no-op when the tool is already there)
@@ -94,8 +103,7 @@ e2e-deps: ## the end2end npm packages (Playwright without its browser download)
 # ---------------------------------------------------------------------------------------------
 # Builds
 
-site: ## the browser bundle in $(SITE)/pkg (release wasm, wasm-opt'ed); SITE_LINT=1 lints app and frontend as they build
-	$(if $(SITE_LINT),$(LINTED)) cargo build -p frontend --target wasm32-unknown-unknown --profile wasm-release
+site: wasm-bindgen site-wasm ## the browser bundle in $(SITE)/pkg (release wasm, wasm-opt'ed); SITE_LINT=1 lints app and frontend as they build
 	@mkdir -p $(SITE)/pkg
 	@if [ ! $(SITE)/pkg/scoopnet_bg.wasm -nt $(WASM_RAW) ]; then \
 		echo "wasm-bindgen + wasm-opt -> $(SITE)/pkg"; \
@@ -110,8 +118,14 @@ site: ## the browser bundle in $(SITE)/pkg (release wasm, wasm-opt'ed); SITE_LIN
 		{ [ -f $(SITE)/pkg/$$f.gz ] && [ ! $(SITE)/pkg/$$f -nt $(SITE)/pkg/$$f.gz ]; } || gzip -9 -n -k -f $(SITE)/pkg/$$f; \
 	done
 
-server: ## the server binary, release
+site-wasm:
+	$(if $(SITE_LINT),$(LINTED)) cargo build -p frontend --target wasm32-unknown-unknown --profile wasm-release
+
+server: ## the server binary with every subcommand, release
 	cargo build --release -p scoopnet
+
+server-serve: ## make run's server: the embedded default alone, `serve` profile
+	cargo build --profile serve -p scoopnet --no-default-features
 
 server-debug:
 	cargo build -p scoopnet --bin scoopnet
@@ -148,6 +162,11 @@ cargo-build:
 
 cargo-test:
 	$(LINTED) cargo test --workspace
+
+# `make run`'s server without the features it leaves out, linted (checked, not built: the
+# tests build and run everything with every feature).
+check-serve:
+	$(LINTED) cargo check -p scoopnet --no-default-features
 
 # Our recordings through the official Python reader: the fixture, a fresh recording, and one
 # whose recorder was killed with SIGKILL (which must read to the same message count as ours).

@@ -302,7 +302,7 @@ pub fn ErrorChart(
             (0.0, 1.0)
         }
     };
-    let colours = ["var(--accent)", "#c2410c", "#15803d", "#7e22ce"];
+    let colours = SERIES_COLOURS;
     view! {
         <Show when=has_values fallback=move || view! { <p class="muted chart-empty">{empty}</p> }>
         <figure class="chart">
@@ -364,6 +364,180 @@ pub fn ErrorChart(
         </figure>
         </Show>
     }
+}
+
+/// The error charts' series colours, in order (the first is the theme's accent).
+pub const SERIES_COLOURS: [&str; 8] = [
+    "var(--accent)",
+    "#c2410c",
+    "#15803d",
+    "#7e22ce",
+    "#0e7490",
+    "#be123c",
+    "#4d7c0f",
+    "#a16207",
+];
+
+/// A series colour a canvas can use (the light theme's accent for the first).
+fn canvas_colour(k: usize) -> &'static str {
+    match SERIES_COLOURS[k % SERIES_COLOURS.len()] {
+        "var(--accent)" => "#2357c6",
+        colour => colour,
+    }
+}
+
+/// The comparison view as one PNG, downloaded as `comparison-{id}.png`: each tray as its
+/// page draws it (height-map and overlay, in `.compare-tray[data-run=ID]`) under its label,
+/// then the error chart of `series` with its legend.
+pub fn export_comparison_png(
+    title: &str,
+    trays: &[(u64, String)],
+    series: &[(String, Vec<f64>)],
+    id: u64,
+) -> Result<(), String> {
+    let js = |e: wasm_bindgen::JsValue| format!("{e:?}");
+    let document = web_sys::window()
+        .and_then(|w| w.document())
+        .ok_or("no document")?;
+    let (tile_w, tile_h, gap, label_h) = (384.0, 288.0, 16.0, 28.0);
+    let columns = trays.len().clamp(1, 4);
+    let rows = trays.len().div_ceil(columns).max(1);
+    let (chart_top_gap, chart_h, legend_h) = (40.0, 240.0, 22.0 * series.len() as f64 + 16.0);
+    let width = gap + columns as f64 * (tile_w + gap);
+    let trays_top = 56.0;
+    let chart_top = trays_top + rows as f64 * (label_h + tile_h + gap) + chart_top_gap;
+    let height = chart_top + chart_h + 40.0 + legend_h;
+    let canvas: HtmlCanvasElement = document
+        .create_element("canvas")
+        .map_err(js)?
+        .dyn_into()
+        .map_err(|_| "not a canvas")?;
+    canvas.set_width(width as u32);
+    canvas.set_height(height as u32);
+    let ctx = context(&canvas).ok_or("no 2-D context")?;
+    ctx.set_fill_style_str("#ffffff");
+    ctx.fill_rect(0.0, 0.0, width, height);
+    ctx.set_fill_style_str("#111111");
+    ctx.set_font("bold 20px sans-serif");
+    ctx.fill_text(title, gap, 34.0).map_err(js)?;
+    for (k, (run, label)) in trays.iter().enumerate() {
+        let x = gap + (k % columns) as f64 * (tile_w + gap);
+        let y = trays_top + (k / columns) as f64 * (label_h + tile_h + gap);
+        ctx.set_fill_style_str(canvas_colour(k));
+        ctx.set_font("bold 15px sans-serif");
+        ctx.fill_text(label, x, y + 18.0).map_err(js)?;
+        let tray = document
+            .query_selector(&format!(".compare-tray[data-run=\"{run}\"]"))
+            .map_err(js)?
+            .ok_or_else(|| format!("run {run}'s tray is not on the page"))?;
+        for (class, smooth) in [(".map-grid", false), (".map-overlay", true)] {
+            let layer: HtmlCanvasElement = tray
+                .query_selector(class)
+                .map_err(js)?
+                .ok_or_else(|| format!("run {run}'s tray has no {class}"))?
+                .dyn_into()
+                .map_err(|_| "not a canvas")?;
+            if layer.width() == 0 || layer.height() == 0 {
+                continue;
+            }
+            ctx.set_image_smoothing_enabled(smooth);
+            ctx.draw_image_with_html_canvas_element_and_dw_and_dh(
+                &layer,
+                x,
+                y + label_h,
+                tile_w,
+                tile_h,
+            )
+            .map_err(js)?;
+        }
+    }
+    // The chart: error over actions, one line per run, on one axis.
+    let (left, right) = (gap + 56.0, width - gap);
+    let (top, bottom) = (chart_top, chart_top + chart_h);
+    let finite = series
+        .iter()
+        .flat_map(|(_, v)| v.iter().copied())
+        .filter(|v| v.is_finite());
+    let (lo, hi) = finite.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+        (a.min(v), b.max(v))
+    });
+    let (lo, hi) = if lo.is_finite() {
+        (lo.min(0.0_f64.max(lo - 1.0)), hi.max(lo + 0.1))
+    } else {
+        (0.0, 1.0)
+    };
+    let steps = series
+        .iter()
+        .map(|(_, v)| v.len())
+        .max()
+        .unwrap_or(1)
+        .saturating_sub(1)
+        .max(1);
+    ctx.set_stroke_style_str("#555555");
+    ctx.set_line_width(1.0);
+    ctx.stroke_rect(left, top, right - left, bottom - top);
+    ctx.set_fill_style_str("#333333");
+    ctx.set_font("13px sans-serif");
+    ctx.fill_text(&format!("{hi:.1} mm"), gap, top + 10.0)
+        .map_err(js)?;
+    ctx.fill_text(&format!("{lo:.1} mm"), gap, bottom)
+        .map_err(js)?;
+    ctx.fill_text("start", left, bottom + 18.0).map_err(js)?;
+    ctx.set_text_align("right");
+    ctx.fill_text(&format!("after action {steps}"), right, bottom + 18.0)
+        .map_err(js)?;
+    ctx.set_text_align("start");
+    ctx.fill_text("region error with spill, mm", left, top - 8.0)
+        .map_err(js)?;
+    ctx.set_line_width(2.0);
+    for (k, (_, values)) in series.iter().enumerate() {
+        ctx.set_stroke_style_str(canvas_colour(k));
+        ctx.begin_path();
+        let mut pen_down = false;
+        for (step, v) in values.iter().enumerate() {
+            if !v.is_finite() {
+                pen_down = false;
+                continue;
+            }
+            let px = left + (right - left) * step as f64 / steps as f64;
+            let py = bottom - (bottom - top) * (v - lo) / (hi - lo);
+            if pen_down {
+                ctx.line_to(px, py);
+            } else {
+                ctx.move_to(px, py);
+                pen_down = true;
+            }
+        }
+        ctx.stroke();
+    }
+    ctx.set_font("14px sans-serif");
+    for (k, (name, values)) in series.iter().enumerate() {
+        let last = values
+            .iter()
+            .rev()
+            .find(|v| v.is_finite())
+            .copied()
+            .unwrap_or(f64::NAN);
+        ctx.set_fill_style_str(canvas_colour(k));
+        let text = format!(
+            "{name}: last {last:.2} mm after {} actions",
+            values.len().saturating_sub(1)
+        );
+        ctx.fill_text(&text, left, bottom + 44.0 + 22.0 * k as f64)
+            .map_err(js)?;
+    }
+    let url = canvas.to_data_url_with_type("image/png").map_err(js)?;
+    let link = document.create_element("a").map_err(js)?;
+    link.set_attribute("href", &url).map_err(js)?;
+    link.set_attribute("download", &format!("comparison-{id}.png"))
+        .map_err(js)?;
+    let body = document.body().ok_or("no body")?;
+    body.append_child(&link).map_err(js)?;
+    if let Some(link) = link.dyn_ref::<web_sys::HtmlElement>() {
+        link.click();
+    }
+    let _ = body.remove_child(&link);
+    Ok(())
 }
 
 #[cfg(test)]

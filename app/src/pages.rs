@@ -2,6 +2,7 @@
 
 mod cell;
 mod cells;
+mod compare;
 mod goals;
 mod login;
 mod recordings;
@@ -12,6 +13,7 @@ use leptos::prelude::*;
 
 pub use cell::CellPage;
 pub use cells::CellsPage;
+pub use compare::{ComparePage, ComparisonPage};
 pub use goals::GoalsPage;
 pub use login::LoginPage;
 pub use recordings::{RecordingsPage, ReplayPage, ReplayViewer};

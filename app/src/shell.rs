@@ -9,7 +9,8 @@ use leptos_router::{
 
 use crate::live::{self, LiveLink};
 use crate::pages::{
-    CellPage, CellsPage, GoalsPage, LoginPage, NotFound, RecordingsPage, ReplayPage, RunsPage,
+    CellPage, CellsPage, ComparePage, ComparisonPage, GoalsPage, LoginPage, NotFound,
+    RecordingsPage, ReplayPage, RunsPage,
 };
 
 /// The whole HTML document the server streams for a page request.
@@ -70,6 +71,7 @@ pub fn App() -> impl IntoView {
                         <A href="/cells">"Cells"</A>
                         <A href="/goals">"Goals"</A>
                         <A href="/runs">"Runs"</A>
+                        <A href="/compare">"Compare"</A>
                         <A href="/recordings">"Recordings"</A>
                     </nav>
                     <div class="header-tools">
@@ -100,6 +102,8 @@ pub fn App() -> impl IntoView {
                         <Route path=(StaticSegment("recordings"), ParamSegment("name")) view=ReplayPage />
                         <Route path=StaticSegment("goals") view=GoalsPage />
                         <Route path=StaticSegment("runs") view=RunsPage />
+                        <Route path=StaticSegment("compare") view=ComparePage />
+                        <Route path=(StaticSegment("compare"), ParamSegment("id")) view=ComparisonPage />
                         <Route path=StaticSegment("recordings") view=RecordingsPage />
                     </Routes>
                 </main>

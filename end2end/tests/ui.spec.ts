@@ -1,5 +1,6 @@
 // The operator UI: login, live tiles, the goal designer, previews, runs, roles and replays.
 // Each test saves a screenshot (test-results/<test>/<name>.png).
+import * as fs from 'fs';
 import * as nodePath from 'path';
 import { expect, Page, test } from '@playwright/test';
 import { OPERATOR, ScoopnetServer, TIME_SCALE, VIEWER, within } from './server';
@@ -68,7 +69,7 @@ test('a walk through every page logs no console error', async ({ page }) => {
   await expect(page.locator('.shell')).toHaveAttribute('data-hydrated', 'true', { timeout: within(15_000) });
   await loginThroughTheForm(page, OPERATOR);
   await expect(page).toHaveURL(/\/cells$/);
-  for (const path of ['/cells', '/cells/2', '/goals', '/runs', '/recordings']) {
+  for (const path of ['/cells', '/cells/2', '/goals', '/runs', '/compare', '/recordings']) {
     await page.goto(`${server.url}${path}`);
     await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected');
     // Let the page's requests and the first frames arrive.
@@ -406,6 +407,92 @@ test('an operator proposes, approves and aborts a run', async ({ page }) => {
   await shot(page, 'aborted');
 });
 
+test('a comparison sends one goal to three cells with three models, approved in one step; its view follows the runs, survives a reload and exports CSV and PNG', async ({ page }) => {
+  await server.login(page);
+  // A saved goal to compare on: a pile on the empty half.
+  const rendered = await page.request.post(`${server.url}/api/goals/render`, {
+    data: { kind: 'pile', x_cm: 48, y_cm: 24, sigma_cm: 6, volume_cm3: 900 },
+    headers: { origin: server.url },
+  });
+  expect(rendered.ok(), await rendered.text()).toBeTruthy();
+  const saved = await page.request.put(`${server.url}/api/goals/compare-pile`, {
+    data: await rendered.json(),
+    headers: { origin: server.url },
+  });
+  expect(saved.ok(), await saved.text()).toBeTruthy();
+  await openHydrated(page, '/compare');
+  await page.locator('#compare-goal').selectOption('compare-pile');
+  await page.locator('#compare-actions').fill('4');
+  await page.locator('#compare-candidates').fill('16');
+  const models: Record<number, string> = { 5: 'heuristic', 6: 'single', 7: 'scoop-dump' };
+  for (let cell = 1; cell <= 7; cell++) {
+    const box = page.locator(`#arm-${cell}`);
+    if (models[cell]) {
+      await box.check();
+      await page.locator(`#arm-${cell}-model`).selectOption(models[cell]);
+    } else {
+      await box.uncheck();
+    }
+  }
+  await page.locator('#propose-comparison').click();
+  await expect(page).toHaveURL(/\/compare\/\d+$/, { timeout: within(15_000) });
+  const url = page.url();
+  const trays = page.locator('.compare-tray');
+  await expect(trays).toHaveCount(3);
+  for (const [k, cell] of [5, 6, 7].entries()) {
+    await expect(trays.nth(k)).toHaveAttribute('data-cell', String(cell));
+    await expect(trays.nth(k)).toContainText(models[cell]);
+    await expect(trays.nth(k).getByTestId('run-state')).toHaveText('awaiting approval');
+  }
+  await shot(page, 'comparison-proposed');
+  // One approval starts all three.
+  await page.locator('#approve-comparison').click();
+  await expect(page.locator('#approve-comparison')).toHaveCount(0);
+  await expect(page.locator('.lede')).toContainText(`approved by ${OPERATOR.username}`);
+  // While they run, every tray's count and the chart grow.
+  for (let k = 0; k < 3; k++) {
+    await expect(trays.nth(k).getByTestId('done')).toHaveText(/^[1-4]\/4 actions$/, { timeout: within(60_000) });
+  }
+  await expect(page.locator('figure.chart polyline')).toHaveCount(3);
+  await expect(page.locator('figure.chart figcaption .series')).toHaveCount(3);
+  await shot(page, 'comparison-running');
+  // After a reload it is still there, from the run history.
+  await page.reload();
+  await expect(page.locator('.conn')).toHaveAttribute('data-state', 'connected', { timeout: within(15_000) });
+  await expect(trays).toHaveCount(3);
+  await expect(page.locator('figure.chart polyline')).toHaveCount(3);
+  for (let k = 0; k < 3; k++) {
+    await expect(trays.nth(k).getByTestId('run-state')).toHaveText('finished', { timeout: within(90_000) });
+    await expect(trays.nth(k).getByTestId('done')).toHaveText('4/4 actions');
+    await expect(trays.nth(k).getByTestId('error-mm')).toHaveText(/\d+\.\d+ mm/);
+  }
+  const captions = await page.locator('figure.chart figcaption .series').allTextContents();
+  expect(captions.map((c) => c.split(':')[0])).toEqual(['cell 5 · heuristic', 'cell 6 · single', 'cell 7 · scoop-dump']);
+  for (const caption of captions) expect(caption).toContain('4 actions');
+  await shot(page, 'comparison-finished');
+  // The CSV: a row per action (0 = before the first), a column per run, every value filled.
+  const csvDownload = page.waitForEvent('download');
+  await page.locator('#export-csv').click();
+  const csvFile = await csvDownload;
+  expect(csvFile.suggestedFilename()).toMatch(/^comparison-\d+\.csv$/);
+  const csv = fs.readFileSync(await csvFile.path(), 'utf8').trim().split('\n');
+  expect(csv[0]).toMatch(/^action,cell 5 heuristic \(run \d+\) mm,cell 6 single \(run \d+\) mm,cell 7 scoop-dump \(run \d+\) mm$/);
+  expect(csv).toHaveLength(6);
+  for (const [k, row] of csv.slice(1).entries()) expect(row).toMatch(new RegExp(`^${k}(,\\d+\\.\\d{3}){3}$`));
+  // The PNG: the three trays and the chart, drawn from the page.
+  const pngDownload = page.waitForEvent('download');
+  await page.locator('#export-png').click();
+  const pngFile = await pngDownload;
+  expect(pngFile.suggestedFilename()).toMatch(/^comparison-\d+\.png$/);
+  const png = fs.readFileSync(await pngFile.path());
+  expect(png.subarray(1, 4).toString()).toBe('PNG');
+  expect(png.readUInt32BE(16)).toBe(16 + 3 * (384 + 16));
+  fs.copyFileSync(await pngFile.path(), test.info().outputPath('comparison-export.png'));
+  // It is listed on the compare page.
+  await page.goto(`${server.url}/compare`);
+  await expect(page.locator(`.comparison a[href="${new URL(url).pathname}"]`)).toBeVisible();
+});
+
 test('a viewer sees the pages but no control that would be refused', async ({ page, browser }) => {
   // An operator proposes a run for the viewer to look at.
   const operator = await browser.newPage();
@@ -492,7 +579,7 @@ test('no page overflows sideways on a laptop or a tablet, with runs and recordin
   }
   for (const [width, height] of [[1280, 800], [820, 1180]]) {
     await page.setViewportSize({ width, height });
-    for (const path of ['/cells', '/cells/3', '/goals', '/runs', '/recordings', '/login']) {
+    for (const path of ['/cells', '/cells/3', '/goals', '/runs', '/compare', '/compare/1', '/recordings', '/login']) {
       await page.goto(`${server.url}${path}`);
       // The login page hydrates but opens no live link.
       if (path === '/login') await expect(page.locator('.shell')).toHaveAttribute('data-hydrated', 'true');

@@ -411,3 +411,132 @@ async fn a_particle_world_cell_carries_out_a_run_like_any_other() {
     assert_eq!(cell["actions"], 2, "{cell}");
     server.stop().await;
 }
+
+#[tokio::test]
+async fn a_comparison_runs_one_goal_on_three_cells_approved_in_one_step() {
+    let server = TestServer::simulated("comparison", 3).await;
+    let op = server.login(OPERATOR).await;
+    let viewer = server.login(scoopnet_tests::VIEWER).await;
+    let cem = json!({"candidates": 8, "elites": 2, "iterations": 1});
+    let pile = json!({"kind": "pile", "x_cm": 48, "y_cm": 24, "sigma_cm": 5, "volume_cm3": 500});
+    let arm = |cell: u8, model: &str| json!({"cell": cell, "model": model, "cem": cem});
+    let proposal =
+        |arms: Value| json!({"arms": arms, "actions": 2, "goal": pile, "goal_name": "pile"});
+
+    // Refused whole, naming the field: one cell, a cell twice, an unknown model on the second
+    // arm, a cell the server does not run; and a viewer may not propose.
+    for (arms, field) in [
+        (json!([arm(1, "heuristic")]), "arms"),
+        (json!([arm(1, "heuristic"), arm(1, "oracle")]), "arms"),
+        (
+            json!([arm(1, "heuristic"), arm(2, "no-such-model")]),
+            "arms[1].model",
+        ),
+        (
+            json!([arm(1, "heuristic"), arm(9, "oracle")]),
+            "arms[1].cell",
+        ),
+    ] {
+        let refused = server
+            .send("POST", "/api/comparisons", &op, &proposal(arms))
+            .await;
+        assert!(refused.status >= 400, "{}", refused.text());
+        assert_eq!(refused.json()["field"], field, "{}", refused.text());
+    }
+    let arms = json!([arm(1, "heuristic"), arm(2, "oracle"), arm(3, "heuristic")]);
+    let by_viewer = server
+        .send("POST", "/api/comparisons", &viewer, &proposal(arms.clone()))
+        .await;
+    assert_eq!(by_viewer.status, 403, "{}", by_viewer.text());
+    assert_eq!(server.get("/api/runs", &op).await.json(), json!([]));
+
+    let made = server
+        .send("POST", "/api/comparisons", &op, &proposal(arms))
+        .await;
+    assert_eq!(made.status, 200, "{}", made.text());
+    let made = made.json();
+    let id = made["id"].as_u64().unwrap();
+    assert_eq!(made["name"], "pile: heuristic vs oracle vs heuristic");
+    let runs = made["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 3);
+    for (run, (cell, model)) in runs
+        .iter()
+        .zip([(1, "heuristic"), (2, "oracle"), (3, "heuristic")])
+    {
+        assert_eq!(run["cell"], cell);
+        assert_eq!(run["model"], model);
+        assert_eq!(run["state"], "proposed");
+        assert_eq!(run["comparison"], id);
+    }
+    // Nothing moves before the approval; a viewer may not approve.
+    for cell in 1..=3 {
+        assert_eq!(
+            server.get(&format!("/api/cells/{cell}"), &op).await.json()["goal_seq"],
+            0
+        );
+    }
+    let path = format!("/api/comparisons/{id}");
+    let refused = server
+        .send("POST", &format!("{path}/approve"), &viewer, &json!({}))
+        .await;
+    assert_eq!(refused.status, 403);
+
+    // One approval starts all three, each on its cell with the comparison's goal.
+    let approved = server
+        .send("POST", &format!("{path}/approve"), &op, &json!({}))
+        .await;
+    assert_eq!(approved.status, 200, "{}", approved.text());
+    assert_eq!(approved.json()["approved_by"], OPERATOR.0);
+    let done = wait_for(
+        &server,
+        &op,
+        &path,
+        "the comparison's runs to finish",
+        |c| {
+            c["runs"]
+                .as_array()
+                .is_some_and(|r| r.iter().all(|r| r["state"] == "finished"))
+        },
+    )
+    .await;
+    for run in done["runs"].as_array().unwrap() {
+        assert_eq!(run["errors_mm"].as_array().unwrap().len(), 2, "{run}");
+        assert!(run["start_error_mm"].as_f64().unwrap() > 0.0);
+    }
+    for cell in 1..=3 {
+        let goal = server
+            .get(&format!("/api/cells/{cell}/goal"), &op)
+            .await
+            .json();
+        assert_eq!(goal["region_description"], "the right half", "cell {cell}");
+    }
+    // Approving again finds nothing to approve.
+    let again = server
+        .send("POST", &format!("{path}/approve"), &op, &json!({}))
+        .await;
+    assert_eq!(again.status, 409, "{}", again.text());
+
+    // The CSV: the error before the first action and after each, one column per run.
+    let csv = server.get(&format!("{path}/errors.csv"), &viewer).await;
+    assert_eq!(csv.status, 200);
+    assert!(csv.header("content-type").unwrap().starts_with("text/csv"));
+    let text = csv.text();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 4, "{text}");
+    assert!(
+        lines[0].starts_with("action,cell 1 heuristic (run "),
+        "{text}"
+    );
+    let first = &done["runs"][0];
+    let last = first["errors_mm"][1].as_f64().unwrap();
+    assert_eq!(
+        lines[3].split(',').nth(1).unwrap(),
+        format!("{last:.3}"),
+        "the second action's error of the first run"
+    );
+    // Listed, newest first; unknown ones are 404.
+    let all = server.get("/api/comparisons", &viewer).await.json();
+    assert_eq!(all.as_array().unwrap().len(), 1);
+    assert_eq!(server.get("/api/comparisons/99", &op).await.status, 404);
+    server.stop().await;
+}

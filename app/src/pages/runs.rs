@@ -126,6 +126,7 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
                     <span>{format!("Run {} · cell {} · {} × {} · CEM {}×{}", run.id, run.cell, run.actions, run.model, run.cem.candidates, run.cem.iterations)}</span>
                     <span class="muted">{format!("toward {}", run.goal)}</span>
                     <span class="muted">{format!("proposed by {}", run.proposed_by)}</span>
+                    {run.comparison.map(|c| view! { <a href=format!("/compare/{c}")>{format!("part of comparison {c}")}</a> })}
                     <Show when=move || link.is_operator()>
                         <span class="approver">
                             {move || format!("approve as {}", link.me.get().map(|m| m.user).unwrap_or_default())}
@@ -186,7 +187,10 @@ pub fn RunsPanel(cell: Option<u8>) -> impl IntoView {
                         <td>{run.id}</td>
                         <td>{run.cell}</td>
                         <td>{run.model.clone()}</td>
-                        <td>{run.goal.clone()}</td>
+                        <td>
+                            {run.goal.clone()}
+                            {run.comparison.map(|c| view! { " · " <a href=format!("/compare/{c}")>{format!("comparison {c}")}</a> })}
+                        </td>
                         <td title=run.message.clone().unwrap_or_default()>{state_label(run.state)}</td>
                         <td class="num">{format!("{}/{}", run.done, run.actions)}</td>
                         <td class="num">{mm(run.start_error_mm)}</td>

@@ -399,6 +399,9 @@ pub struct RunInfo {
     /// Why it stopped, for aborted and failed runs.
     pub message: Option<String>,
     pub final_metrics: Option<FinalMetrics>,
+    /// The comparison it is part of.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub comparison: Option<u64>,
 }
 
 impl RunInfo {
@@ -613,6 +616,89 @@ pub struct RunProposal {
     /// The saved goal's name, when `goal` is one (for the run history).
     #[serde(default)]
     pub goal_name: Option<String>,
+}
+
+/// One cell of a comparison and what it plans with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ComparisonArm {
+    pub cell: u8,
+    pub model: String,
+    #[serde(default)]
+    pub cem: CemSettings,
+}
+
+/// `POST /api/comparisons`: one goal sent to several cells at once, each planning with its own
+/// model (or CEM settings); one run per cell, all approved in one step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ComparisonProposal {
+    /// What to call it (default: made from the goal and the models).
+    #[serde(default)]
+    pub name: Option<String>,
+    /// 2 to 16 cells, each at most once.
+    pub arms: Vec<ComparisonArm>,
+    /// Actions per run.
+    pub actions: u32,
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// The goal every run goes toward (each cell gets it at approval).
+    pub goal: GoalRequest,
+    #[serde(default)]
+    pub remainder: Remainder,
+    #[serde(default)]
+    pub region: RegionChoice,
+    #[serde(default)]
+    pub target: GoalTarget,
+    /// The saved goal's name, when `goal` is one.
+    #[serde(default)]
+    pub goal_name: Option<String>,
+}
+
+/// A comparison and its runs (in its order), as `GET /api/comparisons/{id}` has it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ComparisonInfo {
+    pub id: u64,
+    pub name: String,
+    /// What its runs go toward, in words.
+    pub goal: String,
+    pub proposed_by: String,
+    pub proposed_unix_ms: u64,
+    pub approved_by: Option<String>,
+    pub runs: Vec<RunInfo>,
+}
+
+impl ComparisonInfo {
+    /// Whether any of its runs may still act.
+    pub fn is_live(&self) -> bool {
+        self.runs.iter().any(|r| !r.state.is_over())
+    }
+
+    /// The error table (CSV): one row per action (0 = before the first), one column per run;
+    /// an action a run has not reached is empty.
+    pub fn errors_csv(&self) -> String {
+        let mut csv = String::from("action");
+        for run in &self.runs {
+            csv.push_str(&format!(
+                ",cell {} {} (run {}) mm",
+                run.cell, run.model, run.id
+            ));
+        }
+        csv.push('\n');
+        let series: Vec<Vec<f64>> = self.runs.iter().map(RunInfo::error_series).collect();
+        let rows = series.iter().map(Vec::len).max().unwrap_or(0);
+        for action in 0..rows {
+            csv.push_str(&action.to_string());
+            for values in &series {
+                csv.push(',');
+                if let Some(v) = values.get(action).filter(|v| v.is_finite()) {
+                    csv.push_str(&format!("{v:.3}"));
+                }
+            }
+            csv.push('\n');
+        }
+        csv
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

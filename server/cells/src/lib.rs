@@ -15,7 +15,7 @@ mod status;
 pub use collect::{CollectGoals, CollectReport, CollectSpec, collect};
 pub use disk::{DiskUsage, RecordingsDisk};
 pub use link::{CellLink, LiveCapture, LocalLink, RecordingState};
-pub use runs::{RunBook, RunError, RunPlan, RunRecord, RunState};
+pub use runs::{Comparison, MAX_COMPARISON_RUNS, RunBook, RunError, RunPlan, RunRecord, RunState};
 pub use runtime::{
     CellHandle, CellSnapshot, CellSource, LiveFrame, Planning, RuntimeOptions, Shared,
 };

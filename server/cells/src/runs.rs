@@ -14,6 +14,11 @@
 //! was withdrawn or aborted before it started can never be started ([`RunBook::start`] is the
 //! only way into `Running`, and the cell calls it before its first action).
 //!
+//! A *comparison* is runs proposed together: one goal on several cells, each planning with
+//! its own model, approved in one step ([`RunBook::propose_comparison`],
+//! [`RunBook::approve_comparison`]); its record (`dir/comparisons/<id>.json`) names its runs,
+//! and each run names its comparison.
+//!
 //! The cell that runs a run reports its progress here ([`RunBook::progress`],
 //! [`RunBook::end`]); the web layer only reads, and maps each [`RunRecord`] to its wire type.
 
@@ -135,6 +140,29 @@ pub struct RunRecord {
     /// Why it stopped, for aborted, withdrawn and failed runs.
     pub message: Option<String>,
     pub final_metrics: Option<FinalMetrics>,
+    /// The comparison this run is part of.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub comparison: Option<u64>,
+}
+
+/// The most runs one comparison may hold (a server has at most 16 cells).
+pub const MAX_COMPARISON_RUNS: usize = 16;
+
+/// Runs proposed together (one goal, several cells and models), as stored in
+/// `comparisons/<id>.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Comparison {
+    pub id: u64,
+    /// The operator's name for it (or one made from its goal).
+    pub name: String,
+    /// What its runs go toward, in words.
+    pub goal: String,
+    /// Its runs, in the order they were proposed (the view's order).
+    pub runs: Vec<u64>,
+    pub proposed_by: String,
+    pub proposed_unix_ms: u64,
+    /// Who approved its runs (in one step).
+    pub approved_by: Option<String>,
 }
 
 /// How a live run ended.
@@ -158,6 +186,13 @@ pub enum RunError {
     },
     #[error("saving run {id}: {reason}")]
     Storage { id: u64, reason: String },
+    #[error("no comparison {0}")]
+    NoComparison(u64),
+    /// A comparison that cannot be proposed as asked (its runs, its cells).
+    #[error("comparison {id}: {reason}")]
+    Comparison { id: u64, reason: String },
+    #[error("saving comparison {id}: {reason}")]
+    ComparisonStorage { id: u64, reason: String },
 }
 
 /// The runs of a server: proposals, live runs and the history, kept in memory and on disk.
@@ -172,6 +207,7 @@ pub struct RunBook {
 struct Runs {
     all: BTreeMap<u64, RunRecord>,
     unsaved: std::collections::BTreeSet<u64>,
+    comparisons: BTreeMap<u64, Comparison>,
 }
 
 impl std::ops::Deref for Runs {
@@ -195,6 +231,35 @@ enum Save {
     /// The change happened in the cell already (an action done, a pause, an end): it is kept
     /// in memory now and written as soon as a save works.
     OrLater,
+}
+
+/// Where the comparisons are kept, inside the run book's folder.
+const COMPARISONS_DIR: &str = "comparisons";
+
+/// The comparisons in `dir` (none if it does not exist); unreadable files are skipped.
+fn read_comparisons(dir: &Path) -> std::io::Result<BTreeMap<u64, Comparison>> {
+    let mut comparisons = BTreeMap::new();
+    let entries = match std::fs::read_dir(dir) {
+        Ok(entries) => entries,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(comparisons),
+        Err(e) => return Err(e),
+    };
+    for entry in entries {
+        let path = entry?.path();
+        if path.extension().is_none_or(|e| e != "json") {
+            continue;
+        }
+        let parsed = std::fs::read_to_string(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|text| serde_json::from_str::<Comparison>(&text).map_err(|e| e.to_string()));
+        match parsed {
+            Ok(comparison) => {
+                comparisons.insert(comparison.id, comparison);
+            }
+            Err(e) => tracing::warn!(file = %path.display(), "skipping a comparison file: {e}"),
+        }
+    }
+    Ok(comparisons)
 }
 
 impl RunBook {
@@ -226,11 +291,13 @@ impl RunBook {
                 Err(e) => tracing::warn!(file = %path.display(), "skipping a run file: {e}"),
             }
         }
+        let comparisons = read_comparisons(&dir.join(COMPARISONS_DIR))?;
         Ok(Self {
             dir: dir.to_owned(),
             runs: Mutex::new(Runs {
                 all: runs,
                 unsaved: Default::default(),
+                comparisons,
             }),
         })
     }
@@ -250,14 +317,26 @@ impl RunBook {
         let mut runs = self.runs.lock().expect("run book");
         let id = runs.keys().next_back().map_or(1, |last| last + 1);
         if let Some(goal) = &plan.goal {
-            let path = self.dir.join(format!("{id}.goal.json"));
-            let bytes = serde_json::to_vec(goal).expect("a grid serialises");
-            write_atomic(&path, &bytes, Access::Default).map_err(|e| RunError::Storage {
-                id,
-                reason: format!("{}: {e}", path.display()),
-            })?;
+            self.write_goal(id, goal)?;
         }
-        let run = RunRecord {
+        let run = Self::proposed(id, plan, by);
+        self.save(&run)?;
+        runs.insert(id, run.clone());
+        self.save_unsaved(&mut runs);
+        Ok(run)
+    }
+
+    fn write_goal(&self, id: u64, goal: &GoalGrid) -> Result<(), RunError> {
+        let path = self.dir.join(format!("{id}.goal.json"));
+        let bytes = serde_json::to_vec(goal).expect("a grid serialises");
+        write_atomic(&path, &bytes, Access::Default).map_err(|e| RunError::Storage {
+            id,
+            reason: format!("{}: {e}", path.display()),
+        })
+    }
+
+    fn proposed(id: u64, plan: RunPlan, by: &str) -> RunRecord {
+        RunRecord {
             id,
             cell: plan.cell,
             goal: plan.goal_label,
@@ -276,11 +355,160 @@ impl RunBook {
             errors_mm: Vec::new(),
             message: None,
             final_metrics: None,
+            comparison: None,
+        }
+    }
+
+    /// Records a comparison: one proposed run per plan (at most [`MAX_COMPARISON_RUNS`],
+    /// each on a different cell), all or none. The runs wait for one approval,
+    /// [`RunBook::approve_comparison`].
+    pub fn propose_comparison(
+        &self,
+        name: String,
+        goal_label: String,
+        plans: Vec<RunPlan>,
+        by: &str,
+    ) -> Result<(Comparison, Vec<RunRecord>), RunError> {
+        let mut runs = self.runs.lock().expect("run book");
+        let id = runs
+            .comparisons
+            .keys()
+            .next_back()
+            .map_or(1, |last| last + 1);
+        let refuse = |reason: String| RunError::Comparison { id, reason };
+        if !(2..=MAX_COMPARISON_RUNS).contains(&plans.len()) {
+            return Err(refuse(format!(
+                "a comparison has 2 to {MAX_COMPARISON_RUNS} runs, got {}",
+                plans.len()
+            )));
+        }
+        let mut cells: Vec<CellId> = plans.iter().map(|p| p.cell).collect();
+        cells.sort();
+        if let Some(twice) = cells.windows(2).find(|w| w[0] == w[1]) {
+            return Err(refuse(format!("cell {} is in it twice", twice[0])));
+        }
+        let first = runs.keys().next_back().map_or(1, |last| last + 1);
+        let mut made = Vec::with_capacity(plans.len());
+        let mut written = Vec::new();
+        let result = (|| {
+            for (k, plan) in plans.into_iter().enumerate() {
+                let run_id = first + k as u64;
+                if let Some(goal) = &plan.goal {
+                    written.push(self.dir.join(format!("{run_id}.goal.json")));
+                    self.write_goal(run_id, goal)?;
+                }
+                let mut run = Self::proposed(run_id, plan, by);
+                run.comparison = Some(id);
+                written.push(self.dir.join(format!("{run_id}.json")));
+                self.save(&run)?;
+                made.push(run);
+            }
+            let comparison = Comparison {
+                id,
+                name,
+                goal: goal_label,
+                runs: made.iter().map(|r| r.id).collect(),
+                proposed_by: by.to_owned(),
+                proposed_unix_ms: unix_ms(),
+                approved_by: None,
+            };
+            self.save_comparison(&comparison)?;
+            Ok(comparison)
+        })();
+        match result {
+            Ok(comparison) => {
+                for run in &made {
+                    runs.insert(run.id, run.clone());
+                }
+                runs.comparisons.insert(id, comparison.clone());
+                self.save_unsaved(&mut runs);
+                Ok((comparison, made))
+            }
+            Err(e) => {
+                // None of it: a comparison is proposed whole or not at all.
+                for path in written {
+                    let _ = std::fs::remove_file(path);
+                }
+                Err(e)
+            }
+        }
+    }
+
+    fn save_comparison(&self, comparison: &Comparison) -> Result<(), RunError> {
+        let dir = self.dir.join(COMPARISONS_DIR);
+        let storage = |e: std::io::Error| RunError::ComparisonStorage {
+            id: comparison.id,
+            reason: format!("{}: {e}", dir.display()),
         };
-        self.save(&run)?;
-        runs.insert(id, run.clone());
-        self.save_unsaved(&mut runs);
-        Ok(run)
+        std::fs::create_dir_all(&dir).map_err(storage)?;
+        let bytes = serde_json::to_vec_pretty(comparison).expect("a comparison serialises");
+        write_atomic(
+            &dir.join(format!("{}.json", comparison.id)),
+            &bytes,
+            Access::Default,
+        )
+        .map_err(storage)
+    }
+
+    /// Approves every proposed run of comparison `id` in one step, under one lock: a run that
+    /// was withdrawn meanwhile stays withdrawn. Returns the runs it approved (their cells start
+    /// them next); none when none was still proposed.
+    pub fn approve_comparison(&self, id: u64, by: &str) -> Result<Vec<RunRecord>, RunError> {
+        let mut book = self.runs.lock().expect("run book");
+        let mut comparison = book
+            .comparisons
+            .get(&id)
+            .cloned()
+            .ok_or(RunError::NoComparison(id))?;
+        let mut approved = Vec::new();
+        for run_id in &comparison.runs {
+            let Some(run) = book.all.get(run_id) else {
+                continue;
+            };
+            if run.state != RunState::Proposed {
+                continue;
+            }
+            let mut changed = run.clone();
+            changed.state = RunState::Approved;
+            changed.approved_by = Some(by.to_owned());
+            if let Err(e) = self.save(&changed) {
+                // Those approved so far stay approved (their files say so); the rest wait.
+                tracing::error!(
+                    comparison = id,
+                    run = run_id,
+                    "approving a compared run: {e}"
+                );
+                break;
+            }
+            book.all.insert(*run_id, changed.clone());
+            approved.push(changed);
+        }
+        if !approved.is_empty() {
+            comparison.approved_by = Some(by.to_owned());
+            if let Err(e) = self.save_comparison(&comparison) {
+                tracing::error!(comparison = id, "saving who approved it: {e}");
+            }
+            book.comparisons.insert(id, comparison);
+        }
+        Ok(approved)
+    }
+
+    /// Newest first.
+    pub fn comparisons(&self) -> Vec<Comparison> {
+        let book = self.runs.lock().expect("run book");
+        book.comparisons.values().rev().cloned().collect()
+    }
+
+    /// Comparison `id` and its runs (in its order).
+    pub fn comparison(&self, id: u64) -> Option<(Comparison, Vec<RunRecord>)> {
+        let book = self.runs.lock().expect("run book");
+        let comparison = book.comparisons.get(&id)?.clone();
+        let runs = comparison
+            .runs
+            .iter()
+            .filter_map(|r| book.all.get(r).cloned())
+            .collect();
+        Some((comparison, runs))
     }
 
     /// The goal run `id` was proposed with, if any.
@@ -668,6 +896,73 @@ mod tests {
             assert!(approved != withdrawn, "exactly one wins");
             assert_eq!(book.start(id, 1.0).is_ok(), approved);
         }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_comparison_is_proposed_whole_approved_in_one_step_and_reopens() {
+        let (dir, book) = temp_book("comparison");
+        let lone = book.propose(plan(), "ada").unwrap();
+        let arms = |cells: &[u8]| -> Vec<RunPlan> {
+            cells
+                .iter()
+                .zip(["heuristic", "single", "scoop-dump"])
+                .map(|(&cell, model)| RunPlan {
+                    cell: CellId(cell),
+                    model: model.into(),
+                    ..plan()
+                })
+                .collect()
+        };
+        // One cell twice, or a single run: refused, and nothing is recorded.
+        for bad in [arms(&[5, 5]), arms(&[5])] {
+            let err = book
+                .propose_comparison("c".into(), "g".into(), bad, "ada")
+                .unwrap_err();
+            assert!(matches!(err, RunError::Comparison { .. }), "{err}");
+        }
+        assert_eq!(book.list().len(), 1);
+        let (comparison, runs) = book
+            .propose_comparison("pile".into(), "a pile".into(), arms(&[5, 6, 7]), "ada")
+            .unwrap();
+        assert_eq!(comparison.id, 1);
+        let ids: Vec<u64> = runs.iter().map(|r| r.id).collect();
+        assert_eq!(ids, [lone.id + 1, lone.id + 2, lone.id + 3]);
+        assert_eq!(comparison.runs, ids);
+        assert!(runs.iter().all(|r| r.comparison == Some(1)));
+        assert!(runs.iter().all(|r| r.state == RunState::Proposed));
+        // A run withdrawn before the approval stays withdrawn; the others are approved at once.
+        book.withdraw(ids[1], "bob").unwrap();
+        let approved = book.approve_comparison(1, "bob").unwrap();
+        assert_eq!(
+            approved.iter().map(|r| r.id).collect::<Vec<_>>(),
+            [ids[0], ids[2]]
+        );
+        assert!(book.approve_comparison(1, "bob").unwrap().is_empty());
+        assert!(matches!(
+            book.approve_comparison(9, "bob"),
+            Err(RunError::NoComparison(9))
+        ));
+        book.start(ids[0], 4.0).unwrap();
+        book.progress(ids[0], 3.5).unwrap();
+        // Reopened: the comparison, who approved it, and its runs' progress are all there.
+        drop(book);
+        let book = RunBook::open(&dir).unwrap();
+        let (reopened, runs) = book.comparison(1).unwrap();
+        assert_eq!(reopened.approved_by.as_deref(), Some("bob"));
+        assert_eq!(reopened.runs, ids);
+        assert_eq!(
+            runs.iter().map(|r| r.state).collect::<Vec<_>>(),
+            [RunState::Failed, RunState::Withdrawn, RunState::Failed]
+        );
+        assert_eq!(runs[0].errors_mm, [3.5]);
+        assert_eq!(book.comparisons().len(), 1);
+        // The next comparison takes the next ids.
+        let (second, runs) = book
+            .propose_comparison("again".into(), "g".into(), arms(&[1, 2]), "ada")
+            .unwrap();
+        assert_eq!(second.id, 2);
+        assert_eq!(runs[0].id, ids[2] + 1);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -55,8 +55,7 @@ impl AgentOptions {
     }
 }
 
-/// The server's liveliness token (declared by [`crate::remote::RemoteCells`]).
-pub const SERVER_ALIVE: &str = "scoopnet/server/alive";
+pub use crate::protocol::SERVER_ALIVE;
 
 /// Runs the agent until `stop` is set: `link` is the cell with its perception and recorder.
 /// Returns after finishing the recording.

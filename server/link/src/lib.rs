@@ -24,12 +24,20 @@
 //! password ([`sign`]), so a peer posing as the server cannot make a cell act. The key expressions and payloads are in
 //! [`protocol`] and ARCHITECTURE.md.
 
+//!
+//! Without the `zenoh` feature (on by default) the crate is only what a server needs to read
+//! and check its `[link]` settings and the protocol's types: no transport, no agent.
+
+#[cfg(feature = "zenoh")]
 pub mod agent;
+#[cfg(feature = "zenoh")]
 mod ask;
+#[cfg(feature = "zenoh")]
 pub mod files;
-#[cfg(test)]
+#[cfg(all(test, feature = "zenoh"))]
 mod loopback;
 pub mod protocol;
+#[cfg(feature = "zenoh")]
 pub mod remote;
 pub mod sign;
 
@@ -46,6 +54,7 @@ pub enum LinkError {
     Config(String),
 }
 
+#[cfg(feature = "zenoh")]
 impl From<zenoh::Error> for LinkError {
     fn from(e: zenoh::Error) -> Self {
         LinkError::Zenoh(e.to_string())
@@ -131,7 +140,7 @@ pub fn access_control(
         "permission": "allow",
         "flows": ["ingress", "egress"],
         "messages": ["liveliness_token", "declare_liveliness_subscriber", "liveliness_query"],
-        "key_exprs": [agent::SERVER_ALIVE],
+        "key_exprs": [protocol::SERVER_ALIVE],
     })];
     for cell in &cells {
         let keys = format!("scoopnet/cell/{cell}/**");
@@ -194,6 +203,7 @@ impl Default for ZenohOptions {
 }
 
 impl ZenohOptions {
+    #[cfg(feature = "zenoh")]
     /// The Zenoh configuration: a peer on exactly these endpoints, no multicast or gossip
     /// scouting (cells are found by their endpoints, not by broadcast), a short lease.
     pub fn config(&self) -> Result<zenoh::Config, LinkError> {
@@ -255,6 +265,7 @@ impl ZenohOptions {
     }
 
     /// The TLS link's files: each must be readable, and a `tls/` endpoint needs its side's.
+    #[cfg(feature = "zenoh")]
     fn tls(
         &self,
         set: &mut impl FnMut(&str, String) -> Result<(), LinkError>,
@@ -300,13 +311,14 @@ impl ZenohOptions {
     }
 
     /// Opens a Zenoh session with [`ZenohOptions::config`].
+    #[cfg(feature = "zenoh")]
     pub fn open(&self) -> Result<zenoh::Session, LinkError> {
         use zenoh::Wait as _;
         Ok(zenoh::open(self.config()?).wait()?)
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "zenoh"))]
 mod tests {
     use super::*;
 

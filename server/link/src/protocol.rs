@@ -75,6 +75,9 @@ impl Keys {
     }
 }
 
+/// The server's liveliness token (declared by `remote::RemoteCells`).
+pub const SERVER_ALIVE: &str = "scoopnet/server/alive";
+
 /// The deepest a height-map from an agent may say the media stands, as a multiple of the
 /// tray's walls (perception of a real camera overshoots a little; more is a bad message).
 const HEIGHT_SLACK: f32 = 2.0;

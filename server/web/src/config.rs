@@ -6,6 +6,10 @@ use std::path::{Path, PathBuf};
 use scoopnet_recording::retention::RetentionPolicy;
 use serde::{Deserialize, Serialize};
 
+/// How to build the binary with everything (what an error about a left-out feature says).
+pub const FULL_BUILD: &str =
+    "build everything with `cargo build --release -p scoopnet` (target/release/scoopnet)";
+
 /// Errors from loading a configuration file.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -121,7 +125,7 @@ impl ServeConfig {
             .unwrap_or_else(|| self.data_dir.join("users.toml"))
     }
 
-    /// Checks ranges, naming the field.
+    /// Checks ranges and what this build can run, naming the field.
     pub fn validate(&self) -> Result<(), String> {
         if self.replay.is_empty() && !(1..=16).contains(&self.cells) {
             return Err(format!(
@@ -153,6 +157,18 @@ impl ServeConfig {
         }
         if !self.particle_cells.is_empty() && !self.replay.is_empty() {
             return Err("server.particle_cells: not with --replay".into());
+        }
+        if !self.particle_cells.is_empty() && !cfg!(feature = "particles") {
+            return Err(format!(
+                "server.particle_cells: this scoopnet was built without the particle world \
+                 (`make run` leaves it out); {FULL_BUILD}"
+            ));
+        }
+        if !self.remote_cells.is_empty() && !cfg!(feature = "remote") {
+            return Err(format!(
+                "server.remote_cells: this scoopnet was built without the link to cell agents \
+                 (`make run` leaves it out; `make run-remote` has it); {FULL_BUILD}"
+            ));
         }
         self.particles
             .validate()

@@ -224,6 +224,23 @@ pub fn run_info(run: &RunRecord) -> wire::RunInfo {
             in_goal_mm: m.in_goal_mm,
             volume_moved_cm3: m.volume_moved_cm3,
         }),
+        comparison: run.comparison,
+    }
+}
+
+/// A comparison and its runs, for the wire.
+pub fn comparison_info(
+    comparison: &scoopnet_cells::Comparison,
+    runs: &[RunRecord],
+) -> wire::ComparisonInfo {
+    wire::ComparisonInfo {
+        id: comparison.id,
+        name: comparison.name.clone(),
+        goal: comparison.goal.clone(),
+        proposed_by: comparison.proposed_by.clone(),
+        proposed_unix_ms: comparison.proposed_unix_ms,
+        approved_by: comparison.approved_by.clone(),
+        runs: runs.iter().map(run_info).collect(),
     }
 }
 
@@ -468,6 +485,7 @@ mod tests {
                 in_goal_mm: Some(2.0),
                 volume_moved_cm3: 3.0,
             }),
+            comparison: Some(2),
         };
         // The stored record and the wire message are the same JSON.
         assert_eq!(

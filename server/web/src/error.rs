@@ -32,6 +32,17 @@ impl ApiFailure {
     }
 
     /// 422: the request parsed but a value is out of range.
+    /// The same failure for a field inside `prefix` (`arms[2]` + `model` → `arms[2].model`),
+    /// its message saying so.
+    pub fn within(mut self, prefix: &str) -> Self {
+        self.body.field = Some(match self.body.field.take() {
+            Some(field) => format!("{prefix}.{field}"),
+            None => prefix.to_owned(),
+        });
+        self.body.error = format!("{prefix}: {}", self.body.error);
+        self
+    }
+
     pub fn invalid(field: &str, error: impl Into<String>) -> Self {
         Self::new(StatusCode::UNPROCESSABLE_ENTITY, Some(field), error)
     }
@@ -86,7 +97,11 @@ impl From<RunError> for ApiFailure {
         match error {
             RunError::NotFound(_) => Self::not_found("run", message),
             RunError::Refused { .. } => Self::conflict("state", message),
-            RunError::Storage { .. } => Self::internal(message),
+            RunError::Storage { .. } | RunError::ComparisonStorage { .. } => {
+                Self::internal(message)
+            }
+            RunError::NoComparison(_) => Self::not_found("comparison", message),
+            RunError::Comparison { .. } => Self::invalid("arms", message),
         }
     }
 }

@@ -186,7 +186,7 @@ impl ServerClock {
 
 /// Builds the whole HTTP surface. The built bundle is served from `site_root/pkg`.
 pub fn router(state: WebState) -> Router {
-    use api::{cells, goals, recordings, runs};
+    use api::{cells, comparisons, goals, recordings, runs};
     let routes = generate_route_list(app::App);
     let options = state.leptos_options.clone();
     let api = Router::new()
@@ -210,6 +210,14 @@ pub fn router(state: WebState) -> Router {
         .route("/runs/{id}/pause", post(runs::pause))
         .route("/runs/{id}/resume", post(runs::resume))
         .route("/runs/{id}/abort", post(runs::abort))
+        .route(
+            "/comparisons",
+            get(comparisons::comparisons).post(comparisons::propose),
+        )
+        .route("/comparisons/{id}", get(comparisons::comparison))
+        .route("/comparisons/{id}/errors.csv", get(comparisons::csv))
+        .route("/comparisons/{id}/approve", post(comparisons::approve))
+        .route("/comparisons/{id}/withdraw", post(comparisons::withdraw))
         .route("/recordings", get(recordings::recordings))
         .route("/recordings/{name}", get(recordings::download))
         .route(
@@ -425,55 +433,69 @@ async fn ws_upgrade(
         .on_upgrade(move |socket| ws::run(socket, viewer, fleet, clock, shutdown, still_valid))
 }
 
-/// What a server runs: its cells' sources, from the config (`remote`: the session the cell
-/// agents of `remote_cells` join).
-pub fn cell_sources(
+/// What a server runs: its cells' sources, from the config (`remote`: a remote cell's source,
+/// from the session the cell agents of `remote_cells` join).
+fn cell_sources(
     config: &ServeConfig,
     sim: &SimConfig,
-    remote: Option<&Arc<scoopnet_link::remote::RemoteCells>>,
+    remote: &dyn Fn(scoopnet_world::CellId) -> Option<scoopnet_cells::CellSource>,
 ) -> Vec<scoopnet_cells::CellSource> {
     use scoopnet_cells::CellSource;
-    if config.replay.is_empty() {
-        (1..=config.cells)
-            .map(|n| match remote {
-                Some(remote) if config.remote_cells.contains(&n) => {
-                    remote.source(scoopnet_world::CellId(n), sim.clone())
-                }
-                _ if config.particle_cells.contains(&n) => {
-                    let seed = config.seed + u64::from(n);
-                    let (world, particles) = (sim.clone(), config.particles.clone());
-                    CellSource::Driver {
-                        label: format!("particle world (seed {seed})"),
-                        config: Box::new(sim.clone()),
-                        open: Arc::new(move || {
-                            Ok(Box::new(scoopnet_particles::ParticleSim::new(
-                                world.clone(),
-                                particles.clone(),
-                                seed,
-                            ))
-                                as Box<dyn scoopnet_world::Cell>)
-                        }),
-                    }
-                }
-                _ => CellSource::Simulated {
-                    config: Box::new(sim.clone()),
-                    seed: config.seed + u64::from(n),
-                },
-            })
-            .collect()
-    } else {
-        config
+    if !config.replay.is_empty() {
+        return config
             .replay
             .iter()
             .map(|path| CellSource::Replay {
                 path: path.clone(),
                 cell: None,
             })
-            .collect()
+            .collect();
+    }
+    (1..=config.cells)
+        .map(|n| {
+            let remote = config
+                .remote_cells
+                .contains(&n)
+                .then(|| remote(scoopnet_world::CellId(n)))
+                .flatten();
+            match remote {
+                Some(source) => source,
+                None if config.particle_cells.contains(&n) => {
+                    particle_source(sim, config, config.seed + u64::from(n))
+                }
+                None => CellSource::Simulated {
+                    config: Box::new(sim.clone()),
+                    seed: config.seed + u64::from(n),
+                },
+            }
+        })
+        .collect()
+}
+
+/// A cell on the particle world (the `particles` feature; without it the config is refused).
+#[cfg(feature = "particles")]
+fn particle_source(sim: &SimConfig, config: &ServeConfig, seed: u64) -> scoopnet_cells::CellSource {
+    let (world, particles) = (sim.clone(), config.particles.clone());
+    scoopnet_cells::CellSource::Driver {
+        label: format!("particle world (seed {seed})"),
+        config: Box::new(sim.clone()),
+        open: Arc::new(move || {
+            Ok(Box::new(scoopnet_particles::ParticleSim::new(
+                world.clone(),
+                particles.clone(),
+                seed,
+            )) as Box<dyn scoopnet_world::Cell>)
+        }),
     }
 }
 
+#[cfg(not(feature = "particles"))]
+fn particle_source(_: &SimConfig, _: &ServeConfig, _: u64) -> scoopnet_cells::CellSource {
+    unreachable!("ServeConfig::validate refuses particle cells in a build without them")
+}
+
 /// How often the agents of remote cells are asked for recordings this server has not copied.
+#[cfg(feature = "remote")]
 const COPY_RECORDINGS_EVERY: Duration = Duration::from_secs(5);
 
 /// How often the recordings folder is swept by the retention policy.
@@ -520,6 +542,7 @@ pub fn start(
         disk: disk.clone(),
         goals_dir: Some(config.data_dir.join("cells")),
     };
+    #[cfg(feature = "remote")]
     let remote = if config.remote_cells.is_empty() {
         None
     } else {
@@ -534,8 +557,12 @@ pub fn start(
         remote.copy_recordings(cells, &disk, COPY_RECORDINGS_EVERY);
         Some(remote)
     };
+    #[cfg(feature = "remote")]
+    let remote = |id| remote.as_ref().map(|r| r.source(id, sim.clone()));
+    #[cfg(not(feature = "remote"))]
+    let remote = |_| None;
     let fleet = Arc::new(Fleet::start(
-        cell_sources(config, &sim, remote.as_ref()),
+        cell_sources(config, &sim, &remote),
         shared,
         &options,
     ));

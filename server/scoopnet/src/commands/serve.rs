@@ -67,7 +67,7 @@ pub struct ServeArgs {
     particle_cells: Vec<u8>,
     /// `particles`: every cell that is not remote runs the particle world.
     #[arg(long, value_enum)]
-    world: Option<super::sim::World>,
+    world: Option<super::World>,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
@@ -97,7 +97,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     if !args.particle_cells.is_empty() {
         config.particle_cells = args.particle_cells;
     }
-    if args.world == Some(super::sim::World::Particles) {
+    if args.world == Some(super::World::Particles) {
         config.particle_cells = (1..=config.cells)
             .filter(|n| !config.remote_cells.contains(n))
             .collect();

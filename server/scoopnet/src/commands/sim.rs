@@ -11,14 +11,7 @@ use scoopnet_world::{ActionBounds, SimConfig, SimRng};
 use super::experiment::stage_bars;
 use super::{SimArgs, load_particles, print_report};
 
-/// The simulated worlds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum World {
-    /// The height-field simulator every cell runs by default.
-    HeightField,
-    /// Beans as rigid grains in rapier: the physical reference.
-    Particles,
-}
+pub use super::World;
 
 /// Which world, and the particle world's settings.
 #[derive(Debug, Clone, clap::Args)]

@@ -5,10 +5,12 @@
 //! | --- | --- |
 //! | [`cells`] | `/models`, `/cells`, a cell's goal, preview, execute, restart, fault |
 //! | [`runs`] | `/runs`: propose, approve, withdraw, pause, resume, abort, history |
+//! | [`comparisons`] | `/comparisons`: one goal on several cells and models, approved in one step; CSV |
 //! | [`recordings`] | `/recordings`: list, download, a recording's height-maps |
 //! | [`goals`] | `/tray`, `/goals`: saved goals, rendering, the font |
 
 pub mod cells;
+pub mod comparisons;
 pub mod goals;
 pub mod recordings;
 pub mod runs;

@@ -45,7 +45,25 @@ pub async fn propose(
     State(state): State<WebState>,
     Body(proposal): Body<RunProposal>,
 ) -> ApiResult<RunInfo> {
-    let served = served(&state, proposal.cell)?;
+    let plan = checked_plan(&state, proposal, &mut Vec::new()).await?;
+    let run = state.runs.propose(plan, &operator.user)?;
+    tracing::info!(target: "audit", run = run.id, cell = %run.cell, user = operator.user, model = run.model, actions = run.actions, "run proposed");
+    Ok(Json(run_info(&run)))
+}
+
+/// Goals already shaped for a tray config: the runs of a comparison share one goal request,
+/// so cells with the same tray shape it once.
+pub(super) type ShapedGoals = Vec<(scoopnet_world::SimConfig, scoopnet_goals::GoalGrid)>;
+
+/// A proposal checked (its cell, model, actions, CEM settings, goal) and made into the plan
+/// the run book records; refusals name the field. `shaped`: the goals shaped so far for this
+/// same request.
+pub(super) async fn checked_plan(
+    state: &WebState,
+    proposal: RunProposal,
+    shaped: &mut ShapedGoals,
+) -> Result<RunPlan, ApiFailure> {
+    let served = served(state, proposal.cell)?;
     if !(1..=MAX_RUN_ACTIONS).contains(&proposal.actions) {
         return Err(ApiFailure::invalid(
             "actions",
@@ -98,20 +116,34 @@ pub async fn propose(
     let goal = match &proposal.goal {
         Some(request) => {
             let config = cell_config(served, &state.sim_config);
+            if let Some((_, grid)) = shaped.iter().find(|(c, _)| *c == config) {
+                return Ok(plan_of(proposal, Some(grid.clone()), cem));
+            }
             let request = CellGoalRequest {
                 goal: request.clone(),
                 remainder: proposal.remainder,
                 region: proposal.region.clone(),
                 target: proposal.target,
             };
-            let goal = goal_work(&state, move || cell_goal(request, &config))
+            let shape_with = config.clone();
+            let goal = goal_work(state, move || cell_goal(request, &shape_with))
                 .await?
                 .map_err(invalid_goal)?;
-            Some(scoopnet_goals::GoalGrid::from_goal(&goal))
+            let grid = scoopnet_goals::GoalGrid::from_goal(&goal);
+            shaped.push((config, grid.clone()));
+            Some(grid)
         }
         None => None,
     };
-    let plan = RunPlan {
+    Ok(plan_of(proposal, goal, cem))
+}
+
+fn plan_of(
+    proposal: RunProposal,
+    goal: Option<scoopnet_goals::GoalGrid>,
+    cem: scoopnet_planner::CemConfig,
+) -> RunPlan {
+    RunPlan {
         cell: cell_id(proposal.cell),
         goal_label: match &proposal.goal_name {
             Some(name) => format!(
@@ -125,10 +157,7 @@ pub async fn propose(
         actions: proposal.actions,
         cem,
         seed: proposal.seed,
-    };
-    let run = state.runs.propose(plan, &operator.user)?;
-    tracing::info!(target: "audit", run = run.id, cell = %run.cell, user = operator.user, model = run.model, actions = run.actions, "run proposed");
-    Ok(Json(run_info(&run)))
+    }
 }
 
 /// Approves a proposed run and starts it on its cell. Exactly one of a racing approval and
@@ -140,6 +169,20 @@ pub async fn approve(
 ) -> ApiResult<RunInfo> {
     let served = served(&state, wire_cell(run_of(&state, id)?.cell))?;
     let run = state.runs.approve(id, &operator.user)?;
+    start_approved(&state, served, id, &operator.user).await?;
+    tracing::info!(target: "audit", run = id, cell = %run.cell, user = operator.user, proposed_by = run.proposed_by, "run approved");
+    Ok(Json(run_info(&run_of(&state, id)?)))
+}
+
+/// Starts approved run `id` on its cell (setting the goal it was proposed with first). If
+/// the cell does not take it, the run waits for approval again (unless it was stopped
+/// meanwhile, which the book keeps).
+pub(super) async fn start_approved(
+    state: &WebState,
+    served: &crate::fleet::ServedCell,
+    id: u64,
+    user: &str,
+) -> Result<(), ApiFailure> {
     let started = async {
         if let Some(goal) = state.runs.goal_of(id) {
             let config = cell_config(served, &state.sim_config);
@@ -149,20 +192,16 @@ pub async fn approve(
             let goal = goal
                 .into_goal(&config, |_| scoopnet_world::Region::floor(&tray))
                 .map_err(invalid_goal)?;
-            served.handle.set_goal(goal, &operator.user).await?;
+            served.handle.set_goal(goal, user).await?;
         }
         served.handle.start_run(id).await?;
         Ok::<(), ApiFailure>(())
     }
     .await;
-    if let Err(failure) = started {
-        // The cell did not take it: the run waits for approval again (unless it was stopped
-        // meanwhile, which the book keeps).
+    if started.is_err() {
         let _ = state.runs.unapprove(id);
-        return Err(failure);
     }
-    tracing::info!(target: "audit", run = id, cell = %run.cell, user = operator.user, proposed_by = run.proposed_by, "run approved");
-    Ok(Json(run_info(&run_of(&state, id)?)))
+    started
 }
 
 /// Withdraws a proposed run: refused (409) once it is approved.
