@@ -464,6 +464,8 @@ test('a comparison sends one goal to three cells with three models, approved in 
   for (let k = 0; k < 3; k++) {
     await expect(trays.nth(k).getByTestId('run-state')).toHaveText('finished', { timeout: within(90_000) });
     await expect(trays.nth(k).getByTestId('done')).toHaveText('4/4 actions');
+    // The tray the run left, kept with it (the cell may move on).
+    await expect(trays.nth(k).getByTestId('final-tray')).toBeVisible();
     await expect(trays.nth(k).getByTestId('error-mm')).toHaveText(/\d+\.\d+ mm/);
   }
   const captions = await page.locator('figure.chart figcaption .series').allTextContents();

@@ -476,6 +476,11 @@ async fn a_comparison_runs_one_goal_on_three_cells_approved_in_one_step() {
         );
     }
     let path = format!("/api/comparisons/{id}");
+    let first_run = runs[0]["id"].as_u64().unwrap();
+    let tray = server
+        .get(&format!("/api/runs/{first_run}/tray"), &op)
+        .await;
+    assert_eq!(tray.status, 404, "no final tray before the run ends");
     let refused = server
         .send("POST", &format!("{path}/approve"), &viewer, &json!({}))
         .await;
@@ -502,6 +507,15 @@ async fn a_comparison_runs_one_goal_on_three_cells_approved_in_one_step() {
     for run in done["runs"].as_array().unwrap() {
         assert_eq!(run["errors_mm"].as_array().unwrap().len(), 2, "{run}");
         assert!(run["start_error_mm"].as_f64().unwrap() > 0.0);
+        // The tray it left and its goal are kept with it.
+        let kept = server
+            .get(&format!("/api/runs/{}/tray", run["id"]), &viewer)
+            .await;
+        assert_eq!(kept.status, 200, "{}", kept.text());
+        let kept = kept.json();
+        let cells = |g: &Value| g["heights_mm"].as_array().unwrap().len();
+        assert_eq!(cells(&kept["tray"]), cells(&kept["goal"]));
+        assert!(scoopnet_tests::grid_volume_cm3(&kept["tray"]) > 100.0);
     }
     for cell in 1..=3 {
         let goal = server

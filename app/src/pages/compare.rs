@@ -3,17 +3,18 @@
 //! error curves growing on one chart (the paper's Figure 5, live). Saved with the run history:
 //! a comparison reopens at `/compare/{id}`, and exports its errors as CSV and the view as PNG.
 
+use leptos::html::Canvas;
 use leptos::prelude::*;
 use leptos_router::hooks::use_params_map;
 
-use crate::colormap::HEIGHT_SCALE_MM;
-use crate::draw::{ErrorChart, Legend, SERIES_COLOURS};
+use crate::colormap::{HEIGHT_SCALE_MM, Scale};
+use crate::draw::{ErrorChart, Legend, SERIES_COLOURS, clear_overlay, draw_contours, draw_grid};
 use crate::live::LiveLink;
 use crate::pages::runs::models_resource;
 use crate::pages::widgets::{ERROR_WITH_SPILL, LiveMap, MapMode, mm, utc_minute};
 use crate::wire::{
     CemSettings, ComparisonArm, ComparisonInfo, ComparisonProposal, GoalRequest, GoalTarget, Grid,
-    RegionChoice, Remainder, RunInfo, RunState, SavedGoal,
+    RegionChoice, Remainder, RunInfo, RunState, RunTray, SavedGoal,
 };
 
 /// How each run stands, in a word.
@@ -251,6 +252,67 @@ fn CompareForm() -> impl IntoView {
     }
 }
 
+/// The tray a finished run left, with its goal's contours, as the run book kept it (the cell
+/// may have moved on since). Drawn like a live map, so the PNG export finds it the same way.
+#[component]
+fn FinalMap(run: u64, tray: RunTray) -> impl IntoView {
+    let grid = NodeRef::<Canvas>::new();
+    let overlay = NodeRef::<Canvas>::new();
+    Effect::new(move |_| {
+        let (Some(grid), Some(overlay)) = (grid.get(), overlay.get()) else {
+            return;
+        };
+        let RunTray { tray, goal } = &tray;
+        draw_grid(
+            &grid,
+            &tray.heights_mm,
+            tray.width,
+            tray.height,
+            Scale::Sequential {
+                max: HEIGHT_SCALE_MM,
+            },
+            true,
+        );
+        if let Some(ctx) = clear_overlay(&overlay, goal.width, goal.height)
+            && goal.heights_mm.len() == goal.width * goal.height
+        {
+            draw_contours(&ctx, &goal.heights_mm, goal.width, goal.height);
+        }
+    });
+    view! {
+        <div class="map" data-testid="final-tray">
+            <div class="map-stack">
+                <canvas node_ref=grid class="map-grid" aria-label=format!("the tray run {run} left")></canvas>
+                <canvas node_ref=overlay class="map-overlay" aria-hidden="true"></canvas>
+            </div>
+        </div>
+    }
+}
+
+/// A run's tray: live while it may act, then the tray it left (fetched once it is over;
+/// the live map stays if none was kept).
+#[component]
+fn RunMap(cell: u8, run: u64, #[prop(into)] over: Signal<bool>) -> impl IntoView {
+    let kept = RwSignal::new(None::<RunTray>);
+    Effect::new(move |asked: Option<bool>| {
+        if asked == Some(true) || !over.get() {
+            return asked.unwrap_or(false);
+        }
+        leptos::task::spawn_local(async move {
+            if let Ok(tray) = crate::api::get::<RunTray>(&format!("/api/runs/{run}/tray")).await {
+                kept.set(Some(tray));
+            }
+        });
+        true
+    });
+    view! {
+        {move || match kept.get() {
+            Some(tray) => view! { <FinalMap run tray /> }.into_any(),
+            None => view! { <LiveMap cell mode=MapMode::Height no_legend=true /> }.into_any(),
+        }}
+    }
+}
+
 /// The newest of a run: a running run's progress comes with its cell's state, before the
 /// run book's copy is fetched again.
 fn live_run(link: LiveLink, run: &RunInfo) -> RunInfo {
@@ -380,7 +442,7 @@ pub fn ComparisonPage() -> impl IntoView {
                                     </h2>
                                     <span class="badge" data-testid="run-state">{move || current.get().map(|r| state_word(r.state)).unwrap_or_default()}</span>
                                 </header>
-                                <LiveMap cell mode=MapMode::Height no_legend=true />
+                                <RunMap cell run=run_id over=Signal::derive(move || current.get().is_some_and(|r| r.state.is_over())) />
                                 <p class="compare-numbers">
                                     <span class="num" data-testid="done">{move || current.get().map(|r| format!("{}/{} actions", r.done, r.actions)).unwrap_or_default()}</span>
                                     " · "

@@ -618,6 +618,14 @@ pub struct RunProposal {
     pub goal_name: Option<String>,
 }
 
+/// `GET /api/runs/{id}/tray`: the tray a run left (its last perceived height-map) and the goal
+/// it went toward, kept when it ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunTray {
+    pub tray: Grid,
+    pub goal: Grid,
+}
+
 /// One cell of a comparison and what it plans with.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

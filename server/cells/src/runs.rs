@@ -145,6 +145,13 @@ pub struct RunRecord {
     pub comparison: Option<u64>,
 }
 
+/// The tray a run left (its last perceived height-map) and the goal it went toward.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FinalTray {
+    pub tray: GoalGrid,
+    pub goal: GoalGrid,
+}
+
 /// The most runs one comparison may hold (a server has at most 16 cells).
 pub const MAX_COMPARISON_RUNS: usize = 16;
 
@@ -514,6 +521,33 @@ impl RunBook {
     /// The goal run `id` was proposed with, if any.
     pub fn goal_of(&self, id: u64) -> Option<GoalGrid> {
         let bytes = std::fs::read(self.dir.join(format!("{id}.goal.json"))).ok()?;
+        serde_json::from_slice(&bytes).ok()
+    }
+
+    /// Keeps the tray a live run left and the goal it went toward (`<id>.final.json`), so that
+    /// the run, and a comparison it is part of, still show them once the cell has moved on.
+    /// Called by the run's cell before [`RunBook::end`]; refused for a run that is not live.
+    pub fn keep_final_tray(&self, id: u64, tray: &FinalTray) -> Result<(), RunError> {
+        let runs = self.runs.lock().expect("run book");
+        let run = runs.get(&id).ok_or(RunError::NotFound(id))?;
+        if !run.state.is_live() {
+            return Err(RunError::Refused {
+                id,
+                state: run.state,
+                action: "keep its final tray",
+            });
+        }
+        let path = self.dir.join(format!("{id}.final.json"));
+        let bytes = serde_json::to_vec(tray).expect("grids serialise");
+        write_atomic(&path, &bytes, Access::Default).map_err(|e| RunError::Storage {
+            id,
+            reason: format!("{}: {e}", path.display()),
+        })
+    }
+
+    /// The tray run `id` left and its goal, if it ended and they were kept.
+    pub fn final_tray(&self, id: u64) -> Option<FinalTray> {
+        let bytes = std::fs::read(self.dir.join(format!("{id}.final.json"))).ok()?;
         serde_json::from_slice(&bytes).ok()
     }
 

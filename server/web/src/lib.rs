@@ -205,6 +205,7 @@ pub fn router(state: WebState) -> Router {
         .route("/cells/{cell}/fault", post(cells::fault))
         .route("/runs", get(runs::runs).post(runs::propose))
         .route("/runs/{id}", get(runs::run))
+        .route("/runs/{id}/tray", get(runs::tray))
         .route("/runs/{id}/approve", post(runs::approve))
         .route("/runs/{id}/withdraw", post(runs::withdraw))
         .route("/runs/{id}/pause", post(runs::pause))

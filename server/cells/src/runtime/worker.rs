@@ -27,7 +27,7 @@ use super::{
     ActionSummary, CommandError, Control, LiveFrame, Planning, PreviewRequest, PreviewResult,
 };
 use crate::link::{CellLink, LiveCapture, RecordingState};
-use crate::runs::{FinalMetrics, RunOutcome, RunRecord};
+use crate::runs::{FinalMetrics, FinalTray, RunOutcome, RunRecord};
 use crate::session::CellSessionError;
 use crate::status::{CellEventKind, CellStatus, TransitionError};
 
@@ -757,6 +757,15 @@ impl<'s> Worker<'s> {
             in_goal_mm: in_goal_error_mm(state, &run.goal.map),
             volume_moved_cm3: volume_moved_cm3(&run.start_state, state),
         });
+        if let Some(state) = &self.last_state {
+            let tray = FinalTray {
+                tray: GoalGrid::from_map(state),
+                goal: GoalGrid::from_goal(&run.goal),
+            };
+            if let Err(e) = self.ctx.shared.runs.keep_final_tray(run.id, &tray) {
+                tracing::warn!(cell = %self.ctx.cell, "keeping run {}'s final tray: {e}", run.id);
+            }
+        }
         match self.ctx.shared.runs.end(run.id, outcome, metrics) {
             Ok(record) => self.ctx.snapshot.run = Some(record),
             Err(e) => tracing::error!(cell = %self.ctx.cell, "ending run {}: {e}", run.id),

@@ -25,13 +25,17 @@ fn info_of(state: &WebState, id: u64) -> Result<ComparisonInfo, ApiFailure> {
     Ok(comparison_info(&comparison, &runs))
 }
 
-/// Every comparison, newest first, with its runs.
+/// The most comparisons `GET /api/comparisons` lists (each with its runs' error series).
+pub const LISTED_COMPARISONS: usize = 100;
+
+/// The newest comparisons (at most [`LISTED_COMPARISONS`]), with their runs.
 pub async fn comparisons(_: Viewer, State(state): State<WebState>) -> Json<Vec<ComparisonInfo>> {
     Json(
         state
             .runs
             .comparisons()
             .into_iter()
+            .take(LISTED_COMPARISONS)
             .filter_map(|c| info_of(&state, c.id).ok())
             .collect(),
     )

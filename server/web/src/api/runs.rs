@@ -40,6 +40,28 @@ pub async fn run(
     Ok(Json(run_info(&run_of(&state, id)?)))
 }
 
+/// The tray a run left and its goal (404 until it has ended, or for a run that ended before
+/// trays were kept).
+pub async fn tray(
+    _: Viewer,
+    State(state): State<WebState>,
+    ApiPath(id): ApiPath<u64>,
+) -> ApiResult<app::wire::RunTray> {
+    run_of(&state, id)?;
+    let kept = state.runs.final_tray(id).ok_or_else(|| {
+        ApiFailure::not_found(
+            "tray",
+            format!(
+                "run {id} has no final tray: it has not ended, or ended before trays were kept"
+            ),
+        )
+    })?;
+    Ok(Json(app::wire::RunTray {
+        tray: crate::convert::wire_grid(kept.tray),
+        goal: crate::convert::wire_grid(kept.goal),
+    }))
+}
+
 pub async fn propose(
     operator: Operator,
     State(state): State<WebState>,
