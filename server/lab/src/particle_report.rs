@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use scoopnet_particles::{ParticleConfig, ParticleSim, repose};
+use scoopnet_particles::{ParticleConfig, ParticleSim, pour, repose};
 use scoopnet_perception::Perceiver;
 use scoopnet_world::{ActionBounds, Cell, Half, ScoopDump, SimConfig, SimRng};
 use serde::Serialize;
@@ -24,8 +24,12 @@ pub struct ParticleReport {
     /// random actions (must be 0).
     pub mass_error_grains: i64,
     pub mass_error_actions: usize,
-    /// Measured by pouring 500 grains onto a floor and fitting the heap's flanks.
+    /// Measured by pouring [`REPOSE_GRAINS`] grains onto a floor and fitting the heap's flanks.
     pub repose_angle_deg: f64,
+    /// One spoonful (a front scoop of a fresh bed) poured on the empty half's bare floor.
+    pub pour: pour::PourReport,
+    /// [`HEAP_SPOONFULS`] spoonfuls poured at one point of the empty half: the cone they make.
+    pub heap: pour::HeapReport,
     /// Mean volume carried out by front-leading positive-angle scoops across a fresh bed.
     pub scoop_volume_cm3: f64,
     pub spoon_capacity_cm3: f64,
@@ -55,6 +59,13 @@ pub struct ParticleReport {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub sleeping: Option<SleepingCheck>,
 }
+
+/// How many grains the angle of repose is measured with: a heap of 500 beans read 34.6–40.3°
+/// over four seeds (it is only 14 grains across its radius), of 1,500 31.9–33.4°.
+pub const REPOSE_GRAINS: usize = 1500;
+
+/// How many spoonfuls the heap measurement pours at one point.
+pub const HEAP_SPOONFULS: usize = 20;
 
 /// Per-grain sleeping against simulating every grain throughout, on the front scoops across
 /// fresh beds. The two differ as any two numerically different runs of the grains do (the
@@ -161,8 +172,17 @@ pub fn run(
     let mut rng = SimRng::seed_from_u64(seed);
     let bounds = ActionBounds::for_config(config);
 
-    progress("angle of repose: pouring 500 grains");
-    let heap = repose::measure(particles, 500, rng.next_u64());
+    progress("angle of repose: pouring grains on a floor");
+    let repose = repose::measure(particles, REPOSE_GRAINS, rng.next_u64());
+
+    progress("one spoonful poured on the bare floor");
+    let pour = pour::one_spoonful(config, particles, rng.next_u64());
+    let heap_seed = rng.next_u64();
+    let heap = pour::heap_of_spoonfuls(config, particles, heap_seed, HEAP_SPOONFULS, |k| {
+        progress(&format!(
+            "a heap: spoonful {k} of {HEAP_SPOONFULS} poured at one point"
+        ))
+    });
 
     progress("scoops and sweeps on fresh beds");
     let (mut scooped, mut push_scooped, mut push_moved) = (0.0, 0.0, 0.0);
@@ -276,7 +296,9 @@ pub fn run(
         bed_volume_ratio,
         mass_error_grains: (in_tray + spilled + in_spoon) as i64 - initial as i64,
         mass_error_actions: actions,
-        repose_angle_deg: heap.angle_deg,
+        repose_angle_deg: repose.angle_deg,
+        pour,
+        heap,
         scoop_volume_cm3: scooped / trials,
         spoon_capacity_cm3: config.spoon.capacity_cm3,
         push_scooped_cm3: push_scooped / trials,

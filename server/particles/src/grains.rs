@@ -5,10 +5,10 @@
 use rapier3d::prelude::*;
 use scoopnet_world::{HeightMap, SimConfig, SimRng, TrayGrid};
 
-use crate::config::ParticleConfig;
+use crate::config::{GrainShape, ParticleConfig};
 
 /// The media has settled once its surface changes by less than this (mean, mm) in 0.2 s. (A
-/// bed of capsules never quite stops: a few surface grains keep rocking by a grain's height.)
+/// bed of grains never quite stops: a few surface grains keep rocking by a grain's height.)
 pub const SETTLED_MM: f64 = 0.12;
 
 /// Grains below this height are off the tray: fallen over a wall into the catch tray.
@@ -129,6 +129,110 @@ pub(crate) fn parked_pose(sim: &SimConfig) -> Pose {
     ))
 }
 
+/// A bean's core is a rectangle; rapier's round cuboid needs some thickness, so it gets this
+/// (a thousandth of the grain's).
+const CORE_THICKNESS_CM: f32 = 0.0003;
+
+/// One grain's collider (see [`GrainShape`]), in its body's frame.
+pub fn grain_collider(particles: &ParticleConfig) -> ColliderBuilder {
+    let (w, h) = particles.core_half_extents_cm();
+    let r = particles.grain_radius_cm;
+    match particles.grain_shape {
+        GrainShape::Capsule => ColliderBuilder::capsule_z(h, r),
+        GrainShape::Bean => ColliderBuilder::round_cuboid(w, CORE_THICKNESS_CM, h, r),
+        GrainShape::Cuboid => ColliderBuilder::cuboid(w + r, r, h + r),
+        GrainShape::TwinCapsule => ColliderBuilder::compound(
+            [-w, w]
+                .map(|x| {
+                    (
+                        Pose::from_translation(Vector::new(x, 0.0, 0.0)),
+                        SharedShape::capsule_z(h, r),
+                    )
+                })
+                .to_vec(),
+        ),
+    }
+    .density(particles.density_g_cm3)
+    .friction(particles.friction)
+    .restitution(particles.restitution)
+}
+
+/// Points on the grain's core (in its body's frame), spaced at most half a radius apart along
+/// its length: the grain is these points' spheres, closely enough for a height-map.
+fn core_points(particles: &ParticleConfig) -> Vec<Vector> {
+    let (w, h) = particles.core_half_extents_cm();
+    let r = particles.grain_radius_cm;
+    let steps = |half: f32| ((2.0 * half / (0.5 * r)).ceil() as usize).max(1);
+    let (nx, nz) = (if w > 0.0 { steps(w) } else { 0 }, steps(h));
+    let mut points = Vec::with_capacity((nx + 1) * (nz + 1));
+    for a in 0..=nx {
+        for b in 0..=nz {
+            let x = if nx == 0 {
+                0.0
+            } else {
+                -w + 2.0 * w * a as f32 / nx as f32
+            };
+            points.push(Vector::new(x, 0.0, -h + 2.0 * h * b as f32 / nz as f32));
+        }
+    }
+    points
+}
+
+/// A horizontal grid to read a surface on: `nx × ny` square cells of `cell` cm from `origin`
+/// (x, y of the first cell's corner).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct SurfaceGrid {
+    pub origin: (f32, f32),
+    pub cell: f32,
+    pub nx: usize,
+    pub ny: usize,
+    /// A cell counts a grain whose outline comes within this of its centre, so that the gaps
+    /// between a surface's grains read as the surface, as a depth camera's footprint does.
+    pub footprint: f32,
+}
+
+/// The top of the highest grain over each cell of `grid` (−∞ where there is none), from the
+/// grains' poses.
+pub(crate) fn grain_tops(
+    poses: impl Iterator<Item = Pose>,
+    particles: &ParticleConfig,
+    grid: SurfaceGrid,
+) -> Vec<f32> {
+    let points = core_points(particles);
+    let r = particles.grain_radius_cm;
+    let c = grid.cell;
+    let reach = r + grid.footprint;
+    let mut top = vec![f32::NEG_INFINITY; grid.nx * grid.ny];
+    for pose in poses {
+        for local in &points {
+            let p = pose * *local;
+            let (px, py) = (p.x - grid.origin.0, p.y - grid.origin.1);
+            let (i_lo, i_hi) = (
+                ((px - reach) / c).floor().max(0.0) as usize,
+                (((px + reach) / c).ceil().max(0.0) as usize).min(grid.nx),
+            );
+            let (j_lo, j_hi) = (
+                ((py - reach) / c).floor().max(0.0) as usize,
+                (((py + reach) / c).ceil().max(0.0) as usize).min(grid.ny),
+            );
+            for j in j_lo..j_hi {
+                for i in i_lo..i_hi {
+                    let (cx, cy) = ((i as f32 + 0.5) * c, (j as f32 + 0.5) * c);
+                    let d = ((cx - px).powi(2) + (cy - py).powi(2)).sqrt();
+                    if d > reach {
+                        continue;
+                    }
+                    let d = (d - grid.footprint).max(0.0);
+                    let z = p.z + (r * r - d * d).max(0.0).sqrt();
+                    let k = j * grid.nx + i;
+                    top[k] = top[k].max(z);
+                }
+            }
+        }
+    }
+    top
+}
+
 impl GrainWorld {
     /// The tray with its initial media levelled in the configured half: grains dropped from a
     /// seeded jittered lattice and settled.
@@ -219,15 +323,15 @@ impl GrainWorld {
         let tray = &self.sim.tray;
         let (x_lo, x_hi) = self.grid.x_range_cm(self.sim.media.initial_half);
         let volume = self.sim.media.initial_volume_cm3();
-        // The grain count that holds the media at a random-packing solid fraction of 0.6.
-        let count = (volume * 0.6 / self.particles.grain_volume_cm3())
-            .round()
-            .max(1.0) as usize;
+        // The grain count that holds the media at the grains' packing.
+        let count = (volume * f64::from(self.particles.solid_fraction)
+            / self.particles.grain_volume_cm3())
+        .round()
+        .max(1.0) as usize;
         self.grain_bulk_cm3 = volume / count as f64;
-        let r = self.particles.grain_radius_cm;
-        let h = self.particles.grain_half_length_cm;
         // A lattice with room for a grain in any orientation, filled layer by layer.
-        let pitch = 2.0 * (r + h) + 0.05;
+        let length = self.particles.grain_length_cm();
+        let pitch = length + 0.05;
         let (nx, ny) = (
             (((x_hi - x_lo) as f32 - pitch) / pitch).floor().max(1.0) as usize,
             ((tray.width_y_cm as f32 - pitch) / pitch).floor().max(1.0) as usize,
@@ -239,7 +343,7 @@ impl GrainWorld {
             let position = Vector::new(
                 x_lo as f32 + pitch * (i as f32 + 1.0) + jitter(&mut rng),
                 pitch * (j as f32 + 1.0) + jitter(&mut rng),
-                r + h + 0.05 + pitch * layer as f32,
+                0.5 * length + 0.05 + pitch * layer as f32,
             );
             let axis = Vector::new(
                 rng.range(-1.0, 1.0) as f32,
@@ -250,10 +354,7 @@ impl GrainWorld {
                 .pose(Pose::new(position, axis))
                 .linear_damping(0.1)
                 .angular_damping(self.particles.rolling_damping);
-            let collider = ColliderBuilder::capsule_z(h, r)
-                .density(self.particles.density_g_cm3)
-                .friction(self.particles.friction)
-                .restitution(self.particles.restitution);
+            let collider = grain_collider(&self.particles);
             let (handle, _) = self.world.insert(body, collider);
             self.grains.push(handle);
             self.left_of_divider
@@ -348,8 +449,7 @@ impl GrainWorld {
             return;
         };
         let interval = activity.every as f32 * self.particles.dt_s;
-        let length = 2.0 * (self.particles.grain_radius_cm + self.particles.grain_half_length_cm);
-        let reach = length + 0.2;
+        let reach = self.particles.grain_length_cm() + 0.2;
         let n = self.grains.len();
         let mut position = Vec::with_capacity(n);
         let mut speed = Vec::with_capacity(n);
@@ -523,6 +623,13 @@ impl GrainWorld {
             .filter_map(|&g| self.world.bodies.get(g).map(|b| b.translation()))
     }
 
+    /// The grains' poses.
+    pub fn poses(&self) -> impl Iterator<Item = Pose> + '_ {
+        self.grains
+            .iter()
+            .filter_map(|&g| self.world.bodies.get(g).map(|b| *b.position()))
+    }
+
     /// Removes the grains whose centre satisfies `gone` (fallen off the tray; left in a
     /// spoon that is wiped); returns how many.
     pub fn remove_where(&mut self, gone: impl Fn(Vector) -> bool) -> usize {
@@ -551,48 +658,24 @@ impl GrainWorld {
     /// above the floor (on the divider, above its top).
     pub fn height_map(&self, below_z_cm: f32) -> HeightMap {
         let grid = &self.grid;
+        let poses = self
+            .grains
+            .iter()
+            .filter_map(|&g| self.world.bodies.get(g))
+            .map(|body| *body.position())
+            .filter(|pose| pose.translation.z <= below_z_cm);
         let c = grid.cell_cm as f32;
-        let r = self.particles.grain_radius_cm;
-        let h = self.particles.grain_half_length_cm;
-        let mut top = vec![f32::NEG_INFINITY; grid.len()];
-        // A cell counts a grain whose outline comes within a third of a cell of its centre,
-        // so that the gaps between a surface's grains read as the surface, as a depth camera's
-        // footprint does.
-        let reach = r + 0.35 * c;
-        for &g in &self.grains {
-            let Some(body) = self.world.bodies.get(g) else {
-                continue;
-            };
-            let pose = body.position();
-            if pose.translation.z > below_z_cm {
-                continue;
-            }
-            let axis = pose.rotation * Vector::Z * h;
-            for t in [-1.0f32, -0.5, 0.0, 0.5, 1.0] {
-                let p = pose.translation + axis * t;
-                let (i_lo, i_hi) = (
-                    ((p.x - reach) / c).floor().max(0.0) as usize,
-                    (((p.x + reach) / c).ceil().max(0.0) as usize).min(grid.nx),
-                );
-                let (j_lo, j_hi) = (
-                    ((p.y - reach) / c).floor().max(0.0) as usize,
-                    (((p.y + reach) / c).ceil().max(0.0) as usize).min(grid.ny),
-                );
-                for j in j_lo..j_hi {
-                    for i in i_lo..i_hi {
-                        let (cx, cy) = ((i as f32 + 0.5) * c, (j as f32 + 0.5) * c);
-                        let d = ((cx - p.x).powi(2) + (cy - p.y).powi(2)).sqrt();
-                        if d > reach {
-                            continue;
-                        }
-                        let d = (d - 0.35 * c).max(0.0);
-                        let z = p.z + (r * r - d * d).max(0.0).sqrt();
-                        let k = j * grid.nx + i;
-                        top[k] = top[k].max(z);
-                    }
-                }
-            }
-        }
+        let top = grain_tops(
+            poses,
+            &self.particles,
+            SurfaceGrid {
+                origin: (0.0, 0.0),
+                cell: c,
+                nx: grid.nx,
+                ny: grid.ny,
+                footprint: 0.35 * c,
+            },
+        );
         let heights: Vec<f32> = top
             .iter()
             .zip(&self.base_mm)

@@ -1,6 +1,6 @@
 //! `scoopnet-particles`: the physical reference world. Beans are rigid grains in
-//! [rapier](https://rapier.rs) (capsules with friction and restitution: a documented
-//! coarse-graining, see [`ParticleConfig`]); the tray, its walls and the divider are static
+//! [rapier](https://rapier.rs) (flat rounded slabs at a bean's outline, with friction and
+//! restitution, see [`ParticleConfig`]); the tray, its walls and the divider are static
 //! colliders; the spoon is a kinematic bowl driven along the 9-parameter scoop & dump
 //! ([`spoon`]). Grains that leave the tray fall into the catch tray and are counted as spilled.
 //!
@@ -20,13 +20,15 @@ pub mod config;
 #[cfg(feature = "rapier")]
 pub mod grains;
 #[cfg(feature = "rapier")]
+pub mod pour;
+#[cfg(feature = "rapier")]
 pub mod repose;
 #[cfg(feature = "rapier")]
 mod sim;
 #[cfg(feature = "rapier")]
 pub mod spoon;
 
-pub use config::{ParticleConfig, ParticleConfigError};
+pub use config::{GrainShape, ParticleConfig, ParticleConfigError};
 #[cfg(feature = "rapier")]
 pub use grains::GrainWorld;
 #[cfg(feature = "rapier")]

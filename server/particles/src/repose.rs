@@ -6,6 +6,7 @@ use scoopnet_world::SimRng;
 use serde::Serialize;
 
 use crate::config::ParticleConfig;
+use crate::grains::{SurfaceGrid, grain_collider, grain_tops};
 
 /// A measured heap.
 #[derive(Debug, Clone, Serialize)]
@@ -38,7 +39,6 @@ pub fn measure(particles: &ParticleConfig, grains: usize, seed: u64) -> ReposeRe
             .restitution(particles.restitution),
         None,
     );
-    let (r, h) = (particles.grain_radius_cm, particles.grain_half_length_cm);
     let mut handles = Vec::new();
     let every = ((0.03 / particles.dt_s).round() as usize).max(1);
     let mut steps = 0usize;
@@ -57,11 +57,7 @@ pub fn measure(particles: &ParticleConfig, grains: usize, seed: u64) -> ReposeRe
                 .linvel(Vector::new(0.0, 0.0, -30.0))
                 .linear_damping(0.1)
                 .angular_damping(particles.rolling_damping);
-            let collider = ColliderBuilder::capsule_z(h, r)
-                .density(particles.density_g_cm3)
-                .friction(particles.friction)
-                .restitution(particles.restitution);
-            handles.push(world.insert(body, collider).0);
+            handles.push(world.insert(body, grain_collider(particles)).0);
         }
         world.step();
         steps += 1;
@@ -80,75 +76,86 @@ pub fn measure(particles: &ParticleConfig, grains: usize, seed: u64) -> ReposeRe
     // The heap's surface on a 0.5 cm grid around the axis: the highest grain top per cell.
     let cell = 0.5f32;
     let n = 120usize;
-    let mut top = vec![0.0f32; n * n];
-    for &g in &handles {
-        let Some(body) = world.bodies.get(g) else {
-            continue;
-        };
-        let pose = body.position();
-        let axis = pose.rotation * Vector::Z * h;
-        for t in [-1.0f32, 0.0, 1.0] {
-            let p = pose.translation + axis * t;
-            let (ci, cj) = (
-                ((p.x / cell) + n as f32 / 2.0).floor() as i64,
-                ((p.y / cell) + n as f32 / 2.0).floor() as i64,
-            );
-            for dj in -2..=2i64 {
-                for di in -2..=2i64 {
-                    let (i, j) = (ci + di, cj + dj);
-                    if i < 0 || j < 0 || i >= n as i64 || j >= n as i64 {
-                        continue;
-                    }
-                    let cx = (i as f32 + 0.5 - n as f32 / 2.0) * cell;
-                    let cy = (j as f32 + 0.5 - n as f32 / 2.0) * cell;
-                    let d2 = (cx - p.x).powi(2) + (cy - p.y).powi(2);
-                    if d2 < r * r {
-                        let z = p.z + (r * r - d2).sqrt();
-                        let k = j as usize * n + i as usize;
-                        top[k] = top[k].max(z);
-                    }
+    let half = n as f32 / 2.0 * cell;
+    let top: Vec<f32> = grain_tops(
+        handles
+            .iter()
+            .filter_map(|&g| world.bodies.get(g))
+            .map(|body| *body.position()),
+        particles,
+        SurfaceGrid {
+            origin: (-half, -half),
+            cell,
+            nx: n,
+            ny: n,
+            footprint: 0.0,
+        },
+    )
+    .into_iter()
+    .map(|z| z.max(0.0))
+    .collect();
+    let cone = Cone::measure(&top, n, cell, (half, half));
+    ReposeReport {
+        grains,
+        angle_deg: cone.angle_deg,
+        heap_height_cm: cone.height_cm,
+        heap_radius_cm: cone.radius_cm,
+        simulated_s: steps as f64 * f64::from(particles.dt_s),
+        wall_s: clock.elapsed().as_secs_f64(),
+    }
+}
+
+/// A heap's shape, read off its surface.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Cone {
+    /// The slope of the flanks: a least-squares fit of the mean height per ring (one cell
+    /// wide) against the distance from the axis, between 20 % and 80 % of the peak ring's.
+    pub angle_deg: f64,
+    /// The highest ring's mean height.
+    pub height_cm: f64,
+    /// The farthest ring above 5 % of that.
+    pub radius_cm: f64,
+}
+
+impl Cone {
+    /// Reads the heap around `axis` (cm from the grid's corner) on a square grid of
+    /// `cell`-cm cells, `nx` wide, holding surface heights in cm above the floor.
+    pub fn measure(top: &[f32], nx: usize, cell: f32, axis: (f32, f32)) -> Self {
+        let ny = top.len() / nx.max(1);
+        let rings = nx.max(ny);
+        let mut sum = vec![0.0f64; rings];
+        let mut count = vec![0usize; rings];
+        for j in 0..ny {
+            for i in 0..nx {
+                let cx = (i as f32 + 0.5) * cell - axis.0;
+                let cy = (j as f32 + 0.5) * cell - axis.1;
+                let ring = ((cx * cx + cy * cy).sqrt() / cell) as usize;
+                if ring < rings {
+                    sum[ring] += f64::from(top[j * nx + i]);
+                    count[ring] += 1;
                 }
             }
         }
-    }
-    // Radial profile: the mean surface height per 0.5 cm ring.
-    let rings = n / 2;
-    let mut sum = vec![0.0f64; rings];
-    let mut count = vec![0usize; rings];
-    for j in 0..n {
-        for i in 0..n {
-            let cx = (i as f32 + 0.5 - n as f32 / 2.0) * cell;
-            let cy = (j as f32 + 0.5 - n as f32 / 2.0) * cell;
-            let ring = ((cx * cx + cy * cy).sqrt() / cell) as usize;
-            if ring < rings {
-                sum[ring] += f64::from(top[j * n + i]);
-                count[ring] += 1;
-            }
+        let profile: Vec<(f64, f64)> = (0..rings)
+            .filter(|&k| count[k] > 0)
+            .map(|k| ((k as f64 + 0.5) * f64::from(cell), sum[k] / count[k] as f64))
+            .collect();
+        let peak = profile.iter().map(|p| p.1).fold(0.0, f64::max);
+        let flank: Vec<(f64, f64)> = profile
+            .iter()
+            .copied()
+            .filter(|&(_, z)| z > 0.2 * peak && z < 0.8 * peak)
+            .collect();
+        let radius = profile
+            .iter()
+            .filter(|&&(_, z)| z > 0.05 * peak)
+            .map(|p| p.0)
+            .fold(0.0, f64::max);
+        Self {
+            angle_deg: (-fit_slope(&flank)).atan().to_degrees(),
+            height_cm: peak,
+            radius_cm: radius,
         }
-    }
-    let profile: Vec<(f64, f64)> = (0..rings)
-        .filter(|&k| count[k] > 0)
-        .map(|k| ((k as f64 + 0.5) * f64::from(cell), sum[k] / count[k] as f64))
-        .collect();
-    let peak = profile.iter().map(|p| p.1).fold(0.0, f64::max);
-    let flank: Vec<(f64, f64)> = profile
-        .iter()
-        .copied()
-        .filter(|&(_, z)| z > 0.2 * peak && z < 0.8 * peak)
-        .collect();
-    let slope = fit_slope(&flank);
-    let radius = profile
-        .iter()
-        .filter(|&&(_, z)| z > 0.05 * peak)
-        .map(|p| p.0)
-        .fold(0.0, f64::max);
-    ReposeReport {
-        grains,
-        angle_deg: (-slope).atan().to_degrees(),
-        heap_height_cm: peak,
-        heap_radius_cm: radius,
-        simulated_s: steps as f64 * f64::from(particles.dt_s),
-        wall_s: clock.elapsed().as_secs_f64(),
     }
 }
 

@@ -104,8 +104,13 @@ impl ParticleSim {
     /// Validates and runs one scoop & dump, with the settling after it.
     pub fn step(&mut self, action: &ScoopDump) -> Result<ActionOutcome, ActionError> {
         action.validate(&self.bounds)?;
-        let (keys, phases, sweep) =
-            spoon::trajectory(action, &self.config, &self.particles, &self.grid);
+        let (keys, phases, sweep) = spoon::trajectory(
+            action,
+            &self.config,
+            &self.particles,
+            &self.grid,
+            &self.surface,
+        );
         let wall = self.config.tray.wall_height_cm as f32;
         let dt = self.particles.dt_s;
         let spilled_before = self.grains.spilled;
@@ -115,7 +120,14 @@ impl ParticleSim {
         let margin = self.particles.awake_margin_cm;
         let focus = |t: f32| {
             [t, t + grains::ACTIVITY_CHECK_S]
-                .map(|t| spoon::bowl_focus(&self.config.spoon, &spoon::pose_at(&keys, t), margin))
+                .map(|t| {
+                    spoon::bowl_focus(
+                        &self.config.spoon,
+                        &self.particles,
+                        &spoon::pose_at(&keys, t),
+                        margin,
+                    )
+                })
                 .to_vec()
         };
         self.grains.begin_activity(focus(0.0));
@@ -152,7 +164,11 @@ impl ParticleSim {
         let carried_to_dump = scooped.len();
         // What stays in the bowl after the pour is wiped off (it is not the tray's), and the
         // spoon leaves.
-        let stuck = self.grains.remove_where(|p| p.z > wall + 5.0);
+        let poured = spoon::pose_at(&keys, phases.left_s);
+        let (spoon_config, particles) = (&self.config.spoon, &self.particles);
+        let stuck = self.grains.remove_where(|p| {
+            p.z > wall + 5.0 || spoon::in_bowl(spoon_config, particles, &poured, p)
+        });
         if let Some(spoon) = self.grains.world.bodies.get_mut(self.grains.spoon) {
             spoon.set_position(grains::parked_pose(&self.config), true);
         }

@@ -11,39 +11,86 @@
 //!   tip raised, so the bowl's back pushes. `roll` turns the bowl about the vertical against
 //!   the direction of travel: 0° leads with the tip, 90° with a side;
 //! - **lift** straight up, tilting the bowl back by 15° so that it holds its load;
-//! - **move** above the dump point, 3 cm over the walls;
-//! - **pour** by tipping the bowl 120° about an axis set by `roll` (0°: out over the tip, 90°:
-//!   over a side wall), then hold;
+//! - **move** the tip's lip above the dump point, 5 cm over the walls;
+//! - **pour** by tipping the bowl 120° about the lip, on an axis set by `roll` (0°: out over
+//!   the tip, 90°: over a side wall), then hold;
 //! - **leave** out of the camera's view.
 //!
 //! Nothing here decides what the media does: filling, pushing, spilling and the pour are the
 //! grains' contacts with the bowl.
 
 use rapier3d::prelude::*;
-use scoopnet_world::{Half, ScoopDump, SimConfig, SpoonConfig, TrayGrid};
+use scoopnet_world::{Half, HeightMap, ScoopDump, SimConfig, SpoonConfig, TrayGrid};
 
 use crate::config::ParticleConfig;
 
 /// Thickness of the bowl's floor and walls.
 const SHELL_CM: f32 = 0.4;
 
-/// The height of the bowl's walls: a box that holds 1.3 × the spoon's level capacity (a real
-/// bowl is rounded, so a box as deep as the spoon would hold three times too much), and at
-/// least a grain's width.
-fn wall_height(spoon: &SpoonConfig) -> f32 {
-    let box_depth = 1.3 * spoon.capacity_cm3 / (spoon.bowl_length_cm * spoon.bowl_width_cm);
-    (box_depth as f32).clamp(1.2, spoon.bowl_depth_cm as f32)
+/// The pour leaves the lip this far above the highest thing under the bowl (media, a wall,
+/// the divider): low, as a careful arm pours, so the load lands around the dump point. From
+/// the transit height (13–15 cm up) the grains slid out at some 80 cm/s and landed 5 cm beyond
+/// the lip.
+const POUR_CLEARANCE_CM: f32 = 3.0;
+
+/// How far beyond the lip a pour from [`POUR_CLEARANCE_CM`] lands (the poured grains'
+/// centroid, measured on the bare floor: 2.2–2.4 cm).
+const POUR_THROW_CM: f32 = 2.0;
+
+/// How high the lip must be to pour at `dump` (x, y): [`POUR_CLEARANCE_CM`] above the highest
+/// point within `reach` of it (the bowl turns over the lip within that circle), counting the
+/// media's surface, the divider's top and, if the circle leaves the interior, the walls' top.
+fn pour_height(dump: (f32, f32), reach: f32, surface: &HeightMap, sim: &SimConfig) -> f32 {
+    let tray = &sim.tray;
+    let (lx, ly) = (tray.length_x_cm as f32, tray.width_y_cm as f32);
+    let wall = tray.wall_height_cm as f32;
+    if dump.0 - reach < 0.0 || dump.0 + reach > lx || dump.1 - reach < 0.0 || dump.1 + reach > ly {
+        return wall + POUR_CLEARANCE_CM;
+    }
+    let (dx, dt) = (tray.divider_x_cm as f32, tray.divider_thickness_cm as f32);
+    let mut top: f32 = if dump.0 + reach > dx && dump.0 - reach < dx + dt {
+        tray.divider_height_cm as f32
+    } else {
+        0.0
+    };
+    let c = surface.cell_cm();
+    for j in 0..surface.height() {
+        for i in 0..surface.width() {
+            let (cx, cy) = ((i as f32 + 0.5) * c, (j as f32 + 0.5) * c);
+            if (cx - dump.0).hypot(cy - dump.1) <= reach {
+                // Thickness above the floor (on the divider, above its top).
+                let on_divider = cx > dx && cx < dx + dt;
+                let base = if on_divider {
+                    tray.divider_height_cm as f32
+                } else {
+                    0.0
+                };
+                top = top.max(base + surface.get(i, j) / 10.0);
+            }
+        }
+    }
+    (top + POUR_CLEARANCE_CM).min(wall + POUR_CLEARANCE_CM)
+}
+
+/// The height of the bowl's walls: a box that holds [`ParticleConfig::bowl_box_fill`] × the
+/// spoon's level capacity (a real bowl is rounded, so a box as deep as the spoon would hold
+/// three times too much), and at least a grain's thickness.
+fn wall_height(spoon: &SpoonConfig, particles: &ParticleConfig) -> f32 {
+    let box_depth = f64::from(particles.bowl_box_fill) * spoon.capacity_cm3
+        / (spoon.bowl_length_cm * spoon.bowl_width_cm);
+    let thickness = 2.0 * particles.grain_radius_cm;
+    (box_depth as f32).clamp(thickness, (spoon.bowl_depth_cm as f32).max(thickness))
 }
 
 /// The bowl's colliders, in the body's frame (see the module docs).
 pub fn bowl_colliders(spoon: &SpoonConfig, particles: &ParticleConfig) -> Vec<ColliderBuilder> {
     let (l, w) = (spoon.bowl_length_cm as f32, spoon.bowl_width_cm as f32);
-    let d = wall_height(spoon);
+    let d = wall_height(spoon, particles);
     let t = SHELL_CM;
     let cuboid = |centre: Vector, half: Vector| {
         ColliderBuilder::cuboid(half.x, half.y, half.z)
             .translation(centre)
-            .friction(particles.friction)
+            .friction(particles.spoon_friction)
             .restitution(particles.restitution)
             .density(1.0)
     };
@@ -70,15 +117,33 @@ pub fn bowl_colliders(spoon: &SpoonConfig, particles: &ParticleConfig) -> Vec<Co
 
 /// The sphere around the bowl at `pose` in which grains must be simulated: the bowl's
 /// half-diagonal plus `margin_cm`.
-pub fn bowl_focus(spoon: &SpoonConfig, pose: &Pose, margin_cm: f32) -> (Vector, f32) {
+pub fn bowl_focus(
+    spoon: &SpoonConfig,
+    particles: &ParticleConfig,
+    pose: &Pose,
+    margin_cm: f32,
+) -> (Vector, f32) {
     let (l, w, d) = (
         spoon.bowl_length_cm as f32,
         spoon.bowl_width_cm as f32,
-        wall_height(spoon),
+        wall_height(spoon, particles),
     );
     let middle = *pose * Vector::new(-l / 2.0, 0.0, d / 2.0);
     let half_diagonal = (l * l + w * w + d * d).sqrt() / 2.0;
     (middle, half_diagonal + margin_cm)
+}
+
+/// Whether `p` lies inside the bowl at `pose` (between its floor, back and side walls, below
+/// their top): a grain it holds.
+pub fn in_bowl(spoon: &SpoonConfig, particles: &ParticleConfig, pose: &Pose, p: Vector) -> bool {
+    let (l, w, d) = (
+        spoon.bowl_length_cm as f32,
+        spoon.bowl_width_cm as f32,
+        wall_height(spoon, particles),
+    );
+    let q = pose.inverse() * p;
+    let r = particles.grain_radius_cm;
+    (-l..=r).contains(&q.x) && q.y.abs() <= 0.5 * w && (0.0..=d + r).contains(&q.z)
 }
 
 /// One key pose of the spoon, and when (s from the action's start) it is reached.
@@ -97,6 +162,9 @@ pub struct Phases {
     pub over_dump_s: f32,
     pub poured_s: f32,
     pub left_s: f32,
+    /// How high the lip was for the pour (cm above the floor): what the media under it
+    /// stays below.
+    pub pour_lip_z_cm: f32,
 }
 
 /// What the sweep actually did.
@@ -114,12 +182,14 @@ fn orientation(yaw: f32, pitch: f32) -> Rotation {
     Rotation::from_rotation_z(yaw) * Rotation::from_rotation_y(pitch)
 }
 
-/// The spoon's key poses for `action` on `sim`'s tray.
+/// The spoon's key poses for `action` on `sim`'s tray, whose media's surface is `surface`
+/// (it sets how low the pour goes).
 pub fn trajectory(
     action: &ScoopDump,
     sim: &SimConfig,
     particles: &ParticleConfig,
     grid: &TrayGrid,
+    surface: &HeightMap,
 ) -> (Vec<Key>, Phases, Sweep) {
     let tray = &sim.tray;
     let (lx, ly) = (tray.length_x_cm as f32, tray.width_y_cm as f32);
@@ -134,7 +204,7 @@ pub fn trajectory(
     let (x_lo, x_hi) = grid.x_range_cm(half);
     // A grain's width from the walls and the divider: an arm stops when the media between
     // the bowl and a wall resists, it does not squeeze grains through it.
-    let margin = 2.0 * particles.grain_radius_cm + 0.3;
+    let margin = 2.0 * (particles.core_half_extents_cm().0 + particles.grain_radius_cm) + 0.3;
     let clamp_x = |x: f32| x.clamp(x_lo as f32 + margin, x_hi as f32 - margin);
     let start = Vector::new(
         clamp_x(start_x),
@@ -167,8 +237,8 @@ pub fn trajectory(
         let lowest = [
             Vector::ZERO,
             Vector::new(-l, 0.0, 0.0),
-            Vector::new(-l, 0.0, wall_height(&sim.spoon)),
-            Vector::new(0.0, 0.0, wall_height(&sim.spoon)),
+            Vector::new(-l, 0.0, wall_height(&sim.spoon, particles)),
+            Vector::new(0.0, 0.0, wall_height(&sim.spoon, particles)),
         ]
         .iter()
         .map(|p| (rotation * *p).z)
@@ -221,28 +291,52 @@ pub fn trajectory(
         (above / speed).max(0.6),
         Pose::from_parts(lifted_at, hold),
     );
-    // Over the dump point: the bowl's middle above it.
+    // Over the dump point: the lip the load leaves over (the tip's for roll 0°, the side
+    // wall's top for 90°, between them for the rest) above it.
     let dump = Vector::new(
         (action.dump_x_cm as f32).clamp(-5.0, lx + 5.0),
         (action.dump_y_cm as f32).clamp(-5.0, ly + 5.0),
         above + 2.0,
     );
-    let middle = hold * Vector::new(-l / 2.0, 0.0, 0.0);
-    let over_dump = Pose::from_parts(dump - Vector::new(middle.x, middle.y, 0.0), hold);
+    let w = sim.spoon.bowl_width_cm as f32;
+    let lip = Vector::new(
+        -0.5 * l + 0.5 * l * roll.cos(),
+        -0.5 * w * roll.sin(),
+        wall_height(&sim.spoon, particles) * roll.sin(),
+    );
+    let over_dump = Pose::from_parts(dump - hold * lip, hold);
     let over_dump_s = push(
         &mut keys,
-        ((dump - lifted_at).length() / (2.0 * speed)).max(0.3),
+        ((over_dump.translation - lifted_at).length() / (2.0 * speed)).max(0.3),
         over_dump,
     );
-    // Pour: tip 120° about the axis `roll` chooses (0°: the bowl's y, out over the tip;
-    // 90°: its x, over a side).
-    let axis_local = Vector::new(roll.sin(), roll.cos(), 0.0);
-    let axis = hold * axis_local;
-    let poured = Rotation::from_axis_angle(axis.normalize(), 120f32.to_radians()) * hold;
-    // Turn about the bowl's middle, so the pour lands around the dump point.
-    let centre = over_dump.translation + middle;
-    let poured_pose = Pose::from_parts(centre - poured * Vector::new(-l / 2.0, 0.0, 0.0), poured);
-    push(&mut keys, 0.7, poured_pose);
+    // Down to just above what is under the bowl, then pour: tip 120° about the lip, on the
+    // axis `roll` chooses (0°: the bowl's y, out over the tip; 90°: its x, over a side), so the
+    // load leaves from above the dump point and the bowl turns up and over it.
+    // The load slides off the lip and lands [`POUR_THROW_CM`] beyond it: the arm aims short.
+    let out = hold * Vector::new(roll.cos(), -roll.sin(), 0.0);
+    let out = Vector::new(out.x, out.y, 0.0).normalize_or_zero();
+    let dump = dump - out * POUR_THROW_CM;
+    // The bowl turns over the lip within its length (and half its width) of it.
+    let reach = l.hypot(0.5 * w) + 1.0;
+    let low = pour_height((dump.x, dump.y), reach, surface, sim);
+    let dump = Vector::new(dump.x, dump.y, low.min(dump.z));
+    let lowered = Pose::from_parts(dump - hold * lip, hold);
+    push(
+        &mut keys,
+        (over_dump.translation.z - lowered.translation.z) / speed,
+        lowered,
+    );
+    let over_dump = lowered;
+    let axis = hold * Vector::new(roll.sin(), roll.cos(), 0.0);
+    // In 20° steps, so that the lip stays where it is while the bowl turns.
+    let mut poured_pose = over_dump;
+    for k in 1..=6 {
+        let turned =
+            Rotation::from_axis_angle(axis.normalize(), (20.0 * k as f32).to_radians()) * hold;
+        poured_pose = Pose::from_parts(dump - turned * lip, turned);
+        push(&mut keys, 0.7 / 6.0, poured_pose);
+    }
     let poured_s = push(&mut keys, 0.5, poured_pose);
     // Then it leaves (out of the media's way: not simulated).
     let left_s = poured_s;
@@ -253,6 +347,7 @@ pub fn trajectory(
             over_dump_s,
             poured_s,
             left_s,
+            pour_lip_z_cm: dump.z,
         },
         Sweep {
             length_cm: length,

@@ -1,7 +1,7 @@
 //! The particle world's physics, measured: the angle of repose, mass through a scoop & dump,
 //! what a scoop collects, walls and divider, determinism, and perception of a particle bed.
 
-use scoopnet_particles::{ParticleConfig, ParticleSim, repose};
+use scoopnet_particles::{ParticleConfig, ParticleSim, pour, repose};
 use scoopnet_perception::Perceiver;
 use scoopnet_world::{Cell, HeightMap, ScoopDump, SimConfig};
 
@@ -21,7 +21,8 @@ fn scoop(start_x: f64, end_x: f64, dump_x: f64) -> ScoopDump {
 
 #[test]
 fn a_poured_heap_stands_at_the_angle_of_repose_of_beans() {
-    let heap = repose::measure(&ParticleConfig::default(), 500, 1);
+    // 1,500 beans: a heap of 500 is too few grains across for a steady reading.
+    let heap = repose::measure(&ParticleConfig::default(), 1500, 1);
     eprintln!("{heap:?}");
     assert!(
         (28.0..=36.0).contains(&heap.angle_deg),
@@ -29,6 +30,48 @@ fn a_poured_heap_stands_at_the_angle_of_repose_of_beans() {
         heap.angle_deg
     );
     assert!(heap.heap_height_cm > 2.0, "{heap:?}");
+}
+
+#[test]
+fn a_spoonful_poured_on_the_bare_floor_lands_within_6_cm_of_the_dump_point() {
+    let pour = pour::one_spoonful(&SimConfig::default(), &ParticleConfig::default(), 2);
+    eprintln!("{pour:?}");
+    assert!(
+        pour.volume_cm3 > 20.0,
+        "a spoonful poured: {:.1} cm³",
+        pour.volume_cm3
+    );
+    assert!(
+        pour.within_6cm >= 0.8,
+        "{:.0} % of the spoonful within 6 cm of the dump point (median {:.1} cm, 90 % within \
+         {:.1} cm)",
+        100.0 * pour.within_6cm,
+        pour.median_cm,
+        pour.p90_cm
+    );
+}
+
+#[test]
+fn twenty_spoonfuls_poured_at_one_point_make_a_cone_at_the_angle_of_repose() {
+    let heap = pour::heap_of_spoonfuls(
+        &SimConfig::default(),
+        &ParticleConfig::default(),
+        4,
+        20,
+        |_| {},
+    );
+    eprintln!("{heap:?}");
+    assert!(
+        heap.poured_cm3 > 20.0 * 20.0,
+        "twenty spoonfuls poured {:.0} cm³",
+        heap.poured_cm3
+    );
+    assert!(
+        (28.0..=36.0).contains(&heap.cone.angle_deg),
+        "the cone's flank stands at {:.1}° ({heap:?})",
+        heap.cone.angle_deg
+    );
+    assert!(heap.cone.height_cm > 3.0, "{heap:?}");
 }
 
 #[test]

@@ -42,8 +42,9 @@ pub enum SimCommand {
     /// perception error, noise floor, timings) from fresh seeded runs.
     ///
     /// `--world particles` measures the particle world instead (beans as rigid grains in
-    /// rapier): its grains, the angle of repose measured by pouring, scoop volumes, divider
-    /// leak, mass, perception and the time per action.
+    /// rapier): its grains, the angle of repose measured by pouring, where one spoonful lands
+    /// on the bare floor, the cone twenty spoonfuls make at one point, scoop volumes, divider
+    /// leak, mass, perception and the time per action (a few minutes).
     Report {
         #[command(flatten)]
         sim: SimArgs,
