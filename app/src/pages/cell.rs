@@ -11,7 +11,7 @@ use crate::live::LiveLink;
 use crate::pages::ReplayViewer;
 use crate::pages::runs::{RunsPanel, models_resource};
 use crate::pages::widgets::{
-    ERROR_WITH_SPILL, GridView, LiveMap, MapMode, ProposalsSelect, StateBadge, mm,
+    ERROR_WITH_SPILL, GridView, LiveMap, MapMode, NumberField, ProposalsSelect, StateBadge, mm,
 };
 use crate::wire::{
     Action, ActionInfo, CellState, CemSettings, ExecuteRequest, Grid, GridKind, GridValues,
@@ -340,16 +340,8 @@ fn PreviewPanel(cell: u8, candidate: RwSignal<Option<Action>>) -> impl IntoView 
                             .collect_view()}
                     </select>
                 </label>
-                <label>
-                    "CEM candidates"
-                    <input id="preview-candidates" type="number" min="8" max="4096" prop:value=move || candidates.get().to_string()
-                        on:input=move |ev| candidates.set(event_target_value(&ev).parse().unwrap_or(0)) />
-                </label>
-                <label>
-                    "iterations"
-                    <input id="preview-iterations" type="number" min="1" max="64" prop:value=move || iterations.get().to_string()
-                        on:input=move |ev| iterations.set(event_target_value(&ev).parse().unwrap_or(0)) />
-                </label>
+                <NumberField id="preview-candidates" label="CEM candidates" min=8 max=4096 value=candidates />
+                <NumberField id="preview-iterations" label="iterations" min=1 max=64 value=iterations />
                 <ProposalsSelect id="preview-proposals" value=proposals />
                 <button id="run-preview" class="primary" on:click=run_preview disabled=busy>"Preview"</button>
                 <span class="muted" id="preview-age">{move || preview.get().map(|p| {

@@ -11,7 +11,7 @@ use crate::colormap::{HEIGHT_SCALE_MM, Scale};
 use crate::draw::{ErrorChart, Legend, SERIES_COLOURS, clear_overlay, draw_contours, draw_grid};
 use crate::live::LiveLink;
 use crate::pages::runs::models_resource;
-use crate::pages::widgets::{ERROR_WITH_SPILL, LiveMap, MapMode, mm, utc_minute};
+use crate::pages::widgets::{ERROR_WITH_SPILL, LiveMap, MapMode, NumberField, mm, utc_minute};
 use crate::wire::{
     CemSettings, ComparisonArm, ComparisonInfo, ComparisonProposal, GoalRequest, GoalTarget, Grid,
     RegionChoice, Remainder, RunInfo, RunState, RunTray, SavedGoal,
@@ -205,18 +205,8 @@ fn CompareForm() -> impl IntoView {
                 <input id="compare-name" type="text" maxlength="64" placeholder="(from the goal and models)"
                     on:input=move |ev| name.set(event_target_value(&ev)) />
             </label>
-            <label>
-                "Actions"
-                <input id="compare-actions" type="number" min="1" max="10000"
-                    prop:value=move || actions.get().to_string()
-                    on:input=move |ev| actions.set(event_target_value(&ev).parse().unwrap_or(0)) />
-            </label>
-            <label>
-                "CEM candidates"
-                <input id="compare-candidates" type="number" min="8" max="4096"
-                    prop:value=move || candidates.get().to_string()
-                    on:input=move |ev| candidates.set(event_target_value(&ev).parse().unwrap_or(0)) />
-            </label>
+            <NumberField id="compare-actions" label="Actions" min=1 max=10000 value=actions />
+            <NumberField id="compare-candidates" label="CEM candidates" min=8 max=4096 value=candidates />
             <fieldset class="arms">
                 <legend>"Cells and their models"</legend>
                 <For each=move || link.cells.get() key=|cell| *cell let:cell>

@@ -4,7 +4,7 @@ use leptos::prelude::*;
 
 use crate::draw::{ErrorChart, Sparkline};
 use crate::live::LiveLink;
-use crate::pages::widgets::{ERROR_WITH_SPILL, ProposalsSelect, mm};
+use crate::pages::widgets::{ERROR_WITH_SPILL, NumberField, ProposalsSelect, mm};
 use crate::wire::{
     CemSettings, GoalRequest, GoalTarget, Grid, ModelsInfo, RegionChoice, Remainder, RunInfo,
     RunProposal, RunState, SavedGoal,
@@ -282,8 +282,6 @@ fn ProposeForm(
             on_done();
         });
     };
-    let number =
-        |signal: RwSignal<u32>| move |ev| signal.set(event_target_value(&ev).parse().unwrap_or(0));
     view! {
         <form class="panel propose" on:submit=submit aria-label="propose a run">
             <Show when=move || cell.is_none()>
@@ -315,22 +313,9 @@ fn ProposeForm(
                     }}
                 </select>
             </label>
-            <label>
-                "Actions"
-                <input id="run-actions" type="number" min="1" max="10000" prop:value=move || actions.get().to_string() on:input=number(actions) />
-            </label>
-            <label>
-                "CEM candidates"
-                <input id="run-candidates" type="number" min="8" max="4096"
-                    prop:value=move || candidates.get().to_string()
-                    on:input=move |ev| candidates.set(event_target_value(&ev).parse().unwrap_or(0)) />
-            </label>
-            <label>
-                "CEM iterations"
-                <input id="run-iterations" type="number" min="1" max="10"
-                    prop:value=move || iterations.get().to_string()
-                    on:input=move |ev| iterations.set(event_target_value(&ev).parse().unwrap_or(0)) />
-            </label>
+            <NumberField id="run-actions" label="Actions" min=1 max=10000 value=actions />
+            <NumberField id="run-candidates" label="CEM candidates" min=8 max=4096 value=candidates />
+            <NumberField id="run-iterations" label="CEM iterations" min=1 max=10 value=iterations />
             <ProposalsSelect id="run-proposals" value=proposals />
             <button type="submit" class="primary" id="propose-run">"Propose run"</button>
         </form>

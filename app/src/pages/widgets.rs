@@ -23,6 +23,29 @@ pub enum MapMode {
 /// What every error on these pages is (a tooltip beside each).
 pub const ERROR_WITH_SPILL: &str = "region error with spill: the mean |height − goal| over the cells the goal is judged on (outside them veiled on the map), plus the media that left the tray, spread over them (mm)";
 
+/// A labelled number input bound to `value`. What does not parse reads as 0, which the
+/// server refuses by name, so a careless entry gets its error rather than a silent default.
+#[component]
+pub fn NumberField<T>(
+    id: &'static str,
+    label: &'static str,
+    min: u32,
+    max: u32,
+    value: RwSignal<T>,
+) -> impl IntoView
+where
+    T: std::str::FromStr + Default + ToString + Send + Sync + 'static,
+{
+    view! {
+        <label>
+            {label}
+            <input id=id type="number" min=min max=max
+                prop:value=move || value.with(ToString::to_string)
+                on:input=move |ev| value.set(event_target_value(&ev).parse().unwrap_or_default()) />
+        </label>
+    }
+}
+
 /// A Unix time in ms as `YYYY-MM-DD HH:MM UTC` (the same on every operator's screen).
 pub fn utc_minute(unix_ms: u64) -> String {
     let minutes = unix_ms / 60_000;
