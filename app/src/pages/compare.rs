@@ -10,26 +10,12 @@ use leptos_router::hooks::use_params_map;
 use crate::colormap::{HEIGHT_SCALE_MM, Scale};
 use crate::draw::{ErrorChart, Legend, SERIES_COLOURS, clear_overlay, draw_contours, draw_grid};
 use crate::live::LiveLink;
-use crate::pages::runs::models_resource;
+use crate::pages::runs::{models_resource, state_label};
 use crate::pages::widgets::{ERROR_WITH_SPILL, LiveMap, MapMode, NumberField, mm, utc_minute};
 use crate::wire::{
     CemSettings, ComparisonArm, ComparisonInfo, ComparisonProposal, GoalRequest, GoalTarget, Grid,
     RegionChoice, Remainder, RunInfo, RunState, RunTray, SavedGoal,
 };
-
-/// How each run stands, in a word.
-fn state_word(state: RunState) -> &'static str {
-    match state {
-        RunState::Proposed => "awaiting approval",
-        RunState::Approved => "starting",
-        RunState::Running => "running",
-        RunState::Paused => "paused",
-        RunState::Finished => "finished",
-        RunState::Aborted => "aborted",
-        RunState::Withdrawn => "withdrawn",
-        RunState::Failed => "failed",
-    }
-}
 
 /// A comparison's runs in a word: awaiting approval, running, or over.
 fn summary(info: &ComparisonInfo) -> &'static str {
@@ -430,7 +416,7 @@ pub fn ComparisonPage() -> impl IntoView {
                                         <a href=format!("/cells/{cell}")>{format!("Cell {cell}")}</a>
                                         {move || current.get().map(|r| format!(" · {}", r.model))}
                                     </h2>
-                                    <span class="badge" data-testid="run-state">{move || current.get().map(|r| state_word(r.state)).unwrap_or_default()}</span>
+                                    <span class="badge" data-testid="run-state">{move || current.get().map(|r| state_label(r.state)).unwrap_or_default()}</span>
                                 </header>
                                 <RunMap cell run=run_id over=Signal::derive(move || current.get().is_some_and(|r| r.state.is_over())) />
                                 <p class="compare-numbers">

@@ -43,7 +43,8 @@ fn runs_resource() -> (RwSignal<Vec<RunInfo>>, impl Fn() + Copy) {
     (runs, refresh)
 }
 
-fn state_label(state: RunState) -> &'static str {
+/// How a run stands, in words for operators.
+pub(crate) fn state_label(state: RunState) -> &'static str {
     match state {
         RunState::Proposed => "awaiting approval",
         RunState::Approved => "starting",
