@@ -18,7 +18,7 @@ pub struct PourReport {
     pub grains: usize,
     pub volume_cm3: f64,
     /// The share of the poured volume whose grains' centres lie within 6 cm of the dump point
-    /// (horizontally).
+    /// (horizontally); grains spilled or left in the spoon count as outside.
     pub within_6cm: f64,
     /// The median and 90th-percentile grain's distance from the dump point.
     pub median_cm: f64,
@@ -99,6 +99,10 @@ pub fn one_spoonful(config: &SimConfig, particles: &ParticleConfig, seed: u64) -
         .map(|&(x, y)| (x - dump.0).hypot(y - dump.1))
         .collect();
     distances.sort_by(f64::total_cmp);
+    // Grains spilled over a wall or left in the spoon were poured too, and landed nowhere near
+    // the dump point: they count against the share.
+    let (_, spilled, in_spoon, _) = sim.grain_balance();
+    let poured = distances.len() + spilled + in_spoon;
     let n = distances.len();
     let quantile = |q: f64| {
         if n == 0 {
@@ -111,10 +115,10 @@ pub fn one_spoonful(config: &SimConfig, particles: &ParticleConfig, seed: u64) -
     PourReport {
         grains: n,
         volume_cm3: sim.grains().volume_of(n),
-        within_6cm: if n == 0 {
+        within_6cm: if poured == 0 {
             0.0
         } else {
-            distances.iter().filter(|&&d| d <= 6.0).count() as f64 / n as f64
+            distances.iter().filter(|&&d| d <= 6.0).count() as f64 / poured as f64
         },
         median_cm: quantile(0.5),
         p90_cm: quantile(0.9),
