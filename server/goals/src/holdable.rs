@@ -197,6 +197,7 @@ fn avalanched(config: &SimConfig, map: &HeightMap, rise_mm: f64) -> HeightMap {
         jitter: 0.0,
         tolerance_mm: 0.005,
         max_sweeps: 4_000,
+        interlock_mm: 0.0,
     };
     let all = tray.all_cells();
     tray.relax(&params, &mut SimRng::seed_from_u64(0), all);

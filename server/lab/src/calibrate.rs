@@ -131,6 +131,22 @@ pub struct Scores {
     pub transitions: usize,
 }
 
+/// Chains of consecutive held-out actions: from a recorded `before`, each predictor runs the
+/// episode's next `steps` actions on its own prediction, and is compared with the grains'
+/// state after the last of them (the 5-step error of the paper's Figure 5a, between worlds).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ChainScores {
+    pub steps: usize,
+    /// Chains scored (every start in every held-out episode with `steps` actions after it).
+    pub chains: usize,
+    pub no_change_mm: f64,
+    pub default_mm: f64,
+    pub calibrated_mm: f64,
+}
+
+/// The chain lengths the report scores held out.
+pub const CHAIN_STEPS: [usize; 3] = [1, 5, 10];
+
 /// One kind of action on the held-out transitions: the L1s and what each world carried.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct KindRow {
@@ -149,6 +165,9 @@ pub struct CalibrationReport {
     pub grains: usize,
     pub train: Scores,
     pub held_out: Scores,
+    /// Held out, over chains of [`CHAIN_STEPS`] actions.
+    #[serde(default)]
+    pub held_out_chains: Vec<ChainScores>,
     /// Held out, by kind of action.
     pub kinds: Vec<KindRow>,
     pub parameters: Vec<FittedParameter>,
@@ -168,7 +187,7 @@ type Getter = fn(&SimConfig) -> f64;
 
 /// The parameters the fit may change, with the range it searches (inside what
 /// `SimConfig::validate` accepts).
-const PARAMETERS: [(&str, f64, f64, Getter, Setter); 12] = [
+const PARAMETERS: [(&str, f64, f64, Getter, Setter); 14] = [
     (
         "media.repose_deg",
         24.0,
@@ -179,7 +198,7 @@ const PARAMETERS: [(&str, f64, f64, Getter, Setter); 12] = [
     (
         "media.residual_layer_mm",
         0.0,
-        6.0,
+        20.0,
         |c| c.media.residual_layer_mm,
         |c, v| c.media.residual_layer_mm = v,
     ),
@@ -196,6 +215,13 @@ const PARAMETERS: [(&str, f64, f64, Getter, Setter); 12] = [
         0.3,
         |c| c.media.fill_sigma,
         |c, v| c.media.fill_sigma = v,
+    ),
+    (
+        "media.interlock_mm",
+        0.0,
+        8.0,
+        |c| c.media.interlock_mm,
+        |c, v| c.media.interlock_mm = v,
     ),
     (
         "media.pour_spread_cm",
@@ -245,6 +271,13 @@ const PARAMETERS: [(&str, f64, f64, Getter, Setter); 12] = [
         0.3,
         |c| c.spoon.shed_per_cm,
         |c, v| c.spoon.shed_per_cm = v,
+    ),
+    (
+        "spoon.back_fill_fraction",
+        0.0,
+        1.0,
+        |c| c.spoon.back_fill_fraction,
+        |c, v| c.spoon.back_fill_fraction = v,
     ),
     (
         "spoon.sticky_fraction",
@@ -421,6 +454,58 @@ fn predict(config: &SimConfig, t: &Transition, r: usize, seed: u64) -> Option<(H
     Some((outcome.after, outcome.scooped_cm3))
 }
 
+/// The held-out episodes' chains of `steps` consecutive transitions (each in step order).
+fn chains<'a>(held: &[&'a Transition], steps: usize) -> Vec<Vec<&'a Transition>> {
+    let mut by_episode: std::collections::BTreeMap<usize, Vec<&Transition>> = Default::default();
+    for &t in held {
+        by_episode.entry(t.episode).or_default().push(t);
+    }
+    let mut out = Vec::new();
+    for mut episode in by_episode.into_values() {
+        episode.sort_by_key(|t| t.step);
+        for window in episode.windows(steps) {
+            // Only unbroken runs of steps: the same bed, one action after another.
+            if window.windows(2).all(|w| w[1].step == w[0].step + 1) {
+                out.push(window.to_vec());
+            }
+        }
+    }
+    out
+}
+
+/// Mean L1 (mm) after each chain of `config`'s height field, run from the chain's first
+/// `before` through its actions on its own predictions, averaged over `replicates` runs.
+fn score_chains(
+    config: &SimConfig,
+    chains: &[Vec<&Transition>],
+    replicates: usize,
+    seed: u64,
+) -> f64 {
+    let (mut l1, mut n) = (0.0, 0usize);
+    for chain in chains {
+        let (first, last) = (chain[0], chain[chain.len() - 1]);
+        for r in 0..replicates {
+            let Some(mut tray) = Tray::from_height_map(&config.tray, &first.before) else {
+                continue;
+            };
+            let physics = Physics::new(config, &tray);
+            let mut rng = SimRng::seed_from_u64(
+                seed ^ ((first.episode as u64) << 32)
+                    ^ ((first.step as u64) << 8)
+                    ^ ((chain.len() as u64) << 20)
+                    ^ r as u64,
+            );
+            let mut after = first.before.clone();
+            for t in chain {
+                after = scoop_dump(&mut tray, &t.action, &physics, &mut rng).after;
+            }
+            l1 += after.mean_abs_diff_mm(&last.after);
+            n += 1;
+        }
+    }
+    l1 / n.max(1) as f64
+}
+
 /// Mean 1-step L1 (mm) and mean carried volume of the height field under `config` over
 /// `transitions`, each averaged over `replicates` runs.
 fn score(
@@ -552,6 +637,23 @@ pub fn fit(
         calibrated_mm: score(&calibrated, set, spec.replicates, spec.seed).0,
         transitions: set.len(),
     };
+    let held_out_chains = CHAIN_STEPS
+        .iter()
+        .filter_map(|&steps| {
+            let set = chains(&held, steps);
+            (!set.is_empty()).then(|| ChainScores {
+                steps,
+                chains: set.len(),
+                no_change_mm: set
+                    .iter()
+                    .map(|c| c[0].before.mean_abs_diff_mm(&c[c.len() - 1].after))
+                    .sum::<f64>()
+                    / set.len() as f64,
+                default_mm: score_chains(base, &set, spec.replicates, spec.seed),
+                calibrated_mm: score_chains(&calibrated, &set, spec.replicates, spec.seed),
+            })
+        })
+        .collect();
     let kinds: [(&str, ActionKind); 4] = [
         ("all held out", |_| true),
         ("open face leading (both angles > 0)", |a| {
@@ -597,6 +699,7 @@ pub fn fit(
         grains: transitions.first().map_or(0, |t| t.grains),
         train: scores(&train),
         held_out: scores(&held),
+        held_out_chains,
         kinds,
         parameters: PARAMETERS
             .iter()
@@ -644,6 +747,14 @@ pub fn report_md(report: &CalibrationReport) -> String {
             md,
             "| {name} | {} | {:.3} | {:.3} | {:.3} |",
             sc.transitions, sc.no_change_mm, sc.default_mm, sc.calibrated_mm
+        );
+    }
+    md.push_str("\n## Held out, over chains of actions (mm)\n\nEach predictor runs the episode's next actions on its own prediction from a recorded state, and is compared with the grains after the last of them.\n\n| actions | chains | no change | height field, default | height field, calibrated |\n| --- | --- | --- | --- | --- |\n");
+    for c in &report.held_out_chains {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {:.3} | {:.3} | {:.3} |",
+            c.steps, c.chains, c.no_change_mm, c.default_mm, c.calibrated_mm
         );
     }
     md.push_str("\n## Held out, by kind of action\n\n| kind | n | no change | default | calibrated | carried: particles | default | calibrated (cm³) |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n");
@@ -807,6 +918,18 @@ mod tests {
             held.calibrated_mm
         );
         assert!(held.default_mm < held.no_change_mm);
+        // Chains of 1 and 5 actions in the two held-out episodes (8 actions each); none of 10.
+        let chain_counts: Vec<(usize, usize)> = report
+            .held_out_chains
+            .iter()
+            .map(|c| (c.steps, c.chains))
+            .collect();
+        assert_eq!(chain_counts, [(1, 16), (5, 8)]);
+        let five = report.held_out_chains[1];
+        assert!(
+            five.calibrated_mm < five.default_mm && five.default_mm > held.default_mm,
+            "5 actions: the error grows and the fit still helps: {five:?}"
+        );
         assert!(report.fit_curve_mm.windows(2).all(|w| w[1] <= w[0]));
         let capacity = report
             .parameters

@@ -228,6 +228,11 @@ pub struct MediaConfig {
     pub pour_spread_cm: f64,
     /// Random variation of each avalanche step's transfer, 0 to 0.9. Default 0.3.
     pub avalanche_jitter: f64,
+    /// How much a step between cells at rest may exceed the angle of repose before it slides,
+    /// 0 to 20 mm: grains interlock, so a rough surface holds grain-sized steps until
+    /// something disturbs it, then slides down to the angle of repose. Default 0 mm (every
+    /// step above the angle slides).
+    pub interlock_mm: f64,
 }
 
 impl Default for MediaConfig {
@@ -242,6 +247,7 @@ impl Default for MediaConfig {
             fill_sigma: 0.12,
             pour_spread_cm: 0.8,
             avalanche_jitter: 0.3,
+            interlock_mm: 0.0,
         }
     }
 }
@@ -251,11 +257,12 @@ impl MediaConfig {
         positive("media.bulk_density_g_cm3", self.bulk_density_g_cm3)?;
         within("media.repose_deg", self.repose_deg, 20.0, 45.0)?;
         within("media.initial_mass_g", self.initial_mass_g, 0.0, 1.0e6)?;
-        within("media.residual_layer_mm", self.residual_layer_mm, 0.0, 10.0)?;
+        within("media.residual_layer_mm", self.residual_layer_mm, 0.0, 30.0)?;
         within("media.fill_mean", self.fill_mean, 0.1, 1.0)?;
         within("media.fill_sigma", self.fill_sigma, 0.0, 1.0)?;
         within("media.pour_spread_cm", self.pour_spread_cm, 0.0, 10.0)?;
         within("media.avalanche_jitter", self.avalanche_jitter, 0.0, 0.9)?;
+        within("media.interlock_mm", self.interlock_mm, 0.0, 20.0)?;
         let half_area = tray.width_y_cm
             * match self.initial_half {
                 Half::Left => tray.divider_x_cm,
@@ -298,6 +305,10 @@ pub struct SpoonConfig {
     pub shed_per_cm: f64,
     /// Fraction of a load that stays stuck in the bowl after a dump. Default 0.02.
     pub sticky_fraction: f64,
+    /// Travelling back first, the fraction of what the bowl's back meets that rides up over
+    /// it into the open bowl instead of being pushed, 0 to 1. Default 0 (a back-first sweep
+    /// only pushes).
+    pub back_fill_fraction: f64,
 }
 
 impl Default for SpoonConfig {
@@ -311,6 +322,7 @@ impl Default for SpoonConfig {
             full_collection_deg: 20.0,
             shed_per_cm: 0.06,
             sticky_fraction: 0.02,
+            back_fill_fraction: 0.0,
         }
     }
 }
@@ -330,6 +342,12 @@ impl SpoonConfig {
         )?;
         within("spoon.shed_per_cm", self.shed_per_cm, 0.0, 1.0)?;
         within("spoon.sticky_fraction", self.sticky_fraction, 0.0, 0.5)?;
+        within(
+            "spoon.back_fill_fraction",
+            self.back_fill_fraction,
+            0.0,
+            1.0,
+        )?;
         Ok(())
     }
 }

@@ -160,6 +160,9 @@ pub fn scoop_dump(
     let mut front = 0.0;
     let mut taken_total = 0.0;
     let mut dirty = CellRect::empty();
+    // The cells the bowl, its berms and its front touch: they slide at the angle of repose;
+    // the rest of the bed holds its grain-scale steps (`media.interlock_mm`).
+    let mut disturbed = vec![false; grid.len()];
     let mut last_along = 0.0;
     // The most the spoon can bulldoze: a wedge as high as the bowl, at the angle of repose.
     let front_max = 2.0 * half_width * spoon.bowl_depth_cm.powi(2) / (2.0 * physics.repose_slope);
@@ -186,11 +189,13 @@ pub fn scoop_dump(
                 for &kb in &cells {
                     tray.add(kb, shed / cells.len() as f64);
                     dirty.include(kb % grid.nx, kb / grid.nx);
+                    disturbed[kb] = true;
                 }
             }
         }
         let taken = tray.take(k, physics.residual_layer_mm);
         dirty.include(k % grid.nx, k / grid.nx);
+        disturbed[k] = true;
         taken_total += taken;
         let t = if swept_length > 1e-9 {
             (along / swept_length).min(1.0)
@@ -210,7 +215,10 @@ pub fn scoop_dump(
             bowl += slide;
             front -= slide;
         } else {
-            front += taken;
+            let room = (bowl_capacity - bowl).max(0.0);
+            let into_bowl = (taken * spoon.back_fill_fraction * collect_factor).min(room);
+            bowl += into_bowl;
+            front += taken - into_bowl;
         }
     }
     let tip = point_at(swept_length);
@@ -220,9 +228,14 @@ pub fn scoop_dump(
         let (x, y) = (tip.0 + dir.0 * ahead, tip.1 + dir.1 * ahead);
         let (_, touched) = tray.deposit_cone(x, y, front, physics.repose_slope, Some(half));
         union(&mut dirty, touched);
+        if !touched.is_empty() {
+            for j in touched.j0..touched.j1 {
+                disturbed[j * grid.nx + touched.i0..j * grid.nx + touched.i1].fill(true);
+            }
+        }
     }
     let pushed = taken_total - bowl;
-    tray.relax(&physics.relax, rng, dirty);
+    tray.relax_disturbed(&physics.relax, rng, dirty, disturbed);
 
     // --- Lift out: a heaped load loses part of its heap, more when the spoon ends flat or
     // tipped forward.

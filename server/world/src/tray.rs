@@ -117,6 +117,10 @@ pub struct RelaxParams {
     /// Sweeps stop when no cell moves more than this, mm.
     pub tolerance_mm: f64,
     pub max_sweeps: usize,
+    /// How much further than the stable step a cell at rest holds before it starts to slide
+    /// (grains interlock: the static angle stands above the angle of repose), mm. A cell that
+    /// has started to slide, or that the spoon disturbed, slides down to the stable step.
+    pub interlock_mm: f64,
 }
 
 /// The slope ratio (height over *8-neighbour chamfer* distance) that makes piles come out at
@@ -133,6 +137,7 @@ impl RelaxParams {
             jitter: media.avalanche_jitter,
             tolerance_mm: 0.02,
             max_sweeps: 400,
+            interlock_mm: media.interlock_mm,
         }
     }
 }
@@ -318,8 +323,29 @@ impl Tray {
 
     /// Avalanches until every slope is at or below the angle of repose (within tolerance) or
     /// the sweep budget runs out. Starts from `dirty` and grows only where media moves.
+    /// Every cell in `dirty` counts as disturbed (see [`RelaxParams::interlock_mm`]).
     /// Returns the number of sweeps.
     pub fn relax(&mut self, params: &RelaxParams, rng: &mut SimRng, dirty: CellRect) -> usize {
+        let mut disturbed = vec![false; self.grid.len()];
+        if !dirty.is_empty() {
+            for j in dirty.j0..dirty.j1 {
+                disturbed[j * self.grid.nx + dirty.i0..j * self.grid.nx + dirty.i1].fill(true);
+            }
+        }
+        self.relax_disturbed(params, rng, dirty, disturbed)
+    }
+
+    /// [`Tray::relax`] where only the cells marked in `disturbed` (one per cell, row-major)
+    /// start out sliding; the others hold until a step exceeds the stable one by
+    /// [`RelaxParams::interlock_mm`].
+    pub fn relax_disturbed(
+        &mut self,
+        params: &RelaxParams,
+        rng: &mut SimRng,
+        dirty: CellRect,
+        mut disturbed: Vec<bool>,
+    ) -> usize {
+        assert_eq!(disturbed.len(), self.grid.len(), "one flag per cell");
         let mut region = dirty.grown(1, &self.grid);
         let (nx, ny) = (self.grid.nx as isize, self.grid.ny as isize);
         let wall_mm = self.grid.wall_height_mm;
@@ -355,6 +381,11 @@ impl Tray {
                         continue;
                     }
                     let surface = self.base_mm[k] + media;
+                    let hold_mm = if disturbed[k] {
+                        0.0
+                    } else {
+                        params.interlock_mm
+                    };
                     let mut excess = [0.0f64; 8];
                     let mut total = 0.0;
                     let mut largest = 0.0f64;
@@ -372,7 +403,7 @@ impl Tray {
                             self.base_mm[kn] + self.media_mm[kn]
                         };
                         let e = surface - other - step_mm;
-                        if e > params.tolerance_mm {
+                        if e > params.tolerance_mm + hold_mm {
                             excess[n] = e;
                             total += e;
                             largest = largest.max(e);
@@ -387,6 +418,7 @@ impl Tray {
                         continue;
                     }
                     self.media_mm[k] -= out_mm;
+                    disturbed[k] = true;
                     moved.include(i, j);
                     for (n, &(di, dj, _)) in NEIGHBOURS.iter().enumerate() {
                         if excess[n] <= 0.0 {
@@ -558,6 +590,76 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// A bed with grain-sized bumps (a checkerboard of ±4 mm) and one cell dug out. Without
+    /// interlock every bump steeper than the angle of repose slides, and the whole bed is
+    /// smoothed; with it the bumps stand where nothing disturbed them, while the hole's walls,
+    /// far steeper, still slide in, and the cells the spoon touched slide to the angle.
+    #[test]
+    fn interlocked_grains_keep_their_bumps_until_disturbed() {
+        let config = SimConfig::default();
+        let rough = || {
+            let mut tray = Tray::empty(&config.tray);
+            for j in 0..tray.grid.ny {
+                for i in tray.grid.columns(Half::Left) {
+                    let k = tray.index(i, j);
+                    tray.media_mm[k] = if (i + j) % 2 == 0 { 34.0 } else { 26.0 };
+                }
+            }
+            let hole = tray.index(10, 20);
+            tray.media_mm[hole] = 0.0;
+            tray.initial_cm3 = tray.tray_volume_cm3();
+            tray
+        };
+        let bumpiness = |tray: &Tray, j: std::ops::Range<usize>| {
+            let mut sum = 0.0;
+            for j in j {
+                for i in 0..19 {
+                    sum += (tray.surface_mm(tray.index(i, j))
+                        - tray.surface_mm(tray.index(i + 1, j)))
+                    .abs();
+                }
+            }
+            sum
+        };
+        let far = 35..45; // rows far from the hole
+        let mut params = RelaxParams::new(&config.media, &TrayGrid::new(&config.tray));
+        let mut free = rough();
+        let before = bumpiness(&free, far.clone());
+        let hole_rect = CellRect {
+            i0: 10,
+            i1: 11,
+            j0: 20,
+            j1: 21,
+        };
+        free.relax(&params, &mut SimRng::seed_from_u64(3), free.all_cells());
+        assert!(
+            bumpiness(&free, far.clone()) < 0.8 * before,
+            "8 mm steps exceed 32° (6 mm a cell): they slide down to it"
+        );
+
+        params.interlock_mm = 4.0;
+        let mut held = rough();
+        held.relax(&params, &mut SimRng::seed_from_u64(3), hole_rect);
+        assert!(held.conservation_error_rel() < 1e-12);
+        assert_eq!(
+            bumpiness(&held, far.clone()),
+            before,
+            "far from the hole nothing moves"
+        );
+        let refilled = held.media_mm[held.index(10, 20)];
+        assert!(
+            refilled > 5.0,
+            "the hole's 26–34 mm walls slide in: {refilled} mm"
+        );
+
+        // Marked as disturbed (as the spoon marks what it touches), the same bed slides to
+        // the angle everywhere, as without interlock.
+        let mut touched = rough();
+        let all = touched.all_cells();
+        touched.relax(&params, &mut SimRng::seed_from_u64(3), all);
+        assert!(bumpiness(&touched, far.clone()) < 0.8 * before);
     }
 
     #[test]

@@ -78,6 +78,9 @@ pub struct EvalArgs {
     /// Only these models (default: all of each task's).
     #[arg(long, value_enum, value_delimiter = ',')]
     models: Vec<ModelChoice>,
+    /// Only these of the paper's tasks (default: both).
+    #[arg(long = "task", value_enum, value_delimiter = ',')]
+    tasks: Vec<PaperTask>,
     /// Instead of the pile and G tasks, one task with this goal.
     #[command(flatten)]
     goal: GoalArgs,
@@ -85,7 +88,7 @@ pub struct EvalArgs {
     /// angles of repose, masses and scoop fills) each with a random goal no training or
     /// tuning used (default: 3 runs × 60 actions of the heuristic, scoop & dump-net,
     /// single-net and oracle; `out/heldout.md`).
-    #[arg(long, conflicts_with_all = ["data", "calibrated"])]
+    #[arg(long, conflicts_with_all = ["data", "calibrated", "tasks"])]
     held_out: bool,
     /// The world the task runs act in (`particles`: the particle world, which no model was
     /// trained on; there `oracle` is the height-field simulator planning as a model).
@@ -102,6 +105,24 @@ pub struct EvalArgs {
     /// Output folder.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
+}
+
+/// One of the paper's two tasks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum PaperTask {
+    /// The pile on the empty half.
+    Pile,
+    /// The letter G on the empty half, planned for as its holdable shape.
+    G,
+}
+
+impl PaperTask {
+    fn is(self, task: &scoopnet_lab::experiment::Task) -> bool {
+        task.name.eq_ignore_ascii_case(match self {
+            Self::Pile => "pile",
+            Self::G => "G",
+        })
+    }
 }
 
 /// One progress bar per stage, in a shared MultiProgress. Without a terminal (a run in the
@@ -240,6 +261,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         println!("{}", std::fs::read_to_string(args.out.join("heldout.md"))?);
         return Ok(());
     }
+    anyhow::ensure!(
+        args.tasks.is_empty() || !args.goal.is_set(),
+        "--task picks among the paper's tasks; a goal given (--goal, --glyph, --pile) replaces them"
+    );
     let mut tasks = if args.goal.is_set() {
         let goal = args.goal.resolve(&config)?;
         vec![Task {
@@ -248,7 +273,11 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             models: experiment::pile_models(),
         }]
     } else {
-        experiment::paper_tasks(&config)?
+        let mut tasks = experiment::paper_tasks(&config)?;
+        if !args.tasks.is_empty() {
+            tasks.retain(|t| args.tasks.iter().any(|k| k.is(t)));
+        }
+        tasks
     };
     if !args.models.is_empty() {
         for task in &mut tasks {
