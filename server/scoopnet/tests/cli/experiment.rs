@@ -242,14 +242,45 @@ fn the_quick_profile_collects_trains_evaluates_and_ships_weights_that_load() {
         "--out",
         custom.to_str().unwrap(),
     ]);
-    let custom = json(&custom.join("eval.json"));
-    let names: Vec<&str> = custom["summaries"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|s| s["task"].as_str().unwrap())
-        .collect();
-    assert_eq!(names, ["pile", "pile"]);
+    // The task of each summary in an evaluation's eval.json.
+    let task_names = |eval: &Path| -> Vec<String> {
+        json(&eval.join("eval.json"))["summaries"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["task"].as_str().unwrap().to_owned())
+            .collect()
+    };
+    assert_eq!(task_names(&custom), ["pile", "pile"]);
+    // `--task` picks one of the paper's tasks; with a goal of its own it is refused.
+    let only_g = dir.join("only-g");
+    scoopnet(&[
+        "eval",
+        "--profile",
+        "quick",
+        "--task",
+        "g",
+        "--models",
+        "heuristic",
+        "--runs",
+        "1",
+        "--actions",
+        "2",
+        "--out",
+        only_g.to_str().unwrap(),
+    ]);
+    assert_eq!(task_names(&only_g), ["G"]);
+    let refused = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
+        .args(["eval", "--task", "pile", "--pile", "48,24,4,600", "--out"])
+        .arg(dir.join("refused"))
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("--task picks among the paper's tasks"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
 
     // Rerunning the command resumes: nothing is collected, trained or evaluated again (the
     // evaluation and the seed study are kept byte for byte), and the log adds the rerun's
