@@ -445,13 +445,27 @@ pub fn collect(
 /// The height field's prediction of one transition under `config`, replicate `r`: the after
 /// state and what it carried.
 fn predict(config: &SimConfig, t: &Transition, r: usize, seed: u64) -> Option<(HeightMap, f64)> {
-    let mut tray = Tray::from_height_map(&config.tray, &t.before)?;
+    let seed = seed ^ ((t.episode as u64) << 32) ^ ((t.step as u64) << 8) ^ r as u64;
+    run_actions(config, &t.before, &[t], seed)
+}
+
+/// The height field under `config` from `before` through the actions of `chain` in turn, on
+/// one random stream seeded by `seed`: the state after the last and what it carried.
+fn run_actions(
+    config: &SimConfig,
+    before: &HeightMap,
+    chain: &[&Transition],
+    seed: u64,
+) -> Option<(HeightMap, f64)> {
+    let mut tray = Tray::from_height_map(&config.tray, before)?;
     let physics = Physics::new(config, &tray);
-    let mut rng = SimRng::seed_from_u64(
-        seed ^ ((t.episode as u64) << 32) ^ ((t.step as u64) << 8) ^ r as u64,
-    );
-    let outcome = scoop_dump(&mut tray, &t.action, &physics, &mut rng);
-    Some((outcome.after, outcome.scooped_cm3))
+    let mut rng = SimRng::seed_from_u64(seed);
+    let mut last = (before.clone(), 0.0);
+    for t in chain {
+        let outcome = scoop_dump(&mut tray, &t.action, &physics, &mut rng);
+        last = (outcome.after, outcome.scooped_cm3);
+    }
+    Some(last)
 }
 
 /// The held-out episodes' chains of `steps` consecutive transitions (each in step order).
@@ -485,22 +499,15 @@ fn score_chains(
     for chain in chains {
         let (first, last) = (chain[0], chain[chain.len() - 1]);
         for r in 0..replicates {
-            let Some(mut tray) = Tray::from_height_map(&config.tray, &first.before) else {
-                continue;
-            };
-            let physics = Physics::new(config, &tray);
-            let mut rng = SimRng::seed_from_u64(
-                seed ^ ((first.episode as u64) << 32)
-                    ^ ((first.step as u64) << 8)
-                    ^ ((chain.len() as u64) << 20)
-                    ^ r as u64,
-            );
-            let mut after = first.before.clone();
-            for t in chain {
-                after = scoop_dump(&mut tray, &t.action, &physics, &mut rng).after;
+            let seed = seed
+                ^ ((first.episode as u64) << 32)
+                ^ ((first.step as u64) << 8)
+                ^ ((chain.len() as u64) << 20)
+                ^ r as u64;
+            if let Some((after, _)) = run_actions(config, &first.before, chain, seed) {
+                l1 += after.mean_abs_diff_mm(&last.after);
+                n += 1;
             }
-            l1 += after.mean_abs_diff_mm(&last.after);
-            n += 1;
         }
     }
     l1 / n.max(1) as f64

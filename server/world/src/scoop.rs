@@ -228,11 +228,7 @@ pub fn scoop_dump(
         let (x, y) = (tip.0 + dir.0 * ahead, tip.1 + dir.1 * ahead);
         let (_, touched) = tray.deposit_cone(x, y, front, physics.repose_slope, Some(half));
         union(&mut dirty, touched);
-        if !touched.is_empty() {
-            for j in touched.j0..touched.j1 {
-                disturbed[j * grid.nx + touched.i0..j * grid.nx + touched.i1].fill(true);
-            }
-        }
+        touched.mark(&mut disturbed, grid.nx);
     }
     let pushed = taken_total - bowl;
     tray.relax_disturbed(&physics.relax, rng, dirty, disturbed);

@@ -172,6 +172,17 @@ impl CellRect {
         self.j1 = self.j1.max(j + 1);
     }
 
+    /// Sets the flags of this rectangle's cells in `mask` (one per cell, row-major, rows of
+    /// `nx`).
+    pub fn mark(&self, mask: &mut [bool], nx: usize) {
+        if self.is_empty() {
+            return;
+        }
+        for j in self.j0..self.j1 {
+            mask[j * nx + self.i0..j * nx + self.i1].fill(true);
+        }
+    }
+
     pub fn grown(&self, by: usize, grid: &TrayGrid) -> Self {
         if self.is_empty() {
             return *self;
@@ -327,11 +338,7 @@ impl Tray {
     /// Returns the number of sweeps.
     pub fn relax(&mut self, params: &RelaxParams, rng: &mut SimRng, dirty: CellRect) -> usize {
         let mut disturbed = vec![false; self.grid.len()];
-        if !dirty.is_empty() {
-            for j in dirty.j0..dirty.j1 {
-                disturbed[j * self.grid.nx + dirty.i0..j * self.grid.nx + dirty.i1].fill(true);
-            }
-        }
+        dirty.mark(&mut disturbed, self.grid.nx);
         self.relax_disturbed(params, rng, dirty, disturbed)
     }
 
