@@ -75,6 +75,15 @@ pub struct TrainConfig {
     /// must be a multiple of `branch_actions + 1`). Only a simulated cell can branch: a real
     /// tray cannot be put back. 0: recorded transitions only, as the paper trains.
     pub branch_actions: usize,
+    /// Where the branches' actions come from: `"uniform"` (within the action bounds, the
+    /// default) or `"guided"`: what the planner's first CEM iteration proposes from that state
+    /// toward a random goal of the kinds operators draw (three quarters from the transport
+    /// plan, the rest uniform, as [`scoopnet_planner::CemConfig::default`] draws them), so the
+    /// net learns the outcomes of the candidates it is asked to rank.
+    pub branch_proposals: scoopnet_planner::Proposals,
+    /// With guided branches, how many random goals ([`scoopnet_goals::random_goals`], from the
+    /// training seed) the states draw theirs from.
+    pub branch_goals: usize,
     /// With `branch_actions`, the weight of the within-state error term
     /// ([`scoopnet_models::nets::contrast_loss`]): the part of the error that changes the
     /// ranking of a state's candidates. 0: the paper's plain L2 on the grouped batches.
@@ -187,6 +196,8 @@ impl Default for TrainConfig {
             split_seed: None,
             init_from: None,
             branch_actions: 0,
+            branch_proposals: scoopnet_planner::Proposals::Uniform,
+            branch_goals: 32,
             contrast_weight: 0.0,
             norm: Norm::L2,
             planning: PlanningCheck::default(),
@@ -313,19 +324,82 @@ fn heuristic_transitions(
     out
 }
 
+/// Where [`branched_transitions`] draws each state's actions.
+enum BranchSampler {
+    /// Uniformly within the action bounds.
+    Uniform(ActionBounds),
+    /// The planner's first-iteration proposals toward one of `goals`, drawn per state.
+    Guided {
+        space: scoopnet_planner::ActionSpace,
+        goals: Vec<scoopnet_world::Goal>,
+    },
+}
+
+impl BranchSampler {
+    fn new(sim: &SimConfig, config: &TrainConfig) -> anyhow::Result<Self> {
+        Ok(match config.branch_proposals {
+            scoopnet_planner::Proposals::Uniform => Self::Uniform(ActionBounds::for_config(sim)),
+            scoopnet_planner::Proposals::Guided => {
+                anyhow::ensure!(
+                    config.branch_goals > 0,
+                    "branch_goals must be at least 1 with guided branches"
+                );
+                let goals = scoopnet_goals::random_goals(
+                    sim,
+                    &scoopnet_goals::GoalMix::default(),
+                    config.branch_goals,
+                    config.seed ^ 0xB4A2_C460,
+                )?
+                .into_iter()
+                .map(|g| g.goal.into_goal())
+                .collect();
+                Self::Guided {
+                    space: scoopnet_planner::ActionSpace::for_config(sim),
+                    goals,
+                }
+            }
+        })
+    }
+
+    fn sample(
+        &self,
+        state: &scoopnet_world::HeightMap,
+        count: usize,
+        rng: &mut SimRng,
+    ) -> Vec<scoopnet_world::ScoopDump> {
+        match self {
+            Self::Uniform(bounds) => (0..count).map(|_| bounds.sample(rng)).collect(),
+            Self::Guided { space, goals } => {
+                let goal = &goals[rng.below(goals.len())];
+                let fraction = scoopnet_planner::CemConfig::default().guided_fraction;
+                scoopnet_planner::proposals::propose(
+                    state,
+                    goal,
+                    space,
+                    scoopnet_planner::Proposals::Guided,
+                    fraction,
+                    count,
+                    rng,
+                )
+            }
+        }
+    }
+}
+
 /// Each of `recorded` followed by `branches` of the simulator's transitions from its state
-/// under random actions: groups of `branches + 1` consecutive transitions from one state.
+/// under actions from `sampler`: groups of `branches + 1` consecutive transitions from one
+/// state.
 fn branched_transitions(
     sim: &SimConfig,
     recorded: Vec<Transition>,
     branches: usize,
+    sampler: &BranchSampler,
     seed: u64,
 ) -> Vec<Transition> {
-    let bounds = ActionBounds::for_config(sim);
     let mut rng = SimRng::seed_from_u64(seed ^ 0xB7A9_C4ED);
     let mut out = Vec::with_capacity(recorded.len() * (branches + 1));
     for (k, t) in recorded.into_iter().enumerate() {
-        let actions: Vec<_> = (0..branches).map(|_| bounds.sample(&mut rng)).collect();
+        let actions = sampler.sample(&t.before, branches, &mut rng);
         let oracle = Oracle::new(sim.clone(), seed ^ (k as u64).wrapping_mul(0x9E37_79B9));
         let predicted = oracle.predict(&t.before, &actions);
         let before = t.before.clone();
@@ -458,8 +532,14 @@ pub fn train(
                 config.branch_actions
             );
             let train_set = if config.branch_actions > 0 {
-                let branched =
-                    branched_transitions(sim, train_set, config.branch_actions, config.seed);
+                let sampler = BranchSampler::new(sim, config)?;
+                let branched = branched_transitions(
+                    sim,
+                    train_set,
+                    config.branch_actions,
+                    &sampler,
+                    config.seed,
+                );
                 tracing::info!(
                     transitions = branched.len(),
                     group,
@@ -1036,9 +1116,13 @@ mod tests {
                 }
             })
             .collect();
-        let branched = branched_transitions(&sim, recorded.clone(), 3, 9);
+        let uniform = BranchSampler::Uniform(bounds);
+        let branched = branched_transitions(&sim, recorded.clone(), 3, &uniform, 9);
         assert_eq!(branched.len(), 8);
-        assert_eq!(branched, branched_transitions(&sim, recorded.clone(), 3, 9));
+        assert_eq!(
+            branched,
+            branched_transitions(&sim, recorded.clone(), 3, &uniform, 9)
+        );
         let mut moved = 0.0f64;
         for (group, t) in branched.chunks(4).zip(&recorded) {
             assert_eq!(&group[0], t, "the recorded transition leads its group");
@@ -1054,6 +1138,54 @@ mod tests {
             }
         }
         assert!(moved > 1.0, "the branches move beans: {moved} mm");
+    }
+
+    #[test]
+    fn guided_branches_are_the_planner_s_proposals_toward_a_goal() {
+        let sim = SimConfig::default();
+        let world = scoopnet_world::Simulator::new(sim.clone(), 3);
+        let state = world.height_map();
+        let goal = scoopnet_goals::pile_task_goal(&sim);
+        let space = scoopnet_planner::ActionSpace::for_config(&sim);
+        let guided = BranchSampler::Guided {
+            space: space.clone(),
+            goals: vec![goal.clone()],
+        };
+        let uniform = BranchSampler::Uniform(space.bounds);
+        let grid = scoopnet_world::TrayGrid::new(&sim.tray);
+        let goal_half = (0..grid.nx)
+            .find(|&i| goal.region.contains(i))
+            .and_then(|i| grid.half_of_column(i))
+            .expect("the pile is judged on a half");
+        // The share of a sampler's dumps that land in the goal's half (the empty one).
+        let into_region = |sampler: &BranchSampler| {
+            let mut rng = SimRng::seed_from_u64(5);
+            let actions = sampler.sample(&state, 400, &mut rng);
+            let inside = actions
+                .iter()
+                .filter(|a| {
+                    a.validate(&space.bounds).unwrap();
+                    grid.half_of_x(a.dump_x_cm) == Some(goal_half)
+                })
+                .count();
+            inside as f64 / actions.len() as f64
+        };
+        let (guided_share, uniform_share) = (into_region(&guided), into_region(&uniform));
+        assert!(
+            guided_share > 0.8 && guided_share > uniform_share + 0.2,
+            "guided {guided_share}, uniform {uniform_share}"
+        );
+        // Seeded: the same seed, the same branches.
+        let recorded = vec![Transition {
+            before: state.clone(),
+            action: uniform.sample(&state, 1, &mut SimRng::seed_from_u64(1))[0],
+            after_scoop: state.clone(),
+            after: state.clone(),
+        }];
+        assert_eq!(
+            branched_transitions(&sim, recorded.clone(), 3, &guided, 2),
+            branched_transitions(&sim, recorded, 3, &guided, 2)
+        );
     }
 
     #[test]
