@@ -36,7 +36,7 @@ use std::sync::Arc;
 
 use anyhow::Context as _;
 use scoopnet_models::grid::Coarsened;
-use scoopnet_models::{Dynamics, Prediction};
+use scoopnet_models::{ConserveVolume, Dynamics, Prediction};
 
 use crate::experiment::eval::ORACLE_ON_PLANNING_GRID;
 use scoopnet_planner::metrics::region_error_mm;
@@ -73,7 +73,7 @@ pub struct DiagnoseSpec {
     #[serde(default)]
     pub deadband_mm: f32,
     /// The nets' predicted changes rescaled so that they move media without making or losing
-    /// any ([`ConserveMass`]).
+    /// any ([`ConserveVolume`]).
     #[serde(default)]
     pub conserve_mass: bool,
     /// When it names two or more dynamics models, the mean of their predictions is diagnosed
@@ -146,51 +146,6 @@ impl Dynamics for Deadband<'_> {
             }
         }
         out
-    }
-}
-
-/// A dynamics model whose predicted change from the state is rescaled to conserve the tray's
-/// volume: its rises and its falls are each scaled to their mean, so the predicted shape of the
-/// change stays and its net volume is 0 (so it also predicts no spill, though within the
-/// default bounds some candidates truly spill a little).
-struct ConserveMass<'a> {
-    inner: &'a dyn Dynamics,
-}
-
-impl Dynamics for ConserveMass<'_> {
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
-
-    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
-        let mut out = self.inner.predict(state, actions);
-        for p in &mut out {
-            conserve_volume(state, &mut p.next);
-            p.after_scoop = None;
-        }
-        out
-    }
-}
-
-/// Rescales `next − state` so that it sums to 0: rises and falls each to their mean.
-fn conserve_volume(state: &HeightMap, next: &mut HeightMap) {
-    let (mut rise, mut fall) = (0.0f64, 0.0f64);
-    for (h, s) in next.heights_mm().iter().zip(state.heights_mm()) {
-        let d = f64::from(h - s);
-        if d > 0.0 {
-            rise += d;
-        } else {
-            fall -= d;
-        }
-    }
-    if rise <= 0.0 || fall <= 0.0 {
-        return;
-    }
-    let mean = (rise + fall) / 2.0;
-    let (up, down) = ((mean / rise) as f32, (mean / fall) as f32);
-    for (h, s) in next.heights_mm_mut().iter_mut().zip(state.heights_mm()) {
-        let d = *h - s;
-        *h = s + d * if d > 0.0 { up } else { down };
     }
 }
 
@@ -278,6 +233,10 @@ pub struct ModelDiagnosis {
     /// net's volume error is scored as spill or as media from nowhere.
     #[serde(default)]
     pub volume_error_cm3: Option<f64>,
+    /// Mean predicted − true tray volume after a candidate, cm³ (dynamics models only): below
+    /// 0, the model loses media the simulator keeps, and the planner scores that as spill.
+    #[serde(default)]
+    pub volume_bias_cm3: Option<f64>,
     /// Mean L1 between its predicted and the true tray after a candidate, mm (dynamics
     /// models only): the 1-step error on the states and actions a planner weighs.
     #[serde(default)]
@@ -440,6 +399,7 @@ struct Tally {
     cem_guided_change: f64,
     cem_guided_worse: usize,
     volume_error: Option<f64>,
+    volume_bias: f64,
     prediction_l1: f64,
     /// Sums of predicted − true error after the improving and the other candidates.
     bias_improving: f64,
@@ -617,17 +577,20 @@ pub fn diagnose(
                             model = &banded;
                         }
                         if row.net && spec.conserve_mass {
-                            conserved = ConserveMass { inner: model };
+                            conserved = ConserveVolume::new(model);
                             model = &conserved;
                         }
                         let predictions = model.predict(&state, &candidates);
-                        let (mut volume_error, mut l1) = (0.0, 0.0);
+                        let (mut volume_error, mut volume_bias, mut l1) = (0.0, 0.0, 0.0);
                         for (p, after) in predictions.iter().zip(&truth.after) {
-                            volume_error += (p.next.volume_cm3() - after.volume_cm3()).abs();
+                            let bias = p.next.volume_cm3() - after.volume_cm3();
+                            volume_error += bias.abs();
+                            volume_bias += bias;
                             l1 += p.next.mean_abs_diff_mm(after);
                         }
                         let k = predictions.len() as f64;
                         *tally.volume_error.get_or_insert(0.0) += volume_error / k;
+                        tally.volume_bias += volume_bias / k;
                         tally.prediction_l1 += l1 / k;
                         let scores = prediction_scores(&state, goal, &predictions);
                         for (i, (p, t)) in scores.iter().zip(&truth.after_mm).enumerate() {
@@ -691,6 +654,7 @@ pub fn diagnose(
             cem_guided_change_mm: Some(t.cem_guided_change / n),
             cem_guided_worse_share: Some(t.cem_guided_worse as f64 / n),
             volume_error_cm3: t.volume_error.map(|v| v / n),
+            volume_bias_cm3: t.volume_error.map(|_| t.volume_bias / n),
             prediction_l1_mm: t.volume_error.map(|_| t.prediction_l1 / n),
             bias_improving_mm: t
                 .volume_error
@@ -753,8 +717,8 @@ impl Diagnosis {
             "{} states (mean region error with spill {:.2} mm), {} random candidates each: {:.1} % of \
              them truly improve, {:.1} % spill; the truly best changes the error by {:+.3} mm.{}{}\n\n\
              {}\
-             | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick (uniform), mm | worse | its CEM pick (guided), mm | worse | 1-step L1, mm | volume error, cm³ | bias on improving, mm | bias on others, mm |\n\
-             | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+             | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick (uniform), mm | worse | its CEM pick (guided), mm | worse | 1-step L1, mm | volume error, cm³ | volume bias, cm³ | bias on improving, mm | bias on others, mm |\n\
+             | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
             self.states,
             self.state_error_mm,
             self.spec.candidates,
@@ -780,7 +744,7 @@ impl Diagnosis {
         );
         for m in &self.models {
             md.push_str(&format!(
-                "| {} | {:.3} | {:.0} % | {:.0} % | {:+.3} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {:.3} | {:.0} % | {:.0} % | {:+.3} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} | {} | {} | {} | {} |\n",
                 m.model,
                 m.rank_correlation,
                 100.0 * m.improving_recall,
@@ -797,6 +761,8 @@ impl Diagnosis {
                     .map_or_else(|| "–".to_string(), |v| format!("{v:.2}")),
                 m.volume_error_cm3
                     .map_or_else(|| "–".to_string(), |v| format!("{v:.1}")),
+                m.volume_bias_cm3
+                    .map_or_else(|| "–".to_string(), |v| format!("{v:+.1}")),
                 m.bias_improving_mm
                     .map_or_else(|| "–".to_string(), |v| format!("{v:+.3}")),
                 m.bias_other_mm
@@ -876,6 +842,7 @@ mod tests {
         // The oracle knows the tray's volume after each candidate but for its own draws of
         // the spill's noise.
         assert!(oracle.volume_error_cm3.unwrap() < 2.0, "{oracle:?}");
+        assert!(oracle.volume_bias_cm3.unwrap().abs() < 2.0, "{oracle:?}");
         let heuristic = &d.models[1];
         assert!(
             oracle.prediction_l1_mm.unwrap() < heuristic.prediction_l1_mm.unwrap(),
@@ -966,25 +933,5 @@ mod tests {
             3
         ];
         assert_eq!(EnsembleMember::ensemble_name(&three), "mean(3× single)");
-    }
-
-    #[test]
-    fn conserving_volume_keeps_the_change_s_shape_and_zeroes_its_sum() {
-        let config = SimConfig::default();
-        let state = Simulator::new(config, 1).height_map();
-        let mut next = state.clone();
-        // 30 mm taken from one cell, 10 mm added to each of two: 10 mm lost in all.
-        next.heights_mm_mut()[100] -= 30.0;
-        next.heights_mm_mut()[500] += 10.0;
-        next.heights_mm_mut()[900] += 10.0;
-        conserve_volume(&state, &mut next);
-        assert!((next.volume_cm3() - state.volume_cm3()).abs() < 1e-3);
-        let d = |i: usize| next.heights_mm()[i] - state.heights_mm()[i];
-        assert!((d(100) + 25.0).abs() < 1e-3, "{}", d(100));
-        assert!((d(500) - 12.5).abs() < 1e-3 && (d(900) - 12.5).abs() < 1e-3);
-        // No change stays no change.
-        let mut same = state.clone();
-        conserve_volume(&state, &mut same);
-        assert_eq!(same, state);
     }
 }

@@ -92,6 +92,11 @@ pub struct TrainConfig {
     /// (the median rather than the mean of what may happen; the planner scores L1). Validation
     /// losses are L2 either way.
     pub norm: Norm,
+    /// Dynamics nets: the weight of the error in each predicted map's total
+    /// ([`scoopnet_models::nets::volume_loss`]). The planner scores a net's predicted drop in
+    /// the tray's volume as spill, so a net that loses media where it moves beans is steered
+    /// away from moving them. 0: the paper's loss.
+    pub volume_weight: f64,
     /// Selection by planning (module docs); off by default.
     pub planning: PlanningCheck,
 }
@@ -200,6 +205,7 @@ impl Default for TrainConfig {
             branch_goals: 32,
             contrast_weight: 0.0,
             norm: Norm::L2,
+            volume_weight: 0.0,
             planning: PlanningCheck::default(),
         }
     }
@@ -525,6 +531,11 @@ pub fn train(
             );
             let group = config.branch_actions + 1;
             anyhow::ensure!(
+                config.volume_weight.is_finite() && config.volume_weight >= 0.0,
+                "volume_weight must be a finite weight of at least 0, got {}",
+                config.volume_weight
+            );
+            anyhow::ensure!(
                 config.batch.is_multiple_of(group),
                 "batch {} is not a whole number of groups of {group} (branch_actions {} + the \
                  recorded transition)",
@@ -568,6 +579,7 @@ pub fn train(
                 weight: config.contrast_weight as f32,
             };
             trainer.norm = config.norm;
+            trainer.volume_weight = config.volume_weight as f32;
             let choice = match kind {
                 NetKind::Single => scoopnet_planner::ModelChoice::Single,
                 _ => scoopnet_planner::ModelChoice::ScoopDump,

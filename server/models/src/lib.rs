@@ -23,6 +23,7 @@
 
 mod action_map;
 mod batch;
+mod conserve;
 pub mod grid;
 mod heuristic;
 pub mod nets;
@@ -30,6 +31,7 @@ mod oracle;
 
 pub use action_map::{ACTION_CHANNELS, ActionMap};
 pub use batch::{BatchStats, BatchedDynamics};
+pub use conserve::{ConserveVolume, conserve_volume};
 pub use heuristic::{Heuristic, HeuristicParams};
 pub use oracle::Oracle;
 
@@ -60,6 +62,21 @@ pub trait Dynamics: Send + Sync {
             .iter()
             .map(|(state, actions)| self.predict(state, actions))
             .collect()
+    }
+}
+
+/// A borrowed model is a model (so a wrapper such as [`ConserveVolume`] can borrow one).
+impl<M: Dynamics + ?Sized> Dynamics for &M {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+
+    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
+        (**self).predict(state, actions)
+    }
+
+    fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
+        (**self).predict_many(requests)
     }
 }
 

@@ -85,6 +85,11 @@ pub struct Weights {
     /// when set, each task also runs the simulator on it as a model, named [`CALIBRATED`].
     #[serde(skip)]
     pub calibrated: Option<SimConfig>,
+    /// Plan with the dynamics nets' predictions rescaled to keep the tray's volume
+    /// ([`scoopnet_models::ConserveVolume`]): their error in the volume is then not scored as
+    /// spill (and they foresee none).
+    #[serde(default)]
+    pub conserve_volume: bool,
 }
 
 impl Weights {
@@ -95,6 +100,7 @@ impl Weights {
             scoop_dump: Some(dir.join("scoop-dump")),
             value: Some(dir.join("value")),
             calibrated: None,
+            conserve_volume: false,
         }
     }
 
@@ -113,7 +119,18 @@ impl Weights {
         config: &SimConfig,
         seed: u64,
     ) -> anyhow::Result<LoadedModel> {
-        model.load(config, seed, self.for_model(model).as_deref())
+        let loaded = model.load(config, seed, self.for_model(model).as_deref())?;
+        Ok(match loaded {
+            LoadedModel::Dynamics(net)
+                if self.conserve_volume
+                    && matches!(model, ModelChoice::Single | ModelChoice::ScoopDump) =>
+            {
+                LoadedModel::Dynamics(std::sync::Arc::new(scoopnet_models::ConserveVolume::new(
+                    net,
+                )))
+            }
+            other => other,
+        })
     }
 }
 
@@ -475,6 +492,41 @@ mod tests {
     use super::*;
 
     #[test]
+    fn conserve_volume_wraps_the_dynamics_nets_and_nothing_else() {
+        let config = SimConfig::default();
+        let state = scoopnet_world::Simulator::new(config.clone(), 4).height_map();
+        let bounds = scoopnet_world::ActionBounds::for_config(&config);
+        let mut rng = scoopnet_world::SimRng::seed_from_u64(6);
+        let actions: Vec<_> = (0..16).map(|_| bounds.sample(&mut rng)).collect();
+        // The largest change in the tray's volume over the candidates, cm³.
+        let drift = |weights: &Weights, model: ModelChoice| {
+            let LoadedModel::Dynamics(d) = weights.load(model, &config, 1).unwrap() else {
+                panic!("{model:?} is a dynamics model")
+            };
+            d.predict(&state, &actions)
+                .iter()
+                .map(|p| (p.next.volume_cm3() - state.volume_cm3()).abs())
+                .fold(0.0, f64::max)
+        };
+        let kept = Weights {
+            conserve_volume: true,
+            ..Weights::default()
+        };
+        // The shipped single-net changes the volume; kept, it does not.
+        assert!(drift(&Weights::default(), ModelChoice::Single) > 1.0);
+        assert!(drift(&kept, ModelChoice::Single) < 0.05);
+        assert!(drift(&kept, ModelChoice::ScoopDump) < 0.05);
+        // The oracle's volume changes are the simulator's spill: left as they are.
+        let oracle = |w: &Weights| {
+            let LoadedModel::Dynamics(d) = w.load(ModelChoice::Oracle, &config, 1).unwrap() else {
+                panic!("the oracle is a dynamics model")
+            };
+            d.predict(&state, &actions)
+        };
+        assert_eq!(oracle(&kept), oracle(&Weights::default()));
+    }
+
+    #[test]
     fn every_model_of_a_task_starts_from_the_same_tray_and_metrics_line_up() {
         let config = SimConfig::default();
         let goal = scoopnet_goals::pile_task(&config);
@@ -607,6 +659,7 @@ mod tests {
         assert!(plain.iter().all(|r| r.model != "calibrated"), "{plain:?}");
         let weights = Weights {
             calibrated: Some(config.clone()),
+            conserve_volume: false,
             ..Weights::default()
         };
         let rows = rows_of(&weights);
@@ -649,6 +702,7 @@ mod tests {
         calibrated.spoon.capacity_cm3 = 80.0;
         let weights = Weights {
             calibrated: Some(calibrated),
+            conserve_volume: false,
             ..Weights::default()
         };
         let task = Task {

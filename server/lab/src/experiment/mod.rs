@@ -449,6 +449,7 @@ pub fn run(
         scoop_dump: Some(nets.join("scoop-dump/final")),
         value: Some(nets.join("value/final")),
         calibrated: None,
+        conserve_volume: false,
     };
     let dataset = Dataset::load(&all)?;
     let split = dataset.split(

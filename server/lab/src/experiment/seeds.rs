@@ -257,6 +257,7 @@ pub fn run(
             scoop_dump: Some(dir.join("scoop-dump/final")),
             value: Some(dir.join("value/final")),
             calibrated: None,
+            conserve_volume: false,
         };
         let stage = format!("seed {s}: multi-step test");
         progress(&stage, 0, 1);

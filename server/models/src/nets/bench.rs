@@ -339,6 +339,7 @@ fn fused_train_step(
         norm: super::Norm::L2,
         group: 1,
         contrast_weight: 0.0,
+        volume_weight: 0.0,
     };
     let dynamics = |net: FusedNet| -> Box<dyn FnMut()> {
         let batch = DynamicsBatch {

@@ -55,6 +55,28 @@ pub fn contrast_loss(prediction: Tensor<4>, target: Tensor<4>, group: usize) -> 
     centred.powi_scalar(2).mean()
 }
 
+/// The error in each predicted map's total: the mean over the batch of the square of each
+/// sample's mean residual (in units of [`HEIGHT_SCALE_MM`]), so, up to the grid's area, of its
+/// error in the tray's volume.
+///
+/// A planner counts a net's predicted drop in volume as spill
+/// (`scoopnet_planner::metrics::predicted_spill_cm3`), so a net that loses a few cubic
+/// centimetres wherever it moves beans is scored as spilling on every scoop and is steered
+/// away from moving anything. The per-cell loss barely sees that: 40 cm³ over a 48 × 64 cm
+/// tray is 0.13 mm a cell.
+///
+/// # Shapes
+/// prediction and target `[batch, planes, H, W]`.
+pub fn volume_loss(prediction: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
+    let [batch, planes, h, w] = prediction.dims();
+    let residual = (prediction - target) / HEIGHT_SCALE_MM;
+    residual
+        .reshape([batch, planes * h * w])
+        .mean_dim(1)
+        .powi_scalar(2)
+        .mean()
+}
+
 /// How [`DynamicsTrainer`](super::DynamicsTrainer) weights the within-state error: batches
 /// of groups of `group` transitions from one state, and the loss plus `weight` × the
 /// [`contrast_loss`] of each predicted map.
@@ -120,11 +142,12 @@ pub fn single_loss(
         next_mm,
         Contrast::default(),
         Norm::L2,
+        0.0,
     )
 }
 
 /// [`single_loss`] in `norm`, plus `contrast.weight` × the [`contrast_loss`] of the next
-/// state.
+/// state and `volume_weight` × its [`volume_loss`].
 pub fn single_loss_with(
     net: &SingleNet,
     state_mm: Tensor<4>,
@@ -132,14 +155,18 @@ pub fn single_loss_with(
     next_mm: Tensor<4>,
     contrast: Contrast,
     norm: Norm,
+    volume_weight: f32,
 ) -> Tensor<1> {
     let batch = actions.dims()[0];
     let next = net.forward(state_mm, actions);
-    if !contrast.applies(batch) {
-        return norm.error(next, next_mm);
+    let mut loss = norm.error(next.clone(), next_mm.clone());
+    if volume_weight > 0.0 {
+        loss = loss + volume_loss(next.clone(), next_mm.clone()) * volume_weight;
     }
-    norm.error(next.clone(), next_mm.clone())
-        + contrast_loss(next, next_mm, contrast.group) * contrast.weight
+    if !contrast.applies(batch) {
+        return loss;
+    }
+    loss + contrast_loss(next, next_mm, contrast.group) * contrast.weight
 }
 
 /// The scoop & dump-net: a scoop half, then a dump half that sees the state after the
@@ -211,11 +238,13 @@ pub fn scoop_dump_loss(
         after_scoop_mm,
         Contrast::default(),
         Norm::L2,
+        0.0,
     )
 }
 
-/// [`scoop_dump_loss`] in `norm`, plus `contrast.weight` × the [`contrast_loss`] of both
-/// predicted states.
+/// [`scoop_dump_loss`] in `norm`, plus `contrast.weight` × the [`contrast_loss`] and
+/// `volume_weight` × the [`volume_loss`] of both predicted states.
+#[allow(clippy::too_many_arguments)] // the net, its four maps, and the loss's three knobs
 pub fn scoop_dump_loss_with(
     net: &ScoopDumpNet,
     state_mm: Tensor<4>,
@@ -224,17 +253,24 @@ pub fn scoop_dump_loss_with(
     after_scoop_mm: Tensor<4>,
     contrast: Contrast,
     norm: Norm,
+    volume_weight: f32,
 ) -> Tensor<1> {
     let batch = actions.dims()[0];
     let out = net.forward(state_mm, actions);
-    if !contrast.applies(batch) {
-        return norm.error(out.next, next_mm) + norm.error(out.after_scoop, after_scoop_mm);
-    }
-    let plain = norm.error(out.next.clone(), next_mm.clone())
+    let mut loss = norm.error(out.next.clone(), next_mm.clone())
         + norm.error(out.after_scoop.clone(), after_scoop_mm.clone());
+    if volume_weight > 0.0 {
+        loss = loss
+            + (volume_loss(out.next.clone(), next_mm.clone())
+                + volume_loss(out.after_scoop.clone(), after_scoop_mm.clone()))
+                * volume_weight;
+    }
+    if !contrast.applies(batch) {
+        return loss;
+    }
     let within = contrast_loss(out.next, next_mm, contrast.group)
         + contrast_loss(out.after_scoop, after_scoop_mm, contrast.group);
-    plain + within * contrast.weight
+    loss + within * contrast.weight
 }
 
 /// Where a [`NetDynamics`] runs its forward passes.

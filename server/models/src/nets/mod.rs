@@ -20,7 +20,7 @@ mod value;
 pub use checkpoint::{Checkpoint, CheckpointError, NetKind};
 pub use dynamics::{
     Contrast, Engine, NetDynamics, Norm, ScoopDumpNet, ScoopDumpOutput, SingleNet, contrast_loss,
-    scoop_dump_loss, scoop_dump_loss_with, single_loss, single_loss_with,
+    scoop_dump_loss, scoop_dump_loss_with, single_loss, single_loss_with, volume_loss,
 };
 pub use layers::{DynamicsHalf, NetConfig};
 pub use train::{DynamicsTrainer, TrainEngine, Transition, ValueSample, ValueTrainer};

@@ -678,6 +678,38 @@ fn the_training_device_works_on_whatever_this_machine_has() {
     println!("training device: {name}");
 }
 
+/// The volume term sees a map's total and nothing else: a uniform offset costs its square,
+/// a change that moves media without losing any costs nothing.
+#[test]
+fn the_volume_loss_is_the_square_of_each_map_s_mean_error() {
+    let d = Device::flex();
+    let target = random([2, 1, 6, 5], 21, 40.0, &d);
+    // Sample 0 off by +5 mm everywhere, sample 1 by −10 mm: ((5/50)² + (10/50)²) / 2.
+    let offset = Tensor::<4>::from_data(
+        TensorData::new(
+            [vec![5.0f32; 30], vec![-10.0f32; 30]].concat(),
+            [2, 1, 6, 5],
+        ),
+        &d,
+    );
+    let offset_loss = scalar(volume_loss(target.clone() + offset, target.clone()));
+    let expected = (0.1f32.powi(2) + 0.2f32.powi(2)) / 2.0;
+    assert!(
+        (offset_loss - expected).abs() < 1e-6,
+        "{offset_loss} vs {expected}"
+    );
+    // Media moved from one cell to another: the total is kept.
+    let mut moved = vec![0.0f32; 60];
+    moved[3] = -12.0;
+    moved[17] = 12.0;
+    moved[40] = 7.0;
+    moved[59] = -7.0;
+    let moved = Tensor::<4>::from_data(TensorData::new(moved, [2, 1, 6, 5]), &d);
+    let kept = scalar(volume_loss(target.clone() + moved.clone(), target.clone()));
+    assert!(kept.abs() < 1e-9, "{kept}");
+    assert!(scalar(Norm::L2.error(target.clone() + moved, target)) > 1e-3);
+}
+
 #[test]
 fn the_contrast_loss_ignores_an_error_shared_by_a_states_candidates() {
     let d = device();
@@ -733,6 +765,7 @@ fn the_contrast_loss_ignores_an_error_shared_by_a_states_candidates() {
         target.clone(),
         contrast,
         Norm::L2,
+        0.0,
     ));
     let within = scalar(contrast_loss(net.forward(state, actions), target, 2));
     assert!(
@@ -789,6 +822,7 @@ fn an_l1_fitted_net_predicts_the_median_outcome_and_an_l2_fitted_one_the_mean() 
                 target.clone(),
                 Contrast::default(),
                 norm,
+                0.0,
             );
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             net = optim.step(5e-3, net, grads);

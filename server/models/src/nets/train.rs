@@ -173,6 +173,9 @@ pub struct DynamicsTrainer {
     /// The per-cell error of training steps (the paper's L2 by default; validation losses
     /// are always L2, so runs with either compare).
     pub norm: Norm,
+    /// The weight of the [`volume_loss`](super::volume_loss) term of training steps (0 by
+    /// default: the paper's loss).
+    pub volume_weight: f32,
     steps: usize,
 }
 
@@ -200,6 +203,7 @@ impl DynamicsTrainer {
             learning_rate: 5e-4,
             contrast: Contrast::default(),
             norm: Norm::L2,
+            volume_weight: 0.0,
             steps: 0,
         }
     }
@@ -219,6 +223,7 @@ impl DynamicsTrainer {
             learning_rate: 5e-4,
             contrast: Contrast::default(),
             norm: Norm::L2,
+            volume_weight: 0.0,
             steps: 0,
         })
     }
@@ -249,6 +254,7 @@ impl DynamicsTrainer {
             } else {
                 0.0
             },
+            volume_weight: self.volume_weight,
         }
     }
 
@@ -261,7 +267,7 @@ impl DynamicsTrainer {
         let value = match &mut self.run {
             DynamicsRun::Burn { net, optim, device } => {
                 let batch = Batch::new(transitions, grid, device);
-                let loss = burn_loss(net, batch, self.contrast, self.norm);
+                let loss = burn_loss(net, batch, self.contrast, self.norm, self.volume_weight);
                 let value = loss.clone().into_scalar::<f32>();
                 let grads = loss.backward();
                 // Modules are cheap to clone (their tensors are shared until the step
@@ -314,6 +320,7 @@ impl DynamicsTrainer {
                     norm: Norm::L2,
                     group: 1,
                     contrast_weight: 0.0,
+                    volume_weight: 0.0,
                 };
                 trainer.loss(&batch, plain)
             }
@@ -382,7 +389,13 @@ impl DynamicsTrainer {
 }
 
 /// The training loss of a batch on burn.
-fn burn_loss(net: &DynamicsNet, batch: Batch, contrast: Contrast, norm: Norm) -> Tensor<1> {
+fn burn_loss(
+    net: &DynamicsNet,
+    batch: Batch,
+    contrast: Contrast,
+    norm: Norm,
+    volume_weight: f32,
+) -> Tensor<1> {
     match net {
         DynamicsNet::Single(net) => single_loss_with(
             net,
@@ -391,6 +404,7 @@ fn burn_loss(net: &DynamicsNet, batch: Batch, contrast: Contrast, norm: Norm) ->
             batch.after,
             contrast,
             norm,
+            volume_weight,
         ),
         DynamicsNet::ScoopDump(net) => scoop_dump_loss_with(
             net,
@@ -400,6 +414,7 @@ fn burn_loss(net: &DynamicsNet, batch: Batch, contrast: Contrast, norm: Norm) ->
             batch.after_scoop,
             contrast,
             norm,
+            volume_weight,
         ),
     }
 }
@@ -640,7 +655,7 @@ impl DynamicsTrainer {
             panic!("a burn trainer")
         };
         let batch = Batch::new(transitions, self.config.grid(), device);
-        let loss = burn_loss(net, batch, self.contrast, self.norm);
+        let loss = burn_loss(net, batch, self.contrast, self.norm, self.volume_weight);
         let value = loss.clone().into_scalar::<f32>();
         let grads = loss.backward();
         match net {

@@ -127,32 +127,34 @@ fn fused_gradients_match_burn_autodiff_for_every_net_and_size() {
     println!("largest relative gradient difference: {worst:.1e}");
 }
 
-/// The paper's losses other than plain L2: the L1 norm, and the within-state term over
-/// groups of a state's candidates, on both dynamics nets.
+/// The losses other than the paper's plain L2: the L1 norm, the within-state term over
+/// groups of a state's candidates, and the volume term, on both dynamics nets.
 #[test]
-fn fused_gradients_match_burn_with_the_l1_norm_and_the_within_state_term() {
+fn fused_gradients_match_burn_with_the_l1_norm_the_within_state_and_the_volume_terms() {
     let data = transitions(4, 8);
     let batch: Vec<&Transition> = data.iter().collect();
     let config = NetConfig::cpu();
+    let within = Contrast {
+        group: 2,
+        weight: 0.7,
+    };
     for kind in [NetKind::Single, NetKind::ScoopDump] {
-        for (norm, contrast) in [
-            (Norm::L1, Contrast::default()),
-            (
-                Norm::L2,
-                Contrast {
-                    group: 2,
-                    weight: 0.7,
-                },
-            ),
+        for (norm, contrast, volume) in [
+            (Norm::L1, Contrast::default(), 0.0),
+            (Norm::L2, within, 0.0),
+            (Norm::L2, Contrast::default(), 20.0),
+            (Norm::L1, within, 5.0),
         ] {
             let mut burn = DynamicsTrainer::new(kind, &config, Device::flex(), 9);
             let mut fused = DynamicsTrainer::new(kind, &config, TrainEngine::Fused, 9);
-            (burn.norm, burn.contrast) = (norm, contrast);
-            (fused.norm, fused.contrast) = (norm, contrast);
+            (burn.norm, burn.contrast, burn.volume_weight) = (norm, contrast, volume);
+            (fused.norm, fused.contrast, fused.volume_weight) = (norm, contrast, volume);
             let (loss_b, grads_b) = burn.burn_gradients(&batch);
             let (loss_f, grads_f) = fused.fused_gradients(&batch);
             let diff = largest_relative_difference(&grads_f, &grads_b);
-            println!("{kind:?} {norm:?} {contrast:?}: loss {loss_b} / {loss_f}, grads {diff:.1e}");
+            println!(
+                "{kind:?} {norm:?} {contrast:?} volume {volume}: loss {loss_b} / {loss_f}, grads {diff:.1e}"
+            );
             assert!((loss_f - loss_b).abs() <= 1e-5 * loss_b.abs());
             assert!(diff < 1e-4, "{kind:?} {norm:?}: gradients differ by {diff}");
         }

@@ -102,6 +102,12 @@ pub struct EvalArgs {
     /// camera and perception make of it), to measure what perception costs each model.
     #[arg(long)]
     true_state: bool,
+    /// Plan with the single- and scoop & dump-nets' predictions rescaled to keep the tray's
+    /// volume: a net's error in the volume is otherwise scored as spill, which steers a net
+    /// that loses media where it moves beans away from moving them (the nets then foresee no
+    /// spill; what spills still counts in every error).
+    #[arg(long)]
+    conserve_volume: bool,
     /// Output folder.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -251,11 +257,12 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         } else {
             args.models.clone()
         };
-        let weights = args
+        let mut weights = args
             .weights
             .as_deref()
             .map(Weights::in_dir)
             .unwrap_or_default();
+        weights.conserve_volume = args.conserve_volume;
         let progress = stage_bars();
         experiment::heldout::run(&config, &models, &weights, &spec, &args.out, &progress)?;
         println!("{}", std::fs::read_to_string(args.out.join("heldout.md"))?);
@@ -289,6 +296,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .as_deref()
         .map(Weights::in_dir)
         .unwrap_or_default();
+    weights.conserve_volume = args.conserve_volume;
     if let Some(path) = &args.calibrated {
         weights.calibrated = Some(
             scoopnet_world::SimConfig::from_toml_file(path)

@@ -654,13 +654,15 @@ impl Half {
 // ---------------------------------------------------------------------------------------
 // Losses.
 
-/// How a dynamics batch is scored: the per-cell norm and the within-state term
-/// ([`crate::nets::contrast_loss`]) over groups of `group` consecutive samples.
+/// How a dynamics batch is scored: the per-cell norm, the within-state term
+/// ([`crate::nets::contrast_loss`]) over groups of `group` consecutive samples, and the
+/// error in each map's total ([`crate::nets::volume_loss`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct DynamicsLoss {
     pub norm: Norm,
     pub group: usize,
     pub contrast_weight: f32,
+    pub volume_weight: f32,
 }
 
 impl DynamicsLoss {
@@ -703,6 +705,19 @@ fn residual_grads(
                         0.0
                     };
                 }
+            }
+        }
+    }
+    if loss.volume_weight > 0.0 {
+        // Per sample: w × (its mean residual)², a mean over samples (`n / cells` of them).
+        let w = loss.volume_weight;
+        for (r, d) in residuals.iter().zip(d.iter_mut()) {
+            let cells = r.len() as f32;
+            let m = r.iter().map(|&r| f64::from(r)).sum::<f64>() as f32 / cells;
+            sum += f64::from(w * cells * m * m);
+            let dm = 2.0 * w * m / n;
+            for d in d.iter_mut() {
+                *d += dm;
             }
         }
     }
@@ -1492,6 +1507,7 @@ mod tests {
                 norm,
                 group: 3,
                 contrast_weight: 0.5,
+                volume_weight: 0.7,
             };
             let mut trainer = FusedDynamicsTrainer::new(net.clone());
             let (_, grads) = trainer.gradients(&batch, loss);
