@@ -338,6 +338,8 @@ enum BranchSampler {
     Guided {
         space: scoopnet_planner::ActionSpace,
         goals: Vec<scoopnet_world::Goal>,
+        /// The share drawn from the transport plan (the rest uniform).
+        guided_fraction: f64,
     },
 }
 
@@ -362,6 +364,7 @@ impl BranchSampler {
                 Self::Guided {
                     space: scoopnet_planner::ActionSpace::for_config(sim),
                     goals,
+                    guided_fraction: scoopnet_planner::CemConfig::default().guided_fraction,
                 }
             }
         })
@@ -375,15 +378,18 @@ impl BranchSampler {
     ) -> Vec<scoopnet_world::ScoopDump> {
         match self {
             Self::Uniform(bounds) => (0..count).map(|_| bounds.sample(rng)).collect(),
-            Self::Guided { space, goals } => {
+            Self::Guided {
+                space,
+                goals,
+                guided_fraction,
+            } => {
                 let goal = &goals[rng.below(goals.len())];
-                let fraction = scoopnet_planner::CemConfig::default().guided_fraction;
                 scoopnet_planner::proposals::propose(
                     state,
                     goal,
                     space,
                     scoopnet_planner::Proposals::Guided,
-                    fraction,
+                    *guided_fraction,
                     count,
                     rng,
                 )
@@ -1162,6 +1168,7 @@ mod tests {
         let guided = BranchSampler::Guided {
             space: space.clone(),
             goals: vec![goal.clone()],
+            guided_fraction: scoopnet_planner::CemConfig::default().guided_fraction,
         };
         let uniform = BranchSampler::Uniform(space.bounds);
         let grid = scoopnet_world::TrayGrid::new(&sim.tray);

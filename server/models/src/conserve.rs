@@ -23,9 +23,7 @@ impl<D: Dynamics> ConserveVolume<D> {
     pub fn new(inner: D) -> Self {
         Self { inner }
     }
-}
 
-impl<D: Dynamics> ConserveVolume<D> {
     fn conserved(state: &HeightMap, mut predictions: Vec<Prediction>) -> Vec<Prediction> {
         for p in &mut predictions {
             conserve_volume(state, &mut p.next);
