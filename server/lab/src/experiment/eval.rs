@@ -584,6 +584,45 @@ mod tests {
         assert_ne!(runs[0].l1_mm, runs[1].l1_mm, "runs differ in their seeds");
     }
 
+    /// An evaluation of a model beside the heuristic, without the oracle, still says how the
+    /// model compares with the heuristic (paired by run), and names no oracle.
+    #[test]
+    fn the_report_compares_with_the_heuristic_when_no_oracle_ran() {
+        let config = SimConfig::default();
+        let spec = EvalSpec {
+            runs: 2,
+            actions: 2,
+            cem: CemConfig::with_candidates(16),
+            emd_every: 2,
+            workers: 2,
+            ..EvalSpec::default()
+        };
+        let tasks = [Task {
+            name: "pile".into(),
+            goal: scoopnet_goals::pile_task(&config),
+            models: vec![ModelChoice::Heuristic, ModelChoice::Random],
+        }];
+        let runs = run_tasks(&config, &tasks, &Weights::default(), &spec, &|_, _| {}).unwrap();
+        let results = super::super::report::EvalResults {
+            spec,
+            multistep: Vec::new(),
+            summaries: super::super::report::summarise(&tasks, &runs),
+            runs,
+            seconds: 1.0,
+        };
+        let md = super::super::report::report_md(&tasks, &results);
+        let verdict = md
+            .lines()
+            .find(|l| l.starts_with("- random "))
+            .unwrap_or_else(|| panic!("no verdict line for random in\n{md}"));
+        assert!(
+            verdict.contains(" the heuristic (") && verdict.contains("p = "),
+            "{verdict}"
+        );
+        assert!(!md.contains("from the oracle"), "{md}");
+        assert!(md.contains("Final error, best first: "), "{md}");
+    }
+
     /// `--true-state` hands the planner the simulator's height-map: the same start, other
     /// plans (perception's noise is gone from what CEM scores).
     #[test]

@@ -484,11 +484,17 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
         }
         md.push('\n');
         let find = |m: &str| summaries.iter().find(|s| s.model == m);
-        if let (Some(h), Some(o)) = (find("heuristic"), find("oracle")) {
+        let oracle = find("oracle");
+        if let Some(h) = find("heuristic") {
             let _ = writeln!(
                 md,
-                "Start {:.2} mm. The heuristic ends at {:.2} mm, the oracle (the simulator as the model) at {:.2} mm.",
-                h.start_error_mm, h.final_error_mm, o.final_error_mm
+                "Start {:.2} mm. The heuristic ends at {:.2} mm{}.",
+                h.start_error_mm,
+                h.final_error_mm,
+                oracle.map_or(String::new(), |o| format!(
+                    ", the oracle (the simulator as the model) at {:.2} mm",
+                    o.final_error_mm
+                ))
             );
             let mut ranked: Vec<&&TaskSummary> = summaries.iter().collect();
             ranked.sort_by(|a, b| a.final_error_mm.total_cmp(&b.final_error_mm));
@@ -505,9 +511,12 @@ pub fn report_md(tasks: &[Task], results: &EvalResults) -> String {
                 let emd = verdict_short(s.vs_heuristic_emd.as_ref(), "cm");
                 let _ = writeln!(
                     md,
-                    "- {} {verdict} on the region error with spill, {emd} on the EMD, and is {:.2} mm from the oracle{}.",
+                    "- {} {verdict} on the region error with spill, {emd} on the EMD{}{}.",
                     s.model,
-                    s.final_error_mm - o.final_error_mm,
+                    oracle.map_or(String::new(), |o| format!(
+                        ", and is {:.2} mm from the oracle",
+                        s.final_error_mm - o.final_error_mm
+                    )),
                     s.actions_to_heuristic_final
                         .map_or(String::new(), |a| format!(
                             "; it reached the heuristic's final error after {a} actions"
