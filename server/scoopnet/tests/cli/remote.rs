@@ -43,9 +43,33 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// Starts `scoopnet serve` with every cell remote; returns it, its address and its log (drained
-/// on a thread of its own, so that it never blocks on a pipe).
-fn serve(dir: &Path, port: u16) -> (Child, SocketAddr, Arc<Mutex<Vec<String>>>) {
+type Served = (Child, SocketAddr, Arc<Mutex<Vec<String>>>);
+
+/// Starts `scoopnet serve` with every cell remote, its link listening on a free port: returns
+/// it, its address, its log and the link's port. The port is free when [`free_port`] looks,
+/// but a test running beside this one may take it before the server binds it; the server
+/// then exits, and another port is tried.
+fn serve_on_a_free_port(dir: &Path) -> (Served, u16) {
+    let mut failures = Vec::new();
+    for _ in 0..3 {
+        let port = free_port();
+        match try_serve(dir, port) {
+            Ok(served) => return (served, port),
+            Err(e) => failures.push(format!("port {port}: {e}")),
+        }
+    }
+    panic!("the server does not listen:\n{}", failures.join("\n"))
+}
+
+/// [`try_serve`], which must listen.
+fn serve(dir: &Path, port: u16) -> Served {
+    try_serve(dir, port).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Starts `scoopnet serve` with every cell remote and its link on `port`; returns it, its
+/// address and its log (drained on a thread of its own, so that it never blocks on a pipe),
+/// or, when it does not come to listen, why and its log.
+fn try_serve(dir: &Path, port: u16) -> Result<Served, String> {
     let cells: Vec<String> = (1..=CELLS).map(|c| c.to_string()).collect();
     let mut server = Command::new(env!("CARGO_BIN_EXE_scoopnet"))
         .current_dir(dir)
@@ -81,12 +105,19 @@ fn serve(dir: &Path, port: u16) -> (Child, SocketAddr, Arc<Mutex<Vec<String>>>) 
             }
         });
     }
-    let addr = addr_rx
-        .recv_timeout(Duration::from_secs(60))
-        .expect("the server listens")
-        .parse()
-        .unwrap();
-    (server, addr, log)
+    match addr_rx.recv_timeout(Duration::from_secs(60)) {
+        Ok(addr) => Ok((server, addr.parse().unwrap(), log)),
+        Err(e) => {
+            let _ = server.kill();
+            let status = server.wait().ok();
+            // The reader thread may still be draining what the server wrote before it exited.
+            std::thread::sleep(Duration::from_millis(200));
+            let log = log.lock().unwrap().join("\n");
+            Err(format!(
+                "the server does not listen ({e}; exit status {status:?}); its log:\n{log}"
+            ))
+        }
+    }
 }
 
 fn agent(dir: &Path, cell: u8, port: u16, password_file: &Path) -> Child {
@@ -207,7 +238,6 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
     let dir = std::env::temp_dir().join(format!("scoopnet-remote-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    let port = free_port();
     let mut dictionary = String::new();
     let mut passwords = Vec::new();
     for cell in 1..=CELLS {
@@ -221,7 +251,7 @@ fn seven_agents_serve_their_cells_and_a_killed_one_pauses_its_run_until_it_is_ba
     let wrong = dir.join("wrong.password");
     std::fs::write(&wrong, "not-the-password").unwrap();
 
-    let (server, addr, log) = serve(&dir, port);
+    let ((server, addr, log), port) = serve_on_a_free_port(&dir);
     let mut processes = Processes(vec![server]);
     let password = log
         .lock()
