@@ -588,6 +588,7 @@ mod tests {
     /// model compares with the heuristic (paired by run), and names no oracle.
     #[test]
     fn the_report_compares_with_the_heuristic_when_no_oracle_ran() {
+        use super::super::report::{EvalResults, report_md, summarise};
         let config = SimConfig::default();
         let spec = EvalSpec {
             runs: 2,
@@ -603,14 +604,14 @@ mod tests {
             models: vec![ModelChoice::Heuristic, ModelChoice::Random],
         }];
         let runs = run_tasks(&config, &tasks, &Weights::default(), &spec, &|_, _| {}).unwrap();
-        let results = super::super::report::EvalResults {
+        let results = EvalResults {
             spec,
             multistep: Vec::new(),
-            summaries: super::super::report::summarise(&tasks, &runs),
+            summaries: summarise(&tasks, &runs),
             runs,
             seconds: 1.0,
         };
-        let md = super::super::report::report_md(&tasks, &results);
+        let md = report_md(&tasks, &results);
         let verdict = md
             .lines()
             .find(|l| l.starts_with("- random "))
