@@ -1436,6 +1436,7 @@ mod tests {
             trunk_depth: 2,
             pool: 1,
             subcells: false,
+            residual: None,
         }
     }
 
