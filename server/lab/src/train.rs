@@ -330,41 +330,6 @@ fn heuristic_transitions(
     out
 }
 
-/// `transitions` as a residual net ([`NetConfig::residual`]) is fitted to them: each target
-/// (after the scoop and after the dump) becomes the state plus how the outcome differs from
-/// `heuristic`'s prediction, so the net's change is the correction to the heuristic. Targets
-/// can go below zero where the heuristic piles more than the beans did; the net's loss is on
-/// them as they are, so its error is the error of heuristic + correction.
-fn residualised(heuristic: &Heuristic, transitions: &[Transition]) -> Vec<Transition> {
-    let onto = |before: &scoopnet_world::HeightMap,
-                outcome: &scoopnet_world::HeightMap,
-                predicted: &scoopnet_world::HeightMap| {
-        let mut target = before.clone();
-        for ((t, o), p) in target
-            .heights_mm_mut()
-            .iter_mut()
-            .zip(outcome.heights_mm())
-            .zip(predicted.heights_mm())
-        {
-            *t += o - p;
-        }
-        target
-    };
-    transitions
-        .iter()
-        .map(|t| {
-            let p = heuristic.predict_one(&t.before, &t.action);
-            let after_scoop = p.after_scoop.as_ref().unwrap_or(&p.next);
-            Transition {
-                before: t.before.clone(),
-                action: t.action,
-                after_scoop: onto(&t.before, &t.after_scoop, after_scoop),
-                after: onto(&t.before, &t.after, &p.next),
-            }
-        })
-        .collect()
-}
-
 /// Where [`branched_transitions`] draws each state's actions.
 enum BranchSampler {
     /// Uniformly within the action bounds.
@@ -613,20 +578,6 @@ pub fn train(
                 Some(checkpoint) => DynamicsTrainer::from_checkpoint(checkpoint, engine.clone())
                     .expect("a dynamics checkpoint"),
                 None => DynamicsTrainer::new(kind, &config.net, engine.clone(), config.seed),
-            };
-            // A residual net learns corrections to the heuristic it was built with (a resumed
-            // or `init_from` net: its own).
-            let (pretrain, train_set, validation) = match &trainer.config().residual {
-                Some(params) => {
-                    let heuristic = Heuristic::with_params(params.clone());
-                    tracing::info!(?params, "training a residual net over the heuristic");
-                    (
-                        residualised(&heuristic, &pretrain),
-                        residualised(&heuristic, &train_set),
-                        residualised(&heuristic, &validation),
-                    )
-                }
-                None => (pretrain, train_set, validation),
             };
             trainer.learning_rate = config.learning_rate;
             trainer.contrast = Contrast {
@@ -979,7 +930,6 @@ mod tests {
             trunk_depth: 1,
             pool: 2,
             subcells: false,
-            residual: None,
         }
     }
 
@@ -1255,61 +1205,6 @@ mod tests {
             branched_transitions(&sim, recorded.clone(), 3, &guided, 2),
             branched_transitions(&sim, recorded, 3, &guided, 2)
         );
-    }
-
-    /// Residual targets: an outcome the heuristic predicts exactly is no change from the
-    /// state, and a recorded outcome is the state plus its difference from the heuristic's
-    /// (so heuristic + target − state gives the outcome back); the `[net.residual]` TOML
-    /// table turns it on.
-    #[test]
-    fn residual_targets_are_the_state_plus_the_outcome_s_difference_from_the_heuristic() {
-        let sim = SimConfig::default();
-        let heuristic = Heuristic::new(&sim);
-        let mut world = scoopnet_world::Simulator::new(sim.clone(), 3);
-        let bounds = ActionBounds::for_config(&sim);
-        let mut rng = SimRng::seed_from_u64(4);
-        let before = world.height_map();
-        let action = bounds.sample(&mut rng);
-        let outcome = world.step(&action).unwrap();
-        let recorded = Transition {
-            before: before.clone(),
-            action,
-            after_scoop: outcome.after_scoop,
-            after: outcome.after,
-        };
-        let states = [&before];
-        let predicted = heuristic_transitions(&sim, &states, 3, &mut rng);
-        for t in residualised(&heuristic, &predicted) {
-            assert!(t.after.mean_abs_diff_mm(&t.before) < 1e-4);
-            assert!(t.after_scoop.mean_abs_diff_mm(&t.before) < 1e-4);
-        }
-        let [r] = residualised(&heuristic, std::slice::from_ref(&recorded))
-            .try_into()
-            .unwrap();
-        let p = heuristic.predict_one(&before, &action);
-        assert!(
-            recorded.after.mean_abs_diff_mm(&p.next) > 0.05,
-            "the heuristic is not the simulator"
-        );
-        let back = |target: &scoopnet_world::HeightMap, base: &scoopnet_world::HeightMap| {
-            let mut m = base.clone();
-            for ((v, t), s) in m
-                .heights_mm_mut()
-                .iter_mut()
-                .zip(target.heights_mm())
-                .zip(before.heights_mm())
-            {
-                *v += t - s;
-            }
-            m
-        };
-        assert!(back(&r.after, &p.next).mean_abs_diff_mm(&recorded.after) < 1e-3);
-        let scoop = p.after_scoop.as_ref().unwrap();
-        assert!(back(&r.after_scoop, scoop).mean_abs_diff_mm(&recorded.after_scoop) < 1e-3);
-        let config: TrainConfig =
-            toml::from_str("[net.residual]\nscoop_width_cm = 6.0\ngaussian_sigma_cm = 1.5")
-                .unwrap();
-        assert_eq!(config.net.residual, Some(heuristic.params));
     }
 
     #[test]

@@ -201,35 +201,6 @@ impl PlanningGrid {
         }
         out
     }
-
-    /// The change a prediction makes to `fine`, added onto `base` (on `fine`'s grid):
-    /// `predicted − encoded` for each fine cell (with pooling, a block's change spread evenly
-    /// over it), heights clamped at zero only after the addition. What a residual net's
-    /// output means ([`NetConfig::residual`](crate::nets::NetConfig::residual)): its change
-    /// can be negative where `fine` is empty but `base` is not.
-    pub fn decode_onto(
-        &self,
-        base: &HeightMap,
-        fine: &HeightMap,
-        encoded: &[f32],
-        predicted: &[f32],
-    ) -> HeightMap {
-        let (cw, ch, _) = self.dims(fine);
-        let (w, p) = (fine.width(), self.pool);
-        let mut out = base.clone();
-        for (j, row) in out.heights_mm_mut().chunks_exact_mut(w).enumerate() {
-            for (i, v) in row.iter_mut().enumerate() {
-                let plane = if self.subcells {
-                    (j % p) * p + i % p
-                } else {
-                    0
-                };
-                let k = (plane * ch + j / p) * cw + i / p;
-                *v = (*v + predicted[k] - encoded[k]).max(0.0);
-            }
-        }
-        out
-    }
 }
 
 #[cfg(test)]
@@ -374,32 +345,5 @@ mod tests {
             1,
             "no sub-cells at pool 1"
         );
-    }
-
-    #[test]
-    fn a_change_decoded_onto_a_base_lands_there_and_may_take_beans_away() {
-        let fine = ramp(64, 48);
-        let base = HeightMap::from_vec(64, 48, 1.0, vec![5.0; 64 * 48]).unwrap();
-        for grid in [PlanningGrid::new(2, true), PlanningGrid::new(2, false)] {
-            let encoded = grid.encode(&fine);
-            // No change: the base as it is.
-            assert_eq!(grid.decode_onto(&base, &fine, &encoded, &encoded), base);
-            // Onto the state itself, a change within the heights decodes as `decode` does.
-            let mut predicted = encoded.clone();
-            predicted[10 * 32 + 10] += 4.0;
-            assert_eq!(
-                grid.decode_onto(&fine, &fine, &encoded, &predicted),
-                grid.decode(&fine, &encoded, &predicted)
-            );
-            // A fall below the state's own height is taken from the base, down to zero.
-            predicted[10 * 32 + 10] = encoded[10 * 32 + 10] - 3.0;
-            predicted[11 * 32 + 10] = encoded[11 * 32 + 10] - 9.0;
-            let out = grid.decode_onto(&base, &fine, &encoded, &predicted);
-            assert_eq!(out.get(20, 20), 2.0, "{grid:?}");
-            assert_eq!(out.get(20, 22), 0.0, "{grid:?}");
-            assert_eq!(out.get(40, 40), 5.0, "{grid:?}");
-            let pooled_block = if grid.subcells { 5.0 } else { 2.0 };
-            assert_eq!(out.get(21, 21), pooled_block, "{grid:?}");
-        }
     }
 }

@@ -10,8 +10,7 @@ use scoopnet_world::{HeightMap, ScoopDump, SimConfig};
 use crate::{Dynamics, Prediction};
 
 /// Knobs of the heuristic.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct HeuristicParams {
     /// w: the scoop's width. Default: the spoon's bowl width (6 cm).
     pub scoop_width_cm: f64,

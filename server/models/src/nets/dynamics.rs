@@ -289,17 +289,11 @@ impl From<Device> for Engine {
 }
 
 /// A trained dynamics net behind [`Dynamics`].
-///
-/// A residual net ([`NetConfig::residual`]) predicts on top of the heuristic it was trained
-/// against: each candidate's prediction is the heuristic's, plus the change the net predicts
-/// from the state (both after the scoop and after the dump), clamped at zero height.
 pub struct NetDynamics {
     engine: Running,
     name: &'static str,
     /// The net's planning grid ([`NetConfig::grid`]).
     grid: grid::PlanningGrid,
-    /// The heuristic a residual net's change is added to.
-    residual: Option<crate::Heuristic>,
     /// Candidates per forward pass on a burn backend.
     pub chunk: usize,
 }
@@ -342,39 +336,7 @@ impl NetDynamics {
             engine,
             name,
             grid: config.grid(),
-            residual: config.residual.clone().map(crate::Heuristic::with_params),
             chunk: 64,
-        }
-    }
-
-    /// The heuristic's predictions a residual net adds its changes to (none for a plain net).
-    fn bases(&self, state: &HeightMap, actions: &[ScoopDump]) -> Option<Vec<Prediction>> {
-        self.residual.as_ref().map(|h| h.predict(state, actions))
-    }
-
-    /// One candidate's prediction on `state`'s grid from the net's output planes (`next`,
-    /// and the scoop & dump-net's `after_scoop`), `encoded` being `state` as the net saw it,
-    /// and `base` the heuristic's prediction for a residual net.
-    fn decoded(
-        &self,
-        state: &HeightMap,
-        encoded: &[f32],
-        base: Option<&Prediction>,
-        next: &[f32],
-        after_scoop: Option<&[f32]>,
-    ) -> Prediction {
-        match base {
-            None => Prediction {
-                next: self.grid.decode(state, encoded, next),
-                after_scoop: after_scoop.map(|s| self.grid.decode(state, encoded, s)),
-            },
-            Some(base) => Prediction {
-                next: self.grid.decode_onto(&base.next, state, encoded, next),
-                after_scoop: after_scoop.map(|s| {
-                    let onto = base.after_scoop.as_ref().unwrap_or(&base.next);
-                    self.grid.decode_onto(onto, state, encoded, s)
-                }),
-            },
         }
     }
 
@@ -414,23 +376,19 @@ impl NetDynamics {
             .map(|(state, _)| self.grid.encode(state))
             .collect();
         let states: Vec<&[f32]> = encoded.iter().map(Vec::as_slice).collect();
-        let bases: Vec<_> = requests.iter().map(|(s, a)| self.bases(s, a)).collect();
         let samples = tagged(requests);
+        let decode =
+            |r: usize, values: &[f32]| self.grid.decode(requests[r].0, &encoded[r], values);
         let mut out: Vec<Vec<Prediction>> = requests
             .iter()
             .map(|(_, a)| Vec::with_capacity(a.len()))
             .collect();
         let predictions = net.predict(&states, h, w, f64::from(c), &samples);
         for (&(r, _), p) in samples.iter().zip(predictions) {
-            let base = bases[r].as_ref().map(|b| &b[out[r].len()]);
-            let prediction = self.decoded(
-                requests[r].0,
-                &encoded[r],
-                base,
-                &p.next,
-                p.after_scoop.as_deref(),
-            );
-            out[r].push(prediction);
+            out[r].push(Prediction {
+                next: decode(r, &p.next),
+                after_scoop: p.after_scoop.map(|s| decode(r, &s)),
+            });
         }
         out
     }
@@ -498,24 +456,32 @@ impl Dynamics for NetDynamics {
         let planes = self.grid.planes();
         let state_tensor =
             Tensor::from_data(TensorData::new(encoded.clone(), [1, planes, h, w]), device);
-        let bases = self.bases(state, actions);
+        let decode = |tensor: Tensor<4>| -> Vec<HeightMap> {
+            samples_of(tensor)
+                .iter()
+                .map(|p| self.grid.decode(state, &encoded, p))
+                .collect()
+        };
         let mut out = Vec::with_capacity(actions.len());
         for chunk in actions.chunks(self.chunk.max(1)) {
             let action_maps = action_tensor(chunk, w, h, f64::from(c), device);
-            let (nexts, scoops) = match &*net {
-                DynamicsNet::Single(net) => (
-                    samples_of(net.forward(state_tensor.clone(), action_maps)),
-                    None,
-                ),
+            match &*net {
+                DynamicsNet::Single(net) => {
+                    let next = net.forward(state_tensor.clone(), action_maps);
+                    out.extend(decode(next).into_iter().map(|next| Prediction {
+                        next,
+                        after_scoop: None,
+                    }));
+                }
                 DynamicsNet::ScoopDump(net) => {
                     let o = net.forward(state_tensor.clone(), action_maps);
-                    (samples_of(o.next), Some(samples_of(o.after_scoop)))
+                    let scoops = decode(o.after_scoop);
+                    let nexts = decode(o.next);
+                    out.extend(nexts.into_iter().zip(scoops).map(|(next, s)| Prediction {
+                        next,
+                        after_scoop: Some(s),
+                    }));
                 }
-            };
-            for (k, next) in nexts.iter().enumerate() {
-                let base = bases.as_ref().map(|b| &b[out.len()]);
-                let scoop = scoops.as_ref().map(|s| s[k].as_slice());
-                out.push(self.decoded(state, &encoded, base, next, scoop));
             }
         }
         out
@@ -541,8 +507,9 @@ impl Dynamics for NetDynamics {
             .iter()
             .map(|(state, _)| self.grid.encode(state))
             .collect();
-        let bases: Vec<_> = requests.iter().map(|(s, a)| self.bases(s, a)).collect();
         let samples = tagged(requests);
+        let decode =
+            |r: usize, values: &[f32]| self.grid.decode(requests[r].0, &encoded[r], values);
         let mut out: Vec<Vec<Prediction>> = requests
             .iter()
             .map(|(_, a)| Vec::with_capacity(a.len()))
@@ -565,11 +532,16 @@ impl Dynamics for NetDynamics {
                     (samples_of(o.next), Some(samples_of(o.after_scoop)))
                 }
             };
-            for (k, (&(r, _), next)) in chunk.iter().zip(&nexts).enumerate() {
-                let base = bases[r].as_ref().map(|b| &b[out[r].len()]);
-                let scoop = scoops.as_ref().map(|s| s[k].as_slice());
-                let prediction = self.decoded(requests[r].0, &encoded[r], base, next, scoop);
-                out[r].push(prediction);
+            let mut scoops = scoops.map(Vec::into_iter);
+            for (&(r, _), next) in chunk.iter().zip(nexts) {
+                let after_scoop = scoops
+                    .as_mut()
+                    .and_then(|s| s.next())
+                    .map(|s| decode(r, &s));
+                out[r].push(Prediction {
+                    next: decode(r, &next),
+                    after_scoop,
+                });
             }
         }
         out

@@ -27,16 +27,6 @@ pub struct NetConfig {
     /// grid. `false` (the default, and every checkpoint saved before it existed): the block's
     /// mean in, one change per block out. The value-net always pools.
     pub subcells: bool,
-    /// A residual dynamics net: it predicts how the outcome differs from this heuristic's
-    /// prediction ([`crate::Heuristic`] with these knobs) rather than from the state, and its
-    /// prediction is the heuristic's plus that difference (see
-    /// [`NetDynamics`](super::NetDynamics)). Pre-training on the heuristic's predictions then
-    /// teaches it to add nothing, so it starts as the heuristic and learns only the
-    /// corrections the recordings show. Saved with the checkpoint, so a net is always planned
-    /// with the heuristic it was trained against. `None` (the default, the paper's nets): the
-    /// prediction is the state plus the net's change. The value-net ignores it.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub residual: Option<crate::HeuristicParams>,
 }
 
 impl Default for NetConfig {
@@ -47,7 +37,6 @@ impl Default for NetConfig {
             trunk_depth: 6,
             pool: 1,
             subcells: false,
-            residual: None,
         }
     }
 }
@@ -61,7 +50,6 @@ impl NetConfig {
             trunk_depth: 10,
             pool: 1,
             subcells: false,
-            residual: None,
         }
     }
 
@@ -73,7 +61,6 @@ impl NetConfig {
             trunk_depth: 6,
             pool: 2,
             subcells: false,
-            residual: None,
         }
     }
 

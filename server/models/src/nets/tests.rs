@@ -15,7 +15,6 @@ pub(super) fn tiny() -> NetConfig {
         trunk_depth: 1,
         pool: 1,
         subcells: false,
-        residual: None,
     }
 }
 
@@ -506,7 +505,6 @@ fn fused_inference_predicts_what_burn_predicts() {
         trunk_depth: 3,
         pool: 1,
         subcells: false,
-        residual: None,
     };
     // Sub-cells: four planes in, four changes out.
     let subcells = NetConfig {
@@ -839,99 +837,4 @@ fn an_l1_fitted_net_predicts_the_median_outcome_and_an_l2_fitted_one_the_mean() 
         "L2 fits the mean change, 10 mm: {l2}"
     );
     assert!(l1.abs() < 2.0, "L1 fits the median change, 0 mm: {l1}");
-}
-
-/// A residual net's prediction is the heuristic's plus the net's own change from the state:
-/// where the same weights as a plain net predict a height above zero (so nothing was
-/// clamped), the residual prediction is that change added onto the heuristic's, after the
-/// scoop and after the dump, on both engines and through `predict_many`.
-#[test]
-fn a_residual_net_adds_its_change_to_the_heuristic_prediction() {
-    let d = device();
-    let sim = SimConfig::default();
-    let heuristic = crate::Heuristic::new(&sim);
-    let plain_config = NetConfig {
-        pool: 2,
-        subcells: true,
-        ..tiny()
-    };
-    let residual_config = NetConfig {
-        residual: Some(heuristic.params.clone()),
-        ..plain_config.clone()
-    };
-    let net = seeded(&d, 12, || ScoopDumpNet::new(&plain_config, &d));
-    let state = Simulator::new(sim.clone(), 6).height_map();
-    let bounds = ActionBounds::for_config(&sim);
-    let mut rng = SimRng::seed_from_u64(13);
-    let actions: Vec<ScoopDump> = (0..4).map(|_| bounds.sample(&mut rng)).collect();
-    let plain = NetDynamics::scoop_dump(net.clone(), &plain_config, Engine::Fused);
-    let bases = heuristic.predict(&state, &actions);
-    let expected_of = |p: &crate::Prediction, base: &crate::Prediction| {
-        let mut checked = 0;
-        let pairs = [
-            (&p.next, &base.next),
-            (
-                p.after_scoop.as_ref().unwrap(),
-                base.after_scoop.as_ref().unwrap(),
-            ),
-        ];
-        let mut out = Vec::new();
-        for (net_map, base_map) in pairs {
-            let mut expected = base_map.clone();
-            let mut unclamped = Vec::new();
-            for (k, e) in expected.heights_mm_mut().iter_mut().enumerate() {
-                let h = net_map.heights_mm()[k];
-                if h > 0.0 {
-                    *e = (*e + h - state.heights_mm()[k]).max(0.0);
-                    unclamped.push(k);
-                    checked += 1;
-                }
-            }
-            out.push((expected, unclamped));
-        }
-        assert!(checked > 1000, "only {checked} cells unclamped");
-        out
-    };
-    for engine in [Engine::Fused, Engine::Burn(d.clone())] {
-        let residual = NetDynamics::scoop_dump(net.clone(), &residual_config, engine);
-        let alone = residual.predict(&state, &actions);
-        let batched = residual.predict_many(&[(&state, &actions[..])]).remove(0);
-        for ((p, r), (b, base)) in plain
-            .predict(&state, &actions)
-            .iter()
-            .zip(&alone)
-            .zip(batched.iter().zip(&bases))
-        {
-            let expected = expected_of(p, base);
-            let got = [
-                (&r.next, &b.next),
-                (
-                    r.after_scoop.as_ref().unwrap(),
-                    b.after_scoop.as_ref().unwrap(),
-                ),
-            ];
-            for ((expected, cells), (alone, batched)) in expected.iter().zip(got) {
-                for &k in cells {
-                    for got in [alone.heights_mm()[k], batched.heights_mm()[k]] {
-                        let want = expected.heights_mm()[k];
-                        assert!((got - want).abs() < 0.01, "cell {k}: {got} mm, not {want}");
-                    }
-                }
-            }
-        }
-    }
-    // And the setting travels with the checkpoint.
-    let dir = temp_dir("residual");
-    Checkpoint::ScoopDump {
-        config: residual_config.clone(),
-        net,
-    }
-    .save(&dir)
-    .unwrap();
-    let Checkpoint::ScoopDump { config, .. } =
-        Checkpoint::load(&dir, &d, Some(NetKind::ScoopDump)).unwrap()
-    else {
-        panic!("a scoop & dump checkpoint");
-    };
-    assert_eq!(config.residual, Some(heuristic.params));
 }

@@ -175,7 +175,6 @@ fn both_engines_train_to_the_same_validation_loss_and_checkpoints_load_in_burn()
         trunk_depth: 2,
         pool: 2,
         subcells: false,
-        residual: None,
     };
     let mut rng = SimRng::seed_from_u64(2);
     let batches: Vec<Vec<&Transition>> = (0..40)

@@ -1436,7 +1436,6 @@ mod tests {
             trunk_depth: 2,
             pool: 1,
             subcells: false,
-            residual: None,
         }
     }
 
