@@ -24,6 +24,7 @@
 mod action_map;
 mod batch;
 mod conserve;
+mod ensemble;
 pub mod grid;
 mod heuristic;
 pub mod nets;
@@ -32,6 +33,7 @@ mod oracle;
 pub use action_map::{ACTION_CHANNELS, ActionMap};
 pub use batch::{BatchStats, BatchedDynamics};
 pub use conserve::{ConserveVolume, conserve_volume};
+pub use ensemble::Ensemble;
 pub use heuristic::{Heuristic, HeuristicParams};
 pub use oracle::Oracle;
 

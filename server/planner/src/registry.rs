@@ -175,6 +175,9 @@ impl ModelChoice {
         };
         let shipped = self.shipped_weights().expect("a net");
         let weights = weights.unwrap_or(&shipped);
+        if let Some(members) = ensemble_members(weights)? {
+            return self.load_ensemble(config, seed, weights, &members);
+        }
         let device = scoopnet_models::nets::planning_device();
         let checkpoint = Checkpoint::load(weights, &device, Some(net_kind)).with_context(|| {
             format!(
@@ -195,6 +198,53 @@ impl ModelChoice {
             }
         })
     }
+}
+
+impl ModelChoice {
+    /// A dynamics net's ensemble: each member folder loaded, planned as their mean
+    /// prediction ([`scoopnet_models::Ensemble`]).
+    fn load_ensemble(
+        self,
+        config: &SimConfig,
+        seed: u64,
+        dir: &Path,
+        members: &[PathBuf],
+    ) -> anyhow::Result<LoadedModel> {
+        anyhow::ensure!(
+            matches!(self, ModelChoice::Single | ModelChoice::ScoopDump),
+            "--model {}: {} is an ensemble (a folder of checkpoint folders), which only the \
+             dynamics nets (single, scoop-dump) can be",
+            self.name(),
+            dir.display()
+        );
+        let nets = members
+            .iter()
+            .map(|member| match self.load(config, seed, Some(member))? {
+                LoadedModel::Dynamics(net) => Ok(net),
+                _ => unreachable!("a dynamics net loads as dynamics"),
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let ensemble = scoopnet_models::Ensemble::new(nets).expect("at least one member");
+        Ok(LoadedModel::Dynamics(Arc::new(ensemble)))
+    }
+}
+
+/// The member folders of an ensemble's weights: a folder with no `config.json` of its own
+/// whose subfolders (in name order) each hold one; `None` for a plain checkpoint folder (or
+/// one that is neither, which then fails to load as a checkpoint, naming what is missing).
+fn ensemble_members(dir: &Path) -> anyhow::Result<Option<Vec<PathBuf>>> {
+    if dir.join("config.json").exists() || !dir.is_dir() {
+        return Ok(None);
+    }
+    let mut members = Vec::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry?.path();
+        if path.join("config.json").is_file() {
+            members.push(path);
+        }
+    }
+    members.sort();
+    Ok((!members.is_empty()).then_some(members))
 }
 
 /// The models a server hosts or an evaluation compares: the heuristic and the oracle always,
@@ -330,5 +380,65 @@ mod tests {
         let missing = ModelRegistry::load(&config, Some(Path::new("/nonexistent")), 1);
         assert_eq!(missing.missing().len(), 3, "three nets, no weights");
         assert_eq!(missing.names(), ["heuristic", "oracle", "random"]);
+    }
+
+    /// A folder of checkpoint folders plans as the mean of its members; anything else in it
+    /// is ignored, and a value-net cannot be one.
+    #[test]
+    fn a_folder_of_checkpoints_loads_as_their_ensemble() {
+        use scoopnet_models::nets::{NetConfig, ScoopDumpNet, planning_device, seeded};
+        let dir = std::env::temp_dir().join(format!("scoopnet-ensemble-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let device = planning_device();
+        let config = NetConfig {
+            channels: 4,
+            branch_depth: 1,
+            trunk_depth: 1,
+            ..NetConfig::cpu()
+        };
+        for (k, name) in ["b", "a"].iter().enumerate() {
+            let net = seeded(&device, 40 + k as u64, || {
+                ScoopDumpNet::new(&config, &device)
+            });
+            Checkpoint::ScoopDump {
+                config: config.clone(),
+                net,
+            }
+            .save(&dir.join(name))
+            .unwrap();
+        }
+        std::fs::write(dir.join("notes.txt"), "not a member").unwrap();
+        assert_eq!(
+            ensemble_members(&dir).unwrap().unwrap(),
+            [dir.join("a"), dir.join("b")]
+        );
+        assert_eq!(ensemble_members(&dir.join("a")).unwrap(), None);
+        let sim = SimConfig::default();
+        let load = |weights: &Path| match ModelChoice::ScoopDump.load(&sim, 1, Some(weights)) {
+            Ok(LoadedModel::Dynamics(model)) => model,
+            _ => panic!("a dynamics model from {}", weights.display()),
+        };
+        let (ensemble, a, b) = (load(&dir), load(&dir.join("a")), load(&dir.join("b")));
+        assert_eq!(ensemble.name(), "scoop-dump");
+        let state = scoopnet_world::Simulator::new(sim.clone(), 3).height_map();
+        let action =
+            scoopnet_world::ActionBounds::for_config(&sim).sample(&mut SimRng::seed_from_u64(5));
+        let [e, a, b] = [&ensemble, &a, &b].map(|m| m.predict(&state, &[action]).remove(0));
+        assert!(
+            a.next.mean_abs_diff_mm(&b.next) > 0.01,
+            "two different nets"
+        );
+        let mut mean = a.next.clone();
+        for (m, v) in mean.heights_mm_mut().iter_mut().zip(b.next.heights_mm()) {
+            *m = (*m + v) / 2.0;
+        }
+        assert!(e.next.mean_abs_diff_mm(&mean) < 1e-4);
+        let err = ModelChoice::Value
+            .load(&sim, 1, Some(&dir))
+            .err()
+            .expect("no value ensembles")
+            .to_string();
+        assert!(err.contains("ensemble"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
