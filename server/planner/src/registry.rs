@@ -229,6 +229,10 @@ impl ModelChoice {
     }
 }
 
+/// The most members an ensemble loads: each is a net in memory and a forward pass per
+/// candidate, so a folder of hundreds of checkpoints is refused rather than planned with.
+pub const MAX_ENSEMBLE_MEMBERS: usize = 16;
+
 /// The member folders of an ensemble's weights: a folder with no `config.json` of its own
 /// whose subfolders (in name order) each hold one; `None` for a plain checkpoint folder (or
 /// one that is neither, which then fails to load as a checkpoint, naming what is missing).
@@ -243,6 +247,12 @@ fn ensemble_members(dir: &Path) -> anyhow::Result<Option<Vec<PathBuf>>> {
             members.push(path);
         }
     }
+    anyhow::ensure!(
+        members.len() <= MAX_ENSEMBLE_MEMBERS,
+        "{} holds {} checkpoint folders: an ensemble has at most {MAX_ENSEMBLE_MEMBERS} members",
+        dir.display(),
+        members.len()
+    );
     members.sort();
     Ok((!members.is_empty()).then_some(members))
 }
@@ -439,6 +449,18 @@ mod tests {
             .expect("no value ensembles")
             .to_string();
         assert!(err.contains("ensemble"), "{err}");
+        // Too many members: refused, naming the folder and the limit.
+        for k in 0..=MAX_ENSEMBLE_MEMBERS {
+            let member = dir.join(format!("many/m{k:02}"));
+            std::fs::create_dir_all(&member).unwrap();
+            std::fs::write(member.join("config.json"), "{}").unwrap();
+        }
+        let err = ModelChoice::ScoopDump
+            .load(&sim, 1, Some(&dir.join("many")))
+            .err()
+            .expect("too many members")
+            .to_string();
+        assert!(err.contains("many") && err.contains("at most 16"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
