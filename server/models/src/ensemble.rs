@@ -47,27 +47,23 @@ impl Ensemble {
         let Some(mut out) = members.next() else {
             return Vec::new();
         };
-        let mut scoops_complete = out
-            .iter()
-            .map(|p| p.after_scoop.is_some())
-            .collect::<Vec<_>>();
         for member in members {
-            for ((sum, p), complete) in out.iter_mut().zip(member).zip(&mut scoops_complete) {
+            for (sum, p) in out.iter_mut().zip(member) {
                 add(&mut sum.next, &p.next);
-                match (&mut sum.after_scoop, &p.after_scoop) {
-                    (Some(s), Some(q)) => add(s, q),
-                    _ => *complete = false,
-                }
+                // One member without an after-scoop state leaves the mean without one.
+                sum.after_scoop = match (sum.after_scoop.take(), &p.after_scoop) {
+                    (Some(mut s), Some(q)) => {
+                        add(&mut s, q);
+                        Some(s)
+                    }
+                    _ => None,
+                };
             }
         }
-        for (p, complete) in out.iter_mut().zip(scoops_complete) {
+        for p in &mut out {
             scale(&mut p.next, 1.0 / n);
-            if complete {
-                if let Some(s) = &mut p.after_scoop {
-                    scale(s, 1.0 / n);
-                }
-            } else {
-                p.after_scoop = None;
+            if let Some(s) = &mut p.after_scoop {
+                scale(s, 1.0 / n);
             }
         }
         out
@@ -102,13 +98,19 @@ impl Dynamics for Ensemble {
     }
 
     fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
-        let each: Vec<Vec<Vec<Prediction>>> = self
+        let mut each: Vec<_> = self
             .members
             .iter()
-            .map(|m| m.predict_many(requests))
+            .map(|m| m.predict_many(requests).into_iter())
             .collect();
         (0..requests.len())
-            .map(|r| Self::mean(each.iter().map(|m| m[r].clone()).collect()))
+            .map(|_| {
+                Self::mean(
+                    each.iter_mut()
+                        .map(|m| m.next().expect("one list per request"))
+                        .collect(),
+                )
+            })
             .collect()
     }
 }

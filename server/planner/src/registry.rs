@@ -198,9 +198,7 @@ impl ModelChoice {
             }
         })
     }
-}
 
-impl ModelChoice {
     /// A dynamics net's ensemble: each member folder loaded, planned as their mean
     /// prediction ([`scoopnet_models::Ensemble`]).
     fn load_ensemble(
