@@ -43,6 +43,7 @@ use scoopnet_planner::metrics::region_error_mm;
 use scoopnet_planner::proposals::propose;
 use scoopnet_planner::{
     ActionSpace, CemConfig, LoadedModel, ModelChoice, Proposals, Scorer, plan, prediction_scores,
+    worst_view_scores,
 };
 use scoopnet_world::{Goal, HeightMap, ScoopDump, SimConfig, SimRng, Simulator};
 use serde::{Deserialize, Serialize};
@@ -592,7 +593,16 @@ pub fn diagnose(
                         *tally.volume_error.get_or_insert(0.0) += volume_error / k;
                         tally.volume_bias += volume_bias / k;
                         tally.prediction_l1 += l1 / k;
-                        let scores = prediction_scores(&state, goal, &predictions);
+                        // A pessimistic ensemble ranks by its worst member, as the planner does.
+                        let scores = if model.views() == 1 {
+                            prediction_scores(&state, goal, &predictions)
+                        } else {
+                            worst_view_scores(
+                                &state,
+                                goal,
+                                &model.predict_views(&state, &candidates),
+                            )
+                        };
                         for (i, (p, t)) in scores.iter().zip(&truth.after_mm).enumerate() {
                             if change[i] < 0.0 {
                                 tally.bias_improving += p - t;

@@ -136,6 +136,20 @@ impl<M: Dynamics> Dynamics for BatchedDynamics<M> {
             self.wake.notify_all();
         }
     }
+
+    fn views(&self) -> usize {
+        self.inner.views()
+    }
+
+    /// A model of one view goes through the shared batches; one of several views (an
+    /// ensemble planned pessimistically) is asked directly.
+    fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
+        if self.inner.views() == 1 {
+            vec![self.predict(state, actions)]
+        } else {
+            self.inner.predict_views(state, actions)
+        }
+    }
 }
 
 #[cfg(test)]

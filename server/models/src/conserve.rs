@@ -50,6 +50,18 @@ impl<D: Dynamics> Dynamics for ConserveVolume<D> {
             .map(|(p, (state, _))| Self::conserved(state, p))
             .collect()
     }
+
+    fn views(&self) -> usize {
+        self.inner.views()
+    }
+
+    fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
+        self.inner
+            .predict_views(state, actions)
+            .into_iter()
+            .map(|view| Self::conserved(state, view))
+            .collect()
+    }
 }
 
 /// Rescales `next − state` so that it sums to 0: its rises and its falls each to their mean,

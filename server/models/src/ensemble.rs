@@ -1,9 +1,12 @@
-//! [`Ensemble`]: several dynamics models as one, predicting the mean of their predictions.
+//! [`Ensemble`]: several dynamics models as one.
 //!
 //! A planner that optimises against one learned model finds the candidates that model
 //! overrates and picks them; nets trained alike from different seeds overrate different
-//! candidates, so their mean overrates fewer. Each candidate's prediction is the cell-wise
-//! mean of the members' (after the dump, and after the scoop where every member predicts one).
+//! candidates. Each candidate's prediction is the cell-wise mean of the members' (after the
+//! dump, and after the scoop where every member predicts one). How a planner scores a
+//! candidate is the ensemble's [`EnsembleScore`]: the mean prediction's error, or
+//! (pessimistically) the worst member's, so that only a candidate every member rates well
+//! rates well.
 
 use std::sync::Arc;
 
@@ -11,25 +14,50 @@ use scoopnet_world::{HeightMap, ScoopDump};
 
 use crate::{Dynamics, Prediction};
 
-/// The mean prediction of `members` (at least one; all on one grid).
+/// How a planner scores an ensemble's candidates.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EnsembleScore {
+    /// The mean prediction's score.
+    #[default]
+    Mean,
+    /// The worst member's score: each member's prediction is a view
+    /// ([`Dynamics::predict_views`]).
+    Worst,
+}
+
+/// The mean prediction of `members` (at least one; all on one grid), scored as `score` says.
 #[derive(Clone)]
 pub struct Ensemble {
     members: Vec<Arc<dyn Dynamics>>,
+    score: EnsembleScore,
 }
 
 impl std::fmt::Debug for Ensemble {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Ensemble")
             .field("members", &self.members.len())
+            .field("score", &self.score)
             .field("name", &self.name())
             .finish()
     }
 }
 
 impl Ensemble {
-    /// `None` for no members.
+    /// `None` for no members. Scored by the mean prediction; see [`Ensemble::scored_by`].
     pub fn new(members: Vec<Arc<dyn Dynamics>>) -> Option<Self> {
-        (!members.is_empty()).then_some(Self { members })
+        (!members.is_empty()).then_some(Self {
+            members,
+            score: EnsembleScore::Mean,
+        })
+    }
+
+    pub fn scored_by(self, score: EnsembleScore) -> Self {
+        Self { score, ..self }
+    }
+
+    pub fn score(&self) -> EnsembleScore {
+        self.score
     }
 
     pub fn len(&self) -> usize {
@@ -113,6 +141,25 @@ impl Dynamics for Ensemble {
             })
             .collect()
     }
+
+    fn views(&self) -> usize {
+        match self.score {
+            EnsembleScore::Mean => 1,
+            EnsembleScore::Worst => self.members.len(),
+        }
+    }
+
+    fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
+        let each = self
+            .members
+            .iter()
+            .map(|m| m.predict(state, actions))
+            .collect();
+        match self.score {
+            EnsembleScore::Mean => vec![Self::mean(each)],
+            EnsembleScore::Worst => each,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -189,5 +236,41 @@ mod tests {
             heuristic.predict(&state, &actions)
         );
         assert!(Ensemble::new(Vec::new()).is_none());
+    }
+
+    #[test]
+    fn a_pessimistic_ensemble_shows_each_member_as_a_view_and_a_mean_one_its_mean() {
+        let state = Simulator::new(SimConfig::default(), 1).height_map();
+        let bounds = ActionBounds::for_config(&SimConfig::default());
+        let actions = [bounds.sample(&mut SimRng::seed_from_u64(4))];
+        let members: Vec<Arc<dyn Dynamics>> =
+            vec![Arc::new(Raise(1.0, true)), Arc::new(Raise(5.0, false))];
+        let mean = Ensemble::new(members.clone()).unwrap();
+        assert_eq!((mean.score(), mean.views()), (EnsembleScore::Mean, 1));
+        assert_eq!(
+            mean.predict_views(&state, &actions),
+            vec![mean.predict(&state, &actions)]
+        );
+        let worst = mean.scored_by(EnsembleScore::Worst);
+        assert_eq!(worst.views(), 2);
+        let views = worst.predict_views(&state, &actions);
+        assert_eq!(views[0], Raise(1.0, true).predict(&state, &actions));
+        assert_eq!(views[1], Raise(5.0, false).predict(&state, &actions));
+        // Its own prediction is still the mean.
+        let mut three = state.clone();
+        three.heights_mm_mut().iter_mut().for_each(|v| *v += 3.0);
+        assert!(
+            worst.predict(&state, &actions)[0]
+                .next
+                .mean_abs_diff_mm(&three)
+                < 1e-4
+        );
+        // Wrappers pass the views through.
+        let shared: Arc<dyn Dynamics> = Arc::new(worst);
+        assert_eq!(shared.views(), 2);
+        let conserved = crate::ConserveVolume::new(shared.clone());
+        assert_eq!(conserved.predict_views(&state, &actions).len(), 2);
+        let batched = crate::BatchedDynamics::new(shared, 2);
+        assert_eq!(batched.predict_views(&state, &actions), views);
     }
 }

@@ -33,7 +33,7 @@ mod oracle;
 pub use action_map::{ACTION_CHANNELS, ActionMap};
 pub use batch::{BatchStats, BatchedDynamics};
 pub use conserve::{ConserveVolume, conserve_volume};
-pub use ensemble::Ensemble;
+pub use ensemble::{Ensemble, EnsembleScore};
 pub use heuristic::{Heuristic, HeuristicParams};
 pub use oracle::Oracle;
 
@@ -65,6 +65,20 @@ pub trait Dynamics: Send + Sync {
             .map(|(state, actions)| self.predict(state, actions))
             .collect()
     }
+
+    /// How many views of each outcome [`Dynamics::predict_views`] gives: 1 unless the model
+    /// is an ensemble planned by its worst member ([`EnsembleScore::Worst`]).
+    fn views(&self) -> usize {
+        1
+    }
+
+    /// What a planner ranks each candidate by: one prediction list per view of the outcome
+    /// (`views` of them), each candidate scored by its worst view. For one view, [`predict`].
+    ///
+    /// [`predict`]: Dynamics::predict
+    fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
+        vec![self.predict(state, actions)]
+    }
 }
 
 /// A borrowed model is a model (so a wrapper such as [`ConserveVolume`] can borrow one).
@@ -80,6 +94,14 @@ impl<M: Dynamics + ?Sized> Dynamics for &M {
     fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
         (**self).predict_many(requests)
     }
+
+    fn views(&self) -> usize {
+        (**self).views()
+    }
+
+    fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
+        (**self).predict_views(state, actions)
+    }
 }
 
 /// A shared model is a model (so a server can batch whichever nets it loaded).
@@ -94,6 +116,14 @@ impl<M: Dynamics + ?Sized> Dynamics for std::sync::Arc<M> {
 
     fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
         (**self).predict_many(requests)
+    }
+
+    fn views(&self) -> usize {
+        (**self).views()
+    }
+
+    fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
+        (**self).predict_views(state, actions)
     }
 }
 

@@ -165,7 +165,8 @@ impl CemConfig {
 pub enum Scorer<'a> {
     /// The predicted region error with spill, mm ([`region_error_mm`]): mean |predicted next
     /// state − goal| over the goal's region plus the predicted spill
-    /// ([`predicted_spill_cm3`]) spread over it.
+    /// ([`predicted_spill_cm3`]) spread over it; a model of several views (a pessimistic
+    /// ensemble) scores each candidate by its worst ([`worst_view_scores`]).
     Dynamics(&'a dyn Dynamics),
     /// The value model's output (predicted change in error to the goal; it sees the goal's
     /// heights, not its region).
@@ -177,7 +178,7 @@ impl Scorer<'_> {
     pub fn score(&self, state: &HeightMap, goal: &Goal, actions: &[ScoopDump]) -> Vec<f64> {
         match self {
             Scorer::Dynamics(model) => {
-                prediction_scores(state, goal, &model.predict(state, actions))
+                worst_view_scores(state, goal, &model.predict_views(state, actions))
             }
             Scorer::Value(model) => model
                 .score(state, &goal.map, actions)
@@ -195,6 +196,19 @@ pub fn prediction_scores(state: &HeightMap, goal: &Goal, predictions: &[Predicti
         .iter()
         .map(|p| region_error_mm(&p.next, goal, predicted_spill_cm3(state, &p.next)))
         .collect()
+}
+
+/// Each candidate's worst score over a model's views of its outcome
+/// ([`Dynamics::predict_views`]): for a model of one view, [`prediction_scores`].
+pub fn worst_view_scores(state: &HeightMap, goal: &Goal, views: &[Vec<Prediction>]) -> Vec<f64> {
+    let mut views = views.iter().map(|v| prediction_scores(state, goal, v));
+    let mut worst = views.next().unwrap_or_default();
+    for scores in views {
+        for (w, s) in worst.iter_mut().zip(scores) {
+            *w = w.max(s);
+        }
+    }
+    worst
 }
 
 /// The chosen action and how the search went.
@@ -528,7 +542,7 @@ pub(crate) mod tests {
     use super::*;
     use scoopnet_models::{Heuristic, Oracle, Prediction};
     use scoopnet_world::{SimConfig, Simulator};
-    use std::sync::Mutex;
+    use std::sync::{Arc, Mutex};
 
     /// Records every action it is asked about.
     struct Spy {
@@ -701,6 +715,40 @@ pub(crate) mod tests {
         };
         let (a, b) = (run(9), run(9));
         assert_eq!(a, b);
+    }
+
+    /// A pessimistic ensemble's candidate scores its worst member's score, and a mean one the
+    /// score of its members' mean prediction.
+    #[test]
+    fn a_pessimistic_ensemble_scores_each_candidate_by_its_worst_member() {
+        use scoopnet_models::{Ensemble, EnsembleScore};
+        let (config, space, state, goal) = levelled_tray_and_pile_goal();
+        let members: Vec<Arc<dyn Dynamics>> = vec![
+            Arc::new(Heuristic::new(&config)),
+            Arc::new(Oracle::new(config.clone(), 3)),
+        ];
+        let mut rng = SimRng::seed_from_u64(6);
+        let actions: Vec<ScoopDump> = (0..6).map(|_| space.bounds.sample(&mut rng)).collect();
+        let each: Vec<Vec<f64>> = members
+            .iter()
+            .map(|m| Scorer::Dynamics(m.as_ref()).score(&state, &goal, &actions))
+            .collect();
+        let mean = Ensemble::new(members).unwrap();
+        let worst = mean.clone().scored_by(EnsembleScore::Worst);
+        let got = Scorer::Dynamics(&worst).score(&state, &goal, &actions);
+        for (k, g) in got.iter().enumerate() {
+            assert_eq!(*g, each[0][k].max(each[1][k]));
+        }
+        assert!(
+            (0..6).any(|k| each[0][k] != each[1][k]),
+            "the members disagree somewhere"
+        );
+        let of_mean = prediction_scores(&state, &goal, &mean.predict(&state, &actions));
+        assert_eq!(
+            Scorer::Dynamics(&mean).score(&state, &goal, &actions),
+            of_mean
+        );
+        assert!(got.iter().zip(&of_mean).any(|(w, m)| w != m));
     }
 
     #[test]

@@ -32,7 +32,7 @@ pub mod registry;
 
 pub use cem::{
     CANCEL_CHECK_CANDIDATES, CemConfig, CemError, Lookahead, Plan, Proposer, Scorer, plan,
-    plan_cancellable, plan_top, prediction_scores,
+    plan_cancellable, plan_top, prediction_scores, worst_view_scores,
 };
 pub use proposals::{ActionSpace, Proposals, TransportPlan};
 pub use registry::{LoadedModel, ModelChoice, ModelRegistry, RANDOM, cores};

@@ -222,8 +222,37 @@ impl ModelChoice {
                 _ => unreachable!("a dynamics net loads as dynamics"),
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let ensemble = scoopnet_models::Ensemble::new(nets).expect("at least one member");
+        let settings = EnsembleSettings::load(dir)?;
+        let ensemble = scoopnet_models::Ensemble::new(nets)
+            .expect("at least one member")
+            .scored_by(settings.score);
         Ok(LoadedModel::Dynamics(Arc::new(ensemble)))
+    }
+}
+
+/// An ensemble folder's optional `ensemble.toml`: how the planner scores its candidates.
+///
+/// ```toml
+/// score = "worst"  # each candidate's worst member; "mean" (the default): the mean prediction
+/// ```
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnsembleSettings {
+    pub score: scoopnet_models::EnsembleScore,
+}
+
+impl EnsembleSettings {
+    pub const FILE: &str = "ensemble.toml";
+
+    /// `dir`'s settings (the defaults without the file), a bad file named in the error.
+    pub fn load(dir: &Path) -> anyhow::Result<Self> {
+        let path = dir.join(Self::FILE);
+        if !path.exists() {
+            return Ok(Self::default());
+        }
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("{}", path.display()))
     }
 }
 
@@ -441,6 +470,28 @@ mod tests {
             *m = (*m + v) / 2.0;
         }
         assert!(e.next.mean_abs_diff_mm(&mean) < 1e-4);
+        assert_eq!(ensemble.views(), 1);
+        // `ensemble.toml` plans it by its worst member: each member is a view.
+        std::fs::write(dir.join(EnsembleSettings::FILE), "score = \"worst\"\n").unwrap();
+        let worst = load(&dir);
+        assert_eq!(worst.views(), 2);
+        assert_eq!(
+            worst.predict_views(&state, &[action]),
+            [&a, &b].map(|p| vec![p.clone()])
+        );
+        std::fs::write(dir.join(EnsembleSettings::FILE), "score = \"median\"\n").unwrap();
+        let err = format!(
+            "{:#}",
+            ModelChoice::ScoopDump
+                .load(&sim, 1, Some(&dir))
+                .err()
+                .expect("a bad ensemble.toml")
+        );
+        assert!(
+            err.contains("ensemble.toml") && err.contains("median"),
+            "{err}"
+        );
+        std::fs::remove_file(dir.join(EnsembleSettings::FILE)).unwrap();
         let err = ModelChoice::Value
             .load(&sim, 1, Some(&dir))
             .err()
