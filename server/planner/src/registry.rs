@@ -215,6 +215,8 @@ impl ModelChoice {
             self.name(),
             dir.display()
         );
+        // A bad ensemble.toml fails before any member loads.
+        let settings = EnsembleSettings::load(dir)?;
         let nets = members
             .iter()
             .map(|member| match self.load(config, seed, Some(member))? {
@@ -222,7 +224,6 @@ impl ModelChoice {
                 _ => unreachable!("a dynamics net loads as dynamics"),
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let settings = EnsembleSettings::load(dir)?;
         let ensemble = scoopnet_models::Ensemble::new(nets)
             .expect("at least one member")
             .scored_by(settings.score);
