@@ -150,14 +150,13 @@ impl Dynamics for Ensemble {
     }
 
     fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
-        let each = self
-            .members
-            .iter()
-            .map(|m| m.predict(state, actions))
-            .collect();
         match self.score {
-            EnsembleScore::Mean => vec![Self::mean(each)],
-            EnsembleScore::Worst => each,
+            EnsembleScore::Mean => vec![self.predict(state, actions)],
+            EnsembleScore::Worst => self
+                .members
+                .iter()
+                .map(|m| m.predict(state, actions))
+                .collect(),
         }
     }
 }
