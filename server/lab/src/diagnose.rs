@@ -249,6 +249,11 @@ pub struct ModelDiagnosis {
     /// The same over the other candidates: below 0, the model overrates the ones that do not.
     #[serde(default)]
     pub bias_other_mm: Option<f64>,
+    /// Mean volume a prediction moves where its action cannot reach, cm³ (dynamics models
+    /// only; |predicted − state| summed outside [`scoopnet_models::Reach`]): the simulator
+    /// moves almost none there, so this is change a model invents far from the spoon.
+    #[serde(default)]
+    pub out_of_reach_cm3: Option<f64>,
 }
 
 /// The diagnosis of every model.
@@ -405,6 +410,7 @@ struct Tally {
     /// Sums of predicted − true error after the improving and the other candidates.
     bias_improving: f64,
     bias_other: f64,
+    out_of_reach: f64,
 }
 
 /// One diagnosed model: a loaded model or an ensemble of them.
@@ -435,6 +441,7 @@ pub fn diagnose(
         spec.trajectories * spec.states_per_trajectory <= 1_000 && spec.candidates <= 100_000,
         "diagnose is bounded to 1,000 states and 100,000 candidates each"
     );
+    let reach = scoopnet_models::Reach::for_config(config);
     let loaded: Vec<(ModelChoice, LoadedModel)> = models
         .iter()
         .map(|&m| {
@@ -583,13 +590,18 @@ pub fn diagnose(
                         }
                         let predictions = model.predict(&state, &candidates);
                         let (mut volume_error, mut volume_bias, mut l1) = (0.0, 0.0, 0.0);
-                        for (p, after) in predictions.iter().zip(&truth.after) {
+                        let mut out_of_reach = 0.0;
+                        for ((p, after), action) in
+                            predictions.iter().zip(&truth.after).zip(&candidates)
+                        {
                             let bias = p.next.volume_cm3() - after.volume_cm3();
                             volume_error += bias.abs();
                             volume_bias += bias;
                             l1 += p.next.mean_abs_diff_mm(after);
+                            out_of_reach += reach.moved_outside_cm3(&state, action, &p.next);
                         }
                         let k = predictions.len() as f64;
+                        tally.out_of_reach += out_of_reach / k;
                         *tally.volume_error.get_or_insert(0.0) += volume_error / k;
                         tally.volume_bias += volume_bias / k;
                         tally.prediction_l1 += l1 / k;
@@ -672,6 +684,7 @@ pub fn diagnose(
             bias_other_mm: t
                 .volume_error
                 .map(|_| t.bias_other / (candidates_total - improving_total).max(1) as f64),
+            out_of_reach_cm3: t.volume_error.map(|_| t.out_of_reach / n),
         })
         .collect();
     Ok(Diagnosis {
@@ -727,8 +740,8 @@ impl Diagnosis {
             "{} states (mean region error with spill {:.2} mm), {} random candidates each: {:.1} % of \
              them truly improve, {:.1} % spill; the truly best changes the error by {:+.3} mm.{}{}\n\n\
              {}\
-             | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick (uniform), mm | worse | its CEM pick (guided), mm | worse | 1-step L1, mm | volume error, cm³ | volume bias, cm³ | bias on improving, mm | bias on others, mm |\n\
-             | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
+             | model | rank corr. | improving in its top {} | top-{} overlap | its best candidate, mm | worse | its CEM pick (uniform), mm | worse | its CEM pick (guided), mm | worse | 1-step L1, mm | volume error, cm³ | volume bias, cm³ | bias on improving, mm | bias on others, mm | moved out of reach, cm³ |\n\
+             | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |\n",
             self.states,
             self.state_error_mm,
             self.spec.candidates,
@@ -754,7 +767,7 @@ impl Diagnosis {
         );
         for m in &self.models {
             md.push_str(&format!(
-                "| {} | {:.3} | {:.0} % | {:.0} % | {:+.3} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {:.3} | {:.0} % | {:.0} % | {:+.3} | {:.0} % | {:+.3} | {:.0} % | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 m.model,
                 m.rank_correlation,
                 100.0 * m.improving_recall,
@@ -777,6 +790,8 @@ impl Diagnosis {
                     .map_or_else(|| "–".to_string(), |v| format!("{v:+.3}")),
                 m.bias_other_mm
                     .map_or_else(|| "–".to_string(), |v| format!("{v:+.3}")),
+                m.out_of_reach_cm3
+                    .map_or_else(|| "–".to_string(), |v| format!("{v:.1}")),
             ));
         }
         md
@@ -853,6 +868,8 @@ mod tests {
         // the spill's noise.
         assert!(oracle.volume_error_cm3.unwrap() < 2.0, "{oracle:?}");
         assert!(oracle.volume_bias_cm3.unwrap().abs() < 2.0, "{oracle:?}");
+        // The simulator moves almost nothing where the spoon cannot reach.
+        assert!(oracle.out_of_reach_cm3.unwrap() < 1.0, "{oracle:?}");
         let heuristic = &d.models[1];
         assert!(
             oracle.prediction_l1_mm.unwrap() < heuristic.prediction_l1_mm.unwrap(),

@@ -29,6 +29,7 @@ pub mod grid;
 mod heuristic;
 pub mod nets;
 mod oracle;
+mod reach;
 
 pub use action_map::{ACTION_CHANNELS, ActionMap};
 pub use batch::{BatchStats, BatchedDynamics};
@@ -36,6 +37,7 @@ pub use conserve::{ConserveVolume, conserve_volume};
 pub use ensemble::{Ensemble, EnsembleScore};
 pub use heuristic::{Heuristic, HeuristicParams};
 pub use oracle::Oracle;
+pub use reach::{Reach, WithinReach};
 
 use scoopnet_world::{HeightMap, ScoopDump};
 

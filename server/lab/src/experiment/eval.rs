@@ -90,6 +90,11 @@ pub struct Weights {
     /// spill (and they foresee none).
     #[serde(default)]
     pub conserve_volume: bool,
+    /// Plan with the dynamics nets' predictions kept inside each action's reach
+    /// ([`scoopnet_models::WithinReach`]): a change a net predicts where the spoon never
+    /// goes is dropped.
+    #[serde(default)]
+    pub within_reach: bool,
 }
 
 impl Weights {
@@ -101,6 +106,7 @@ impl Weights {
             value: Some(dir.join("value")),
             calibrated: None,
             conserve_volume: false,
+            within_reach: false,
         }
     }
 
@@ -120,17 +126,19 @@ impl Weights {
         seed: u64,
     ) -> anyhow::Result<LoadedModel> {
         let loaded = model.load(config, seed, self.for_model(model).as_deref())?;
-        Ok(match loaded {
-            LoadedModel::Dynamics(net)
-                if self.conserve_volume
-                    && matches!(model, ModelChoice::Single | ModelChoice::ScoopDump) =>
-            {
-                LoadedModel::Dynamics(std::sync::Arc::new(scoopnet_models::ConserveVolume::new(
-                    net,
-                )))
+        let LoadedModel::Dynamics(mut net) = loaded else {
+            return Ok(loaded);
+        };
+        if matches!(model, ModelChoice::Single | ModelChoice::ScoopDump) {
+            if self.within_reach {
+                let reach = scoopnet_models::Reach::for_config(config);
+                net = std::sync::Arc::new(scoopnet_models::WithinReach::new(net, reach));
             }
-            other => other,
-        })
+            if self.conserve_volume {
+                net = std::sync::Arc::new(scoopnet_models::ConserveVolume::new(net));
+            }
+        }
+        Ok(LoadedModel::Dynamics(net))
     }
 }
 
@@ -510,6 +518,7 @@ mod tests {
         };
         let kept = Weights {
             conserve_volume: true,
+            within_reach: false,
             ..Weights::default()
         };
         // The shipped single-net changes the volume; kept, it does not.
@@ -700,6 +709,7 @@ mod tests {
         let weights = Weights {
             calibrated: Some(config.clone()),
             conserve_volume: false,
+            within_reach: false,
             ..Weights::default()
         };
         let rows = rows_of(&weights);
@@ -743,6 +753,7 @@ mod tests {
         let weights = Weights {
             calibrated: Some(calibrated),
             conserve_volume: false,
+            within_reach: false,
             ..Weights::default()
         };
         let task = Task {

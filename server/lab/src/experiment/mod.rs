@@ -450,6 +450,7 @@ pub fn run(
         value: Some(nets.join("value/final")),
         calibrated: None,
         conserve_volume: false,
+        within_reach: false,
     };
     let dataset = Dataset::load(&all)?;
     let split = dataset.split(

@@ -258,6 +258,7 @@ pub fn run(
             value: Some(dir.join("value/final")),
             calibrated: None,
             conserve_volume: false,
+            within_reach: false,
         };
         let stage = format!("seed {s}: multi-step test");
         progress(&stage, 0, 1);

@@ -108,6 +108,12 @@ pub struct EvalArgs {
     /// spill; what spills still counts in every error).
     #[arg(long)]
     conserve_volume: bool,
+    /// Plan with the single- and scoop & dump-nets' predictions kept inside each action's
+    /// reach (near the sweep and the dump point, as far as the simulator's spoon and pour can
+    /// move beans): a change a net predicts where the spoon never goes, such as beans
+    /// appearing in the goal's half from a scoop and dump in the other, is dropped.
+    #[arg(long)]
+    within_reach: bool,
     /// Output folder.
     #[arg(long, value_name = "DIR")]
     out: PathBuf,
@@ -263,6 +269,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             .map(Weights::in_dir)
             .unwrap_or_default();
         weights.conserve_volume = args.conserve_volume;
+        weights.within_reach = args.within_reach;
         let progress = stage_bars();
         experiment::heldout::run(&config, &models, &weights, &spec, &args.out, &progress)?;
         println!("{}", std::fs::read_to_string(args.out.join("heldout.md"))?);
@@ -297,6 +304,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         .map(Weights::in_dir)
         .unwrap_or_default();
     weights.conserve_volume = args.conserve_volume;
+    weights.within_reach = args.within_reach;
     if let Some(path) = &args.calibrated {
         weights.calibrated = Some(
             scoopnet_world::SimConfig::from_toml_file(path)
