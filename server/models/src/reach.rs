@@ -2,12 +2,12 @@
 //!
 //! A scoop & dump moves beans near the sweep (the cut, its berms, the pile left ahead of
 //! it, what falls off the lifted load) and near the dump point (the pour's cone and its
-//! jitter), and nowhere else. A ConvNet need not know that: the scoop & dump-net's dump half
-//! sees the scoop's change in mass tiled over the whole map, and some weight draws learn to
-//! add volume to the goal's half from actions that never go there (`server/lab/README.md`,
-//! "Where the failing draws go wrong"). CEM then picks those actions. Wrapped, a prediction
-//! keeps the model's change inside the action's reach ([`Reach`]) and the state as it is
-//! outside it.
+//! jitter), and nowhere else. A ConvNet need not know that: every net moves some volume
+//! where its action cannot reach (`scoopnet diagnose`'s last column: tens of cm³ a
+//! candidate), and CEM seeks out the candidates whose invented change happens to help.
+//! Wrapped, a prediction keeps the model's change inside the action's reach ([`Reach`]) and
+//! the state as it is outside it. What it does to planning is measured in
+//! `server/lab/README.md` ("Own-plan rounds and the spoon's reach").
 
 use scoopnet_world::{HeightMap, ScoopDump, SimConfig};
 

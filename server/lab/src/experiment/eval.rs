@@ -536,6 +536,36 @@ mod tests {
     }
 
     #[test]
+    fn within_reach_keeps_the_dynamics_nets_changes_where_the_spoon_goes() {
+        let config = SimConfig::default();
+        let state = scoopnet_world::Simulator::new(config.clone(), 4).height_map();
+        let bounds = scoopnet_world::ActionBounds::for_config(&config);
+        let mut rng = scoopnet_world::SimRng::seed_from_u64(7);
+        let actions: Vec<_> = (0..16).map(|_| bounds.sample(&mut rng)).collect();
+        let reach = scoopnet_models::Reach::for_config(&config);
+        // The volume moved out of reach over the candidates, cm³.
+        let outside = |weights: &Weights, model: ModelChoice| {
+            let LoadedModel::Dynamics(d) = weights.load(model, &config, 1).unwrap() else {
+                panic!("{model:?} is a dynamics model")
+            };
+            d.predict(&state, &actions)
+                .iter()
+                .zip(&actions)
+                .map(|(p, a)| reach.moved_outside_cm3(&state, a, &p.next))
+                .sum::<f64>()
+        };
+        let within = Weights {
+            within_reach: true,
+            ..Weights::default()
+        };
+        assert!(outside(&Weights::default(), ModelChoice::ScoopDump) > 1.0);
+        assert_eq!(outside(&within, ModelChoice::ScoopDump), 0.0);
+        assert_eq!(outside(&within, ModelChoice::Single), 0.0);
+        // The heuristic is no net: left as it is.
+        assert!(outside(&within, ModelChoice::Heuristic) > 1.0);
+    }
+
+    #[test]
     fn every_model_of_a_task_starts_from_the_same_tray_and_metrics_line_up() {
         let config = SimConfig::default();
         let goal = scoopnet_goals::pile_task(&config);
