@@ -83,18 +83,12 @@ impl Reach {
         action: &ScoopDump,
         next: &HeightMap,
     ) -> f64 {
-        let (w, c) = (state.width(), f64::from(state.cell_cm()));
-        let mm: f64 = next
-            .heights_mm()
-            .iter()
-            .zip(state.heights_mm())
-            .enumerate()
-            .filter(|&(k, _)| {
-                let (x, y) = (((k % w) as f64 + 0.5) * c, ((k / w) as f64 + 0.5) * c);
-                !self.covers(action, x, y, false)
-            })
-            .map(|(_, (a, b))| f64::from((a - b).abs()))
+        let (now, before) = (next.heights_mm(), state.heights_mm());
+        let mm: f64 = self
+            .outside(state, action, false)
+            .map(|k| f64::from((now[k] - before[k]).abs()))
             .sum();
+        let c = f64::from(state.cell_cm());
         mm * c * c / 10.0
     }
 
@@ -106,14 +100,25 @@ impl Reach {
         next: &mut HeightMap,
         scoop: bool,
     ) {
-        let (w, c) = (state.width(), f64::from(state.cell_cm()));
         let before = state.heights_mm();
-        for (k, h) in next.heights_mm_mut().iter_mut().enumerate() {
-            let (x, y) = (((k % w) as f64 + 0.5) * c, ((k / w) as f64 + 0.5) * c);
-            if !self.covers(action, x, y, scoop) {
-                *h = before[k];
-            }
+        let heights = next.heights_mm_mut();
+        for k in self.outside(state, action, scoop) {
+            heights[k] = before[k];
         }
+    }
+
+    /// The indices of `state`'s cells that `action` cannot reach.
+    fn outside<'a>(
+        &'a self,
+        state: &HeightMap,
+        action: &'a ScoopDump,
+        scoop: bool,
+    ) -> impl Iterator<Item = usize> + 'a {
+        let (w, c) = (state.width(), f64::from(state.cell_cm()));
+        (0..state.heights_mm().len()).filter(move |&k| {
+            let (x, y) = (((k % w) as f64 + 0.5) * c, ((k / w) as f64 + 0.5) * c);
+            !self.covers(action, x, y, scoop)
+        })
     }
 }
 
