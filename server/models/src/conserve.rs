@@ -10,57 +10,31 @@
 
 use scoopnet_world::{HeightMap, ScoopDump};
 
-use crate::{Dynamics, Prediction};
+use crate::{Adjusted, Adjustment, Dynamics, Prediction};
 
 /// `inner`'s predictions with each change from the state rescaled to conserve the tray's
 /// volume ([`conserve_volume`]); the after-scoop state is dropped (it has no volume to keep).
-#[derive(Debug, Clone)]
-pub struct ConserveVolume<D> {
-    inner: D,
-}
+pub type ConserveVolume<D> = Adjusted<D, KeepVolume>;
+
+/// The adjustment of [`ConserveVolume`].
+#[derive(Debug, Clone, Copy)]
+pub struct KeepVolume;
 
 impl<D: Dynamics> ConserveVolume<D> {
     pub fn new(inner: D) -> Self {
-        Self { inner }
-    }
-
-    fn conserved(state: &HeightMap, mut predictions: Vec<Prediction>) -> Vec<Prediction> {
-        for p in &mut predictions {
-            conserve_volume(state, &mut p.next);
-            p.after_scoop = None;
+        Adjusted {
+            inner,
+            adjustment: KeepVolume,
         }
-        predictions
     }
 }
 
-impl<D: Dynamics> Dynamics for ConserveVolume<D> {
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
-
-    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
-        Self::conserved(state, self.inner.predict(state, actions))
-    }
-
-    fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
-        self.inner
-            .predict_many(requests)
-            .into_iter()
-            .zip(requests)
-            .map(|(p, (state, _))| Self::conserved(state, p))
-            .collect()
-    }
-
-    fn views(&self) -> usize {
-        self.inner.views()
-    }
-
-    fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
-        self.inner
-            .predict_views(state, actions)
-            .into_iter()
-            .map(|view| Self::conserved(state, view))
-            .collect()
+impl Adjustment for KeepVolume {
+    fn adjust(&self, state: &HeightMap, _: &[ScoopDump], predictions: &mut [Prediction]) {
+        for p in predictions {
+            conserve_volume(state, &mut p.next);
+            p.after_scoop = None;
+        }
     }
 }
 

@@ -22,6 +22,7 @@
 //! ```
 
 mod action_map;
+mod adjust;
 mod batch;
 mod conserve;
 mod ensemble;
@@ -32,8 +33,9 @@ mod oracle;
 mod reach;
 
 pub use action_map::{ACTION_CHANNELS, ActionMap};
+pub use adjust::{Adjusted, Adjustment};
 pub use batch::{BatchStats, BatchedDynamics};
-pub use conserve::{ConserveVolume, conserve_volume};
+pub use conserve::{ConserveVolume, KeepVolume, conserve_volume};
 pub use ensemble::{Ensemble, EnsembleScore};
 pub use heuristic::{Heuristic, HeuristicParams};
 pub use oracle::Oracle;

@@ -11,7 +11,7 @@
 
 use scoopnet_world::{HeightMap, ScoopDump, SimConfig};
 
-use crate::{Dynamics, Prediction};
+use crate::{Adjusted, Adjustment, Dynamics, Prediction};
 
 /// How far from its path an action can change the tray, in cm: from the segment between
 /// the scoop's start and end, on the side of the divider the scoop starts on (the divider
@@ -133,62 +133,27 @@ fn distance_to_segment(p: (f64, f64), a: (f64, f64), b: (f64, f64)) -> f64 {
     (p.0 - a.0 - t * dx).hypot(p.1 - a.1 - t * dy)
 }
 
-/// `inner`'s predictions with each change kept inside its action's [`Reach`].
-#[derive(Debug, Clone)]
-pub struct WithinReach<D> {
-    inner: D,
-    reach: Reach,
-}
+/// `inner`'s predictions with each change kept inside its action's [`Reach`] (the next
+/// state, and the after-scoop state inside the sweep's part of it).
+pub type WithinReach<D> = Adjusted<D, Reach>;
 
 impl<D: Dynamics> WithinReach<D> {
     pub fn new(inner: D, reach: Reach) -> Self {
-        Self { inner, reach }
-    }
-
-    fn restricted(
-        &self,
-        state: &HeightMap,
-        actions: &[ScoopDump],
-        mut predictions: Vec<Prediction>,
-    ) -> Vec<Prediction> {
-        for (p, action) in predictions.iter_mut().zip(actions) {
-            self.reach.restrict(state, action, &mut p.next, false);
-            if let Some(after_scoop) = &mut p.after_scoop {
-                self.reach.restrict(state, action, after_scoop, true);
-            }
+        Adjusted {
+            inner,
+            adjustment: reach,
         }
-        predictions
     }
 }
 
-impl<D: Dynamics> Dynamics for WithinReach<D> {
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
-
-    fn predict(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Prediction> {
-        self.restricted(state, actions, self.inner.predict(state, actions))
-    }
-
-    fn predict_many(&self, requests: &[(&HeightMap, &[ScoopDump])]) -> Vec<Vec<Prediction>> {
-        self.inner
-            .predict_many(requests)
-            .into_iter()
-            .zip(requests)
-            .map(|(p, (state, actions))| self.restricted(state, actions, p))
-            .collect()
-    }
-
-    fn views(&self) -> usize {
-        self.inner.views()
-    }
-
-    fn predict_views(&self, state: &HeightMap, actions: &[ScoopDump]) -> Vec<Vec<Prediction>> {
-        self.inner
-            .predict_views(state, actions)
-            .into_iter()
-            .map(|view| self.restricted(state, actions, view))
-            .collect()
+impl Adjustment for Reach {
+    fn adjust(&self, state: &HeightMap, actions: &[ScoopDump], predictions: &mut [Prediction]) {
+        for (p, action) in predictions.iter_mut().zip(actions) {
+            self.restrict(state, action, &mut p.next, false);
+            if let Some(after_scoop) = &mut p.after_scoop {
+                self.restrict(state, action, after_scoop, true);
+            }
+        }
     }
 }
 
