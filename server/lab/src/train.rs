@@ -930,6 +930,7 @@ mod tests {
             trunk_depth: 1,
             pool: 2,
             subcells: false,
+            coords: false,
         }
     }
 

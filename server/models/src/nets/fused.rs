@@ -33,7 +33,7 @@ use super::HEIGHT_SCALE_MM;
 use super::dynamics::{ScoopDumpNet, SingleNet};
 
 mod train;
-use super::layers::{ConvStack, DynamicsHalf};
+use super::layers::{COORD_PLANES, ConvStack, DynamicsHalf, coord_planes};
 use crate::{ACTION_CHANNELS, ActionMap};
 #[cfg(test)]
 pub(crate) use train::Params;
@@ -90,6 +90,27 @@ impl Map {
     /// Index of channel 0 of interior cell `(y, x)`.
     fn at(&self, y: usize, x: usize) -> usize {
         ((y + 1) * (self.w + 2) + x + 1) * self.stride
+    }
+
+    /// A half's state input: `channels` of the state's own, then the position planes when
+    /// `coords` ([`coord_planes`]), written here once (fills write only the first
+    /// `channels`, so they stay).
+    fn state_input(h: usize, w: usize, channels: usize, coords: bool) -> Self {
+        if !coords {
+            return Self::new(h, w, channels);
+        }
+        let mut map = Self::new(h, w, channels + COORD_PLANES);
+        let planes = coord_planes(h, w);
+        let plane = h * w;
+        for y in 0..h {
+            for x in 0..w {
+                let at = map.at(y, x) + channels;
+                for c in 0..COORD_PLANES {
+                    map.data[at + c] = planes[c * plane + y * w + x];
+                }
+            }
+        }
+        map
     }
 
     /// Fills channels `0..channels` from a planar `[channels, h, w]` slice.
@@ -412,6 +433,15 @@ struct Scratch {
 }
 
 impl Scratch {
+    /// A dynamics net's scratch.
+    fn for_net(net: &FusedNet, h: usize, w: usize) -> Self {
+        let first = net.first();
+        Self {
+            dump_state: net.dump_input(h, w),
+            ..Self::new(h, w, first.hidden(), first.planes())
+        }
+    }
+
     fn new(h: usize, w: usize, hidden: usize, planes: usize) -> Self {
         Self {
             action: Map::new(h, w, ACTION_CHANNELS),
@@ -455,6 +485,8 @@ pub(crate) struct Half {
     /// The rest of the trunk.
     trunk: Vec<Conv3>,
     head: Head,
+    /// The state input carries the position planes ([`DynamicsHalf`]'s `coords`).
+    coords: bool,
 }
 
 impl Half {
@@ -474,6 +506,7 @@ impl Half {
             join_action: Conv3::from_burn(first, state_channels, action_channels, false),
             trunk: trunk[1..].to_vec(),
             head: Head::from_burn(&half.head),
+            coords: half.coords,
         }
     }
 
@@ -604,12 +637,28 @@ impl FusedNet {
         }
     }
 
+    /// The first half's state input map: one channel per plane, and the position planes.
+    fn state_input(&self, h: usize, w: usize) -> Map {
+        let first = self.first();
+        Map::state_input(h, w, first.planes(), first.coords)
+    }
+
+    /// The dump half's state input map: the after-scoop state (one channel per plane), the
+    /// scoop's mean change, and the position planes (a single-net's is never read).
+    fn dump_input(&self, h: usize, w: usize) -> Map {
+        let channels = self.first().planes() + 1;
+        match self {
+            Self::ScoopDump { dump, .. } => Map::state_input(h, w, channels, dump.coords),
+            Self::Single(_) => Map::new(h, w, channels),
+        }
+    }
+
     fn context(&self, state_mm: &[f32], h: usize, w: usize) -> StateContext {
         let scaled: Vec<f32> = state_mm.iter().map(|v| v / HEIGHT_SCALE_MM).collect();
         let first = self.first();
         let planes = first.planes();
         assert_eq!(state_mm.len(), planes * h * w, "a state of {planes} planes");
-        let mut input = Map::new(h, w, planes);
+        let mut input = self.state_input(h, w);
         input.fill_planar(&scaled, planes);
         let mut ping = [
             Map::new(h, w, first.hidden()),
@@ -738,10 +787,9 @@ impl FusedNet {
             .par_iter()
             .map(|state| self.context(state, h, w))
             .collect();
-        let (hidden, planes) = (self.first().hidden(), self.first().planes());
         in_parallel(
             n,
-            || Scratch::new(h, w, hidden, planes),
+            || Scratch::for_net(self, h, w),
             |k, scratch| {
                 let state = draw(k, &mut scratch.planar);
                 let planar = std::mem::take(&mut scratch.planar);

@@ -27,6 +27,13 @@ pub struct NetConfig {
     /// grid. `false` (the default, and every checkpoint saved before it existed): the block's
     /// mean in, one change per block out. The value-net always pools.
     pub subcells: bool,
+    /// The dynamics nets' state branches also see where each cell is: [`COORD_PLANES`]
+    /// planes of position ([`coord_planes`]). A convolution alone is the same everywhere,
+    /// but a tray is not: the divider stops the spoon and the walls stop the beans, and with
+    /// a receptive field of a few centimetres a cell by the divider cannot see either (the
+    /// divider is a strip of zero height, as an empty floor is). `false` (the default, and
+    /// every checkpoint saved before it existed): no position. The value-net ignores it.
+    pub coords: bool,
 }
 
 impl Default for NetConfig {
@@ -37,6 +44,7 @@ impl Default for NetConfig {
             trunk_depth: 6,
             pool: 1,
             subcells: false,
+            coords: false,
         }
     }
 }
@@ -50,6 +58,7 @@ impl NetConfig {
             trunk_depth: 10,
             pool: 1,
             subcells: false,
+            coords: false,
         }
     }
 
@@ -61,6 +70,7 @@ impl NetConfig {
             trunk_depth: 6,
             pool: 2,
             subcells: false,
+            coords: false,
         }
     }
 
@@ -68,6 +78,32 @@ impl NetConfig {
     pub fn grid(&self) -> crate::grid::PlanningGrid {
         crate::grid::PlanningGrid::new(self.pool, self.subcells)
     }
+}
+
+/// Planes of position a state branch sees with [`NetConfig::coords`].
+pub const COORD_PLANES: usize = 2;
+
+/// The position planes of an `h × w` grid, `[2, h, w]` planar: x, then y, each running from
+/// −1 at one edge to +1 at the other through the cells' centres.
+pub fn coord_planes(h: usize, w: usize) -> Vec<f32> {
+    let at = |k: usize, n: usize| (2 * k + 1) as f32 / n as f32 - 1.0;
+    let x = (0..h).flat_map(|_| (0..w).map(move |i| at(i, w)));
+    let y = (0..h).flat_map(|j| (0..w).map(move |_| at(j, h)));
+    x.chain(y).collect()
+}
+
+/// `state` with the [`coord_planes`] of its grid appended as its last channels.
+///
+/// # Shapes
+/// `[batch, c, H, W]` → `[batch, c + 2, H, W]`.
+fn with_coords(state: Tensor<4>) -> Tensor<4> {
+    let [batch, _, h, w] = state.dims();
+    let coords = Tensor::<4>::from_data(
+        TensorData::new(coord_planes(h, w), [1, COORD_PLANES, h, w]),
+        &state.device(),
+    )
+    .expand([batch, COORD_PLANES, h, w]);
+    Tensor::cat(vec![state, coords], 1)
 }
 
 /// `depth` convs 3×3 ("same" padding), each followed by ReLU.
@@ -108,16 +144,22 @@ pub struct DynamicsHalf {
     pub(crate) action_branch: ConvStack,
     pub(crate) trunk: ConvStack,
     pub(crate) head: Conv2d,
+    /// The state branch also sees [`coord_planes`] ([`NetConfig::coords`]): a setting of the
+    /// config, not a weight (saved with the config, not the record).
+    pub(crate) coords: bool,
 }
 
 impl DynamicsHalf {
+    /// `state_channels` are the state's own (the position planes come on top).
     pub fn new(config: &NetConfig, state_channels: usize, device: &Device) -> Self {
         let c = config.channels;
+        let position = if config.coords { COORD_PLANES } else { 0 };
         Self {
-            state_branch: ConvStack::new(state_channels, c, config.branch_depth, device),
+            state_branch: ConvStack::new(state_channels + position, c, config.branch_depth, device),
             action_branch: ConvStack::new(crate::ACTION_CHANNELS, c, config.branch_depth, device),
             trunk: ConvStack::new(2 * c, c, config.trunk_depth, device),
             head: Conv2dConfig::new([c, config.grid().planes()], [1, 1]).init(device),
+            coords: config.coords,
         }
     }
 
@@ -126,6 +168,9 @@ impl DynamicsHalf {
     /// # Shapes
     /// `[batch, state_channels, H, W]` → `[batch, channels, H, W]`.
     pub fn state_features(&self, state: Tensor<4>) -> Tensor<4> {
+        if self.coords {
+            return self.state_branch.forward(with_coords(state));
+        }
         self.state_branch.forward(state)
     }
 

@@ -22,7 +22,7 @@ pub use dynamics::{
     Contrast, Engine, NetDynamics, Norm, ScoopDumpNet, ScoopDumpOutput, SingleNet, contrast_loss,
     scoop_dump_loss, scoop_dump_loss_with, single_loss, single_loss_with, volume_loss,
 };
-pub use layers::{DynamicsHalf, NetConfig};
+pub use layers::{COORD_PLANES, DynamicsHalf, NetConfig, coord_planes};
 pub use train::{DynamicsTrainer, TrainEngine, Transition, ValueSample, ValueTrainer};
 pub use value::{NetValue, ValueNet, ValueNetConfig, value_loss};
 

@@ -15,6 +15,7 @@ pub(super) fn tiny() -> NetConfig {
         trunk_depth: 1,
         pool: 1,
         subcells: false,
+        coords: false,
     }
 }
 
@@ -34,6 +35,69 @@ fn random(shape: [usize; 4], seed: u64, scale: f32, device: &Device) -> Tensor<4
 
 fn scalar(t: Tensor<1>) -> f32 {
     t.into_data().try_to_vec::<f32>().unwrap()[0]
+}
+
+/// Without the position planes a net is the same everywhere: a pattern of beans and an
+/// action shifted across the tray give the same change, shifted (away from the edges, which
+/// the zero padding marks). With them the same shift changes the prediction, which is what
+/// lets a net learn where the divider and the walls are.
+#[test]
+fn only_a_net_with_position_planes_tells_where_it_is() {
+    let d = device();
+    let [h, w] = [12, 24];
+    // A mound and a stroke in the left part, and the same 8 cells to the right.
+    let scene = |dx: usize| {
+        let mut state = vec![0.0f32; h * w];
+        let mut action = vec![0.0f32; 6 * h * w];
+        for j in 4..8 {
+            for i in 4..8 {
+                state[j * w + i + dx] = 20.0 + (i + j) as f32;
+                action[j * w + i + dx] = 1.0; // the red channel: a stroke
+            }
+        }
+        (
+            Tensor::<4>::from_data(TensorData::new(state, [1, 1, h, w]), &d),
+            Tensor::<4>::from_data(TensorData::new(action, [1, 6, h, w]), &d),
+        )
+    };
+    let change = |net: &SingleNet, dx: usize| -> Vec<f32> {
+        let (state, action) = scene(dx);
+        let next = net.forward(state.clone(), action) - state;
+        let all = next.into_data().try_to_vec::<f32>().unwrap();
+        // The rows and columns around the pattern, wherever it is.
+        (2..10)
+            .flat_map(|j| (2..10).map(move |i| (j, i)))
+            .map(|(j, i)| all[j * w + i + dx])
+            .collect()
+    };
+    let largest_gap = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    for coords in [false, true] {
+        let config = NetConfig { coords, ..tiny() };
+        let net = SingleNet::new(&config, &d);
+        let (here, there) = (change(&net, 0), change(&net, 8));
+        assert!(
+            here.iter().any(|v| v.abs() > 1e-3),
+            "the net changes the state"
+        );
+        let gap = largest_gap(&here, &there);
+        if coords {
+            assert!(
+                gap > 1e-3,
+                "with position planes a shift changes the prediction ({gap})"
+            );
+        } else {
+            assert!(gap < 1e-4, "without them a shift only shifts it ({gap})");
+        }
+    }
+    // The planes themselves: x then y, from −1 to +1 through the cells' centres.
+    let planes = coord_planes(2, 4);
+    assert_eq!(planes[..4], [-0.75, -0.25, 0.25, 0.75]);
+    assert_eq!(planes[8..], [-0.5, -0.5, -0.5, -0.5, 0.5, 0.5, 0.5, 0.5]);
 }
 
 #[test]
@@ -484,7 +548,8 @@ fn every_net_predicts_the_same_on_flex_as_on_ndarray() {
 
 /// The fused CPU engine that planning runs on computes what burn computes. Three sizes (the
 /// CPU default; 32 channels, two register blocks; a 4-channel net with one-conv branches
-/// and trunk, whose channels are padded to a block), on a grid whose width is no multiple
+/// and trunk, whose channels are padded to a block), a sub-cell net with and without the
+/// position planes, on a grid whose width is no multiple
 /// of the kernel's 8-pixel tile. Measured: the largest difference over every output cell is
 /// printed and must stay under 0.01 mm.
 #[test]
@@ -505,14 +570,20 @@ fn fused_inference_predicts_what_burn_predicts() {
         trunk_depth: 3,
         pool: 1,
         subcells: false,
+        coords: false,
     };
     // Sub-cells: four planes in, four changes out.
     let subcells = NetConfig {
         subcells: true,
         ..NetConfig::cpu()
     };
+    // The same, with the position planes beside the state.
+    let position = NetConfig {
+        coords: true,
+        ..subcells.clone()
+    };
     let mut gaps = Vec::new();
-    for (k, config) in [NetConfig::cpu(), wide, tiny(), subcells]
+    for (k, config) in [NetConfig::cpu(), wide, tiny(), subcells, position]
         .iter()
         .enumerate()
     {

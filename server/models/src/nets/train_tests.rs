@@ -64,7 +64,7 @@ fn largest_relative_difference<P: Params>(ours: &P, reference: &P) -> f32 {
 
 /// The sizes the gradient test covers, with their batch sizes: a tiny net (4 channels in
 /// 16-lane blocks, no trunk after its first conv), the CPU default (2 cm grid), a sub-cell
-/// net and the paper's size.
+/// net, one that also sees the position planes, and the paper's size.
 fn sizes() -> Vec<(&'static str, NetConfig, usize)> {
     vec![
         ("tiny", tiny(), 4),
@@ -73,6 +73,15 @@ fn sizes() -> Vec<(&'static str, NetConfig, usize)> {
             "cpu, sub-cells",
             NetConfig {
                 subcells: true,
+                ..NetConfig::cpu()
+            },
+            2,
+        ),
+        (
+            "cpu, sub-cells, position",
+            NetConfig {
+                subcells: true,
+                coords: true,
                 ..NetConfig::cpu()
             },
             2,
@@ -175,6 +184,7 @@ fn both_engines_train_to_the_same_validation_loss_and_checkpoints_load_in_burn()
         trunk_depth: 2,
         pool: 2,
         subcells: false,
+        coords: false,
     };
     let mut rng = SimRng::seed_from_u64(2);
     let batches: Vec<Vec<&Transition>> = (0..40)

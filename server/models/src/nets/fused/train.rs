@@ -633,6 +633,7 @@ impl Half {
             join_action: self.join_action.transposed(),
             trunk: t(&self.trunk),
             head: self.head.clone(),
+            coords: self.coords,
         }
     }
 
@@ -798,10 +799,10 @@ impl DynScratch {
         let planes = first.planes();
         let per = planes * h * w;
         let sample = DynSample {
-            state: Map::new(h, w, planes),
+            state: net.state_input(h, w),
             action: Map::new(h, w, ACTION_CHANNELS),
             first: HalfActs::new(first, h, w),
-            dump_state: Map::new(h, w, planes + 1),
+            dump_state: net.dump_input(h, w),
             second: match net {
                 FusedNet::Single(_) => None,
                 FusedNet::ScoopDump { dump, .. } => Some(HalfActs::new(dump, h, w)),
@@ -1436,6 +1437,7 @@ mod tests {
             trunk_depth: 2,
             pool: 1,
             subcells: false,
+            coords: false,
         }
     }
 
