@@ -29,10 +29,11 @@ pub struct NetConfig {
     pub subcells: bool,
     /// The dynamics nets' state branches also see where each cell is: [`COORD_PLANES`]
     /// planes of position ([`coord_planes`]). A convolution alone is the same everywhere,
-    /// but a tray is not: the divider stops the spoon and the walls stop the beans, and with
-    /// a receptive field of a few centimetres a cell by the divider cannot see either (the
-    /// divider is a strip of zero height, as an empty floor is). `false` (the default, and
-    /// every checkpoint saved before it existed): no position. The value-net ignores it.
+    /// but a tray is not: the divider stops the spoon and the walls stop the beans. A cell
+    /// by the divider is 32 cm from either side wall, beyond what the CPU preset's nine
+    /// 3 × 3 convolutions on 2 cm cells see (18 cm either way), and the divider itself is a
+    /// strip of zero height, as an empty floor is. `false` (the default, and every
+    /// checkpoint saved before it existed): no position. The value-net ignores it.
     pub coords: bool,
 }
 
