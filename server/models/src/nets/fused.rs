@@ -100,25 +100,21 @@ impl Map {
             return Self::new(h, w, channels);
         }
         let mut map = Self::new(h, w, channels + COORD_PLANES);
-        let planes = coord_planes(h, w);
-        let plane = h * w;
-        for y in 0..h {
-            for x in 0..w {
-                let at = map.at(y, x) + channels;
-                for c in 0..COORD_PLANES {
-                    map.data[at + c] = planes[c * plane + y * w + x];
-                }
-            }
-        }
+        map.fill_planar_from(&coord_planes(h, w), channels, COORD_PLANES);
         map
     }
 
     /// Fills channels `0..channels` from a planar `[channels, h, w]` slice.
     fn fill_planar(&mut self, planar: &[f32], channels: usize) {
+        self.fill_planar_from(planar, 0, channels);
+    }
+
+    /// Fills channels `from..from + channels` from a planar `[channels, h, w]` slice.
+    fn fill_planar_from(&mut self, planar: &[f32], from: usize, channels: usize) {
         let plane = self.h * self.w;
         for y in 0..self.h {
             for x in 0..self.w {
-                let at = self.at(y, x);
+                let at = self.at(y, x) + from;
                 for c in 0..channels {
                     self.data[at + c] = planar[c * plane + y * self.w + x];
                 }
