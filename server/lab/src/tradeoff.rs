@@ -91,6 +91,7 @@ pub fn simulated_transitions(
                 action,
                 after_scoop: outcome.after_scoop,
                 after: outcome.after,
+                goal: None,
             }
         })
         .collect()

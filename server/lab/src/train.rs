@@ -18,6 +18,7 @@
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::Context as _;
 use scoopnet_models::nets::{
@@ -81,13 +82,19 @@ pub struct TrainConfig {
     /// plan, the rest uniform, as [`scoopnet_planner::CemConfig::default`] draws them), so the
     /// net learns the outcomes of the candidates it is asked to rank.
     pub branch_proposals: scoopnet_planner::Proposals,
-    /// With guided branches, how many random goals ([`scoopnet_goals::random_goals`], from the
-    /// training seed) the states draw theirs from.
+    /// With guided branches or the score term, how many random goals
+    /// ([`scoopnet_goals::random_goals`], from the training seed) the states draw theirs from.
     pub branch_goals: usize,
     /// With `branch_actions`, the weight of the within-state error term
     /// ([`scoopnet_models::nets::contrast_loss`]): the part of the error that changes the
     /// ranking of a state's candidates. 0: the paper's plain L2 on the grouped batches.
     pub contrast_weight: f64,
+    /// With `branch_actions`, the weight of the score term
+    /// ([`scoopnet_models::nets::score_loss`]): each candidate's error in the planner's own
+    /// score of its next state toward its state's goal (the region error with the predicted
+    /// spill), less the mean of its group's. 0 (the default): no such term.
+    #[serde(default)]
+    pub score_weight: f64,
     /// The per-cell error the dynamics nets are fitted with: `"l2"` (the paper's) or `"l1"`
     /// (the median rather than the mean of what may happen; the planner scores L1). Validation
     /// losses are L2 either way.
@@ -204,6 +211,7 @@ impl Default for TrainConfig {
             branch_proposals: scoopnet_planner::Proposals::Uniform,
             branch_goals: 32,
             contrast_weight: 0.0,
+            score_weight: 0.0,
             norm: Norm::L2,
             volume_weight: 0.0,
             planning: PlanningCheck::default(),
@@ -296,6 +304,7 @@ fn owned(t: &scoopnet_recording::DatasetTransition) -> Option<Transition> {
         action: t.action,
         after_scoop: t.after_scoop.clone()?,
         after: t.after.clone(),
+        goal: None,
     })
 }
 
@@ -325,19 +334,27 @@ fn heuristic_transitions(
             action,
             after_scoop: p.after_scoop.unwrap_or_else(|| p.next.clone()),
             after: p.next,
+            goal: None,
         });
     }
     out
 }
 
-/// Where [`branched_transitions`] draws each state's actions.
-enum BranchSampler {
+/// Where [`branched_transitions`] draws each state's actions, and the goal each state's
+/// group is scored against.
+struct BranchSampler {
+    proposals: Proposals,
+    /// Random operator goals, one drawn per state: what guided branches aim at and what the
+    /// score term scores toward (empty when neither needs them).
+    goals: Vec<Arc<scoopnet_world::Goal>>,
+}
+
+enum Proposals {
     /// Uniformly within the action bounds.
     Uniform(ActionBounds),
-    /// The planner's first-iteration proposals toward one of `goals`, drawn per state.
+    /// The planner's first-iteration proposals toward the state's goal.
     Guided {
         space: scoopnet_planner::ActionSpace,
-        goals: Vec<scoopnet_world::Goal>,
         /// The share drawn from the transport plan (the rest uniform).
         guided_fraction: f64,
     },
@@ -345,56 +362,63 @@ enum BranchSampler {
 
 impl BranchSampler {
     fn new(sim: &SimConfig, config: &TrainConfig) -> anyhow::Result<Self> {
-        Ok(match config.branch_proposals {
-            scoopnet_planner::Proposals::Uniform => Self::Uniform(ActionBounds::for_config(sim)),
-            scoopnet_planner::Proposals::Guided => {
-                anyhow::ensure!(
-                    config.branch_goals > 0,
-                    "branch_goals must be at least 1 with guided branches"
-                );
-                let goals = scoopnet_goals::random_goals(
-                    sim,
-                    &scoopnet_goals::GoalMix::default(),
-                    config.branch_goals,
-                    config.seed ^ 0xB4A2_C460,
-                )?
-                .into_iter()
-                .map(|g| g.goal.into_goal())
-                .collect();
-                Self::Guided {
-                    space: scoopnet_planner::ActionSpace::for_config(sim),
-                    goals,
-                    guided_fraction: scoopnet_planner::CemConfig::default().guided_fraction,
-                }
+        let guided = config.branch_proposals == scoopnet_planner::Proposals::Guided;
+        let goals = if guided || config.score_weight > 0.0 {
+            anyhow::ensure!(
+                config.branch_goals > 0,
+                "branch_goals must be at least 1 with guided branches or the score term"
+            );
+            scoopnet_goals::random_goals(
+                sim,
+                &scoopnet_goals::GoalMix::default(),
+                config.branch_goals,
+                config.seed ^ 0xB4A2_C460,
+            )?
+            .into_iter()
+            .map(|g| Arc::new(g.goal.into_goal()))
+            .collect()
+        } else {
+            Vec::new()
+        };
+        let proposals = if guided {
+            Proposals::Guided {
+                space: scoopnet_planner::ActionSpace::for_config(sim),
+                guided_fraction: scoopnet_planner::CemConfig::default().guided_fraction,
             }
-        })
+        } else {
+            Proposals::Uniform(ActionBounds::for_config(sim))
+        };
+        Ok(Self { proposals, goals })
     }
 
+    /// `count` actions from `state`, and the goal of its group (when there are goals).
     fn sample(
         &self,
         state: &scoopnet_world::HeightMap,
         count: usize,
         rng: &mut SimRng,
-    ) -> Vec<scoopnet_world::ScoopDump> {
-        match self {
-            Self::Uniform(bounds) => (0..count).map(|_| bounds.sample(rng)).collect(),
-            Self::Guided {
+    ) -> (
+        Vec<scoopnet_world::ScoopDump>,
+        Option<Arc<scoopnet_world::Goal>>,
+    ) {
+        let goal =
+            (!self.goals.is_empty()).then(|| self.goals[rng.below(self.goals.len())].clone());
+        let actions = match &self.proposals {
+            Proposals::Uniform(bounds) => (0..count).map(|_| bounds.sample(rng)).collect(),
+            Proposals::Guided {
                 space,
-                goals,
                 guided_fraction,
-            } => {
-                let goal = &goals[rng.below(goals.len())];
-                scoopnet_planner::proposals::propose(
-                    state,
-                    goal,
-                    space,
-                    scoopnet_planner::Proposals::Guided,
-                    *guided_fraction,
-                    count,
-                    rng,
-                )
-            }
-        }
+            } => scoopnet_planner::proposals::propose(
+                state,
+                goal.as_deref().expect("guided branches have goals"),
+                space,
+                scoopnet_planner::Proposals::Guided,
+                *guided_fraction,
+                count,
+                rng,
+            ),
+        };
+        (actions, goal)
     }
 }
 
@@ -410,11 +434,12 @@ fn branched_transitions(
 ) -> Vec<Transition> {
     let mut rng = SimRng::seed_from_u64(seed ^ 0xB7A9_C4ED);
     let mut out = Vec::with_capacity(recorded.len() * (branches + 1));
-    for (k, t) in recorded.into_iter().enumerate() {
-        let actions = sampler.sample(&t.before, branches, &mut rng);
+    for (k, mut t) in recorded.into_iter().enumerate() {
+        let (actions, goal) = sampler.sample(&t.before, branches, &mut rng);
         let oracle = Oracle::new(sim.clone(), seed ^ (k as u64).wrapping_mul(0x9E37_79B9));
         let predicted = oracle.predict(&t.before, &actions);
         let before = t.before.clone();
+        t.goal = goal.clone();
         out.push(t);
         for (action, p) in actions.into_iter().zip(predicted) {
             out.push(Transition {
@@ -422,6 +447,7 @@ fn branched_transitions(
                 action,
                 after_scoop: p.after_scoop.unwrap_or_else(|| p.next.clone()),
                 after: p.next,
+                goal: goal.clone(),
             });
         }
     }
@@ -542,6 +568,17 @@ pub fn train(
                 config.volume_weight
             );
             anyhow::ensure!(
+                config.score_weight.is_finite() && config.score_weight >= 0.0,
+                "score_weight must be a finite weight of at least 0, got {}",
+                config.score_weight
+            );
+            anyhow::ensure!(
+                config.score_weight == 0.0 || config.branch_actions > 0,
+                "score_weight {} needs branch_actions: the score term compares a state's \
+                 candidates, and a recorded state has only one",
+                config.score_weight
+            );
+            anyhow::ensure!(
                 config.batch.is_multiple_of(group),
                 "batch {} is not a whole number of groups of {group} (branch_actions {} + the \
                  recorded transition)",
@@ -583,6 +620,7 @@ pub fn train(
             trainer.contrast = Contrast {
                 group,
                 weight: config.contrast_weight as f32,
+                score_weight: config.score_weight as f32,
             };
             trainer.norm = config.norm;
             trainer.volume_weight = config.volume_weight as f32;
@@ -1132,10 +1170,14 @@ mod tests {
                     action,
                     after_scoop: outcome.after_scoop,
                     after: outcome.after,
+                    goal: None,
                 }
             })
             .collect();
-        let uniform = BranchSampler::Uniform(bounds);
+        let uniform = BranchSampler {
+            proposals: Proposals::Uniform(bounds),
+            goals: Vec::new(),
+        };
         let branched = branched_transitions(&sim, recorded.clone(), 3, &uniform, 9);
         assert_eq!(branched.len(), 8);
         assert_eq!(
@@ -1157,6 +1199,40 @@ mod tests {
             }
         }
         assert!(moved > 1.0, "the branches move beans: {moved} mm");
+        assert!(
+            branched.iter().all(|t| t.goal.is_none()),
+            "no goals asked for"
+        );
+        // With goals (the score term's), each group is scored toward one goal, its own.
+        let goals: Vec<_> = [1, 2]
+            .map(|k| {
+                let map = scoopnet_world::Simulator::new(sim.clone(), k).height_map();
+                let all = scoopnet_world::Region::all(map.width(), map.height());
+                Arc::new(scoopnet_world::Goal::new(map, all))
+            })
+            .into();
+        let with_goals = BranchSampler {
+            proposals: Proposals::Uniform(bounds),
+            goals: goals.clone(),
+        };
+        let scored = branched_transitions(&sim, recorded.clone(), 3, &with_goals, 9);
+        for group in scored.chunks(4) {
+            let goal = group[0].goal.as_ref().expect("a goal for every group");
+            assert!(
+                goals.iter().any(|g| Arc::ptr_eq(g, goal)),
+                "one of the goals"
+            );
+            assert!(
+                group
+                    .iter()
+                    .all(|t| t.goal.as_ref().is_some_and(|g| Arc::ptr_eq(g, goal)))
+            );
+        }
+        assert_eq!(
+            scored,
+            branched_transitions(&sim, recorded.clone(), 3, &with_goals, 9),
+            "seeded"
+        );
     }
 
     #[test]
@@ -1166,12 +1242,17 @@ mod tests {
         let state = world.height_map();
         let goal = scoopnet_goals::pile_task_goal(&sim);
         let space = scoopnet_planner::ActionSpace::for_config(&sim);
-        let guided = BranchSampler::Guided {
-            space: space.clone(),
-            goals: vec![goal.clone()],
-            guided_fraction: scoopnet_planner::CemConfig::default().guided_fraction,
+        let guided = BranchSampler {
+            proposals: Proposals::Guided {
+                space: space.clone(),
+                guided_fraction: scoopnet_planner::CemConfig::default().guided_fraction,
+            },
+            goals: vec![Arc::new(goal.clone())],
         };
-        let uniform = BranchSampler::Uniform(space.bounds);
+        let uniform = BranchSampler {
+            proposals: Proposals::Uniform(space.bounds),
+            goals: Vec::new(),
+        };
         let grid = scoopnet_world::TrayGrid::new(&sim.tray);
         let goal_half = (0..grid.nx)
             .find(|&i| goal.region.contains(i))
@@ -1180,7 +1261,7 @@ mod tests {
         // The share of a sampler's dumps that land in the goal's half (the empty one).
         let into_region = |sampler: &BranchSampler| {
             let mut rng = SimRng::seed_from_u64(5);
-            let actions = sampler.sample(&state, 400, &mut rng);
+            let (actions, _) = sampler.sample(&state, 400, &mut rng);
             let inside = actions
                 .iter()
                 .filter(|a| {
@@ -1198,9 +1279,10 @@ mod tests {
         // Seeded: the same seed, the same branches.
         let recorded = vec![Transition {
             before: state.clone(),
-            action: uniform.sample(&state, 1, &mut SimRng::seed_from_u64(1))[0],
+            action: uniform.sample(&state, 1, &mut SimRng::seed_from_u64(1)).0[0],
             after_scoop: state.clone(),
             after: state.clone(),
+            goal: None,
         }];
         assert_eq!(
             branched_transitions(&sim, recorded.clone(), 3, &guided, 2),

@@ -339,6 +339,7 @@ fn fused_train_step(
         norm: super::Norm::L2,
         group: 1,
         contrast_weight: 0.0,
+        score_weight: 0.0,
         volume_weight: 0.0,
     };
     let dynamics = |net: FusedNet| -> Box<dyn FnMut()> {
@@ -351,6 +352,8 @@ fn fused_train_step(
             state: state.clone(),
             actions: actions.clone(),
             after: after.clone(),
+            goal: Vec::new(),
+            region: Vec::new(),
         };
         let mut trainer = FusedDynamicsTrainer::new(net);
         Box::new(move || {

@@ -77,13 +77,71 @@ pub fn volume_loss(prediction: Tensor<4>, target: Tensor<4>) -> Tensor<1> {
         .mean()
 }
 
+/// The part of a batch's error that changes a planner's pick: with every `group` consecutive
+/// samples sharing one state and one goal, the mean square of each sample's error in the
+/// planner's score less its group's mean error (in units of [`HEIGHT_SCALE_MM`]).
+///
+/// The score is what CEM ranks a state's candidates by
+/// (`scoopnet_planner::metrics::region_error_mm` with the predicted spill): the mean
+/// |map − goal| over the goal's region, plus the drop in the map's total from the state before
+/// (the spill) spread over the region's cells. Each sample's error is its predicted map's
+/// score less its true map's; an error every candidate of a state shares leaves their ranking
+/// as it is and cancels here. The term is a mean over the batch's samples, so with candidates
+/// that differ by a tenth of a millimetre it is about 1/1000 of the per-cell L2: weights of
+/// hundreds make it count.
+///
+/// # Shapes
+/// prediction, target and before `[batch, planes, H, W]` mm; `maps` the goal heights and
+/// region weights (1 in the region, 0 outside; a pooled cell's share of the region) of each
+/// sample on the same grid. `batch` a multiple of `group`; a `group` of 1, or one that does
+/// not divide the batch, gives 0.
+pub fn score_loss(
+    prediction: Tensor<4>,
+    target: Tensor<4>,
+    before: Tensor<4>,
+    maps: &ScoreMaps,
+    group: usize,
+) -> Tensor<1> {
+    let [batch, planes, h, w] = prediction.dims();
+    let cells = planes * h * w;
+    if group <= 1 || !batch.is_multiple_of(group) {
+        return prediction.sum() * 0.0;
+    }
+    let flat = |t: Tensor<4>| t.reshape([batch, cells]);
+    let region = flat(maps.region.clone());
+    let area = region.clone().sum_dim(1).clamp_min(1e-6); // [batch, 1]
+    let goal = flat(maps.goal.clone());
+    let before = flat(before.expand([batch, planes, h, w]));
+    let score = |map: Tensor<2>| {
+        let off = ((map.clone() - goal.clone()) / HEIGHT_SCALE_MM).abs() * region.clone();
+        let spill =
+            burn::tensor::activation::relu((before.clone() - map).sum_dim(1) / HEIGHT_SCALE_MM);
+        (off.sum_dim(1) + spill) / area.clone() // [batch, 1]
+    };
+    let error = score(flat(prediction)) - score(flat(target));
+    let grouped = error.reshape([batch / group, group]);
+    let centred = grouped.clone() - grouped.mean_dim(1);
+    centred.powi_scalar(2).mean()
+}
+
+/// Each sample's goal for [`score_loss`], on the net's planning grid.
+#[derive(Debug, Clone)]
+pub struct ScoreMaps {
+    /// `[batch, planes, H, W]` mm.
+    pub goal: Tensor<4>,
+    /// `[batch, planes, H, W]`: 1 in the goal's region, 0 outside.
+    pub region: Tensor<4>,
+}
+
 /// How [`DynamicsTrainer`](super::DynamicsTrainer) weights the within-state error: batches
 /// of groups of `group` transitions from one state, and the loss plus `weight` × the
-/// [`contrast_loss`] of each predicted map.
+/// [`contrast_loss`] of each predicted map and `score_weight` × the [`score_loss`] of the
+/// next state (which needs each transition's goal).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Contrast {
     pub group: usize,
     pub weight: f32,
+    pub score_weight: f32,
 }
 
 impl Default for Contrast {
@@ -92,13 +150,23 @@ impl Default for Contrast {
         Self {
             group: 1,
             weight: 0.0,
+            score_weight: 0.0,
         }
     }
 }
 
 impl Contrast {
+    fn groups(&self, batch: usize) -> bool {
+        self.group > 1 && batch.is_multiple_of(self.group)
+    }
+
     pub(crate) fn applies(&self, batch: usize) -> bool {
-        self.weight > 0.0 && self.group > 1 && batch.is_multiple_of(self.group)
+        self.weight > 0.0 && self.groups(batch)
+    }
+
+    /// Whether the score term applies to a batch of `batch`.
+    pub(crate) fn scores(&self, batch: usize) -> bool {
+        self.score_weight > 0.0 && self.groups(batch)
     }
 }
 
@@ -143,11 +211,14 @@ pub fn single_loss(
         Contrast::default(),
         Norm::L2,
         0.0,
+        None,
     )
 }
 
 /// [`single_loss`] in `norm`, plus `contrast.weight` × the [`contrast_loss`] of the next
-/// state and `volume_weight` × its [`volume_loss`].
+/// state, `volume_weight` × its [`volume_loss`] and, with `goals`, `contrast.score_weight` ×
+/// its [`score_loss`].
+#[allow(clippy::too_many_arguments)] // the net, its three maps, and the loss's four knobs
 pub fn single_loss_with(
     net: &SingleNet,
     state_mm: Tensor<4>,
@@ -156,12 +227,23 @@ pub fn single_loss_with(
     contrast: Contrast,
     norm: Norm,
     volume_weight: f32,
+    goals: Option<&ScoreMaps>,
 ) -> Tensor<1> {
     let batch = actions.dims()[0];
-    let next = net.forward(state_mm, actions);
+    let next = net.forward(state_mm.clone(), actions);
     let mut loss = norm.error(next.clone(), next_mm.clone());
     if volume_weight > 0.0 {
         loss = loss + volume_loss(next.clone(), next_mm.clone()) * volume_weight;
+    }
+    if let Some(goals) = goals.filter(|_| contrast.scores(batch)) {
+        let score = score_loss(
+            next.clone(),
+            next_mm.clone(),
+            state_mm,
+            goals,
+            contrast.group,
+        );
+        loss = loss + score * contrast.score_weight;
     }
     if !contrast.applies(batch) {
         return loss;
@@ -239,12 +321,15 @@ pub fn scoop_dump_loss(
         Contrast::default(),
         Norm::L2,
         0.0,
+        None,
     )
 }
 
 /// [`scoop_dump_loss`] in `norm`, plus `contrast.weight` × the [`contrast_loss`] and
-/// `volume_weight` × the [`volume_loss`] of both predicted states.
-#[allow(clippy::too_many_arguments)] // the net, its four maps, and the loss's three knobs
+/// `volume_weight` × the [`volume_loss`] of both predicted states and, with `goals`,
+/// `contrast.score_weight` × the [`score_loss`] of the next state (the one the planner
+/// scores).
+#[allow(clippy::too_many_arguments)] // the net, its four maps, and the loss's four knobs
 pub fn scoop_dump_loss_with(
     net: &ScoopDumpNet,
     state_mm: Tensor<4>,
@@ -254,9 +339,10 @@ pub fn scoop_dump_loss_with(
     contrast: Contrast,
     norm: Norm,
     volume_weight: f32,
+    goals: Option<&ScoreMaps>,
 ) -> Tensor<1> {
     let batch = actions.dims()[0];
-    let out = net.forward(state_mm, actions);
+    let out = net.forward(state_mm.clone(), actions);
     let mut loss = norm.error(out.next.clone(), next_mm.clone())
         + norm.error(out.after_scoop.clone(), after_scoop_mm.clone());
     if volume_weight > 0.0 {
@@ -264,6 +350,16 @@ pub fn scoop_dump_loss_with(
             + (volume_loss(out.next.clone(), next_mm.clone())
                 + volume_loss(out.after_scoop.clone(), after_scoop_mm.clone()))
                 * volume_weight;
+    }
+    if let Some(goals) = goals.filter(|_| contrast.scores(batch)) {
+        let score = score_loss(
+            out.next.clone(),
+            next_mm.clone(),
+            state_mm,
+            goals,
+            contrast.group,
+        );
+        loss = loss + score * contrast.score_weight;
     }
     if !contrast.applies(batch) {
         return loss;

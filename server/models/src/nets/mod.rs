@@ -19,8 +19,9 @@ mod value;
 
 pub use checkpoint::{Checkpoint, CheckpointError, NetKind};
 pub use dynamics::{
-    Contrast, Engine, NetDynamics, Norm, ScoopDumpNet, ScoopDumpOutput, SingleNet, contrast_loss,
-    scoop_dump_loss, scoop_dump_loss_with, single_loss, single_loss_with, volume_loss,
+    Contrast, Engine, NetDynamics, Norm, ScoopDumpNet, ScoopDumpOutput, ScoreMaps, SingleNet,
+    contrast_loss, scoop_dump_loss, scoop_dump_loss_with, score_loss, single_loss,
+    single_loss_with, volume_loss,
 };
 pub use layers::{COORD_PLANES, DynamicsHalf, NetConfig, coord_planes};
 pub use train::{DynamicsTrainer, TrainEngine, Transition, ValueSample, ValueTrainer};

@@ -828,6 +828,7 @@ fn the_contrast_loss_ignores_an_error_shared_by_a_states_candidates() {
     let contrast = Contrast {
         group: 2,
         weight: 3.0,
+        score_weight: 0.0,
     };
     let with = scalar(single_loss_with(
         &net,
@@ -837,6 +838,7 @@ fn the_contrast_loss_ignores_an_error_shared_by_a_states_candidates() {
         contrast,
         Norm::L2,
         0.0,
+        None,
     ));
     let within = scalar(contrast_loss(net.forward(state, actions), target, 2));
     assert!(
@@ -844,6 +846,70 @@ fn the_contrast_loss_ignores_an_error_shared_by_a_states_candidates() {
         "{with} vs {plain} + 3 × {within}"
     );
     assert!(within > 0.0);
+}
+
+/// The score term measures what a planner's ranking of a state's candidates sees: an error
+/// outside the goal's region that keeps the volume costs nothing, an error every candidate
+/// shares costs nothing, and a candidate predicted to spill (or to score worse inside the
+/// region) costs the square of its score's error less its group's mean, in net units.
+#[test]
+fn the_score_term_counts_only_errors_that_change_a_state_s_ranking() {
+    let d = Device::flex();
+    let cells = 6 * 5;
+    // Two groups of two candidates from one state each; the region is the top three rows.
+    // The state before holds more than any outcome, so each true outcome already spills.
+    let before = random([4, 1, 6, 5], 31, 30.0, &d) + 30.0;
+    let truth = random([4, 1, 6, 5], 32, 30.0, &d);
+    let goal = random([4, 1, 6, 5], 33, 30.0, &d);
+    let inside: Vec<f32> = (0..4 * cells)
+        .map(|i| if i % cells < 15 { 1.0 } else { 0.0 })
+        .collect();
+    let maps = ScoreMaps {
+        goal,
+        region: Tensor::from_data(TensorData::new(inside, [4, 1, 6, 5]), &d),
+    };
+    let at = |candidate: usize, cell: usize, mm: f32| {
+        let mut v = vec![0.0f32; 4 * cells];
+        v[candidate * cells + cell] = mm;
+        Tensor::<4>::from_data(TensorData::new(v, [4, 1, 6, 5]), &d)
+    };
+    let score = |prediction: Tensor<4>, group| {
+        scalar(score_loss(
+            prediction,
+            truth.clone(),
+            before.clone(),
+            &maps,
+            group,
+        ))
+    };
+    assert!(score(truth.clone(), 2) < 1e-12, "the truth costs nothing");
+    // Beans moved from one cell to another outside the region: the same score.
+    let moved = truth.clone() + at(0, 20, 5.0) - at(0, 21, 5.0);
+    assert!(
+        score(moved, 2) < 1e-12,
+        "a move outside the region costs nothing"
+    );
+    // The same error in both candidates of each group (a spill in one, a gain in the
+    // other): the same ranking.
+    let shared =
+        truth.clone() - at(0, 25, 50.0) - at(1, 26, 50.0) + at(2, 20, 5.0) + at(3, 21, 5.0);
+    assert!(
+        score(shared, 2) < 1e-9,
+        "an error a group shares costs nothing"
+    );
+    // Candidate 0 predicted to lose 50 mm of one cell outside the region (spilled, in the
+    // planner's eyes): its score error is 1 net unit over 15 region cells; its group's mean
+    // takes half, so each of the two costs (1/30)², a mean over four samples.
+    let spilled = truth.clone() - at(0, 25, 50.0);
+    let expected = 2.0 * (1.0f32 / 30.0).powi(2) / 4.0;
+    let got = score(spilled.clone(), 2);
+    assert!(
+        (got - expected).abs() < 1e-3 * expected,
+        "{got} vs {expected}"
+    );
+    // Groups of one, or groups that do not divide the batch, contribute nothing.
+    assert_eq!(score(spilled.clone(), 1), 0.0);
+    assert_eq!(score(spilled, 3), 0.0);
 }
 
 /// The two norms a dynamics net can be fitted with weigh a residual as they say: on a
@@ -894,6 +960,7 @@ fn an_l1_fitted_net_predicts_the_median_outcome_and_an_l2_fitted_one_the_mean() 
                 Contrast::default(),
                 norm,
                 0.0,
+                None,
             );
             let grads = GradientsParams::from_grads(loss.backward(), &net);
             net = optim.step(5e-3, net, grads);

@@ -2,13 +2,15 @@
 //! paper's losses (§5.2). The experiment runner (`scoopnet train`) and the planning trade-off
 //! bench both train through [`DynamicsTrainer`].
 
+use std::sync::Arc;
+
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
-use scoopnet_world::{HeightMap, ScoopDump};
+use scoopnet_world::{Goal, HeightMap, ScoopDump};
 
 use super::dynamics::{
-    Contrast, DynamicsNet, Norm, action_tensor, scoop_dump_loss, scoop_dump_loss_with, single_loss,
-    single_loss_with,
+    Contrast, DynamicsNet, Norm, ScoreMaps, action_tensor, scoop_dump_loss, scoop_dump_loss_with,
+    single_loss, single_loss_with,
 };
 use super::fused::{
     DynamicsBatch, DynamicsLoss, FusedDynamicsTrainer, FusedNet, FusedValue, FusedValueTrainer,
@@ -28,6 +30,24 @@ pub struct Transition {
     pub action: ScoopDump,
     pub after_scoop: HeightMap,
     pub after: HeightMap,
+    /// The goal a planner would score this action against: the one of its group of a
+    /// state's candidates, for the score term ([`Contrast::score_weight`]); `None` on
+    /// transitions without one (the term then does not apply to their batch).
+    pub goal: Option<Arc<Goal>>,
+}
+
+/// A goal's heights and its region's weights on a planning grid (`[planes, h, w]`, planar).
+fn encode_goal(goal: &Goal, grid: grid::PlanningGrid) -> (Vec<f32>, Vec<f32>) {
+    let map = &goal.map;
+    let weights = goal
+        .region
+        .cells()
+        .iter()
+        .map(|&inside| if inside { 1.0 } else { 0.0 })
+        .collect();
+    let region = HeightMap::from_vec(map.width(), map.height(), map.cell_cm(), weights)
+        .expect("a goal's region has its map's shape");
+    (grid.encode(map), grid.encode(&region))
 }
 
 /// A batch of transitions as tensors on the net's planning grid.
@@ -36,6 +56,8 @@ struct Batch {
     actions: Tensor<4>,
     after_scoop: Tensor<4>,
     after: Tensor<4>,
+    /// When every transition has a goal.
+    goals: Option<ScoreMaps>,
 }
 
 impl Batch {
@@ -47,11 +69,29 @@ impl Batch {
             Tensor::from_data(TensorData::new(data, shape), device)
         };
         let actions: Vec<ScoopDump> = transitions.iter().map(|t| t.action).collect();
+        let goals = transitions
+            .iter()
+            .map(|t| t.goal.as_deref())
+            .collect::<Option<Vec<&Goal>>>()
+            .map(|goals| {
+                let (mut heights, mut region) = (Vec::new(), Vec::new());
+                for goal in goals {
+                    let (g, r) = encode_goal(goal, grid);
+                    heights.extend(g);
+                    region.extend(r);
+                }
+                let shape = [transitions.len(), grid.planes(), h, w];
+                ScoreMaps {
+                    goal: Tensor::from_data(TensorData::new(heights, shape), device),
+                    region: Tensor::from_data(TensorData::new(region, shape), device),
+                }
+            });
         Self {
             before: encoded(|t| &t.before),
             actions: action_tensor(&actions, w, h, f64::from(cell_cm), device),
             after_scoop: encoded(|t| &t.after_scoop),
             after: encoded(|t| &t.after),
+            goals,
         }
     }
 }
@@ -103,10 +143,24 @@ fn fill_dynamics_batch(
     batch.state.clear();
     batch.after_scoop.clear();
     batch.after.clear();
+    batch.goal.clear();
+    batch.region.clear();
     for t in transitions {
         batch.state.extend(grid.encode(&t.before));
         batch.after_scoop.extend(grid.encode(&t.after_scoop));
         batch.after.extend(grid.encode(&t.after));
+    }
+    if transitions.iter().all(|t| t.goal.is_some()) {
+        // One encoding per run of transitions sharing a goal (a state's group).
+        let mut last: Option<(&Arc<Goal>, (Vec<f32>, Vec<f32>))> = None;
+        for goal in transitions.iter().filter_map(|t| t.goal.as_ref()) {
+            if !last.as_ref().is_some_and(|(g, _)| Arc::ptr_eq(g, goal)) {
+                last = Some((goal, encode_goal(goal, grid)));
+            }
+            let (_, (heights, region)) = last.as_ref().expect("set above");
+            batch.goal.extend_from_slice(heights);
+            batch.region.extend_from_slice(region);
+        }
     }
     batch.actions.resize(transitions.len() * per_action, 0.0);
     for (t, out) in transitions
@@ -254,6 +308,11 @@ impl DynamicsTrainer {
             } else {
                 0.0
             },
+            score_weight: if self.contrast.scores(batch) {
+                self.contrast.score_weight
+            } else {
+                0.0
+            },
             volume_weight: self.volume_weight,
         }
     }
@@ -320,6 +379,7 @@ impl DynamicsTrainer {
                     norm: Norm::L2,
                     group: 1,
                     contrast_weight: 0.0,
+                    score_weight: 0.0,
                     volume_weight: 0.0,
                 };
                 trainer.loss(&batch, plain)
@@ -405,6 +465,7 @@ fn burn_loss(
             contrast,
             norm,
             volume_weight,
+            batch.goals.as_ref(),
         ),
         DynamicsNet::ScoopDump(net) => scoop_dump_loss_with(
             net,
@@ -415,6 +476,7 @@ fn burn_loss(
             contrast,
             norm,
             volume_weight,
+            batch.goals.as_ref(),
         ),
     }
 }

@@ -28,9 +28,26 @@ fn transitions(n: usize, seed: u64) -> Vec<Transition> {
                 action,
                 after_scoop: outcome.after_scoop,
                 after: outcome.after,
+                goal: None,
             }
         })
         .collect()
+}
+
+/// `data` in groups of `group` that share a goal: another tray's surface, judged on the
+/// cells left of a column that moves with the group.
+fn with_goals(mut data: Vec<Transition>, group: usize) -> Vec<Transition> {
+    for (k, chunk) in data.chunks_mut(group).enumerate() {
+        let map = Simulator::new(SimConfig::default(), 500 + k as u64).height_map();
+        let (w, h) = (map.width(), map.height());
+        let edge = w / 3 + 7 * k;
+        let region = scoopnet_world::Region::from_fn(w, h, |i, _| i < edge);
+        let goal = std::sync::Arc::new(scoopnet_world::Goal::new(map, region));
+        for t in chunk {
+            t.goal = Some(goal.clone());
+        }
+    }
+    data
 }
 
 /// Value-net examples toward the state of another tray.
@@ -136,16 +153,26 @@ fn fused_gradients_match_burn_autodiff_for_every_net_and_size() {
     println!("largest relative gradient difference: {worst:.1e}");
 }
 
-/// The losses other than the paper's plain L2: the L1 norm, the within-state term over
-/// groups of a state's candidates, and the volume term, on both dynamics nets.
+/// The losses other than the paper's plain L2: the L1 norm, the within-state terms over
+/// groups of a state's candidates (the residuals' and the planner's score's, toward each
+/// group's goal), and the volume term, on both dynamics nets.
 #[test]
 fn fused_gradients_match_burn_with_the_l1_norm_the_within_state_and_the_volume_terms() {
-    let data = transitions(4, 8);
+    let data = with_goals(transitions(4, 8), 2);
     let batch: Vec<&Transition> = data.iter().collect();
     let config = NetConfig::cpu();
     let within = Contrast {
         group: 2,
         weight: 0.7,
+        score_weight: 0.0,
+    };
+    let scored = Contrast {
+        score_weight: 300.0,
+        ..within
+    };
+    let score_only = Contrast {
+        weight: 0.0,
+        ..scored
     };
     for kind in [NetKind::Single, NetKind::ScoopDump] {
         for (norm, contrast, volume) in [
@@ -153,6 +180,8 @@ fn fused_gradients_match_burn_with_the_l1_norm_the_within_state_and_the_volume_t
             (Norm::L2, within, 0.0),
             (Norm::L2, Contrast::default(), 20.0),
             (Norm::L1, within, 5.0),
+            (Norm::L2, score_only, 0.0),
+            (Norm::L1, scored, 5.0),
         ] {
             let mut burn = DynamicsTrainer::new(kind, &config, Device::flex(), 9);
             let mut fused = DynamicsTrainer::new(kind, &config, TrainEngine::Fused, 9);

@@ -655,21 +655,24 @@ impl Half {
 // ---------------------------------------------------------------------------------------
 // Losses.
 
-/// How a dynamics batch is scored: the per-cell norm, the within-state term
-/// ([`crate::nets::contrast_loss`]) over groups of `group` consecutive samples, and the
-/// error in each map's total ([`crate::nets::volume_loss`]).
+/// How a dynamics batch is scored: the per-cell norm, the within-state terms over groups of
+/// `group` consecutive samples (the residuals', [`crate::nets::contrast_loss`], and the
+/// planner's score's, [`crate::nets::score_loss`], where the batch has goals), and the error
+/// in each map's total ([`crate::nets::volume_loss`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct DynamicsLoss {
     pub norm: Norm,
     pub group: usize,
     pub contrast_weight: f32,
+    pub score_weight: f32,
     pub volume_weight: f32,
 }
 
 impl DynamicsLoss {
-    /// The group a batch of `batch` is split into: 1 unless the within-state term applies.
+    /// The group a batch of `batch` is split into: 1 unless a within-state term applies.
     fn unit(&self, batch: usize) -> usize {
-        if self.contrast_weight > 0.0 && self.group > 1 && batch.is_multiple_of(self.group) {
+        let within = self.contrast_weight > 0.0 || self.score_weight > 0.0;
+        if within && self.group > 1 && batch.is_multiple_of(self.group) {
             self.group
         } else {
             1
@@ -722,7 +725,7 @@ fn residual_grads(
             }
         }
     }
-    if contrast {
+    if contrast && loss.contrast_weight > 0.0 {
         let g = residuals.len() as f32;
         mean.fill(0.0);
         for r in residuals {
@@ -747,11 +750,85 @@ fn residual_grads(
     sum
 }
 
+/// The score term ([`crate::nets::score_loss`]) for the next-state output of the unit of
+/// samples from `from` (`residuals[k]` sample `from + k`'s residual, net units): adds its
+/// gradient to `d` (for a loss that is a mean over `n` values) and returns the unit's share
+/// of the loss times `n`.
+fn score_grads(
+    batch: &DynamicsBatch,
+    from: usize,
+    residuals: &[&[f32]],
+    d: &mut [&mut [f32]],
+    weight: f32,
+    n: f32,
+) -> f64 {
+    let per = batch.per();
+    let samples = residuals.len();
+    // Each sample's score error (predicted less true), its region's area, and whether its
+    // predicted map spills (loses volume against the state before).
+    let mut error = vec![0.0f32; samples];
+    let mut area = vec![0.0f32; samples];
+    let mut spills = vec![false; samples];
+    for (k, r) in residuals.iter().enumerate() {
+        let s = from + k;
+        let range = s * per..(s + 1) * per;
+        let (state, after) = (&batch.state[range.clone()], &batch.after[range.clone()]);
+        let (goal, region) = (&batch.goal[range.clone()], &batch.region[range]);
+        let (mut predicted, mut truth, mut drop, mut shift, mut cells) =
+            (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        for i in 0..per {
+            let offset = (after[i] - goal[i]) / HEIGHT_SCALE_MM;
+            let m = f64::from(region[i]);
+            predicted += m * f64::from((r[i] + offset).abs());
+            truth += m * f64::from(offset.abs());
+            drop += f64::from((state[i] - after[i]) / HEIGHT_SCALE_MM);
+            shift += f64::from(r[i]);
+            cells += m;
+        }
+        let cells = cells.max(1e-6);
+        let spill_predicted = (drop - shift).max(0.0);
+        let spill_true = drop.max(0.0);
+        error[k] = ((predicted + spill_predicted - truth - spill_true) / cells) as f32;
+        area[k] = cells as f32;
+        spills[k] = drop - shift > 0.0;
+    }
+    let mean = error.iter().sum::<f32>() / samples as f32;
+    let mut sum = 0.0f64;
+    for (k, (r, d)) in residuals.iter().zip(d.iter_mut()).enumerate() {
+        let s = from + k;
+        let range = s * per..(s + 1) * per;
+        let (after, goal, region) = (
+            &batch.after[range.clone()],
+            &batch.goal[range.clone()],
+            &batch.region[range],
+        );
+        let c = error[k] - mean;
+        sum += f64::from(weight * per as f32 * c * c);
+        // ∂(w · per · Σ c²) / n ∂r_i = w · per · 2c / n · ∂error / ∂r_i.
+        let scale = weight * per as f32 * 2.0 * c / n / area[k];
+        let spill = if spills[k] { 1.0 } else { 0.0 };
+        for i in 0..per {
+            let at = r[i] + (after[i] - goal[i]) / HEIGHT_SCALE_MM;
+            let sign = if at > 0.0 {
+                1.0
+            } else if at < 0.0 {
+                -1.0
+            } else {
+                0.0
+            };
+            d[i] += scale * (region[i] * sign - spill);
+        }
+    }
+    sum
+}
+
 // ---------------------------------------------------------------------------------------
 // The dynamics trainer.
 
 /// A batch of transitions on a net's planning grid, planar: `state`, `after_scoop` and
-/// `after` are `[n, planes, h, w]` in mm, `actions` `[n, 6, h, w]`.
+/// `after` are `[n, planes, h, w]` in mm, `actions` `[n, 6, h, w]`; `goal` (mm) and `region`
+/// (1 inside, 0 outside) the goal of each sample, `[n, planes, h, w]`, or empty when the
+/// batch has none.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct DynamicsBatch {
     pub n: usize,
@@ -762,6 +839,8 @@ pub(crate) struct DynamicsBatch {
     pub actions: Vec<f32>,
     pub after_scoop: Vec<f32>,
     pub after: Vec<f32>,
+    pub goal: Vec<f32>,
+    pub region: Vec<f32>,
 }
 
 impl DynamicsBatch {
@@ -1062,6 +1141,10 @@ impl FusedNet {
                 .map(|x| (&x.residual[o][..], &mut x.dresidual[o][..]))
                 .unzip();
             sum += residual_grads(&rs, &mut ds, loss, contrast, mean, n);
+            let next = o + 1 == self.outputs();
+            if next && contrast && loss.score_weight > 0.0 && !batch.goal.is_empty() {
+                sum += score_grads(batch, from, &rs, &mut ds, loss.score_weight, n);
+            }
         }
         let Some(grads) = grads else {
             return sum;
@@ -1499,6 +1582,10 @@ mod tests {
             actions: uniform(3 * 6 * h * w, &mut rng, 1.0),
             after_scoop: uniform(3 * h * w, &mut rng, 40.0),
             after: uniform(3 * h * w, &mut rng, 40.0),
+            goal: uniform(3 * h * w, &mut rng, 40.0),
+            region: (0..3 * h * w)
+                .map(|_| if rng.uniform() < 0.6 { 1.0 } else { 0.0 })
+                .collect(),
         };
         for (net, norm) in [
             (FusedNet::single(&single), Norm::L2),
@@ -1509,6 +1596,7 @@ mod tests {
                 norm,
                 group: 3,
                 contrast_weight: 0.5,
+                score_weight: 2.0,
                 volume_weight: 0.7,
             };
             let mut trainer = FusedDynamicsTrainer::new(net.clone());
