@@ -36,8 +36,12 @@ pub struct Transition {
     pub goal: Option<Arc<Goal>>,
 }
 
-/// A goal's heights and its region's weights on a planning grid (`[planes, h, w]`, planar).
-fn encode_goal(goal: &Goal, grid: grid::PlanningGrid) -> (Vec<f32>, Vec<f32>) {
+/// A goal's heights (mm) and its region's weights on a planning grid (`[planes, h, w]`,
+/// planar each).
+type EncodedGoal = (Vec<f32>, Vec<f32>);
+
+/// `goal` as an [`EncodedGoal`] on `grid`.
+fn encode_goal(goal: &Goal, grid: grid::PlanningGrid) -> EncodedGoal {
     let map = &goal.map;
     let weights = goal
         .region
@@ -152,7 +156,7 @@ fn fill_dynamics_batch(
     }
     if transitions.iter().all(|t| t.goal.is_some()) {
         // One encoding per run of transitions sharing a goal (a state's group).
-        let mut last: Option<(&Arc<Goal>, (Vec<f32>, Vec<f32>))> = None;
+        let mut last: Option<(&Arc<Goal>, EncodedGoal)> = None;
         for goal in transitions.iter().filter_map(|t| t.goal.as_ref()) {
             if !last.as_ref().is_some_and(|(g, _)| Arc::ptr_eq(g, goal)) {
                 last = Some((goal, encode_goal(goal, grid)));
